@@ -1,0 +1,251 @@
+"""Frame and rotation conventions, in one place.
+
+Conventions:
+    * Robot frames follow ROS REP-103: x forward, y left, z up, right-handed.
+    * Quaternions are stored ``(x, y, z, w)`` (scalar last, as ROS and Unity do).
+    * Rotation matrices act on column vectors: ``p_a = R_a_b @ p_b``.
+    * The 6D rotation representation (Zhou et al., CVPR 2019) is the first two
+      columns of the matrix, concatenated: ``(r11, r21, r31, r12, r22, r32)``.
+    * Unity (the headset app) is left-handed, x right, y up, z forward. The
+      conversion from Unity to robot frames lives here and nowhere else.
+
+All functions are pure and accept a single rotation; they validate their
+input and raise :class:`~kinematics.errors.InvalidTargetError` on bad input.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from kinematics.errors import InvalidTargetError
+
+FloatArray = NDArray[np.float64]
+
+# Basis change Unity -> robot: robot x = Unity z, robot y = -Unity x, robot z = Unity y.
+# det = -1: it also flips handedness.
+UNITY_TO_ROBOT: FloatArray = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+UNITY_TO_ROBOT.setflags(write=False)
+
+_QUAT_NORM_TOLERANCE = 0.1  # |q| outside [0.9, 1.1] is a malformed quaternion, not rounding
+
+
+def as_vector(value: ArrayLike, size: int, field: str = "value") -> FloatArray:
+    """Return ``value`` as a finite float64 vector of length ``size``.
+
+    Raises:
+        InvalidTargetError: wrong shape, wrong type or non-finite entries.
+    """
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidTargetError(field, f"not numeric ({exc})") from None
+    if arr.shape != (size,):
+        raise InvalidTargetError(field, f"expected shape ({size},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise InvalidTargetError(field, "contains NaN or inf")
+    return arr
+
+
+def normalize_quaternion(q: ArrayLike, field: str = "quaternion") -> FloatArray:
+    """Return the unit quaternion ``(x, y, z, w)`` of ``q``, with ``w >= 0``.
+
+    Raises:
+        InvalidTargetError: non-finite, wrong shape, or norm far from 1.
+    """
+    arr = as_vector(q, 4, field)
+    norm = float(np.linalg.norm(arr))
+    if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
+        raise InvalidTargetError(field, f"quaternion norm {norm:.3g} is not ~1")
+    arr = arr / norm
+    return -arr if arr[3] < 0 else arr
+
+
+def quaternion_to_matrix(q: ArrayLike) -> FloatArray:
+    """Rotation matrix (3, 3) of a quaternion ``(x, y, z, w)``."""
+    x, y, z, w = normalize_quaternion(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
+    """Quaternion ``(x, y, z, w)`` with ``w >= 0`` of a rotation matrix (3, 3).
+
+    Raises:
+        InvalidTargetError: not a finite proper rotation (orthonormal, det +1).
+    """
+    m = _as_rotation_matrix(R)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    # Shepperd's method: pick the largest diagonal term for numerical stability.
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
+    arr = np.array(q)
+    arr /= np.linalg.norm(arr)
+    return -arr if arr[3] < 0 else arr
+
+
+def _as_rotation_matrix(R: ArrayLike, field: str = "rotation") -> FloatArray:
+    try:
+        m = np.asarray(R, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidTargetError(field, f"not numeric ({exc})") from None
+    if m.shape != (3, 3):
+        raise InvalidTargetError(field, f"expected shape (3, 3), got {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise InvalidTargetError(field, "contains NaN or inf")
+    if not np.allclose(m.T @ m, np.eye(3), atol=1e-6) or np.linalg.det(m) < 0:
+        raise InvalidTargetError(field, "not a proper rotation matrix")
+    return m
+
+
+def quaternion_multiply(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``), both ``(x, y, z, w)``."""
+    ax, ay, az, aw = as_vector(a, 4, "a")
+    bx, by, bz, bw = as_vector(b, 4, "b")
+    return np.array(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ]
+    )
+
+
+def quaternion_conjugate(q: ArrayLike) -> FloatArray:
+    """Inverse of a unit quaternion ``(x, y, z, w)``."""
+    x, y, z, w = as_vector(q, 4, "q")
+    return np.array([-x, -y, -z, w])
+
+
+def quaternion_angle(a: ArrayLike, b: ArrayLike) -> float:
+    """Angle [rad] of the rotation between two unit quaternions, in ``[0, pi]``."""
+    qa = normalize_quaternion(a, "a")
+    qb = normalize_quaternion(b, "b")
+    dot = min(1.0, abs(float(np.dot(qa, qb))))
+    return 2.0 * math.acos(dot)
+
+
+def quaternion_slerp(a: ArrayLike, b: ArrayLike, t: float) -> FloatArray:
+    """Spherical interpolation from ``a`` (t = 0) to ``b`` (t = 1) along the short arc."""
+    qa = normalize_quaternion(a, "a")
+    qb = normalize_quaternion(b, "b")
+    dot = float(np.dot(qa, qb))
+    if dot < 0.0:
+        qb, dot = -qb, -dot
+    if dot > 0.9995:  # nearly parallel: lerp is exact enough and avoids 0/0
+        q = qa + t * (qb - qa)
+    else:
+        theta = math.acos(dot)
+        q = (math.sin((1 - t) * theta) * qa + math.sin(t * theta) * qb) / math.sin(theta)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def axis_angle_to_quaternion(axis: ArrayLike, angle: float) -> FloatArray:
+    """Quaternion ``(x, y, z, w)`` of a rotation by ``angle`` [rad] about ``axis``."""
+    a = as_vector(axis, 3, "axis")
+    n = float(np.linalg.norm(a))
+    if n < 1e-12:
+        raise InvalidTargetError("axis", "zero-length axis")
+    if not math.isfinite(angle):
+        raise InvalidTargetError("angle", "not finite")
+    s = math.sin(angle / 2.0) / n
+    q = np.array([a[0] * s, a[1] * s, a[2] * s, math.cos(angle / 2.0)])
+    return -q if q[3] < 0 else q
+
+
+def rpy_to_matrix(roll: float, pitch: float, yaw: float) -> FloatArray:
+    """URDF fixed-axis roll-pitch-yaw [rad] to a matrix: ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def matrix_to_rotation_6d(R: ArrayLike) -> FloatArray:
+    """6D representation (6,) of a rotation matrix: its first two columns."""
+    m = _as_rotation_matrix(R)
+    return np.concatenate([m[:, 0], m[:, 1]])
+
+
+def rotation_6d_to_matrix(r6: ArrayLike) -> FloatArray:
+    """Rotation matrix (3, 3) from a 6D representation, by Gram-Schmidt.
+
+    Any two non-parallel 3-vectors give a valid rotation, which is why a
+    network can regress the 6D form freely.
+
+    Raises:
+        InvalidTargetError: non-finite input or (nearly) parallel columns.
+    """
+    v = as_vector(r6, 6, "rotation_6d")
+    a, b = v[:3], v[3:]
+    na = float(np.linalg.norm(a))
+    if na < 1e-9:
+        raise InvalidTargetError("rotation_6d", "first column is zero")
+    x = a / na
+    b = b - float(np.dot(x, b)) * x
+    nb = float(np.linalg.norm(b))
+    if nb < 1e-9:
+        raise InvalidTargetError("rotation_6d", "columns are parallel")
+    y = b / nb
+    return np.column_stack([x, y, np.cross(x, y)])
+
+
+def quaternion_to_rotation_6d(q: ArrayLike) -> FloatArray:
+    """6D representation (6,) of a quaternion ``(x, y, z, w)``."""
+    return matrix_to_rotation_6d(quaternion_to_matrix(q))
+
+
+def rotation_6d_to_quaternion(r6: ArrayLike) -> FloatArray:
+    """Quaternion ``(x, y, z, w)`` of a 6D representation."""
+    return matrix_to_quaternion(rotation_6d_to_matrix(r6))
+
+
+def pose_to_matrix(position: ArrayLike, quaternion: ArrayLike) -> FloatArray:
+    """Homogeneous transform (4, 4) from a position [m] and a quaternion ``(x, y, z, w)``."""
+    T = np.eye(4)
+    T[:3, :3] = quaternion_to_matrix(quaternion)
+    T[:3, 3] = as_vector(position, 3, "position")
+    return T
+
+
+def unity_position_to_robot(p_unity: ArrayLike) -> FloatArray:
+    """A Unity position or direction (x right, y up, z forward) in robot axes (x fwd, y left, z up)."""
+    return UNITY_TO_ROBOT @ as_vector(p_unity, 3, "unity_position")
+
+
+def unity_quaternion_to_robot(q_unity: ArrayLike) -> FloatArray:
+    """A Unity (left-handed) rotation quaternion ``(x, y, z, w)`` expressed in robot axes.
+
+    The result ``q`` satisfies ``R(q) = M @ R(q_unity) @ M.T`` with ``M`` =
+    :data:`UNITY_TO_ROBOT`. Because ``M`` is a reflection, the rotation axis maps
+    to ``M @ v`` and the angle changes sign: ``q = (-M @ v, w)``.
+    """
+    q = normalize_quaternion(q_unity, "unity_rotation")
+    v = UNITY_TO_ROBOT @ q[:3]
+    out = np.array([-v[0], -v[1], -v[2], q[3]])
+    return -out if out[3] < 0 else out

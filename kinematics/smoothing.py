@@ -1,0 +1,250 @@
+"""Ruckig online trajectory generation over the actuated joints.
+
+Every tick :meth:`JointSmoother.update` takes the IK's joint target and
+returns the next position, velocity and acceleration, within the per-joint
+velocity, acceleration and jerk limits of the robot description. The
+community Ruckig ignores position limits, so targets outside them are
+refused, every target is one to stop at (so it is never overshot), and an
+output beyond a limit is clamped as a last line of defence (and reported).
+
+Nothing escapes as an exception from :meth:`update`: an invalid target is
+refused (the trajectory keeps heading for the last good target) and a Ruckig
+failure brakes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from kinematics.description import RobotDescription
+from kinematics.errors import InvalidTargetError, KinematicsError
+
+FloatArray = NDArray[np.float64]
+
+_LIMIT_TOLERANCE = 1e-6  # [rad] IK outputs sit on limits up to QP tolerance
+
+
+@dataclass(frozen=True)
+class SmootherConfig:
+    """Settings of the joint smoother."""
+
+    dt: float = 1.0 / 120.0  # [s] control period
+    rest_velocity: float = 1e-4  # [rad/s] below this on every joint, the robot counts as at rest
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise KinematicsError(f"SmootherConfig.dt must be > 0, got {self.dt}")
+        if not (math.isfinite(self.rest_velocity) and self.rest_velocity > 0):
+            raise KinematicsError("SmootherConfig.rest_velocity must be > 0")
+
+
+@dataclass(frozen=True)
+class SmootherOutput:
+    """One tick of smoothed joint motion, in the description's joint order.
+
+    Attributes:
+        position: (n,) [rad] the command for this tick.
+        velocity: (n,) [rad/s] feed-forward velocity.
+        acceleration: (n,) [rad/s^2].
+        braking: True while a brake is in effect.
+        at_rest: True when every joint's velocity is ~0.
+        rejected: why this tick's target was ignored (``None`` if it was used).
+        clamped: True when the output had to be held at a position limit.
+    """
+
+    position: FloatArray
+    velocity: FloatArray
+    acceleration: FloatArray
+    braking: bool
+    at_rest: bool
+    rejected: str | None = None
+    clamped: bool = False
+
+
+class JointSmoother:
+    """Jerk-limited online smoothing of joint targets with Ruckig."""
+
+    def __init__(self, description: RobotDescription, config: SmootherConfig | None = None) -> None:
+        """Build the generator with the description's limits, starting at rest at the rest pose.
+
+        Args:
+            description: the robot (limits per joint).
+            config: smoother settings (defaults: :class:`SmootherConfig`).
+        """
+        import ruckig  # native module: import where it is needed
+
+        self._ruckig = ruckig
+        self.description = description
+        self.config = config or SmootherConfig()
+        n = description.n_joints
+        self._otg = ruckig.Ruckig(n, self.config.dt)
+        self._inp = ruckig.InputParameter(n)
+        self._out = ruckig.OutputParameter(n)
+        self._inp.max_velocity = description.velocity.tolist()
+        self._inp.max_acceleration = description.acceleration.tolist()
+        self._inp.max_jerk = description.jerk.tolist()
+        # Joints move independently: a slow neck must not slow the arms down.
+        self._inp.synchronization = ruckig.Synchronization.No
+        self._braking = False
+        self._position = np.array(description.rest, dtype=np.float64)
+        self._velocity = np.zeros(n)
+        self._acceleration = np.zeros(n)
+        self.reset(description.rest)
+
+    # -- state ---------------------------------------------------------------
+
+    @property
+    def braking(self) -> bool:
+        """True between :meth:`brake` and :meth:`release`."""
+        return self._braking
+
+    @property
+    def position(self) -> FloatArray:
+        """Current commanded position (n,) [rad], a copy."""
+        return self._position.copy()
+
+    @property
+    def velocity(self) -> FloatArray:
+        """Current commanded velocity (n,) [rad/s], a copy."""
+        return self._velocity.copy()
+
+    def reset(self, position: ArrayLike, velocity: ArrayLike | None = None, acceleration: ArrayLike | None = None) -> None:
+        """Restart from a measured state (velocity and acceleration default to 0).
+
+        Raises:
+            InvalidTargetError: malformed, non-finite, or outside the limits
+                (position limits, velocity and acceleration bounds). The
+                smoother's state is left unchanged.
+        """
+        d = self.description
+        n = d.n_joints
+        q = self._checked(position, "position")
+        v = np.zeros(n) if velocity is None else self._checked(velocity, "velocity", limits=False)
+        a = np.zeros(n) if acceleration is None else self._checked(acceleration, "acceleration", limits=False)
+        if np.any(np.abs(v) > d.velocity + _LIMIT_TOLERANCE):
+            raise InvalidTargetError("velocity", "exceeds the velocity limits")
+        if np.any(np.abs(a) > d.acceleration + _LIMIT_TOLERANCE):
+            raise InvalidTargetError("acceleration", "exceeds the acceleration limits")
+        self._position, self._velocity, self._acceleration = q, v, a
+        self._inp.target_position = q.tolist()
+        self._inp.target_velocity = [0.0] * n
+        self._load_current()
+
+    def _load_current(self) -> None:
+        self._inp.current_position = self._position.tolist()
+        self._inp.current_velocity = self._velocity.tolist()
+        self._inp.current_acceleration = self._acceleration.tolist()
+
+    def _checked(self, value: ArrayLike, name: str, limits: bool = True) -> FloatArray:
+        d = self.description
+        try:
+            arr = np.array(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InvalidTargetError(name, "not numeric") from None
+        if arr.shape != (d.n_joints,):
+            raise InvalidTargetError(name, f"expected shape ({d.n_joints},), got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise InvalidTargetError(name, "contains NaN or inf")
+        if limits:
+            if not d.within_limits(arr, _LIMIT_TOLERANCE):
+                bad = [d.joint_names[i] for i in np.flatnonzero((arr < d.lower - _LIMIT_TOLERANCE) | (arr > d.upper + _LIMIT_TOLERANCE))]
+                raise InvalidTargetError(name, f"outside position limits: {bad}")
+            arr = np.clip(arr, d.lower, d.upper)
+        return arr
+
+    # -- brake ---------------------------------------------------------------
+
+    def brake(self) -> None:
+        """Decelerate every joint to rest within its limits, then hold; sticky until :meth:`release`."""
+        if not self._braking:
+            self._braking = True
+            self._inp.control_interface = self._ruckig.ControlInterface.Velocity
+            self._inp.target_velocity = [0.0] * self.description.n_joints
+            self._inp.target_acceleration = [0.0] * self.description.n_joints
+
+    def release(self) -> None:
+        """End a brake: the next :meth:`update` tracks targets again from the current state."""
+        if self._braking:
+            self._braking = False
+            self._inp.control_interface = self._ruckig.ControlInterface.Position
+            self._inp.target_velocity = [0.0] * self.description.n_joints
+
+    # -- the tick ------------------------------------------------------------
+
+    def update(self, target: ArrayLike | None = None) -> SmootherOutput:
+        """Advance one tick toward ``target`` (n,) [rad]; never raises.
+
+        Args:
+            target: joint target; ``None`` keeps the last good target. Ignored
+                while braking.
+
+        Returns:
+            The new command. An invalid target is refused (``rejected`` says
+            why) and the last good target is kept.
+        """
+        rejected: str | None = None
+        if not self._braking and target is not None:
+            try:
+                new_target = self._checked(target, "target")
+            except InvalidTargetError as exc:
+                rejected = str(exc)
+            else:
+                self._set_target(new_target)
+        try:
+            result = self._otg.update(self._inp, self._out)
+            failed = result not in (self._ruckig.Result.Working, self._ruckig.Result.Finished)
+        except self._ruckig.RuckigError as exc:
+            failed, result = True, exc
+        if failed:
+            # Should not happen with validated inputs; braking is the safe answer.
+            rejected = f"trajectory generation failed ({result}); braking"
+            self.brake()
+            try:
+                self._otg.update(self._inp, self._out)
+            except self._ruckig.RuckigError:
+                return self._output(rejected, clamped=False)  # hold the last command
+        return self._advance(rejected)
+
+    def _set_target(self, target: FloatArray) -> None:
+        # Every target is one to stop at (zero target velocity). A trajectory
+        # that can always stop at its target never overshoots it, so with
+        # targets inside the limits the output stays inside them although
+        # community Ruckig ignores position limits. Feeding the target's
+        # velocity forward would cut the tracking lag, but could carry a joint
+        # past a limit it approaches at speed.
+        self._inp.target_position = target.tolist()
+
+    def _advance(self, rejected: str | None) -> SmootherOutput:
+        d = self.description
+        position = np.array(self._out.new_position)
+        velocity = np.array(self._out.new_velocity)
+        acceleration = np.array(self._out.new_acceleration)
+        outside = (position < d.lower) | (position > d.upper)
+        clamped = bool(np.any(outside))
+        if clamped:
+            # Last line of defence: never command beyond a limit.
+            position = np.clip(position, d.lower, d.upper)
+            velocity[outside] = 0.0
+            acceleration[outside] = 0.0
+            self._position, self._velocity, self._acceleration = position, velocity, acceleration
+            self._load_current()
+        else:
+            self._out.pass_to_input(self._inp)
+            self._position, self._velocity, self._acceleration = position, velocity, acceleration
+        return self._output(rejected, clamped)
+
+    def _output(self, rejected: str | None, clamped: bool) -> SmootherOutput:
+        at_rest = bool(np.all(np.abs(self._velocity) < self.config.rest_velocity))
+        return SmootherOutput(
+            position=self._position.copy(),
+            velocity=self._velocity.copy(),
+            acceleration=self._acceleration.copy(),
+            braking=self._braking,
+            at_rest=at_rest,
+            rejected=rejected,
+            clamped=clamped,
+        )

@@ -1,0 +1,4 @@
+"""The MuJoCo stand-in robot.
+
+Not built yet: it arrives with the control-loop issue (#3).
+"""
