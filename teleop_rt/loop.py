@@ -1,0 +1,245 @@
+"""The 120 Hz control loop: newest targets -> IK -> smoothing -> backend, every tick.
+
+A small function of interfaces (a :class:`~teleop_rt.sources.TargetSource`,
+a :class:`~kinematics.robot_interface.RobotBackend`), in the spirit of
+LeRobot's ``teleop_loop``. The tick never waits on a socket, a render or a
+lock held by slow work: sources and backends hand over their newest data by
+reference. One :class:`~teleop_rt.timing.LoopTimer` owns the pacing.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from kinematics.description import RobotDescription
+from kinematics.ik import IKConfig, WholeBodyIK, hand_pose_of
+from kinematics.robot_interface import BackendError, Expression, JointCommand, RobotBackend
+from kinematics.smoothing import JointSmoother, SmootherConfig
+from teleop_rt.sources import TargetSource
+from teleop_rt.supervisor import Decision, Mode, SafetySupervisor, SupervisorConfig
+from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock, apply_realtime
+
+log = logging.getLogger(__name__)
+
+STAGES = ("retarget", "ik", "smoothing", "backend_io", "tick")
+StatusSink = Callable[[dict[str, object]], None]
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Settings of the control loop."""
+
+    rate_hz: float = 120.0  # the paper's rate; IK velocity limits and smoothing use 1/rate
+    spin_ns: int = 300_000  # see LoopTimerConfig
+    status_hz: float = 4.0  # status messages to the headset: a few per second is enough to read
+    realtime: bool = False  # SCHED_FIFO + affinity + mlockall where permitted (warns where not)
+    realtime_cpus: frozenset[int] | None = None  # CPUs for the loop thread (None: leave as is)
+    history: int = 1 << 16  # per-stage timing samples kept (~9 min at 120 Hz)
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+
+
+class StageTimes:
+    """Ring buffers of per-stage durations [ns]."""
+
+    def __init__(self, history: int) -> None:
+        self._buf = {stage: np.zeros(history, dtype=np.int64) for stage in STAGES}
+        self._n = {stage: 0 for stage in STAGES}
+        self._history = history
+
+    def add(self, stage: str, duration_ns: int) -> None:
+        """Record one duration."""
+        n = self._n[stage]
+        self._buf[stage][n % self._history] = duration_ns
+        self._n[stage] = n + 1
+
+    def samples(self, stage: str) -> NDArray[np.int64]:
+        """The kept durations of ``stage`` [ns] (oldest first is not guaranteed)."""
+        return self._buf[stage][: min(self._n[stage], self._history)].copy()
+
+
+@dataclass
+class LoopCounters:
+    """What happened since the loop started."""
+
+    ticks: int = 0
+    ik_failures: int = 0  # ticks the IK held its last solution
+    smoother_rejections: int = 0
+    backend_errors: int = 0
+    engagements: int = 0
+    last_ik_reason: str | None = None
+    last_backend_error: str | None = None
+
+
+class ControlLoop:
+    """Runs the tick at a fixed rate, owns IK, smoother, supervisor and timer."""
+
+    def __init__(
+        self,
+        description: RobotDescription,
+        backend: RobotBackend,
+        source: TargetSource,
+        config: LoopConfig | None = None,
+        clock: Clock | None = None,
+        status_sink: StatusSink | None = None,
+    ) -> None:
+        """Args:
+        description: the robot.
+        backend: where commands go and state comes from (connected by the caller).
+        source: the active target source.
+        config: loop settings.
+        clock: time source (default: the monotonic clock; tests pass a synthetic one).
+        status_sink: called with a status dict at ``status_hz`` (must not block).
+        """
+        self.description = description
+        self.backend = backend
+        self.source = source
+        self.config = config or LoopConfig()
+        dt = 1.0 / self.config.rate_hz
+        self.clock: Clock = clock or MonotonicClock()
+        self.ik = WholeBodyIK(description, IKConfig(dt=dt))
+        self.smoother = JointSmoother(description, SmootherConfig(dt=dt))
+        self.supervisor = SafetySupervisor(self.config.supervisor)
+        self.timer = LoopTimer(LoopTimerConfig(rate_hz=self.config.rate_hz, spin_ns=self.config.spin_ns), self.clock)
+        self.times = StageTimes(self.config.history)
+        self.counters = LoopCounters()
+        self.status_sink = status_sink
+        self.last_command: JointCommand | None = None
+        self.last_decision: Decision | None = None
+        self._last_expression: Expression | None = None
+        self._status_every = max(1, round(self.config.rate_hz / self.config.status_hz))
+        self._started = False
+
+    # -- start-up -------------------------------------------------------------
+
+    def sync_to_robot(self) -> None:
+        """Start IK and smoother where the robot is (clipped into the limits), at rest, braked."""
+        d = self.description
+        state = self.backend.read_state()
+        q = d.rest if state is None else np.clip(state.position, d.lower, d.upper)
+        self.ik.reset(q)
+        self.smoother.reset(q)
+        self.smoother.brake()
+        self._started = True
+
+    # -- the tick ---------------------------------------------------------------
+
+    def tick(self, now_ns: int) -> Decision:
+        """One tick's work; returns the supervisor's decision. Never waits."""
+        if not self._started:
+            self.sync_to_robot()
+        clock = self.clock
+        t0 = clock.now_ns()
+        update = self.source.poll(now_ns)
+        t1 = clock.now_ns()
+        self.times.add("retarget", t1 - t0)
+
+        health = self.backend.health()
+        dead = [h for h in health if not h.alive]
+        decision = self.supervisor.update(
+            now_ns,
+            update.sample_ns,
+            update.engage_requested,
+            backend_ok=not dead,
+            fault_detail=", ".join(f"{h.name}: {h.detail or 'dead'}" for h in dead),
+        )
+        if decision.engaged_now:
+            self._engage()
+
+        t2 = clock.now_ns()
+        if decision.mode is Mode.ACTIVE and update.targets is not None:
+            result = self.ik.solve(update.targets)
+            if not result.ok:
+                self.counters.ik_failures += 1
+                self.counters.last_ik_reason = result.reason
+            t3 = clock.now_ns()
+            out = self.smoother.update(result.q)
+            expression = Expression(update.targets.left_eye, update.targets.right_eye)
+        else:
+            t3 = clock.now_ns()
+            self.smoother.brake()  # stale, faulted or not engaged: stop within limits and hold
+            out = self.smoother.update()
+            expression = None
+        if out.rejected:
+            self.counters.smoother_rejections += 1
+        t4 = clock.now_ns()
+        self.times.add("ik", t3 - t2)
+        self.times.add("smoothing", t4 - t3)
+
+        command = JointCommand(stamp_ns=t4, position=out.position, velocity=out.velocity)
+        try:
+            self.last_command = self.backend.send_command(command)
+            if expression is not None and expression != self._last_expression:
+                self.backend.set_expression(expression)
+                self._last_expression = expression
+        except BackendError as exc:
+            self.counters.backend_errors += 1
+            self.counters.last_backend_error = str(exc)
+        t5 = clock.now_ns()
+        self.times.add("backend_io", t5 - t4)
+        self.times.add("tick", t5 - t0)
+
+        self.counters.ticks += 1
+        self.last_decision = decision
+        if self.status_sink is not None and self.counters.ticks % self._status_every == 0:
+            self.status_sink(self.status())
+        return decision
+
+    def _engage(self) -> None:
+        """(Re-)engage: continue from the commanded pose, no jump."""
+        self.counters.engagements += 1
+        q = self.smoother.position
+        self.ik.reset(q)
+        self.smoother.release()
+        self.source.anchor({side: hand_pose_of(self.ik, side) for side in ("left", "right")})
+        log.info("engaged: %s drives the robot", self.source.name)
+
+    # -- status -------------------------------------------------------------------
+
+    def status(self) -> dict[str, object]:
+        """What the headset's status message carries."""
+        wake = self.timer.stats()
+        tick_ns = self.times.samples("tick")
+        decision = self.last_decision
+        return {
+            "mode": decision.mode.value if decision else "starting",
+            "reason": decision.reason if decision else "",
+            "source": self.source.name,
+            "rate_hz": round(wake.achieved_rate_hz, 2),
+            "ticks": self.counters.ticks,
+            "overruns": wake.overruns,
+            "tick_p99_us": float(np.percentile(tick_ns, 99) / 1e3) if tick_ns.size else None,
+            "ik_failures": self.counters.ik_failures,
+            "backend_errors": self.counters.backend_errors,
+            "holds": self.supervisor.holds,
+            "faults": [h.name for h in self.backend.health() if not h.alive],
+        }
+
+    # -- running ------------------------------------------------------------------
+
+    def run(self, duration_s: float | None = None, stop: threading.Event | None = None) -> None:
+        """Tick at the configured rate until ``duration_s`` passes or ``stop`` is set; brakes on exit."""
+        if self.config.realtime:
+            apply_realtime(cpus=set(self.config.realtime_cpus) if self.config.realtime_cpus else None)
+        self.sync_to_robot()
+        t_start = self.timer.start()
+        end_ns = None if duration_s is None else t_start + int(duration_s * 1e9)
+        try:
+            while stop is None or not stop.is_set():
+                now = self.timer.wait()
+                if end_ns is not None and now >= end_ns:
+                    break
+                self.tick(now)
+        finally:
+            self._brake_on_exit()
+
+    def _brake_on_exit(self) -> None:
+        try:
+            self.backend.brake()
+        except BackendError as exc:
+            log.warning("brake on exit failed: %s", exc)

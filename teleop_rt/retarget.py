@@ -1,0 +1,190 @@
+"""Operator -> robot retargeting (paper, "Mixed-Reality Data-Collection Platform").
+
+* Head: only the operator head's orientation drives the robot head,
+  relative to a neutral orientation taken at calibration (re-centre).
+* Arms: each controller's position, expressed in the operator's head frame
+  and scaled by 1.5, is placed relative to the robot's head (camera) frame;
+  the controller orientation is matched directly (a controller pointing
+  forward = a gripper pointing forward).
+* Face: :mod:`teleop_rt.face`.
+
+Because the robot head follows the operator head, "in the head frame, then
+relative to the robot head" comes down to
+``p_hand = anchor + s * R_yaw^T (p_ctrl - p_head)``, with ``anchor`` the robot
+head camera at rest and ``R_yaw`` the heading of the neutral head pose:
+turning the head alone does not move the hands.
+
+Clutch: while a controller's grip is held (or its tracking is lost), that
+arm's target freezes; on release the mapping is re-anchored so the arm
+continues from where it stopped instead of jumping. The same re-anchoring
+happens when the loop re-engages after a hold.
+
+Pure: no clock, no I/O; the loop calls it once per tick with the newest sample.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from kinematics.description import RobotDescription
+from kinematics.fk import ForwardKinematics
+from kinematics.rotations import matrix_to_quaternion, quaternion_to_matrix
+from kinematics.targets import BodyTargets, Pose
+from teleop_rt.face import FaceMappingConfig, gaze_angles, map_face
+from teleop_rt.operator.sample import ControllerInput, OperatorSample
+
+FloatArray = NDArray[np.float64]
+SIDES = ("left", "right")
+
+
+@dataclass(frozen=True)
+class RetargetConfig:
+    """How operator motion maps onto the robot."""
+
+    hand_scale: float = 1.5  # the paper's factor: the robot reaches further than the operator
+    clutch_threshold: float = 0.5  # grip above this holds the arm (the clutch)
+    face: FaceMappingConfig = field(default_factory=FaceMappingConfig)
+
+
+@dataclass(frozen=True)
+class RetargetResult:
+    """Targets for one sample, with what the retargeting did to get them."""
+
+    targets: BodyTargets
+    clutched: tuple[bool, bool]  # (left, right) arm frozen this tick
+    clamped_blend_shapes: int
+
+
+def _yaw_only(R: FloatArray) -> FloatArray:
+    """The rotation about z that points R's forward axis the same way, level."""
+    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class Retargeter:
+    """Maps :class:`OperatorSample` to :class:`BodyTargets`, with calibration and clutch state."""
+
+    def __init__(self, description: RobotDescription, config: RetargetConfig | None = None) -> None:
+        """Args:
+        description: the robot (its rest pose gives the head anchor and the gripper axes).
+        config: mapping settings.
+        """
+        self.description = description
+        self.config = config or RetargetConfig()
+        fk = ForwardKinematics(description)
+        fk.update(description.rest)
+        f = description.frames
+        T_cam = fk.transform(f.head_camera)
+        self._anchor = T_cam[:3, 3].copy()  # the robot's "eyes" stand for the operator's
+        self._R_head_rest = fk.transform(f.head)[:3, :3]
+        # A controller at identity (pointing forward, level) maps to each gripper's rest orientation.
+        self._R_ctrl_to_ee = {side: fk.transform(getattr(f, f"{side}_end_effector"))[:3, :3] for side in SIDES}
+        self._R_neutral = np.eye(3)  # tracking space -> robot: the neutral head orientation
+        self._R_neutral_yaw = np.eye(3)  # its heading only: where "forward" is for the hands
+        self._calibrated = False
+        self._offset_p = {side: np.zeros(3) for side in SIDES}  # [m] clutch re-anchoring
+        self._offset_R = {side: np.eye(3) for side in SIDES}
+        self._held: dict[str, Pose | None] = {side: None for side in SIDES}
+        self._last: dict[str, Pose | None] = {side: None for side in SIDES}
+        self._last_head = matrix_to_quaternion(self._R_head_rest)
+
+    @property
+    def calibrated(self) -> bool:
+        """True once a neutral head pose has been taken."""
+        return self._calibrated
+
+    def recentre(self, sample: OperatorSample) -> None:
+        """Take the operator's current head pose as neutral; hands map absolutely again."""
+        R = quaternion_to_matrix(sample.head.orientation)
+        self._R_neutral = R
+        self._R_neutral_yaw = _yaw_only(R)
+        self._calibrated = True
+        for side in SIDES:
+            self._offset_p[side] = np.zeros(3)
+            self._offset_R[side] = np.eye(3)
+            self._held[side] = None
+
+    def anchor_hands(self, sample: OperatorSample, poses: dict[str, Pose]) -> None:
+        """Re-anchor so ``sample`` maps exactly onto ``poses`` (e.g. where the robot's hands are).
+
+        Used when the loop re-engages after a hold: the arms continue from where
+        they are instead of jumping to the operator's absolute hand positions.
+        """
+        if not self._calibrated:
+            self.recentre(sample)
+        for side in SIDES:
+            controller: ControllerInput | None = getattr(sample, side)
+            if controller is None or side not in poses:
+                continue
+            p, R = self._map_hand(side, controller, sample.head.position, with_offset=False)
+            self._offset_p[side] = poses[side].position - p
+            self._offset_R[side] = quaternion_to_matrix(poses[side].orientation) @ R.T
+            self._held[side] = None
+
+    def retarget(self, sample: OperatorSample) -> RetargetResult:
+        """Targets for one sample.
+
+        Raises:
+            InvalidTargetError: the mapped targets are out of range (a corrupt
+                but schema-valid sample); the caller keeps its last targets.
+        """
+        if not self._calibrated:
+            self.recentre(sample)
+        if sample.head.tracked:
+            R_head = self._R_neutral.T @ quaternion_to_matrix(sample.head.orientation)
+            head_q = matrix_to_quaternion(self._R_head_rest @ R_head)
+            self._last_head = head_q
+        else:
+            head_q = self._last_head  # lost head tracking: keep looking where we looked
+        hands: dict[str, Pose | None] = {}
+        clutched = []
+        for side in SIDES:
+            pose, frozen = self._hand_target(side, getattr(sample, side), sample.head.position)
+            hands[side] = pose
+            clutched.append(frozen)
+        gaze = None if sample.gaze is None else gaze_angles(sample.gaze, sample.head.orientation)
+        face = map_face(sample.face, gaze, self.config.face)
+        targets = BodyTargets(
+            head_orientation=head_q,
+            left_hand=hands["left"],
+            right_hand=hands["right"],
+            ears=face.ears,
+            left_eye=face.left_eye,
+            right_eye=face.right_eye,
+            stamp_ns=sample.receive_ns,
+        )
+        return RetargetResult(targets=targets, clutched=(clutched[0], clutched[1]), clamped_blend_shapes=face.clamped)
+
+    def _map_hand(self, side: str, controller: ControllerInput, head_position: FloatArray, with_offset: bool = True) -> tuple[FloatArray, FloatArray]:
+        """Hand position [m] and rotation in the robot base frame."""
+        p_rel = self._R_neutral_yaw.T @ (controller.pose.position - head_position)
+        p = self._anchor + self.config.hand_scale * p_rel
+        R = self._R_neutral_yaw.T @ quaternion_to_matrix(controller.pose.orientation) @ self._R_ctrl_to_ee[side]
+        if with_offset:
+            p = p + self._offset_p[side]
+            R = self._offset_R[side] @ R
+        return p, R
+
+    def _hand_target(self, side: str, controller: ControllerInput | None, head_position: FloatArray) -> tuple[Pose | None, bool]:
+        if controller is None:
+            return self._last[side], False
+        frozen = controller.grip > self.config.clutch_threshold or not controller.pose.tracked
+        if frozen:
+            if self._held[side] is None:
+                self._held[side] = self._last[side]
+            return self._held[side], True
+        if self._held[side] is not None:  # clutch released: continue from the held pose
+            held = self._held[side]
+            p, R = self._map_hand(side, controller, head_position, with_offset=False)
+            if held is not None:
+                self._offset_p[side] = held.position - p
+                self._offset_R[side] = quaternion_to_matrix(held.orientation) @ R.T
+            self._held[side] = None
+        p, R = self._map_hand(side, controller, head_position)
+        pose = Pose.make(p, matrix_to_quaternion(R), f"{side}_hand")
+        self._last[side] = pose
+        return pose, False
