@@ -249,3 +249,16 @@ def unity_quaternion_to_robot(q_unity: ArrayLike) -> FloatArray:
     v = UNITY_TO_ROBOT @ q[:3]
     out = np.array([-v[0], -v[1], -v[2], q[3]])
     return -out if out[3] < 0 else out
+
+
+def robot_position_to_unity(p_robot: ArrayLike) -> FloatArray:
+    """Inverse of :func:`unity_position_to_robot`."""
+    return UNITY_TO_ROBOT.T @ as_vector(p_robot, 3, "robot_position")
+
+
+def robot_quaternion_to_unity(q_robot: ArrayLike) -> FloatArray:
+    """Inverse of :func:`unity_quaternion_to_robot`: ``R(q_unity) = M.T @ R(q_robot) @ M``."""
+    q = normalize_quaternion(q_robot, "robot_rotation")
+    v = UNITY_TO_ROBOT.T @ q[:3]
+    out = np.array([-v[0], -v[1], -v[2], q[3]])
+    return -out if out[3] < 0 else out

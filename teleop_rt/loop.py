@@ -147,6 +147,7 @@ class ControlLoop:
             update.engage_requested,
             backend_ok=not dead,
             fault_detail=", ".join(f"{h.name}: {h.detail or 'dead'}" for h in dead),
+            stale_after_s=update.stale_after_s,
         )
         if decision.engaged_now:
             self._engage()

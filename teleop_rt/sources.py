@@ -21,6 +21,7 @@ class SourceUpdate:
     targets: BodyTargets | None  # newest targets, None before the first sample
     sample_ns: int | None  # monotonic receive time of the sample behind them
     engage_requested: bool = False  # the operator asked to (re-)engage since the last poll
+    stale_after_s: float | None = None  # the source's own staleness bound (e.g. a 10 Hz client); None: the loop's
     info: str = ""  # short human-readable state (for status messages)
 
 

@@ -136,3 +136,13 @@ def test_bad_matrices_and_6d_are_refused() -> None:
         rotation_6d_to_matrix([1, 0, 0, 2, 0, 0])  # parallel columns
     with pytest.raises(InvalidTargetError):
         unity_position_to_robot([1, 2])
+
+
+def test_robot_to_unity_inverts_unity_to_robot() -> None:
+    from kinematics.rotations import robot_position_to_unity, robot_quaternion_to_unity
+
+    for q in random_quaternions(50):
+        assert quaternion_angle(unity_quaternion_to_robot(robot_quaternion_to_unity(q)), q) < 1e-9
+        assert quaternion_angle(robot_quaternion_to_unity(unity_quaternion_to_robot(q)), q) < 1e-9
+    p = rng.normal(size=3)
+    assert np.allclose(unity_position_to_robot(robot_position_to_unity(p)), p)

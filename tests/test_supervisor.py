@@ -22,7 +22,7 @@ def drive(sup: SafetySupervisor, t0: int, ticks: int, sample_every: int | None, 
 
 
 def test_waits_for_explicit_engagement_then_follows() -> None:
-    sup = SafetySupervisor(SupervisorConfig(auto_reengage_s=None))
+    sup = SafetySupervisor(SupervisorConfig())
     decisions = drive(sup, 0, 50, sample_every=1, engage_at=20)
     assert all(d.mode is Mode.WAITING for d in decisions[:20])
     assert decisions[20].mode is Mode.ACTIVE and decisions[20].engaged_now
@@ -30,7 +30,7 @@ def test_waits_for_explicit_engagement_then_follows() -> None:
 
 
 def test_stale_input_holds_within_the_threshold_and_stays_held() -> None:
-    sup = SafetySupervisor(SupervisorConfig(stale_after_s=0.1, auto_reengage_s=None))
+    sup = SafetySupervisor(SupervisorConfig(stale_after_s=0.1))
     drive(sup, 0, 10, sample_every=1, engage_at=0)
     assert sup.mode is Mode.ACTIVE
     t_last = 9 * TICK
@@ -49,16 +49,8 @@ def test_stale_input_holds_within_the_threshold_and_stays_held() -> None:
     assert decisions[1].mode is Mode.ACTIVE and decisions[1].engaged_now
 
 
-def test_sustained_fresh_input_re_engages_when_configured() -> None:
-    sup = SafetySupervisor(SupervisorConfig(auto_reengage_s=0.5))
-    decisions = drive(sup, 0, 120, sample_every=3)  # 40 Hz samples, like a headset
-    engaged = [k for k, d in enumerate(decisions) if d.engaged_now]
-    assert len(engaged) == 1
-    assert engaged[0] * TICK >= 500 * MS and (engaged[0] - 1) * TICK < 500 * MS + TICK
-
-
 def test_backend_fault_holds_and_needs_re_engagement_after_recovery() -> None:
-    sup = SafetySupervisor(SupervisorConfig(auto_reengage_s=None))
+    sup = SafetySupervisor(SupervisorConfig())
     drive(sup, 0, 5, sample_every=1, engage_at=0)
     d = drive(sup, 5 * TICK, 5, sample_every=1, backend_ok=False)[-1]
     assert d.mode is Mode.FAULT and "arm driver" in d.reason and sup.faults == 1
