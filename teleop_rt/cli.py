@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
+import time
 from pathlib import Path
 from typing import Sequence
 
@@ -34,6 +36,95 @@ def _cmd_measure_ik(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and 0 < value <= 1e6):
+        raise argparse.ArgumentTypeError(f"expected a finite number in (0, 1e6], got {text!r}")
+    return value
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be in [0, 65535], got {value}")
+    return value
+
+
+def _runtime_config(args: argparse.Namespace, link: object) -> object:
+    from teleop_rt.loop import LoopConfig
+    from teleop_rt.runtime import RuntimeConfig
+    from teleop_rt.supervisor import SupervisorConfig
+
+    loop = LoopConfig(realtime=args.realtime, supervisor=SupervisorConfig(stale_after_s=args.stale_ms / 1e3))
+    return RuntimeConfig(robot=args.robot, backend=args.backend, link=link, loop=loop)  # type: ignore[arg-type]
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import os
+    import signal
+    import threading
+
+    from teleop_rt.operator.server import OperatorLinkConfig
+    from teleop_rt.runtime import Runtime
+
+    token = args.token or os.environ.get("TELEOP_RT_TOKEN")
+    if not token and not args.allow_legacy:
+        print("teleop-rt: error: v1 clients need a token (--token or TELEOP_RT_TOKEN); or pass --allow-legacy for the authors' app", file=sys.stderr)
+        return 2
+    link = OperatorLinkConfig(host=args.host, port=args.port, token=token or None, allow_legacy=args.allow_legacy)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with Runtime(_runtime_config(args, link)) as runtime:  # type: ignore[arg-type]
+        print(f"teleop-rt: serving on ws://{args.host}:{runtime.link.port} with the {args.backend} backend; Ctrl-C stops", flush=True)
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            stop.wait(0.2)
+            if runtime.loop_error is not None:
+                break
+        status = runtime.loop.status()
+    print(f"teleop-rt: stopped; {status}")
+    return 1 if runtime.loop_error is not None else 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from teleop_rt.demo.run import DemoConfig, run_demo
+    from teleop_rt.operator.server import OperatorLinkConfig
+
+    runtime = _runtime_config(args, OperatorLinkConfig())
+    summary = run_demo(
+        DemoConfig(
+            duration_s=args.duration,
+            out_dir=args.out,
+            protocol=args.protocol,
+            operator_rate_hz=args.operator_rate,
+            video=not args.no_video,
+            seed=args.seed,
+            runtime=runtime,  # type: ignore[arg-type]
+        )
+    )
+    print("\n".join(summary.lines()))
+    return 0
+
+
+def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    p.add_argument("--backend", choices=["sim"], default="sim", help="robot backend (zenoh arrives with the drivers issue)")
+    p.add_argument("--stale-ms", type=_positive_float, default=100.0, help="hold the robot after this long without fresh input (default 100)")
+    p.add_argument(
+        "--realtime",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="SCHED_FIFO, CPU affinity and locked memory for the loop where permitted (warns where not; default on)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every ``teleop-rt`` subcommand."""
     parser = argparse.ArgumentParser(prog="teleop-rt", description="Real-time teleoperation runtime for an expressive bimanual robot.")
@@ -48,6 +139,25 @@ def build_parser() -> argparse.ArgumentParser:
     ik.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     ik.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     ik.set_defaults(func=_cmd_measure_ik)
+
+    serve = sub.add_parser("serve", help="run the robot backend and wait for a headset on the operator link")
+    _add_runtime_flags(serve)
+    serve.add_argument("--host", default="127.0.0.1", help="interface to bind (default loopback; the headset needs a LAN address)")
+    serve.add_argument("--port", type=_port, default=20000, help="operator link port (default 20000)")
+    serve.add_argument("--token", default=None, help="shared secret v1 clients must present (or TELEOP_RT_TOKEN)")
+    serve.add_argument("--allow-legacy", action="store_true", help="accept the authors' token-less Quest app protocol")
+    serve.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    serve.set_defaults(func=_cmd_serve)
+
+    demo = sub.add_parser("demo", help="the stand-in driven through the operator link by a built-in operator; writes an MP4 and a summary")
+    _add_runtime_flags(demo)
+    demo.add_argument("--duration", type=_positive_float, default=20.0, help="seconds to run (default 20)")
+    demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
+    demo.add_argument("--protocol", choices=["v1", "legacy"], default="v1", help="wire protocol of the built-in operator")
+    demo.add_argument("--operator-rate", type=_positive_float, default=60.0, help="samples per second the operator sends (default 60)")
+    demo.add_argument("--no-video", action="store_true", help="skip rendering the MP4")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
+    demo.set_defaults(func=_cmd_demo)
     return parser
 
 
@@ -56,6 +166,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("websockets").setLevel(max(logging.WARNING, logging.getLevelName(args.log_level)))
     from kinematics.errors import KinematicsError
 
     try:

@@ -10,6 +10,7 @@ reference. One :class:`~teleop_rt.timing.LoopTimer` owns the pacing.
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 from dataclasses import dataclass, field
 from typing import Callable
@@ -40,6 +41,11 @@ class LoopConfig:
     status_hz: float = 4.0  # status messages to the headset: a few per second is enough to read
     realtime: bool = False  # SCHED_FIFO + affinity + mlockall where permitted (warns where not)
     realtime_cpus: frozenset[int] | None = None  # CPUs for the loop thread (None: leave as is)
+    # Python hands the GIL to a waiting thread only every switch interval (5 ms
+    # by default): a loop thread woken while the link parses JSON or the demo
+    # composes video would start its tick that late. 0.2 ms bounds that wait;
+    # the setting is process-wide, applied when the loop runs. None: leave it.
+    gil_switch_interval_s: float | None = 0.0002
     history: int = 1 << 16  # per-stage timing samples kept (~9 min at 120 Hz)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
 
@@ -225,6 +231,8 @@ class ControlLoop:
 
     def run(self, duration_s: float | None = None, stop: threading.Event | None = None) -> None:
         """Tick at the configured rate until ``duration_s`` passes or ``stop`` is set; brakes on exit."""
+        if self.config.gil_switch_interval_s is not None:
+            sys.setswitchinterval(self.config.gil_switch_interval_s)
         if self.config.realtime:
             apply_realtime(cpus=set(self.config.realtime_cpus) if self.config.realtime_cpus else None)
         self.sync_to_robot()

@@ -51,7 +51,8 @@ class OperatorTrace:
     """Smooth, repeatable operator motion."""
 
     head_yaw_amplitude: float = 0.6  # [rad] looks left and right
-    head_pitch_amplitude: float = 0.25  # [rad]
+    head_pitch_amplitude: float = 0.15  # [rad]
+    head_pitch_bias: float = 0.35  # [rad] looking down at the table (positive pitch is down)
     head_period_s: float = 7.0
     hand_radius: float = 0.10  # [m] circles drawn by the right hand
     hand_period_s: float = 4.0
@@ -62,7 +63,7 @@ class OperatorTrace:
         """The operator at ``t`` seconds into the trace."""
         w_head = 2 * math.pi / self.head_period_s
         yaw = self.head_yaw_amplitude * math.sin(w_head * t)
-        pitch = self.head_pitch_amplitude * math.sin(2 * w_head * t + 0.7)
+        pitch = self.head_pitch_bias + self.head_pitch_amplitude * math.sin(2 * w_head * t + 0.7)
         head_q = quaternion_multiply(axis_angle_to_quaternion([0, 0, 1], yaw), axis_angle_to_quaternion([0, 1, 0], pitch))
         head_p = np.array([0.02 * math.sin(0.5 * t), 0.0, 1.6])
         # Hands relative to the head, in the room's axes (they do not turn with the head).
