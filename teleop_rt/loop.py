@@ -121,6 +121,11 @@ class ControlLoop:
         self._status_every = max(1, round(self.config.rate_hz / self.config.status_hz))
         self._started = False
 
+    @property
+    def last_expression(self) -> Expression | None:
+        """The eye parameters last sent to the backend."""
+        return self._last_expression
+
     # -- start-up -------------------------------------------------------------
 
     def sync_to_robot(self) -> None:
