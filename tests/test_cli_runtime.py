@@ -1,0 +1,81 @@
+"""The main job and the server as a user runs them: subprocesses, real sockets, real files."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import pytest
+from websockets.sync.client import connect
+
+
+def cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "teleop_rt", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_demo_writes_a_video_and_a_summary(tmp_path: Path) -> None:
+    proc = cli("demo", "--duration", "4", "--out", str(tmp_path), "--no-realtime")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    counts = summary["counts"]
+    assert counts["engagements"] >= 1 and counts["samples_accepted"] > 0 and counts["operator_error"] is None
+    assert counts["rejected"] == {}
+    assert summary["figures"]["tick_us"]["n"] > 0
+    video = cv2.VideoCapture(str(tmp_path / "demo.mp4"))
+    ok, frame = video.read()
+    assert ok and frame.shape == (480, 1280, 3)
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == counts["video_frames"] > 30
+    assert "video:" in proc.stdout and "tick_us" in proc.stdout
+
+
+def test_serve_accepts_a_v1_headset_and_reports_status(tmp_path: Path) -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "teleop_rt", "serve", "--port", "0", "--token", "s3cret", "--duration", "20", "--no-realtime"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        match = re.search(r"ws://127\.0\.0\.1:(\d+)", line)
+        assert match, line
+        with connect(f"ws://127.0.0.1:{match.group(1)}") as ws:
+            ws.send(json.dumps({"type": "hello", "version": 1, "token": "s3cret", "client": "test"}))
+            seen = set()
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and "status" not in seen:
+                seen.add(json.loads(ws.recv(timeout=5))["type"])
+            assert "welcome" in seen and "status" in seen
+    finally:
+        proc.terminate()
+        out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err[-2000:]
+    assert "stopped" in out
+
+
+def test_serve_refuses_to_run_without_a_token_or_legacy() -> None:
+    proc = cli("serve", "--duration", "1")
+    assert proc.returncode == 2 and "token" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["demo", "--duration", "-1"],
+        ["demo", "--duration", "nan"],
+        ["demo", "--protocol", "carrier-pigeon"],
+        ["serve", "--port", "70000", "--token", "x"],
+        ["serve", "--stale-ms", "0", "--token", "x"],
+        ["serve", "--backend", "ros1", "--token", "x"],
+    ],
+)
+def test_bad_flags_get_a_clear_error(args: list[str]) -> None:
+    proc = cli(*args, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert "error" in proc.stderr.lower() and "Traceback" not in proc.stderr
