@@ -36,6 +36,51 @@ def _cmd_measure_ik(args: argparse.Namespace) -> int:
     return 0
 
 
+def _loop_duration(text: str) -> float:
+    from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (math.isfinite(value) and MIN_DURATION_S <= value <= MAX_DURATION_S):
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds in [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}], got {text!r}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, 2**32), got {value}")
+    return value
+
+
+def _cmd_measure_loop(args: argparse.Namespace) -> int:
+    from teleop_rt.measure.loop_stage import LoopBenchConfig, budget_summary, default_png_path, run_loop_stage, write_histogram
+
+    config = LoopBenchConfig(duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot)
+    print(
+        f"teleop-rt measure loop: {args.duration:g} s of our loop, then {args.duration:g} s of the naive time.sleep loop "
+        f"(render {'on' if args.render else 'off'}, realtime {'on' if args.realtime else 'off'})",
+        file=sys.stderr,
+        flush=True,
+    )
+    result = run_loop_stage(config)
+    report = result.report
+    report.print()
+    if args.json:
+        report.write_json(args.json)
+        print(f"wrote {args.json}")
+    png = args.png or default_png_path(args.json)
+    write_histogram(result, png)
+    print(f"wrote {png}")
+    print(budget_summary(report))
+    return 0
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -139,6 +184,28 @@ def build_parser() -> argparse.ArgumentParser:
     ik.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     ik.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     ik.set_defaults(func=_cmd_measure_ik)
+
+    loop = stages.add_parser("loop", help="loop wake-up error, overruns, drift and tick cost in the running runtime vs. a naive sleep loop")
+    loop.add_argument(
+        "--duration",
+        type=_loop_duration,
+        default=30.0,
+        help="seconds each phase runs, ours then the naive baseline: the run takes twice this (default 30; 600: the 10-min drift check)",
+    )
+    loop.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+    loop.add_argument("--png", type=Path, default=None, help="histogram PNG (default: next to --json, else out/measure_loop.png)")
+    loop.add_argument(
+        "--render", action=argparse.BooleanOptionalAction, default=True, help="the stand-in renders its head camera at 30 fps (default on)"
+    )
+    loop.add_argument(
+        "--realtime",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="SCHED_FIFO and locked memory for the loop thread where permitted (warns where not; default on)",
+    )
+    loop.add_argument("--seed", type=_seed, default=0, help="seed of the mouse's path")
+    loop.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    loop.set_defaults(func=_cmd_measure_loop)
 
     serve = sub.add_parser("serve", help="run the robot backend and wait for a headset on the operator link")
     _add_runtime_flags(serve)

@@ -44,6 +44,11 @@ class TeleopSource:
         self.events: list[OperatorEvent] = []  # kept for consumers such as the recorder (bounded)
         self._streak_start_ns: int | None = None  # first sample of the current uninterrupted legacy stream
 
+    @property
+    def latest_targets(self) -> BodyTargets | None:
+        """The targets of the newest retargeted sample (None before the first)."""
+        return self._targets
+
     def poll(self, now_ns: int) -> SourceUpdate:
         """Newest targets; retargets only when a new sample arrived."""
         engage = False

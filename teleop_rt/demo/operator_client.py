@@ -122,5 +122,5 @@ class OperatorClient:
                 with self._lock:
                     self.received_text.append(parsed if isinstance(parsed, dict) else {"type": "text", "text": message})
                     del self.received_text[:-200]  # bounded
-        except Exception:
+        except Exception:  # the connection closed: reading ends with it
             return

@@ -136,12 +136,12 @@ def run_demo(config: DemoConfig) -> DemoSummary:
 
 def _head_error(runtime: Runtime, fk: ForwardKinematics, head_frame: str) -> list[float]:
     """Angle [rad] between the operator's (retargeted) head target and the robot's measured head."""
-    update_targets = runtime.source._targets  # noqa: SLF001 - read-only peek for the demo's report
+    targets = runtime.source.latest_targets
     state = runtime.backend.read_state()
-    if update_targets is None or state is None:
+    if targets is None or state is None:
         return []
     R = fk.frame_transform(state.position, head_frame)[:3, :3]
-    return [quaternion_angle(matrix_to_quaternion(R), update_targets.head_orientation)]
+    return [quaternion_angle(matrix_to_quaternion(R), targets.head_orientation)]
 
 
 def _compose(runtime: Runtime, t_s: float) -> np.ndarray | None:
