@@ -29,6 +29,8 @@ FloatArray = NDArray[np.float64]
 UNITY_TO_ROBOT: FloatArray = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 UNITY_TO_ROBOT.setflags(write=False)
 
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
 _QUAT_NORM_TOLERANCE = 0.1  # |q| outside [0.9, 1.1] is a malformed quaternion, not rounding
 
 
@@ -44,7 +46,7 @@ def as_vector(value: ArrayLike, size: int, field: str = "value") -> FloatArray:
         raise InvalidTargetError(field, f"not numeric ({exc})") from None
     if arr.shape != (size,):
         raise InvalidTargetError(field, f"expected shape ({size},), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():  # the method: np.all() costs several us more per call
         raise InvalidTargetError(field, "contains NaN or inf")
     return arr
 
@@ -56,7 +58,7 @@ def normalize_quaternion(q: ArrayLike, field: str = "quaternion") -> FloatArray:
         InvalidTargetError: non-finite, wrong shape, or norm far from 1.
     """
     arr = as_vector(q, 4, field)
-    norm = float(np.linalg.norm(arr))
+    norm = math.sqrt(float(arr @ arr))
     if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
         raise InvalidTargetError(field, f"quaternion norm {norm:.3g} is not ~1")
     arr = arr / norm
@@ -108,9 +110,13 @@ def _as_rotation_matrix(R: ArrayLike, field: str = "rotation") -> FloatArray:
         raise InvalidTargetError(field, f"not numeric ({exc})") from None
     if m.shape != (3, 3):
         raise InvalidTargetError(field, f"expected shape (3, 3), got {m.shape}")
-    if not np.all(np.isfinite(m)):
+    if not np.isfinite(m).all():
         raise InvalidTargetError(field, "contains NaN or inf")
-    if not np.allclose(m.T @ m, np.eye(3), atol=1e-6) or np.linalg.det(m) < 0:
+    # Orthonormal with det +1; written out because np.allclose/np.linalg.det cost
+    # ~30 us per call, and this runs several times per retargeted sample.
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    if float(np.abs(m.T @ m - _EYE3).max()) > 1e-6 or det < 0:
         raise InvalidTargetError(field, "not a proper rotation matrix")
     return m
 

@@ -68,7 +68,11 @@ def _cmd_measure_loop(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
-    result = run_loop_stage(config)
+    try:
+        result = run_loop_stage(config)
+    except RuntimeError as exc:  # the operator never got through, or the loop died: say so, no traceback
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 1
     report = result.report
     report.print()
     if args.json:

@@ -1,0 +1,142 @@
+"""`teleop-rt measure loop` as a user runs it: a subprocess over the real runtime, the JSON shape, the PNG.
+
+No timing thresholds: the figures are whatever this (shared, noisy) machine
+gives; only their shape, order and consistency are checked. The drift and
+period-error arithmetic is checked exactly on synthetic tick starts.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from teleop_rt.measure.loop_stage import LoopBenchConfig, default_png_path, percentile_999, schedule_errors
+
+FIGURE_KEYS = {"unit", "median", "p99", "max", "n"}
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def run_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "teleop_rt", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def measured(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess[str], dict, Path]:
+    out = tmp_path_factory.mktemp("measure_loop")
+    proc = run_cli("measure", "loop", "--duration", "2", "--no-render", "--json", str(out / "x.json"), "--png", str(out / "x.png"))
+    assert proc.returncode == 0, proc.stderr
+    return proc, json.loads((out / "x.json").read_text()), out / "x.png"
+
+
+def test_measure_loop_writes_the_stable_json_shape(measured: tuple[subprocess.CompletedProcess[str], dict, Path]) -> None:
+    proc, data, _ = measured
+    assert set(data) == {"stage", "machine", "figures", "baselines", "ratios", "budgets"}
+    assert data["stage"] == "loop"
+    stages = ("stage_retarget", "stage_ik", "stage_smoothing", "stage_backend_io")
+    for name in ("wake_error", "period_error", "tick_compute", *stages, "overrun_percent", "drift"):
+        assert name in data["figures"], name
+    for name in ("naive_wake_error_vs_grid", "naive_period_error", "naive_tick_compute"):
+        assert name in data["baselines"], name
+    for group in ("figures", "baselines"):
+        for name, fig in data[group].items():
+            assert set(fig) == FIGURE_KEYS, name
+            assert fig["n"] > 0, name
+            assert fig["median"] <= fig["p99"] <= fig["max"], name
+    # The same loop ran the same tick work in both phases: every stage was timed in both.
+    assert data["figures"]["tick_compute"]["median"] > 0 and data["baselines"]["naive_tick_compute"]["median"] > 0
+    assert {"wake_error/naive_wake_error_vs_grid", "period_error/naive_period_error"} <= set(data["ratios"])
+    assert {"wake_error.p99", "tick_compute.p99", "overrun_percent.max"} <= set(data["budgets"])
+    assert data["budgets"]["wake_error.p99"]["limit"] == 250.0
+    assert data["budgets"]["tick_compute.p99"]["limit"] == 1000.0
+    for name, budget in data["budgets"].items():
+        assert set(budget) == {"limit", "value", "holds"}, name
+        assert isinstance(budget["holds"], bool)
+        assert budget["holds"] == (budget["value"] < budget["limit"]), name
+    # The printed table carries p99.9 and says which budgets hold.
+    assert "p99.9" in proc.stdout and "wake_error" in proc.stdout
+    assert "budgets:" in proc.stdout and "hold" in proc.stdout
+
+
+def test_measure_loop_writes_a_png(measured: tuple[subprocess.CompletedProcess[str], dict, Path]) -> None:
+    _, _, png = measured
+    assert png.read_bytes()[:8] == PNG_MAGIC
+
+
+BAD_FLAGS = [["--duration", v] for v in ("-1", "nan", "abc", "inf", "1e9")] + [["--seed", "-3"]]
+
+
+@pytest.mark.parametrize("args", BAD_FLAGS)
+def test_bad_flags_get_a_clear_error(args: list[str]) -> None:
+    proc = run_cli("measure", "loop", *args, timeout=60)
+    assert proc.returncode == 2
+    assert "error" in proc.stderr.lower()
+    assert "Traceback" not in proc.stderr
+
+
+def test_schedule_errors_on_a_perfect_grid() -> None:
+    period = 8_333_333
+    starts = 5_000 + np.arange(100, dtype=np.int64) * period
+    e = schedule_errors(starts, period)
+    assert e.drift_ns == 0
+    assert not e.grid_error_ns.any() and not e.period_error_ns.any()
+    assert e.period_error_ns.size == 99 and e.grid_error_ns.size == 100
+
+
+def test_schedule_errors_of_a_naive_loop_grow_without_bound() -> None:
+    # Every tick starts 1 ms later than one period after the previous one (tick work + oversleep).
+    period, late = 1_000_000, 100_000
+    starts = np.cumsum(np.full(50, period + late, dtype=np.int64))
+    e = schedule_errors(starts, period)
+    assert (e.period_error_ns == late).all()
+    assert e.grid_error_ns.tolist() == [k * late for k in range(50)]
+    assert e.drift_ns == 49 * late
+
+
+def test_schedule_errors_with_absolute_deadlines_do_not_drift() -> None:
+    # Jittered wake-ups on absolute deadlines: the grid error is the jitter itself, drift the last minus the first.
+    period = 1_000_000
+    jitter = np.array([30, 0, 250, 10, 5, 40], dtype=np.int64)
+    starts = 7 + np.arange(jitter.size, dtype=np.int64) * period + jitter
+    e = schedule_errors(starts, period)
+    assert e.grid_error_ns.tolist() == (jitter - jitter[0]).tolist()
+    assert e.drift_ns == jitter[-1] - jitter[0] == 10
+    assert e.period_error_ns.tolist() == np.abs(np.diff(jitter)).tolist()
+    # A skipped period shows as one whole period of drift.
+    skipped = np.append(starts, starts[-1] + 2 * period)
+    assert schedule_errors(skipped, period).drift_ns == 10 + period
+
+
+def test_schedule_errors_refuse_bad_input() -> None:
+    with pytest.raises(ValueError):
+        schedule_errors([1], 10)
+    with pytest.raises(ValueError):
+        schedule_errors([1, 2], 0)
+    with pytest.raises(ValueError):
+        schedule_errors([5, 3], 10)
+
+
+def test_percentile_999_and_config_bounds() -> None:
+    assert percentile_999(np.arange(1001)) == pytest.approx(999.0)
+    for bad in (0.0, -1.0, float("nan"), float("inf"), 1e9):
+        with pytest.raises(ValueError):
+            LoopBenchConfig(duration_s=bad)
+    with pytest.raises(ValueError):
+        LoopBenchConfig(seed=-1)
+    assert default_png_path(Path("a/b.json")) == Path("a/b.png")
+    assert default_png_path(None) == Path("out/measure_loop.png")
+
+
+def test_phase_drift_leaves_out_skipped_periods() -> None:
+    from teleop_rt.measure.loop_stage import PhaseResult
+
+    period = round(1e9 / 120)
+    starts = np.array([0, period, 2 * period + 40, 4 * period + 25], dtype=np.int64)  # one period skipped before the last tick
+    empty = np.zeros(0, dtype=np.int64)
+    phase = PhaseResult(name="ours", starts_ns=starts, stages_ns={}, arrival_to_command_ns=empty, wall_s=0.0, skipped=1)
+    assert phase.schedule.drift_ns == period + 25
+    assert phase.phase_drift_ns == 25
