@@ -1,4 +1,16 @@
-"""Zenoh wire protocol, the driver-node framework and concrete drivers.
+"""Zenoh wire protocol, the driver-node framework, concrete drivers and the runtime-side backend.
 
-Not built yet: it arrives with the Zenoh drivers issue (#4).
+- :mod:`drivers.protocol`: key expressions, ROS 2 messages (CDR via ``rosbags``), the attachment.
+- :mod:`drivers.session`: Zenoh session configs (``config/zenoh/``).
+- :mod:`drivers.node`: the framework every driver runs on (commands, state, watchdog, limits, liveliness).
+- :mod:`drivers.sim_driver`: the MuJoCo stand-in as a driver process.
+- :mod:`drivers.backend`: :class:`ZenohBackend`, the runtime's :class:`~kinematics.robot_interface.RobotBackend` over Zenoh.
+
+See ``docs/drivers.md``. Depends on ``kinematics`` (and ``sim_backend`` for the stand-in driver only).
 """
+
+from drivers.backend import ZenohBackend, ZenohBackendConfig
+from drivers.node import DriverNode, NodeConfig
+from drivers.protocol import Attachment, Keys
+
+__all__ = ["Attachment", "DriverNode", "Keys", "NodeConfig", "ZenohBackend", "ZenohBackendConfig"]

@@ -1,5 +1,7 @@
 """Datasets, the flow-matching expression policy, training and real-time inference.
 
-Not built yet: the dataset format arrives with the recording issue (#6), the
-policy with issue #7.
+* :mod:`policy.dataset` (issue #6): demonstrations as LeRobot v3.0 datasets
+  (pyarrow, no lerobot dependency), the crash-safe recording journal, the
+  ``action`` <-> ``BodyTargets`` mapping. See ``docs/dataset.md``.
+* The policy itself arrives with issue #7.
 """

@@ -110,8 +110,12 @@ def _runtime_config(args: argparse.Namespace, link: object) -> object:
     from teleop_rt.runtime import RuntimeConfig
     from teleop_rt.supervisor import SupervisorConfig
 
+    from teleop_rt.operator.sample import MOODS
+
+    if args.mood is not None and args.mood not in MOODS:
+        raise argparse.ArgumentTypeError(f"--mood must be one of {', '.join(MOODS)}, got {args.mood!r}")
     loop = LoopConfig(realtime=args.realtime, supervisor=SupervisorConfig(stale_after_s=args.stale_ms / 1e3))
-    return RuntimeConfig(robot=args.robot, backend=args.backend, link=link, loop=loop)  # type: ignore[arg-type]
+    return RuntimeConfig(robot=args.robot, backend=args.backend, link=link, loop=loop, dataset=args.record, mood=args.mood)  # type: ignore[arg-type]
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -164,7 +168,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
-    p.add_argument("--backend", choices=["sim"], default="sim", help="robot backend (zenoh arrives with the drivers issue)")
+    p.add_argument("--backend", choices=["sim", "zenoh"], default="sim", help="robot backend: the in-process stand-in, or drivers over Zenoh")
     p.add_argument("--stale-ms", type=_positive_float, default=100.0, help="hold the robot after this long without fresh input (default 100)")
     p.add_argument(
         "--realtime",
@@ -172,6 +176,8 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
         default=True,
         help="SCHED_FIFO, CPU affinity and locked memory for the loop where permitted (warns where not; default on)",
     )
+    p.add_argument("--record", type=Path, default=None, help="record demonstrations (operator-bracketed episodes) into this LeRobot v3.0 dataset folder")
+    p.add_argument("--mood", default=None, help="emotion label for episodes whose start carries none")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -229,6 +235,14 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--no-video", action="store_true", help="skip rendering the MP4")
     demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
     demo.set_defaults(func=_cmd_demo)
+
+    from teleop_rt.recording.cli import register as register_dataset
+
+    register_dataset(sub)
+
+    from drivers.cli import register as register_drivers
+
+    register_drivers(sub, stages)
     return parser
 
 
@@ -242,6 +256,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         return int(args.func(args))
+    except argparse.ArgumentTypeError as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
     except KinematicsError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2

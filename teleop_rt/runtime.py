@@ -14,9 +14,12 @@ from pathlib import Path
 
 from kinematics.description import RobotDescription, load_description
 from kinematics.robot_interface import RobotBackend
+from policy.dataset import build_features
 from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
+from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, RecordingSource
 from teleop_rt.retarget import RetargetConfig, Retargeter
+from teleop_rt.sources import TargetSource
 from teleop_rt.teleop_source import TeleopSource, TeleopSourceConfig
 
 log = logging.getLogger(__name__)
@@ -27,13 +30,15 @@ class RuntimeConfig:
     """Everything ``teleop-rt serve`` needs."""
 
     robot: Path | None = None  # robot description TOML; None: the bundled robot
-    backend: str = "sim"  # "sim": the in-process MuJoCo stand-in
+    backend: str = "sim"  # "sim": the in-process MuJoCo stand-in; "zenoh": drivers over Zenoh (loopback peer by default)
     link: OperatorLinkConfig = field(default_factory=OperatorLinkConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     retarget: RetargetConfig = field(default_factory=RetargetConfig)
     teleop: TeleopSourceConfig = field(default_factory=TeleopSourceConfig)
     sim_seed: int = 0  # the mouse's path
     stream_cameras: tuple[str, ...] = ("head",)  # cameras the stand-in renders continuously
+    dataset: Path | None = None  # record demonstrations into this LeRobot v3.0 dataset folder; None: no recording
+    mood: str | None = None  # label for episodes whose start carries none (the CLI's --mood)
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -50,7 +55,11 @@ def build_backend(description: RobotDescription, config: RuntimeConfig) -> Robot
         sim = SimConfig(realtime=True, stream_cameras=config.stream_cameras)
         sim = replace(sim, mouse=replace(sim.mouse, seed=config.sim_seed))
         return SimBackend(description, sim)
-    raise ValueError(f"unknown backend {config.backend!r}; available: sim (zenoh arrives with the drivers issue)")
+    if config.backend == "zenoh":
+        from drivers.backend import ZenohBackend, ZenohBackendConfig
+
+        return ZenohBackend(description, ZenohBackendConfig())
+    raise ValueError(f"unknown backend {config.backend!r}; available: sim, zenoh")
 
 
 class Runtime:
@@ -61,14 +70,26 @@ class Runtime:
         self.description = load_description(config.robot)
         self.backend = backend or build_backend(self.description, config)
         self.link = OperatorLinkServer(config.link)
-        self.source = TeleopSource(self.link, Retargeter(self.description, config.retarget), config.teleop)
-        self.loop = ControlLoop(self.description, self.backend, self.source, config.loop, status_sink=self.link.publish_status)
+        self.teleop = TeleopSource(self.link, Retargeter(self.description, config.retarget), config.teleop)
+        self.source: TargetSource = self.teleop
+        self.writer: EpisodeWriter | None = None
+        self.recorder: Recorder | None = None
+        status_sink = self.link.publish_status
+        if config.dataset is not None:
+            self.writer = EpisodeWriter(config.dataset, build_features(self.description.joint_names))
+            self.recorder = Recorder(self.writer, self.description, RecorderConfig(default_mood=config.mood), on_change=self.link.publish_status)
+            self.source = RecordingSource(self.teleop, self.recorder, self.backend, expression=lambda: self.loop.last_expression)
+            recorder = self.recorder
+            status_sink = lambda status: self.link.publish_status({**status, "recording": recorder.status()})  # noqa: E731
+        self.loop = ControlLoop(self.description, self.backend, self.source, config.loop, status_sink=status_sink)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
 
     def start(self) -> Runtime:
-        """Connect the backend, open the link, start the loop thread."""
+        """Connect the backend, open the link (and the dataset), start the loop thread."""
+        if self.writer is not None:
+            self.writer.start()  # what it recovered from an earlier crash it has logged already
         self.backend.connect()
         try:
             self.link.start()
@@ -100,6 +121,8 @@ class Runtime:
             self._thread = None
         self.link.stop()
         self.backend.disconnect()
+        if self.writer is not None:
+            self.writer.close()  # commits a running episode
 
     def __enter__(self) -> Runtime:
         return self.start()

@@ -45,6 +45,11 @@ class TeleopSource:
         self._streak_start_ns: int | None = None  # first sample of the current uninterrupted legacy stream
 
     @property
+    def last_sample(self) -> OperatorSample | None:
+        """The sample behind :attr:`latest_targets` (None before the first)."""
+        return self._sample
+
+    @property
     def latest_targets(self) -> BodyTargets | None:
         """The targets of the newest retargeted sample (None before the first)."""
         return self._targets

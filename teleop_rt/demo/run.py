@@ -20,6 +20,7 @@ import numpy as np
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import matrix_to_quaternion, quaternion_angle
 from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
+from teleop_rt.demo.trace import OperatorState
 from teleop_rt.measure.report import Figure
 from teleop_rt.operator.server import OperatorLinkConfig
 from teleop_rt.runtime import Runtime, RuntimeConfig
@@ -75,8 +76,16 @@ def run_demo(config: DemoConfig) -> DemoSummary:
     head_errors: list[float] = []
     frames_written = 0
     with Runtime(runtime_cfg) as runtime:
+        hook = None
+        if runtime_cfg.dataset is not None and config.protocol == "v1":
+            # Record one episode: the operator holds the right trigger from 1 s until 1 s before the end.
+            def hook(t: float, state: OperatorState) -> OperatorState:
+                pressed = 1.0 <= t <= config.duration_s - 1.0
+                return replace(state, trigger=(0.0, 1.0 if pressed else 0.0))
+
         client = OperatorClient(
-            OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", protocol=config.protocol, token=token, rate_hz=config.operator_rate_hz)
+            OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", protocol=config.protocol, token=token, rate_hz=config.operator_rate_hz),
+            hook=hook,
         )
         fk = ForwardKinematics(runtime.description)
         head_frame = runtime.description.frames.head
@@ -126,6 +135,8 @@ def run_demo(config: DemoConfig) -> DemoSummary:
             "video_frames": frames_written,
             "operator_error": client.error,
         }
+        if runtime.recorder is not None:
+            counts["recording"] = runtime.recorder.status()
     summary_path = out_dir / "summary.json"
     summary_path.write_text(
         json.dumps({"figures": {k: vars(v) for k, v in figures.items()}, "counts": counts, "video": str(video_path) if video_path else None}, indent=2)

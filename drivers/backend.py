@@ -1,0 +1,372 @@
+"""`ZenohBackend`: the runtime side of the driver protocol, a :class:`RobotBackend`.
+
+``teleop-rt serve --backend zenoh`` drives whatever drivers are present
+through it; the control loop cannot tell it from the in-process stand-in.
+
+Never blocks the loop:
+
+- Zenoh callbacks (Zenoh's threads) decode each joint state, merge it by
+  joint name into a fresh canonical-order :class:`JointState` and swap one
+  reference; :meth:`read_state` returns that reference.
+- :meth:`send_command` validates, clips, splits per group and puts on
+  publishers declared at :meth:`connect` (a Zenoh put does not wait for
+  the network; congestion drops, it never blocks).
+- camera frames are kept as received (JPEG) and decoded on the first
+  :meth:`latest_frame` call that wants them, in the caller's thread (the
+  video thread, not the loop).
+
+Health: one component per required driver (``driver.<name>``, alive while
+its liveliness token exists; a killed driver process loses it within
+milliseconds on loopback) and ``zenoh.joint_states`` (every joint of the
+description heard within ``state_timeout_s``: the signal for drivers that
+declare no token, e.g. ros2_kortex behind zenoh-bridge-ros2dds). Any
+``alive=False`` makes the supervisor hold and report the fault; when the
+driver returns, the components come back alive and the loop waits for the
+operator to re-engage.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+import zenoh
+
+from drivers.imaging import decode_jpeg
+from drivers.protocol import (
+    Attachment,
+    Keys,
+    ProtocolError,
+    WallClock,
+    decode_camera_info,
+    decode_compressed_image,
+    decode_joint_state,
+    decode_pose_stamped,
+    encode_command,
+    encode_eye_params,
+    sample_attachment,
+)
+from drivers.session import default_driver_endpoints, session_config
+from kinematics.description import RobotDescription
+from kinematics.robot_interface import BackendError, CameraFrame, CameraIntrinsics, ComponentHealth, Expression, JointCommand, JointState
+from kinematics.targets import Pose
+
+log = logging.getLogger(__name__)
+
+STATE_COMPONENT = "zenoh.joint_states"
+
+
+@dataclass(frozen=True)
+class ZenohBackendConfig:
+    """How the runtime reaches its drivers."""
+
+    namespace: str = "robot"
+    config_path: str | None = None  # a Zenoh JSON5 config (default: config/zenoh/peer-loopback.json5)
+    mode: str | None = None  # overrides the file's mode
+    connect: tuple[str, ...] | None = field(default_factory=default_driver_endpoints)  # None: the file's
+    listen: tuple[str, ...] | None = None
+    session_extra: Mapping[str, Any] | None = None  # more Zenoh settings (credentials, TLS paths)
+    drivers: tuple[str, ...] = ("sim",)  # liveliness tokens that must exist; () for token-less drivers (bridges)
+    state_timeout_s: float = 0.25  # a joint not heard from for this long is a fault
+    velocity_feedforward: bool = False  # send positions + velocities (teleop-rt drivers); False: the plain ros2_control interface
+    command_keys: Mapping[str, str] | None = None  # group -> key override (e.g. ros2_kortex controller names)
+    cameras: tuple[str, ...] = ("head",)
+
+
+class ZenohBackend:
+    """Zenoh-connected drivers behind the robot backend contract."""
+
+    def __init__(self, description: RobotDescription, config: ZenohBackendConfig = ZenohBackendConfig(), session: zenoh.Session | None = None) -> None:
+        """Args:
+        description: the robot (joint names and groups map the wire onto canonical order).
+        config: endpoints, namespace, required drivers.
+        session: use this open session (not closed on disconnect) instead of opening one.
+        """
+        self.description = description
+        self.config = config
+        self.keys = Keys(config.namespace)
+        self.clock = WallClock()
+        self._given_session = session
+        self._session: zenoh.Session | None = None
+        self._entities: list[Any] = []
+        self._publishers: dict[str, Any] = {}
+        self._eye_pub: Any = None
+        self._connected = False
+        self._groups = {g: description.group_indices(g) for g in description.groups}
+        self._lock = threading.Lock()  # state merge (callback threads), never taken by the loop for long
+        n = description.n_joints
+        self._pos = np.array(description.rest, dtype=np.float64)
+        self._vel = np.zeros(n)
+        self._heard_ns = np.zeros(n, dtype=np.int64)  # monotonic receive time per joint, 0: never
+        self._state: JointState | None = None
+        self._name_maps: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray]] = {}
+        self._alive: dict[str, bool] = {d: False for d in config.drivers}
+        self._seq = 0
+        self.state_ack = 0  # highest command seq acknowledged by a driver's state
+        self.state_ack_ns = 0  # monotonic receive time of the state that raised state_ack
+        self._ack_cond = threading.Condition()
+        self._frames_raw: dict[str, tuple[int, bytes, int]] = {}  # camera -> (monotonic stamp, jpeg, seq)
+        self._frames: dict[str, CameraFrame] = {}
+        self._intrinsics: dict[str, CameraIntrinsics] = {}
+        self._target: Pose | None = None
+        self.counters = {"states": 0, "bad_states": 0, "unknown_joints": 0, "frames": 0, "bad_frames": 0, "commands": 0}
+
+    # --- the contract -----------------------------------------------------------------------
+
+    def connect(self) -> None:
+        """Open the session, declare publishers and subscribers; idempotent. Drivers may appear later.
+
+        Raises:
+            BackendError: the session cannot be opened (bad config, credentials).
+        """
+        if self._connected:
+            return
+        cfg = self.config
+        if self._given_session is not None:
+            self._session = self._given_session
+        else:
+            try:
+                zcfg = session_config(cfg.config_path, mode=cfg.mode, listen=cfg.listen, connect=cfg.connect, extra=cfg.session_extra)
+                self._session = zenoh.open(zcfg)
+            except (ValueError, FileNotFoundError, zenoh.ZError) as exc:
+                raise BackendError(f"zenoh session: {exc}") from None
+        s = self._session
+        overrides = dict(cfg.command_keys or {})
+        for group in self._groups:
+            key = overrides.get(group, self.keys.commands(group))
+            self._publishers[group] = s.declare_publisher(
+                key, express=True, priority=zenoh.Priority.INTERACTIVE_HIGH, congestion_control=zenoh.CongestionControl.DROP
+            )
+        self._eye_pub = s.declare_publisher(self.keys.eye_display, express=True)
+        self._entities += list(self._publishers.values()) + [self._eye_pub]
+        self._entities.append(s.declare_subscriber(self.keys.joint_states, self._on_state))
+        self._entities.append(s.declare_subscriber(self.keys.all_images, self._on_image))
+        self._entities.append(s.declare_subscriber(self.keys.all_camera_infos, self._on_camera_info))
+        self._entities.append(s.declare_subscriber(self.keys.target_pose, self._on_target))
+        self._entities.append(s.liveliness().declare_subscriber(self.keys.all_liveliness, self._on_liveliness, history=True))
+        self._connected = True
+
+    def disconnect(self) -> None:
+        """Brake, undeclare everything, close the session (if we opened it); idempotent."""
+        if not self._connected:
+            return
+        try:
+            self.brake()
+        finally:
+            for e in reversed(self._entities):
+                try:
+                    e.undeclare()
+                except Exception:  # a closed session already dropped it
+                    pass
+            self._entities.clear()
+            self._publishers.clear()
+            if self._given_session is None and self._session is not None:
+                self._session.close()
+            self._session = None
+            self._connected = False
+            self._alive = {d: False for d in self.config.drivers}
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    def read_state(self) -> JointState | None:
+        """The newest merged state (canonical order, read-only), None until every joint was heard once."""
+        return self._state
+
+    def send_command(self, command: JointCommand) -> JointCommand:
+        """Clip to limits, publish one Float64MultiArray per group (same seq), return what was sent.
+
+        Raises:
+            BackendError: not connected, or a malformed command (nothing is sent).
+        """
+        if not self._connected:
+            raise BackendError("send_command: zenoh backend is not connected")
+        d = self.description
+        try:
+            q = np.asarray(command.position, dtype=np.float64)
+            v = np.asarray(command.velocity, dtype=np.float64)
+        except (TypeError, ValueError, AttributeError) as exc:
+            raise BackendError(f"malformed command: {exc}") from None
+        if q.shape != (d.n_joints,) or v.shape != (d.n_joints,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+            raise BackendError(f"malformed command: expected {d.n_joints} finite positions and velocities")
+        q = np.clip(q, d.lower, d.upper)
+        v = np.clip(v, -d.velocity, d.velocity)
+        self._seq += 1
+        attachment = Attachment(self._seq, time.time_ns()).encode()
+        ff = self.config.velocity_feedforward
+        for group, idx in self._groups.items():
+            payload = encode_command(group, q[idx], v[idx] if ff else None)
+            self._publishers[group].put(payload, attachment=attachment)
+        self.counters["commands"] += 1
+        q.setflags(write=False)
+        v.setflags(write=False)
+        return JointCommand(stamp_ns=int(command.stamp_ns), position=q, velocity=v)
+
+    @property
+    def last_seq(self) -> int:
+        """Sequence number of the last command sent."""
+        return self._seq
+
+    def set_expression(self, expression: Expression) -> None:
+        """Publish the eye parameters (latest wins)."""
+        if not self._connected or self._eye_pub is None:
+            return
+        self._eye_pub.put(encode_eye_params(expression.left_eye.as_array(), expression.right_eye.as_array()))
+
+    def brake(self) -> None:
+        """Command every group to hold its measured position with zero velocity (never raises)."""
+        state = self._state
+        if not self._connected or state is None:
+            return
+        try:
+            self.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=state.position, velocity=np.zeros_like(state.position)))
+        except Exception as exc:
+            log.warning("brake failed: %s", exc)
+
+    def latest_frame(self, camera: str = "head") -> CameraFrame | None:
+        """The newest frame of ``camera``, decoded here on first request (None without one or intrinsics)."""
+        raw = self._frames_raw.get(camera)
+        if raw is None:
+            return None
+        cached = self._frames.get(camera)
+        if cached is not None and cached.frame_id == raw[2]:
+            return cached
+        try:
+            image = decode_jpeg(raw[1])
+        except ValueError:
+            self.counters["bad_frames"] += 1
+            return cached
+        image.setflags(write=False)
+        h, w = image.shape[:2]
+        intr = self._intrinsics.get(camera) or CameraIntrinsics(w, h, float(w), float(w), w / 2, h / 2)  # no CameraInfo yet: ~53 deg guess
+        frame = CameraFrame(stamp_ns=raw[0], image=image, camera=camera, intrinsics=intr, frame_id=raw[2])
+        self._frames[camera] = frame
+        return frame
+
+    def target_pose(self) -> Pose | None:
+        return self._target
+
+    def health(self) -> list[ComponentHealth]:
+        out = [ComponentHealth(f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)") for name, alive in self._alive.items()]
+        now = time.monotonic_ns()
+        heard = self._heard_ns
+        never = heard == 0
+        stale = (now - heard) > int(self.config.state_timeout_s * 1e9)
+        if not self._connected:
+            out.append(ComponentHealth(STATE_COMPONENT, False, "not connected"))
+        elif np.any(never | stale):
+            names = [self.description.joint_names[i] for i in np.flatnonzero(never | stale)]
+            shown = ", ".join(names[:4]) + (f" (+{len(names) - 4})" if len(names) > 4 else "")
+            out.append(ComponentHealth(STATE_COMPONENT, False, f"no joint state within {self.config.state_timeout_s * 1e3:.0f} ms for {shown}"))
+        else:
+            out.append(ComponentHealth(STATE_COMPONENT, True, f"{self.counters['states']} states"))
+        return out
+
+    def __enter__(self) -> ZenohBackend:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.disconnect()
+
+    # --- measurement hook -------------------------------------------------------------------
+
+    def wait_ack(self, seq: int, timeout_s: float) -> bool:
+        """Block until a driver's state acknowledges command ``seq`` (benchmarks and tests only, never the loop)."""
+        deadline = time.monotonic() + timeout_s
+        with self._ack_cond:
+            while self.state_ack < seq:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._ack_cond.wait(left)
+        return True
+
+    # --- callbacks (Zenoh threads) ------------------------------------------------------------
+
+    def _name_map(self, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+        m = self._name_maps.get(names)
+        if m is None:
+            index = self.description._index
+            src = [i for i, n in enumerate(names) if n in index]
+            dst = [index[names[i]] for i in src]
+            if len(src) < len(names):
+                self.counters["unknown_joints"] += 1
+            m = (np.array(src, dtype=np.intp), np.array(dst, dtype=np.intp))
+            self._name_maps[names] = m
+        return m
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic_ns()
+        try:
+            msg = decode_joint_state(sample.payload.to_bytes())
+        except ProtocolError:
+            self.counters["bad_states"] += 1
+            return
+        if not (np.all(np.isfinite(msg.position)) and np.all(np.isfinite(msg.velocity))):
+            self.counters["bad_states"] += 1
+            return
+        src, dst = self._name_map(msg.names)
+        with self._lock:
+            pos, vel = self._pos.copy(), self._vel.copy()
+            pos[dst], vel[dst] = msg.position[src], msg.velocity[src]
+            self._pos, self._vel = pos, vel
+            self._heard_ns[dst] = now
+            complete = bool(np.all(self._heard_ns > 0))
+        self.counters["states"] += 1
+        if complete:
+            pos.setflags(write=False)
+            vel.setflags(write=False)
+            self._state = JointState(stamp_ns=self.clock.from_wire(msg.stamp_ns), position=pos, velocity=vel)
+        att = sample_attachment(sample)
+        if att is not None and att.ack is not None and att.ack > self.state_ack:
+            with self._ack_cond:
+                self.state_ack_ns = now
+                self.state_ack = att.ack
+                self._ack_cond.notify_all()
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        try:
+            name = self.keys.driver_of_liveliness_key(str(sample.key_expr))
+        except ProtocolError:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if name in self._alive:
+            self._alive[name] = alive
+        log.log(logging.INFO if alive else logging.WARNING, "driver %s %s", name, "present" if alive else "LOST")
+
+    def _on_image(self, sample: zenoh.Sample) -> None:
+        try:
+            camera = self.keys.camera_of_image_key(str(sample.key_expr))
+            msg = decode_compressed_image(sample.payload.to_bytes())
+        except ProtocolError:
+            self.counters["bad_frames"] += 1
+            return
+        att = sample_attachment(sample)
+        prev = self._frames_raw.get(camera)
+        seq = att.seq if att is not None else (prev[2] + 1 if prev else 1)
+        self._frames_raw[camera] = (self.clock.from_wire(msg.stamp_ns), msg.data, seq)
+        self.counters["frames"] += 1
+
+    def _on_camera_info(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        camera = key[len(self.config.namespace) + 1 : -len("/camera_info")]
+        try:
+            w, h, fx, fy, cx, cy = decode_camera_info(sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        intr = CameraIntrinsics(w, h, fx, fy, cx, cy)
+        if self._intrinsics.get(camera) != intr:
+            self._intrinsics[camera] = intr
+
+    def _on_target(self, sample: zenoh.Sample) -> None:
+        try:
+            _, p, q = decode_pose_stamped(sample.payload.to_bytes())
+            self._target = Pose.make(p, q, "target")
+        except (ProtocolError, ValueError):
+            pass

@@ -1,0 +1,204 @@
+"""Command-line glue of the drivers: ``teleop-rt driver <name>`` and ``teleop-rt measure zenoh``.
+
+``register(subparsers, measure_stages)`` adds them to the ``teleop-rt``
+parser; ``python -m drivers <name> ...`` runs the same driver commands
+without the runtime (a robot computer needs only ``drivers``,
+``kinematics`` and, for the stand-in, ``sim_backend``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from drivers.session import DRIVER_PORTS, loopback_endpoint
+
+log = logging.getLogger("drivers")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value != value or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _session_flags(p: argparse.ArgumentParser, driver: str | None) -> None:
+    default_listen = [loopback_endpoint(DRIVER_PORTS[driver])] if driver in DRIVER_PORTS else None
+    p.add_argument("--config", type=Path, default=None, help="Zenoh JSON5 config (default: config/zenoh/peer-loopback.json5)")
+    p.add_argument("--mode", choices=["peer", "client", "router"], default=None, help="override the config's mode")
+    p.add_argument(
+        "--listen", action="append", default=None, help=f"endpoint to listen on (repeatable; default {default_listen or 'the config'})"
+    )
+    p.add_argument("--connect", action="append", default=None, help="endpoint to connect to (repeatable; default: the config's)")
+    p.add_argument("--namespace", default="robot", help="key prefix of this robot (default robot)")
+    p.set_defaults(default_listen=default_listen)
+
+
+def _node_flags(p: argparse.ArgumentParser, name: str, rate: float) -> None:
+    p.add_argument("--name", default=name, help=f"driver name: its liveliness token is <ns>/drivers/<name> (default {name})")
+    p.add_argument("--rate", type=_positive_float, default=rate, help=f"joint states per second at least (default {rate:g})")
+    p.add_argument("--watchdog-ms", type=_positive_float, default=50.0, help="hold and brake after this long without a command (default 50)")
+    p.add_argument("--out-of-limits", choices=["reject", "clamp"], default="reject", help="what to do with commands outside the limits (default reject)")
+    p.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+
+
+def _open(args: argparse.Namespace) -> Any:
+    from drivers.session import open_session
+
+    # The per-driver loopback port only with the default config: a given config keeps its own endpoints.
+    listen = args.listen if args.listen is not None else (args.default_listen if args.config is None else None)
+    return open_session(path=args.config, mode=args.mode, listen=listen, connect=args.connect)
+
+
+def _node_config(args: argparse.Namespace) -> Any:
+    from drivers.node import NodeConfig
+
+    return NodeConfig(
+        name=args.name, namespace=args.namespace, rate_hz=args.rate, watchdog_s=args.watchdog_ms * 1e-3, out_of_limits=args.out_of_limits
+    )
+
+
+def _ready(name: str) -> Any:
+    def ready() -> None:
+        print(f"driver {name}: ready", flush=True)  # tests and scripts wait for this line
+
+    return ready
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from drivers.node import run_until_signal
+    from drivers.sim_driver import SimDriverConfig, build_sim_driver
+    from kinematics.description import load_description
+
+    cameras = tuple(c for c in args.cameras.split(",") if c and c != "none")
+    description = load_description(args.robot)
+    session = _open(args)
+    config = SimDriverConfig(node=_node_config(args), cameras=cameras, camera_fps=args.camera_fps, seed=args.seed)
+    node = build_sim_driver(session, description, config)
+    run_until_signal(node, args.duration, _ready(args.name))
+    print(f"driver {args.name}: stopped; {node.status()}", flush=True)
+    return 0
+
+
+def _cmd_router(args: argparse.Namespace) -> int:
+    """A Zenoh router as a Python session: no zenohd binary needed."""
+    import signal
+
+    from drivers.session import CONFIG_DIR, open_session
+
+    config = args.config or CONFIG_DIR / "router.json5"
+    listen = args.listen if args.listen is not None else None
+    session = open_session(path=config, mode="router", listen=listen, connect=args.connect)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        print("driver router: ready", flush=True)
+        stop.wait(args.duration)
+    finally:
+        session.close()
+    return 0
+
+
+def add_driver_commands(sub: Any) -> None:
+    """The driver subcommands (sim, router) on ``sub``."""
+    sim = sub.add_parser("sim", help="the MuJoCo stand-in served over Zenoh (joints, head camera, eyes, mouse pose)")
+    _session_flags(sim, "sim")
+    _node_flags(sim, "sim", 250.0)
+    sim.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    sim.add_argument("--cameras", default="head", help="comma-separated cameras to stream, or 'none' (default head)")
+    sim.add_argument("--camera-fps", type=_positive_float, default=30.0, help="camera frames per second (default 30)")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
+    sim.set_defaults(func=_cmd_sim)
+
+    router = sub.add_parser("router", help="a Zenoh router (Python session in router mode) for several machines")
+    _session_flags(router, None)
+    router.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds")
+    router.set_defaults(func=_cmd_router)
+
+
+
+ROUND_TRIP_BUDGET_US = 1000.0  # DESIGN.md: Zenoh command -> state round trip on loopback, p99 < 1 ms
+
+
+def zenoh_report(result: Any) -> Any:
+    """The measure-zenoh figures in the stable StageReport shape (teleop_rt glue: only here)."""
+    from teleop_rt.measure.report import Figure, StageReport
+
+    r = StageReport("zenoh")
+    rtt = "command->state round trip (tick: 5 groups -> JointState ack)"
+    r.figures[rtt] = Figure.of(result.rtt_us, "us")
+    r.figures["send_command (loop cost: encode + 5 puts)"] = Figure.of(result.send_us, "us")
+    r.figures["CDR encode, 5 group commands"] = Figure.of(result.encode_us, "us")
+    r.figures["CDR decode, 20-joint JointState"] = Figure.of(result.decode_us, "us")
+    if result.state_interval_us.size:
+        r.figures["idle joint_states inter-arrival"] = Figure.of(result.state_interval_us, "us")
+        r.notes.append(f"idle joint_states rate: {1e6 / float(np.median(result.state_interval_us)):.0f} Hz (driver --rate 250)")
+    raw = "raw zenoh ping-pong, same payload sizes"
+    r.baselines[raw] = Figure.of(result.raw_rtt_us, "us")
+    r.add_ratio(rtt, raw, "median")
+    r.add_budget(rtt, "p99", ROUND_TRIP_BUDGET_US)
+    r.notes.append(f"payloads: commands {result.command_bytes} B per tick (5 messages), state {result.state_bytes} B")
+    r.notes.append(f"lost round trips: ours {result.lost}, raw {result.raw_lost}")
+    n_rt = result.rtt_us.size
+    r.notes.append(f"message rates in the round-trip run: {n_rt} ticks -> {5 * n_rt} commands and {n_rt} on-command states (one per tick seq) plus the 250 Hz periodic ones")
+    return r
+
+
+def _cmd_measure_zenoh(args: argparse.Namespace) -> int:
+    from drivers.measure import ZenohBenchConfig, run_zenoh_bench
+
+    print(f"teleop-rt measure zenoh: {args.samples} round trips through the sim driver, then {args.samples} raw ping-pongs", file=sys.stderr, flush=True)
+    report = zenoh_report(run_zenoh_bench(ZenohBenchConfig(samples=args.samples, port=args.port)))
+    report.print()
+    if args.json:
+        report.write_json(args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def register(subparsers: Any, measure_stages: Any | None = None) -> None:
+    """Add ``driver ...`` to the ``teleop-rt`` subcommands and ``zenoh`` to its ``measure`` stages."""
+    driver = subparsers.add_parser("driver", help="run a driver process (the sim stand-in, a camera, servos, the eye display, a router)")
+    add_driver_commands(driver.add_subparsers(dest="driver", required=True))
+    if measure_stages is not None:
+        add_measure_command(measure_stages)
+
+
+def add_measure_command(measure_stages: Any) -> None:
+    """``measure zenoh`` on a ``measure`` stage subparsers object."""
+    z = measure_stages.add_parser("zenoh", help="command -> state round trip over Zenoh on loopback vs. a raw zenoh ping-pong")
+    z.add_argument("--samples", type=int, default=2000, help="round trips per figure (default 2000)")
+    z.add_argument("--port", type=int, default=0, help="loopback port of the driver (default: a free one)")
+    z.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+    z.set_defaults(func=_cmd_measure_zenoh)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m drivers <driver> ...``."""
+    parser = argparse.ArgumentParser(prog="python -m drivers", description="teleop-rt driver processes (Zenoh).")
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    sub = parser.add_subparsers(dest="driver", required=True)
+    add_driver_commands(sub)
+    measure = sub.add_parser("measure", help="benchmarks of the drivers' protocol")
+    add_measure_command(measure.add_subparsers(dest="stage", required=True))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,221 @@
+"""`teleop-rt measure zenoh`: command -> state round trip over Zenoh on loopback, beside a raw zenoh ping-pong.
+
+Ours: the runtime's :class:`~drivers.backend.ZenohBackend` sends one tick's
+command (one ``Float64MultiArray`` per joint group, velocity feed-forward
+on: 5 messages, 80-156 bytes each) to the stand-in driver process
+(``python -m drivers sim``, real-time physics running); the figure is the
+time from the start of ``send_command`` to the arrival of the first
+``JointState`` (20 joints, ~520 bytes) whose attachment acknowledges that
+command's sequence number. It includes CDR encoding on both sides, the
+driver's validation and limit checks, and the hand-over to the physics.
+
+Floor (same run): a raw zenoh ping-pong between this process and a plain
+echo process (no project code, no CDR) with the same payload sizes: a
+command-sized ping, a state-sized pong.
+
+Also: what ``send_command`` costs the loop, CDR encode/decode of the real
+messages, and the driver's idle state rate (inter-arrival times).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from drivers.protocol import decode_joint_state, encode_command, encode_joint_state
+from drivers.testing import DriverProcess, free_port
+
+PING_KEY = "bench/ping"
+PONG_KEY = "bench/pong"
+
+
+@dataclass(frozen=True)
+class ZenohBenchConfig:
+    samples: int = 2000
+    warmup: int = 200
+    port: int = 0  # 0: a free port
+    spacing_s: float = 0.002  # between round trips (the loop's own rate would be 8.3 ms)
+    idle_s: float = 1.0  # window for the idle state rate
+
+
+@dataclass
+class ZenohBenchResult:
+    """Raw samples [us] (or [Hz]); the CLI glue turns them into a StageReport."""
+
+    rtt_us: np.ndarray
+    raw_rtt_us: np.ndarray
+    send_us: np.ndarray
+    encode_us: np.ndarray
+    decode_us: np.ndarray
+    state_interval_us: np.ndarray
+    command_bytes: int
+    state_bytes: int
+    lost: int
+    raw_lost: int
+
+
+def _echo_main(port: int, pong_size: int) -> None:
+    """The floor's echo peer: every ping is answered by a pong of ``pong_size`` bytes (plain zenoh)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    s = zenoh.open(conf)
+    pong = s.declare_publisher(PONG_KEY, express=True)
+    body = bytes(pong_size)
+
+    def on_ping(sample: zenoh.Sample) -> None:
+        pong.put(body, attachment=sample.attachment)
+
+    sub = s.declare_subscriber(PING_KEY, on_ping)
+    print("driver echo: ready", flush=True)
+    try:
+        sys.stdin.read()  # until the parent closes our stdin or kills us
+    finally:
+        sub.undeclare()
+        s.close()
+
+
+def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig()) -> ZenohBenchResult:
+    from drivers.backend import ZenohBackend, ZenohBackendConfig
+    from kinematics.description import load_description
+    from kinematics.robot_interface import JointCommand
+
+    d = load_description()
+    n_total = config.samples + config.warmup
+    groups = {g: d.group_indices(g) for g in d.groups}
+    cmd_sizes = [len(encode_command(g, d.rest[idx], d.rest[idx] * 0)) for g, idx in groups.items()]
+    state_payload = encode_joint_state(time.time_ns(), d.joint_names, d.rest, d.rest * 0)
+
+    # CDR costs of the real messages.
+    enc, dec = [], []
+    for _ in range(500):
+        t0 = time.perf_counter_ns()
+        for g, idx in groups.items():
+            encode_command(g, d.rest[idx], d.rest[idx] * 0)
+        t1 = time.perf_counter_ns()
+        decode_joint_state(state_payload)
+        t2 = time.perf_counter_ns()
+        enc.append((t1 - t0) / 1e3)
+        dec.append((t2 - t1) / 1e3)
+
+    port = config.port or free_port()
+    rtt, send, intervals = [], [], []
+    lost = 0
+    with DriverProcess(["sim", "--listen", f"tcp/127.0.0.1:{port}", "--cameras", "none"]):
+        b = ZenohBackend(d, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True))
+        b.connect()
+        try:
+            deadline = time.monotonic() + 20
+            while b.read_state() is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            state = b.read_state()
+            if state is None:
+                raise RuntimeError("no joint state from the sim driver")
+            # Idle state rate: the driver publishes at its rate when not commanded.
+            arrivals: list[int] = []
+            time.sleep(0.2)  # the watchdog has braked: idle
+            sub = b._session.declare_subscriber(b.keys.joint_states, lambda s: arrivals.append(time.monotonic_ns()))
+            time.sleep(config.idle_s)
+            sub.undeclare()
+            intervals = list(np.diff(arrivals) / 1e3)
+
+            hold = np.array(state.position)
+            zeros = np.zeros(d.n_joints)
+            for k in range(n_total):
+                cmd = JointCommand(time.monotonic_ns(), hold, zeros)
+                t0 = time.monotonic_ns()
+                b.send_command(cmd)
+                t1 = time.monotonic_ns()
+                if b.wait_ack(b.last_seq, 0.5):
+                    if k >= config.warmup:
+                        rtt.append((b.state_ack_ns - t0) / 1e3)
+                        send.append((t1 - t0) / 1e3)
+                else:
+                    lost += 1
+                time.sleep(config.spacing_s)
+        finally:
+            b.disconnect()
+
+    # The floor: raw zenoh, same sizes, an echo process in the same language.
+    raw, raw_lost = _raw_pingpong(n_total, config, ping_size=max(cmd_sizes), pong_size=len(state_payload))
+    return ZenohBenchResult(
+        rtt_us=np.asarray(rtt),
+        raw_rtt_us=np.asarray(raw[config.warmup :]),
+        send_us=np.asarray(send),
+        encode_us=np.asarray(enc),
+        decode_us=np.asarray(dec),
+        state_interval_us=np.asarray(intervals),
+        command_bytes=sum(cmd_sizes),
+        state_bytes=len(state_payload),
+        lost=lost,
+        raw_lost=raw_lost,
+    )
+
+
+def _raw_pingpong(n: int, config: ZenohBenchConfig, ping_size: int, pong_size: int) -> tuple[list[float], int]:
+    import subprocess
+
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", f"from drivers.measure import _echo_main; _echo_main({port}, {pong_size})"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        if "ready" not in line:
+            raise RuntimeError(f"echo peer did not start: {line!r}")
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        s = zenoh.open(conf)
+        try:
+            got = threading.Event()
+            recv_ns = [0]
+
+            def on_pong(sample: zenoh.Sample) -> None:
+                recv_ns[0] = time.monotonic_ns()
+                got.set()
+
+            sub = s.declare_subscriber(PONG_KEY, on_pong)
+            ping = s.declare_publisher(PING_KEY, express=True)
+            body = bytes(ping_size)
+            deadline = time.monotonic() + 10
+            while True:  # wait until the echo is routed
+                got.clear()
+                ping.put(body)
+                if got.wait(0.1) or time.monotonic() > deadline:
+                    break
+            out, lost = [], 0
+            for _ in range(n):
+                got.clear()
+                t0 = time.monotonic_ns()
+                ping.put(body)
+                if got.wait(0.5):
+                    out.append((recv_ns[0] - t0) / 1e3)
+                else:
+                    lost += 1
+                time.sleep(config.spacing_s)
+            sub.undeclare()
+            ping.undeclare()
+        finally:
+            s.close()
+    finally:
+        if proc.stdin is not None:
+            proc.stdin.close()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+    return out, lost

@@ -1,0 +1,394 @@
+"""The driver-node framework every teleop-rt driver runs on.
+
+A :class:`DriverNode` owns one Zenoh session's driver side:
+
+- a liveliness token ``<ns>/drivers/<name>`` for as long as it runs (its
+  loss, including a killed process, is the runtime's fault signal);
+- for a :class:`JointDevice`: a subscriber per joint group on
+  ``<ns>/<group>_controller/commands``, the joint states on
+  ``<ns>/joint_states`` at the driver's rate and right after every applied
+  command (so command -> state costs one hop each way, not a period), and a
+  watchdog per group: no fresh command within ``watchdog_s`` (default 50 ms)
+  -> the device holds that group and brakes within its limits, until the
+  next valid command;
+- limits: a command outside the position limits (beyond ``tolerance``) is
+  rejected (``out_of_limits="reject"``, the default) or clipped
+  (``"clamp"``); a malformed one (does not decode, wrong size, non-finite)
+  is always rejected. Rejected commands are counted and never executed;
+- a queryable ``<ns>/drivers/<name>/status`` answering JSON counters;
+- periodic tasks (:meth:`every`) and extra subscriptions for non-joint
+  drivers (camera, eye display);
+- clean shutdown: :func:`run_until_signal` stops on SIGINT/SIGTERM; stop
+  holds every group, undeclares the token and closes the session.
+
+It holds no control logic beyond that safety layer.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Protocol, Sequence
+
+import numpy as np
+import zenoh
+from numpy.typing import NDArray
+
+from drivers.protocol import Attachment, Keys, ProtocolError, WallClock, decode_float64_array, encode_joint_state, sample_attachment
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+
+class CommandRejected(Exception):
+    """Raised by a handler: the message is counted as rejected and not executed."""
+
+    def __init__(self, kind: str, reason: str) -> None:
+        super().__init__(reason)
+        self.kind = kind  # "malformed" or "limits"
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class DeviceState:
+    """What a joint device measured: positions/velocities in ``JointDevice.joint_names`` order."""
+
+    stamp_ns: int  # monotonic
+    position: FloatArray
+    velocity: FloatArray
+
+
+class JointDevice(Protocol):
+    """The hardware (or simulation) side of a joint driver.
+
+    ``command``/``hold`` are called from Zenoh callback threads and the node's
+    thread, serialised by the node's lock; they must return quickly.
+    """
+
+    joint_names: tuple[str, ...]  # order of its joint state
+    groups: Mapping[str, tuple[str, ...]]  # command group -> joints, in command order
+    lower: FloatArray  # [rad], joint_names order
+    upper: FloatArray
+    velocity_limit: FloatArray  # [rad/s]
+
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def read(self) -> DeviceState | None: ...
+
+    def command(self, group: str, position: FloatArray, velocity: FloatArray) -> None: ...
+
+    def hold(self, groups: Sequence[str]) -> None:
+        """Brake ``groups`` within their limits and hold the measured position."""
+
+    def health(self) -> tuple[bool, str]: ...
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Settings shared by every driver."""
+
+    name: str
+    namespace: str = "robot"
+    rate_hz: float = 250.0  # joint states published at least this often
+    watchdog_s: float = 0.050  # no fresh command for this long -> hold and brake
+    out_of_limits: str = "reject"  # or "clamp"
+    tolerance: float = 1e-6  # [rad] a command this far outside the limits still passes (clipped)
+    state_on_command: bool = True  # publish the state right after applying a command (once per command seq)
+
+    def __post_init__(self) -> None:
+        if self.out_of_limits not in ("reject", "clamp"):
+            raise ValueError(f"out_of_limits must be 'reject' or 'clamp', got {self.out_of_limits!r}")
+        if not (self.rate_hz > 0 and self.watchdog_s > 0 and self.tolerance >= 0):
+            raise ValueError("rate_hz and watchdog_s must be > 0, tolerance >= 0")
+        if not self.name or any(c in self.name for c in "/*$?#@ "):
+            raise ValueError(f"driver name must be one key chunk, got {self.name!r}")
+
+
+@dataclass
+class NodeCounters:
+    received: int = 0
+    applied: int = 0
+    clamped: int = 0
+    rejected_malformed: int = 0
+    rejected_limits: int = 0
+    watchdog_trips: int = 0
+    states_published: int = 0
+    last_reject: str = ""
+    extra: dict[str, int] = field(default_factory=dict)
+
+
+class DriverNode:
+    """Command in, state out, watchdog, limits, liveliness, status, shutdown."""
+
+    def __init__(self, session: zenoh.Session, config: NodeConfig, device: JointDevice | None = None, own_session: bool = True) -> None:
+        """Args:
+        session: an open session (closed by :meth:`stop` when ``own_session``).
+        config: name, namespace, rates, limits policy.
+        device: the joints this driver serves (None for camera/eye drivers).
+        """
+        self.session = session
+        self.config = config
+        self.keys = Keys(config.namespace)
+        self.device = device
+        self.own_session = own_session
+        self.counters = NodeCounters()
+        self.clock = WallClock()
+        self._lock = threading.Lock()  # device calls, counters, watchdog bookkeeping
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._entities: list[Any] = []
+        self._token: Any = None
+        self._state_pub: Any = None
+        self._state_seq = 0
+        self._ack = 0
+        self._last_state_ns = 0
+        self._last_cmd_ns: dict[str, int] = {}
+        self._held: set[str] = set()
+        self._periodic: list[tuple[float, Callable[[], None], str]] = []
+        self._started = False
+        if device is not None:
+            self._names = device.joint_names
+            self._group_idx = {g: np.array([device.joint_names.index(j) for j in joints], dtype=np.intp) for g, joints in device.groups.items()}
+            self._held = set(device.groups)  # nothing commanded yet: holding
+
+    # --- building ---------------------------------------------------------------------------
+
+    def subscribe(self, key: str, handler: Callable[[bytes, Attachment | None], None]) -> None:
+        """Call ``handler(payload, attachment)`` for every sample on ``key``.
+
+        A handler raising :class:`CommandRejected` counts a rejection; any other exception is
+        counted as malformed and logged.
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                handler(sample.payload.to_bytes(), sample_attachment(sample))
+            except CommandRejected as rej:
+                self._count_reject(rej.kind, f"{key}: {rej.reason}")
+            except Exception as exc:  # never let a callback die silently
+                self._count_reject("malformed", f"{key}: {type(exc).__name__}: {exc}")
+                log.exception("handler for %s failed", key)
+
+        self._entities.append(self.session.declare_subscriber(key, on_sample))
+
+    def publisher(self, key: str, express: bool = True, priority: zenoh.Priority = zenoh.Priority.DATA) -> zenoh.Publisher:
+        """Declare a publisher (undeclared by :meth:`stop`)."""
+        pub = self.session.declare_publisher(key, express=express, priority=priority, congestion_control=zenoh.CongestionControl.DROP)
+        self._entities.append(pub)
+        return pub
+
+    def every(self, period_s: float, fn: Callable[[], None], name: str = "task") -> None:
+        """Run ``fn`` every ``period_s`` on its own thread from :meth:`start` to :meth:`stop` (exceptions are logged)."""
+        self._periodic.append((period_s, fn, name))
+
+    def count(self, what: str, n: int = 1) -> None:
+        """A driver-specific counter in the status."""
+        with self._lock:
+            self.counters.extra[what] = self.counters.extra.get(what, 0) + n
+
+    # --- life cycle -------------------------------------------------------------------------
+
+    def start(self) -> DriverNode:
+        if self._started:
+            return self
+        cfg = self.config
+        if self.device is not None:
+            self.device.start()
+            self._state_pub = self.publisher(self.keys.joint_states)
+            for group in self.device.groups:
+                self.subscribe(self.keys.commands(group), self._command_handler(group))
+            self.every(1.0 / cfg.rate_hz, self._joint_tick, "joints")
+        self._entities.append(self.session.declare_queryable(self.keys.status(cfg.name), self._on_status_query))
+        for period, fn, name in self._periodic:
+            t = threading.Thread(target=self._run_periodic, args=(period, fn), name=f"{cfg.name}-{name}", daemon=True)
+            self._threads.append(t)
+            t.start()
+        # The token last: when the runtime sees the driver, it is ready.
+        self._token = self.session.liveliness().declare_token(self.keys.liveliness(cfg.name))
+        self._started = True
+        log.info("driver %s up on %s", cfg.name, self.keys.liveliness(cfg.name))
+        return self
+
+    def stop(self) -> None:
+        """Hold every group, stop the threads, undeclare everything, close the session (if owned); idempotent."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        for t in self._threads:
+            t.join(2.0)
+        if self.device is not None and self._started:
+            with self._lock:
+                try:
+                    self.device.hold(list(self.device.groups))
+                except Exception:
+                    log.exception("hold on stop failed")
+        try:
+            if self._token is not None:
+                self._token.undeclare()
+            for e in reversed(self._entities):
+                e.undeclare()
+        except Exception:
+            log.exception("undeclare failed")
+        if self.device is not None and self._started:
+            self.device.stop()
+        if self.own_session and not self.session.is_closed():
+            self.session.close()
+
+    def __enter__(self) -> DriverNode:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # --- status -----------------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        with self._lock:
+            c = self.counters
+            out: dict[str, Any] = {
+                "name": self.config.name,
+                "received": c.received,
+                "applied": c.applied,
+                "clamped": c.clamped,
+                "rejected": c.rejected_malformed + c.rejected_limits,
+                "rejected_malformed": c.rejected_malformed,
+                "rejected_limits": c.rejected_limits,
+                "watchdog_trips": c.watchdog_trips,
+                "states_published": c.states_published,
+                "held_groups": sorted(self._held),
+                "last_reject": c.last_reject,
+                **c.extra,
+            }
+        if self.device is not None:
+            ok, detail = self.device.health()
+            out["device_ok"], out["device"] = ok, detail
+        return out
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        query.reply(query.key_expr, json.dumps(self.status()))
+
+    # --- joints -----------------------------------------------------------------------------
+
+    def _count_reject(self, kind: str, reason: str) -> None:
+        with self._lock:
+            if kind == "limits":
+                self.counters.rejected_limits += 1
+            else:
+                self.counters.rejected_malformed += 1
+            self.counters.last_reject = reason[:300]
+        log.warning("rejected command: %s", reason)
+
+    def _command_handler(self, group: str) -> Callable[[bytes, Attachment | None], None]:
+        device = self.device
+        assert device is not None
+        idx = self._group_idx[group]
+        lo, hi, vmax = device.lower[idx], device.upper[idx], device.velocity_limit[idx]
+        n = idx.size
+        tol = self.config.tolerance
+        clamp = self.config.out_of_limits == "clamp"
+
+        def handle(payload: bytes, attachment: Attachment | None) -> None:
+            with self._lock:
+                self.counters.received += 1
+            try:
+                data = decode_float64_array(payload)
+            except ProtocolError as exc:
+                raise CommandRejected("malformed", str(exc)) from None
+            if data.size == n:
+                q, v = data, np.zeros(n)
+            elif data.size == 2 * n:
+                q, v = data[:n], data[n:]
+            else:
+                raise CommandRejected("malformed", f"{group}: expected {n} positions (or {n} + {n} velocities), got {data.size} values")
+            if not np.all(np.isfinite(data)):
+                raise CommandRejected("malformed", f"{group}: non-finite values")
+            outside = (q < lo - tol) | (q > hi + tol) | (np.abs(v) > vmax + tol)
+            clamped = bool(np.any(outside))
+            if clamped and not clamp:
+                names = [device.groups[group][i] for i in np.flatnonzero(outside)]
+                raise CommandRejected("limits", f"{group}: outside the limits: {names}")
+            q = np.clip(q, lo, hi)
+            v = np.clip(v, -vmax, vmax)
+            with self._lock:
+                device.command(group, q, v)
+                self._last_cmd_ns[group] = time.monotonic_ns()
+                self._held.discard(group)
+                self.counters.applied += 1
+                self.counters.clamped += int(clamped)
+                # One state per command seq: the runtime puts a tick's groups back to back with one seq,
+                # so the first group of a tick triggers the state and the rest ride the periodic one.
+                publish = attachment is None or attachment.seq > self._ack
+                if attachment is not None:
+                    self._ack = max(self._ack, attachment.seq)
+            if publish and self.config.state_on_command:
+                self._publish_state()
+
+        return handle
+
+    def _joint_tick(self) -> None:
+        device = self.device
+        assert device is not None
+        now = time.monotonic_ns()
+        timeout_ns = int(self.config.watchdog_s * 1e9)
+        with self._lock:
+            stale = [g for g in device.groups if g not in self._held and now - self._last_cmd_ns.get(g, 0) > timeout_ns]
+            if stale:
+                device.hold(stale)
+                self._held.update(stale)
+                self.counters.watchdog_trips += len(stale)
+        if stale:
+            log.warning("watchdog: no command for %.0f ms on %s: holding", self.config.watchdog_s * 1e3, stale)
+        if now - self._last_state_ns >= 0.5e9 / self.config.rate_hz:
+            self._publish_state()
+
+    def _publish_state(self) -> None:
+        device = self.device
+        assert device is not None and self._state_pub is not None
+        with self._lock:
+            state = device.read()
+            if state is None:
+                return
+            self._state_seq += 1
+            seq, ack = self._state_seq, self._ack
+            self._last_state_ns = time.monotonic_ns()
+            self.counters.states_published += 1
+        stamp = self.clock.to_wire(state.stamp_ns)
+        payload = encode_joint_state(stamp, self._names, state.position, state.velocity)
+        self._state_pub.put(payload, attachment=Attachment(seq, time.time_ns(), ack).encode())
+
+    def _run_periodic(self, period_s: float, fn: Callable[[], None]) -> None:
+        period_ns = int(period_s * 1e9)
+        next_ns = time.monotonic_ns()
+        while not self._stop.is_set():
+            try:
+                fn()
+            except Exception:
+                log.exception("periodic task %s failed", getattr(fn, "__name__", fn))
+            next_ns += period_ns
+            now = time.monotonic_ns()
+            if next_ns < now:
+                next_ns = now + period_ns  # late: skip, never run back to back
+            if self._stop.wait((next_ns - now) * 1e-9):
+                break
+
+
+def run_until_signal(node: DriverNode, duration_s: float | None = None, ready: Callable[[], None] | None = None) -> None:
+    """Start ``node``, serve until SIGINT/SIGTERM (or ``duration_s``), then stop it cleanly."""
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        node.start()
+        if ready is not None:
+            ready()
+        stop.wait(duration_s)
+    finally:
+        node.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

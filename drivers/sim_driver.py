@@ -1,0 +1,173 @@
+"""The MuJoCo stand-in served as a driver process (``teleop-rt driver sim``).
+
+A :class:`SimJointDevice` puts :class:`sim_backend.SimBackend` (real time)
+behind the :class:`~drivers.node.JointDevice` interface, so the stand-in is
+driven over Zenoh exactly as hardware would be: every joint group of the
+description is one forward-position controller, all joints are published
+on one ``joint_states``. The same process is also the stand-in's camera
+driver (the head camera as JPEG ``CompressedImage`` + ``CameraInfo``), its
+eye display (``eye_display/commands`` -> the sim's eyes) and publishes the
+mouse prop's pose on ``target_pose``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from drivers.imaging import encode_jpeg
+from drivers.node import CommandRejected, DeviceState, DriverNode, FloatArray, NodeConfig
+from drivers.protocol import (
+    Attachment,
+    ProtocolError,
+    decode_eye_params,
+    encode_camera_info,
+    encode_compressed_image,
+    encode_pose_stamped,
+)
+from kinematics.description import RobotDescription
+from kinematics.errors import InvalidTargetError
+from kinematics.robot_interface import Expression, JointCommand
+from kinematics.targets import EyeParams
+
+log = logging.getLogger(__name__)
+
+
+class SimJointDevice:
+    """All joints of the stand-in, one command group per description group."""
+
+    def __init__(self, sim: object) -> None:
+        from sim_backend import SimBackend
+
+        assert isinstance(sim, SimBackend)
+        self.sim = sim
+        d: RobotDescription = sim.description
+        self.description = d
+        self.joint_names = d.joint_names
+        self.groups: Mapping[str, tuple[str, ...]] = d.groups
+        self.lower, self.upper, self.velocity_limit = d.lower, d.upper, d.velocity
+        self._idx = {g: d.group_indices(g) for g in d.groups}
+        self._target = np.array(d.rest, dtype=np.float64)
+        self._velocity = np.zeros(d.n_joints)
+
+    def start(self) -> None:
+        self.sim.connect()
+        state = self.sim.read_state()
+        if state is not None:
+            self._target = np.array(state.position)
+        self.sim.brake()  # hold where it is until commanded
+
+    def stop(self) -> None:
+        self.sim.disconnect()
+
+    def read(self) -> DeviceState | None:
+        state = self.sim.read_state()
+        return None if state is None else DeviceState(state.stamp_ns, state.position, state.velocity)
+
+    def command(self, group: str, position: FloatArray, velocity: FloatArray) -> None:
+        idx = self._idx[group]
+        target, vel = self._target.copy(), self._velocity.copy()
+        target[idx], vel[idx] = position, velocity
+        self._target, self._velocity = target, vel
+        self.sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=target, velocity=vel))
+
+    def hold(self, groups: Sequence[str]) -> None:
+        state = self.sim.read_state()
+        if state is None:
+            return
+        if set(groups) >= set(self.groups):
+            self.sim.brake()
+            self._target, self._velocity = np.array(state.position), np.zeros(self.description.n_joints)
+            return
+        target, vel = self._target.copy(), self._velocity.copy()
+        for g in groups:
+            idx = self._idx[g]
+            target[idx], vel[idx] = state.position[idx], 0.0
+        self._target, self._velocity = target, vel
+        self.sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=target, velocity=vel))
+
+    def health(self) -> tuple[bool, str]:
+        parts = self.sim.health()
+        return all(h.alive for h in parts), "; ".join(f"{h.name}: {h.detail}" for h in parts)
+
+
+@dataclass(frozen=True)
+class SimDriverConfig:
+    node: NodeConfig = NodeConfig(name="sim")
+    cameras: tuple[str, ...] = ("head",)  # streamed over Zenoh; () for none (tests)
+    camera_fps: float = 30.0
+    jpeg_quality: int = 80
+    width: int = 640
+    height: int = 480
+    seed: int = 0  # the mouse's path
+    target_pose_hz: float = 30.0
+
+
+def build_sim_driver(session: object, description: RobotDescription, config: SimDriverConfig = SimDriverConfig()) -> DriverNode:
+    """The stand-in as a :class:`DriverNode` (not started)."""
+    from dataclasses import replace
+
+    import zenoh
+
+    from sim_backend import SimBackend, SimConfig
+
+    assert isinstance(session, zenoh.Session)
+    sim_cfg = SimConfig(realtime=True, stream_cameras=tuple(config.cameras), camera_fps=config.camera_fps, width=config.width, height=config.height)
+    sim_cfg = replace(sim_cfg, mouse=replace(sim_cfg.mouse, seed=config.seed))
+    sim = SimBackend(description, sim_cfg)
+    device = SimJointDevice(sim)
+    node = DriverNode(session, config.node, device)
+    keys = node.keys
+
+    def on_eyes(payload: bytes, attachment: Attachment | None) -> None:
+        try:
+            left, right = decode_eye_params(payload)
+        except ProtocolError as exc:
+            raise CommandRejected("malformed", str(exc)) from None
+        try:
+            expression = Expression(EyeParams(*map(float, left)), EyeParams(*map(float, right)))
+        except InvalidTargetError as exc:
+            raise CommandRejected("limits", str(exc)) from None
+        sim.set_expression(expression)
+        node.count("expressions")
+
+    node.subscribe(keys.eye_display, on_eyes)
+
+    for camera in config.cameras:
+        image_pub = node.publisher(keys.image(camera), express=False)
+        info_pub = node.publisher(keys.camera_info(camera), express=False)
+        last_id = [0]
+        frame_id = description.frames.head_camera_optical if camera == "head" else camera
+
+        def publish_frame(camera: str = camera, image_pub: object = image_pub, info_pub: object = info_pub, last_id: list[int] = last_id, frame_id: str = frame_id) -> None:
+            frame = sim.latest_frame(camera)
+            if frame is None or frame.frame_id == last_id[0]:
+                return
+            if last_id[0] and frame.frame_id > last_id[0] + 1:
+                node.count(f"{camera}_frames_skipped", frame.frame_id - last_id[0] - 1)
+            last_id[0] = frame.frame_id
+            stamp = node.clock.to_wire(frame.stamp_ns)
+            jpeg = encode_jpeg(frame.image, config.jpeg_quality, rgb=True)
+            k = frame.intrinsics
+            att = Attachment(frame.frame_id, time.time_ns()).encode()
+            image_pub.put(encode_compressed_image(stamp, frame_id, jpeg), attachment=att)  # type: ignore[attr-defined]
+            info_pub.put(encode_camera_info(stamp, frame_id, k.width, k.height, k.fx, k.fy, k.cx, k.cy))  # type: ignore[attr-defined]
+            node.count(f"{camera}_frames")
+
+        node.every(0.5 / config.camera_fps, publish_frame, f"camera-{camera}")
+
+    pose_pub = node.publisher(keys.target_pose, express=False)
+
+    def publish_target() -> None:
+        pose = sim.target_pose()
+        state = sim.read_state()
+        if pose is None or state is None:
+            return
+        pose_pub.put(encode_pose_stamped(node.clock.to_wire(state.stamp_ns), description.base_frame, pose.position, pose.orientation))
+
+    node.every(1.0 / config.target_pose_hz, publish_target, "target")
+    return node

@@ -1,0 +1,103 @@
+"""Helpers to run driver processes in tests and benchmarks: free loopback ports, a process handle that is always killed."""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Sequence
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class DriverProcess:
+    """``python -m drivers <args>`` as a child process; :meth:`start` waits for its ``ready`` line.
+
+    Use as a context manager (or call :meth:`kill` in ``finally``): the child never outlives the test.
+    """
+
+    def __init__(self, args: Sequence[str], ready_timeout_s: float = 30.0) -> None:
+        self.args = list(args)
+        self.ready_timeout_s = ready_timeout_s
+        self.proc: subprocess.Popen[str] | None = None
+        self.output: list[str] = []
+        self._lines: queue.Queue[str | None] = queue.Queue()
+
+    def start(self) -> DriverProcess:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.output = []
+        self._lines = queue.Queue()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "drivers", "--log-level", "WARNING", *self.args],
+            cwd=REPO_ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        threading.Thread(target=self._pump, args=(self.proc, self._lines), daemon=True).start()
+        deadline = time.monotonic() + self.ready_timeout_s
+        while True:
+            try:
+                line = self._lines.get(timeout=max(0.01, deadline - time.monotonic()))
+            except queue.Empty:
+                line = ""
+            if line is None or time.monotonic() > deadline:
+                self.kill()
+                raise RuntimeError(f"driver {self.args} did not get ready:\n" + "".join(self.output[-40:]))
+            if line.strip().endswith(": ready"):
+                return self
+
+    def _pump(self, proc: subprocess.Popen[str], lines: queue.Queue[str | None]) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            self.output.append(line)
+            lines.put(line)
+        lines.put(None)
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def sigkill(self) -> None:
+        """Kill without any chance to clean up (what a crash looks like)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def terminate(self, timeout_s: float = 10.0) -> int | None:
+        """SIGTERM, then wait; SIGKILL if it does not stop. Returns the exit code."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        return self.proc.returncode
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+
+    def __enter__(self) -> DriverProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.kill()

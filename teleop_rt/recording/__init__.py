@@ -1,0 +1,15 @@
+"""Demonstration recording (issue #6): 10 Hz rows on the loop's clock, a writer thread, crash-safe journals.
+
+* :class:`~teleop_rt.recording.writer.EpisodeWriter`: the dataset folder, recovery at start, the writer thread.
+* :class:`~teleop_rt.recording.recorder.Recorder`: episode brackets and 10 Hz resampling, driven once per tick.
+* :class:`~teleop_rt.recording.source.RecordingSource`: wraps the loop's target source to feed the recorder.
+* :mod:`~teleop_rt.recording.unity_import`, :mod:`~teleop_rt.recording.replay`, :mod:`~teleop_rt.recording.cli`.
+
+The format is :mod:`policy.dataset` (``docs/dataset.md``).
+"""
+
+from teleop_rt.recording.recorder import Recorder, RecorderConfig, RowBuilder, TickSnapshot
+from teleop_rt.recording.source import RecordingSource
+from teleop_rt.recording.writer import EpisodeWriter, WriterConfig
+
+__all__ = ["EpisodeWriter", "Recorder", "RecorderConfig", "RecordingSource", "RowBuilder", "TickSnapshot", "WriterConfig"]

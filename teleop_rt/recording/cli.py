@@ -1,0 +1,124 @@
+"""``teleop-rt dataset info | validate | import-unity | replay``.
+
+Registered by ``teleop_rt/cli.py`` with ``register(sub)`` on its subparsers.
+Each handler returns the exit code: 0 ok, 1 the dataset has problems /
+the replay failed, 2 bad input (unknown file, refused import).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from policy.dataset.lerobot import DatasetError, LeRobotReader
+
+    try:
+        reader = LeRobotReader(args.root)
+    except DatasetError as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
+    info = reader.info
+    if args.json:
+        print(json.dumps({"info": {k: v for k, v in info.items() if k != "features"}, "episodes": reader.episodes}, indent=2, default=str))
+        return 0
+    print(f"{args.root}: LeRobot {info.get('codebase_version')}, robot {info.get('robot_type')}, {info.get('fps')} fps")
+    print(f"  {info.get('total_episodes')} episode(s), {info.get('total_frames')} frame(s), {info.get('total_tasks')} task(s)")
+    print(f"  features: {', '.join(k for k in info.get('features', {}))}")
+    for e in reader.episodes:
+        flags = " recovered" if e.get("teleop/recovered") else ""
+        dropped = f", {e['teleop/rows_dropped']} dropped" if e.get("teleop/rows_dropped") else ""
+        print(f"  episode {e['episode_index']:4d}: {', '.join(e['tasks'])}, {e['length']} rows ({e['length'] / info['fps']:.1f} s), {e.get('teleop/source', '?')}{flags}{dropped}")
+    return 0
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from policy.dataset.lerobot import validate
+
+    problems = validate(args.root)
+    if problems:
+        print(f"{args.root}: {len(problems)} problem(s):")
+        for p in problems:
+            print(f"  {p}")
+        return 1
+    print(f"{args.root}: valid LeRobot v3.0 dataset")
+    return 0
+
+
+def _cmd_import_unity(args: argparse.Namespace) -> int:
+    from kinematics.description import load_description
+    from teleop_rt.recording.unity_import import UnityImportError, import_unity
+
+    for p in args.files:
+        if not p.exists():
+            print(f"teleop-rt: error: {p}: no such file", file=sys.stderr)
+            return 2
+    try:
+        report = import_unity(args.files, args.out, load_description(args.robot), mood=args.mood, split_on_label=not args.no_split, skip_bad=args.skip_bad)
+    except (UnityImportError, ValueError) as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
+    print("\n".join(report.lines()))
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from kinematics.description import load_description
+    from policy.dataset.lerobot import DatasetError
+    from teleop_rt.recording.replay import replay_lockstep, replay_realtime
+
+    description = load_description(args.robot)
+    try:
+        if args.realtime:
+            from dataclasses import replace
+
+            from sim_backend import SimBackend, SimConfig
+
+            with SimBackend(description, replace(SimConfig(realtime=True), stream_cameras=())) as backend:
+                loop = replay_realtime(args.root, args.episode, description, backend)
+            print(f"replayed episode {args.episode} in real time: {loop.counters.ticks} ticks, {loop.counters.ik_failures} IK holds")
+            return 0
+        result = replay_lockstep(args.root, args.episode, description)
+    except DatasetError as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"replayed episode {args.episode} on the stand-in (lock-step): {result.frames} frames, {result.ticks} ticks, "
+        f"head tracking error median {result.head_error_median_deg:.2f} deg, {result.ik_failures} IK holds"
+    )
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:  # type: ignore[type-arg]
+    """Add ``dataset`` and its subcommands to the ``teleop-rt`` parser."""
+    dataset = subparsers.add_parser("dataset", help="demonstration datasets (LeRobot v3.0): info, validate, import-unity, replay")
+    sub = dataset.add_subparsers(dest="dataset_command", required=True)
+
+    info = sub.add_parser("info", help="totals and episodes of a dataset")
+    info.add_argument("root", type=Path)
+    info.add_argument("--json", action="store_true", help="machine-readable output")
+    info.set_defaults(func=_cmd_info)
+
+    val = sub.add_parser("validate", help="check the LeRobot v3.0 layout, indices, checksums; exit 1 on problems")
+    val.add_argument("root", type=Path)
+    val.set_defaults(func=_cmd_validate)
+
+    imp = sub.add_parser("import-unity", help="import the authors' JSON-lines recordings (Unity frames) as episodes")
+    imp.add_argument("files", type=Path, nargs="+")
+    imp.add_argument("--out", type=Path, required=True, help="dataset folder (created or appended to)")
+    imp.add_argument("--mood", default=None, help="label for frames without ActionName")
+    imp.add_argument("--no-split", action="store_true", help="one episode per file instead of one per run of the same ActionName")
+    imp.add_argument("--skip-bad", action="store_true", help="drop bad lines (counted) instead of refusing the file")
+    imp.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    imp.set_defaults(func=_cmd_import_unity)
+
+    rep = sub.add_parser("replay", help="play an episode's actions through the control loop on the stand-in")
+    rep.add_argument("root", type=Path)
+    rep.add_argument("--episode", type=int, default=0)
+    rep.add_argument("--realtime", action="store_true", help="run the stand-in in real time instead of lock-step (Zenoh arrives with the drivers issue)")
+    rep.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    rep.set_defaults(func=_cmd_replay)
+    return dataset
