@@ -110,6 +110,117 @@ def _cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 640x480, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"width and height must be > 0, got {text!r}")
+    return w, h
+
+
+def _quality(text: str) -> int:
+    try:
+        q = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer in [1, 100], got {text!r}") from None
+    if not 1 <= q <= 100:
+        raise argparse.ArgumentTypeError(f"expected an integer in [1, 100], got {text!r}")
+    return q
+
+
+def _intrinsics(text: str) -> Any:
+    from drivers.camera_driver import Intrinsics
+
+    try:
+        return Intrinsics.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _key_chunk(text: str) -> str:
+    if not text or any(c in text for c in "/*$?#@ "):
+        raise argparse.ArgumentTypeError(f"expected one key chunk (no '/', '*', '$', '?', '#', '@', space), got {text!r}")
+    return text
+
+
+def _plain_node_config(args: argparse.Namespace, watchdog_s: float = 0.05) -> Any:
+    from drivers.node import NodeConfig
+
+    return NodeConfig(name=args.name, namespace=args.namespace, watchdog_s=watchdog_s)
+
+
+def _cmd_camera(args: argparse.Namespace) -> int:
+    from drivers.camera_driver import CameraConfig, build_camera_driver
+    from drivers.node import run_until_signal
+
+    w, h = args.size if args.size is not None else (None, None)
+    config = CameraConfig(
+        node=_plain_node_config(args),
+        camera=args.camera,
+        source=args.source,
+        width=w,
+        height=h,
+        fps=args.fps,
+        jpeg_quality=args.quality,
+        frame_id=args.frame_id,
+        intrinsics=args.intrinsics,
+        loop=not args.no_loop,
+        reconnect_max_s=args.reconnect_max,
+    )
+    node = build_camera_driver(_open(args), config)
+    run_until_signal(node, args.duration, _ready(args.name))
+    print(f"driver {args.name}: stopped; {node.status()}", flush=True)
+    return 0
+
+
+def _cmd_eyes(args: argparse.Namespace) -> int:
+    from drivers.eye_display_driver import EyeDisplayConfig, build_eye_display_driver
+    from drivers.node import run_until_signal
+
+    w, h = args.size
+    try:
+        config = EyeDisplayConfig(
+            node=_plain_node_config(args, args.watchdog_ms * 1e-3),
+            width=w,
+            height=h,
+            fps=args.fps,
+            publish=not args.no_publish,
+            jpeg_quality=args.quality,
+            snapshot_dir=args.snapshot_dir,
+            snapshot_every_s=args.snapshot_every,
+            window=args.window,
+            on_timeout=args.on_timeout,
+        )
+    except ValueError as exc:
+        args.parser.error(str(exc))
+    node = build_eye_display_driver(_open(args), config)
+    run_until_signal(node, args.duration, _ready(args.name))
+    print(f"driver {args.name}: stopped; {node.status()}", flush=True)
+    return 0
+
+
+def _cmd_servo(args: argparse.Namespace) -> int:
+    from drivers.node import run_until_signal
+    from drivers.servo_driver import ServoBusError, ServoConfigError, ServoDriverConfig, build_servo_driver, load_servo_config
+    from kinematics.description import load_description
+
+    try:
+        bus = load_servo_config(args.config_file, port=args.port, baud=args.baud)
+        description = load_description(args.robot)
+        node = build_servo_driver(_open(args), description, ServoDriverConfig(node=_node_config(args), bus=bus))
+    except (FileNotFoundError, ServoConfigError) as exc:
+        args.parser.error(str(exc))
+    try:
+        run_until_signal(node, args.duration, _ready(args.name))
+    except (ImportError, ServoBusError) as exc:
+        print(f"driver {args.name}: {exc}", file=sys.stderr, flush=True)
+        return 1
+    print(f"driver {args.name}: stopped; {node.status()}", flush=True)
+    return 0
+
+
 def add_driver_commands(sub: Any) -> None:
     """The driver subcommands (sim, router) on ``sub``."""
     sim = sub.add_parser("sim", help="the MuJoCo stand-in served over Zenoh (joints, head camera, eyes, mouse pose)")
@@ -120,6 +231,45 @@ def add_driver_commands(sub: Any) -> None:
     sim.add_argument("--camera-fps", type=_positive_float, default=30.0, help="camera frames per second (default 30)")
     sim.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
     sim.set_defaults(func=_cmd_sim)
+
+    cam = sub.add_parser("camera", help="an OpenCV camera (device index, video file or URL) as JPEG CompressedImage (+ CameraInfo)")
+    _session_flags(cam, "camera")
+    cam.add_argument("--name", type=_key_chunk, default="camera", help="driver name (liveliness <ns>/drivers/<name>; default camera)")
+    cam.add_argument("--camera", type=_key_chunk, default="head", help="camera name in the keys <ns>/<camera>/image_raw/compressed (default head)")
+    cam.add_argument("--source", default="0", help="device index (e.g. 0), video file or URL (default 0)")
+    cam.add_argument("--size", type=_size, default=None, help="published WIDTHxHEIGHT (default: as captured)")
+    cam.add_argument("--fps", type=_positive_float, default=30.0, help="frames per second at most (files are paced at it; default 30)")
+    cam.add_argument("--quality", type=_quality, default=80, help="JPEG quality 1..100 (default 80)")
+    cam.add_argument("--frame-id", default="", help="header.frame_id (default <camera>_camera_optical)")
+    cam.add_argument("--intrinsics", type=_intrinsics, default=None, help="fx,fy,cx,cy [px] at the published size: also publish CameraInfo")
+    cam.add_argument("--no-loop", action="store_true", help="do not rewind a file at its end (it is then reopened after the backoff)")
+    cam.add_argument("--reconnect-max", type=_positive_float, default=5.0, help="longest wait between reconnect attempts [s] (default 5)")
+    cam.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+    cam.set_defaults(func=_cmd_camera)
+
+    eyes = sub.add_parser("eyes", help="the face display: eye_display/commands drawn with OpenCV (published image, PNG snapshots, window)")
+    _session_flags(eyes, "eyes")
+    eyes.add_argument("--name", type=_key_chunk, default="eyes", help="driver name (liveliness <ns>/drivers/<name>; default eyes)")
+    eyes.add_argument("--size", type=_size, default=(640, 240), help="display WIDTHxHEIGHT (default 640x240)")
+    eyes.add_argument("--fps", type=_positive_float, default=30.0, help="redraw rate (default 30)")
+    eyes.add_argument("--quality", type=_quality, default=90, help="JPEG quality of the published image 1..100 (default 90)")
+    eyes.add_argument("--no-publish", action="store_true", help="do not publish <ns>/eye_display/image_raw/compressed")
+    eyes.add_argument("--snapshot-dir", type=Path, default=None, help="write <dir>/eye_display.png (replaced atomically)")
+    eyes.add_argument("--snapshot-every", type=_positive_float, default=1.0, help="at most one snapshot per this many seconds (default 1)")
+    eyes.add_argument("--window", action="store_true", help="show an OpenCV window (needs GUI OpenCV and a display; not the headless build)")
+    eyes.add_argument("--on-timeout", choices=["neutral", "hold"], default="hold", help="no command for --watchdog-ms: hold the last expression (default; the runtime sends on change only) or neutral eyes")
+    eyes.add_argument("--watchdog-ms", type=_positive_float, default=1000.0, help="command timeout (default 1000)")
+    eyes.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+    eyes.set_defaults(func=_cmd_eyes, parser=eyes)
+
+    servo = sub.add_parser("servo", help="Dynamixel protocol 2.0 servos (neck, ears) in position mode (needs the 'servo' extra: dynamixel-sdk)")
+    _session_flags(servo, "servos")
+    _node_flags(servo, "servos", 100.0)
+    servo.add_argument("--config-file", type=Path, required=True, help="servo TOML: port, baud, [joints.<name>] id/zero/direction (docs/drivers.md)")
+    servo.add_argument("--port", default=None, help="serial port, e.g. /dev/ttyUSB0 (overrides the file's)")
+    servo.add_argument("--baud", type=int, default=None, help="baud rate, e.g. 1000000 (overrides the file's)")
+    servo.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    servo.set_defaults(func=_cmd_servo, parser=servo)
 
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode) for several machines")
     _session_flags(router, None)

@@ -152,6 +152,9 @@ class DriverNode:
         self._last_cmd_ns: dict[str, int] = {}
         self._held: set[str] = set()
         self._periodic: list[tuple[float, Callable[[], None], str]] = []
+        self._health: Callable[[], tuple[bool, str]] | None = None
+        self._on_start: list[Callable[[], None]] = []
+        self._on_stop: list[Callable[[], None]] = []
         self._started = False
         if device is not None:
             self._names = device.joint_names
@@ -188,6 +191,18 @@ class DriverNode:
         """Run ``fn`` every ``period_s`` on its own thread from :meth:`start` to :meth:`stop` (exceptions are logged)."""
         self._periodic.append((period_s, fn, name))
 
+    def set_health(self, fn: Callable[[], tuple[bool, str]]) -> None:
+        """``fn() -> (ok, detail)`` reported as ``device_ok``/``device`` in the status (drivers without a JointDevice)."""
+        self._health = fn
+
+    def on_start(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` in :meth:`start` after the periodic threads started, before the liveliness token (e.g. a capture thread)."""
+        self._on_start.append(fn)
+
+    def on_stop(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` in :meth:`stop` after the periodic threads ended, before undeclaring (e.g. to stop a capture thread)."""
+        self._on_stop.append(fn)
+
     def count(self, what: str, n: int = 1) -> None:
         """A driver-specific counter in the status."""
         with self._lock:
@@ -210,6 +225,8 @@ class DriverNode:
             t = threading.Thread(target=self._run_periodic, args=(period, fn), name=f"{cfg.name}-{name}", daemon=True)
             self._threads.append(t)
             t.start()
+        for fn in self._on_start:
+            fn()
         # The token last: when the runtime sees the driver, it is ready.
         self._token = self.session.liveliness().declare_token(self.keys.liveliness(cfg.name))
         self._started = True
@@ -223,6 +240,11 @@ class DriverNode:
         self._stop.set()
         for t in self._threads:
             t.join(2.0)
+        for fn in self._on_stop:
+            try:
+                fn()
+            except Exception:
+                log.exception("on-stop hook failed")
         if self.device is not None and self._started:
             with self._lock:
                 try:
@@ -266,8 +288,9 @@ class DriverNode:
                 "last_reject": c.last_reject,
                 **c.extra,
             }
-        if self.device is not None:
-            ok, detail = self.device.health()
+        health = self.device.health if self.device is not None else self._health
+        if health is not None:
+            ok, detail = health()
             out["device_ok"], out["device"] = ok, detail
         return out
 

@@ -240,6 +240,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_dataset(sub)
 
+    from video.cli import register_measure_video
+
+    register_measure_video(stages)
+
     from drivers.cli import register as register_drivers
 
     register_drivers(sub, stages)

@@ -21,6 +21,7 @@ from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, Recordi
 from teleop_rt.retarget import RetargetConfig, Retargeter
 from teleop_rt.sources import TargetSource
 from teleop_rt.teleop_source import TeleopSource, TeleopSourceConfig
+from video import BackendFrameSource, OperatorHead, VideoConfig, VideoService, robot_flags_from_mode
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +38,7 @@ class RuntimeConfig:
     teleop: TeleopSourceConfig = field(default_factory=TeleopSourceConfig)
     sim_seed: int = 0  # the mouse's path
     stream_cameras: tuple[str, ...] = ("head",)  # cameras the stand-in renders continuously
+    video: VideoConfig = field(default_factory=VideoConfig)  # the head-camera stream with screen compensation
     dataset: Path | None = None  # record demonstrations into this LeRobot v3.0 dataset folder; None: no recording
     mood: str | None = None  # label for episodes whose start carries none (the CLI's --mood)
 
@@ -74,17 +76,44 @@ class Runtime:
         self.source: TargetSource = self.teleop
         self.writer: EpisodeWriter | None = None
         self.recorder: Recorder | None = None
-        status_sink = self.link.publish_status
+        self.video: VideoService | None = None
+        if config.video.enabled:
+            self.video = VideoService(
+                self.description,
+                BackendFrameSource(self.backend, config.video.camera),
+                send_binary=self.link.send_binary,
+                read_state=self.backend.read_state,
+                operator_head=self._operator_head,
+                robot_flags=lambda: robot_flags_from_mode(self.loop.last_decision.mode.value if self.loop.last_decision else None),
+                consumer_ready=lambda: self.link.active_protocol() == "v1",
+                config=config.video,
+            )
+        status_sink = self._publish_status
         if config.dataset is not None:
             self.writer = EpisodeWriter(config.dataset, build_features(self.description.joint_names))
             self.recorder = Recorder(self.writer, self.description, RecorderConfig(default_mood=config.mood), on_change=self.link.publish_status)
             self.source = RecordingSource(self.teleop, self.recorder, self.backend, expression=lambda: self.loop.last_expression)
-            recorder = self.recorder
-            status_sink = lambda status: self.link.publish_status({**status, "recording": recorder.status()})  # noqa: E731
         self.loop = ControlLoop(self.description, self.backend, self.source, config.loop, status_sink=status_sink)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
+
+    def _publish_status(self, status: dict[str, object]) -> None:
+        """The loop's status, plus what video and recording add to it."""
+        extra: dict[str, object] = {}
+        if self.video is not None:
+            extra.update(self.video.status_fields())
+        if self.recorder is not None:
+            extra["recording"] = self.recorder.status()
+        self.link.publish_status({**status, **extra})
+
+    def _operator_head(self) -> OperatorHead | None:
+        """The operator head mapped into the robot frame, and the sample it came from."""
+        targets = self.teleop.latest_targets
+        sample = self.teleop.last_sample
+        if targets is None or sample is None:
+            return None
+        return OperatorHead(targets.head_orientation, seq=sample.seq, sent_ns=sample.sent_ns)
 
     def start(self) -> Runtime:
         """Connect the backend, open the link (and the dataset), start the loop thread."""
@@ -96,6 +125,8 @@ class Runtime:
         except OSError:
             self.backend.disconnect()
             raise
+        if self.video is not None:
+            self.video.start()
         self._thread = threading.Thread(target=self._run_loop, name="control-loop", daemon=True)
         self._thread.start()
         log.info("operator link on ws://%s:%d (legacy %s)", self.config.link.host, self.link.port, "on" if self.config.link.allow_legacy else "off")
@@ -119,6 +150,8 @@ class Runtime:
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
+        if self.video is not None:
+            self.video.stop()
         self.link.stop()
         self.backend.disconnect()
         if self.writer is not None:

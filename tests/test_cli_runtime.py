@@ -49,9 +49,10 @@ def test_serve_accepts_a_v1_headset_and_reports_status(tmp_path: Path) -> None:
             ws.send(json.dumps({"type": "hello", "version": 1, "token": "s3cret", "client": "test"}))
             seen = set()
             deadline = time.monotonic() + 10
-            while time.monotonic() < deadline and "status" not in seen:
-                seen.add(json.loads(ws.recv(timeout=5))["type"])
-            assert "welcome" in seen and "status" in seen
+            while time.monotonic() < deadline and not {"status", "video"} <= seen:
+                message = ws.recv(timeout=5)
+                seen.add("video" if isinstance(message, bytes) else json.loads(message)["type"])
+            assert {"welcome", "status", "video"} <= seen  # compensated head-camera frames arrive as binary
     finally:
         proc.terminate()
         out, err = proc.communicate(timeout=20)

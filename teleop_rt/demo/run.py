@@ -132,6 +132,7 @@ def run_demo(config: DemoConfig) -> DemoSummary:
             "samples_accepted": link_stats.accepted,
             "rejected": dict(link_stats.rejected),
             "statuses_received": len(client.statuses()),
+            "stream_frames_received": client.received_binary,  # compensated head-camera frames on the link
             "video_frames": frames_written,
             "operator_error": client.error,
         }
