@@ -3,5 +3,7 @@
 * :mod:`policy.dataset` (issue #6): demonstrations as LeRobot v3.0 datasets
   (pyarrow, no lerobot dependency), the crash-safe recording journal, the
   ``action`` <-> ``BodyTargets`` mapping. See ``docs/dataset.md``.
-* The policy itself arrives with issue #7.
+* :mod:`policy.flow` (issue #7): the flow-matching expression policy (FiLM
+  U-Net, conditional flow matching, training, chunked inference, the SYNTHETIC
+  demonstrator). Needs the ``policy`` extra (torch). See ``docs/policy.md``.
 """

@@ -247,6 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
     from drivers.cli import register as register_drivers
 
     register_drivers(sub, stages)
+
+    from policy.flow.cli import register as register_policy  # torch itself loads only when a policy command runs
+
+    register_policy(sub, stages)
     return parser
 
 

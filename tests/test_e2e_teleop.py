@@ -11,7 +11,6 @@ import json
 import math
 import secrets
 import time
-from dataclasses import replace
 from typing import Callable, Iterator
 
 import numpy as np
@@ -21,7 +20,7 @@ from websockets.sync.client import connect
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import axis_angle_to_quaternion
 from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
-from teleop_rt.demo.trace import OperatorState, OperatorTrace, legacy_frame, v1_sample
+from teleop_rt.demo.trace import OperatorState, OperatorTrace, v1_sample
 from teleop_rt.loop import LoopConfig
 from teleop_rt.operator.sample import BLEND_SHAPES
 from teleop_rt.operator.server import OperatorLinkConfig

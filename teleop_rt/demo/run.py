@@ -22,7 +22,6 @@ from kinematics.rotations import matrix_to_quaternion, quaternion_angle
 from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
 from teleop_rt.demo.trace import OperatorState
 from teleop_rt.measure.report import Figure
-from teleop_rt.operator.server import OperatorLinkConfig
 from teleop_rt.runtime import Runtime, RuntimeConfig
 
 log = logging.getLogger(__name__)

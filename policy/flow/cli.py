@@ -1,0 +1,140 @@
+"""``teleop-rt train`` and ``teleop-rt measure policy``.
+
+Registered by ``teleop_rt/cli.py`` with ``register(sub, stages)`` (its
+subcommands and its ``measure`` stages). Handlers return the exit code: 0 ok,
+2 refused input (no dataset, bad checkpoint).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from policy.flow.config import REFERENCE_UNET, UNetConfig
+
+BUDGET_MS = 10.0  # DESIGN.md: one chunk, Tp=32, 10 Euler steps, on CPU
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from policy.flow.errors import PolicyError
+    from policy.flow.matching import PolicyConfig
+    from policy.flow.train import TrainConfig, train
+
+    unet = UNetConfig(down_dims=tuple(args.down_dims), kernel_size=args.kernel)
+    pc = PolicyConfig(history=args.history, horizon=args.horizon, n_action_steps=args.action_steps, unet=unet)
+    cfg = TrainConfig(
+        dataset=str(args.dataset), out_dir=str(args.out), policy=pc, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        seed=args.seed, max_steps=args.max_steps, threads=args.threads, resume=args.resume, val_every=args.val_every,
+    )
+    try:
+        r = train(cfg)
+    except PolicyError as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
+    val = f", val {r.val_losses[-1][1]:.4f}" if r.val_losses else ""
+    print(f"{r.checkpoint}: {r.epochs} epoch(s), {r.steps} step(s), loss {r.train_losses[0]:.4f} -> {r.train_losses[-1]:.4f}{val}, {r.seconds:.1f} s")
+    return 0
+
+
+def time_chunks(unet: UNetConfig, horizon: int, steps: int, repeats: int, history: int = 2, threads: int = 1) -> list[float]:
+    """Milliseconds per chunk (B=1) of a freshly initialised policy of this size (weights do not change the cost)."""
+    import torch
+
+    from policy.flow.matching import FlowPolicy, PolicyConfig
+
+    torch.set_num_threads(threads)
+    policy = FlowPolicy(PolicyConfig(history=history, horizon=horizon, n_action_steps=min(8, horizon), steps=steps, unet=unet)).eval()
+    mood = torch.tensor([0])
+    obs = torch.randn(1, history, policy.config.obs_dim)
+    gen = torch.Generator().manual_seed(0)
+    out = []
+    with torch.inference_mode():
+        for _ in range(min(3, repeats)):
+            policy.sample(mood, obs, steps, gen)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            policy.sample(mood, obs, steps, gen)
+            out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def measure_policy(repeats: int = 50, reference_repeats: int = 5, threads: int = 1, unet: UNetConfig | None = None) -> Any:
+    """The ``measure policy`` report: our network at Tp 16/32 x 1/2/5/10 steps, the reference network at Tp 32 / 10 steps."""
+    from teleop_rt.measure.report import Figure, StageReport
+
+    import torch
+
+    ours = unet or UNetConfig()
+    ref = UNetConfig(**REFERENCE_UNET)
+    report = StageReport("policy")
+    for horizon in (16, 32):
+        for steps in (1, 2, 5, 10):
+            report.figures[f"chunk_tp{horizon}_steps{steps}"] = Figure.of(time_chunks(ours, horizon, steps, repeats, threads=threads), "ms")
+    report.baselines["reference_chunk_tp32_steps10"] = Figure.of(time_chunks(ref, 32, 10, reference_repeats, threads=threads), "ms")
+    report.add_ratio("chunk_tp32_steps10", "reference_chunk_tp32_steps10")
+    report.add_budget("chunk_tp32_steps10", "median", BUDGET_MS)
+    report.add_budget("chunk_tp32_steps10", "p99", BUDGET_MS)
+    from policy.flow.matching import FlowPolicy, PolicyConfig
+
+    n_ours = FlowPolicy(PolicyConfig(unet=ours)).net.n_params()
+    n_ref = FlowPolicy(PolicyConfig(unet=ref)).net.n_params()
+    report.notes.append(f"ours: down_dims {ours.down_dims}, kernel {ours.kernel_size}, {n_ours / 1e6:.2f} M params; reference: down_dims {ref.down_dims}, {n_ref / 1e6:.1f} M params")
+    report.notes.append(f"batch 1, history 2, torch {torch.__version__}, {threads} CPU thread(s), FiLM of all steps precomputed")
+    return report
+
+
+def _cmd_measure(args: argparse.Namespace) -> int:
+    unet = UNetConfig(down_dims=tuple(args.down_dims), kernel_size=args.kernel)
+    report = measure_policy(args.repeats, args.reference_repeats, args.threads, unet)
+    report.print()
+    if args.json:
+        report.write_json(args.json)
+    return 0
+
+
+def register(subparsers: Any, measure_stages: Any | None = None) -> None:
+    """Add ``train`` to the ``teleop-rt`` subcommands and ``policy`` to its ``measure`` stages."""
+    d = UNetConfig()
+    t = subparsers.add_parser("train", help="train the flow-matching expression policy on a LeRobot dataset")
+    t.add_argument("dataset", type=Path)
+    t.add_argument("--out", type=Path, required=True, help="checkpoint folder (last.pt)")
+    t.add_argument("--history", type=int, default=2, choices=[1, 2, 4, 16])
+    t.add_argument("--horizon", type=int, default=16, choices=[16, 32], help="Tp")
+    t.add_argument("--action-steps", type=int, default=8, help="Ta")
+    t.add_argument("--epochs", type=int, default=100)
+    t.add_argument("--batch-size", type=int, default=256)
+    t.add_argument("--lr", type=float, default=1e-4)
+    t.add_argument("--max-steps", type=int, default=None)
+    t.add_argument("--val-every", type=int, default=10)
+    t.add_argument("--down-dims", type=int, nargs="+", default=list(d.down_dims))
+    t.add_argument("--kernel", type=int, default=d.kernel_size)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=None)
+    t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    t.set_defaults(func=_cmd_train)
+    if measure_stages is not None:
+        m = measure_stages.add_parser("policy", help="time per action chunk on CPU (Tp 16/32 x 1/2/5/10 Euler steps) vs. the reference-size U-Net")
+        m.add_argument("--repeats", type=int, default=50)
+        m.add_argument("--reference-repeats", type=int, default=5)
+        m.add_argument("--threads", type=int, default=1)
+        m.add_argument("--down-dims", type=int, nargs="+", default=list(d.down_dims))
+        m.add_argument("--kernel", type=int, default=d.kernel_size)
+        m.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+        m.set_defaults(func=_cmd_measure)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry until ``teleop_rt/cli.py`` registers these: ``python -m policy.flow.cli measure policy``."""
+    p = argparse.ArgumentParser(prog="python -m policy.flow.cli")
+    sub = p.add_subparsers(dest="command", required=True)
+    measure = sub.add_parser("measure")
+    register(sub, measure.add_subparsers(dest="stage", required=True))
+    args = p.parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

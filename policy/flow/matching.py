@@ -1,0 +1,169 @@
+"""Conditional flow matching (linear path) and Euler sampling; the policy module with its normalisation.
+
+Training (paper, "Flow Matching Model"): for a demonstrated chunk ``x1``
+(normalised), ``x0 ~ N(0, I)``, ``t ~ U[0, 1]``,
+``x_t = t x1 + (1 - t) x0``; the network regresses the velocity
+``x1 - x0`` (mean squared error). Sampling integrates ``dx/dt = v(x, t | o)``
+from ``t = 0`` (noise) to ``t = 1`` with ``steps`` Euler steps of
+``1/steps``; deterministic for a given ``torch.Generator`` seed.
+
+Normalisation: every action dimension and every observation dimension is
+standardised with the training set's per-dimension mean and std (std floored
+at :data:`STD_FLOOR` so near-constant dimensions, e.g. 6D components of a
+barely turning hand, are not blown up). The statistics are buffers of
+:class:`FlowPolicy`, so they travel in its ``state_dict`` (the checkpoint).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from policy.flow.model import ConditionalUnet1D, UNetConfig
+
+#: Smallest std used for standardising (units of the dimension: m, 6D component, eye parameter).
+STD_FLOOR = 1e-2
+N_MOODS = 7
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """What a policy is: history length, chunk length, sampling steps, network sizes.
+
+    Attributes:
+        history: observation frames in the condition (the paper tries 1, 2, 4, 16).
+        horizon: Tp, action steps predicted per chunk (paper: 16 or 32).
+        n_action_steps: Ta, steps of a chunk executed before re-planning.
+        steps: Euler steps per chunk at inference.
+        obs_dim / action_dim: per-frame sizes (policy.flow.data's layouts).
+        unet: network sizes (``action_dim`` / ``cond_dim`` are derived and filled here).
+    """
+
+    history: int = 2
+    horizon: int = 16
+    n_action_steps: int = 8
+    steps: int = 10
+    obs_dim: int = 33
+    action_dim: int = 38
+    unet: UNetConfig | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        if self.history < 1 or self.horizon < 1 or self.steps < 1:
+            raise ValueError(f"history, horizon and steps must be >= 1 (got {self.history}, {self.horizon}, {self.steps})")
+        if not 1 <= self.n_action_steps <= self.horizon:
+            raise ValueError(f"n_action_steps must be in [1, horizon={self.horizon}] (got {self.n_action_steps})")
+        base = self.unet.as_dict() if self.unet is not None else {}
+        base.update(action_dim=self.action_dim, cond_dim=self.cond_dim)
+        unet = UNetConfig.from_dict(base) if "down_dims" in base else UNetConfig(**base)
+        object.__setattr__(self, "unet", unet)
+        if self.horizon % unet.length_multiple:
+            raise ValueError(f"horizon {self.horizon} must be a multiple of {unet.length_multiple} for down_dims {unet.down_dims}")
+
+    @property
+    def cond_dim(self) -> int:
+        return N_MOODS + self.history * self.obs_dim
+
+    def as_dict(self) -> dict[str, Any]:
+        assert self.unet is not None
+        return {
+            "history": self.history,
+            "horizon": self.horizon,
+            "n_action_steps": self.n_action_steps,
+            "steps": self.steps,
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "unet": self.unet.as_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
+        return cls(**{**d, "unet": UNetConfig.from_dict(d["unet"])})
+
+
+class Normalizer(nn.Module):
+    """Per-dimension standardisation; mean and std are buffers (saved with the model)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def fit(self, data: Tensor) -> None:
+        """Set the statistics from samples (N, dim)."""
+        x = data.reshape(-1, self.mean.shape[0]).double()
+        self.mean.copy_(x.mean(0).float())
+        self.std.copy_(x.std(0, unbiased=False).clamp_min(STD_FLOOR).float())
+
+    def forward(self, x: Tensor) -> Tensor:
+        return (x - self.mean) / self.std
+
+    def inverse(self, x: Tensor) -> Tensor:
+        return x * self.std + self.mean
+
+
+def flow_matching_loss(net: ConditionalUnet1D, x1: Tensor, cond: Tensor, generator: torch.Generator | None = None) -> Tensor:
+    """Mean squared error between ``net(x_t, t | cond)`` and ``x1 - x0`` (x1 already normalised)."""
+    x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype, device=x1.device)
+    t = torch.rand(x1.shape[0], generator=generator, dtype=x1.dtype, device=x1.device)
+    tb = t[:, None, None]
+    xt = tb * x1 + (1.0 - tb) * x0
+    v = net(xt, t, cond)
+    return torch.mean((v - (x1 - x0)) ** 2)
+
+
+@torch.no_grad()
+def euler_sample(
+    net: ConditionalUnet1D,
+    cond: Tensor,
+    horizon: int,
+    steps: int = 10,
+    generator: torch.Generator | None = None,
+    x0: Tensor | None = None,
+) -> Tensor:
+    """Integrate from noise (t=0) to an action chunk (t=1): (B, horizon, action_dim), normalised.
+
+    The FiLM parameters of all steps are computed in one batch before the loop.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1 (got {steps})")
+    b = cond.shape[0]
+    a = net.config.action_dim
+    x = torch.randn((b, horizon, a), generator=generator, dtype=cond.dtype, device=cond.device) if x0 is None else x0.clone()
+    dt = 1.0 / steps
+    times = torch.arange(steps, dtype=cond.dtype, device=cond.device) * dt  # (K,)
+    t_all = times.repeat_interleave(b)  # (K*B,) step-major
+    films = net.film(t_all, cond.repeat(steps, 1))
+    for k in range(steps):
+        film_k = [f[k * b : (k + 1) * b] for f in films]
+        x = x + dt * net(x, times[k], cond, film=film_k)
+    return x
+
+
+class FlowPolicy(nn.Module):
+    """Network + normalisers: maps (mood index, raw history) to a raw action chunk."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        self.config = config
+        assert config.unet is not None
+        self.net = ConditionalUnet1D(config.unet)
+        self.obs_norm = Normalizer(config.obs_dim)
+        self.action_norm = Normalizer(config.action_dim)
+
+    def condition(self, mood: Tensor, obs: Tensor) -> Tensor:
+        """(B, cond_dim): one-hot mood (B,) int, normalised history obs (B, history, obs_dim) flattened."""
+        onehot = nn.functional.one_hot(mood.long(), N_MOODS).to(obs.dtype)
+        return torch.cat([onehot, self.obs_norm(obs).flatten(1)], dim=1)
+
+    def loss(self, mood: Tensor, obs: Tensor, actions: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """Flow-matching loss of a batch (raw obs (B, H, obs_dim), raw actions (B, Tp, action_dim))."""
+        return flow_matching_loss(self.net, self.action_norm(actions), self.condition(mood, obs), generator)
+
+    @torch.no_grad()
+    def sample(self, mood: Tensor, obs: Tensor, steps: int | None = None, generator: torch.Generator | None = None) -> Tensor:
+        """Raw action chunks (B, Tp, action_dim)."""
+        x = euler_sample(self.net, self.condition(mood, obs), self.config.horizon, steps or self.config.steps, generator)
+        return self.action_norm.inverse(x)
