@@ -115,7 +115,16 @@ def _runtime_config(args: argparse.Namespace, link: object) -> object:
     if args.mood is not None and args.mood not in MOODS:
         raise argparse.ArgumentTypeError(f"--mood must be one of {', '.join(MOODS)}, got {args.mood!r}")
     loop = LoopConfig(realtime=args.realtime, supervisor=SupervisorConfig(stale_after_s=args.stale_ms / 1e3))
-    return RuntimeConfig(robot=args.robot, backend=args.backend, link=link, loop=loop, dataset=args.record, mood=args.mood)  # type: ignore[arg-type]
+    autonomous = bool(getattr(args, "autonomous", False))
+    checkpoint = getattr(args, "checkpoint", None)
+    if autonomous and args.record is not None:
+        raise argparse.ArgumentTypeError("--record is not supported in autonomous mode (record demonstrations with teleoperation)")
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise argparse.ArgumentTypeError(f"--checkpoint {checkpoint}: no such file")
+    return RuntimeConfig(  # type: ignore[arg-type]
+        robot=args.robot, backend=args.backend, link=link, loop=loop, dataset=args.record, mood=args.mood,
+        autonomous=autonomous, checkpoint=checkpoint,
+    )
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -146,6 +155,39 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 1 if runtime.loop_error is not None else 0
 
 
+def _cmd_autonomous(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from policy.flow.errors import PolicyError
+    from teleop_rt.operator.server import OperatorLinkConfig
+    from teleop_rt.runtime import Runtime
+
+    args.autonomous, args.record = True, None
+    link = OperatorLinkConfig(host=args.host, port=args.port, token=args.token or None, allow_legacy=True)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        runtime = Runtime(_runtime_config(args, link))  # type: ignore[arg-type]
+    except PolicyError as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
+    with runtime:
+        print(f"teleop-rt: autonomous ({args.mood}) with the {args.backend} backend; the authors' app on ws://{args.host}:{runtime.link.port}; Ctrl-C stops", flush=True)
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            stop.wait(0.2)
+            if runtime.loop_error is not None:
+                break
+        status = runtime.loop.status()
+        policy = runtime.policy
+        assert policy is not None
+        status.update(policy_steps=policy.steps, policy_skipped=policy.skipped, policy_error=str(policy.error) if policy.error else None, robot_frames_sent=runtime.robot_frames_sent)
+    print(f"teleop-rt: stopped; {status}")
+    return 1 if runtime.loop_error is not None or policy.error is not None else 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from teleop_rt.demo.run import DemoConfig, run_demo
     from teleop_rt.operator.server import OperatorLinkConfig
@@ -160,6 +202,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             video=not args.no_video,
             seed=args.seed,
             runtime=runtime,  # type: ignore[arg-type]
+            autonomous=args.autonomous,
         )
     )
     print("\n".join(summary.lines()))
@@ -177,7 +220,7 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
         help="SCHED_FIFO, CPU affinity and locked memory for the loop where permitted (warns where not; default on)",
     )
     p.add_argument("--record", type=Path, default=None, help="record demonstrations (operator-bracketed episodes) into this LeRobot v3.0 dataset folder")
-    p.add_argument("--mood", default=None, help="emotion label for episodes whose start carries none")
+    p.add_argument("--mood", default=None, help="emotion label for episodes whose start carries none; with --autonomous / autonomous: the policy's mood (default calm)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -234,7 +277,19 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--operator-rate", type=_positive_float, default=60.0, help="samples per second the operator sends (default 60)")
     demo.add_argument("--no-video", action="store_true", help="skip rendering the MP4")
     demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
+    demo.add_argument("--autonomous", action="store_true", help="the policy drives the robot (use --mood; the built-in operator becomes a passive app)")
+    demo.add_argument("--checkpoint", type=Path, default=None, help="with --autonomous: policy checkpoint (default: the bundled one)")
     demo.set_defaults(func=_cmd_demo)
+
+    auto = sub.add_parser("autonomous", help="the flow-matching policy drives the robot; the authors' app shows it (legacy link)")
+    _add_runtime_flags(auto)
+    auto.set_defaults(mood="calm")
+    auto.add_argument("--checkpoint", type=Path, default=None, help="policy checkpoint (default: the bundled policy/checkpoints/expression_small.pt)")
+    auto.add_argument("--host", default="127.0.0.1", help="interface the operator link binds (default loopback)")
+    auto.add_argument("--port", type=_port, default=20000, help="operator link port (default 20000)")
+    auto.add_argument("--token", default=None, help="shared secret for v1 clients (the legacy app needs none)")
+    auto.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    auto.set_defaults(func=_cmd_autonomous)
 
     from teleop_rt.recording.cli import register as register_dataset
 
@@ -251,6 +306,14 @@ def build_parser() -> argparse.ArgumentParser:
     from policy.flow.cli import register as register_policy  # torch itself loads only when a policy command runs
 
     register_policy(sub, stages)
+
+    from teleop_rt.netem import register as register_netem
+
+    register_netem(sub)
+
+    from teleop_rt.measure.suite import register as register_measure_all
+
+    register_measure_all(stages)
     return parser
 
 

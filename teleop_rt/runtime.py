@@ -14,11 +14,13 @@ from pathlib import Path
 
 from kinematics.description import RobotDescription, load_description
 from kinematics.robot_interface import RobotBackend
+from kinematics.targets import BodyTargets
 from policy.dataset import build_features
 from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
 from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, RecordingSource
 from teleop_rt.retarget import RetargetConfig, Retargeter
+from teleop_rt.policy_source import PolicySource, PolicySourceConfig, legacy_frame_of
 from teleop_rt.sources import TargetSource
 from teleop_rt.teleop_source import TeleopSource, TeleopSourceConfig
 from video import BackendFrameSource, OperatorHead, VideoConfig, VideoService, robot_flags_from_mode
@@ -40,7 +42,10 @@ class RuntimeConfig:
     stream_cameras: tuple[str, ...] = ("head",)  # cameras the stand-in renders continuously
     video: VideoConfig = field(default_factory=VideoConfig)  # the head-camera stream with screen compensation
     dataset: Path | None = None  # record demonstrations into this LeRobot v3.0 dataset folder; None: no recording
-    mood: str | None = None  # label for episodes whose start carries none (the CLI's --mood)
+    mood: str | None = None  # label for episodes whose start carries none (the CLI's --mood); autonomous: the policy's mood
+    autonomous: bool = False  # the flow-matching policy drives the robot (PolicySource) instead of the operator
+    checkpoint: Path | None = None  # autonomous: policy checkpoint; None: the bundled policy/checkpoints/expression_small.pt
+    policy: PolicySourceConfig = field(default_factory=PolicySourceConfig)  # autonomous: stepping and chunking
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -65,7 +70,14 @@ def build_backend(description: RobotDescription, config: RuntimeConfig) -> Robot
 
 
 class Runtime:
-    """Backend + operator link + teleoperation source + control loop, started and stopped together."""
+    """Backend + operator link + target source (teleoperation, or the policy when autonomous) + control loop, started and stopped together.
+
+    Autonomous mode (``config.autonomous``): a :class:`PolicySource` drives the
+    loop; the operator link keeps running, its samples' mood switches the
+    policy's mood, and every 10 Hz policy step goes back to the authors' app as
+    an autonomous-mode frame (``legacy_robot_frame``) so it can show its
+    virtual robot.
+    """
 
     def __init__(self, config: RuntimeConfig, backend: RobotBackend | None = None) -> None:
         self.config = config
@@ -74,6 +86,15 @@ class Runtime:
         self.link = OperatorLinkServer(config.link)
         self.teleop = TeleopSource(self.link, Retargeter(self.description, config.retarget), config.teleop)
         self.source: TargetSource = self.teleop
+        self.policy: PolicySource | None = None
+        if config.autonomous:
+            if config.dataset is not None:
+                raise ValueError("recording is not supported in autonomous mode (record demonstrations with teleoperation)")
+            self.policy = PolicySource.from_checkpoint(
+                self.description, self.backend, config.checkpoint, config.mood or "calm", config.policy, link=self.link, on_step=self._send_robot_frame
+            )
+            self.source = self.policy
+        self.robot_frames_sent = 0
         self.writer: EpisodeWriter | None = None
         self.recorder: Recorder | None = None
         self.video: VideoService | None = None
@@ -85,7 +106,7 @@ class Runtime:
                 read_state=self.backend.read_state,
                 operator_head=self._operator_head,
                 robot_flags=lambda: robot_flags_from_mode(self.loop.last_decision.mode.value if self.loop.last_decision else None),
-                consumer_ready=lambda: self.link.active_protocol() == "v1",
+                consumer_ready=lambda: self.link.active_protocol == "v1",
                 config=config.video,
             )
         status_sink = self._publish_status
@@ -97,6 +118,11 @@ class Runtime:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
+
+    def _send_robot_frame(self, targets: BodyTargets, mood: str) -> None:
+        """A policy step to the authors' app (their autonomous-mode frame; dropped when no legacy app is connected)."""
+        if self.link.active_protocol == "legacy" and self.link.send_legacy_robot_frame(legacy_frame_of(targets, mood)):
+            self.robot_frames_sent += 1
 
     def _publish_status(self, status: dict[str, object]) -> None:
         """The loop's status, plus what video and recording add to it."""
@@ -152,6 +178,8 @@ class Runtime:
             self._thread = None
         if self.video is not None:
             self.video.stop()
+        if self.policy is not None:
+            self.policy.close()
         self.link.stop()
         self.backend.disconnect()
         if self.writer is not None:

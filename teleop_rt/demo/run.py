@@ -38,6 +38,7 @@ class DemoConfig:
     video: bool = True
     video_fps: float = 30.0
     seed: int = 0
+    autonomous: bool = False  # the policy drives (runtime.autonomous); the built-in operator is a passive legacy app
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
 
@@ -68,8 +69,8 @@ def run_demo(config: DemoConfig) -> DemoSummary:
     out_dir.mkdir(parents=True, exist_ok=True)
     token = secrets.token_urlsafe(16)
     cameras = ("head", "overview") if config.video else ("head",)
-    link = replace(config.runtime.link, port=0, token=token, allow_legacy=config.protocol == "legacy")
-    runtime_cfg = replace(config.runtime, link=link, stream_cameras=cameras, sim_seed=config.seed)
+    link = replace(config.runtime.link, port=0, token=token, allow_legacy=config.protocol == "legacy" or config.autonomous)
+    runtime_cfg = replace(config.runtime, link=link, stream_cameras=cameras, sim_seed=config.seed, autonomous=config.autonomous or config.runtime.autonomous)
     video_path = out_dir / "demo.mp4" if config.video else None
     writer = None
     head_errors: list[float] = []
@@ -82,10 +83,14 @@ def run_demo(config: DemoConfig) -> DemoSummary:
                 pressed = 1.0 <= t <= config.duration_s - 1.0
                 return replace(state, trigger=(0.0, 1.0 if pressed else 0.0))
 
-        client = OperatorClient(
-            OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", protocol=config.protocol, token=token, rate_hz=config.operator_rate_hz),
-            hook=hook,
-        )
+        client: OperatorClient | _PassiveApp
+        if runtime.policy is not None:  # autonomous: an app that only watches the robot frames coming back
+            client = _PassiveApp(f"ws://127.0.0.1:{runtime.link.port}")
+        else:
+            client = OperatorClient(
+                OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", protocol=config.protocol, token=token, rate_hz=config.operator_rate_hz),
+                hook=hook,
+            )
         fk = ForwardKinematics(runtime.description)
         head_frame = runtime.description.frames.head
         client.start()
@@ -137,6 +142,12 @@ def run_demo(config: DemoConfig) -> DemoSummary:
         }
         if runtime.recorder is not None:
             counts["recording"] = runtime.recorder.status()
+        if runtime.policy is not None:
+            p = runtime.policy
+            counts.update(
+                mood=p.mood, policy_steps=p.steps, policy_skipped=p.skipped, policy_error=str(p.error) if p.error else None,
+                robot_frames_sent=runtime.robot_frames_sent, robot_frames_received=client.received_frames,  # type: ignore[union-attr]
+            )
     summary_path = out_dir / "summary.json"
     summary_path.write_text(
         json.dumps({"figures": {k: vars(v) for k, v in figures.items()}, "counts": counts, "video": str(video_path) if video_path else None}, indent=2)
@@ -174,3 +185,50 @@ def _compose(runtime: Runtime, t_s: float) -> np.ndarray | None:
     cv2.putText(frame, "head camera", (10, left.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
     cv2.putText(frame, "outside view", (left.shape[1] + 10, left.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
     return frame
+
+
+class _PassiveApp:
+    """Autonomous demo: stands in for the authors' app, which only says hello and shows the robot frames it is sent."""
+
+    def __init__(self, url: str) -> None:
+        import threading
+
+        self.url = url
+        self.sent = 0
+        self.received_frames = 0
+        self.received_binary = 0
+        self.error: str | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="demo-passive-app", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(3.0)
+
+    def statuses(self) -> list[dict[str, object]]:
+        return []
+
+    def _run(self) -> None:
+        from websockets.sync.client import connect
+
+        from teleop_rt.operator.legacy import HELLO_TEXT
+
+        try:
+            with connect(self.url) as ws:
+                ws.send(HELLO_TEXT)
+                self.sent += 1
+                while not self._stop.is_set():
+                    try:
+                        message = ws.recv(timeout=0.2)
+                    except TimeoutError:
+                        continue
+                    if isinstance(message, bytes):
+                        self.received_binary += 1
+                    elif '"Head"' in message:
+                        self.received_frames += 1
+        except Exception as exc:  # noqa: BLE001 - reported in the summary
+            if not self._stop.is_set():
+                self.error = f"{type(exc).__name__}: {exc}"

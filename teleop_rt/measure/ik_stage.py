@@ -95,9 +95,13 @@ def _hand_errors(fk: ForwardKinematics, q: NDArray[np.float64], target: BodyTarg
     return float(max(e_l, e_r))
 
 
-def run_ik_stage(description: RobotDescription, config: IKBenchConfig | None = None) -> StageReport:
-    """Measure IK (with/without self-collision), the smoother and the DLS baseline on one stream."""
+def run_ik_stage(description: RobotDescription, config: IKBenchConfig | None = None, samples: dict[str, list[float]] | None = None) -> StageReport:
+    """Measure IK (with/without self-collision), the smoother and the DLS baseline on one stream.
+
+    ``samples``, when given, receives the raw samples of every figure and baseline (by name, in the figure's unit).
+    """
     cfg = config or IKBenchConfig()
+    raw: dict[str, list[float]] = samples if samples is not None else {}
     stream = synthetic_targets(description, cfg)
     fk = ForwardKinematics(description)
     report = StageReport(stage="ik")
@@ -116,6 +120,7 @@ def run_ik_stage(description: RobotDescription, config: IKBenchConfig | None = N
                 errors.append(_hand_errors(fk, result.q, target) * 1e3)
         report.figures[name] = Figure.of(times, "us")
         report.figures[f"{name}_hand_error"] = Figure.of(errors, "mm")
+        raw[name], raw[f"{name}_hand_error"] = times, errors
         if failures:
             report.notes.append(f"{name}: {failures} ticks held the last solution")
 
@@ -130,6 +135,7 @@ def run_ik_stage(description: RobotDescription, config: IKBenchConfig | None = N
         if k >= n_warm:
             times.append((t1 - t0) / 1e3)
     report.figures["smoother_update"] = Figure.of(times, "us")
+    raw["smoother_update"] = times
 
     dls = DampedLeastSquaresIK(description, dt=cfg.dt)
     times, errors = [], []
@@ -144,6 +150,7 @@ def run_ik_stage(description: RobotDescription, config: IKBenchConfig | None = N
             errors.append(_hand_errors(fk, q, target) * 1e3)
     report.baselines["dls_two_arms"] = Figure.of(times, "us")
     report.baselines["dls_two_arms_hand_error"] = Figure.of(errors, "mm")
+    raw["dls_two_arms"], raw["dls_two_arms_hand_error"] = times, errors
 
     report.add_ratio("ik_self_collision", "dls_two_arms", "median")
     report.add_ratio("ik_no_self_collision", "dls_two_arms", "median")

@@ -59,9 +59,10 @@ import secrets
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, TextIO
+from typing import Any, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -98,6 +99,9 @@ class LoopBenchConfig:
     robot: Path | None = None  # robot description TOML; None: the bundled robot
     operator_rate_hz: float = 60.0  # the built-in operator's sample rate (a headset's tracking rate)
     connect_timeout_s: float = 10.0  # for the operator's first sample to arrive
+    # (upstream, downstream) teleop_rt.netem.LinkImpairment: the operator's WebSocket goes through
+    # a loopback netem proxy (a degraded Wi-Fi); None: straight to the link
+    netem: tuple[Any, Any] | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and MIN_DURATION_S <= self.duration_s <= MAX_DURATION_S):
@@ -318,10 +322,20 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
     scheduling: list[str] = []
     stop = threading.Event()  # set when the caller is interrupted: both phases end at once
     worker: threading.Thread | None = None
+    proxy: Any = None
     try:
         runtime.link.start()
+        operator_port = runtime.link.port
+        if cfg.netem is not None:
+            from teleop_rt.netem import NetemConfig, NetemProxy
+
+            up, down = cfg.netem
+            proxy = NetemProxy(
+                NetemConfig(listen_port=0, target_port=runtime.link.port, upstream=up, downstream=down, duration_s=2 * cfg.duration_s + 120, seed=cfg.seed)
+            )
+            operator_port = proxy.start()
         client = OperatorClient(
-            OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", protocol="v1", token=token, rate_hz=cfg.operator_rate_hz)
+            OperatorClientConfig(url=f"ws://127.0.0.1:{operator_port}", protocol="v1", token=token, rate_hz=cfg.operator_rate_hz)
         )
         client.start()
         deadline = time.monotonic() + cfg.connect_timeout_s
@@ -399,6 +413,8 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
             "backend_errors": loop.counters.backend_errors,
             "operator_error": client.error,
         }
+        if proxy is not None:
+            counts["netem"] = proxy.summary()
     finally:
         bar.done()
         stop.set()
@@ -406,6 +422,8 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
             worker.join(5.0)  # normally done already; after an interrupt, the loop brakes and ends within a tick
         if client is not None:
             client.stop()
+        if proxy is not None:
+            proxy.stop()
         runtime.stop()  # no loop thread to join: stops the link, then the backend (which brakes)
 
     report = _build_report(results["ours"], results["naive"], cfg, counts, scheduling[0] if scheduling else "unknown")
@@ -441,6 +459,8 @@ def _build_report(ours: PhaseResult, naive: PhaseResult, cfg: LoopBenchConfig, c
     f["overrun_percent"] = Figure.of([overrun_percent], "%")
     f["drift"] = Figure.of([abs(ours.phase_drift_ns) / 1e3], "us")
     f["achieved_rate"] = Figure.of([ours.achieved_rate_hz], "Hz")
+    if cfg.netem is not None:  # what the operator experiences on a degraded link
+        f["stale_input_holds"] = Figure.of([float(counts.get("holds") or 0)], "count")
 
     b["naive_wake_error_vs_grid"] = Figure.of(_us(naive.schedule.grid_error_ns), "us")
     b["naive_period_error"] = Figure.of(_us(naive.schedule.period_error_ns), "us")

@@ -1,0 +1,444 @@
+"""The flow-matching policy as a target source (autonomous mode, issue #7).
+
+:class:`PolicySource` implements :class:`~teleop_rt.sources.TargetSource`.
+Every 100 ms of the loop's clock (the policy's 10 Hz, ``step_s``) one *step*
+is due. A step:
+
+1. reads the backend's measured joint state and the mouse pose
+   (``backend.target_pose()``), and builds one ``observation.state`` row
+   exactly as the recorder does (forward kinematics of the head frame and
+   both end-effectors, measured ears, the eye parameters last commanded;
+   the mouse as ``observation.target_pose``, identity when unknown) --
+   the layouts of :mod:`policy.flow.data`;
+2. appends it to the history and calls :meth:`AsyncChunker.next` with it:
+   chunks are computed ahead in the chunker's thread, ``Ta`` steps of each
+   are executed, chunk boundaries are blended;
+3. publishes the step's :class:`BodyTargets` with ``sample_ns`` = the step's
+   due time on the loop clock (the time it became current).
+
+Threading: with ``threaded=True`` (the runtime) the steps run on the
+source's own worker thread; :meth:`poll` only hands the due time over and
+reads the newest published step, so the control tick never waits on FK,
+the chunker, or a chunk in flight. If the policy falls behind (a chunk not
+ready when the old one is used up: the chunker blocks its caller, here the
+worker), no new step is published, the step's age passes
+``stale_after_s`` and the loop holds and brakes -- the intended safety
+behaviour. Once steps arrive on time again for ``reengage_after_s`` the
+source asks to re-engage. With ``threaded=False`` (lock-step tests,
+offline roll-outs) the step runs inside :meth:`poll`.
+
+Between steps the targets are interpolated at the loop rate (``interpolate``:
+positions, ears and eyes linearly, orientations by slerp) from the previous
+step to the current one, i.e. the motion trails the policy by one step
+(100 ms) in exchange for no 10 Hz staircase.
+
+Mood: :meth:`set_mood` (refuses an unknown mood with
+:class:`~policy.flow.errors.UnknownMoodError`), and, if an operator link is
+given, the mood of its newest sample (the authors' app's ``ActionName``)
+or of an episode event. It takes effect from the next requested chunk.
+(A Zenoh key for the mood is not implemented.)
+
+``on_step(targets, mood)`` is called after each published step (on the
+worker thread): the runtime uses it to send the authors' app its
+autonomous-mode frame at 10 Hz.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from kinematics.description import RobotDescription
+from kinematics.fk import ForwardKinematics
+from kinematics.robot_interface import RobotBackend
+from kinematics.rotations import matrix_to_quaternion, quaternion_slerp
+from kinematics.targets import BodyTargets, EyeParams, Pose
+from policy.dataset.features import BLEND_SHAPES
+from policy.dataset.targets import pose_vector, task_vector
+from teleop_rt.sources import SourceUpdate
+
+log = logging.getLogger(__name__)
+
+IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+StepCallback = Callable[[BodyTargets, str], None]
+
+
+class Chunker(Protocol):
+    """What :class:`PolicySource` needs of :class:`policy.flow.inference.AsyncChunker` (tests pass stand-ins)."""
+
+    mood: str
+
+    def set_mood(self, mood: str) -> None: ...
+
+    def next(self, state: ArrayLike, target: ArrayLike, stamp_ns: int = 0) -> BodyTargets: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class PolicySourceConfig:
+    """How the policy drives the loop."""
+
+    step_s: float = 0.1  # the policy's step (10 Hz, the dataset's rate)
+    stale_after_s: float = 0.25  # the source's staleness bound: 2.5 steps (a step is published a little after it is due)
+    reengage_after_s: float | None = 1.0  # after a hold: on-time steps for this long ask to re-engage (None: never)
+    interpolate: bool = True  # interpolate between steps at the loop rate (trails by one step)
+    history: int = 16  # observation rows kept (the chunker uses the last ``policy.config.history``)
+    lead: int = 2  # AsyncChunker: request the next chunk this many steps before the switch
+    blend: int = 3  # AsyncChunker: steps blended at the switch
+    seed: int | None = 0  # AsyncChunker's noise seed (None: random)
+    threaded: bool = True  # steps on a worker thread (False: inside poll; lock-step tests)
+
+
+def blend_shapes_of(targets: BodyTargets) -> dict[str, float]:
+    """Approximate inverse of :func:`teleop_rt.face.map_face`: the seven blend-shapes for the authors' app's virtual face."""
+    le, re = targets.left_eye, targets.right_eye
+    ear_l, ear_r = targets.ears
+    # upper_lid = -(H_c + H_b) / 2, ear_L = pi/2 (H_b - H_c), ear_R = -pi/2 (H_b - H_c)
+    diff_l, diff_r = 2.0 * ear_l / math.pi, -2.0 * ear_r / math.pi
+    sum_l, sum_r = -2.0 * le.upper_lid, -2.0 * re.upper_lid
+    chin = ((sum_l - diff_l) + (sum_r - diff_r)) / 4.0
+
+    def c(v: float) -> float:
+        return float(min(1.0, max(0.0, v)))
+
+    return {
+        "EyesClosedL": c((1.0 - le.scale) / 0.9),
+        "EyesClosedR": c((1.0 - re.scale) / 0.9),
+        "DimplerL": c(le.lower_lid),
+        "DimplerR": c(re.lower_lid),
+        "ChinRaiserB": c(chin),
+        "BrowLowererL": c((sum_l + diff_l) / 2.0),
+        "BrowLowererR": c((sum_r + diff_r) / 2.0),
+    }
+
+
+def _lerp_eye(a: EyeParams, b: EyeParams, w: float) -> EyeParams:
+    v = (1.0 - w) * a.as_array() + w * b.as_array()
+    return EyeParams(**{name: float(np.clip(x, *EyeParams.RANGES[name])) for name, x in zip(EyeParams.RANGES, v)})
+
+
+def _lerp_pose(a: Pose | None, b: Pose | None, w: float) -> Pose | None:
+    if a is None or b is None:
+        return b
+    return Pose.make((1.0 - w) * a.position + w * b.position, quaternion_slerp(a.orientation, b.orientation, w))
+
+
+def interpolate_targets(a: BodyTargets, b: BodyTargets, w: float, stamp_ns: int) -> BodyTargets:
+    """``a`` (w = 0) to ``b`` (w = 1): positions, ears, eyes linearly, orientations by slerp."""
+    if w >= 1.0:
+        return b
+    ears = (1.0 - w) * np.asarray(a.ears) + w * np.asarray(b.ears)
+    return BodyTargets(
+        head_orientation=quaternion_slerp(a.head_orientation, b.head_orientation, w),
+        left_hand=_lerp_pose(a.left_hand, b.left_hand, w),
+        right_hand=_lerp_pose(a.right_hand, b.right_hand, w),
+        ears=(float(ears[0]), float(ears[1])),
+        left_eye=_lerp_eye(a.left_eye, b.left_eye, w),
+        right_eye=_lerp_eye(a.right_eye, b.right_eye, w),
+        stamp_ns=stamp_ns,
+    )
+
+
+class ObservationBuilder:
+    """One ``observation.state`` (32) / ``observation.target_pose`` (7) row from the backend (the recorder's layout). One thread only."""
+
+    def __init__(self, description: RobotDescription) -> None:
+        self.description = description
+        self._fk = ForwardKinematics(description)
+        self._ears = description.group_indices("ears")
+
+    def row(self, backend: RobotBackend, eyes: tuple[EyeParams, EyeParams]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        d, f = self.description, self.description.frames
+        state = backend.read_state()
+        q = d.rest.copy() if state is None else np.asarray(state.position, dtype=np.float64)
+        self._fk.update(q)
+        head_q = matrix_to_quaternion(self._fk.transform(f.head)[:3, :3])
+        ee = {}
+        for side in ("left", "right"):
+            T = self._fk.transform(getattr(f, f"{side}_end_effector"))
+            ee[side] = Pose.make(T[:3, 3], matrix_to_quaternion(T[:3, :3]), f"{side}_ee")
+        ears = (float(q[self._ears[0]]), float(q[self._ears[1]]))
+        obs = task_vector(head_q, ee["left"], ee["right"], ears, eyes[0], eyes[1])
+        mouse = backend.target_pose()
+        return obs, (IDENTITY_POSE.copy() if mouse is None else pose_vector(mouse))
+
+
+@dataclass(frozen=True)
+class _Step:
+    index: int
+    due_ns: int
+    targets: BodyTargets
+
+
+class PolicySource:
+    """The policy's chunks as a :class:`~teleop_rt.sources.TargetSource` (see the module docstring)."""
+
+    name = "policy"
+
+    def __init__(
+        self,
+        description: RobotDescription,
+        backend: RobotBackend,
+        chunker: Chunker,
+        config: PolicySourceConfig | None = None,
+        link: Any | None = None,
+        on_step: StepCallback | None = None,
+    ) -> None:
+        """Args:
+        description: the robot.
+        backend: where the measured state and the mouse pose come from.
+        chunker: an :class:`~policy.flow.inference.AsyncChunker` (or a stand-in); its mood is the initial mood.
+        config: timing and chunking settings.
+        link: an :class:`~teleop_rt.operator.server.OperatorLinkServer` whose samples' mood switch the mood (optional).
+        on_step: called with each published step's targets and the mood (worker thread; must not block).
+        """
+        self.description = description
+        self.backend = backend
+        self.chunker = chunker
+        self.config = config or PolicySourceConfig()
+        if not self.config.step_s > 0 or not self.config.stale_after_s > 0:
+            raise ValueError("step_s and stale_after_s must be > 0")
+        self.link = link
+        self.on_step = on_step
+        self._obs = ObservationBuilder(description)
+        self._state_hist: deque[NDArray[np.float64]] = deque(maxlen=self.config.history)
+        self._target_hist: deque[NDArray[np.float64]] = deque(maxlen=self.config.history)
+        self._step_ns = int(round(self.config.step_s * 1e9))
+        self._start_ns: int | None = None
+        self._requested = -1  # highest step index handed to the worker
+        self._current: _Step | None = None
+        self._previous: _Step | None = None
+        self._engage = True  # the first step engages
+        self._stale = False
+        self._fresh_since_ns: int | None = None
+        self._last_link_sample: object = None
+        self.steps = 0  # steps published
+        self.skipped = 0  # due steps not run because the previous one was still running
+        self.error: BaseException | None = None  # what stopped the worker (a refused history, a network failure)
+        self.anchored: dict[str, Pose] | None = None
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._due: tuple[int, int] | None = None  # (index, due_ns) waiting for the worker
+        self._busy = False
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        if self.config.threaded:
+            self._thread = threading.Thread(target=self._work, name="policy-source", daemon=True)
+            self._thread.start()
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        description: RobotDescription,
+        backend: RobotBackend,
+        checkpoint: str | Path | None = None,
+        mood: str = "calm",
+        config: PolicySourceConfig | None = None,
+        *,
+        link: Any | None = None,
+        on_step: StepCallback | None = None,
+        threads: int | None = 1,
+    ) -> PolicySource:
+        """A source around :class:`~policy.flow.inference.AsyncChunker` of a checkpoint (None: the bundled one).
+
+        Raises:
+            UnknownMoodError: ``mood`` is not one of the seven.
+            CheckpointError: missing or unreadable checkpoint.
+        """
+        from policy.flow.bundle import bundled_checkpoint
+        from policy.flow.errors import CheckpointError
+        from policy.flow.inference import AsyncChunker, ChunkPolicy, check_mood
+
+        check_mood(mood)
+        cfg = config or PolicySourceConfig()
+        if checkpoint is None:
+            try:
+                checkpoint = bundled_checkpoint()
+            except FileNotFoundError as exc:
+                raise CheckpointError(str(exc)) from None
+        policy = ChunkPolicy.load(checkpoint, threads=threads)
+        chunker = AsyncChunker(policy, mood, lead=cfg.lead, blend=cfg.blend, seed=cfg.seed, threaded=cfg.threaded)
+        return cls(description, backend, chunker, cfg, link=link, on_step=on_step)
+
+    # -- mood ----------------------------------------------------------------------------------
+
+    @property
+    def mood(self) -> str:
+        return self.chunker.mood
+
+    def set_mood(self, mood: str) -> None:
+        """Switch the mood (from the next requested chunk). Raises UnknownMoodError for anything but the seven."""
+        from policy.flow.inference import check_mood
+
+        label = str(mood).strip().lower() if isinstance(mood, str) else mood
+        check_mood(label)
+        if label != self.chunker.mood:
+            log.info("policy mood: %s -> %s", self.chunker.mood, label)
+        self.chunker.set_mood(label)  # type: ignore[arg-type]
+
+    def _follow_link(self) -> None:
+        link = self.link
+        if link is None:
+            return
+        moods = [e.mood for e in link.poll_events() if getattr(e, "mood", None)]  # drained: nobody else reads them here
+        sample = link.latest()
+        if sample is not None and sample is not self._last_link_sample:
+            self._last_link_sample = sample
+            if sample.mood:
+                moods.append(sample.mood)
+        if moods and moods[-1] != self.chunker.mood:
+            try:
+                self.set_mood(moods[-1])
+            except Exception as exc:  # noqa: BLE001 - a bad label from outside never stops the source
+                log.warning("operator link mood %r refused: %s", moods[-1], exc)
+
+    # -- steps ---------------------------------------------------------------------------------
+
+    def _run_step(self, index: int, due_ns: int) -> None:
+        """Observe, ask the chunker for this step, publish it (worker thread, or poll when not threaded)."""
+        cur = self._current
+        eyes = (cur.targets.left_eye, cur.targets.right_eye) if cur is not None else (EyeParams(), EyeParams())
+        obs, target = self._obs.row(self.backend, eyes)
+        self._state_hist.append(obs)
+        self._target_hist.append(target)
+        targets = self.chunker.next(np.asarray(self._state_hist), np.asarray(self._target_hist), due_ns)
+        step = _Step(index, due_ns, targets)
+        with self._lock:
+            self._previous, self._current = self._current, step
+            self.steps += 1
+        if self.on_step is not None:
+            try:
+                self.on_step(targets, self.chunker.mood)
+            except Exception as exc:  # noqa: BLE001 - a display side channel never stops the policy
+                log.warning("policy on_step callback failed: %s", exc)
+
+    def _work(self) -> None:
+        while True:
+            with self._wake:
+                while self._due is None and not self._closed:
+                    self._wake.wait()
+                if self._closed:
+                    return
+                assert self._due is not None
+                index, due_ns = self._due
+                self._due, self._busy = None, True
+            try:
+                self._run_step(index, due_ns)
+            except BaseException as exc:  # noqa: BLE001 - the source goes stale; the loop holds
+                self.error = exc
+                log.error("policy step failed, autonomous mode stops: %s", exc)
+                return
+            finally:
+                with self._lock:
+                    self._busy = False
+
+    def poll(self, now_ns: int) -> SourceUpdate:
+        """The current step's targets (interpolated); hands a due step to the worker without waiting."""
+        self._follow_link()
+        if self._start_ns is None:
+            self._start_ns = now_ns
+        index = (now_ns - self._start_ns) // self._step_ns
+        if index > self._requested and self.error is None:
+            due_ns = self._start_ns + index * self._step_ns
+            if self._thread is None:
+                self._requested = index
+                try:
+                    self._run_step(index, due_ns)
+                except Exception as exc:  # noqa: BLE001 - the source goes stale; the loop holds
+                    self.error = exc
+                    log.error("policy step failed, autonomous mode stops: %s", exc)
+            else:
+                with self._wake:
+                    if self._busy or self._due is not None:
+                        self.skipped += 1  # still on an earlier step: this one is dropped, the next due one is asked for
+                    else:
+                        self._due = (index, due_ns)
+                        self._requested = index
+                        self._wake.notify()
+        with self._lock:
+            cur, prev = self._current, self._previous
+        if cur is None:
+            return SourceUpdate(targets=None, sample_ns=None, stale_after_s=self.config.stale_after_s, info="policy: first chunk")
+        targets = cur.targets
+        if self.config.interpolate and prev is not None and cur.index == prev.index + 1:
+            w = min(1.0, max(0.0, (now_ns - cur.due_ns) / self._step_ns))
+            targets = interpolate_targets(prev.targets, cur.targets, w, cur.due_ns)
+        engage = self._engagement(now_ns, cur.due_ns)
+        return SourceUpdate(
+            targets=targets, sample_ns=cur.due_ns, engage_requested=engage, stale_after_s=self.config.stale_after_s,
+            info=f"policy {self.chunker.mood} step {cur.index}",
+        )
+
+    def _engagement(self, now_ns: int, sample_ns: int) -> bool:
+        """True on the first step, and after a stale spell once steps were on time for ``reengage_after_s``."""
+        if self._engage:
+            self._engage = False
+            return True
+        if now_ns - sample_ns > int(self.config.stale_after_s * 1e9):
+            self._stale, self._fresh_since_ns = True, None
+            return False
+        if not self._stale or self.config.reengage_after_s is None:
+            return False
+        if self._fresh_since_ns is None:
+            self._fresh_since_ns = sample_ns
+        if now_ns - self._fresh_since_ns >= int(self.config.reengage_after_s * 1e9):
+            self._stale, self._fresh_since_ns = False, None
+            return True
+        return False
+
+    def anchor(self, hands: dict[str, Pose]) -> None:
+        """The policy's targets are absolute: nothing to re-anchor (recorded for inspection)."""
+        self.anchored = hands
+
+    @property
+    def latest_targets(self) -> BodyTargets | None:
+        """The newest published step's targets (None before the first)."""
+        cur = self._current
+        return None if cur is None else cur.targets
+
+    def close(self) -> None:
+        """Stop the worker (bounded: a worker stuck in a stalled chunker is a daemon and is left behind)."""
+        with self._wake:
+            self._closed = True
+            self._wake.notify_all()
+        if self._thread is not None:
+            self._thread.join(1.0)
+        if self._thread is None or not self._thread.is_alive():
+            try:
+                self.chunker.close()
+            except Exception as exc:  # noqa: BLE001 - tidying up only
+                log.debug("chunker close: %s", exc)
+
+    def wait_idle(self, timeout_s: float = 1.0) -> bool:
+        """Block until no step is pending on the worker (tests and offline roll-outs); False on timeout."""
+        import time
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                if not self._busy and self._due is None:
+                    return True
+            if time.monotonic() >= deadline or self.error is not None:
+                return False
+            time.sleep(0.0005)
+
+
+def legacy_frame_of(targets: BodyTargets, mood: str | None = None) -> dict[str, Any]:
+    """The authors' app's autonomous-mode frame of one policy step."""
+    from teleop_rt.operator.legacy import legacy_robot_frame
+
+    left = targets.left_hand if targets.left_hand is not None else (np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+    right = targets.right_hand if targets.right_hand is not None else (np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+    face = blend_shapes_of(targets)
+    assert set(face) == set(BLEND_SHAPES)
+    return legacy_robot_frame(head_orientation=targets.head_orientation, left_hand=left, right_hand=right, face=face, mood=mood)

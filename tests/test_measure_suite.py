@@ -1,0 +1,186 @@
+"""``teleop-rt measure all``: statistics on known arrays, the report writer on synthetic reports, one cheap real run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from teleop_rt.measure.loop_stage import schedule_errors
+from teleop_rt.measure.report import Budget, Figure, StageReport
+from teleop_rt.measure.suite import (
+    DESIGN_BUDGETS,
+    StageRun,
+    budget_rows,
+    percentile,
+    render_report,
+    summarize,
+    summary_text,
+    write_outputs,
+)
+
+MACHINE = {"cpu_model": "test cpu", "cpus": 2, "platform": "test", "python": "3.11"}
+
+
+# -- statistics on known arrays ----------------------------------------------------------------
+
+
+def test_percentiles_of_a_known_ramp() -> None:
+    ramp = np.arange(1, 1001, dtype=float)  # 1..1000: percentile q (linear) = 1 + q/100 * 999
+    s = summarize(ramp)
+    assert s["median"] == pytest.approx(500.5)
+    assert s["p90"] == pytest.approx(1 + 0.9 * 999)
+    assert s["p99"] == pytest.approx(1 + 0.99 * 999)
+    assert s["p99.9"] == pytest.approx(1 + 0.999 * 999)
+    assert s["max"] == 1000.0 and s["n"] == 1000
+    assert percentile([5.0], 99.9) == 5.0
+    with pytest.raises(ValueError):
+        summarize([])
+    with pytest.raises(ValueError):
+        percentile([1.0], 101)
+
+
+def test_percentiles_agree_with_figure() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.exponential(100.0, 5000)
+    f = Figure.of(x, "us")
+    s = summarize(x)
+    assert (s["median"], s["p99"], s["max"]) == pytest.approx((f.median, f.p99, f.max))
+
+
+def test_tail_of_a_trace_with_known_outliers() -> None:
+    # 10000 samples of 1.0 with exactly 5 of 100.0: p99 is 1, p99.9 lies among the outliers' interpolation, max is 100.
+    x = np.ones(10000)
+    x[[10, 2000, 4000, 6000, 8000]] = 100.0
+    s = summarize(x)
+    assert s["median"] == 1.0 and s["p90"] == 1.0 and s["p99"] == 1.0
+    assert s["max"] == 100.0
+    assert 1.0 < s["p99.9"] <= 100.0 or s["p99.9"] == pytest.approx(1.0)  # 5 of 10000 is 0.05 % < 0.1 %
+    assert s["p99.9"] == pytest.approx(float(np.percentile(x, 99.9)))
+
+
+def test_stamps_on_a_synthetic_clock_give_back_the_known_delays() -> None:
+    # A 120 Hz grid with known lateness per tick: the schedule errors are exactly those delays.
+    period = 8_333_333
+    late_ns = np.array([0, 1000, 0, 250_000, 5, 0, 0, 120_000, 0, 0], dtype=np.int64)
+    starts = np.arange(late_ns.size, dtype=np.int64) * period + late_ns
+    err = schedule_errors(starts, period)
+    assert np.array_equal(err.grid_error_ns, late_ns)
+    assert np.array_equal(err.period_error_ns, np.abs(np.diff(late_ns)))
+    s = summarize(err.grid_error_ns / 1e3)
+    assert s["max"] == 250.0 and s["median"] == 0.0
+
+
+# -- the report writer on synthetic StageReports --------------------------------------------------
+
+
+def _synthetic_runs() -> list[StageRun]:
+    rng = np.random.default_rng(1)
+    ik_samples = rng.normal(150, 10, 500)
+    dls = rng.normal(60, 5, 500)
+    ik = StageReport("ik")
+    ik.figures["ik_self_collision"] = Figure.of(ik_samples, "us")
+    ik.baselines["dls_two_arms"] = Figure.of(dls, "us")
+    ik.add_ratio("ik_self_collision", "dls_two_arms")
+    ik.add_budget("ik_self_collision", "p99", 300.0)
+    ik.notes.append("synthetic ik note")
+    loop = StageReport("loop")
+    loop.figures["wake_error"] = Figure.of([1.0, 2.0, 400.0], "us")  # figures only, no raw samples
+    loop.baselines["naive_sleep_overshoot"] = Figure.of([50.0, 60.0, 900.0], "us")
+    loop.add_ratio("wake_error", "naive_sleep_overshoot", "p99")
+    loop.add_budget("wake_error", "p99", 250.0)  # missed
+    loop.budgets["drift.max"] = Budget(limit=250.0, value=1.0)
+    return [
+        StageRun("ik", ik, {"ik_self_collision": ik_samples, "dls_two_arms": dls}, seconds=1.0),
+        StageRun("loop", loop, seconds=2.0),
+        StageRun("policy", skipped="skipped: the 'policy' extra (torch) is not installed"),
+        StageRun("zenoh", failed="RuntimeError: no joint state from the sim driver"),
+    ]
+
+
+def test_report_has_every_section() -> None:
+    runs = _synthetic_runs()
+    md = render_report(runs, "quick; idle machine", MACHINE)
+    assert md.startswith("# teleop-rt measure all")
+    assert "## Budgets (DESIGN.md)" in md
+    for text, _, _ in DESIGN_BUDGETS:
+        assert text in md  # every DESIGN.md budget has a row, measured or not
+    for stage in ("ik", "loop", "policy", "zenoh"):
+        assert f"## Stage `{stage}`" in md
+    for section in ("### Figures", "### Baselines (naive, same run)", "### Ratios", "### Budgets", "### Notes"):
+        assert md.count(section) == 2  # the two stages that ran
+    assert "| median | p90 | p99 | p99.9 | max |" in md
+    assert "synthetic ik note" in md
+    assert "torch" in md and "FAILED: RuntimeError" in md
+    # The figure row has the raw-sample p90 and p99.9, its baseline and the ratio beside it.
+    row = next(line for line in md.splitlines() if line.startswith("| ik_self_collision |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[7] == "500" and cells[8] == "dls_two_arms" and cells[-1] == f"{runs[0].report.ratios['ik_self_collision/dls_two_arms']:.3g}"
+    assert float(cells[3]) == pytest.approx(percentile(runs[0].samples["ik_self_collision"], 90), rel=1e-3)
+    # Without raw samples: median / p99 / max only.
+    row = next(line for line in md.splitlines() if line.startswith("| wake_error |"))
+    assert "| - |" in row
+
+
+def test_budget_verdicts_and_summary() -> None:
+    rows = {t: (v, x) for t, v, x in budget_rows(_synthetic_runs())}
+    assert rows[DESIGN_BUDGETS[0][0]][0] == "holds"
+    assert rows["loop wake-up error: p99 < 0.25 ms"][0] == "MISSED"
+    assert rows["loop: no drift"][0] == "holds"
+    assert rows[DESIGN_BUDGETS[8][0]][0] == "not measured" and "torch" in rows[DESIGN_BUDGETS[8][0]][1]
+    text = summary_text(_synthetic_runs())
+    assert text.startswith("teleop-rt measure all: 2 budgets hold, 1 missed, 7 not measured")
+    assert "stage policy: skipped" in text and "stage zenoh: FAILED" in text
+
+
+def test_write_outputs_writes_json_samples_plots_and_summary(tmp_path: Path) -> None:
+    runs = _synthetic_runs()
+    write_outputs(runs, tmp_path, "synthetic")
+    for name in ("report.md", "summary.txt", "ik.json", "loop.json", "ik_samples.json", "ik_samples.csv", "ik_hist.png", "ik_series.png"):
+        assert (tmp_path / name).is_file(), name
+    assert not (tmp_path / "policy.json").exists()
+    data = json.loads((tmp_path / "ik.json").read_text())
+    assert set(data) == {"stage", "machine", "figures", "baselines", "ratios", "budgets"}
+    samples = json.loads((tmp_path / "ik_samples.json").read_text())
+    assert np.allclose(samples["ik_self_collision"]["values"], runs[0].samples["ik_self_collision"])
+    assert samples["ik_self_collision"]["unit"] == "us"
+    with (tmp_path / "ik_samples.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 1000
+    assert float(rows[3]["value"]) == runs[0].samples["ik_self_collision"][3]
+    md = (tmp_path / "report.md").read_text()
+    assert "![ik_hist.png](ik_hist.png)" in md and "![ik_series.png](ik_series.png)" in md
+    assert (tmp_path / "ik_hist.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# -- one cheap real run through the CLI ---------------------------------------------------------
+
+
+def test_measure_all_quick_on_the_ik_stage(tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    proc = subprocess.run(
+        [sys.executable, "-m", "teleop_rt", "measure", "all", "--quick", "--stages", "ik", "--out", str(out)],
+        capture_output=True, text=True, check=False, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "1/1" in proc.stderr  # the progress bar
+    assert "whole-body IK solve" in proc.stdout and "not measured" in proc.stdout
+    for name in ("report.md", "summary.txt", "ik.json", "ik_samples.csv", "ik_samples.json", "ik_hist.png", "ik_series.png"):
+        assert (out / name).is_file(), name
+    data = json.loads((out / "ik.json").read_text())
+    assert data["stage"] == "ik" and "ik_self_collision.p99" in data["budgets"]
+    samples = json.loads((out / "ik_samples.json").read_text())
+    assert len(samples["ik_self_collision"]["values"]) == data["figures"]["ik_self_collision"]["n"]
+    assert "## Stage `ik`" in (out / "report.md").read_text()
+
+
+def test_measure_all_refuses_unknown_stages(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "teleop_rt", "measure", "all", "--stages", "ik,warp", "--out", str(tmp_path)], capture_output=True, text=True, check=False, timeout=60
+    )
+    assert proc.returncode == 2 and "stages" in proc.stderr and "Traceback" not in proc.stderr
