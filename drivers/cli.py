@@ -19,17 +19,11 @@ import numpy as np
 
 from drivers.session import DRIVER_PORTS, loopback_endpoint
 
+from teleop_rt.cli_args import positive_float  # CLI glue: the shared argument types
+
 log = logging.getLogger("drivers")
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0 or value != value or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
 
 
 def _session_flags(p: argparse.ArgumentParser, driver: str | None) -> None:
@@ -46,10 +40,10 @@ def _session_flags(p: argparse.ArgumentParser, driver: str | None) -> None:
 
 def _node_flags(p: argparse.ArgumentParser, name: str, rate: float) -> None:
     p.add_argument("--name", default=name, help=f"driver name: its liveliness token is <ns>/drivers/<name> (default {name})")
-    p.add_argument("--rate", type=_positive_float, default=rate, help=f"joint states per second at least (default {rate:g})")
-    p.add_argument("--watchdog-ms", type=_positive_float, default=50.0, help="hold and brake after this long without a command (default 50)")
+    p.add_argument("--rate", type=positive_float, default=rate, help=f"joint states per second at least (default {rate:g})")
+    p.add_argument("--watchdog-ms", type=positive_float, default=50.0, help="hold and brake after this long without a command (default 50)")
     p.add_argument("--out-of-limits", choices=["reject", "clamp"], default="reject", help="what to do with commands outside the limits (default reject)")
-    p.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+    p.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
 
 
 def _open(args: argparse.Namespace) -> Any:
@@ -228,7 +222,7 @@ def add_driver_commands(sub: Any) -> None:
     _node_flags(sim, "sim", 250.0)
     sim.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     sim.add_argument("--cameras", default="head", help="comma-separated cameras to stream, or 'none' (default head)")
-    sim.add_argument("--camera-fps", type=_positive_float, default=30.0, help="camera frames per second (default 30)")
+    sim.add_argument("--camera-fps", type=positive_float, default=30.0, help="camera frames per second (default 30)")
     sim.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
     sim.set_defaults(func=_cmd_sim)
 
@@ -238,28 +232,28 @@ def add_driver_commands(sub: Any) -> None:
     cam.add_argument("--camera", type=_key_chunk, default="head", help="camera name in the keys <ns>/<camera>/image_raw/compressed (default head)")
     cam.add_argument("--source", default="0", help="device index (e.g. 0), video file or URL (default 0)")
     cam.add_argument("--size", type=_size, default=None, help="published WIDTHxHEIGHT (default: as captured)")
-    cam.add_argument("--fps", type=_positive_float, default=30.0, help="frames per second at most (files are paced at it; default 30)")
+    cam.add_argument("--fps", type=positive_float, default=30.0, help="frames per second at most (files are paced at it; default 30)")
     cam.add_argument("--quality", type=_quality, default=80, help="JPEG quality 1..100 (default 80)")
     cam.add_argument("--frame-id", default="", help="header.frame_id (default <camera>_camera_optical)")
     cam.add_argument("--intrinsics", type=_intrinsics, default=None, help="fx,fy,cx,cy [px] at the published size: also publish CameraInfo")
     cam.add_argument("--no-loop", action="store_true", help="do not rewind a file at its end (it is then reopened after the backoff)")
-    cam.add_argument("--reconnect-max", type=_positive_float, default=5.0, help="longest wait between reconnect attempts [s] (default 5)")
-    cam.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+    cam.add_argument("--reconnect-max", type=positive_float, default=5.0, help="longest wait between reconnect attempts [s] (default 5)")
+    cam.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
     cam.set_defaults(func=_cmd_camera)
 
     eyes = sub.add_parser("eyes", help="the face display: eye_display/commands drawn with OpenCV (published image, PNG snapshots, window)")
     _session_flags(eyes, "eyes")
     eyes.add_argument("--name", type=_key_chunk, default="eyes", help="driver name (liveliness <ns>/drivers/<name>; default eyes)")
     eyes.add_argument("--size", type=_size, default=(640, 240), help="display WIDTHxHEIGHT (default 640x240)")
-    eyes.add_argument("--fps", type=_positive_float, default=30.0, help="redraw rate (default 30)")
+    eyes.add_argument("--fps", type=positive_float, default=30.0, help="redraw rate (default 30)")
     eyes.add_argument("--quality", type=_quality, default=90, help="JPEG quality of the published image 1..100 (default 90)")
     eyes.add_argument("--no-publish", action="store_true", help="do not publish <ns>/eye_display/image_raw/compressed")
     eyes.add_argument("--snapshot-dir", type=Path, default=None, help="write <dir>/eye_display.png (replaced atomically)")
-    eyes.add_argument("--snapshot-every", type=_positive_float, default=1.0, help="at most one snapshot per this many seconds (default 1)")
+    eyes.add_argument("--snapshot-every", type=positive_float, default=1.0, help="at most one snapshot per this many seconds (default 1)")
     eyes.add_argument("--window", action="store_true", help="show an OpenCV window (needs GUI OpenCV and a display; not the headless build)")
     eyes.add_argument("--on-timeout", choices=["neutral", "hold"], default="hold", help="no command for --watchdog-ms: hold the last expression (default; the runtime sends on change only) or neutral eyes")
-    eyes.add_argument("--watchdog-ms", type=_positive_float, default=1000.0, help="command timeout (default 1000)")
-    eyes.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+    eyes.add_argument("--watchdog-ms", type=positive_float, default=1000.0, help="command timeout (default 1000)")
+    eyes.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
     eyes.set_defaults(func=_cmd_eyes, parser=eyes)
 
     servo = sub.add_parser("servo", help="Dynamixel protocol 2.0 servos (neck, ears) in position mode (needs the 'servo' extra: dynamixel-sdk)")
@@ -273,7 +267,7 @@ def add_driver_commands(sub: Any) -> None:
 
     router = sub.add_parser("router", help="a Zenoh router (Python session in router mode) for several machines")
     _session_flags(router, None)
-    router.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds")
+    router.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
     router.set_defaults(func=_cmd_router)
 
 

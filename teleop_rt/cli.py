@@ -10,17 +10,11 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from teleop_rt.cli_args import int_in, port, positive_float
+
 log = logging.getLogger("teleop_rt")
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value <= 0 or value > 10_000_000:
-        raise argparse.ArgumentTypeError(f"expected an integer in [1, 10000000], got {value}")
-    return value
 
 
 def _cmd_measure_ik(args: argparse.Namespace) -> int:
@@ -85,24 +79,8 @@ def _cmd_measure_loop(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and 0 < value <= 1e6):
-        raise argparse.ArgumentTypeError(f"expected a finite number in (0, 1e6], got {text!r}")
-    return value
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be in [0, 65535], got {value}")
-    return value
 
 
 def _runtime_config(args: argparse.Namespace, link: object) -> object:
@@ -212,7 +190,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     p.add_argument("--backend", choices=["sim", "zenoh"], default="sim", help="robot backend: the in-process stand-in, or drivers over Zenoh")
-    p.add_argument("--stale-ms", type=_positive_float, default=100.0, help="hold the robot after this long without fresh input (default 100)")
+    p.add_argument("--stale-ms", type=positive_float, default=100.0, help="hold the robot after this long without fresh input (default 100)")
     p.add_argument(
         "--realtime",
         action=argparse.BooleanOptionalAction,
@@ -232,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     measure = sub.add_parser("measure", help="benchmarks: figures beside a naive baseline measured in the same run")
     stages = measure.add_subparsers(dest="stage", required=True)
     ik = stages.add_parser("ik", help="whole-body IK and smoothing cost vs. a two-arm DLS baseline")
-    ik.add_argument("--ticks", type=_positive_int, default=3000, help="length of the target stream (default 3000 = 25 s at 120 Hz)")
+    ik.add_argument("--ticks", type=int_in(1, 10_000_000, "a number of ticks"), default=3000, help="length of the target stream (default 3000 = 25 s at 120 Hz)")
     ik.add_argument("--seed", type=int, default=0, help="seed of the synthetic target stream")
     ik.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     ik.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
@@ -263,18 +241,18 @@ def build_parser() -> argparse.ArgumentParser:
     serve = sub.add_parser("serve", help="run the robot backend and wait for a headset on the operator link")
     _add_runtime_flags(serve)
     serve.add_argument("--host", default="127.0.0.1", help="interface to bind (default loopback; the headset needs a LAN address)")
-    serve.add_argument("--port", type=_port, default=20000, help="operator link port (default 20000)")
+    serve.add_argument("--port", type=port, default=20000, help="operator link port (default 20000)")
     serve.add_argument("--token", default=None, help="shared secret v1 clients must present (or TELEOP_RT_TOKEN)")
     serve.add_argument("--allow-legacy", action="store_true", help="accept the authors' token-less Quest app protocol")
-    serve.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    serve.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
     serve.set_defaults(func=_cmd_serve)
 
     demo = sub.add_parser("demo", help="the stand-in driven through the operator link by a built-in operator; writes an MP4 and a summary")
     _add_runtime_flags(demo)
-    demo.add_argument("--duration", type=_positive_float, default=20.0, help="seconds to run (default 20)")
+    demo.add_argument("--duration", type=positive_float, default=20.0, help="seconds to run (default 20)")
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     demo.add_argument("--protocol", choices=["v1", "legacy"], default="v1", help="wire protocol of the built-in operator")
-    demo.add_argument("--operator-rate", type=_positive_float, default=60.0, help="samples per second the operator sends (default 60)")
+    demo.add_argument("--operator-rate", type=positive_float, default=60.0, help="samples per second the operator sends (default 60)")
     demo.add_argument("--no-video", action="store_true", help="skip rendering the MP4")
     demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
     demo.add_argument("--autonomous", action="store_true", help="the policy drives the robot (use --mood; the built-in operator becomes a passive app)")
@@ -286,9 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
     auto.set_defaults(mood="calm")
     auto.add_argument("--checkpoint", type=Path, default=None, help="policy checkpoint (default: the bundled policy/checkpoints/expression_small.pt)")
     auto.add_argument("--host", default="127.0.0.1", help="interface the operator link binds (default loopback)")
-    auto.add_argument("--port", type=_port, default=20000, help="operator link port (default 20000)")
+    auto.add_argument("--port", type=port, default=20000, help="operator link port (default 20000)")
     auto.add_argument("--token", default=None, help="shared secret for v1 clients (the legacy app needs none)")
-    auto.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    auto.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
     auto.set_defaults(func=_cmd_autonomous)
 
     from teleop_rt.recording.cli import register as register_dataset

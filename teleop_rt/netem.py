@@ -47,6 +47,8 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any, Literal, Self
 
+from teleop_rt.cli_args import float_in, int_in
+
 log = logging.getLogger(__name__)
 
 MAX_DURATION_S = 24 * 3600.0
@@ -408,33 +410,14 @@ def _nodelay(writer: asyncio.StreamWriter) -> None:
 # -- CLI -------------------------------------------------------------------------------------------
 
 
-def _float_in(lo: float, hi: float, what: str) -> Any:
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if not (math.isfinite(value) and lo <= value <= hi):
-            raise argparse.ArgumentTypeError(f"expected {what} in [{lo:g}, {hi:g}], got {text!r}")
-        return value
-
-    return parse
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be in [1, 65535], got {value}")
-    return value
 
 
 def add_impairment_flags(p: argparse.ArgumentParser) -> None:
     """The impairment flags (shared by ``netem`` and ``measure all --netem``)."""
-    ms = _float_in(0.0, 60_000.0, "milliseconds")
-    prob = _float_in(0.0, 1.0, "a probability")
+    ms = float_in(0.0, 60_000.0, "milliseconds")
+    prob = float_in(0.0, 1.0, "a probability")
     p.add_argument("--delay-ms", type=ms, default=0.0, help="added one-way delay per direction [ms] (default 0)")
     p.add_argument("--jitter-ms", type=ms, default=0.0, help="jitter of that delay [ms]: sigma (normal) or half-width (uniform) (default 0)")
     p.add_argument("--jitter-dist", choices=["normal", "uniform"], default="normal", help="jitter distribution (default normal)")
@@ -496,11 +479,11 @@ def _cmd_netem(args: argparse.Namespace) -> int:
 def register(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``netem`` to the ``teleop-rt`` subcommands."""
     p = subparsers.add_parser("netem", help="a loopback TCP proxy adding delay, jitter, stalls (TCP 'loss') and bursts, for a bounded time")
-    p.add_argument("--listen", type=_port, required=True, help="port to listen on (127.0.0.1)")
-    p.add_argument("--target", type=_port, required=True, help="port to forward to (127.0.0.1)")
+    p.add_argument("--listen", type=int_in(1, 65535, "a port number"), required=True, help="port to listen on (127.0.0.1)")
+    p.add_argument("--target", type=int_in(1, 65535, "a port number"), required=True, help="port to forward to (127.0.0.1)")
     p.add_argument("--host", default="127.0.0.1", help="listen address: loopback only (default 127.0.0.1)")
     p.add_argument("--target-host", default="127.0.0.1", help="target address: loopback only (default 127.0.0.1)")
-    p.add_argument("--duration", type=_float_in(0.001, MAX_DURATION_S, "seconds"), default=60.0, help="close after this many seconds (default 60)")
+    p.add_argument("--duration", type=float_in(0.001, MAX_DURATION_S, "seconds"), default=60.0, help="close after this many seconds (default 60)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random draws")
     add_impairment_flags(p)
     p.set_defaults(func=_cmd_netem)

@@ -14,11 +14,12 @@ port, runs the benchmark through it and fills a
 from __future__ import annotations
 
 import argparse
-import math
 import secrets
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from teleop_rt.cli_args import float_in  # CLI glue: the shared argument types
 
 if TYPE_CHECKING:
     from video.bench import VideoBenchResult
@@ -27,24 +28,8 @@ LATENCY_BUDGET_MS = 12.0  # DESIGN.md: camera capture -> encoded frame on the so
 RESIDUAL_BUDGET_DEG = 0.5  # DESIGN.md: screen compensation residual, neck lagging 300 ms, RMS
 
 
-def _duration(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not (math.isfinite(value) and 1.0 <= value <= 600.0):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds in [1, 600], got {text!r}")
-    return value
 
 
-def _rate(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a rate in Hz, got {text!r}") from None
-    if not (math.isfinite(value) and 1.0 <= value <= 240.0):
-        raise argparse.ArgumentTypeError(f"expected a rate in [1, 240] Hz, got {text!r}")
-    return value
 
 
 def _quality(text: str) -> int:
@@ -73,9 +58,9 @@ def register_measure_video(stages: Any) -> argparse.ArgumentParser:
         "video",
         help="camera capture -> bytes on the socket (640x480, 1280x720), fps, CPU per frame, and the screen compensation residual vs a head-locked screen",
     )
-    p.add_argument("--duration", type=_duration, default=8.0, help="seconds per phase: ours at each resolution, then the naive baseline (default 8; 1-600)")
-    p.add_argument("--rate", type=_rate, default=30.0, help="stream rate [Hz] (default 30)")
-    p.add_argument("--camera-fps", type=_rate, default=30.0, help="synthetic camera rate [Hz] (default 30)")
+    p.add_argument("--duration", type=float_in(1.0, 600.0, "a number of seconds"), default=8.0, help="seconds per phase: ours at each resolution, then the naive baseline (default 8; 1-600)")
+    p.add_argument("--rate", type=float_in(1.0, 240.0, "a rate in Hz"), default=30.0, help="stream rate [Hz] (default 30)")
+    p.add_argument("--camera-fps", type=float_in(1.0, 240.0, "a rate in Hz"), default=30.0, help="synthetic camera rate [Hz] (default 30)")
     p.add_argument("--quality", type=_quality, default=80, help="JPEG quality (default 80)")
     p.add_argument("--reproject", action=argparse.BooleanOptionalAction, default=False, help="stream server-side reprojected frames (default off)")
     p.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True, help="also run the naive timer-polled streamer (default on)")
