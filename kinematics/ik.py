@@ -44,9 +44,6 @@ class IKConfig:
     head_weight: float = 1.0  # the neck has its own joints, so this rarely competes
     ears_weight: float = 1.0  # ears are 1-DoF and independent: any positive weight is exact
     posture_weight: float = 1e-5  # weak pull to the rest pose: ~20 um of hand error at equilibrium
-    # The torso is the heaviest, slowest joint: without a stronger pull it would
-    # share the head's yaw with the neck (least-norm motion) and swing both arms.
-    torso_posture_weight: float = 1e-3
     regularization: float = 1e-5  # Tikhonov term on dq: keeps the QP well conditioned near singularities
     self_collision: bool = True
     self_collision_margin: float = 0.02  # [m] minimum distance kept between listed pairs (to ~0.5 mm)
@@ -68,7 +65,7 @@ class IKConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise KinematicsError(f"IKConfig.{name} must be > 0, got {value}")
-        for name in ("posture_weight", "torso_posture_weight", "regularization", "self_collision_margin"):
+        for name in ("posture_weight", "regularization", "self_collision_margin"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise KinematicsError(f"IKConfig.{name} must be >= 0, got {value}")
@@ -185,13 +182,13 @@ class WholeBodyIK:
         self._ear_names = d.groups["ears"]
         self._ears = solver.add_joints_task()
         self._ears.configure("ears", "soft", cfg.ears_weight)
-        torso = set(d.groups["torso"])
+        # The neck is left out of the posture task: its three joints are fully
+        # determined by the head orientation task, and pulling them to rest would
+        # make the torso take a share of every head turn (swinging both arms).
+        free = set(self._ear_names) | set(d.groups["neck"])
         self._posture = solver.add_joints_task()
-        self._posture.set_joints({n: float(d.rest[i]) for i, n in enumerate(d.joint_names) if n not in self._ear_names and n not in torso})
+        self._posture.set_joints({n: float(d.rest[i]) for i, n in enumerate(d.joint_names) if n not in free})
         self._posture.configure("posture", "soft", cfg.posture_weight)
-        self._torso_posture = solver.add_joints_task()
-        self._torso_posture.set_joints({n: float(d.rest[d.index(n)]) for n in torso})
-        self._torso_posture.configure("torso_posture", "soft", cfg.torso_posture_weight)
         if cfg.regularization > 0:
             solver.add_regularization_task(cfg.regularization)
         if cfg.self_collision:
