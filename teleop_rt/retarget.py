@@ -1,7 +1,8 @@
 """Operator -> robot retargeting (paper, "Mixed-Reality Data-Collection Platform").
 
 * Head: only the operator head's orientation drives the robot head,
-  relative to a neutral orientation taken at calibration (re-centre).
+  relative to the neutral heading taken at calibration (re-centre); pitch
+  and roll are absolute (the headset's tracking space is gravity-aligned).
 * Arms: each controller's position, expressed in the operator's head frame
   and scaled by 1.5, is placed relative to the robot's head (camera) frame;
   the controller orientation is matched directly (a controller pointing
@@ -83,8 +84,7 @@ class Retargeter:
         self._R_head_rest = fk.transform(f.head)[:3, :3]
         # A controller at identity (pointing forward, level) maps to each gripper's rest orientation.
         self._R_ctrl_to_ee = {side: fk.transform(getattr(f, f"{side}_end_effector"))[:3, :3] for side in SIDES}
-        self._R_neutral = np.eye(3)  # tracking space -> robot: the neutral head orientation
-        self._R_neutral_yaw = np.eye(3)  # its heading only: where "forward" is for the hands
+        self._R_neutral_yaw = np.eye(3)  # heading of the neutral head pose: where "forward" is
         self._calibrated = False
         self._offset_p = {side: np.zeros(3) for side in SIDES}  # [m] clutch re-anchoring
         self._offset_R = {side: np.eye(3) for side in SIDES}
@@ -98,10 +98,13 @@ class Retargeter:
         return self._calibrated
 
     def recentre(self, sample: OperatorSample) -> None:
-        """Take the operator's current head pose as neutral; hands map absolutely again."""
-        R = quaternion_to_matrix(sample.head.orientation)
-        self._R_neutral = R
-        self._R_neutral_yaw = _yaw_only(R)
+        """Take the operator's current heading as neutral; hands map absolutely again.
+
+        Only the heading: the headset's tracking space is gravity-aligned, so
+        pitch and roll are already absolute. An operator who calibrates while
+        looking down at the table keeps the robot looking down at it.
+        """
+        self._R_neutral_yaw = _yaw_only(quaternion_to_matrix(sample.head.orientation))
         self._calibrated = True
         for side in SIDES:
             self._offset_p[side] = np.zeros(3)
@@ -135,7 +138,7 @@ class Retargeter:
         if not self._calibrated:
             self.recentre(sample)
         if sample.head.tracked:
-            R_head = self._R_neutral.T @ quaternion_to_matrix(sample.head.orientation)
+            R_head = self._R_neutral_yaw.T @ quaternion_to_matrix(sample.head.orientation)
             head_q = matrix_to_quaternion(self._R_head_rest @ R_head)
             self._last_head = head_q
         else:
