@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import sys
 import time
 from pathlib import Path
 from typing import Sequence
 
-from teleop_rt.cli_args import int_in, port, positive_float
+from teleop_rt.cli_args import float_in, int_in, port, positive_float, seed
+from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
 
 log = logging.getLogger("teleop_rt")
 
@@ -30,26 +30,8 @@ def _cmd_measure_ik(args: argparse.Namespace) -> int:
     return 0
 
 
-def _loop_duration(text: str) -> float:
-    from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
-
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not (math.isfinite(value) and MIN_DURATION_S <= value <= MAX_DURATION_S):
-        raise argparse.ArgumentTypeError(f"expected a finite number of seconds in [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}], got {text!r}")
-    return value
 
 
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if not 0 <= value < 2**32:
-        raise argparse.ArgumentTypeError(f"expected an integer in [0, 2**32), got {value}")
-    return value
 
 
 def _cmd_measure_loop(args: argparse.Namespace) -> int:
@@ -219,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     loop = stages.add_parser("loop", help="loop wake-up error, overruns, drift and tick cost in the running runtime vs. a naive sleep loop")
     loop.add_argument(
         "--duration",
-        type=_loop_duration,
+        type=float_in(MIN_DURATION_S, MAX_DURATION_S, "a number of seconds"),
         default=30.0,
         help="seconds each phase runs, ours then the naive baseline: the run takes twice this (default 30; 600: the 10-min drift check)",
     )
@@ -234,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=True,
         help="SCHED_FIFO and locked memory for the loop thread where permitted (warns where not; default on)",
     )
-    loop.add_argument("--seed", type=_seed, default=0, help="seed of the mouse's path")
+    loop.add_argument("--seed", type=seed, default=0, help="seed of the mouse's path")
     loop.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     loop.set_defaults(func=_cmd_measure_loop)
 

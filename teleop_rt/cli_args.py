@@ -46,5 +46,7 @@ def int_in(lo: int, hi: int, what: str = "an integer") -> Callable[[str], int]:
 
 #: A positive finite number (durations, rates, periods), up to 1e6.
 positive_float = float_in(0.0, 1e6, "a positive number", open_low=True)
+#: A random seed (numpy and torch take 32 bits).
+seed = int_in(0, 2**32 - 1, "a seed (a non-negative integer)")
 #: A TCP port; 0 asks the OS for a free one.
 port = int_in(0, 65535, "a port number")

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from teleop_rt.cli_args import float_in  # CLI glue: the shared argument types
+from teleop_rt.cli_args import float_in, int_in, seed  # CLI glue: the shared argument types
 
 if TYPE_CHECKING:
     from video.bench import VideoBenchResult
@@ -32,24 +32,8 @@ RESIDUAL_BUDGET_DEG = 0.5  # DESIGN.md: screen compensation residual, neck laggi
 
 
 
-def _quality(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer JPEG quality, got {text!r}") from None
-    if not 1 <= value <= 100:
-        raise argparse.ArgumentTypeError(f"expected a JPEG quality in [1, 100], got {value}")
-    return value
 
 
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if not 0 <= value < 2**32:
-        raise argparse.ArgumentTypeError(f"expected an integer in [0, 2**32), got {value}")
-    return value
 
 
 def register_measure_video(stages: Any) -> argparse.ArgumentParser:
@@ -61,10 +45,10 @@ def register_measure_video(stages: Any) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float_in(1.0, 600.0, "a number of seconds"), default=8.0, help="seconds per phase: ours at each resolution, then the naive baseline (default 8; 1-600)")
     p.add_argument("--rate", type=float_in(1.0, 240.0, "a rate in Hz"), default=30.0, help="stream rate [Hz] (default 30)")
     p.add_argument("--camera-fps", type=float_in(1.0, 240.0, "a rate in Hz"), default=30.0, help="synthetic camera rate [Hz] (default 30)")
-    p.add_argument("--quality", type=_quality, default=80, help="JPEG quality (default 80)")
+    p.add_argument("--quality", type=int_in(1, 100, "a JPEG quality"), default=80, help="JPEG quality (default 80)")
     p.add_argument("--reproject", action=argparse.BooleanOptionalAction, default=False, help="stream server-side reprojected frames (default off)")
     p.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True, help="also run the naive timer-polled streamer (default on)")
-    p.add_argument("--seed", type=_seed, default=0, help="seed of the neck trace and the texture")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the neck trace and the texture")
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     p.set_defaults(func=cmd_measure_video)
