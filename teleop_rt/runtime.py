@@ -104,6 +104,7 @@ class Runtime:
                 BackendFrameSource(self.backend, config.video.camera),
                 send_binary=self.link.send_binary,
                 read_state=self.backend.read_state,
+                send_head=self.link.publish_robot_head,
                 operator_head=self._operator_head,
                 robot_flags=lambda: robot_flags_from_mode(self.loop.last_decision.mode.value if self.loop.last_decision else None),
                 consumer_ready=lambda: self.link.active_protocol == "v1",

@@ -91,7 +91,7 @@ def test_documented_v1_client_examples_validate_and_parse() -> None:
 
 def test_documented_v1_server_examples_validate() -> None:
     examples = doc_examples("v1-server")
-    assert {e["type"] for e in examples} == {"welcome", "pong", "error", "status"}
+    assert {e["type"] for e in examples} == {"welcome", "pong", "error", "status", "robot_head"}
     schema = CompiledSchema(V1_SCHEMA_FILE, "server_message")
     for example in examples:
         schema.check(example)

@@ -78,8 +78,8 @@ CLOSE_REPLACED = 4001
 _CLOSE_REASONS = {CloseCode.MESSAGE_TOO_BIG: R.OVERSIZED, CloseCode.INVALID_DATA: R.INVALID_UTF8}
 
 # Outbound kinds, in the order a writer sends what is pending, and who gets them.
-_KINDS = ("reply", "robot", "status", "binary")
-_KIND_PROTOCOLS: dict[str, tuple[Protocol, ...]] = {"robot": ("legacy",), "status": ("v1",), "binary": ("v1",)}
+_KINDS = ("reply", "robot", "robot_head", "status", "binary")
+_KIND_PROTOCOLS: dict[str, tuple[Protocol, ...]] = {"robot": ("legacy",), "robot_head": ("v1",), "status": ("v1",), "binary": ("v1",)}
 
 
 @dataclass(frozen=True)
@@ -471,6 +471,22 @@ class OperatorLinkServer:
                 self._unserialisable += 1
             return False
         return self._post("status", text)
+
+    def publish_robot_head(self, message: Mapping[str, Any]) -> bool:
+        """Send a robot-head message (``video.head.robot_head_message``) to the v1 operator; newest wins.
+
+        Its own slot, apart from status, so the head stream keeps its rate
+        (tens of Hz) while status stays at ``status_hz``. Thread-safe,
+        non-blocking; False (counted) when no v1 operator is connected or the
+        dict is not JSON.
+        """
+        try:
+            text = _json({**message, "type": "robot_head"})
+        except (TypeError, ValueError):
+            with self._stats_lock:
+                self._unserialisable += 1
+            return False
+        return self._post("robot_head", text)
 
     def send_binary(self, data: bytes) -> bool:
         """Send one binary frame (a video frame) to the v1 operator; newest wins. Thread-safe, non-blocking.
