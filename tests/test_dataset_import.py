@@ -148,3 +148,21 @@ def test_replay_follows_the_recorded_head(tmp_path: Path, description: RobotDesc
     result = replay_lockstep(root, 0, description)
     assert result.frames == 20 and result.ik_failures == 0
     assert result.head_error_rad[-1] < math.radians(2.0)  # settled on the last recorded head orientation
+
+
+def test_cli_replay_over_zenoh_drives_the_driver_process(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from drivers.session import DRIVER_PORTS
+    from drivers.testing import DriverProcess
+
+    src = write_lines(tmp_path / "rec.jsonl", [frame(k, "curious") for k in range(12)])
+    root = tmp_path / "ds"
+    assert run_cli(["dataset", "import-unity", str(src), "--out", str(root)]) == 0
+    capsys.readouterr()
+    driver = DriverProcess(["sim", "--listen", f"tcp/127.0.0.1:{DRIVER_PORTS['sim']}", "--cameras", "none"])
+    try:
+        driver.start()
+        assert run_cli(["dataset", "replay", str(root), "--episode", "0", "--backend", "zenoh"]) == 0
+    finally:
+        driver.kill()
+    out = capsys.readouterr().out
+    assert "replayed episode 0 over Zenoh" in out and "1 engagement(s), 0 fault(s), 0 IK holds" in out

@@ -18,7 +18,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
     try:
         reader = LeRobotReader(args.root)
-    except DatasetError as exc:
+    except (DatasetError, BackendError) as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
     info = reader.info
@@ -67,11 +67,26 @@ def _cmd_import_unity(args: argparse.Namespace) -> int:
 
 def _cmd_replay(args: argparse.Namespace) -> int:
     from kinematics.description import load_description
+    from kinematics.robot_interface import BackendError
     from policy.dataset.lerobot import DatasetError
     from teleop_rt.recording.replay import replay_lockstep, replay_realtime
 
     description = load_description(args.robot)
     try:
+        if args.backend == "zenoh":
+            from teleop_rt.runtime import RuntimeConfig, build_backend
+
+            backend = build_backend(description, RuntimeConfig(backend="zenoh"))
+            backend.connect()
+            try:
+                loop = replay_realtime(args.root, args.episode, description, backend)
+            finally:
+                backend.disconnect()
+            print(
+                f"replayed episode {args.episode} over Zenoh: {loop.counters.ticks} ticks, {loop.counters.engagements} engagement(s), "
+                f"{loop.supervisor.faults} fault(s), {loop.counters.ik_failures} IK holds"
+            )
+            return 0
         if args.realtime:
             from dataclasses import replace
 
@@ -82,7 +97,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             print(f"replayed episode {args.episode} in real time: {loop.counters.ticks} ticks, {loop.counters.ik_failures} IK holds")
             return 0
         result = replay_lockstep(args.root, args.episode, description)
-    except DatasetError as exc:
+    except (DatasetError, BackendError) as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
     print(
@@ -118,7 +133,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     rep = sub.add_parser("replay", help="play an episode's actions through the control loop on the stand-in")
     rep.add_argument("root", type=Path)
     rep.add_argument("--episode", type=int, default=0)
-    rep.add_argument("--realtime", action="store_true", help="run the stand-in in real time instead of lock-step (Zenoh arrives with the drivers issue)")
+    rep.add_argument("--realtime", action="store_true", help="run the stand-in in real time instead of lock-step")
+    rep.add_argument("--backend", choices=["sim", "zenoh"], default="sim", help="sim: the in-process stand-in; zenoh: whatever drivers are up (real time)")
     rep.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     rep.set_defaults(func=_cmd_replay)
     return dataset

@@ -18,7 +18,7 @@ import numpy as np
 
 from kinematics.description import RobotDescription
 from kinematics.fk import ForwardKinematics
-from kinematics.robot_interface import RobotBackend
+from kinematics.robot_interface import BackendError, RobotBackend
 from kinematics.rotations import matrix_to_quaternion, quaternion_angle
 from kinematics.targets import BodyTargets
 from policy.dataset.lerobot import LeRobotReader
@@ -90,11 +90,22 @@ def replay_lockstep(root: Path, episode_index: int, description: RobotDescriptio
 
 
 def replay_realtime(root: Path, episode_index: int, description: RobotDescription, backend: RobotBackend, config: LoopConfig | None = None) -> ControlLoop:
-    """Replay on a connected backend in real time (the loop thread is the caller's); returns the loop after it finished."""
+    """Replay on a connected backend in real time (the loop thread is the caller's); returns the loop after it finished.
+
+    Raises:
+        BackendError: the backend has no state or a dead component after 10 s.
+    """
     import time
 
     reader = LeRobotReader(root)
     targets = episode_targets(reader, episode_index)
+    # Drivers over Zenoh take a moment to be seen: replaying into a faulted backend would hold throughout.
+    deadline = time.monotonic() + 10.0
+    while not (backend.read_state() is not None and all(h.alive for h in backend.health())):
+        if time.monotonic() > deadline:
+            dead = [h.name for h in backend.health() if not h.alive]
+            raise BackendError(f"backend not ready after 10 s (state: {backend.read_state() is not None}, dead: {dead})")
+        time.sleep(0.02)
     start = time.monotonic_ns() + 200_000_000
     loop = ControlLoop(description, backend, DatasetReplaySource(targets, start, float(reader.fps)), config or LoopConfig(realtime=False))
     duration = (start - time.monotonic_ns()) / 1e9 + len(targets) / float(reader.fps) + 0.5
