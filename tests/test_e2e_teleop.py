@@ -239,7 +239,7 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(runtime_and_token:
     runtime, token = runtime_and_token
     url = f"ws://127.0.0.1:{runtime.link.port}"
     state = still(head_q=axis_angle_to_quaternion([0, 0, 1], 0.3))
-    with connect(url) as ws:
+    with connect(url, close_timeout=1) as ws:  # it never reads the video it is sent: do not wait on a graceful close
         ws.send(json.dumps({"type": "hello", "version": 1, "token": token}))
         seq = 0
 
@@ -263,7 +263,6 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(runtime_and_token:
             json.dumps({**v1_sample(state, seq=seq + 2, sent_ns=1), "mood": "furious"}),
             json.dumps({**v1_sample(state, seq=seq + 3, sent_ns=1), "head": "up"}),
         ]
-        end = time.monotonic() + 0.5  # a burst of garbage, interleaved with nothing good
         for message in bad_messages:
             ws.send(message)
         time.sleep(0.05)
