@@ -317,3 +317,18 @@ def test_schema_objects_are_not_mutated_by_parsing() -> None:
     schema_before = copy.deepcopy(load_schema(V1_SCHEMA_FILE))
     parse_v1(v1_sample(), receive_ns=1)
     assert load_schema(V1_SCHEMA_FILE) == schema_before
+
+
+def test_compiled_fast_validator_agrees_with_jsonschema() -> None:
+    """The compiled accept/reject check and jsonschema give the same verdict on every case we know."""
+    schema = CompiledSchema(V1_SCHEMA_FILE)
+    cases = [m for m, _ in bad_v1_messages()] + doc_examples("v1-client") + [v1_sample(), {"type": "sample", "seq": True}]
+    for message in cases:
+        kind = schema._kind(message)  # noqa: SLF001 - the two validators of the same branch
+        fast = schema._fast if kind is None else schema._fast_by_type[kind]  # noqa: SLF001
+        try:
+            fast(message)
+            fast_ok = True
+        except Exception:
+            fast_ok = False
+        assert fast_ok == schema._validator_for(message).is_valid(message), message  # noqa: SLF001
