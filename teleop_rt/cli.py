@@ -274,6 +274,10 @@ def build_parser() -> argparse.ArgumentParser:
     from teleop_rt.measure.suite import register as register_measure_all
 
     register_measure_all(stages)
+
+    from teleop_rt.evaluate import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
+
+    register_evaluate(sub)
     return parser
 
 
@@ -289,6 +293,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except argparse.ArgumentTypeError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:
+        extra = {"torch": "policy", "dynamixel_sdk": "servo"}.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        print(f"teleop-rt: error: this command needs the '{extra}' extra: pip install -e '.[{extra}]' ({exc})", file=sys.stderr)
         return 2
     except KinematicsError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)

@@ -80,3 +80,14 @@ def test_bad_flags_get_a_clear_error(args: list[str]) -> None:
     proc = cli(*args, timeout=60)
     assert proc.returncode == 2, proc.stderr
     assert "error" in proc.stderr.lower() and "Traceback" not in proc.stderr
+
+
+def test_policy_commands_without_torch_say_which_extra_to_install(tmp_path: Path) -> None:
+    code = (
+        "import sys; sys.modules['torch'] = None\n"  # as on a machine installed without the policy extra
+        "from teleop_rt.cli import main\n"
+        f"sys.exit(main(['demo', '--autonomous', '--duration', '1', '--no-video', '--no-realtime', '--out', {str(tmp_path)!r}]))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "pip install -e '.[policy]'" in proc.stderr and "Traceback" not in proc.stderr
