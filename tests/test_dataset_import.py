@@ -123,6 +123,10 @@ def test_cli_import_info_validate_replay(tmp_path: Path, capsys: pytest.CaptureF
     assert "replayed episode 0 on the stand-in (lock-step): 12 frames" in out and "0 IK holds" in out
     assert run_cli(["dataset", "replay", str(root), "--episode", "3"]) == 2
     assert "no episode 3" in capsys.readouterr().err
+    for command in ("info", "validate", "replay"):  # not a dataset: a clear error, no traceback
+        code = run_cli(["dataset", command, str(tmp_path / "nope")])
+        captured = capsys.readouterr()
+        assert code in (1, 2) and "not a dataset" in captured.err + captured.out
     # Tampering: validate says what and where, exit 1.
     f = root / "data/chunk-000/file-000.parquet"
     data = bytearray(f.read_bytes())

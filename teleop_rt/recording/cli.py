@@ -18,7 +18,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
     try:
         reader = LeRobotReader(args.root)
-    except (DatasetError, BackendError) as exc:
+    except DatasetError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
     info = reader.info

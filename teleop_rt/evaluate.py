@@ -1,0 +1,558 @@
+"""``teleop-rt evaluate``: closed-loop roll-outs of the expression policy on the stand-in, and their metrics (issue #7).
+
+Roll-outs (:func:`rollout`): the policy drives the lock-step stand-in
+(:class:`~sim_backend.SimBackend` ``realtime=False``) through the normal
+:class:`~teleop_rt.loop.ControlLoop` on a :class:`~teleop_rt.timing.SyntheticClock`;
+:class:`~teleop_rt.policy_source.PolicySource` runs its 10 Hz steps inside the
+tick (``threaded=False``). Each published step's :class:`BodyTargets` is
+recorded as a policy action vector (38, :func:`policy.flow.data.action_vectors`)
+and the chunk switches of the :class:`AsyncChunker` are recorded as boundaries.
+For one mood the N roll-outs share the condition (the mouse's path, seed
+``mouse_seed``, and the start pose) and differ in the policy's noise seed.
+
+Metrics (:mod:`policy.flow.evaluate`), in units of the demonstrations' action std:
+
+* recognisability: a :class:`MoodClassifier` trained on windows of the
+  demonstrations' *training* episodes (never on roll-outs) labels windows
+  of the held-out demonstration episodes (a ceiling) and of the roll-outs
+  (per-mood accuracy, confusion matrix);
+* diversity: mean pairwise RMS distance between the roll-outs of a mood;
+* coverage: mean distance of each held-out demonstration window to its
+  nearest roll-out window of the same mood (beside the same figure for the
+  training demonstrations, a floor);
+* smoothness: mean jerk; mean step at chunk boundaries / within chunks.
+
+``--study``: train the paper's grid (history {1, 2, 4, 16} x horizon {16, 32})
+for ``--steps`` optimiser steps each on the demonstrations' training
+episodes, evaluate each, and write a Markdown table and a PNG.
+
+Demonstrations: default the SYNTHETIC demonstrator's
+(:func:`policy.flow.synthetic_demo.generate`): training 3 episodes x 7 moods x
+60 s, seed 0 (the bundled checkpoint's training data), held out 1 x 7 x 60 s,
+seed 1. ``--dataset DIR`` (a LeRobot dataset): held out = the last episode of
+each mood that has more than one (the study then trains on all episodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from kinematics.description import RobotDescription
+from kinematics.targets import BodyTargets
+
+FPS = 10
+DT = 1.0 / FPS
+STUDY_HISTORIES = (1, 2, 4, 16)
+STUDY_HORIZONS = (16, 32)
+
+
+@dataclass
+class Rollout:
+    mood: str
+    seed: int
+    actions: NDArray[np.float64]  # (T, 38) policy actions, one per 10 Hz step
+    boundaries: list[int]  # step indices k > 0 where a new chunk starts
+
+
+class _RecordingChunker:
+    """Wraps an AsyncChunker: records every step's index at which the executed chunk changed (a boundary)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.boundaries: list[int] = []
+        self._k = 0
+        self._last: object = None
+
+    @property
+    def mood(self) -> str:
+        return str(self.inner.mood)
+
+    def set_mood(self, mood: str) -> None:
+        self.inner.set_mood(mood)
+
+    def next(self, state: Any, target: Any, stamp_ns: int = 0) -> BodyTargets:
+        out = self.inner.next(state, target, stamp_ns)
+        cur = getattr(self.inner, "_chunk", None)  # the chunk executed now: a new object at every switch
+        if self._k > 0 and cur is not self._last:
+            self.boundaries.append(self._k)
+        self._last, self._k = cur, self._k + 1
+        return out  # type: ignore[no-any-return]
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def targets_to_action(t: BodyTargets) -> NDArray[np.float64]:
+    """(38,) policy action of one step's targets (the recorder's task vector, then the policy's 6D layout)."""
+    from policy.dataset.targets import task_vector
+    from policy.flow.data import action_vectors
+
+    assert t.left_hand is not None and t.right_hand is not None, "policy targets always carry both hands"
+    return action_vectors(task_vector(t.head_orientation, t.left_hand, t.right_hand, t.ears, t.left_eye, t.right_eye))[0]
+
+
+def rollout(description: RobotDescription, policy: Any, mood: str, seconds: float, seed: int, *, mouse_seed: int = 0, rate_hz: float = 120.0, blend: int = 3, lead: int = 2) -> Rollout:
+    """One lock-step closed-loop roll-out of ``policy`` (a :class:`ChunkPolicy`) conditioned on ``mood``."""
+    from policy.flow.inference import AsyncChunker
+    from sim_backend import MouseConfig, SimBackend, SimConfig
+    from teleop_rt.loop import ControlLoop, LoopConfig
+    from teleop_rt.policy_source import PolicySource, PolicySourceConfig
+    from teleop_rt.timing import SyntheticClock
+
+    cfg = PolicySourceConfig(threaded=False, seed=seed, blend=blend, lead=lead)
+    steps = int(round(seconds * FPS))
+    period_ns = round(1e9 / rate_hz)
+    actions: list[NDArray[np.float64]] = []
+    with SimBackend(description, SimConfig(realtime=False, mouse=MouseConfig(seed=mouse_seed))) as sim:
+        chunker = _RecordingChunker(AsyncChunker(policy, mood, lead=lead, blend=blend, seed=seed, threaded=False))
+        source = PolicySource(description, sim, chunker, cfg)
+        clock = SyntheticClock(start_ns=5_000_000_000, read_ns=1)
+        loop = ControlLoop(description, sim, source, LoopConfig(rate_hz=rate_hz, gil_switch_interval_s=None), clock=clock)
+        published = 0
+        try:
+            while len(actions) < steps:
+                loop.tick(clock.t_ns)
+                if source.error is not None:
+                    raise RuntimeError(f"policy step failed: {source.error}") from source.error
+                if source.steps > published:
+                    published = source.steps
+                    assert source.latest_targets is not None
+                    actions.append(targets_to_action(source.latest_targets))
+                sim.step(1.0 / rate_hz)
+                clock.t_ns += period_ns
+        finally:
+            source.close()
+    return Rollout(mood, seed, np.asarray(actions), [k for k in chunker.boundaries if k < steps])
+
+
+# -- demonstrations -------------------------------------------------------------------------------
+
+
+@dataclass
+class Demonstrations:
+    source: str
+    train: list[Any]  # policy.flow.data.Episode
+    held_out: list[Any]
+    root: Path  # what the study trains on
+    root_is_train_only: bool  # False: root holds the held-out episodes too
+
+
+def load_demonstrations(dataset: Path | None, workdir: Path) -> Demonstrations:
+    """The demonstrations, split by episode.
+
+    Default (``dataset`` None): SYNTHETIC, written under ``workdir``: training = 3 episodes x 7 moods x 60 s, seed 0 (the
+    bundled checkpoint's data); held out = 1 episode x 7 moods x 60 s, seed 1. A dataset: held out = the last episode of
+    each mood that has more than one.
+    """
+    from policy.flow.data import load_episodes
+
+    if dataset is None:
+        from policy.flow.synthetic_demo import generate
+
+        root, held_root = workdir / "synthetic_train", workdir / "synthetic_held_out"
+        if not root.exists():
+            generate(root, episodes_per_mood=3, seconds=60.0, seed=0)
+        if not held_root.exists():
+            generate(held_root, episodes_per_mood=1, seconds=60.0, seed=1)
+        source = "SYNTHETIC (policy.flow.synthetic_demo.generate: training 3 episodes x 7 moods x 60 s seed 0; held out 1 x 7 x 60 s seed 1)"
+        return Demonstrations(source, load_episodes(root), load_episodes(held_root), root, True)
+    eps = load_episodes(dataset)
+    last: dict[int, int] = {}
+    for i, e in enumerate(eps):
+        last[e.mood] = i
+    counts = {m: sum(e.mood == m for e in eps) for m in last}
+    held = {i for m, i in last.items() if counts[m] > 1}
+    return Demonstrations(str(dataset), [e for i, e in enumerate(eps) if i not in held], [e for i, e in enumerate(eps) if i in held], dataset, False)
+
+
+# -- metrics ----------------------------------------------------------------------------------------
+
+
+@dataclass
+class EvalSettings:
+    moods: tuple[str, ...]
+    rollouts: int = 3
+    seconds: float = 10.0
+    seed: int = 0
+    mouse_seed: int = 0
+    window: int = 20
+    stride: int = 5
+    rate_hz: float = 120.0
+    blend: int = 3
+    lead: int = 2
+
+
+@dataclass
+class Evaluator:
+    """The classifier and scales fitted on the training demonstrations, reused for every policy evaluated."""
+
+    demos: Demonstrations
+    settings: EvalSettings
+    scale: Any = None
+    classifier: Any = None  # features "full" (posture + dynamics)
+    posture_classifier: Any = None  # features "posture" (window means only; blind to sampling jitter)
+    demo_metrics: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from policy.dataset.features import MOODS
+        from policy.flow.evaluate import ActionScale, MoodClassifier, confusion_matrix, per_class_accuracy
+
+        s = self.settings
+        self.scale = ActionScale.fit([e.actions for e in self.demos.train])
+        w, y = self._windows(self.demos.train)
+        self.classifier = MoodClassifier(len(MOODS), "full").fit(w, y)
+        self.posture_classifier = MoodClassifier(len(MOODS), "posture").fit(w, y)
+        if self.demos.held_out:
+            hw, hy = self._windows(self.demos.held_out)
+            c = confusion_matrix(hy, self.classifier.predict(hw), len(MOODS))
+            cp = confusion_matrix(hy, self.posture_classifier.predict(hw), len(MOODS))
+            self.demo_metrics = {
+                "held_out_accuracy": float(np.trace(c) / c.sum()),
+                "held_out_per_mood": {m: _f(a) for m, a in zip(MOODS, per_class_accuracy(c))},
+                "held_out_posture_accuracy": float(np.trace(cp) / cp.sum()),
+                "held_out_windows": int(c.sum()),
+            }
+        self.demo_metrics["train_windows"] = int(len(y))
+        self.demo_metrics["window_steps"] = s.window
+        self.demo_metrics["stride_steps"] = s.stride
+
+    def _windows(self, episodes: list[Any], moods: set[int] | None = None) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        from policy.flow.evaluate import windows
+
+        ws, ys = [], []
+        for e in episodes:
+            if moods is not None and e.mood not in moods:
+                continue
+            w = windows(self.scale(e.actions), self.settings.window, self.settings.stride)
+            ws.append(w)
+            ys.append(np.full(len(w), e.mood))
+        if not ws:
+            return np.empty((0, self.settings.window, 38)), np.empty(0, dtype=np.int64)
+        return np.concatenate(ws), np.concatenate(ys)
+
+    def run(self, description: RobotDescription, policy: Any, progress: Any = None) -> tuple[dict[str, Any], list[Rollout]]:
+        """Roll out every mood ``rollouts`` times and compute the metrics."""
+        from policy.dataset.features import MOODS
+        from policy.flow.evaluate import boundary_jump, confusion_matrix, coverage, diversity, mean_jerk, per_class_accuracy, windows
+
+        s = self.settings
+        rolls: list[Rollout] = []
+        for mood in s.moods:
+            for i in range(s.rollouts):
+                rolls.append(rollout(description, policy, mood, s.seconds, s.seed + 1000 * i, mouse_seed=s.mouse_seed, rate_hz=s.rate_hz, blend=s.blend, lead=s.lead))
+                if progress:
+                    progress(f"roll-out {mood} #{i}")
+        true, pred, pred_p = [], [], []
+        per_mood: dict[str, Any] = {}
+        jerks, bj_b, bj_w = [], [], []
+        for mood in s.moods:
+            mine = [r for r in rolls if r.mood == mood]
+            normed = [self.scale(r.actions) for r in mine]
+            rw = np.concatenate([windows(a, s.window, s.stride) for a in normed])
+            p = self.classifier.predict(rw)
+            pp = self.posture_classifier.predict(rw)
+            true += [MOODS.index(mood)] * len(p)
+            pred += list(p)
+            pred_p += list(pp)
+            jk = [mean_jerk(a, DT) for a in normed]
+            bjs = [boundary_jump(a, r.boundaries) for a, r in zip(normed, mine)]
+            jerks += jk
+            bj_b += [b.boundary for b in bjs]
+            bj_w += [b.within for b in bjs]
+            mi = {MOODS.index(mood)}
+            held_w, _ = self._windows(self.demos.held_out, mi)
+            train_w, _ = self._windows(self.demos.train, mi)
+            per_mood[mood] = {
+                "accuracy": float(np.mean(p == MOODS.index(mood))),
+                "posture_accuracy": float(np.mean(pp == MOODS.index(mood))),
+                "diversity": _f(diversity(normed)),
+                "coverage": _f(coverage(held_w, rw)) if len(held_w) else None,
+                "coverage_by_train_demos": _f(coverage(held_w, train_w)) if len(held_w) else None,
+                "jerk": _f(np.mean(jk)),
+                "boundary_step": _f(np.nanmean([b.boundary for b in bjs])),
+                "within_step": _f(np.nanmean([b.within for b in bjs])),
+            }
+        c = confusion_matrix(true, pred, len(MOODS))
+        acc = per_class_accuracy(c)
+        cp = confusion_matrix(true, pred_p, len(MOODS))
+        acc_p = per_class_accuracy(cp)
+        demo_jerk = [mean_jerk(self.scale(e.actions), DT) for e in self.demos.held_out or self.demos.train]
+        metrics = {
+            "rollouts_per_mood": s.rollouts,
+            "seconds": s.seconds,
+            "windows": int(c.sum()),
+            "accuracy": float(np.trace(c) / max(1, c.sum())),
+            "chance": 1.0 / len(MOODS),
+            "per_mood_accuracy": {m: _f(acc[MOODS.index(m)]) for m in s.moods},
+            "confusion": {"labels": list(MOODS), "rows_true_cols_predicted": c.tolist()},
+            "posture_accuracy": float(np.trace(cp) / max(1, cp.sum())),
+            "per_mood_posture_accuracy": {m: _f(acc_p[MOODS.index(m)]) for m in s.moods},
+            "posture_confusion": {"labels": list(MOODS), "rows_true_cols_predicted": cp.tolist()},
+            "diversity": _f(np.nanmean([v["diversity"] if v["diversity"] is not None else np.nan for v in per_mood.values()])) if s.rollouts > 1 else None,
+            "coverage": _nanmean([v["coverage"] for v in per_mood.values()]),
+            "coverage_by_train_demos": _nanmean([v["coverage_by_train_demos"] for v in per_mood.values()]),
+            "jerk": _f(np.mean(jerks)),
+            "demo_jerk": _f(np.mean(demo_jerk)),
+            "boundary_step": _f(np.nanmean(bj_b)),
+            "within_step": _f(np.nanmean(bj_w)),
+            "boundary_ratio": _f(np.nanmean(bj_b) / np.nanmean(bj_w)),
+            "per_mood": per_mood,
+        }
+        return metrics, rolls
+
+
+def _f(x: Any) -> float | None:
+    x = float(x)
+    return None if math.isnan(x) else x
+
+
+def _nanmean(xs: list[Any]) -> float | None:
+    v = [x for x in xs if x is not None]
+    return float(np.mean(v)) if v else None
+
+
+def _fmt(x: Any, p: int = 3) -> str:
+    return "n/a" if x is None else f"{x:.{p}f}"
+
+
+# -- reports ----------------------------------------------------------------------------------------
+
+
+def _report_single(m: dict[str, Any], demos: dict[str, Any], checkpoint: str, source: str, s: EvalSettings) -> str:
+    lines = [
+        "# teleop-rt evaluate", "",
+        f"* checkpoint: `{checkpoint}`",
+        f"* demonstrations: {source}",
+        f"* roll-outs: {s.rollouts} per mood x {s.seconds:g} s, lock-step stand-in, loop {s.rate_hz:g} Hz, same mouse path (seed {s.mouse_seed}), noise seeds {s.seed} + 1000 i",
+        f"* windows: {s.window} steps ({s.window / FPS:g} s), stride {s.stride}; units: demonstrations' action std",
+        "",
+        "## Recognisability (classifier trained on demonstration windows only)", "",
+        "Two classifiers (logistic regression): *full* = per-window mean / std / range of every action dimension and of its "
+        "velocity (posture and dynamics); *posture* = per-window means only (blind to step-to-step jitter).", "",
+        f"Held-out demonstrations: full {_fmt(demos.get('held_out_accuracy'))}, posture {_fmt(demos.get('held_out_posture_accuracy'))} "
+        f"({demos.get('held_out_windows', 0)} windows). Roll-outs: full **{_fmt(m['accuracy'])}**, posture **{_fmt(m['posture_accuracy'])}** "
+        f"over {m['windows']} windows (chance {m['chance']:.3f}).", "",
+        "| mood | accuracy (full) | accuracy (posture) | diversity | coverage (roll-outs) | coverage (train demos) | jerk | boundary step | within step |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for mood, v in m["per_mood"].items():
+        lines.append(
+            f"| {mood} | {_fmt(v['accuracy'])} | {_fmt(v['posture_accuracy'])} | {_fmt(v['diversity'])} | {_fmt(v['coverage'])} | {_fmt(v['coverage_by_train_demos'])} | "
+            f"{_fmt(v['jerk'], 1)} | {_fmt(v['boundary_step'])} | {_fmt(v['within_step'])} |"
+        )
+    labels = m["confusion"]["labels"]
+    for title, key in (("full", "confusion"), ("posture", "posture_confusion")):
+        lines += ["", f"Confusion, {title} classifier (rows: conditioned mood, columns: classified as):", "", "| | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
+        for lab, row in zip(labels, m[key]["rows_true_cols_predicted"]):
+            if sum(row):
+                lines.append(f"| {lab} | " + " | ".join(str(x) for x in row) + " |")
+    lines += [
+        "", "## Diversity, coverage, smoothness", "",
+        f"* diversity (mean pairwise RMS distance, same mood and condition): {_fmt(m['diversity'])}",
+        f"* coverage (held-out demo window -> nearest roll-out window, RMS): {_fmt(m['coverage'])} (nearest training-demo window: {_fmt(m['coverage_by_train_demos'])})",
+        f"* mean jerk: {_fmt(m['jerk'], 1)} std/s^3 (held-out demonstrations: {_fmt(m['demo_jerk'], 1)})",
+        f"* chunk boundary step {_fmt(m['boundary_step'])} vs within-chunk step {_fmt(m['within_step'])}: ratio **{_fmt(m['boundary_ratio'], 2)}**",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+STUDY_COLUMNS = ("accuracy", "posture_accuracy", "diversity", "coverage", "jerk", "boundary_ratio")
+
+
+def study_table(rows: list[dict[str, Any]]) -> str:
+    head = "| history | horizon | steps | final loss | " + " | ".join(STUDY_COLUMNS) + " |"
+    out = [head, "|---" * (4 + len(STUDY_COLUMNS)) + "|"]
+    for r in rows:
+        m = r["metrics"]
+        out.append(f"| {r['history']} | {r['horizon']} | {r['steps']} | {_fmt(r['final_loss'])} | " + " | ".join(_fmt(m[c], 1 if c == "jerk" else 3) for c in STUDY_COLUMNS) + " |")
+    return "\n".join(out)
+
+
+def study_plot(rows: list[dict[str, Any]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(STUDY_COLUMNS), figsize=(4 * len(STUDY_COLUMNS), 3.4))
+    for ax, col in zip(axes, STUDY_COLUMNS):
+        for tp in sorted({r["horizon"] for r in rows}):
+            xs = [r["history"] for r in rows if r["horizon"] == tp]
+            ys = [np.nan if r["metrics"][col] is None else r["metrics"][col] for r in rows if r["horizon"] == tp]
+            ax.plot(range(len(xs)), ys, "o-", label=f"Tp={tp}")
+            ax.set_xticks(range(len(xs)), [str(x) for x in xs])
+        if col.endswith("accuracy"):
+            ax.axhline(1 / 7, color="grey", ls="--", lw=1, label="chance")
+        ax.set_xlabel("history H")
+        ax.set_title(col)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# -- command ----------------------------------------------------------------------------------------
+
+
+def _positive_int(s: str) -> int:
+    v = int(s)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (got {s})")
+    return v
+
+
+def _positive_float(s: str) -> float:
+    v = float(s)
+    if not v > 0 or not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"must be a positive number (got {s})")
+    return v
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    import torch
+
+    from kinematics.description import load_description
+    from policy.dataset.features import MOODS
+    from policy.flow.errors import PolicyError
+    from policy.flow.inference import ChunkPolicy
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    settings = EvalSettings(
+        moods=tuple(args.moods), rollouts=args.rollouts, seconds=args.seconds, seed=args.seed, mouse_seed=args.mouse_seed,
+        window=args.window, stride=args.stride, rate_hz=args.rate,
+    )
+    t0 = time.monotonic()
+    log = (lambda msg: print(msg, file=sys.stderr)) if args.verbose else None
+    desc = load_description()
+    with tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp:
+        try:
+            demos = load_demonstrations(args.dataset, Path(tmp))
+            ev = Evaluator(demos, settings)
+            if not args.study:
+                from policy.flow.bundle import bundled_checkpoint
+
+                ckpt = args.checkpoint or bundled_checkpoint()
+                policy = ChunkPolicy.load(ckpt, threads=args.threads)
+                metrics, _ = ev.run(desc, policy, log)
+                result = {"checkpoint": str(ckpt), "demonstrations": demos.source, "demo_classifier": ev.demo_metrics, "rollouts": metrics, "seconds_wall": round(time.monotonic() - t0, 1)}
+                (out / "report.md").write_text(_report_single(metrics, ev.demo_metrics, str(ckpt), demos.source, settings))
+            else:
+                rows = run_study(ev, desc, args.histories, args.horizons, args.steps, out / "study", args.threads, log)
+                table = study_table(rows)
+                study_plot(rows, out / "study.png")
+                result = {"study": rows, "demonstrations": demos.source, "demo_classifier": ev.demo_metrics, "seconds_wall": round(time.monotonic() - t0, 1)}
+                (out / "report.md").write_text(
+                    "# teleop-rt evaluate --study\n\n"
+                    f"* demonstrations: {demos.source}; models trained on {'the training episodes' if demos.root_is_train_only else 'all episodes (held-out ones included)'}, {args.steps} steps each (lr 1e-3, batch 256)\n"
+                    f"* roll-outs: {settings.rollouts} per mood x {settings.seconds:g} s; classifier on held-out demos: {_fmt(ev.demo_metrics.get('held_out_accuracy'))}\n"
+                    f"* accuracy: classifier (trained on demonstrations) on roll-out windows, chance {1 / len(MOODS):.3f}; diversity / coverage / jerk in demo std units; boundary_ratio = boundary / within-chunk step\n\n"
+                    f"{table}\n\n![study](study.png)\n"
+                )
+        except (PolicyError, FileNotFoundError) as exc:
+            print(f"teleop-rt: error: {exc}", file=sys.stderr)
+            return 2
+    (out / "metrics.json").write_text(json.dumps(result, indent=2, allow_nan=False))
+    print(f"{out / 'report.md'}: written ({result['seconds_wall']} s)")
+    if not args.study:
+        m = result["rollouts"]
+        print(f"roll-out accuracy {m['accuracy']:.3f} full / {m['posture_accuracy']:.3f} posture (chance {m['chance']:.3f}), diversity {_fmt(m['diversity'])}, jerk {_fmt(m['jerk'], 1)}, boundary ratio {_fmt(m['boundary_ratio'], 2)}")
+    return 0
+
+
+def run_study(ev: Evaluator, description: RobotDescription, histories: list[int], horizons: list[int], steps: int, workdir: Path, threads: int | None, progress: Any = None) -> list[dict[str, Any]]:
+    """Train and evaluate one small model per (history, horizon)."""
+    from policy.flow.inference import ChunkPolicy
+    from policy.flow.matching import PolicyConfig
+    from policy.flow.train import TrainConfig, train
+
+    # Trains on ev.demos.root: the training episodes only for the synthetic default; a --dataset's held-out episodes
+    # are included (reported as such).
+    rows = []
+    for tp in horizons:
+        for h in histories:
+            cfg = TrainConfig(
+                dataset=str(ev.demos.root), out_dir=str(workdir / f"h{h}_tp{tp}"), policy=PolicyConfig(history=h, horizon=tp),
+                epochs=10_000, max_steps=steps, lr=1e-3, warmup_steps=max(1, min(100, steps // 10)), val_every=10_000,
+                checkpoint_every=10_000, threads=threads,
+            )
+            r = train(cfg)
+            metrics, _ = ev.run(description, ChunkPolicy.load(r.checkpoint, threads=threads), progress)
+            rows.append({"history": h, "horizon": tp, "steps": r.steps, "final_loss": r.train_losses[-1], "train_s": round(r.seconds, 1), "metrics": metrics})
+            if progress:
+                progress(f"study H={h} Tp={tp}: accuracy {metrics['accuracy']:.3f}")
+    return rows
+
+
+def register(sub: Any) -> None:
+    """Add ``evaluate`` to the ``teleop-rt`` subcommands."""
+    from policy.dataset.features import MOODS
+
+    e = sub.add_parser("evaluate", help="closed-loop roll-outs of the expression policy on the stand-in: recognisability, diversity, coverage, smoothness")
+    e.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder: report.md, metrics.json (default out/evaluate)")
+    e.add_argument("--checkpoint", type=Path, default=None, help="policy checkpoint (default: the bundled one; not with --study)")
+    e.add_argument("--dataset", type=Path, default=None, help="demonstrations (LeRobot dataset; default: the synthetic demonstrator's, seed 0)")
+    e.add_argument("--rollouts", type=_positive_int, default=3, help="roll-outs per mood (default 3)")
+    e.add_argument("--seconds", type=_positive_float, default=10.0, help="length of each roll-out (default 10)")
+    e.add_argument("--moods", nargs="+", default=list(MOODS), help="moods to roll out (default all seven)")
+    e.add_argument("--seed", type=int, default=0, help="noise seed of the first roll-out (the i-th: seed + 1000 i)")
+    e.add_argument("--mouse-seed", type=int, default=0, help="the stand-in mouse's path (the shared condition)")
+    e.add_argument("--window", type=int, default=20, help="classifier / coverage window in 10 Hz steps (default 20 = 2 s)")
+    e.add_argument("--stride", type=_positive_int, default=5, help="window stride in steps (default 5)")
+    e.add_argument("--rate", type=_positive_float, default=120.0, help="control loop rate of the roll-outs (default 120 Hz)")
+    e.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads (default 1)")
+    e.add_argument("--study", action="store_true", help="train and evaluate the history x horizon grid instead of one checkpoint")
+    e.add_argument("--steps", type=_positive_int, default=None, help="with --study: training steps per model (default 300)")
+    e.add_argument("--histories", type=int, nargs="+", default=list(STUDY_HISTORIES), help="with --study: histories (default 1 2 4 16)")
+    e.add_argument("--horizons", type=int, nargs="+", default=list(STUDY_HORIZONS), help="with --study: horizons Tp (default 16 32)")
+    e.add_argument("-v", "--verbose", action="store_true", help="progress on stderr")
+    e.set_defaults(func=_run, _evaluate_parser=e)
+
+
+def _run(args: argparse.Namespace) -> int:
+    validate(args)
+    return _cmd_evaluate(args)
+
+
+def validate(args: argparse.Namespace) -> None:
+    """Cross-flag checks (argparse errors, exit 2)."""
+    from policy.dataset.features import MOODS
+
+    p: argparse.ArgumentParser = args._evaluate_parser
+    bad = [m for m in args.moods if m.strip().lower() not in MOODS]
+    if bad:
+        p.error(f"--moods must be among {', '.join(MOODS)} (got {', '.join(bad)})")
+    args.moods = list(dict.fromkeys(m.strip().lower() for m in args.moods))
+    if args.window < 2:
+        p.error(f"--window must be >= 2 steps (got {args.window})")
+    if round(args.seconds * FPS) < args.window:
+        p.error(f"--seconds {args.seconds:g} gives {round(args.seconds * FPS)} steps, fewer than --window {args.window}")
+    if args.study:
+        if args.checkpoint is not None:
+            p.error("--checkpoint cannot be used with --study (the study trains its own models)")
+        if args.steps is None:
+            args.steps = 300
+        if any(h < 1 for h in args.histories) or any(t not in (16, 32) for t in args.horizons):
+            p.error("--histories must be >= 1 and --horizons 16 or 32")
+    else:
+        if args.steps is not None or args.histories != list(STUDY_HISTORIES) or args.horizons != list(STUDY_HORIZONS):
+            p.error("--steps, --histories and --horizons need --study")
+        if args.checkpoint is not None and not args.checkpoint.exists():
+            p.error(f"--checkpoint {args.checkpoint}: no such file")
+    if args.dataset is not None and not args.dataset.exists():
+        p.error(f"--dataset {args.dataset}: no such folder")

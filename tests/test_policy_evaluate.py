@@ -1,0 +1,186 @@
+"""`teleop-rt evaluate`: metrics on known arrays, the demonstration-trained mood classifier, roll-outs of the bundled checkpoint (issue #7)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from kinematics.description import RobotDescription  # noqa: E402
+from policy.dataset.features import MOODS  # noqa: E402
+from policy.flow.bundle import bundled_checkpoint  # noqa: E402
+from policy.flow.evaluate import (  # noqa: E402
+    ActionScale,
+    MoodClassifier,
+    boundary_jump,
+    confusion_matrix,
+    coverage,
+    diversity,
+    mean_jerk,
+    per_class_accuracy,
+    window_features,
+    windows,
+)
+from policy.flow.inference import ChunkPolicy  # noqa: E402
+from teleop_rt.evaluate import EvalSettings, Evaluator, load_demonstrations, rollout, run_study, study_plot, study_table  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    return load_demonstrations(None, tmp_path_factory.mktemp("demos"))
+
+
+@pytest.fixture(scope="module")
+def policy() -> ChunkPolicy:
+    return ChunkPolicy.load(bundled_checkpoint())
+
+
+# -- metrics with known answers ---------------------------------------------------------------------
+
+
+def test_jerk_of_a_cubic_is_its_third_derivative() -> None:
+    dt = 0.1
+    t = np.arange(50) * dt
+    a = np.stack([2.0 * t**3 - t, -0.5 * t**3 + 4 * t**2], axis=1)  # d3/dt3: 12 and -3
+    assert mean_jerk(a, dt) == pytest.approx((12 + 3) / 2, rel=1e-6)
+    assert mean_jerk(np.stack([t, t**2], axis=1), dt) == pytest.approx(0.0, abs=1e-6)
+    assert np.isnan(mean_jerk(a[:3], dt))
+
+
+def test_boundary_ratio_of_a_constructed_sequence() -> None:
+    # Steps of 0.1 within chunks, 0.5 at the first step of each new chunk (every 8 steps).
+    steps = np.full(39, 0.1)
+    boundaries = [8, 16, 24, 32]
+    for k in boundaries:
+        steps[k - 1] = 0.5
+    a = np.concatenate([[0.0], np.cumsum(steps)])[:, None] * np.ones((1, 3))
+    bj = boundary_jump(a, boundaries)
+    assert bj.n_boundaries == 4
+    assert bj.boundary == pytest.approx(0.5) and bj.within == pytest.approx(0.1) and bj.ratio == pytest.approx(5.0)
+    assert boundary_jump(a, []).n_boundaries == 0 and np.isnan(boundary_jump(a, []).ratio)
+
+
+def test_diversity_and_coverage() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(30, 4))
+    assert diversity([x, x.copy(), x.copy()]) == pytest.approx(0.0, abs=1e-6)
+    assert diversity([x, x + 1.0]) == pytest.approx(1.0)  # RMS distance of a constant offset of 1
+    assert np.isnan(diversity([x]))
+    w = windows(x, 10, 5)
+    assert w.shape == (5, 10, 4)
+    assert coverage(w, w) == pytest.approx(0.0, abs=1e-6)
+    assert coverage(w, w + 2.0) == pytest.approx(2.0)
+    assert coverage(w, np.concatenate([w + 2.0, w[:2]])) < 2.0
+
+
+def test_confusion_and_scale() -> None:
+    c = confusion_matrix([0, 0, 1, 1, 2], [0, 1, 1, 1, 0], 4)
+    assert c.tolist() == [[1, 1, 0, 0], [0, 2, 0, 0], [1, 0, 0, 0], [0, 0, 0, 0]]
+    acc = per_class_accuracy(c)
+    assert acc[:3].tolist() == [0.5, 1.0, 0.0] and np.isnan(acc[3])
+    s = ActionScale.fit([np.array([[0.0, 1.0], [2.0, 1.0]])])
+    assert s.mean.tolist() == [1.0, 1.0] and s.std.tolist() == [1.0, 0.01]
+    assert window_features(np.zeros((2, 5, 3))).shape == (2, 18) and window_features(np.zeros((2, 5, 3)), "posture").shape == (2, 3)
+
+
+# -- the classifier, trained on demonstrations ----------------------------------------------------------
+
+
+def test_classifier_recognises_held_out_synthetic_demonstrations(demos) -> None:  # type: ignore[no-untyped-def]
+    scale = ActionScale.fit([e.actions for e in demos.train])
+
+    def data(eps):  # type: ignore[no-untyped-def]
+        ws = [windows(scale(e.actions), 20, 5) for e in eps]
+        return np.concatenate(ws), np.concatenate([np.full(len(w), e.mood) for w, e in zip(ws, eps)])
+
+    w, y = data(demos.train)
+    hw, hy = data(demos.held_out)  # other episodes (seed 1), never seen by the classifier
+    assert set(hy.tolist()) == set(range(7))
+    for kind in ("full", "posture"):
+        acc = per_class_accuracy(confusion_matrix(hy, MoodClassifier(7, kind).fit(w, y).predict(hw), 7))
+        assert acc.min() > 0.6, (kind, acc)  # chance: 1/7 = 14 %
+        assert acc.mean() > 0.9, (kind, acc)
+
+
+# -- roll-outs of the bundled checkpoint on the stand-in ------------------------------------------------
+
+
+def test_rollout_records_actions_and_chunk_boundaries(description: RobotDescription, policy: ChunkPolicy) -> None:
+    r = rollout(description, policy, "curious", 3.0, seed=0)
+    assert r.actions.shape == (30, 38) and np.all(np.isfinite(r.actions))
+    assert r.boundaries == [8, 16, 24]  # lock-step: Ta = 8 executed steps per chunk
+    again = rollout(description, policy, "curious", 3.0, seed=0)
+    assert np.allclose(r.actions, again.actions)  # same seed, same condition: same roll-out (diversity means something)
+    other = rollout(description, policy, "curious", 3.0, seed=1000)
+    assert diversity([r.actions, again.actions]) == pytest.approx(0.0, abs=1e-9)
+    assert diversity([r.actions, other.actions]) > 0.01
+
+
+def test_bundled_checkpoint_rollouts_metrics(description: RobotDescription, policy: ChunkPolicy, demos) -> None:  # type: ignore[no-untyped-def]
+    ev = Evaluator(demos, EvalSettings(moods=MOODS, rollouts=1, seconds=5.0))
+    m, rolls = ev.run(description, policy)
+    assert len(rolls) == 7 and m["windows"] == 7 * 7
+    for key in ("accuracy", "posture_accuracy", "coverage", "jerk", "boundary_step", "within_step", "boundary_ratio"):
+        assert np.isfinite(m[key]), key
+    assert sum(map(sum, m["confusion"]["rows_true_cols_predicted"])) == 49
+    # Measured: the bundled (undertrained) model's samples jitter ~60x more than the demonstrations (jerk), so the full
+    # classifier (which sees velocities) calls nearly everything "happy" (~ chance); the posture classifier (window
+    # means) recognises the conditioned mood clearly above chance (0.35 here, 0.38 with 3 x 10 s roll-outs).
+    assert m["posture_accuracy"] > 2 * m["chance"]
+    assert m["jerk"] > m["demo_jerk"]  # honest: the roll-outs are much rougher than the demonstrations
+    assert m["coverage"] > m["coverage_by_train_demos"]  # ... and cover the held-out demos worse than the training demos do
+
+
+def test_study_trains_and_tabulates(tmp_path: Path, description: RobotDescription, demos) -> None:  # type: ignore[no-untyped-def]
+    ev = Evaluator(demos, EvalSettings(moods=("happy", "sad"), rollouts=2, seconds=2.0))
+    rows = run_study(ev, description, [1], [16, 32], 2, tmp_path / "study", 1)
+    assert [(r["history"], r["horizon"], r["steps"]) for r in rows] == [(1, 16, 2), (1, 32, 2)]
+    table = study_table(rows)
+    assert table.count("\n") == 3 and "| 1 | 32 | 2 |" in table
+    study_plot(rows, tmp_path / "study.png")
+    assert (tmp_path / "study.png").read_bytes()[:4] == b"\x89PNG"
+
+
+# -- the command --------------------------------------------------------------------------------------
+
+
+def test_evaluate_command(tmp_path: Path) -> None:
+    out = tmp_path / "ev"
+    proc = subprocess.run(
+        [sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(out), "--rollouts", "1", "--seconds", "3"], capture_output=True, text=True, timeout=180
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "Recognisability" in (out / "report.md").read_text()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["demo_classifier"]["held_out_accuracy"] > 0.9 and set(m["rollouts"]["per_mood"]) == set(MOODS)
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--rollouts", "0"], "must be >= 1"),
+        (["--seconds", "1"], "fewer than --window"),
+        (["--moods", "joyful"], "--moods must be among"),
+        (["--steps", "5"], "need --study"),
+        (["--study", "--checkpoint", "x.pt"], "cannot be used with --study"),
+        (["--study", "--horizons", "24"], "--horizons 16 or 32"),
+    ],
+)
+def test_evaluate_flags_are_validated(tmp_path: Path, flags: list[str], message: str) -> None:
+    proc = subprocess.run([sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(tmp_path), *flags], capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-1500:]
