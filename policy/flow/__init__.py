@@ -1,6 +1,7 @@
 """The flow-matching expression policy (issue #7); see ``docs/policy.md``.
 
 * :mod:`policy.flow.model`: the FiLM-conditioned 1D temporal U-Net (velocity field).
+* :mod:`policy.flow.transformer`: the alternative adaLN-conditioned transformer backbone (``PolicyConfig.backbone``).
 * :mod:`policy.flow.matching`: flow-matching loss, Euler sampling, :class:`FlowPolicy` (net + normalisation).
 * :mod:`policy.flow.data`: observation / action layouts (6D rotations), training windows from a LeRobot dataset.
 * :mod:`policy.flow.train`: :func:`train` (AdamW, warm-up + cosine, EMA, validation, resumable checkpoints).

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from policy.flow.config import REFERENCE_UNET, UNetConfig
+from policy.flow.config import BACKBONES, REFERENCE_UNET, TransformerConfig, UNetConfig
 
 BUDGET_MS = 10.0  # DESIGN.md: one chunk, Tp=32, 10 Euler steps, on CPU
 
@@ -24,7 +24,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from policy.flow.train import TrainConfig, train
 
     unet = UNetConfig(down_dims=tuple(args.down_dims), kernel_size=args.kernel)
-    pc = PolicyConfig(history=args.history, horizon=args.horizon, n_action_steps=args.action_steps, unet=unet)
+    tf = TransformerConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads, dropout=args.dropout)
+    pc = PolicyConfig(
+        history=args.history, horizon=args.horizon, n_action_steps=args.action_steps, unet=unet, backbone=args.backbone,
+        transformer=tf if args.backbone == "transformer" else None,
+    )
     cfg = TrainConfig(
         dataset=str(args.dataset), out_dir=str(args.out), policy=pc, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         seed=args.seed, max_steps=args.max_steps, threads=args.threads, resume=args.resume, val_every=args.val_every,
@@ -39,14 +43,25 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def time_chunks(unet: UNetConfig, horizon: int, steps: int, repeats: int, history: int = 2, threads: int = 1) -> list[float]:
-    """Milliseconds per chunk (B=1) of a freshly initialised policy of this size (weights do not change the cost)."""
+def _policy_config(net: UNetConfig | TransformerConfig, **kw: Any) -> Any:
+    from policy.flow.matching import PolicyConfig
+
+    if isinstance(net, TransformerConfig):
+        return PolicyConfig(backbone="transformer", transformer=net, **kw)
+    return PolicyConfig(unet=net, **kw)
+
+
+def time_chunks(unet: UNetConfig | TransformerConfig, horizon: int, steps: int, repeats: int, history: int = 2, threads: int = 1) -> list[float]:
+    """Milliseconds per chunk (B=1) of a freshly initialised policy of this size (weights do not change the cost).
+
+    ``unet``: the network's sizes; a :class:`TransformerConfig` times the transformer backbone.
+    """
     import torch
 
-    from policy.flow.matching import FlowPolicy, PolicyConfig
+    from policy.flow.matching import FlowPolicy
 
     torch.set_num_threads(threads)
-    policy = FlowPolicy(PolicyConfig(history=history, horizon=horizon, n_action_steps=min(8, horizon), steps=steps, unet=unet)).eval()
+    policy = FlowPolicy(_policy_config(unet, history=history, horizon=horizon, n_action_steps=min(8, horizon), steps=steps)).eval()
     mood = torch.tensor([0])
     obs = torch.randn(1, history, policy.config.obs_dim)
     gen = torch.Generator().manual_seed(0)
@@ -61,8 +76,10 @@ def time_chunks(unet: UNetConfig, horizon: int, steps: int, repeats: int, histor
     return out
 
 
-def measure_policy(repeats: int = 50, reference_repeats: int = 5, threads: int = 1, unet: UNetConfig | None = None) -> Any:
-    """The ``measure policy`` report: our network at Tp 16/32 x 1/2/5/10 steps, the reference network at Tp 32 / 10 steps."""
+def measure_policy(
+    repeats: int = 50, reference_repeats: int = 5, threads: int = 1, unet: UNetConfig | None = None, transformer: TransformerConfig | None = None
+) -> Any:
+    """The ``measure policy`` report: our U-Net at Tp 16/32 x 1/2/5/10 steps, the transformer backbone and the reference network at Tp 32 / 10 steps."""
     from teleop_rt.measure.report import Figure, StageReport
 
     import torch
@@ -73,22 +90,30 @@ def measure_policy(repeats: int = 50, reference_repeats: int = 5, threads: int =
     for horizon in (16, 32):
         for steps in (1, 2, 5, 10):
             report.figures[f"chunk_tp{horizon}_steps{steps}"] = Figure.of(time_chunks(ours, horizon, steps, repeats, threads=threads), "ms")
+    tf = transformer or TransformerConfig()
+    report.figures["transformer_chunk_tp32_steps10"] = Figure.of(time_chunks(tf, 32, 10, repeats, threads=threads), "ms")
     report.baselines["reference_chunk_tp32_steps10"] = Figure.of(time_chunks(ref, 32, 10, reference_repeats, threads=threads), "ms")
     report.add_ratio("chunk_tp32_steps10", "reference_chunk_tp32_steps10")
     report.add_budget("chunk_tp32_steps10", "median", BUDGET_MS)
     report.add_budget("chunk_tp32_steps10", "p99", BUDGET_MS)
-    from policy.flow.matching import FlowPolicy, PolicyConfig
+    from policy.flow.matching import FlowPolicy
 
-    n_ours = FlowPolicy(PolicyConfig(unet=ours)).net.n_params()
-    n_ref = FlowPolicy(PolicyConfig(unet=ref)).net.n_params()
+    n_ours = FlowPolicy(_policy_config(ours)).net.n_params()
+    n_tf = FlowPolicy(_policy_config(tf)).net.n_params()
+    n_ref = FlowPolicy(_policy_config(ref)).net.n_params()
     report.notes.append(f"ours: down_dims {ours.down_dims}, kernel {ours.kernel_size}, {n_ours / 1e6:.2f} M params; reference: down_dims {ref.down_dims}, {n_ref / 1e6:.1f} M params")
+    report.notes.append(
+        f"transformer: d_model {tf.d_model}, {tf.n_layers} layers, {tf.n_heads} heads, {n_tf / 1e6:.2f} M params (adaLN modulation of all steps precomputed); "
+        f"median transformer / U-Net at Tp 32, 10 steps: {report.figures['transformer_chunk_tp32_steps10'].median / report.figures['chunk_tp32_steps10'].median:.2f}"
+    )
     report.notes.append(f"batch 1, history 2, torch {torch.__version__}, {threads} CPU thread(s), FiLM of all steps precomputed")
     return report
 
 
 def _cmd_measure(args: argparse.Namespace) -> int:
     unet = UNetConfig(down_dims=tuple(args.down_dims), kernel_size=args.kernel)
-    report = measure_policy(args.repeats, args.reference_repeats, args.threads, unet)
+    tf = TransformerConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads)
+    report = measure_policy(args.repeats, args.reference_repeats, args.threads, unet, tf)
     report.print()
     if args.json:
         report.write_json(args.json)
@@ -98,6 +123,7 @@ def _cmd_measure(args: argparse.Namespace) -> int:
 def register(subparsers: Any, measure_stages: Any | None = None) -> None:
     """Add ``train`` to the ``teleop-rt`` subcommands and ``policy`` to its ``measure`` stages."""
     d = UNetConfig()
+    dt = TransformerConfig()
     t = subparsers.add_parser("train", help="train the flow-matching expression policy on a LeRobot dataset")
     t.add_argument("dataset", type=Path)
     t.add_argument("--out", type=Path, required=True, help="checkpoint folder (last.pt)")
@@ -111,17 +137,25 @@ def register(subparsers: Any, measure_stages: Any | None = None) -> None:
     t.add_argument("--val-every", type=int, default=10)
     t.add_argument("--down-dims", type=int, nargs="+", default=list(d.down_dims))
     t.add_argument("--kernel", type=int, default=d.kernel_size)
+    t.add_argument("--backbone", default="unet", choices=list(BACKBONES), help="velocity network (default unet)")
+    t.add_argument("--d-model", type=int, default=dt.d_model, help="transformer token width")
+    t.add_argument("--layers", type=int, default=dt.n_layers, help="transformer blocks")
+    t.add_argument("--heads", type=int, default=dt.n_heads, help="transformer attention heads")
+    t.add_argument("--dropout", type=float, default=dt.dropout, help="transformer dropout")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=None)
     t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     t.set_defaults(func=_cmd_train)
     if measure_stages is not None:
-        m = measure_stages.add_parser("policy", help="time per action chunk on CPU (Tp 16/32 x 1/2/5/10 Euler steps) vs. the reference-size U-Net")
+        m = measure_stages.add_parser("policy", help="time per action chunk on CPU (Tp 16/32 x 1/2/5/10 Euler steps), the transformer backbone and the reference-size U-Net")
         m.add_argument("--repeats", type=int, default=50)
         m.add_argument("--reference-repeats", type=int, default=5)
         m.add_argument("--threads", type=int, default=1)
         m.add_argument("--down-dims", type=int, nargs="+", default=list(d.down_dims))
         m.add_argument("--kernel", type=int, default=d.kernel_size)
+        m.add_argument("--d-model", type=int, default=dt.d_model, help="transformer token width")
+        m.add_argument("--layers", type=int, default=dt.n_layers, help="transformer blocks")
+        m.add_argument("--heads", type=int, default=dt.n_heads, help="transformer attention heads")
         m.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
         m.set_defaults(func=_cmd_measure)
 

@@ -22,6 +22,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from policy.flow.config import BACKBONES, TransformerConfig
 from policy.flow.model import ConditionalUnet1D, UNetConfig
 
 #: Smallest std used for standardising (units of the dimension: m, 6D component, eye parameter).
@@ -39,7 +40,13 @@ class PolicyConfig:
         n_action_steps: Ta, steps of a chunk executed before re-planning.
         steps: Euler steps per chunk at inference.
         obs_dim / action_dim: per-frame sizes (policy.flow.data's layouts).
-        unet: network sizes (``action_dim`` / ``cond_dim`` are derived and filled here).
+        unet: U-Net sizes (``action_dim`` / ``cond_dim`` are derived and filled here).
+        backbone: the velocity network, ``"unet"`` (:class:`ConditionalUnet1D`, default) or
+            ``"transformer"`` (:class:`policy.flow.transformer.ConditionalTransformer1D`).
+        transformer: transformer sizes (``action_dim`` / ``cond_dim`` derived and filled; only with that backbone).
+
+    ``as_dict`` of a U-Net config has no ``backbone`` / ``transformer`` keys (the same dict as before the
+    transformer existed, so older checkpoints resume); ``from_dict`` without ``backbone`` means the U-Net.
     """
 
     history: int = 2
@@ -49,8 +56,12 @@ class PolicyConfig:
     obs_dim: int = 33
     action_dim: int = 38
     unet: UNetConfig | None = field(default=None)
+    backbone: str = "unet"
+    transformer: TransformerConfig | None = field(default=None)
 
     def __post_init__(self) -> None:
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {', '.join(BACKBONES)} (got {self.backbone!r})")
         if self.history < 1 or self.horizon < 1 or self.steps < 1:
             raise ValueError(f"history, horizon and steps must be >= 1 (got {self.history}, {self.horizon}, {self.steps})")
         if not 1 <= self.n_action_steps <= self.horizon:
@@ -59,6 +70,15 @@ class PolicyConfig:
         base.update(action_dim=self.action_dim, cond_dim=self.cond_dim)
         unet = UNetConfig.from_dict(base) if "down_dims" in base else UNetConfig(**base)
         object.__setattr__(self, "unet", unet)
+        if self.backbone == "transformer":
+            tbase = self.transformer.as_dict() if self.transformer is not None else {}
+            tbase.update(action_dim=self.action_dim, cond_dim=self.cond_dim)
+            tf = TransformerConfig.from_dict(tbase)
+            object.__setattr__(self, "transformer", tf)
+            if self.horizon > tf.max_len:
+                raise ValueError(f"horizon {self.horizon} exceeds the transformer's max_len {tf.max_len}")
+            return
+        object.__setattr__(self, "transformer", None)
         if self.horizon % unet.length_multiple:
             raise ValueError(f"horizon {self.horizon} must be a multiple of {unet.length_multiple} for down_dims {unet.down_dims}")
 
@@ -68,19 +88,39 @@ class PolicyConfig:
 
     def as_dict(self) -> dict[str, Any]:
         assert self.unet is not None
-        return {
+        d: dict[str, Any] = {
             "history": self.history,
             "horizon": self.horizon,
             "n_action_steps": self.n_action_steps,
             "steps": self.steps,
             "obs_dim": self.obs_dim,
             "action_dim": self.action_dim,
-            "unet": self.unet.as_dict(),
         }
+        if self.backbone == "transformer":
+            assert self.transformer is not None
+            d.update(backbone="transformer", transformer=self.transformer.as_dict())
+        else:
+            d["unet"] = self.unet.as_dict()
+        return d
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
-        return cls(**{**d, "unet": UNetConfig.from_dict(d["unet"])})
+        d = dict(d)
+        if d.get("unet") is not None:
+            d["unet"] = UNetConfig.from_dict(d["unet"])
+        if d.get("transformer") is not None:
+            d["transformer"] = TransformerConfig.from_dict(d["transformer"])
+        return cls(**d)
+
+    def make_net(self) -> nn.Module:
+        """A freshly initialised velocity network of this config's backbone."""
+        if self.backbone == "transformer":
+            from policy.flow.transformer import ConditionalTransformer1D
+
+            assert self.transformer is not None
+            return ConditionalTransformer1D(self.transformer)
+        assert self.unet is not None
+        return ConditionalUnet1D(self.unet)
 
 
 class Normalizer(nn.Module):
@@ -104,7 +144,11 @@ class Normalizer(nn.Module):
         return x * self.std + self.mean
 
 
-def flow_matching_loss(net: ConditionalUnet1D, x1: Tensor, cond: Tensor, generator: torch.Generator | None = None) -> Tensor:
+#: Either backbone (``ConditionalUnet1D`` or ``ConditionalTransformer1D``): ``net(x, t, cond, film=None)``, ``net.film(t, cond)``, ``net.config.action_dim``.
+VelocityNet = nn.Module
+
+
+def flow_matching_loss(net: VelocityNet, x1: Tensor, cond: Tensor, generator: torch.Generator | None = None) -> Tensor:
     """Mean squared error between ``net(x_t, t | cond)`` and ``x1 - x0`` (x1 already normalised)."""
     x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype, device=x1.device)
     t = torch.rand(x1.shape[0], generator=generator, dtype=x1.dtype, device=x1.device)
@@ -116,7 +160,7 @@ def flow_matching_loss(net: ConditionalUnet1D, x1: Tensor, cond: Tensor, generat
 
 @torch.no_grad()
 def euler_sample(
-    net: ConditionalUnet1D,
+    net: VelocityNet,
     cond: Tensor,
     horizon: int,
     steps: int = 10,
@@ -125,7 +169,7 @@ def euler_sample(
 ) -> Tensor:
     """Integrate from noise (t=0) to an action chunk (t=1): (B, horizon, action_dim), normalised.
 
-    The FiLM parameters of all steps are computed in one batch before the loop.
+    The FiLM parameters (the transformer: its adaLN modulation) of all steps are computed in one batch before the loop.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1 (got {steps})")
@@ -148,8 +192,7 @@ class FlowPolicy(nn.Module):
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.config = config
-        assert config.unet is not None
-        self.net = ConditionalUnet1D(config.unet)
+        self.net = config.make_net()
         self.obs_norm = Normalizer(config.obs_dim)
         self.action_norm = Normalizer(config.action_dim)
 
