@@ -11,9 +11,18 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def wait_for(cond: Callable[[], bool], timeout_s: float = 15.0, what: str = "condition") -> None:
+    """Poll ``cond`` until it holds; raise ``AssertionError`` after ``timeout_s`` (a deadline, not a measurement)."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.005)
 
 
 def free_port() -> int:

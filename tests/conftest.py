@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any, Iterator
+
 import pytest
 
 from kinematics.description import RobotDescription, load_description
@@ -10,3 +12,21 @@ from kinematics.description import RobotDescription, load_description
 @pytest.fixture(scope="session")
 def description() -> RobotDescription:
     return load_description()
+
+
+@pytest.fixture()
+def pair() -> Iterator[tuple[Any, Any]]:
+    """Two Zenoh sessions on loopback, the second connected to the first; closed afterwards."""
+    import zenoh
+
+    from drivers.session import session_config
+    from drivers.testing import free_port
+
+    port = free_port()
+    a = zenoh.open(session_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    b = zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -17,15 +16,9 @@ from drivers.imaging import decode_jpeg
 from drivers.node import NodeConfig
 from drivers.protocol import decode_camera_info, decode_compressed_image
 from drivers.session import session_config
-from drivers.testing import DriverProcess, free_port
+from drivers.testing import DriverProcess, free_port, wait_for
 
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 15.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.005)
 
 
 def write_video(path: Path, frames: int = 8, size: tuple[int, int] = (160, 120)) -> None:
@@ -38,18 +31,6 @@ def write_video(path: Path, frames: int = 8, size: tuple[int, int] = (160, 120))
             writer.write(img)
     finally:
         writer.release()
-
-
-@pytest.fixture()
-def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    port = free_port()
-    a = zenoh.open(session_config(listen=[f"tcp/127.0.0.1:{port}"]))
-    b = zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{port}"]))
-    try:
-        yield a, b
-    finally:
-        b.close()
-        a.close()
 
 
 def status(session: zenoh.Session, name: str) -> dict:

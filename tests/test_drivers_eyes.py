@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -17,31 +17,13 @@ from drivers.imaging import decode_jpeg
 from drivers.node import NodeConfig
 from drivers.protocol import decode_compressed_image, encode_eye_params, encode_float64_array
 from drivers.session import session_config
-from drivers.testing import DriverProcess, free_port
+from drivers.testing import DriverProcess, free_port, wait_for
 from kinematics.targets import EyeParams
 
 CLOSED = EyeParams(upper_lid=-1.0, lower_lid=1.0)
 OPEN = EyeParams()
 
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 15.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.005)
-
-
-@pytest.fixture()
-def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    port = free_port()
-    a = zenoh.open(session_config(listen=[f"tcp/127.0.0.1:{port}"]))
-    b = zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{port}"]))
-    try:
-        yield a, b
-    finally:
-        b.close()
-        a.close()
 
 
 def test_render_follows_the_eye_params() -> None:

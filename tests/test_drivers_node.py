@@ -4,16 +4,19 @@ from __future__ import annotations
 
 import json
 import time
-from typing import Callable, Iterator
+from typing import Callable
 
 import numpy as np
-import pytest
 import zenoh
 
 from drivers.node import DeviceState, DriverNode, NodeConfig
 from drivers.protocol import Attachment, decode_joint_state, encode_command, encode_float64_array, sample_attachment
-from drivers.session import session_config
 from drivers.testing import DriverProcess, free_port
+from drivers.testing import wait_for as _wait_for
+
+
+def wait_for(cond: Callable[[], bool]) -> None:
+    _wait_for(cond, timeout_s=10.0)
 
 
 class FakeDevice:
@@ -52,23 +55,6 @@ class FakeDevice:
         return True, "fake"
 
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.002)
-
-
-@pytest.fixture()
-def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    port = free_port()
-    a = zenoh.open(session_config(listen=[f"tcp/127.0.0.1:{port}"]))
-    b = zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{port}"]))
-    try:
-        yield a, b
-    finally:
-        b.close()
-        a.close()
 
 
 def start_node(session: zenoh.Session, **cfg: object) -> tuple[DriverNode, FakeDevice]:

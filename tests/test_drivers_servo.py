@@ -5,9 +5,8 @@ from __future__ import annotations
 import json
 import math
 import struct
-import time
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Iterator
 
 import numpy as np
 import pytest
@@ -16,8 +15,7 @@ import zenoh
 from drivers.dxl_sim import SimulatedServoBus, VirtualServo, crc16, packet
 from drivers.node import NodeConfig
 from drivers.protocol import decode_joint_state, encode_command
-from drivers.session import session_config
-from drivers.testing import DriverProcess, free_port
+from drivers.testing import DriverProcess, free_port, wait_for
 from kinematics.description import RobotDescription
 
 pytest.importorskip("dynamixel_sdk", reason="dynamixel-sdk not installed (pip install 'teleop-rt[servo]')")
@@ -35,12 +33,6 @@ from drivers.servo_driver import (  # noqa: E402
 TICK = 2 * math.pi / 4096
 
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 15.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.005)
 
 
 def joints(description: RobotDescription) -> tuple[ServoJoint, ...]:
@@ -54,18 +46,6 @@ def bus() -> Iterator[SimulatedServoBus]:
     servos = [VirtualServo(i, "XM430-W350" if i <= 3 else "XL430-W250", position=2000 + 10 * i) for i in range(1, 6)]
     with SimulatedServoBus(servos) as b:
         yield b
-
-
-@pytest.fixture()
-def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    port = free_port()
-    a = zenoh.open(session_config(listen=[f"tcp/127.0.0.1:{port}"]))
-    b = zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{port}"]))
-    try:
-        yield a, b
-    finally:
-        b.close()
-        a.close()
 
 
 def test_crc_and_packet_match_the_spec() -> None:

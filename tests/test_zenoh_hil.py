@@ -19,7 +19,7 @@ import zenoh
 from drivers.backend import ZenohBackend, ZenohBackendConfig
 from drivers.protocol import encode_float64_array
 from drivers.session import session_config
-from drivers.testing import DriverProcess, free_port
+from drivers.testing import DriverProcess, free_port, wait_for
 from kinematics.description import RobotDescription
 from kinematics.fk import ForwardKinematics
 from kinematics.ik import WholeBodyIK, hand_pose_of
@@ -38,12 +38,6 @@ def sim_args(port: int) -> list[str]:
     return ["sim", "--listen", f"tcp/127.0.0.1:{port}", "--cameras", "none"]
 
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 15.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.005)
 
 
 def backend_for(description: RobotDescription, port: int) -> ZenohBackend:

@@ -13,7 +13,6 @@ import shutil
 import subprocess
 import time
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
@@ -22,7 +21,7 @@ import zenoh
 from drivers.backend import ZenohBackend, ZenohBackendConfig
 from drivers.protocol import encode_command
 from drivers.session import CONFIG_DIR, session_config
-from drivers.testing import DriverProcess, free_port
+from drivers.testing import DriverProcess, free_port, wait_for
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointCommand
 
@@ -39,11 +38,6 @@ def make_certs(d: Path) -> None:
     run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "router.pem", "-days", "1", "-extfile", "ext.cnf")
 
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.01)
 
 
 def client_settings(d: Path, user: str | None, password: str | None) -> dict[str, object]:
