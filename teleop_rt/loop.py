@@ -22,8 +22,9 @@ from kinematics.description import RobotDescription
 from kinematics.ik import IKConfig, WholeBodyIK, hand_pose_of
 from kinematics.robot_interface import BackendError, Expression, JointCommand, RobotBackend
 from kinematics.smoothing import JointSmoother, SmootherConfig
-from teleop_rt.sources import TargetSource
+from teleop_rt.sources import SourceUpdate, TargetSource
 from teleop_rt.supervisor import Decision, Mode, SafetySupervisor, SupervisorConfig
+from teleop_rt.telemetry import AckingBackend, LatencyTelemetry
 from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock, apply_realtime
 
 log = logging.getLogger(__name__)
@@ -114,6 +115,9 @@ class ControlLoop:
         self.timer = LoopTimer(LoopTimerConfig(rate_hz=self.config.rate_hz, spin_ns=self.config.spin_ns), self.clock)
         self.times = StageTimes(self.config.history)
         self.counters = LoopCounters()
+        self.telemetry = LatencyTelemetry()
+        # backends whose states acknowledge commands (Zenoh drivers) give the command -> state hop
+        self._acking = isinstance(backend, AckingBackend)
         self.status_sink = status_sink
         self.last_command: JointCommand | None = None
         self.last_decision: Decision | None = None
@@ -186,6 +190,7 @@ class ControlLoop:
         command = JointCommand(stamp_ns=t4, position=out.position, velocity=out.velocity)
         try:
             self.last_command = self.backend.send_command(command)
+            self._note_latency(now_ns, clock.now_ns(), update if expression is not None else None)
             if expression is not None and expression != self._last_expression:
                 self.backend.set_expression(expression)
                 self._last_expression = expression
@@ -201,6 +206,17 @@ class ControlLoop:
         if self.status_sink is not None and self.counters.ticks % self._status_every == 0:
             self.status_sink(self.status())
         return decision
+
+    def _note_latency(self, tick_ns: int, command_ns: int, update: SourceUpdate | None) -> None:
+        """Feed the telemetry: the command just sent, the sample behind it (None: not tracking), acks."""
+        backend = self.backend
+        command_seq = backend.last_seq if self._acking else None  # type: ignore[attr-defined]
+        if update is None:
+            self.telemetry.on_command(tick_ns, command_ns, None, command_seq=command_seq)
+        else:
+            self.telemetry.on_command(tick_ns, command_ns, update.sample_ns, update.sample_seq, update.sample_sent_ns, command_seq)
+        if self._acking:
+            self.telemetry.on_ack(backend.state_ack, backend.state_ack_ns)  # type: ignore[attr-defined]
 
     def _engage(self) -> None:
         """(Re-)engage: continue from the commanded pose, no jump."""
@@ -230,6 +246,7 @@ class ControlLoop:
             "backend_errors": self.counters.backend_errors,
             "holds": self.supervisor.holds,
             "faults": [h.name for h in self.backend.health() if not h.alive],
+            **self.telemetry.status_fields(),
         }
 
     # -- running ------------------------------------------------------------------

@@ -23,6 +23,8 @@ class SourceUpdate:
     engage_requested: bool = False  # the operator asked to (re-)engage since the last poll
     stale_after_s: float | None = None  # the source's own staleness bound (e.g. a 10 Hz client); None: the loop's
     info: str = ""  # short human-readable state (for status messages)
+    sample_seq: int | None = None  # the operator sample's ``seq`` (teleoperation; None otherwise)
+    sample_sent_ns: int | None = None  # its ``sent_ns``, the sender's realtime clock (v1 only)
 
 
 class TargetSource(Protocol):

@@ -82,8 +82,17 @@ class TeleopSource:
         if sample is not None and sample.protocol == "legacy":
             stale = self.config.legacy_stale_after_s
             engage = engage or self._legacy_streak(now_ns, sample.receive_ns)
-        sample_ns = None if self._sample is None else self._sample.receive_ns
-        return SourceUpdate(targets=self._targets, sample_ns=sample_ns, engage_requested=engage, stale_after_s=stale)
+        current = self._sample
+        if current is None:
+            return SourceUpdate(targets=self._targets, sample_ns=None, engage_requested=engage, stale_after_s=stale)
+        return SourceUpdate(
+            targets=self._targets,
+            sample_ns=current.receive_ns,
+            engage_requested=engage,
+            stale_after_s=stale,
+            sample_seq=current.seq,
+            sample_sent_ns=current.sent_ns,
+        )
 
     def _legacy_streak(self, now_ns: int, sample_ns: int) -> bool:
         """True once legacy input has arrived without a stale gap for ``legacy_reengage_s``."""

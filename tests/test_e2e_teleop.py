@@ -284,5 +284,26 @@ def test_status_messages_reach_the_headset(runtime_and_token: tuple[Runtime, str
     with operator.client:
         assert wait_for(lambda: len(operator.client.statuses()) >= 3)
     status = operator.client.statuses()[-1]
-    for key in ("mode", "rate_hz", "overruns", "source", "faults"):
+    for key in ("mode", "rate_hz", "overruns", "source", "faults", "latency", "last_sample"):
         assert key in status, status
+
+
+def test_status_carries_the_latency_of_the_link_and_the_sample_stamps(runtime_and_token: tuple[Runtime, str]) -> None:
+    """The headset reads its own latency from status: per-hop windows, and the stamps of a sample it sent."""
+    runtime, token = runtime_and_token
+    client = OperatorClient(OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", token=token, rate_hz=60.0, log_limit=10_000))
+    with client:
+        assert wait_for(lambda: any(s.get("last_sample") for s in client.statuses()) and runtime.loop.supervisor.mode is Mode.ACTIVE)
+        assert wait_for(lambda: any((s.get("latency") or {}).get("arrival_to_command", {}).get("n", 0) > 10 for s in client.statuses()))
+    status = client.statuses()[-1]
+    hops = status["latency"]
+    for hop in ("link_to_tick", "tick_to_command", "arrival_to_command"):
+        h = hops[hop]
+        assert 0.0 <= h["median_ms"] <= h["p99_ms"] <= h["max_ms"], (hop, h)
+    # the in-process stand-in applies commands directly: no acknowledged command -> state hop
+    assert "command_to_state" not in hops
+    last = status["last_sample"]
+    sent = dict(client.sends)
+    assert last["sent_ns"] == sent[last["seq"]]  # the sample the headset sent, by its own stamp
+    # one machine, one realtime clock: sent <= received <= used <= commanded
+    assert last["sent_ns"] <= last["received_ns"] <= last["used_ns"] <= last["commanded_ns"]

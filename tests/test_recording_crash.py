@@ -96,7 +96,10 @@ def test_sigkill_at_random_moments_loses_at_most_one_second(tmp_path: Path, desc
             assert put - 10 <= got <= put + 1, f"{where}: {put} rows put, {got} recovered"  # <= 1 s (10 rows) lost
             if got:
                 assert reader.episodes[running]["teleop/recovered"] or got == put, where
-                assert any(m.startswith(f"recovered episode {running}") for m in messages), (where, messages)
+                if reader.episodes[running]["teleop/recovered"]:
+                    assert any(m.startswith(f"recovered episode {running}") for m in messages), (where, messages)
+                else:  # killed inside the commit, after the episode's data landed: the start finishes the commit and says so
+                    assert any("interrupted commit" in m or "already committed" in m for m in messages), (where, messages)
                 # The rows recovered are the rows recorded, in order.
                 arr = reader.episode_arrays(running)
                 want = np.array([synthetic_row(features, k)["observation.state"] for k in range(got)], dtype=np.float32)

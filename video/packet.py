@@ -180,6 +180,23 @@ def parse_frame(data: bytes | bytearray | memoryview) -> VideoPacket:
             non-finite numbers or quaternions far from unit norm.
     """
     raw = bytes(data)
+    header, header_size, payload_size = _parse_header(raw)
+    if header_size + payload_size != len(raw):
+        raise PacketError(f"sizes disagree: header {header_size} + payload {payload_size} != {len(raw)} bytes received")
+    return VideoPacket(header=header, payload=raw[header_size:])
+
+
+def parse_header(data: bytes | bytearray | memoryview) -> FrameHeader:
+    """Decode only the header of a binary message (its first :data:`HEADER_SIZE` bytes suffice; the payload is not checked).
+
+    Raises:
+        PacketError: as :func:`parse_frame`, except for the payload size.
+    """
+    return _parse_header(bytes(data[:HEADER_SIZE]))[0]
+
+
+def _parse_header(raw: bytes) -> tuple[FrameHeader, int, int]:
+    """The header, its declared header size and payload size."""
     if len(raw) < HEADER_SIZE:
         raise PacketError(f"{len(raw)} bytes is shorter than the {HEADER_SIZE}-byte header")
     (magic, version, header_size, flags, payload_size, frame_id, capture_ns, send_ns, op_sent, op_seq, width, height, fmt, *floats) = _STRUCT.unpack_from(
@@ -191,8 +208,6 @@ def parse_frame(data: bytes | bytearray | memoryview) -> VideoPacket:
         raise PacketError(f"unsupported version {version} (this reader knows {VERSION})")
     if header_size < HEADER_SIZE:
         raise PacketError(f"header_size {header_size} < {HEADER_SIZE}")
-    if header_size + payload_size != len(raw):
-        raise PacketError(f"sizes disagree: header {header_size} + payload {payload_size} != {len(raw)} bytes received")
     if not all(math.isfinite(v) for v in floats):
         raise PacketError("non-finite number in the header")
     fx, fy, cx, cy = floats[0:4]
@@ -217,4 +232,4 @@ def parse_frame(data: bytes | bytearray | memoryview) -> VideoPacket:
         payload_format=fmt,
         version=version,
     )
-    return VideoPacket(header=header, payload=raw[header_size:])
+    return header, header_size, payload_size

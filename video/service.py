@@ -24,6 +24,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
+import numpy as np
+
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointState
 from video.clock import WireClock
@@ -228,7 +230,15 @@ class VideoService:
     def status_fields(self) -> dict[str, Any]:
         """Robot head and video counters to merge into the loop's status message."""
         s = self.streamer.stats()
-        return {**self.head.status_fields(), "video": {"sent": s.sent, "dropped": s.dropped, "errors": sum(s.errors.values()), "source_alive": s.source.alive}}
+        video: dict[str, Any] = {"sent": s.sent, "dropped": s.dropped, "errors": sum(s.errors.values()), "source_alive": s.source.alive}
+        latencies_ms = self.streamer.latencies_ns() / 1e6  # the streamer's window of sent frames
+        if latencies_ms.size:
+            video["capture_to_send_ms"] = {
+                "median_ms": round(float(np.median(latencies_ms)), 3),
+                "p99_ms": round(float(np.percentile(latencies_ms, 99)), 3),
+                "n": int(latencies_ms.size),
+            }
+        return {**self.head.status_fields(), "video": video}
 
     def stats(self) -> VideoStats:
         """The stream's counters."""

@@ -104,6 +104,9 @@ def build_features(joint_names: Sequence[str]) -> dict[str, dict[str, Any]]:
         "operator.seq": {"dtype": "int64", "shape": [1], "names": None},  # -1: no sample yet
         "latency.sample_age_s": {"dtype": "float32", "shape": [1], "names": None},  # NaN-free: -1 without a sample
         "latency.head_mismatch_rad": {"dtype": "float32", "shape": [1], "names": None},
+        # the runtime's own telemetry at the row's tick (teleop_rt.telemetry), newest values; -1: not measured
+        "latency.arrival_to_command_s": {"dtype": "float32", "shape": [1], "names": None},
+        "latency.command_to_state_s": {"dtype": "float32", "shape": [1], "names": None},
         "time.loop_ns": {"dtype": "int64", "shape": [1], "names": None},  # loop clock (monotonic) of the tick the row was taken at
         "time.sample_receive_ns": {"dtype": "int64", "shape": [1], "names": None},  # monotonic; -1: none
         "time.sample_sent_ns": {"dtype": "int64", "shape": [1], "names": None},  # sender's realtime clock (v1); -1: none

@@ -510,12 +510,13 @@ def validate(root: str | Path) -> list[str]:
             problems.append(f"{rel}: checksum differs from meta/episodes ({where} was modified after it was written)")
         try:
             table = pq.read_table(path)
-        except (pa.ArrowInvalid, OSError) as exc:
-            problems.append(f"{rel}: unreadable parquet ({exc})")
+            columns = set(table.column_names)  # a flipped byte in the footer can garble the names themselves
+        except (pa.ArrowException, OSError, UnicodeDecodeError, ValueError) as exc:
+            problems.append(f"{rel}: unreadable parquet ({type(exc).__name__}: {exc})")
             continue
-        if set(table.column_names) != set(schema.names):
-            missing = sorted(set(schema.names) - set(table.column_names))
-            extra = sorted(set(table.column_names) - set(schema.names))
+        if columns != set(schema.names):
+            missing = sorted(set(schema.names) - columns)
+            extra = sorted(columns - set(schema.names))
             problems.append(f"{rel}: columns differ from info.json features (missing {missing}, unexpected {extra})")
             continue
         for field in schema:

@@ -316,6 +316,8 @@ def episode_rows(features: dict[str, dict[str, Any]], mood: str, action: FloatAr
                 "operator.seq": k,
                 "latency.sample_age_s": 0.0,
                 "latency.head_mismatch_rad": 0.0,
+                "latency.arrival_to_command_s": -1.0,  # synthetic: no runtime measured it
+                "latency.command_to_state_s": -1.0,
                 "time.loop_ns": k * (1_000_000_000 // fps),
                 "time.sample_receive_ns": k * (1_000_000_000 // fps),
                 "time.sample_sent_ns": -1,

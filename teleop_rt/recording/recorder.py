@@ -47,6 +47,7 @@ from policy.dataset.features import MOODS, build_features, mood_index
 from policy.dataset.targets import action_vector, pose_vector, task_vector
 from teleop_rt.operator.sample import BLEND_SHAPES, ControllerInput, OperatorSample, TrackedPose
 from teleop_rt.recording.writer import EpisodeWriter
+from teleop_rt.telemetry import LatestHops
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +64,7 @@ class TickSnapshot:
     sample: OperatorSample | None  # the operator sample behind them
     target_pose: Pose | None = None  # the mouse, base frame
     expression: Expression | None = None  # eye parameters last shown
+    latency: LatestHops | None = None  # the loop's newest per-hop latencies (None: not measured)
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,10 @@ class RecorderConfig:
     trigger_hand: str = "right"
     trigger_press: float = 0.6
     trigger_release: float = 0.4
+
+
+def _seconds(ns: int | None) -> float:
+    return -1.0 if ns is None else ns / 1e9
 
 
 def _tracked_pose(p: TrackedPose | None) -> np.ndarray:
@@ -153,6 +159,8 @@ class RowBuilder:
             "operator.seq": s.seq if s is not None else -1,
             "latency.sample_age_s": (snap.now_ns - s.receive_ns) / 1e9 if s is not None else -1.0,
             "latency.head_mismatch_rad": mismatch,
+            "latency.arrival_to_command_s": _seconds(None if snap.latency is None else snap.latency.arrival_to_command_ns),
+            "latency.command_to_state_s": _seconds(None if snap.latency is None else snap.latency.command_to_state_ns),
             "time.loop_ns": snap.now_ns,
             "time.sample_receive_ns": s.receive_ns if s is not None else -1,
             "time.sample_sent_ns": s.sent_ns if s is not None and s.sent_ns is not None else -1,

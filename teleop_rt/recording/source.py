@@ -17,22 +17,32 @@ from kinematics.robot_interface import Expression, RobotBackend
 from kinematics.targets import Pose
 from teleop_rt.recording.recorder import Recorder, TickSnapshot
 from teleop_rt.sources import SourceUpdate, TargetSource
+from teleop_rt.telemetry import LatestHops
 
 
 class RecordingSource:
     """A :class:`TargetSource` that records what passes through it."""
 
-    def __init__(self, inner: TargetSource, recorder: Recorder, backend: RobotBackend, expression: Callable[[], Expression | None] | None = None) -> None:
+    def __init__(
+        self,
+        inner: TargetSource,
+        recorder: Recorder,
+        backend: RobotBackend,
+        expression: Callable[[], Expression | None] | None = None,
+        latency: Callable[[], LatestHops | None] | None = None,
+    ) -> None:
         """Args:
         inner: the source that drives the robot (e.g. ``TeleopSource``).
         recorder: where rows go.
         backend: read for the joint state and the mouse pose when a row is due.
         expression: the eye parameters last shown (e.g. ``lambda: loop.last_expression``).
+        latency: the loop's newest per-hop latencies (e.g. ``lambda: loop.telemetry.latest()``).
         """
         self.inner = inner
         self.recorder = recorder
         self.backend = backend
         self.expression = expression
+        self.latency = latency
         self.name = inner.name
         self._last_event: Any = None
 
@@ -67,6 +77,7 @@ class RecordingSource:
                 sample=sample,
                 target_pose=self.backend.target_pose(),
                 expression=self.expression() if self.expression is not None else None,
+                latency=self.latency() if self.latency is not None else None,
             )
 
         self.recorder.observe(now_ns, snapshot, sample, self._new_events())
