@@ -15,6 +15,10 @@ Never blocks the loop:
   :meth:`latest_frame` call that wants them, in the caller's thread (the
   video thread, not the loop).
 
+Clock: :meth:`ZenohBackend.estimate_clock_offset` measures a driver's wire
+clock against ours (NTP-style exchanges on its ``<ns>/drivers/<name>/clock``
+queryable, :mod:`drivers.clock_sync`); blocking, for tools and benchmarks.
+
 Health: one component per required driver (``driver.<name>``, alive while
 its liveliness token exists; a killed driver process loses it within
 milliseconds on loopback) and ``zenoh.joint_states`` (every joint of the
@@ -36,6 +40,7 @@ from typing import Any, Mapping
 import numpy as np
 import zenoh
 
+from drivers.clock_sync import ClockOffset, ClockQueryError, measure_clock_offset
 from drivers.imaging import decode_jpeg
 from drivers.protocol import (
     Attachment,
@@ -273,6 +278,39 @@ class ZenohBackend:
 
     def __exit__(self, *exc: object) -> None:
         self.disconnect()
+
+    # --- clock offset -----------------------------------------------------------------------
+
+    def estimate_clock_offset(self, component: str, exchanges: int = 16, timeout_s: float = 5.0) -> ClockOffset:
+        """The offset of driver ``component``'s wire clock against this backend's, NTP-style.
+
+        Queries ``<ns>/drivers/<name>/clock`` ``exchanges`` times back to back (blocking: tools,
+        start-up checks and benchmarks, never the loop) and returns the estimate from the
+        minimum-delay exchange: ``driver stamp = our wire time + offset_ns``, true offset within
+        ``+- uncertainty_ns``. On one machine it contains 0.
+
+        Args:
+            component: a driver name (``"sim"``) or its health component (``"driver.sim"``).
+            exchanges: queries to send (1 .. 1024).
+            timeout_s: for all of them together; a missing driver fails at once.
+
+        Raises:
+            BackendError: not connected, no such driver answering, error replies, or no reply
+                within ``timeout_s``.
+            ValueError: a bad ``component``, ``exchanges`` or ``timeout_s``.
+        """
+        name = component.removeprefix("driver.") if isinstance(component, str) else component
+        if not isinstance(name, str) or not name or any(c in name for c in "/*$?#@ "):
+            raise ValueError(f"component must be a driver name (one key chunk) or 'driver.<name>', got {component!r}")
+        if isinstance(exchanges, bool) or not isinstance(exchanges, int) or not 1 <= exchanges <= 1024:
+            raise ValueError(f"exchanges must be an int in [1, 1024], got {exchanges!r}")
+        if not self._connected or self._session is None:
+            raise BackendError("estimate_clock_offset: zenoh backend is not connected")
+        clock = self.clock
+        try:
+            return measure_clock_offset(self._session, self.keys.clock(name), exchanges, timeout_s, lambda: clock.to_wire(time.monotonic_ns()))
+        except ClockQueryError as exc:
+            raise BackendError(f"clock of driver {name!r}: {exc}") from None
 
     # --- measurement hook -------------------------------------------------------------------
 

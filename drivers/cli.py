@@ -1,4 +1,4 @@
-"""Command-line glue of the drivers: ``teleop-rt driver <name>`` and ``teleop-rt measure zenoh``.
+"""Command-line glue of the drivers: ``teleop-rt driver <name>``, ``driver clock`` and ``teleop-rt measure zenoh``.
 
 ``register(subparsers, measure_stages)`` adds them to the ``teleop-rt``
 parser; ``python -m drivers <name> ...`` runs the same driver commands
@@ -19,7 +19,7 @@ import numpy as np
 
 from drivers.session import DRIVER_PORTS, loopback_endpoint
 
-from teleop_rt.cli_args import positive_float  # CLI glue: the shared argument types
+from teleop_rt.cli_args import int_in, positive_float  # CLI glue: the shared argument types
 
 log = logging.getLogger("drivers")
 
@@ -270,28 +270,55 @@ def add_driver_commands(sub: Any) -> None:
     router.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
     router.set_defaults(func=_cmd_router)
 
+    clock = sub.add_parser("clock", help="not a driver: measure a running driver's clock offset against this machine (NTP-style, its <ns>/drivers/<name>/clock)")
+    _session_flags(clock, None)
+    clock.add_argument("--name", type=_key_chunk, default="sim", help="driver name (default sim; default endpoint: its loopback port)")
+    clock.add_argument("--exchanges", type=int_in(1, 1024, "a number of exchanges"), default=16, help="clock exchanges, back to back (1..1024; default 16)")
+    clock.add_argument("--timeout", type=positive_float, default=5.0, help="for finding the driver and all exchanges [s] (default 5)")
+    clock.add_argument("--json", type=Path, default=None, help="also write the estimate to this JSON file")
+    clock.set_defaults(func=_cmd_clock)
+
 
 
 ROUND_TRIP_BUDGET_US = 1000.0  # DESIGN.md: Zenoh command -> state round trip on loopback, p99 < 1 ms
+ROUND_TRIP = "command->state round trip (tick: 5 groups -> JointState ack)"
+CLOCK_ROUND_TRIP = "clock exchange round trip (8 B query -> 24 B reply, hold excluded)"
 
 
-def zenoh_report(result: Any) -> Any:
-    """The measure-zenoh figures in the stable StageReport shape (teleop_rt glue: only here)."""
+def clock_line(who: str, offset: Any) -> str:
+    """``clock offset <who>: ...; contains 0: yes`` (one machine: it must)."""
+    return f"clock offset {who} (driver - runtime): {offset.describe()}; 0 within the uncertainty: {'yes' if offset.contains(0.0) else 'NO'}"
+
+
+def zenoh_report(result: Any, samples: dict[str, Any] | None = None) -> Any:
+    """The measure-zenoh figures in the stable StageReport shape (teleop_rt glue: only here).
+
+    ``samples``, when given, receives the raw samples of every figure and baseline by name.
+    """
     from teleop_rt.measure.report import Figure, StageReport
 
     r = StageReport("zenoh")
-    rtt = "command->state round trip (tick: 5 groups -> JointState ack)"
-    r.figures[rtt] = Figure.of(result.rtt_us, "us")
-    r.figures["send_command (loop cost: encode + 5 puts)"] = Figure.of(result.send_us, "us")
-    r.figures["CDR encode, 5 group commands"] = Figure.of(result.encode_us, "us")
-    r.figures["CDR decode, 20-joint JointState"] = Figure.of(result.decode_us, "us")
+    raw_samples: dict[str, Any] = {} if samples is None else samples
+
+    def figure(name: str, values: Any, baseline: bool = False) -> None:
+        (r.baselines if baseline else r.figures)[name] = Figure.of(values, "us")
+        raw_samples[name] = np.asarray(values, dtype=np.float64)
+
+    figure(ROUND_TRIP, result.rtt_us)
+    figure("send_command (loop cost: encode + 5 puts)", result.send_us)
+    figure("CDR encode, 5 group commands", result.encode_us)
+    figure("CDR decode, 20-joint JointState", result.decode_us)
     if result.state_interval_us.size:
-        r.figures["idle joint_states inter-arrival"] = Figure.of(result.state_interval_us, "us")
+        figure("idle joint_states inter-arrival", result.state_interval_us)
         r.notes.append(f"idle joint_states rate: {1e6 / float(np.median(result.state_interval_us)):.0f} Hz (driver --rate 250)")
+    if result.clock_rtt_us is not None and result.clock_rtt_us.size:
+        figure(CLOCK_ROUND_TRIP, result.clock_rtt_us)
     raw = "raw zenoh ping-pong, same payload sizes"
-    r.baselines[raw] = Figure.of(result.raw_rtt_us, "us")
-    r.add_ratio(rtt, raw, "median")
-    r.add_budget(rtt, "p99", ROUND_TRIP_BUDGET_US)
+    figure(raw, result.raw_rtt_us, baseline=True)
+    r.add_ratio(ROUND_TRIP, raw, "median")
+    r.add_budget(ROUND_TRIP, "p99", ROUND_TRIP_BUDGET_US)
+    if result.clock is not None:
+        r.notes.append(clock_line("sim", result.clock) + f" ({result.clock_lost} of the exchanges unanswered)")
     r.notes.append(f"payloads: commands {result.command_bytes} B per tick (5 messages), state {result.state_bytes} B")
     r.notes.append(f"lost round trips: ours {result.lost}, raw {result.raw_lost}")
     n_rt = result.rtt_us.size
@@ -302,11 +329,68 @@ def zenoh_report(result: Any) -> Any:
 def _cmd_measure_zenoh(args: argparse.Namespace) -> int:
     from drivers.measure import ZenohBenchConfig, run_zenoh_bench
 
-    print(f"teleop-rt measure zenoh: {args.samples} round trips through the sim driver, then {args.samples} raw ping-pongs", file=sys.stderr, flush=True)
-    report = zenoh_report(run_zenoh_bench(ZenohBenchConfig(samples=args.samples, port=args.port)))
+    config = ZenohBenchConfig(samples=args.samples, port=args.port, impaired_samples=args.netem_samples)
+    if args.netem:
+        # The proxy lives in teleop_rt (drivers stay free of it); this is the CLI glue only.
+        from teleop_rt.measure.zenoh_netem import run_zenoh_netem, zenoh_netem_report
+        from teleop_rt.netem import NetemError, impairments_from_args
+
+        try:
+            up, down = impairments_from_args(args)
+        except NetemError as exc:
+            print(f"teleop-rt: error: {exc}", file=sys.stderr)
+            return 2
+        print(
+            f"teleop-rt measure zenoh: {args.samples} round trips through the sim driver, {args.netem_samples} more through netem "
+            f"(upstream {up.describe()}, downstream {down.describe()}), then {args.samples} raw ping-pongs",
+            file=sys.stderr,
+            flush=True,
+        )
+        report = zenoh_netem_report(run_zenoh_netem(config, up, down, seed=args.seed))
+    else:
+        print(f"teleop-rt measure zenoh: {args.samples} round trips through the sim driver, then {args.samples} raw ping-pongs", file=sys.stderr, flush=True)
+        report = zenoh_report(run_zenoh_bench(config))
     report.print()
     if args.json:
         report.write_json(args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_clock(args: argparse.Namespace) -> int:
+    """``driver clock``: query a running driver's clock queryable and print its offset."""
+    import json
+    import time
+
+    from drivers.clock_sync import ClockQueryError, measure_clock_offset
+    from drivers.protocol import Keys, WallClock
+    from drivers.session import open_session
+
+    keys = Keys(args.namespace)
+    connect = args.connect
+    if connect is None and args.config is None:  # the default config: the driver's own loopback port, else all of them
+        connect = [loopback_endpoint(DRIVER_PORTS[args.name])] if args.name in DRIVER_PORTS else [loopback_endpoint(p) for p in DRIVER_PORTS.values()]
+    clock = WallClock()  # the runtime's wire clock: the offset is the one to apply to this driver's stamps
+    deadline = time.monotonic() + args.timeout
+    with open_session(path=args.config, mode=args.mode, listen=args.listen, connect=connect) as session:
+        # Wait (bounded) for the driver's liveliness token: its queryables are declared before it.
+        token = keys.liveliness(args.name)
+        while not [r for r in session.liveliness().get(token, timeout=0.5) if r.ok is not None]:
+            if time.monotonic() > deadline:
+                print(f"teleop-rt: error: driver {args.name!r} not present (no liveliness token {token} within {args.timeout:g} s)", file=sys.stderr)
+                return 1
+            time.sleep(0.05)
+        try:
+            left = max(0.1, deadline - time.monotonic())
+            offset = measure_clock_offset(session, keys.clock(args.name), args.exchanges, left, lambda: clock.to_wire(time.monotonic_ns()))
+        except ClockQueryError as exc:
+            print(f"teleop-rt: error: {exc}", file=sys.stderr)
+            return 1
+    print(clock_line(args.name, offset))
+    print(f"  key {keys.clock(args.name)}; a stamp of this driver minus {offset.offset_ns / 1e3:.1f} us is on this machine's clock")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"driver": args.name, "key": keys.clock(args.name), **offset.as_dict()}, indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0
 
@@ -321,11 +405,17 @@ def register(subparsers: Any, measure_stages: Any | None = None) -> None:
 
 def add_measure_command(measure_stages: Any) -> None:
     """``measure zenoh`` on a ``measure`` stage subparsers object."""
-    z = measure_stages.add_parser("zenoh", help="command -> state round trip over Zenoh on loopback vs. a raw zenoh ping-pong")
-    z.add_argument("--samples", type=int, default=2000, help="round trips per figure (default 2000)")
-    z.add_argument("--port", type=int, default=0, help="loopback port of the driver (default: a free one)")
+    from teleop_rt.netem import add_impairment_flags  # CLI glue: the same flags as netem and measure all
+
+    z = measure_stages.add_parser("zenoh", help="command -> state round trip over Zenoh on loopback vs. a raw zenoh ping-pong (--netem: also through a degraded link)")
+    z.add_argument("--samples", type=int_in(1, 1_000_000, "a number of round trips"), default=2000, help="round trips per figure (default 2000)")
+    z.add_argument("--port", type=int_in(0, 65535, "a port number"), default=0, help="loopback port of the driver (default: a free one)")
     z.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
-    z.set_defaults(func=_cmd_measure_zenoh)
+    z.add_argument("--netem", action="store_true", help="also measure with the runtime connected through a netem proxy on loopback (the flags below), beside the clean run")
+    z.add_argument("--netem-samples", type=int_in(1, 100_000, "a number of round trips"), default=200, help="round trips through netem (default 200; each takes at least twice --delay-ms)")
+    z.add_argument("--seed", type=int, default=0, help="seed of the netem draws")
+    add_impairment_flags(z)
+    z.set_defaults(func=_cmd_measure_zenoh, delay_ms=40.0, jitter_ms=10.0, loss=0.01)  # as measure all --netem
 
 
 def main(argv: Sequence[str] | None = None) -> int:

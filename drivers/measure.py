@@ -14,7 +14,17 @@ echo process (no project code, no CDR) with the same payload sizes: a
 command-sized ping, a state-sized pong.
 
 Also: what ``send_command`` costs the loop, CDR encode/decode of the real
-messages, and the driver's idle state rate (inter-arrival times).
+messages, the driver's idle state rate (inter-arrival times), and the
+driver's clock offset against the runtime's (NTP-style exchanges on its
+``<ns>/drivers/<name>/clock`` queryable, :mod:`drivers.clock_sync`): on one
+machine it must contain 0.
+
+Impaired link: with ``proxy`` (a callable ``driver port -> context manager
+yielding the port to connect to``, e.g. teleop_rt's netem proxy in
+``teleop_rt/measure/zenoh_netem.py``: this module stays free of teleop_rt),
+the same driver process is measured a second time by a second backend that
+connects through that port only; the clean and the impaired round trips
+come from the same run.
 """
 
 from __future__ import annotations
@@ -23,16 +33,23 @@ import json
 import sys
 import threading
 import time
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 import zenoh
 
+from drivers.clock_sync import ClockOffset, ClockSyncEstimator, clock_exchanges
 from drivers.protocol import decode_joint_state, encode_command, encode_joint_state
 from drivers.testing import DriverProcess, free_port
 
 PING_KEY = "bench/ping"
 PONG_KEY = "bench/pong"
+
+
+#: ``driver port -> context manager yielding the port the runtime side connects to`` (a proxy in between).
+PortProxy = Callable[[int], AbstractContextManager[int]]
 
 
 @dataclass(frozen=True)
@@ -42,6 +59,22 @@ class ZenohBenchConfig:
     port: int = 0  # 0: a free port
     spacing_s: float = 0.002  # between round trips (the loop's own rate would be 8.3 ms)
     idle_s: float = 1.0  # window for the idle state rate
+    clock_exchanges: int = 32  # NTP-style exchanges with the driver's clock queryable, per link
+    impaired_samples: int = 200  # round trips through the proxy (each is at least the added delay)
+    impaired_warmup: int = 10
+    impaired_ack_timeout_s: float = 5.0  # a stalled chunk (netem "loss") holds a round trip for its RTO
+
+    def __post_init__(self) -> None:
+        for name in ("samples", "impaired_samples", "clock_exchanges"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        for name in ("warmup", "impaired_warmup", "port"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name} must be an int >= 0, got {v!r}")
+        if not (self.spacing_s >= 0 and self.idle_s > 0 and self.impaired_ack_timeout_s > 0):
+            raise ValueError("spacing_s must be >= 0, idle_s and impaired_ack_timeout_s > 0")
 
 
 @dataclass
@@ -58,6 +91,14 @@ class ZenohBenchResult:
     state_bytes: int
     lost: int
     raw_lost: int
+    clock: ClockOffset | None = None  # the sim driver's clock against the runtime's, direct link
+    clock_rtt_us: np.ndarray | None = None  # delay of every clock exchange (server hold excluded)
+    clock_lost: int = 0
+    impaired_rtt_us: np.ndarray | None = None  # the same round trip through the proxy (None: no proxy)
+    impaired_lost: int = 0
+    impaired_clock: ClockOffset | None = None
+    impaired_clock_rtt_us: np.ndarray | None = None
+    impaired_clock_lost: int = 0
 
 
 def _echo_main(port: int, pong_size: int) -> None:
@@ -82,10 +123,66 @@ def _echo_main(port: int, pong_size: int) -> None:
         s.close()
 
 
-def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig()) -> ZenohBenchResult:
+def _wait_state(b: Any, timeout_s: float) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while b.read_state() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    state = b.read_state()
+    if state is None:
+        raise RuntimeError("no joint state from the sim driver")
+    return state
+
+
+def _round_trips(
+    b: Any, hold: np.ndarray, n_total: int, warmup: int, spacing_s: float, ack_timeout_s: float
+) -> tuple[list[float], list[float], int]:
+    """``n_total`` ticks: send one command, wait for the state acknowledging it; (rtt, send cost) [us] past ``warmup``, lost."""
+    from kinematics.robot_interface import JointCommand
+
+    zeros = np.zeros_like(hold)
+    rtt, send = [], []
+    lost = 0
+    for k in range(n_total):
+        cmd = JointCommand(time.monotonic_ns(), hold, zeros)
+        t0 = time.monotonic_ns()
+        b.send_command(cmd)
+        t1 = time.monotonic_ns()
+        if b.wait_ack(b.last_seq, ack_timeout_s):
+            if k >= warmup:
+                rtt.append((b.state_ack_ns - t0) / 1e3)
+                send.append((t1 - t0) / 1e3)
+        else:
+            lost += 1
+        time.sleep(spacing_s)
+    return rtt, send, lost
+
+
+def _clock(b: Any, name: str, exchanges: int, timeout_s: float) -> tuple[ClockOffset | None, np.ndarray, int]:
+    """The driver's clock offset from ``exchanges`` exchanges, their delays [us], unanswered queries."""
+    clock = b.clock
+    got, lost = clock_exchanges(b._session, b.keys.clock(name), exchanges, timeout_s, lambda: clock.to_wire(time.monotonic_ns()))
+    if not got:
+        return None, np.zeros(0), lost
+    est = ClockSyncEstimator(window=len(got), filter_size=None)
+    for e in got:
+        est.add_exchange(e)
+    return est.estimate(), np.array([e.delay_ns / 1e3 for e in got]), lost
+
+
+def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortProxy | None = None) -> ZenohBenchResult:
+    """The benchmark: the sim driver in its own process, our round trip beside a raw ping-pong.
+
+    Args:
+        config: sample counts and pacing.
+        proxy: also measure through this (``driver port -> context yielding the port to connect to``):
+            a second backend connects to the yielded port only and repeats the round trips and
+            the clock exchanges (``impaired_*`` in the result).
+
+    Raises:
+        RuntimeError: the driver does not start or sends no state.
+    """
     from drivers.backend import ZenohBackend, ZenohBackendConfig
     from kinematics.description import load_description
-    from kinematics.robot_interface import JointCommand
 
     d = load_description()
     n_total = config.samples + config.warmup
@@ -106,18 +203,14 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig()) -> ZenohBench
         dec.append((t2 - t1) / 1e3)
 
     port = config.port or free_port()
-    rtt, send, intervals = [], [], []
-    lost = 0
+    intervals: list[float] = []
+    imp_rtt: list[float] | None = None
+    imp_lost, imp_clock, imp_clock_rtt, imp_clock_lost = 0, None, None, 0
     with DriverProcess(["sim", "--listen", f"tcp/127.0.0.1:{port}", "--cameras", "none"]):
         b = ZenohBackend(d, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True))
         b.connect()
         try:
-            deadline = time.monotonic() + 20
-            while b.read_state() is None and time.monotonic() < deadline:
-                time.sleep(0.01)
-            state = b.read_state()
-            if state is None:
-                raise RuntimeError("no joint state from the sim driver")
+            state = _wait_state(b, 20.0)
             # Idle state rate: the driver publishes at its rate when not commanded.
             arrivals: list[int] = []
             time.sleep(0.2)  # the watchdog has braked: idle
@@ -125,23 +218,27 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig()) -> ZenohBench
             time.sleep(config.idle_s)
             sub.undeclare()
             intervals = list(np.diff(arrivals) / 1e3)
-
+            clock, clock_rtt, clock_lost = _clock(b, "sim", config.clock_exchanges, 5.0)
             hold = np.array(state.position)
-            zeros = np.zeros(d.n_joints)
-            for k in range(n_total):
-                cmd = JointCommand(time.monotonic_ns(), hold, zeros)
-                t0 = time.monotonic_ns()
-                b.send_command(cmd)
-                t1 = time.monotonic_ns()
-                if b.wait_ack(b.last_seq, 0.5):
-                    if k >= config.warmup:
-                        rtt.append((b.state_ack_ns - t0) / 1e3)
-                        send.append((t1 - t0) / 1e3)
-                else:
-                    lost += 1
-                time.sleep(config.spacing_s)
+            rtt, send, lost = _round_trips(b, hold, n_total, config.warmup, config.spacing_s, 0.5)
         finally:
             b.disconnect()
+        last_seq = b.last_seq  # after disconnect: its brake sent one more
+        if proxy is not None:
+            with proxy(port) as proxied_port:
+                # Only the proxy's port: every byte between the two sessions crosses it (no scouting).
+                bi = ZenohBackend(d, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{proxied_port}",), velocity_feedforward=True))
+                # The driver acknowledges the highest seq it has seen: continue the first backend's numbering.
+                bi._seq = last_seq
+                bi.connect()
+                try:
+                    state = _wait_state(bi, 30.0)
+                    imp_clock, imp_clock_rtt, imp_clock_lost = _clock(bi, "sim", config.clock_exchanges, 30.0)
+                    n_imp = config.impaired_samples + config.impaired_warmup
+                    hold = np.array(state.position)
+                    imp_rtt, _, imp_lost = _round_trips(bi, hold, n_imp, config.impaired_warmup, config.spacing_s, config.impaired_ack_timeout_s)
+                finally:
+                    bi.disconnect()
 
     # The floor: raw zenoh, same sizes, an echo process in the same language.
     raw, raw_lost = _raw_pingpong(n_total, config, ping_size=max(cmd_sizes), pong_size=len(state_payload))
@@ -156,6 +253,14 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig()) -> ZenohBench
         state_bytes=len(state_payload),
         lost=lost,
         raw_lost=raw_lost,
+        clock=clock,
+        clock_rtt_us=clock_rtt,
+        clock_lost=clock_lost,
+        impaired_rtt_us=None if imp_rtt is None else np.asarray(imp_rtt),
+        impaired_lost=imp_lost,
+        impaired_clock=imp_clock,
+        impaired_clock_rtt_us=imp_clock_rtt,
+        impaired_clock_lost=imp_clock_lost,
     )
 
 

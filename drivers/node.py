@@ -16,6 +16,9 @@ A :class:`DriverNode` owns one Zenoh session's driver side:
   (``"clamp"``); a malformed one (does not decode, wrong size, non-finite)
   is always rejected. Rejected commands are counted and never executed;
 - a queryable ``<ns>/drivers/<name>/status`` answering JSON counters;
+- a queryable ``<ns>/drivers/<name>/clock`` answering NTP-style clock
+  exchanges (:mod:`drivers.clock_sync`: 8-byte request, 24-byte reply) on
+  the node's wire clock, so a runtime can measure its offset;
 - periodic tasks (:meth:`every`) and extra subscriptions for non-joint
   drivers (camera, eye display);
 - clean shutdown: :func:`run_until_signal` stops on SIGINT/SIGTERM; stop
@@ -38,6 +41,7 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
+from drivers.clock_sync import serve_clock_query
 from drivers.protocol import Attachment, Keys, ProtocolError, WallClock, decode_float64_array, encode_joint_state, sample_attachment
 
 log = logging.getLogger(__name__)
@@ -221,6 +225,7 @@ class DriverNode:
                 self.subscribe(self.keys.commands(group), self._command_handler(group))
             self.every(1.0 / cfg.rate_hz, self._joint_tick, "joints")
         self._entities.append(self.session.declare_queryable(self.keys.status(cfg.name), self._on_status_query))
+        self._entities.append(self.session.declare_queryable(self.keys.clock(cfg.name), self._on_clock_query))
         for period, fn, name in self._periodic:
             t = threading.Thread(target=self._run_periodic, args=(period, fn), name=f"{cfg.name}-{name}", daemon=True)
             self._threads.append(t)
@@ -296,6 +301,11 @@ class DriverNode:
 
     def _on_status_query(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, json.dumps(self.status()))
+
+    def _on_clock_query(self, query: zenoh.Query) -> None:
+        # t2/t3 on the clock this node stamps with (WallClock), so the offset is the one its stamps carry.
+        if not serve_clock_query(query, self.keys.clock(self.config.name), lambda: self.clock.to_wire(time.monotonic_ns())):
+            self.count("clock_rejected")
 
     # --- joints -----------------------------------------------------------------------------
 

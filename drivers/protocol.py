@@ -15,8 +15,10 @@ key                                         message                            d
 ``<ns>/<camera>/camera_info``               ``sensor_msgs/msg/CameraInfo``     driver -> runtime
 ``<ns>/eye_display/commands``               ``std_msgs/msg/Float64MultiArray`` runtime -> driver
 ``<ns>/target_pose``                        ``geometry_msgs/msg/PoseStamped``  sim driver -> runtime
+``teleop/mood`` (no namespace)              ``std_msgs/msg/String``            anyone -> runtime (autonomous mode)
 ``<ns>/drivers/<name>``                     liveliness token                   driver
 ``<ns>/drivers/<name>/status``              queryable, JSON counters           driver
+``<ns>/drivers/<name>/clock``               queryable, clock exchange (binary) driver
 ==========================================  =================================  ======================
 
 Commands (the ros2_control ``forward_command_controller`` interface): the
@@ -63,6 +65,7 @@ FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+STRING = "std_msgs/msg/String"
 
 EYE_PARAM_COUNT = 6  # EyeParams fields, RANGES order
 EYE_VALUES = 2 * EYE_PARAM_COUNT
@@ -135,6 +138,10 @@ class Keys:
 
     def status(self, driver: str) -> str:
         return self._k(f"drivers/{driver}/status")
+
+    def clock(self, driver: str) -> str:
+        """The clock-exchange queryable of ``driver`` (layout in :mod:`drivers.clock_sync`)."""
+        return self._k(f"drivers/{driver}/clock")
 
     def camera_of_image_key(self, key: str) -> str:
         """``<ns>/<camera>/image_raw/compressed`` -> ``<camera>``."""
@@ -234,6 +241,7 @@ def _types() -> dict[str, Any]:
         COMPRESSED_IMAGE,
         CAMERA_INFO,
         POSE_STAMPED,
+        STRING,
         "std_msgs/msg/Header",
         "builtin_interfaces/msg/Time",
         "std_msgs/msg/MultiArrayLayout",
@@ -415,3 +423,24 @@ def decode_pose_stamped(raw: bytes) -> tuple[int, FloatArray, FloatArray]:
     msg = _deserialize(raw, POSE_STAMPED)
     p, q = msg.pose.position, msg.pose.orientation
     return _stamp_of(msg.header), np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w])
+
+
+def encode_string(text: str) -> bytes:
+    """CDR of a ``std_msgs/String``."""
+    if not isinstance(text, str):
+        raise TypeError(f"std_msgs/String carries text, got {type(text).__name__}")
+    return _serialize(_types()[STRING](data=text), STRING)
+
+
+def decode_string(raw: bytes) -> str:
+    """The ``data`` of a ``std_msgs/String``.
+
+    Raises:
+        ProtocolError: not a CDR String (bad encapsulation, length, terminator, UTF-8), or bytes after it beyond
+            alignment padding (up to 3 zero bytes, which some ROS 2 middlewares append).
+    """
+    text = str(_deserialize(raw, STRING).data)
+    extra = raw[len(encode_string(text)) :]  # CDR is canonical for a String: re-encoding gives the used prefix
+    if len(extra) > 3 or any(extra):
+        raise ProtocolError(f"std_msgs/String: {len(extra)} unexpected byte(s) after the string")
+    return text

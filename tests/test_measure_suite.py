@@ -16,13 +16,18 @@ from teleop_rt.measure.report import Budget, Figure, StageReport
 from teleop_rt.measure.suite import (
     DESIGN_BUDGETS,
     StageRun,
+    SuiteConfig,
     budget_rows,
+    comparison_rows,
     percentile,
+    plan,
     render_report,
     summarize,
     summary_text,
+    variant_name,
     write_outputs,
 )
+from teleop_rt.netem import LinkImpairment
 
 MACHINE = {"cpu_model": "test cpu", "cpus": 2, "platform": "test", "python": "3.11"}
 
@@ -161,14 +166,20 @@ def test_write_outputs_writes_json_samples_plots_and_summary(tmp_path: Path) -> 
 # -- one cheap real run through the CLI ---------------------------------------------------------
 
 
-def test_measure_all_quick_on_the_ik_stage(tmp_path: Path) -> None:
+def test_measure_all_quick_on_the_ik_stage_idle_and_busy(tmp_path: Path) -> None:
     out = tmp_path / "report"
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "measure", "all", "--quick", "--stages", "ik", "--out", str(out)],
+        [sys.executable, "-m", "teleop_rt", "measure", "all", "--quick", "--stages", "ik", "--conditions", "busy", "--busy", "1", "--out", str(out)],
         capture_output=True, text=True, check=False, timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
-    assert "1/1" in proc.stderr  # the progress bar
+    assert "2/2" in proc.stderr  # the progress bar: ik, then ik_busy
+    md = (out / "report.md").read_text()
+    assert "## Stage `ik_busy`" in md and "CPU contention, 1 busy-spinning processes" in md
+    compared = md[md.index("## Conditions compared"):]
+    row = next(line for line in compared.splitlines() if line.startswith("| ik_self_collision |"))
+    assert row.count(" / ") == 2  # median / p99, idle and busy side by side
+    assert json.loads((out / "ik_busy.json").read_text())["stage"] == "ik_busy"
     assert "whole-body IK solve" in proc.stdout and "not measured" in proc.stdout
     for name in ("report.md", "summary.txt", "ik.json", "ik_samples.csv", "ik_samples.json", "ik_hist.png", "ik_series.png"):
         assert (out / name).is_file(), name
@@ -184,3 +195,37 @@ def test_measure_all_refuses_unknown_stages(tmp_path: Path) -> None:
         [sys.executable, "-m", "teleop_rt", "measure", "all", "--stages", "ik,warp", "--out", str(tmp_path)], capture_output=True, text=True, check=False, timeout=60
     )
     assert proc.returncode == 2 and "stages" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_measure_all_refuses_unknown_conditions(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "teleop_rt", "measure", "all", "--conditions", "busy,storm", "--out", str(tmp_path)], capture_output=True, text=True, check=False, timeout=60
+    )
+    assert proc.returncode == 2 and "conditions" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_plan_runs_idle_stages_then_each_condition_variant() -> None:
+    cfg = SuiteConfig(out_dir=Path("unused"), stages=("ik", "loop", "chain"), netem=(LinkImpairment(), LinkImpairment()))
+    names = [variant_name(s, c) for s, c in plan(cfg)]
+    assert names == ["ik", "loop", "chain", "ik_busy", "loop_busy", "chain_busy", "loop_netem", "chain_netem", "loop_policy", "chain_separate"]
+    cfg = SuiteConfig(out_dir=Path("unused"), stages=("zenoh",), conditions=("netem",), netem=(LinkImpairment(), LinkImpairment()))
+    assert plan(cfg) == [("zenoh", None), ("zenoh", "netem")]
+    assert plan(SuiteConfig(out_dir=Path("unused"), stages=("ik",), conditions=())) == [("ik", None)]
+    with pytest.raises(ValueError, match="storm"):
+        SuiteConfig(out_dir=Path("unused"), conditions=("storm",))
+    with pytest.raises(ValueError, match="impairments"):
+        SuiteConfig(out_dir=Path("unused"), conditions=("netem",))
+
+
+def test_comparison_puts_each_condition_beside_idle() -> None:
+    runs = _synthetic_runs()
+    busy = StageReport(stage="ik_busy")
+    busy.figures["ik_self_collision"] = Figure.of([400.0, 500.0, 600.0], "us")
+    runs.append(StageRun("ik_busy", busy))
+    tables = comparison_rows(runs)
+    assert list(tables) == ["ik"]  # loop ran under no condition
+    columns, rows = tables["ik"]
+    assert columns == ["ik", "ik_busy"]
+    row = next(r for r in rows if r[0] == "ik_self_collision")
+    assert row[3] == "500 / 598"  # the busy run's median / p99
+    assert "## Conditions compared" in render_report(runs, "synthetic", MACHINE)

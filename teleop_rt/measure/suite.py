@@ -17,10 +17,25 @@ stage hands them out, and writes into ``DIR``:
   PNG as ``loop.png``;
 - ``summary.txt``: which budgets hold.
 
-Conditions: ``--busy N`` runs everything beside N busy-spinning processes
-(CPU contention); ``--netem`` adds a loop stage whose operator WebSocket goes
-through the ``teleop-rt netem`` proxy (delay, jitter, stalls), reporting the
-stale-input holds the operator experiences. A stage whose extra is missing
+Conditions (``--conditions``, all by default) add variants of the stages
+they concern, run in the same invocation and compared side by side in the
+report's "Conditions compared" section (idle against each condition):
+
+- ``busy``: ``ik``, ``loop`` and ``chain`` again beside ``--busy N``
+  busy-spinning processes (CPU contention): ``ik_busy``, ``loop_busy``,
+  ``chain_busy``;
+- ``netem``: ``loop`` and ``chain`` with the operator WebSocket (and, for the
+  chain, the Zenoh link to the stand-in) through the ``teleop-rt netem``
+  proxy (``--delay-ms`` and the other impairment flags), and ``zenoh`` with
+  its round trip measured clean and through the proxy: ``loop_netem``,
+  ``zenoh_netem``, ``chain_netem``; their notes count what the operator
+  experiences (stale-input holds, frame drops);
+- ``policy``: ``loop`` with the bundled policy inferring a chunk at 10 Hz on
+  a thread of the same process: ``loop_policy``;
+- ``separate``: ``chain`` with the stand-in as its own process behind Zenoh,
+  rendering there instead of in the runtime's process: ``chain_separate``.
+
+A stage whose extra is missing
 (torch for ``policy``, eclipse-zenoh for ``zenoh``) is skipped with a note;
 a stage that fails is reported as failed and the others still run. The
 command exits 0 whether or not budgets hold.
@@ -29,26 +44,35 @@ command exits 0 whether or not budgets hold.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import importlib.util
 import json
 import math
-import multiprocessing
 import os
 import secrets
 import sys
 import time
 import traceback
-from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Self, TextIO
 
 import numpy as np
 
+from teleop_rt.measure.conditions import BusyLoad, PolicyLoad
 from teleop_rt.measure.report import Figure, StageReport, machine_info
 
-STAGES = ("ik", "loop", "video", "zenoh", "policy")
+STAGES = ("ik", "loop", "video", "zenoh", "policy", "chain")
+CONDITIONS = ("busy", "netem", "policy", "separate")
+#: condition -> the stages it adds a variant of (``<stage>_<condition>``)
+CONDITION_STAGES: dict[str, tuple[str, ...]] = {
+    "busy": ("ik", "loop", "chain"),
+    "netem": ("loop", "zenoh", "chain"),
+    "policy": ("loop",),
+    "separate": ("chain",),
+}
 STAT_COLUMNS = ("median", "p90", "p99", "p99.9", "max")
 
 # The DESIGN.md budget table, row by row, and the stage + budget key that checks it.
@@ -128,9 +152,18 @@ class SuiteConfig:
     stages: tuple[str, ...] = STAGES
     quick: bool = False
     seed: int = 0
-    busy: int = 0  # busy-spinning processes beside the run (CPU contention)
-    netem: tuple[Any, Any] | None = None  # (upstream, downstream) LinkImpairment: adds the loop_netem stage
+    busy: int = 2  # busy-spinning processes of the "busy" condition (CPU contention)
+    netem: tuple[Any, Any] | None = None  # (upstream, downstream) LinkImpairment of the "netem" condition
     realtime: bool = True
+    conditions: tuple[str, ...] = CONDITIONS  # variants to add beside the idle stages
+    condition: str | None = None  # the variant a runner is running now (set by run_suite)
+
+    def __post_init__(self) -> None:
+        bad = [c for c in self.conditions if c not in CONDITIONS]
+        if bad:
+            raise ValueError(f"unknown condition(s) {', '.join(bad)}; available: {', '.join(CONDITIONS)}")
+        if "netem" in self.conditions and self.netem is None:
+            raise ValueError("the netem condition needs impairments (netem=(upstream, downstream))")
 
 
 def _baseline_of(report: StageReport, figure: str) -> tuple[str, float] | None:
@@ -156,6 +189,11 @@ def _run_ik(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun
     raw: dict[str, list[float]] = {}
     report = run_ik_stage(load_description(), IKBenchConfig(ticks=300 if cfg.quick else 3000, seed=cfg.seed), samples=raw)
     return StageRun("ik", report, {k: _arr(v) for k, v in raw.items()})
+
+
+def variant_name(stage: str, condition: str | None) -> str:
+    """The report's name of ``stage`` under ``condition`` (``loop_busy``; the idle run keeps the stage's name)."""
+    return stage if condition is None else f"{stage}_{condition}"
 
 
 def _loop_run(name: str, cfg: SuiteConfig, out: Path, netem: tuple[Any, Any] | None) -> StageRun:
@@ -194,11 +232,25 @@ def _loop_run(name: str, cfg: SuiteConfig, out: Path, netem: tuple[Any, Any] | N
 
 
 def _run_loop(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
-    return _loop_run("loop", cfg, out, None)
+    return _loop_run(variant_name("loop", cfg.condition), cfg, out, cfg.netem if cfg.condition == "netem" else None)
 
 
-def _run_loop_netem(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
-    return _loop_run("loop_netem", cfg, out, cfg.netem)
+def _run_chain(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
+    from teleop_rt.measure.chain_stage import ChainBenchConfig, run_chain_stage
+
+    netem = cfg.netem if cfg.condition == "netem" else None
+    config = ChainBenchConfig(
+        duration_s=4.0 if cfg.quick else 20.0,
+        backend="zenoh" if cfg.condition in ("separate", "netem") else "sim",
+        realtime=cfg.realtime,
+        seed=cfg.seed,
+        netem=netem,
+        zenoh_netem=netem,
+    )
+    result = run_chain_stage(config, progress=None)
+    report = result.report
+    report.stage = variant_name("chain", cfg.condition)
+    return StageRun(report.stage, report, dict(result.samples))
 
 
 def _run_video(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
@@ -240,18 +292,24 @@ def _run_video(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> Stage
 
 
 def _run_zenoh(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
-    from drivers.cli import zenoh_report
-    from drivers.measure import ZenohBenchConfig, run_zenoh_bench
+    from drivers.measure import ZenohBenchConfig
 
-    config = ZenohBenchConfig(samples=200, warmup=50, idle_s=0.3) if cfg.quick else ZenohBenchConfig()
-    result = run_zenoh_bench(config)
-    report = zenoh_report(result)
-    names = list(report.figures) + list(report.baselines)
-    arrays = [result.rtt_us, result.send_us, result.encode_us, result.decode_us]
-    if result.state_interval_us.size:
-        arrays.append(result.state_interval_us)
-    arrays.append(result.raw_rtt_us)
-    return StageRun("zenoh", report, {n: _arr(a) for n, a in zip(names, arrays)})
+    config = ZenohBenchConfig(samples=200, warmup=50, idle_s=0.3, impaired_samples=30) if cfg.quick else ZenohBenchConfig()
+    name = variant_name("zenoh", cfg.condition)
+    samples: dict[str, Any] = {}
+    if cfg.netem is not None and cfg.condition == "netem":
+        # The same driver measured clean and through the netem proxy, in this stage's report.
+        from teleop_rt.measure.zenoh_netem import run_zenoh_netem, zenoh_netem_report
+
+        up, down = cfg.netem
+        report = zenoh_netem_report(run_zenoh_netem(config, up, down, seed=cfg.seed), samples)
+    else:
+        from drivers.cli import zenoh_report
+        from drivers.measure import run_zenoh_bench
+
+        report = zenoh_report(run_zenoh_bench(config), samples)
+    report.stage = name
+    return StageRun(name, report, {n: _arr(a) for n, a in samples.items()})
 
 
 def _run_policy(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
@@ -264,54 +322,23 @@ def _run_policy(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> Stag
 RUNNERS: dict[str, Callable[[SuiteConfig, Path, Callable[[str], None]], StageRun]] = {
     "ik": _run_ik,
     "loop": _run_loop,
-    "loop_netem": _run_loop_netem,
     "video": _run_video,
     "zenoh": _run_zenoh,
     "policy": _run_policy,
+    "chain": _run_chain,
 }
 EXTRAS: dict[str, tuple[str, str]] = {"policy": ("torch", "the 'policy' extra (torch)"), "zenoh": ("zenoh", "eclipse-zenoh")}
+CONDITION_EXTRAS: dict[str, tuple[str, str]] = {"policy": ("torch", "the 'policy' extra (torch)")}
 
 
-def missing_extra(stage: str) -> str | None:
-    """Why ``stage`` cannot run here (a module it needs is not installed), or None."""
-    if stage in EXTRAS:
-        module, what = EXTRAS[stage]
-        if importlib.util.find_spec(module) is None:
-            return f"skipped: {what} is not installed (pip install 'teleop-rt[{stage}]')"
+def missing_extra(stage: str, condition: str | None = None) -> str | None:
+    """Why ``stage`` (under ``condition``) cannot run here (a module it needs is not installed), or None."""
+    for table, key in ((EXTRAS, stage), (CONDITION_EXTRAS, condition)):
+        if key in table:
+            module, what = table[key]
+            if importlib.util.find_spec(module) is None:
+                return f"skipped: {what} is not installed (pip install 'teleop-rt[{key}]')"
     return None
-
-
-# -- CPU contention -----------------------------------------------------------------------------
-
-
-def _spin(stop: Any) -> None:  # pragma: no cover - runs in a child process
-    x = 0
-    while not stop.is_set():
-        for _ in range(100_000):
-            x = (x * 1103515245 + 12345) & 0x7FFFFFFF
-
-
-class BusyLoad:
-    """``n`` processes spinning on the CPUs until :meth:`stop` (bounded: they are daemons of this process)."""
-
-    def __init__(self, n: int) -> None:
-        self.n = n
-        ctx = multiprocessing.get_context("spawn")
-        self._stop = ctx.Event()
-        self._procs = [ctx.Process(target=_spin, args=(self._stop,), daemon=True, name=f"busy-{i}") for i in range(n)]
-
-    def __enter__(self) -> Self:
-        for p in self._procs:
-            p.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        for p in self._procs:
-            p.join(5.0)
-            if p.is_alive():
-                p.terminate()
-                p.join(5.0)
 
 
 # -- progress -----------------------------------------------------------------------------------
@@ -479,6 +506,7 @@ def render_report(runs: Sequence[StageRun], conditions: str = "", machine: Mappi
     md.append(f"Conditions: {conditions or 'idle machine'}.")
     md += ["", "## Budgets (DESIGN.md)", "", "| budget | verdict | measured |", "|---|---|---|"]
     md += [f"| {t} | {v} | {x} |" for t, v, x in budget_rows(runs)]
+    md += _comparison_markdown(runs)
     for run in runs:
         md += ["", f"## Stage `{run.name}`", ""]
         if run.report is None:
@@ -531,51 +559,118 @@ def write_outputs(runs: Sequence[StageRun], out: Path, conditions: str = "") -> 
     (out / "summary.txt").write_text(summary_text(runs, conditions))
 
 
+def plan(cfg: SuiteConfig) -> list[tuple[str, str | None]]:
+    """(stage, condition) in run order: the selected stages idle, then each condition's variants of them."""
+    runs: list[tuple[str, str | None]] = [(stage, None) for stage in cfg.stages]
+    for condition in cfg.conditions:
+        runs += [(stage, condition) for stage in CONDITION_STAGES[condition] if stage in cfg.stages]
+    return runs
+
+
+@contextlib.contextmanager
+def _condition_load(cfg: SuiteConfig, condition: str | None) -> Iterator[list[str]]:
+    """The load of ``condition`` while a variant runs; yields notes for its report."""
+    notes: list[str] = []
+    if condition == "busy":
+        with BusyLoad(cfg.busy):
+            notes.append(f"condition: CPU contention, {cfg.busy} busy-spinning processes on {os.cpu_count()} CPUs")
+            yield notes
+    elif condition == "policy":
+        load = PolicyLoad()
+        with load:
+            yield notes
+        notes.append("condition: " + load.summary())
+    else:
+        if condition == "separate":
+            notes.append("condition: the stand-in as its own process over Zenoh, rendering there")
+        yield notes
+
+
 def run_suite(cfg: SuiteConfig, progress: TextIO | None = sys.stderr) -> list[StageRun]:
-    """Run the selected stages in order (skipping those whose extra is missing) and write the report."""
+    """Run the selected stages and their condition variants in order (skipping those whose extra is missing) and write the report."""
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    names = list(cfg.stages) + (["loop_netem"] if cfg.netem is not None else [])
-    bar = ProgressBar(len(names), progress)
+    todo = plan(cfg)
+    bar = ProgressBar(len(todo), progress)
     runs: list[StageRun] = []
     conditions = _conditions(cfg)
-    load = BusyLoad(cfg.busy) if cfg.busy else None
-    if load is not None:
-        load.__enter__()
     try:
-        for i, name in enumerate(names):
+        for i, (stage, condition) in enumerate(todo):
+            name = variant_name(stage, condition)
             bar.show(i, f"{name}: running")
-            reason = missing_extra(name)
+            reason = missing_extra(stage, condition)
             if reason is not None:
                 bar.note(f"{name}: {reason}")
                 runs.append(StageRun(name, skipped=reason))
                 continue
             t0 = time.monotonic()
             try:
-                run = RUNNERS[name](cfg, out, lambda s, n=name: bar.note(f"{n}: {s}"))
+                with _condition_load(cfg, condition) as notes:
+                    run = RUNNERS[stage](replace(cfg, condition=condition), out, lambda s, n=name: bar.note(f"{n}: {s}"))
+                run.name = name
+                if run.report is not None:
+                    run.report.stage = name
+                    run.report.notes += notes
             except Exception as exc:  # noqa: BLE001 - one broken stage must not lose the others' figures
                 bar.note(f"{name}: FAILED: {exc!r}")
                 run = StageRun(name, failed=f"{type(exc).__name__}: {exc}")
                 (out / f"{name}_error.txt").write_text(traceback.format_exc())
             run.seconds = time.monotonic() - t0
-            if run.report is not None and load is not None:
-                run.report.notes.append(f"condition: CPU contention, {cfg.busy} busy-spinning processes on {os.cpu_count()} CPUs")
             runs.append(run)
-        bar.show(len(names), "writing the report")
+        bar.show(len(todo), "writing the report")
     finally:
-        if load is not None:
-            load.__exit__(None, None, None)
         bar.done()
     write_outputs(runs, out, conditions)
     return runs
 
 
 def _conditions(cfg: SuiteConfig) -> str:
-    parts = ["quick (short runs)" if cfg.quick else "full length"]
-    parts.append(f"CPU contention: {cfg.busy} busy processes on {os.cpu_count()} CPUs" if cfg.busy else "idle machine")
-    if cfg.netem is not None:
-        parts.append(f"loop_netem: operator link through netem ({cfg.netem[0].describe()} upstream, {cfg.netem[1].describe()} downstream)")
+    parts = ["quick (short runs)" if cfg.quick else "full length", "stages without a suffix: idle machine"]
+    if "busy" in cfg.conditions:
+        parts.append(f"_busy: CPU contention, {cfg.busy} busy processes on {os.cpu_count()} CPUs")
+    if "netem" in cfg.conditions and cfg.netem is not None:
+        parts.append(f"_netem: links through netem ({cfg.netem[0].describe()} upstream, {cfg.netem[1].describe()} downstream)")
+    if "policy" in cfg.conditions:
+        parts.append("_policy: the policy inferring at 10 Hz in the loop's process")
+    if "separate" in cfg.conditions:
+        parts.append("_separate: the stand-in in its own process (Zenoh), rendering there")
     return "; ".join(parts)
+
+
+# -- conditions compared ------------------------------------------------------------------------
+
+
+def comparison_rows(runs: Sequence[StageRun]) -> dict[str, tuple[list[str], list[list[str]]]]:
+    """Per stage that ran under conditions: (column names, rows of ``figure, median / p99 per variant``)."""
+    by_name = {r.name: r for r in runs if r.report is not None}
+    tables: dict[str, tuple[list[str], list[list[str]]]] = {}
+    for stage in STAGES:
+        base = by_name.get(stage)
+        variants = [by_name[variant_name(stage, c)] for c in CONDITIONS if variant_name(stage, c) in by_name]
+        if base is None or not variants:
+            continue
+        columns = [stage] + [v.name for v in variants]
+        rows = []
+        assert base.report is not None
+        for figure, fig in base.report.figures.items():
+            cells = [figure, fig.unit]
+            for run in [base, *variants]:
+                f = run.report.figures.get(figure) if run.report is not None else None
+                cells.append("-" if f is None else f"{_fmt(f.median)} / {_fmt(f.p99)}")
+            rows.append(cells)
+        tables[stage] = (columns, rows)
+    return tables
+
+
+def _comparison_markdown(runs: Sequence[StageRun]) -> list[str]:
+    tables = comparison_rows(runs)
+    if not tables:
+        return []
+    md = ["", "## Conditions compared", "", "Median / p99 of each figure, idle (the stage's own name) beside each condition, same invocation."]
+    for stage, (columns, rows) in tables.items():
+        md += ["", f"### `{stage}`", "", "| figure | unit | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 2)]
+        md += ["| " + " | ".join(r) + " |" for r in rows]
+    return md
 
 
 # -- CLI ----------------------------------------------------------------------------------------
@@ -599,17 +694,29 @@ def _busy(text: str) -> int:
     return value
 
 
-def _cmd_measure_all(args: argparse.Namespace) -> int:
-    netem = None
-    if args.netem:
-        from teleop_rt.netem import NetemError, impairments_from_args
+def _condition_list(text: str) -> tuple[str, ...]:
+    if text.strip().lower() == "none":
+        return ()
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    bad = [s for s in names if s not in CONDITIONS]
+    if not names or bad:
+        raise argparse.ArgumentTypeError(f"conditions are 'none' or a comma-separated subset of {','.join(CONDITIONS)}; got {text!r}")
+    return names
 
+
+def _cmd_measure_all(args: argparse.Namespace) -> int:
+    from teleop_rt.netem import NetemError, impairments_from_args
+
+    netem = None
+    if "netem" in args.conditions:
         try:
             netem = impairments_from_args(args)
         except NetemError as exc:
             print(f"teleop-rt: error: {exc}", file=sys.stderr)
             return 2
-    cfg = SuiteConfig(out_dir=args.out, stages=args.stages, quick=args.quick, seed=args.seed, busy=args.busy, netem=netem, realtime=args.realtime)
+    cfg = SuiteConfig(
+        out_dir=args.out, stages=args.stages, quick=args.quick, seed=args.seed, busy=args.busy, netem=netem, realtime=args.realtime, conditions=args.conditions
+    )
     runs = run_suite(cfg)
     text = summary_text(runs, _conditions(cfg))
     print(text, end="")
@@ -624,19 +731,25 @@ def register(measure_stages: Any) -> argparse.ArgumentParser:
     p = measure_stages.add_parser("all", help="every stage in one run: report.md, per-stage JSON, raw samples, PNGs and a budget summary in --out")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--stages", type=_stage_list, default=STAGES, help=f"comma-separated subset (default {','.join(STAGES)})")
+    p.add_argument(
+        "--conditions",
+        type=_condition_list,
+        default=CONDITIONS,
+        help=f"variants to run beside the idle stages: 'none' or a subset of {','.join(CONDITIONS)} (default all)",
+    )
     p.add_argument("--quick", action="store_true", help="each stage briefly (a smoke run; figures are noisy)")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic streams")
-    p.add_argument("--busy", type=_busy, default=0, help="run beside this many busy-spinning processes (CPU contention; default 0: idle)")
+    p.add_argument("--busy", type=_busy, default=max(1, os.cpu_count() or 1), help="busy-spinning processes of the busy condition (default: one per CPU)")
     p.add_argument(
         "--realtime", action=argparse.BooleanOptionalAction, default=True, help="SCHED_FIFO and locked memory for the loop where permitted (default on)"
     )
-    p.add_argument("--netem", action="store_true", help="also run the loop with the operator link through a netem proxy (the flags below)")
-    add_impairment_flags(p)
+    add_impairment_flags(p)  # the netem condition's impairments
     p.set_defaults(func=_cmd_measure_all, delay_ms=40.0, jitter_ms=10.0, loss=0.01)
     return p
 
 
 __all__ = [
+    "CONDITIONS",
     "DESIGN_BUDGETS",
     "STAGES",
     "StageRun",
@@ -644,6 +757,7 @@ __all__ = [
     "budget_rows",
     "missing_extra",
     "percentile",
+    "plan",
     "register",
     "render_report",
     "run_suite",

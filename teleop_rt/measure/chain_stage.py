@@ -1,0 +1,654 @@
+"""``teleop-rt measure chain``: every hop of an operator sample's life, and motion-to-photon, in the running runtime.
+
+What runs is the real thing: a :class:`~teleop_rt.runtime.Runtime` with its
+operator link on a free port, its control loop and its video stream, driven
+by the built-in :class:`~teleop_rt.demo.operator_client.OperatorClient`
+(v1, 72 Hz, pinging for its clock offset) over a real WebSocket. The robot
+is either the in-process MuJoCo stand-in (``backend="sim"``: rendering in
+the same process) or the stand-in as its own process behind Zenoh
+(``backend="zenoh"``: ``python -m drivers sim``, rendering in that process;
+the runtime's commands and the head camera's frames cross Zenoh). The
+operator's WebSocket, and with ``backend="zenoh"`` the Zenoh link too, can
+go through the ``teleop-rt netem`` proxy.
+
+The operator's head holds still and steps in yaw by ``step_deg`` every
+``step_period_s`` (the hands draw the demo's circles), so the robot view's
+answer to a head motion can be timed.
+
+Hops of one sample ``s`` (clocks: ``C`` the client's, ``S`` the runtime's;
+the runtime converts its monotonic stamps to realtime with one offset, as on
+the wire):
+
+=======================  ========================================================  =====
+figure                   from -> to                                                 clock
+=======================  ========================================================  =====
+operator_to_link         client sends ``s`` -> the link receives it                 C->S
+link_to_tick             received -> the first tick that used ``s`` starts          S
+tick_to_command          that tick starts -> its command handed to the backend      S
+arrival_to_command       received -> command (DESIGN.md's budget)                   S
+command_to_state         command handed over -> the first joint state that          S
+                         acknowledges it back (Zenoh drivers only)
+capture_to_socket        a frame captured -> handed to the socket (header stamps)   S
+socket_to_client         handed to the socket -> received by the client             S->C
+capture_to_client        captured -> received by the client                         S->C
+motion_to_photon         client sends ``s`` -> receives the first frame whose       C
+                         screen correction uses ``s`` (or a newer sample)
+view_motion_to_photon    client sends a head step -> receives the first frame       C
+                         whose robot camera looks within ``settle_deg`` of it
+=======================  ========================================================  =====
+
+Cross-clock figures (``C->S``, ``S->C``) use the offset the client estimated
+from its ``ping`` / ``pong`` exchanges (NTP's minimum-delay filter,
+:class:`drivers.clock_sync.ClockSyncEstimator`); the report gives its
+uncertainty beside them. Here both ends share a machine, so the estimate's
+distance from 0 checks the method.
+
+The naive baseline is the screen without compensation: a head-locked screen
+answers a head motion only when the robot's camera has turned
+(``view_motion_to_photon``, the same steps, the same run); the
+``motion_to_photon`` of the step samples beside it is what the screen
+correction gives the operator instead. The ratio of the two is the
+compensation's gain.
+
+What the operator experiences is counted too: the supervisor's holds for
+stale input, frames dropped by the stream (newest wins) and frames the client
+never saw (``frame_id`` gaps), and the age of the head sample a displayed
+correction used.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import secrets
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, TextIO
+
+import numpy as np
+from numpy.typing import NDArray
+
+from kinematics.robot_interface import JointCommand, RobotBackend
+from kinematics.rotations import quaternion_multiply
+from kinematics.targets import Pose
+from teleop_rt.measure.report import Figure, StageReport
+from teleop_rt.sources import SourceUpdate, TargetSource
+
+log = logging.getLogger(__name__)
+
+RATE_HZ = 120.0
+ARRIVAL_EXTRA_BUDGET_US = 1000.0  # DESIGN.md: operator sample arrival -> command on the wire p99 < one tick + 1 ms
+CAPTURE_BUDGET_MS = 12.0  # DESIGN.md: camera capture -> encoded frame on the socket, 640x480, p99 < 12 ms
+MIN_DURATION_S, MAX_DURATION_S = 2.0, 1000.0
+
+
+@dataclass(frozen=True)
+class ChainBenchConfig:
+    """What ``measure chain`` runs."""
+
+    duration_s: float = 20.0
+    backend: Literal["sim", "zenoh"] = "sim"  # zenoh: the stand-in as its own process (renders there)
+    realtime: bool = True  # SCHED_FIFO + mlockall for the loop where permitted
+    seed: int = 0  # the mouse's path, the netem draws
+    robot: Path | None = None
+    operator_rate_hz: float = 72.0  # a Quest's; not a divisor of 120 Hz, so samples meet the ticks at every phase
+    ping_hz: float = 5.0  # the client's clock-offset pings
+    step_deg: float = 20.0  # head yaw steps (alternating +/-)
+    step_period_s: float = 2.0
+    settle_deg: float = 2.0  # a frame answers a step when the robot camera is this close to the operator's head
+    camera_fps: float = 30.0
+    # (upstream, downstream) teleop_rt.netem.LinkImpairment on the operator WebSocket; None: direct
+    netem: tuple[Any, Any] | None = None
+    # (runtime -> driver, driver -> runtime) LinkImpairment on the Zenoh link (backend "zenoh" only); None: direct
+    zenoh_netem: tuple[Any, Any] | None = None
+    connect_timeout_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.duration_s) and MIN_DURATION_S <= self.duration_s <= MAX_DURATION_S):
+            raise ValueError(f"duration_s must be in [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}] s, got {self.duration_s!r}")
+        if self.backend not in ("sim", "zenoh"):
+            raise ValueError(f"backend must be 'sim' or 'zenoh', got {self.backend!r}")
+        for name, lo, hi in (("operator_rate_hz", 1.0, 1000.0), ("ping_hz", 0.1, 100.0), ("step_deg", 1.0, 90.0), ("step_period_s", 0.5, 60.0),
+                             ("settle_deg", 0.1, 45.0), ("camera_fps", 1.0, 120.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
+                raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {v!r}")
+        if self.settle_deg >= self.step_deg:
+            raise ValueError(f"settle_deg ({self.settle_deg:g}) must be below step_deg ({self.step_deg:g})")
+        if self.zenoh_netem is not None and self.backend != "zenoh":
+            raise ValueError("zenoh_netem needs backend 'zenoh'")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
+
+
+# -- the operator's motion ------------------------------------------------------------------------
+
+
+def head_step_yaw(t_s: float, step_deg: float, period_s: float) -> float:
+    """The step operator's head yaw [rad] at ``t_s``: ``+step/2`` and ``-step/2`` alternating every ``period_s``."""
+    half = math.radians(step_deg) / 2.0
+    return half if int(t_s // period_s) % 2 == 0 else -half
+
+
+def _yaw_quaternion(yaw: float) -> NDArray[np.float64]:
+    return np.array([0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)])
+
+
+# -- probes (the loop's view, one entry per tick) --------------------------------------------------
+
+
+class _TickLog:
+    """Per tick: start, the sample used, when the command was handed over, the command seq and the backend's ack."""
+
+    def __init__(self, capacity: int) -> None:
+        self.tick_ns = np.zeros(capacity, dtype=np.int64)
+        self.seq = np.full(capacity, -1, dtype=np.int64)
+        self.receive_ns = np.zeros(capacity, dtype=np.int64)
+        self.active = np.zeros(capacity, dtype=bool)
+        self.command_ns = np.zeros(capacity, dtype=np.int64)
+        self.command_seq = np.full(capacity, -1, dtype=np.int64)
+        self.ack_seq = np.full(capacity, -1, dtype=np.int64)
+        self.ack_ns = np.zeros(capacity, dtype=np.int64)
+        self.n = 0
+        self.recording = False
+
+    def trimmed(self, name: str) -> NDArray[Any]:
+        return getattr(self, name)[: self.n].copy()
+
+
+class _ProbeSource:
+    """Delegates to the real source; notes each tick's start and the sample it saw."""
+
+    def __init__(self, inner: TargetSource, log_: _TickLog, active: Any) -> None:
+        self.inner, self.log, self.active = inner, log_, active
+        self.name = inner.name
+
+    def poll(self, now_ns: int) -> SourceUpdate:
+        update = self.inner.poll(now_ns)
+        lg = self.log
+        if lg.recording and lg.n < lg.tick_ns.size:
+            i = lg.n
+            lg.tick_ns[i] = now_ns
+            lg.seq[i] = -1 if update.sample_seq is None else update.sample_seq
+            lg.receive_ns[i] = 0 if update.sample_ns is None else update.sample_ns
+            lg.active[i] = self.active()
+        return update
+
+    def anchor(self, hands: dict[str, Pose]) -> None:
+        self.inner.anchor(hands)
+
+
+class _ProbeBackend:
+    """Delegates to the real backend; notes when each command was handed over (and its seq and the ack)."""
+
+    def __init__(self, inner: RobotBackend, log_: _TickLog) -> None:
+        self.inner, self.log = inner, log_
+        self.acking = hasattr(inner, "state_ack") and hasattr(inner, "last_seq")
+
+    def send_command(self, command: JointCommand) -> JointCommand:
+        out = self.inner.send_command(command)
+        done = time.monotonic_ns()
+        lg = self.log
+        if lg.recording and lg.n < lg.tick_ns.size:
+            i = lg.n
+            lg.command_ns[i] = done
+            if self.acking:
+                inner: Any = self.inner
+                lg.command_seq[i] = inner.last_seq
+                lg.ack_seq[i] = inner.state_ack
+                lg.ack_ns[i] = inner.state_ack_ns
+            lg.n = i + 1  # one row per tick: the tick's poll came first
+        return out
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
+# -- the result -------------------------------------------------------------------------------------
+
+
+@dataclass
+class ChainResult:
+    """The raw samples [ms] by figure, the clock estimate, the counts, the report."""
+
+    report: StageReport
+    samples: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    offset_ms: float | None = None  # runtime - client clock, as the client estimated it
+    offset_uncertainty_ms: float | None = None
+    counts: dict[str, object] = field(default_factory=dict)
+    config: ChainBenchConfig | None = None
+
+
+class _Progress:
+    def __init__(self, out: TextIO | None) -> None:
+        self.out = out
+        self._tty = bool(out is not None and hasattr(out, "isatty") and out.isatty())
+        self._last = 0.0
+
+    def update(self, text: str) -> None:
+        if self.out is None:
+            return
+        now = time.monotonic()
+        if self._tty:
+            self.out.write("\r" + text.ljust(78))
+            self.out.flush()
+        elif now - self._last >= 5.0:
+            self.out.write(text + "\n")
+            self.out.flush()
+            self._last = now
+
+    def done(self) -> None:
+        if self.out is not None and self._tty:
+            self.out.write("\n")
+            self.out.flush()
+
+
+# -- the run ----------------------------------------------------------------------------------------
+
+
+def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | None = sys.stderr) -> ChainResult:
+    """Run the runtime for ``duration_s`` under the built-in step operator and measure every hop.
+
+    Raises:
+        RuntimeError: the driver or the operator never got through, or the loop died.
+    """
+    from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
+    from teleop_rt.loop import LoopConfig
+    from teleop_rt.operator.server import OperatorLinkConfig
+    from teleop_rt.runtime import Runtime, RuntimeConfig
+    from teleop_rt.supervisor import Mode
+    from video.clock import WireClock
+
+    cfg = config or ChainBenchConfig()
+    token = secrets.token_urlsafe(16)
+    runtime_cfg = RuntimeConfig(
+        robot=cfg.robot,
+        backend=cfg.backend,
+        link=OperatorLinkConfig(host="127.0.0.1", port=0, token=token, allow_legacy=False),
+        loop=LoopConfig(rate_hz=RATE_HZ, realtime=cfg.realtime),
+        sim_seed=cfg.seed,
+        stream_cameras=("head",),
+    )
+    proxies: list[Any] = []
+    driver: Any = None
+    runtime: Runtime | None = None
+    client: OperatorClient | None = None
+    bar = _Progress(progress)
+    ticks = _TickLog(int(cfg.duration_s * RATE_HZ * 1.2) + 1024)
+    try:
+        backend = None
+        if cfg.backend == "zenoh":
+            driver, backend = _start_zenoh_driver(cfg, runtime_cfg, proxies)
+        runtime = Runtime(runtime_cfg, backend=backend)
+        loop = runtime.loop
+        loop.source = _ProbeSource(loop.source, ticks, active=lambda: loop.supervisor.mode is Mode.ACTIVE)
+        loop.backend = _ProbeBackend(loop.backend, ticks)  # type: ignore[assignment]
+        wire = WireClock()  # the runtime's realtime - monotonic (the video path samples its own the same way)
+        runtime.start()
+        # The operator asks to engage with its first samples only: they must find the robot alive
+        # (over Zenoh, the driver's first states take a moment), or the run would never engage.
+        deadline = time.monotonic() + cfg.connect_timeout_s
+        while runtime.backend.read_state() is None or not all(h.alive for h in runtime.backend.health()):
+            if runtime.loop_error is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the robot backend never came alive: {runtime.loop_error or runtime.backend.health()}")
+            time.sleep(0.02)
+        operator_port = runtime.link.port
+        if cfg.netem is not None:
+            operator_port = _start_proxy(cfg, runtime.link.port, cfg.netem, proxies)
+
+        step = lambda t, state: _with_head_yaw(state, head_step_yaw(t, cfg.step_deg, cfg.step_period_s))  # noqa: E731
+        n_samples = int(cfg.duration_s * cfg.operator_rate_hz * 1.2) + 1024
+        client = OperatorClient(
+            OperatorClientConfig(
+                url=f"ws://127.0.0.1:{operator_port}", protocol="v1", token=token, rate_hz=cfg.operator_rate_hz, ping_hz=cfg.ping_hz,
+                log_limit=n_samples,
+            ),
+            hook=step,
+        )
+        client.start()
+        deadline = time.monotonic() + cfg.connect_timeout_s
+        while runtime.link.latest() is None or loop.supervisor.mode is not Mode.ACTIVE:
+            if client.error is not None or runtime.loop_error is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the robot never engaged: {client.error or runtime.loop_error or 'timed out'}")
+            time.sleep(0.01)
+        ticks.recording = True
+        t0 = time.monotonic()
+        holds0 = loop.supervisor.holds
+        while (elapsed := time.monotonic() - t0) < cfg.duration_s:
+            if runtime.loop_error is not None:
+                raise RuntimeError(f"the loop died: {runtime.loop_error!r}")
+            time.sleep(0.25)
+            bar.update(f"measure chain ({cfg.backend}): {min(elapsed, cfg.duration_s):5.1f}/{cfg.duration_s:g} s, "
+                       f"{client.sent} samples, {client.received_binary} frames")
+        ticks.recording = False
+        bar.done()
+        video_stats = runtime.video.stats() if runtime.video is not None else None
+        counts: dict[str, object] = {
+            "samples_sent": client.sent,
+            "frames_received": client.received_binary,
+            "frames_dropped_by_stream": None if video_stats is None else video_stats.dropped,
+            "frames_sent_by_stream": None if video_stats is None else video_stats.sent,
+            "stale_input_holds": loop.supervisor.holds - holds0,
+            "ik_failures": loop.counters.ik_failures,
+            "backend_errors": loop.counters.backend_errors,
+            "operator_error": client.error,
+            "ticks": int(ticks.n),
+        }
+        for proxy, what in proxies:
+            counts[f"netem_{what}"] = proxy.summary()
+        sends = list(client.sends)
+        frames = list(client.frames)
+        pongs = list(client.pongs)
+    finally:
+        bar.done()
+        if client is not None:
+            client.stop()
+        if runtime is not None:
+            runtime.stop()
+        for proxy, _ in proxies:
+            proxy.stop()
+        if driver is not None:
+            driver.terminate()
+    return analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts)
+
+
+def _with_head_yaw(state: Any, yaw: float) -> Any:
+    """The trace's state with the head turned to ``yaw`` about the vertical, looking down at the table as the trace does."""
+    from dataclasses import replace
+
+    pitch = 0.35  # the trace's bias: looking down at the table (positive pitch is down)
+    q_pitch = np.array([0.0, math.sin(pitch / 2.0), 0.0, math.cos(pitch / 2.0)])
+    return replace(state, head_orientation=quaternion_multiply(_yaw_quaternion(yaw), q_pitch))
+
+
+def _start_proxy(cfg: ChainBenchConfig, target_port: int, impairment: tuple[Any, Any], proxies: list[Any], what: str = "operator") -> int:
+    from teleop_rt.netem import NetemConfig, NetemProxy
+
+    up, down = impairment
+    proxy = NetemProxy(NetemConfig(listen_port=0, target_port=target_port, upstream=up, downstream=down, duration_s=cfg.duration_s + 300, seed=cfg.seed))
+    port = proxy.start()
+    proxies.append((proxy, what))
+    return port
+
+
+def _start_zenoh_driver(cfg: ChainBenchConfig, runtime_cfg: Any, proxies: list[Any]) -> tuple[Any, Any]:
+    """``python -m drivers sim`` on a free port (rendering its head camera), and a ZenohBackend connected to it."""
+    from drivers.backend import ZenohBackend, ZenohBackendConfig
+    from drivers.testing import DriverProcess, free_port
+    from kinematics.description import load_description
+
+    port = free_port()
+    args = ["sim", "--listen", f"tcp/127.0.0.1:{port}", "--cameras", "head", "--camera-fps", f"{cfg.camera_fps:g}", "--seed", str(cfg.seed)]
+    if cfg.robot is not None:
+        args += ["--robot", str(cfg.robot)]
+    driver = DriverProcess(args).start()
+    try:
+        connect_port = port if cfg.zenoh_netem is None else _start_proxy(cfg, port, cfg.zenoh_netem, proxies, "zenoh")
+        backend = ZenohBackend(load_description(cfg.robot), ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{connect_port}",), velocity_feedforward=True))
+    except BaseException:
+        driver.terminate()
+        raise
+    return driver, backend
+
+
+# -- analysis (pure: synthetic logs in the tests) -------------------------------------------------
+
+
+def estimate_offset(pongs: list[Any]) -> tuple[float, float] | None:
+    """(offset, uncertainty) [ns] of the runtime's clock minus the client's, from the ping / pong exchanges; None without any."""
+    from drivers.clock_sync import ClockSyncEstimator
+
+    if not pongs:
+        return None
+    est = ClockSyncEstimator()
+    for p in pongs:
+        try:
+            est.add(p.t1, p.t2, p.t3, p.t4)
+        except ValueError as exc:  # a clock step or a corrupt pong: leave it out, say so
+            log.warning("ping/pong exchange left out: %s", exc)
+    result = est.estimate()
+    return float(result.offset_ns), float(result.uncertainty_ns)
+
+
+def first_frame_at_or_after(frame_seq_in_receive_order: NDArray[np.int64], seqs: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Per sample ``seqs[i]``: the index (in receive order) of the first frame whose operator seq is >= it, -1 if none.
+
+    A frame answers sample ``s`` when its correction used ``s`` or a newer
+    sample; the running maximum of the frames' seqs is monotonic, so a
+    binary search finds it.
+    """
+    if frame_seq_in_receive_order.size == 0:
+        return np.full(seqs.shape, -1, dtype=np.int64)
+    running = np.maximum.accumulate(frame_seq_in_receive_order)
+    idx = np.searchsorted(running, seqs, side="left").astype(np.int64)
+    idx[idx >= running.size] = -1
+    return idx
+
+
+def analyse(
+    cfg: ChainBenchConfig,
+    ticks: _TickLog,
+    sends: list[tuple[int, int]],
+    frames: list[Any],
+    pongs: list[Any],
+    wire_offset_ns: int,
+    counts: dict[str, object],
+) -> ChainResult:
+    """Join the client's and the runtime's stamps into per-hop samples and build the report."""
+    from video.packet import parse_header
+
+    ms = lambda a: np.asarray(a, dtype=np.float64) / 1e6  # noqa: E731
+    samples: dict[str, NDArray[np.float64]] = {}
+    sent_by_seq = dict(sends)
+    offset = estimate_offset(pongs)
+    off_ns = 0.0 if offset is None else offset[0]
+
+    # the loop's hops: the first tick that used each sample
+    seq, active = ticks.trimmed("seq"), ticks.trimmed("active")
+    first = np.zeros(seq.size, dtype=bool)
+    if seq.size:
+        first[0] = seq[0] >= 0
+        first[1:] = (seq[1:] != seq[:-1]) & (seq[1:] >= 0)
+    first &= active
+    tick_ns, receive_ns, command_ns = ticks.trimmed("tick_ns")[first], ticks.trimmed("receive_ns")[first], ticks.trimmed("command_ns")[first]
+    samples["link_to_tick"] = ms(tick_ns - receive_ns)
+    samples["tick_to_command"] = ms(command_ns - tick_ns)
+    samples["arrival_to_command"] = ms(command_ns - receive_ns)
+    used_seq = seq[first]
+    sent = np.array([sent_by_seq.get(int(s), -1) for s in used_seq], dtype=np.int64)
+    known = sent >= 0
+    if offset is not None and known.any():
+        # runtime realtime of the receive minus the send in runtime time (client stamp + offset)
+        samples["operator_to_link"] = ms((receive_ns[known] + wire_offset_ns) - (sent[known] + off_ns))
+
+    # command -> state, for backends that acknowledge
+    cmd_seq, ack_seq, ack_ns, all_cmd_ns = ticks.trimmed("command_seq"), ticks.trimmed("ack_seq"), ticks.trimmed("ack_ns"), ticks.trimmed("command_ns")
+    if cmd_seq.size and (cmd_seq >= 0).any():
+        running_ack = np.maximum.accumulate(ack_seq)
+        j = np.searchsorted(running_ack, cmd_seq, side="left")
+        ok = (cmd_seq >= 0) & (j < running_ack.size)
+        jj = j[ok]
+        delays = ack_ns[jj] - all_cmd_ns[ok]
+        samples["command_to_state"] = ms(delays[delays >= 0])
+
+    # the frames, in receive order
+    parsed = []
+    for f in frames:
+        try:
+            parsed.append((f.receive_ns, parse_header(f.header)))
+        except Exception as exc:  # noqa: BLE001 - a corrupt frame is counted, not fatal to the report
+            log.warning("frame header unreadable: %s", exc)
+    counts["frames_unreadable"] = len(frames) - len(parsed)
+    if parsed:
+        rx = np.array([r for r, _ in parsed], dtype=np.int64)
+        capture = np.array([h.capture_ns for _, h in parsed], dtype=np.int64)
+        send = np.array([h.send_ns for _, h in parsed], dtype=np.int64)
+        fseq = np.array([h.operator_seq for _, h in parsed], dtype=np.int64)
+        angle = np.array([h.raw_angle_deg for _, h in parsed], dtype=np.float64)
+        fid = np.array([h.frame_id for _, h in parsed], dtype=np.int64)
+        samples["capture_to_socket"] = ms(send - capture)
+        if offset is not None:
+            samples["socket_to_client"] = ms(rx - (send - off_ns))
+            samples["capture_to_client"] = ms(rx - (capture - off_ns))
+        counts["frames_missed_by_client"] = int(max(0, (fid.max() - fid.min() + 1) - np.unique(fid).size))
+        used = fseq >= 0
+        age = [rx[i] - sent_by_seq[int(fseq[i])] for i in np.flatnonzero(used) if int(fseq[i]) in sent_by_seq]
+        if age:
+            samples["correction_sample_age"] = ms(age)
+        # motion-to-photon of the correction: every sample the frames' range covers
+        seqs = np.array(sorted(s for s, _ in sends if fseq[used].size and fseq[used].min() <= s <= fseq.max()), dtype=np.int64)
+        idx = first_frame_at_or_after(fseq, seqs)
+        ok = idx >= 0
+        samples["motion_to_photon"] = ms(rx[idx[ok]] - np.array([sent_by_seq[int(s)] for s in seqs[ok]], dtype=np.int64))
+        # steps: the first sample of each new head yaw
+        view, corr = _step_answers(cfg, sends, rx, fseq, angle)
+        if view.size:
+            samples["view_motion_to_photon"] = ms(view)
+            samples["step_motion_to_photon"] = ms(corr)
+    report = _build_report(cfg, samples, offset, counts)
+    return ChainResult(
+        report=report,
+        samples=samples,
+        offset_ms=None if offset is None else offset[0] / 1e6,
+        offset_uncertainty_ms=None if offset is None else offset[1] / 1e6,
+        counts=counts,
+        config=cfg,
+    )
+
+
+def _step_answers(cfg: ChainBenchConfig, sends: list[tuple[int, int]], rx: NDArray[np.int64], fseq: NDArray[np.int64], angle: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Per head step: (client send -> first frame settled within ``settle_deg``, client send -> first frame whose correction knows it) [ns]."""
+    period = 1.0 / cfg.operator_rate_hz
+    seq_to_sent = dict(sends)
+    step_seqs = [s for s, _ in sends if s > 0 and int((s * period) // cfg.step_period_s) != int(((s - 1) * period) // cfg.step_period_s)]
+    view: list[int] = []
+    corr: list[int] = []
+    for k, s in enumerate(step_seqs):
+        nxt = step_seqs[k + 1] if k + 1 < len(step_seqs) else None
+        knows = np.flatnonzero((fseq >= s) & ((fseq < nxt) if nxt is not None else True))
+        if knows.size == 0:
+            continue
+        settled = knows[angle[knows] <= cfg.settle_deg]
+        if settled.size == 0:
+            continue  # the run ended (or the next step came) before the robot caught up
+        view.append(int(rx[settled[0]] - seq_to_sent[s]))
+        corr.append(int(rx[knows[0]] - seq_to_sent[s]))
+    return np.asarray(view, dtype=np.int64), np.asarray(corr, dtype=np.int64)
+
+
+FIGURE_ORDER = (
+    "operator_to_link", "link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state",
+    "capture_to_socket", "socket_to_client", "capture_to_client", "correction_sample_age", "motion_to_photon",
+    "step_motion_to_photon",
+)
+
+
+def _build_report(cfg: ChainBenchConfig, samples: dict[str, NDArray[np.float64]], offset: tuple[float, float] | None, counts: dict[str, object]) -> StageReport:
+    report = StageReport(stage="chain")
+    for name in FIGURE_ORDER:
+        if name in samples and samples[name].size:
+            report.figures[name] = Figure.of(samples[name], "ms")
+    if "view_motion_to_photon" in samples and samples["view_motion_to_photon"].size:
+        report.baselines["view_motion_to_photon"] = Figure.of(samples["view_motion_to_photon"], "ms")
+        report.add_ratio("step_motion_to_photon", "view_motion_to_photon")
+    if "arrival_to_command" in report.figures:
+        report.add_budget("arrival_to_command", "p99", (1e6 / RATE_HZ + ARRIVAL_EXTRA_BUDGET_US) / 1e3)
+    if "capture_to_socket" in report.figures:
+        report.add_budget("capture_to_socket", "p99", CAPTURE_BUDGET_MS)
+    where = "the stand-in in this process (renders here)" if cfg.backend == "sim" else "the stand-in as its own process over Zenoh (renders there)"
+    report.notes.append(f"robot: {where}; operator v1 at {cfg.operator_rate_hz:g} Hz, head yaw steps of {cfg.step_deg:g} deg every {cfg.step_period_s:g} s")
+    if offset is None:
+        report.notes.append("clock offset: no pong came back, cross-clock figures left out")
+    else:
+        report.notes.append(
+            f"clock offset runtime - client (ping/pong, minimum-delay filter): {offset[0] / 1e6:+.3f} ms +/- {offset[1] / 1e6:.3f} ms; "
+            "operator_to_link, socket_to_client and capture_to_client carry that uncertainty (one machine here: the true offset is 0)"
+        )
+    if cfg.netem is not None:
+        up, down = cfg.netem
+        report.notes.append(f"operator link through teleop-rt netem: upstream {up.describe()}, downstream {down.describe()}")
+    if cfg.zenoh_netem is not None:
+        up, down = cfg.zenoh_netem
+        report.notes.append(f"Zenoh link through teleop-rt netem: runtime->driver {up.describe()}, driver->runtime {down.describe()}")
+    report.notes.append(
+        "what the operator experiences: "
+        + ", ".join(f"{k} {v}" for k, v in counts.items() if k in ("stale_input_holds", "frames_dropped_by_stream", "frames_missed_by_client", "frames_received"))
+    )
+    report.notes.append(
+        "baseline: a head-locked screen answers a head step only when the robot camera has turned (view_motion_to_photon); "
+        "step_motion_to_photon is when the compensated screen answers the same steps"
+    )
+    return report
+
+
+# -- CLI ------------------------------------------------------------------------------------------
+
+
+def write_samples(result: ChainResult, path: Path) -> Path:
+    """The raw per-hop samples [ms], the clock estimate and the counts, as JSON."""
+    import json
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {
+        "stage": result.report.stage,
+        "unit": "ms",
+        "offset_ms": result.offset_ms,
+        "offset_uncertainty_ms": result.offset_uncertainty_ms,
+        "counts": result.counts,
+        "samples": {k: [round(float(x), 4) for x in v] for k, v in result.samples.items()},
+    }
+    path.write_text(json.dumps(data, indent=1, default=str))
+    return path
+
+
+def _cmd_measure_chain(args: Any) -> int:
+    from teleop_rt.netem import NetemError, impairments_from_args
+
+    netem = None
+    if args.netem:
+        try:
+            netem = impairments_from_args(args)
+        except NetemError as exc:
+            print(f"teleop-rt: error: {exc}", file=sys.stderr)
+            return 2
+    try:
+        cfg = ChainBenchConfig(
+            duration_s=args.duration, backend=args.backend, realtime=args.realtime, seed=args.seed, operator_rate_hz=args.operator_rate,
+            step_deg=args.step_deg, step_period_s=args.step_period, netem=netem, zenoh_netem=netem if args.backend == "zenoh" else None,
+        )
+    except ValueError as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"teleop-rt measure chain: {cfg.duration_s:g} s, robot backend {cfg.backend}, head steps of {cfg.step_deg:g} deg every {cfg.step_period_s:g} s", file=sys.stderr)
+    result = run_chain_stage(cfg)
+    result.report.print()
+    if args.json is not None:
+        result.report.write_json(args.json)
+        write_samples(result, args.json.with_name(args.json.stem + "_samples.json"))
+    return 0
+
+
+def register(measure_stages: Any) -> Any:
+    """Add ``chain`` to the ``measure`` stage sub-parsers."""
+    import argparse
+
+    from teleop_rt.cli_args import float_in, int_in
+    from teleop_rt.netem import add_impairment_flags
+
+    p = measure_stages.add_parser("chain", help="every hop of an operator sample (link, tick, command, state, frame, client) and motion-to-photon")
+    p.add_argument("--duration", type=float_in(MIN_DURATION_S, MAX_DURATION_S, "seconds"), default=20.0, help="measured seconds (default 20)")
+    p.add_argument("--backend", choices=["sim", "zenoh"], default="sim",
+                   help="sim: the stand-in in this process; zenoh: the stand-in as its own process (driver sim) over Zenoh (default sim)")
+    p.add_argument("--operator-rate", type=float_in(1.0, 1000.0, "Hz"), default=72.0, help="the built-in operator's sample rate (default 72, a Quest's)")
+    p.add_argument("--step-deg", type=float_in(1.0, 90.0, "degrees"), default=20.0, help="head yaw step of the operator (default 20)")
+    p.add_argument("--step-period", type=float_in(0.5, 60.0, "seconds"), default=2.0, help="seconds between head steps (default 2)")
+    p.add_argument("--seed", type=int_in(0, 2**31 - 1, "a seed"), default=0, help="the mouse's path and the netem draws")
+    p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True, help="SCHED_FIFO and locked memory for the loop where permitted (default on)")
+    p.add_argument("--json", type=Path, default=None, help="also write the figures (DESIGN.md's shape) and, beside it, the raw samples")
+    p.add_argument("--netem", action="store_true", help="the operator link (and with --backend zenoh the Zenoh link) through a netem proxy (the flags below)")
+    add_impairment_flags(p)
+    p.set_defaults(func=_cmd_measure_chain, delay_ms=40.0, jitter_ms=10.0, loss=0.01)
+    return p

@@ -1,0 +1,143 @@
+"""``measure chain``: the hop joins on synthetic stamps (known delays in, the same out), and short real runs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kinematics.robot_interface import CameraIntrinsics
+from teleop_rt.demo.operator_client import Pong, ReceivedFrame
+from teleop_rt.measure.chain_stage import ChainBenchConfig, _TickLog, analyse, first_frame_at_or_after, head_step_yaw, run_chain_stage
+from video.packet import HEADER_SIZE, FrameHeader, pack_frame
+
+MS = 1_000_000
+OFFSET = 5 * MS  # runtime clock - client clock
+IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def synthetic_run() -> tuple[ChainBenchConfig, _TickLog, list[tuple[int, int]], list[ReceivedFrame], list[Pong]]:
+    """A 2 s run at 100 Hz with known delays on every hop (the runtime's realtime == monotonic here)."""
+    cfg = ChainBenchConfig(duration_s=2.0, operator_rate_hz=100.0, step_period_s=1.0, step_deg=20.0, settle_deg=2.0)
+    n = 200
+    sends = [(k, 1_000 * MS + 10 * MS * k) for k in range(n)]
+    receive = [sent + OFFSET + 2 * MS for _, sent in sends]  # 2 ms on the way
+    ticks = _TickLog(2 * n)
+    i = 0
+    for k in range(n):
+        for extra in (3 * MS, 8 * MS):  # two ticks see each sample: only the first one counts
+            ticks.tick_ns[i] = receive[k] + extra
+            ticks.command_ns[i] = receive[k] + extra + MS // 2
+            ticks.seq[i], ticks.receive_ns[i], ticks.active[i] = k, receive[k], True
+            ticks.command_seq[i] = i + 1
+            if i > 0:  # the state acknowledging the previous command came back 4 ms after it
+                ticks.ack_seq[i], ticks.ack_ns[i] = i, ticks.command_ns[i - 1] + 4 * MS
+            i += 1
+    ticks.n = i
+    frames = []
+    for k in range(0, n, 3):  # a frame every third sample, its correction from that sample
+        capture = receive[k] + MS
+        send = capture + 6 * MS
+        settled = k < 100 or k >= 130  # the step at sample 100 (t = 1 s): the robot camera catches up 0.3 s later
+        header = FrameHeader(
+            frame_id=k // 3, capture_ns=capture, send_ns=send, intrinsics=CameraIntrinsics(640, 480, 500.0, 500.0, 320.0, 240.0),
+            q_robot=IDENTITY, q_operator=IDENTITY, q_diff=IDENTITY, raw_angle_deg=1.0 if settled else 20.0, operator_sent_ns=sends[k][1], operator_seq=k,
+        )
+        frames.append(ReceivedFrame(send - OFFSET + 3 * MS // 2, pack_frame(header, b"jpeg")[:HEADER_SIZE]))
+    pongs = []
+    for j in range(10):  # 1 ms each way, 0.1 ms in the server
+        t1 = 900 * MS + j * 100 * MS
+        t2 = t1 + OFFSET + MS
+        t3 = t2 + MS // 10
+        pongs.append(Pong(t1, t2, t3, t3 - OFFSET + MS))
+    return cfg, ticks, sends, frames, pongs
+
+
+def test_known_delays_come_back_on_every_hop() -> None:
+    cfg, ticks, sends, frames, pongs = synthetic_run()
+    result = analyse(cfg, ticks, sends, frames, pongs, wire_offset_ns=0, counts={})
+    s = result.samples
+    assert result.offset_ms == pytest.approx(5.0) and result.offset_uncertainty_ms == pytest.approx(1.0)
+    expect = {
+        "operator_to_link": 2.0, "link_to_tick": 3.0, "tick_to_command": 0.5, "arrival_to_command": 3.5, "command_to_state": 4.0,
+        "capture_to_socket": 6.0, "socket_to_client": 1.5, "capture_to_client": 7.5,
+    }
+    for name, value in expect.items():
+        assert np.allclose(s[name], value), (name, s[name][:5])
+    assert s["link_to_tick"].size == 200  # one per sample, not per tick
+    assert s["command_to_state"].size == 399  # every command but the last, whose ack never came
+    # a frame every third sample: a sample waits 0, 1 or 2 samples (10 ms each) for the frame that answers it
+    mtp = s["motion_to_photon"]
+    assert set(np.round(mtp, 3)) == {10.5, 20.5, 30.5}
+    assert s["correction_sample_age"] == pytest.approx(np.full(67, 10.5))
+    # the step at sample 100: the correction answers with frame 102, the robot camera with frame 132
+    assert s["step_motion_to_photon"] == pytest.approx([30.5]) and s["view_motion_to_photon"] == pytest.approx([330.5])
+    report = result.report
+    assert report.ratios["step_motion_to_photon/view_motion_to_photon"] == pytest.approx(30.5 / 330.5)
+    assert report.budgets["arrival_to_command.p99"].holds and report.budgets["capture_to_socket.p99"].holds
+    assert any("+5.000 ms +/- 1.000 ms" in note for note in report.notes)
+
+
+def test_without_pongs_the_cross_clock_hops_are_left_out() -> None:
+    cfg, ticks, sends, frames, _ = synthetic_run()
+    result = analyse(cfg, ticks, sends, frames, [], wire_offset_ns=0, counts={})
+    assert "operator_to_link" not in result.samples and "socket_to_client" not in result.samples
+    assert "motion_to_photon" in result.samples  # one clock, the client's: needs no offset
+    assert any("no pong" in note for note in result.report.notes)
+
+
+def test_first_frame_at_or_after() -> None:
+    frames = np.array([3, 2, 6, 9])  # a late frame carrying an older sample does not answer a newer one
+    assert first_frame_at_or_after(frames, np.array([0, 3, 4, 6, 7, 10])).tolist() == [0, 0, 2, 2, 3, -1]
+    assert first_frame_at_or_after(np.array([], dtype=np.int64), np.array([1])).tolist() == [-1]
+
+
+def test_head_steps_alternate() -> None:
+    assert head_step_yaw(0.1, 20.0, 2.0) == pytest.approx(np.radians(10.0))
+    assert head_step_yaw(2.1, 20.0, 2.0) == pytest.approx(np.radians(-10.0))
+
+
+@pytest.mark.parametrize("bad", [{"duration_s": 0.5}, {"backend": "ros"}, {"settle_deg": 30.0}, {"zenoh_netem": (None, None)}, {"ping_hz": float("nan")}])
+def test_bad_config_is_refused(bad: dict) -> None:
+    with pytest.raises(ValueError):
+        ChainBenchConfig(**bad)
+
+
+# -- real runs --------------------------------------------------------------------------------------
+
+
+def test_real_run_on_the_in_process_stand_in_measures_every_hop() -> None:
+    result = run_chain_stage(ChainBenchConfig(duration_s=3.0, realtime=False, step_period_s=1.0), progress=None)
+    for name in ("operator_to_link", "link_to_tick", "tick_to_command", "arrival_to_command", "capture_to_socket", "socket_to_client", "motion_to_photon"):
+        assert result.samples[name].size > 0, name
+    assert "command_to_state" not in result.samples  # the in-process stand-in has no acknowledgements
+    assert result.counts["frames_received"] > 0 and result.counts["operator_error"] is None
+    # one machine, one realtime clock: the ping/pong estimate must contain the true offset, 0
+    assert result.offset_ms is not None and abs(result.offset_ms) <= result.offset_uncertainty_ms
+    # the client's own clock: a frame can only answer a sample after it was sent
+    assert np.all(result.samples["motion_to_photon"] > 0)
+
+
+def test_cli_with_the_stand_in_as_its_own_process_over_zenoh(tmp_path: Path) -> None:
+    out = tmp_path / "chain.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "measure", "chain", "--backend", "zenoh", "--duration", "3", "--no-realtime",
+         "--step-period", "1", "--json", str(out)],
+        capture_output=True, text=True, check=False, timeout=240,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = json.loads(out.read_text())
+    assert data["stage"] == "chain" and "arrival_to_command.p99" in data["budgets"]
+    assert data["figures"]["command_to_state"]["n"] > 0  # the driver's states acknowledge the commands
+    samples = json.loads((tmp_path / "chain_samples.json").read_text())
+    assert len(samples["samples"]["command_to_state"]) == data["figures"]["command_to_state"]["n"]
+    assert "command_to_state" in proc.stdout and "clock offset" in proc.stdout
+
+
+def test_cli_refuses_bad_flags() -> None:
+    proc = subprocess.run([sys.executable, "-m", "teleop_rt", "measure", "chain", "--duration", "nan"], capture_output=True, text=True, check=False, timeout=60)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
