@@ -153,6 +153,9 @@ class ZenohBackend:
         self._entities.append(s.declare_subscriber(self.keys.all_camera_infos, self._on_camera_info))
         self._entities.append(s.declare_subscriber(self.keys.target_pose, self._on_target))
         self._entities.append(s.liveliness().declare_subscriber(self.keys.all_liveliness, self._on_liveliness, history=True))
+        # A driver acknowledges the highest seq it has applied, and outlives runtimes: start the numbering
+        # at the realtime clock's microseconds, so a restarted runtime's commands are newer than the last one's.
+        self._seq = max(self._seq, time.time_ns() // 1000)
         self._connected = True
 
     def disconnect(self) -> None:

@@ -223,13 +223,10 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
             rtt, send, lost = _round_trips(b, hold, n_total, config.warmup, config.spacing_s, 0.5)
         finally:
             b.disconnect()
-        last_seq = b.last_seq  # after disconnect: its brake sent one more
         if proxy is not None:
             with proxy(port) as proxied_port:
                 # Only the proxy's port: every byte between the two sessions crosses it (no scouting).
                 bi = ZenohBackend(d, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{proxied_port}",), velocity_feedforward=True))
-                # The driver acknowledges the highest seq it has seen: continue the first backend's numbering.
-                bi._seq = last_seq
                 bi.connect()
                 try:
                     state = _wait_state(bi, 30.0)

@@ -301,6 +301,10 @@ class NetemProxy:
                 tasks.add(task)
             try:
                 await self._serve(reader, writer)
+            except asyncio.CancelledError:
+                # stop() cancels open connections; ending quietly here keeps asyncio's stream
+                # callback from logging the cancellation as an error (Python 3.11).
+                pass
             finally:
                 if task is not None:
                     tasks.discard(task)
