@@ -113,6 +113,7 @@ class ZenohBackend:
         self._seq = 0
         self.state_ack = 0  # highest command seq acknowledged by a driver's state
         self.state_ack_ns = 0  # monotonic receive time of the state that raised state_ack
+        self.state_ack_sent_ns = 0  # that state's send time on the driver's wire clock (its attachment)
         self._ack_cond = threading.Condition()
         self._frames_raw: dict[str, tuple[int, bytes, int]] = {}  # camera -> (monotonic stamp, jpeg, seq)
         self._frames: dict[str, CameraFrame] = {}
@@ -368,6 +369,7 @@ class ZenohBackend:
         if att is not None and att.ack is not None and att.ack > self.state_ack:
             with self._ack_cond:
                 self.state_ack_ns = now
+                self.state_ack_sent_ns = att.send_time_ns
                 self.state_ack = att.ack
                 self._ack_cond.notify_all()
 

@@ -17,6 +17,7 @@ from video.packet import HEADER_SIZE, FrameHeader, pack_frame
 
 MS = 1_000_000
 OFFSET = 5 * MS  # runtime clock - client clock
+DRIVER_OFFSET = 7 * MS  # driver clock - runtime clock
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 
 
@@ -36,6 +37,7 @@ def synthetic_run() -> tuple[ChainBenchConfig, _TickLog, list[tuple[int, int]], 
             ticks.command_seq[i] = i + 1
             if i > 0:  # the state acknowledging the previous command came back 4 ms after it
                 ticks.ack_seq[i], ticks.ack_ns[i] = i, ticks.command_ns[i - 1] + 4 * MS
+                ticks.ack_sent_ns[i] = ticks.command_ns[i - 1] + 3 * MS // 2 + DRIVER_OFFSET  # sent by the driver 1.5 ms in
             i += 1
     ticks.n = i
     frames = []
@@ -59,11 +61,13 @@ def synthetic_run() -> tuple[ChainBenchConfig, _TickLog, list[tuple[int, int]], 
 
 def test_known_delays_come_back_on_every_hop() -> None:
     cfg, ticks, sends, frames, pongs = synthetic_run()
-    result = analyse(cfg, ticks, sends, frames, pongs, wire_offset_ns=0, counts={})
+    result = analyse(cfg, ticks, sends, frames, pongs, wire_offset_ns=0, counts={}, driver_offset=(DRIVER_OFFSET, 0.2 * MS))
     s = result.samples
     assert result.offset_ms == pytest.approx(5.0) and result.offset_uncertainty_ms == pytest.approx(1.0)
+    assert result.driver_offset_ms == pytest.approx(7.0)
     expect = {
         "operator_to_link": 2.0, "link_to_tick": 3.0, "tick_to_command": 0.5, "arrival_to_command": 3.5, "command_to_state": 4.0,
+        "command_to_driver": 1.5, "driver_to_runtime": 2.5,
         "capture_to_socket": 6.0, "socket_to_client": 1.5, "capture_to_client": 7.5,
     }
     for name, value in expect.items():
@@ -133,9 +137,10 @@ def test_cli_with_the_stand_in_as_its_own_process_over_zenoh(tmp_path: Path) -> 
     data = json.loads(out.read_text())
     assert data["stage"] == "chain" and "arrival_to_command.p99" in data["budgets"]
     assert data["figures"]["command_to_state"]["n"] > 0  # the driver's states acknowledge the commands
+    assert data["figures"]["command_to_driver"]["n"] == data["figures"]["command_to_state"]["n"]  # split at the driver's stamp
     samples = json.loads((tmp_path / "chain_samples.json").read_text())
     assert len(samples["samples"]["command_to_state"]) == data["figures"]["command_to_state"]["n"]
-    assert "command_to_state" in proc.stdout and "clock offset" in proc.stdout
+    assert "command_to_state" in proc.stdout and "clock offset driver - runtime" in proc.stdout
 
 
 def test_cli_refuses_bad_flags() -> None:

@@ -28,6 +28,8 @@ tick_to_command          that tick starts -> its command handed to the backend  
 arrival_to_command       received -> command (DESIGN.md's budget)                   S
 command_to_state         command handed over -> the first joint state that          S
                          acknowledges it back (Zenoh drivers only)
+command_to_driver        command handed over -> the driver sends that state         S->D
+driver_to_runtime        the driver sends it -> the runtime has it                  D->S
 capture_to_socket        a frame captured -> handed to the socket (header stamps)   S
 socket_to_client         handed to the socket -> received by the client             S->C
 capture_to_client        captured -> received by the client                         S->C
@@ -40,7 +42,9 @@ view_motion_to_photon    client sends a head step -> receives the first frame   
 Cross-clock figures (``C->S``, ``S->C``) use the offset the client estimated
 from its ``ping`` / ``pong`` exchanges (NTP's minimum-delay filter,
 :class:`drivers.clock_sync.ClockSyncEstimator`); the report gives its
-uncertainty beside them. Here both ends share a machine, so the estimate's
+uncertainty beside them; ``S->D`` / ``D->S`` use the runtime's estimate of
+the driver's clock over Zenoh (``ZenohBackend.estimate_clock_offset``). Here
+all ends share a machine, so the estimate's
 distance from 0 checks the method.
 
 The naive baseline is the screen without compensation: a head-locked screen
@@ -152,6 +156,7 @@ class _TickLog:
         self.command_seq = np.full(capacity, -1, dtype=np.int64)
         self.ack_seq = np.full(capacity, -1, dtype=np.int64)
         self.ack_ns = np.zeros(capacity, dtype=np.int64)
+        self.ack_sent_ns = np.zeros(capacity, dtype=np.int64)  # the driver's send stamp of that state (its clock)
         self.n = 0
         self.recording = False
 
@@ -200,6 +205,7 @@ class _ProbeBackend:
                 lg.command_seq[i] = inner.last_seq
                 lg.ack_seq[i] = inner.state_ack
                 lg.ack_ns[i] = inner.state_ack_ns
+                lg.ack_sent_ns[i] = getattr(inner, "state_ack_sent_ns", 0)
             lg.n = i + 1  # one row per tick: the tick's poll came first
         return out
 
@@ -218,6 +224,8 @@ class ChainResult:
     samples: dict[str, NDArray[np.float64]] = field(default_factory=dict)
     offset_ms: float | None = None  # runtime - client clock, as the client estimated it
     offset_uncertainty_ms: float | None = None
+    driver_offset_ms: float | None = None  # driver - runtime clock over Zenoh (backend "zenoh")
+    driver_offset_uncertainty_ms: float | None = None
     counts: dict[str, object] = field(default_factory=dict)
     config: ChainBenchConfig | None = None
 
@@ -342,6 +350,10 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
         sends = list(client.sends)
         frames = list(client.frames)
         pongs = list(client.pongs)
+        driver_offset = None
+        if cfg.backend == "zenoh":
+            estimate = runtime.backend.estimate_clock_offset("sim", exchanges=32)  # type: ignore[attr-defined]
+            driver_offset = (float(estimate.offset_ns), float(estimate.uncertainty_ns))
     finally:
         bar.done()
         if client is not None:
@@ -352,7 +364,7 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
             proxy.stop()
         if driver is not None:
             driver.terminate()
-    return analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts)
+    return analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts, driver_offset)
 
 
 def _with_head_yaw(state: Any, yaw: float) -> Any:
@@ -436,8 +448,13 @@ def analyse(
     pongs: list[Any],
     wire_offset_ns: int,
     counts: dict[str, object],
+    driver_offset: tuple[float, float] | None = None,
 ) -> ChainResult:
-    """Join the client's and the runtime's stamps into per-hop samples and build the report."""
+    """Join the client's and the runtime's stamps into per-hop samples and build the report.
+
+    ``driver_offset``: (offset, uncertainty) [ns] of the driver's clock minus the runtime's (Zenoh
+    clock exchange), to split ``command_to_state`` at the driver's send stamp; None: not split.
+    """
     from video.packet import parse_header
 
     ms = lambda a: np.asarray(a, dtype=np.float64) / 1e6  # noqa: E731
@@ -472,7 +489,13 @@ def analyse(
         ok = (cmd_seq >= 0) & (j < running_ack.size)
         jj = j[ok]
         delays = ack_ns[jj] - all_cmd_ns[ok]
-        samples["command_to_state"] = ms(delays[delays >= 0])
+        keep = delays >= 0
+        samples["command_to_state"] = ms(delays[keep])
+        if driver_offset is not None:
+            # the driver's send stamp of the acknowledging state, on the runtime's realtime clock
+            sent_by_driver = ticks.trimmed("ack_sent_ns")[jj][keep] - driver_offset[0]
+            samples["command_to_driver"] = ms(sent_by_driver - (all_cmd_ns[ok][keep] + wire_offset_ns))
+            samples["driver_to_runtime"] = ms((ack_ns[jj][keep] + wire_offset_ns) - sent_by_driver)
 
     # the frames, in receive order
     parsed = []
@@ -508,12 +531,14 @@ def analyse(
         if view.size:
             samples["view_motion_to_photon"] = ms(view)
             samples["step_motion_to_photon"] = ms(corr)
-    report = _build_report(cfg, samples, offset, counts)
+    report = _build_report(cfg, samples, offset, counts, driver_offset)
     return ChainResult(
         report=report,
         samples=samples,
         offset_ms=None if offset is None else offset[0] / 1e6,
         offset_uncertainty_ms=None if offset is None else offset[1] / 1e6,
+        driver_offset_ms=None if driver_offset is None else driver_offset[0] / 1e6,
+        driver_offset_uncertainty_ms=None if driver_offset is None else driver_offset[1] / 1e6,
         counts=counts,
         config=cfg,
     )
@@ -540,13 +565,19 @@ def _step_answers(cfg: ChainBenchConfig, sends: list[tuple[int, int]], rx: NDArr
 
 
 FIGURE_ORDER = (
-    "operator_to_link", "link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state",
+    "operator_to_link", "link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state", "command_to_driver", "driver_to_runtime",
     "capture_to_socket", "socket_to_client", "capture_to_client", "correction_sample_age", "motion_to_photon",
     "step_motion_to_photon",
 )
 
 
-def _build_report(cfg: ChainBenchConfig, samples: dict[str, NDArray[np.float64]], offset: tuple[float, float] | None, counts: dict[str, object]) -> StageReport:
+def _build_report(
+    cfg: ChainBenchConfig,
+    samples: dict[str, NDArray[np.float64]],
+    offset: tuple[float, float] | None,
+    counts: dict[str, object],
+    driver_offset: tuple[float, float] | None = None,
+) -> StageReport:
     report = StageReport(stage="chain")
     for name in FIGURE_ORDER:
         if name in samples and samples[name].size:
@@ -566,6 +597,11 @@ def _build_report(cfg: ChainBenchConfig, samples: dict[str, NDArray[np.float64]]
         report.notes.append(
             f"clock offset runtime - client (ping/pong, minimum-delay filter): {offset[0] / 1e6:+.3f} ms +/- {offset[1] / 1e6:.3f} ms; "
             "operator_to_link, socket_to_client and capture_to_client carry that uncertainty (one machine here: the true offset is 0)"
+        )
+    if driver_offset is not None:
+        report.notes.append(
+            f"clock offset driver - runtime (Zenoh clock exchange): {driver_offset[0] / 1e6:+.3f} ms +/- {driver_offset[1] / 1e6:.3f} ms; "
+            "command_to_driver (command handed over -> the driver sends the state acknowledging it) and driver_to_runtime carry it"
         )
     if cfg.netem is not None:
         up, down = cfg.netem
