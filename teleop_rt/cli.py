@@ -37,10 +37,10 @@ def _cmd_measure_ik(args: argparse.Namespace) -> int:
 def _cmd_measure_loop(args: argparse.Namespace) -> int:
     from teleop_rt.measure.loop_stage import LoopBenchConfig, budget_summary, default_png_path, run_loop_stage, write_histogram
 
-    config = LoopBenchConfig(duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot)
+    config = LoopBenchConfig(duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot, backend=args.backend)
     print(
         f"teleop-rt measure loop: {args.duration:g} s of our loop, then {args.duration:g} s of the naive time.sleep loop "
-        f"(render {'on' if args.render else 'off'}, realtime {'on' if args.realtime else 'off'})",
+        f"(backend {args.backend}, render {'on' if args.render else 'off'}, realtime {'on' if args.realtime else 'off'})",
         file=sys.stderr,
         flush=True,
     )
@@ -217,6 +217,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="SCHED_FIFO and locked memory for the loop thread where permitted (warns where not; default on)",
     )
     loop.add_argument("--seed", type=seed, default=0, help="seed of the mouse's path")
+    loop.add_argument(
+        "--backend", choices=["sim", "zenoh"], default="sim",
+        help="sim: the stand-in steps and renders in this process; zenoh: in its own process (driver sim) over Zenoh (default sim)",
+    )
     loop.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     loop.set_defaults(func=_cmd_measure_loop)
 

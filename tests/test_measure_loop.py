@@ -140,3 +140,16 @@ def test_phase_drift_leaves_out_skipped_periods() -> None:
     phase = PhaseResult(name="ours", starts_ns=starts, stages_ns={}, arrival_to_command_ns=empty, wall_s=0.0, skipped=1)
     assert phase.schedule.drift_ns == period + 25
     assert phase.phase_drift_ns == 25
+
+
+def test_measure_loop_with_the_stand_in_as_its_own_process() -> None:
+    """``--backend zenoh``: the same loop, its commands crossing Zenoh to ``driver sim`` in another process."""
+    from teleop_rt.measure.loop_stage import LoopBenchConfig, run_loop_stage
+
+    result = run_loop_stage(LoopBenchConfig(duration_s=1.5, render=False, realtime=False, backend="zenoh"), progress=None)
+    report = result.report
+    assert report.figures["arrival_to_command"].n > 0  # the robot engaged and tracked
+    assert report.figures["stage_backend_io"].median > 0
+    assert any("own process, over Zenoh" in note for note in report.notes)
+    with pytest.raises(ValueError, match="backend"):
+        LoopBenchConfig(backend="ros")

@@ -207,7 +207,7 @@ def test_measure_all_refuses_unknown_conditions(tmp_path: Path) -> None:
 def test_plan_runs_idle_stages_then_each_condition_variant() -> None:
     cfg = SuiteConfig(out_dir=Path("unused"), stages=("ik", "loop", "chain"), netem=(LinkImpairment(), LinkImpairment()))
     names = [variant_name(s, c) for s, c in plan(cfg)]
-    assert names == ["ik", "loop", "chain", "ik_busy", "loop_busy", "chain_busy", "loop_netem", "chain_netem", "loop_policy", "chain_separate"]
+    assert names == ["ik", "loop", "chain", "ik_busy", "loop_busy", "chain_busy", "loop_netem", "chain_netem", "loop_policy", "loop_separate", "chain_separate"]
     cfg = SuiteConfig(out_dir=Path("unused"), stages=("zenoh",), conditions=("netem",), netem=(LinkImpairment(), LinkImpairment()))
     assert plan(cfg) == [("zenoh", None), ("zenoh", "netem")]
     assert plan(SuiteConfig(out_dir=Path("unused"), stages=("ik",), conditions=())) == [("ik", None)]

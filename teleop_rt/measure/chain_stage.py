@@ -62,15 +62,15 @@ correction used.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import secrets
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TextIO
+from typing import Any, Iterator, Literal, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -79,6 +79,7 @@ from kinematics.robot_interface import JointCommand, RobotBackend
 from kinematics.rotations import quaternion_multiply
 from kinematics.targets import Pose
 from teleop_rt.measure.report import Figure, StageReport
+from teleop_rt.measure.standin import standin_process, wait_alive
 from teleop_rt.sources import SourceUpdate, TargetSource
 
 log = logging.getLogger(__name__)
@@ -263,12 +264,9 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
     Raises:
         RuntimeError: the driver or the operator never got through, or the loop died.
     """
-    from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
     from teleop_rt.loop import LoopConfig
     from teleop_rt.operator.server import OperatorLinkConfig
-    from teleop_rt.runtime import Runtime, RuntimeConfig
-    from teleop_rt.supervisor import Mode
-    from video.clock import WireClock
+    from teleop_rt.runtime import RuntimeConfig
 
     cfg = config or ChainBenchConfig()
     token = secrets.token_urlsafe(16)
@@ -280,29 +278,33 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
         sim_seed=cfg.seed,
         stream_cameras=("head",),
     )
-    proxies: list[Any] = []
-    driver: Any = None
-    runtime: Runtime | None = None
-    client: OperatorClient | None = None
-    bar = _Progress(progress)
-    ticks = _TickLog(int(cfg.duration_s * RATE_HZ * 1.2) + 1024)
-    try:
+    proxies: list[tuple[Any, str]] = []  # (netem proxy, which link), stopped by _run
+    with contextlib.ExitStack() as stack:
         backend = None
         if cfg.backend == "zenoh":
-            driver, backend = _start_zenoh_driver(cfg, runtime_cfg, proxies)
+            proxy = None if cfg.zenoh_netem is None else (lambda port: _proxy(cfg, port, cfg.zenoh_netem, proxies, "zenoh"))
+            _, backend = stack.enter_context(standin_process(cfg.seed, cfg.robot, camera_fps=cfg.camera_fps, proxy=proxy))
+        return _run(cfg, runtime_cfg, backend, proxies, _Progress(progress), token)
+
+
+def _run(cfg: ChainBenchConfig, runtime_cfg: Any, backend: Any, proxies: list[tuple[Any, str]], bar: _Progress, token: str) -> ChainResult:
+    """The measured run against ``backend`` (None: the runtime builds the in-process stand-in)."""
+    from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
+    from teleop_rt.runtime import Runtime
+    from teleop_rt.supervisor import Mode
+    from video.clock import WireClock
+
+    ticks = _TickLog(int(cfg.duration_s * RATE_HZ * 1.2) + 1024)
+    runtime: Runtime | None = None
+    client: OperatorClient | None = None
+    try:
         runtime = Runtime(runtime_cfg, backend=backend)
         loop = runtime.loop
         loop.source = _ProbeSource(loop.source, ticks, active=lambda: loop.supervisor.mode is Mode.ACTIVE)
         loop.backend = _ProbeBackend(loop.backend, ticks)  # type: ignore[assignment]
         wire = WireClock()  # the runtime's realtime - monotonic (the video path samples its own the same way)
         runtime.start()
-        # The operator asks to engage with its first samples only: they must find the robot alive
-        # (over Zenoh, the driver's first states take a moment), or the run would never engage.
-        deadline = time.monotonic() + cfg.connect_timeout_s
-        while runtime.backend.read_state() is None or not all(h.alive for h in runtime.backend.health()):
-            if runtime.loop_error is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the robot backend never came alive: {runtime.loop_error or runtime.backend.health()}")
-            time.sleep(0.02)
+        wait_alive(runtime.backend, cfg.connect_timeout_s, lambda: runtime.loop_error if runtime is not None else None)
         operator_port = runtime.link.port
         if cfg.netem is not None:
             operator_port = _start_proxy(cfg, runtime.link.port, cfg.netem, proxies)
@@ -362,8 +364,6 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
             runtime.stop()
         for proxy, _ in proxies:
             proxy.stop()
-        if driver is not None:
-            driver.terminate()
     return analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts, driver_offset)
 
 
@@ -376,6 +376,12 @@ def _with_head_yaw(state: Any, yaw: float) -> Any:
     return replace(state, head_orientation=quaternion_multiply(_yaw_quaternion(yaw), q_pitch))
 
 
+@contextlib.contextmanager
+def _proxy(cfg: ChainBenchConfig, target_port: int, impairment: tuple[Any, Any], proxies: list[Any], what: str) -> Iterator[int]:
+    """A netem proxy in front of ``target_port`` for the length of the context (its counters end up in the report)."""
+    yield _start_proxy(cfg, target_port, impairment, proxies, what)
+
+
 def _start_proxy(cfg: ChainBenchConfig, target_port: int, impairment: tuple[Any, Any], proxies: list[Any], what: str = "operator") -> int:
     from teleop_rt.netem import NetemConfig, NetemProxy
 
@@ -384,26 +390,6 @@ def _start_proxy(cfg: ChainBenchConfig, target_port: int, impairment: tuple[Any,
     port = proxy.start()
     proxies.append((proxy, what))
     return port
-
-
-def _start_zenoh_driver(cfg: ChainBenchConfig, runtime_cfg: Any, proxies: list[Any]) -> tuple[Any, Any]:
-    """``python -m drivers sim`` on a free port (rendering its head camera), and a ZenohBackend connected to it."""
-    from drivers.backend import ZenohBackend, ZenohBackendConfig
-    from drivers.testing import DriverProcess, free_port
-    from kinematics.description import load_description
-
-    port = free_port()
-    args = ["sim", "--listen", f"tcp/127.0.0.1:{port}", "--cameras", "head", "--camera-fps", f"{cfg.camera_fps:g}", "--seed", str(cfg.seed)]
-    if cfg.robot is not None:
-        args += ["--robot", str(cfg.robot)]
-    driver = DriverProcess(args).start()
-    try:
-        connect_port = port if cfg.zenoh_netem is None else _start_proxy(cfg, port, cfg.zenoh_netem, proxies, "zenoh")
-        backend = ZenohBackend(load_description(cfg.robot), ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{connect_port}",), velocity_feedforward=True))
-    except BaseException:
-        driver.terminate()
-        raise
-    return driver, backend
 
 
 # -- analysis (pure: synthetic logs in the tests) -------------------------------------------------

@@ -94,6 +94,7 @@ class LoopBenchConfig:
 
     duration_s: float = 30.0  # each phase (ours, then naive); the run takes about twice this
     render: bool = True  # the stand-in streams its head camera at 30 fps (the realistic condition)
+    backend: str = "sim"  # "sim": the stand-in in this process; "zenoh": the stand-in as its own process (renders there)
     realtime: bool = True  # SCHED_FIFO + mlockall where permitted (LoopConfig.realtime; warns where not)
     seed: int = 0  # the mouse's path
     robot: Path | None = None  # robot description TOML; None: the bundled robot
@@ -108,6 +109,8 @@ class LoopBenchConfig:
             raise ValueError(f"duration_s must be in [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}] s, got {self.duration_s!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
+        if self.backend not in ("sim", "zenoh"):
+            raise ValueError(f"backend must be 'sim' or 'zenoh', got {self.backend!r}")
         if not (math.isfinite(self.operator_rate_hz) and 0 < self.operator_rate_hz <= 1000):
             raise ValueError(f"operator_rate_hz must be in (0, 1000], got {self.operator_rate_hz!r}")
 
@@ -287,13 +290,24 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
     Raises:
         RuntimeError: the operator never got through, or the loop died.
     """
+    cfg = config or LoopBenchConfig()
+    if cfg.backend == "zenoh":
+        from teleop_rt.measure.standin import standin_process
+
+        with standin_process(cfg.seed, cfg.robot, render=cfg.render) as (_, backend):
+            return _run_phases(cfg, progress, backend)
+    return _run_phases(cfg, progress, None)
+
+
+def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBackend | None) -> LoopBenchResult:
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
     from teleop_rt.loop import STAGES, LoopConfig, StageTimes
     from teleop_rt.operator.server import OperatorLinkConfig
     from teleop_rt.runtime import Runtime, RuntimeConfig
     from teleop_rt.supervisor import Mode
 
-    cfg = config or LoopBenchConfig()
+    from teleop_rt.measure.standin import wait_alive
+
     token = secrets.token_urlsafe(16)
     history = int(cfg.duration_s * RATE_HZ * 1.05) + 1024  # every tick of a phase is kept
     loop_cfg = LoopConfig(rate_hz=RATE_HZ, realtime=cfg.realtime, history=history)
@@ -304,7 +318,7 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
         sim_seed=cfg.seed,
         stream_cameras=("head",) if cfg.render else (),
     )
-    runtime = Runtime(runtime_cfg)
+    runtime = Runtime(runtime_cfg, backend=backend)
     loop = runtime.loop
     recorder = _Recorder(active=lambda: loop.supervisor.mode is Mode.ACTIVE)
     loop.source = _ProbeSource(loop.source, recorder)
@@ -324,6 +338,7 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
     worker: threading.Thread | None = None
     proxy: Any = None
     try:
+        wait_alive(runtime.backend, cfg.connect_timeout_s)  # the operator's first samples engage: the robot must be there
         runtime.link.start()
         operator_port = runtime.link.port
         if cfg.netem is not None:
@@ -493,10 +508,12 @@ def _build_report(ours: PhaseResult, naive: PhaseResult, cfg: LoopBenchConfig, c
         report.add_budget("arrival_to_command", "p99", period_us + ARRIVAL_EXTRA_BUDGET_US)
 
     n = report.notes
+    where = "in this process (the in-process stand-in)" if cfg.backend == "sim" else "in the stand-in's own process, over Zenoh"
     n.append(
         f"phases: ours (LoopTimer) then naive (tick + time.sleep(1/{RATE_HZ:g})), {cfg.duration_s:g} s each, one after the other on "
         f"one thread, same runtime, operator (v1, {cfg.operator_rate_hz:g} Hz) and rendering "
-        f"({'head camera 30 fps' if cfg.render else 'off'}); "
+        f"({'head camera 30 fps' if cfg.render else 'off'}) "
+        f"{where}; "
         f"loop thread scheduling: {scheduling}{'' if cfg.realtime else ' (--no-realtime)'}"
     )
     p999 = {"wake_error": ours.wake_errors_ns, "period_error": ours.schedule.period_error_ns, "tick_compute": ours.stages_ns["tick"]}

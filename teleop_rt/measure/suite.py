@@ -32,8 +32,9 @@ report's "Conditions compared" section (idle against each condition):
   experiences (stale-input holds, frame drops);
 - ``policy``: ``loop`` with the bundled policy inferring a chunk at 10 Hz on
   a thread of the same process: ``loop_policy``;
-- ``separate``: ``chain`` with the stand-in as its own process behind Zenoh,
-  rendering there instead of in the runtime's process: ``chain_separate``.
+- ``separate``: ``loop`` and ``chain`` with the stand-in as its own process
+  behind Zenoh, stepping and rendering there instead of in the runtime's
+  process: ``loop_separate``, ``chain_separate``.
 
 A stage whose extra is missing
 (torch for ``policy``, eclipse-zenoh for ``zenoh``) is skipped with a note;
@@ -57,7 +58,7 @@ import traceback
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Self, TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -71,7 +72,7 @@ CONDITION_STAGES: dict[str, tuple[str, ...]] = {
     "busy": ("ik", "loop", "chain"),
     "netem": ("loop", "zenoh", "chain"),
     "policy": ("loop",),
-    "separate": ("chain",),
+    "separate": ("loop", "chain"),
 }
 STAT_COLUMNS = ("median", "p90", "p99", "p99.9", "max")
 
@@ -200,7 +201,8 @@ def _loop_run(name: str, cfg: SuiteConfig, out: Path, netem: tuple[Any, Any] | N
     from teleop_rt.measure.loop_stage import LoopBenchConfig, run_loop_stage, write_histogram
 
     duration = 2.0 if cfg.quick else 20.0
-    result = run_loop_stage(LoopBenchConfig(duration_s=duration, render=not cfg.quick, realtime=cfg.realtime, seed=cfg.seed, netem=netem))
+    backend = "zenoh" if cfg.condition == "separate" else "sim"
+    result = run_loop_stage(LoopBenchConfig(duration_s=duration, render=not cfg.quick, realtime=cfg.realtime, seed=cfg.seed, netem=netem, backend=backend))
     report = result.report
     report.stage = name
     ours, naive = result.ours, result.naive
@@ -233,6 +235,7 @@ def _loop_run(name: str, cfg: SuiteConfig, out: Path, netem: tuple[Any, Any] | N
 
 def _run_loop(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
     return _loop_run(variant_name("loop", cfg.condition), cfg, out, cfg.netem if cfg.condition == "netem" else None)
+
 
 
 def _run_chain(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:

@@ -1,0 +1,67 @@
+"""The MuJoCo stand-in as its own process behind Zenoh, for benchmarks: ``python -m drivers sim`` plus a connected backend.
+
+Used by ``measure loop --backend zenoh`` and ``measure chain --backend
+zenoh``: the stand-in steps and renders in its own process, so the
+runtime's process holds only the loop, the link and the video stream.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Callable, ContextManager, Iterator
+
+from kinematics.robot_interface import RobotBackend
+
+#: (driver port) -> a context giving the port the runtime connects to (e.g. a netem proxy in front)
+PortProxy = Callable[[int], ContextManager[int]]
+
+
+@contextmanager
+def standin_process(
+    seed: int = 0, robot: Path | None = None, render: bool = True, camera_fps: float = 30.0, proxy: PortProxy | None = None
+) -> Iterator[tuple[Any, RobotBackend]]:
+    """Start ``python -m drivers sim`` on a free loopback port and yield (the process, a ZenohBackend for it, not connected).
+
+    Stops the process (SIGTERM, then SIGKILL) on exit.
+
+    Raises:
+        RuntimeError: the driver did not get ready.
+    """
+    from drivers.backend import ZenohBackend, ZenohBackendConfig
+    from drivers.testing import DriverProcess, free_port
+    from kinematics.description import load_description
+
+    port = free_port()
+    args = ["sim", "--listen", f"tcp/127.0.0.1:{port}", "--seed", str(seed)]
+    args += ["--cameras", "head", "--camera-fps", f"{camera_fps:g}"] if render else ["--cameras", "none"]
+    if robot is not None:
+        args += ["--robot", str(robot)]
+    driver = DriverProcess(args).start()
+    try:
+        if proxy is None:
+            yield driver, ZenohBackend(load_description(robot), ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True))
+        else:
+            with proxy(port) as connect_port:
+                yield driver, ZenohBackend(
+                    load_description(robot), ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{connect_port}",), velocity_feedforward=True)
+                )
+    finally:
+        driver.terminate()
+
+
+def wait_alive(backend: RobotBackend, timeout_s: float, failed: Callable[[], object] = lambda: None) -> None:
+    """Block until ``backend`` has a joint state and every component is alive.
+
+    A built-in operator asks to engage with its first samples only: they must find the robot alive.
+
+    Raises:
+        RuntimeError: not within ``timeout_s``, or ``failed()`` returned something (e.g. the loop's error).
+    """
+    deadline = time.monotonic() + timeout_s
+    while backend.read_state() is None or not all(h.alive for h in backend.health()):
+        error = failed()
+        if error is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"the robot backend never came alive: {error or backend.health()}")
+        time.sleep(0.02)
