@@ -78,6 +78,10 @@ def test_known_delays_come_back_on_every_hop() -> None:
     mtp = s["motion_to_photon"]
     assert set(np.round(mtp, 3)) == {10.5, 20.5, 30.5}
     assert s["correction_sample_age"] == pytest.approx(np.full(67, 10.5))
+    # a client placing the screen with its current head errs by the step while a frame of the old head is in flight
+    err = s["current_head_screen_error"]
+    assert set(np.round(err, 6)) == {0.0, 20.0} and np.count_nonzero(err) == 1  # frame 99 arrives after sample 100 was sent
+    assert result.report.figures["current_head_screen_error"].unit == "deg"
     # the step at sample 100: the correction answers with frame 102, the robot camera with frame 132
     assert s["step_motion_to_photon"] == pytest.approx([30.5]) and s["view_motion_to_photon"] == pytest.approx([330.5])
     report = result.report

@@ -37,6 +37,9 @@ motion_to_photon         client sends ``s`` -> receives the first frame whose   
                          screen correction uses ``s`` (or a newer sample)
 view_motion_to_photon    client sends a head step -> receives the first frame       C
                          whose robot camera looks within ``settle_deg`` of it
+current_head_screen_err  [deg] the screen error of a client that places it with    C
+                         its current head (no pose history): head motion between
+                         the frame's sample and the newest sent at its arrival
 =======================  ========================================================  =====
 
 Cross-clock figures (``C->S``, ``S->C``) use the offset the client estimated
@@ -222,7 +225,7 @@ class ChainResult:
     """The raw samples [ms] by figure, the clock estimate, the counts, the report."""
 
     report: StageReport
-    samples: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    samples: dict[str, NDArray[np.float64]] = field(default_factory=dict)  # [ms], current_head_screen_error [deg]
     offset_ms: float | None = None  # runtime - client clock, as the client estimated it
     offset_uncertainty_ms: float | None = None
     driver_offset_ms: float | None = None  # driver - runtime clock over Zenoh (backend "zenoh")
@@ -507,6 +510,15 @@ def analyse(
         age = [rx[i] - sent_by_seq[int(fseq[i])] for i in np.flatnonzero(used) if int(fseq[i]) in sent_by_seq]
         if age:
             samples["correction_sample_age"] = ms(age)
+        # A client without a history of its head poses places the screen with its current head
+        # (docs/video_stream.md, step 3): its error is the head motion between the sample the frame's
+        # correction used and the newest one sent when the frame arrived (the trace's yaw steps).
+        send_seq = np.array([q for q, _ in sends], dtype=np.int64)
+        send_ns = np.array([t for _, t in sends], dtype=np.int64)
+        if send_seq.size and used.any():
+            newest = send_seq[np.clip(np.searchsorted(send_ns, rx[used], side="right") - 1, 0, None)]
+            yaw = lambda q: np.array([head_step_yaw(k / cfg.operator_rate_hz, cfg.step_deg, cfg.step_period_s) for k in q])  # noqa: E731
+            samples["current_head_screen_error"] = np.degrees(np.abs(yaw(newest) - yaw(fseq[used])))
         # motion-to-photon of the correction: every sample the frames' range covers
         seqs = np.array(sorted(s for s, _ in sends if fseq[used].size and fseq[used].min() <= s <= fseq.max()), dtype=np.int64)
         idx = first_frame_at_or_after(fseq, seqs)
@@ -553,8 +565,9 @@ def _step_answers(cfg: ChainBenchConfig, sends: list[tuple[int, int]], rx: NDArr
 FIGURE_ORDER = (
     "operator_to_link", "link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state", "command_to_driver", "driver_to_runtime",
     "capture_to_socket", "socket_to_client", "capture_to_client", "correction_sample_age", "motion_to_photon",
-    "step_motion_to_photon",
+    "step_motion_to_photon", "current_head_screen_error",
 )
+UNITS = {"current_head_screen_error": "deg"}
 
 
 def _build_report(
@@ -567,7 +580,7 @@ def _build_report(
     report = StageReport(stage="chain")
     for name in FIGURE_ORDER:
         if name in samples and samples[name].size:
-            report.figures[name] = Figure.of(samples[name], "ms")
+            report.figures[name] = Figure.of(samples[name], UNITS.get(name, "ms"))
     if "view_motion_to_photon" in samples and samples["view_motion_to_photon"].size:
         report.baselines["view_motion_to_photon"] = Figure.of(samples["view_motion_to_photon"], "ms")
         report.add_ratio("step_motion_to_photon", "view_motion_to_photon")
