@@ -357,8 +357,14 @@ def _run(cfg: ChainBenchConfig, runtime_cfg: Any, backend: Any, proxies: list[tu
         pongs = list(client.pongs)
         driver_offset = None
         if cfg.backend == "zenoh":
-            estimate = runtime.backend.estimate_clock_offset("sim", exchanges=32)  # type: ignore[attr-defined]
-            driver_offset = (float(estimate.offset_ns), float(estimate.uncertainty_ns))
+            from kinematics.robot_interface import BackendError
+
+            try:  # through netem each exchange takes a round trip of the impaired link, stalls included
+                estimate = runtime.backend.estimate_clock_offset("sim", exchanges=16, timeout_s=5.0 if cfg.zenoh_netem is None else 60.0)  # type: ignore[attr-defined]
+                driver_offset = (float(estimate.offset_ns), float(estimate.uncertainty_ns))
+            except BackendError as exc:  # the hops are still measured, only not split at the driver
+                counts["driver_clock_error"] = str(exc)
+                log.warning("measure chain: no driver clock offset (%s); command_to_state is not split", exc)
     finally:
         bar.done()
         if client is not None:
@@ -597,6 +603,8 @@ def _build_report(
             f"clock offset runtime - client (ping/pong, minimum-delay filter): {offset[0] / 1e6:+.3f} ms +/- {offset[1] / 1e6:.3f} ms; "
             "operator_to_link, socket_to_client and capture_to_client carry that uncertainty (one machine here: the true offset is 0)"
         )
+    if "driver_clock_error" in counts:
+        report.notes.append(f"driver clock offset unavailable ({counts['driver_clock_error']}): command_to_state is not split at the driver")
     if driver_offset is not None:
         report.notes.append(
             f"clock offset driver - runtime (Zenoh clock exchange): {driver_offset[0] / 1e6:+.3f} ms +/- {driver_offset[1] / 1e6:.3f} ms; "
