@@ -115,11 +115,32 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 1 if runtime.loop_error is not None else 0
 
 
+def _mood_zenoh_config(args: argparse.Namespace) -> object:
+    """``autonomous``: the Zenoh mood key's config from the flags (None: ``--no-mood-zenoh``)."""
+    from teleop_rt.mood_zenoh import DEFAULT_MOOD_LISTEN, MoodZenohConfig
+
+    if not args.mood_zenoh:
+        return None
+    if args.mood_zenoh_config is not None and not Path(args.mood_zenoh_config).is_file():
+        raise argparse.ArgumentTypeError(f"--mood-zenoh-config {args.mood_zenoh_config}: no such file")
+    # A config file brings its own endpoints; otherwise the default loopback listener.
+    listen = tuple(args.mood_listen) if args.mood_listen else (None if args.mood_zenoh_config else DEFAULT_MOOD_LISTEN)
+    try:
+        return MoodZenohConfig(
+            key=args.mood_key, listen=listen, connect=tuple(args.mood_connect) if args.mood_connect else None,
+            config_path=None if args.mood_zenoh_config is None else str(args.mood_zenoh_config),
+        )
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--mood-key: {exc}") from None
+
+
 def _cmd_autonomous(args: argparse.Namespace) -> int:
     import signal
     import threading
+    from dataclasses import replace
 
     from policy.flow.errors import PolicyError
+    from teleop_rt.mood_zenoh import MoodZenohError
     from teleop_rt.operator.server import OperatorLinkConfig
     from teleop_rt.runtime import Runtime
 
@@ -129,12 +150,18 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        runtime = Runtime(_runtime_config(args, link))  # type: ignore[arg-type]
+        runtime = Runtime(replace(_runtime_config(args, link), mood_zenoh=_mood_zenoh_config(args)))  # type: ignore[type-var]
     except PolicyError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
-    with runtime:
-        print(f"teleop-rt: autonomous ({args.mood}) with the {args.backend} backend; the authors' app on ws://{args.host}:{runtime.link.port}; Ctrl-C stops", flush=True)
+    try:
+        runtime.start()  # stops what it started if the mood session is refused
+    except MoodZenohError as exc:
+        print(f"teleop-rt: error: {exc} (--mood-listen another endpoint, or --no-mood-zenoh)", file=sys.stderr)
+        return 2
+    try:  # started above (not `with runtime`, whose __enter__ would start it again)
+        mood_key = "" if runtime.mood_zenoh is None else f"; mood on Zenoh key {runtime.mood_zenoh.config.key!r}"
+        print(f"teleop-rt: autonomous ({args.mood}) with the {args.backend} backend; the authors' app on ws://{args.host}:{runtime.link.port}{mood_key}; Ctrl-C stops", flush=True)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             stop.wait(0.2)
@@ -144,6 +171,10 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
         policy = runtime.policy
         assert policy is not None
         status.update(policy_steps=policy.steps, policy_skipped=policy.skipped, policy_error=str(policy.error) if policy.error else None, robot_frames_sent=runtime.robot_frames_sent)
+        if runtime.mood_zenoh is not None:
+            status.update(mood=policy.mood, mood_zenoh=runtime.mood_zenoh.status())
+    finally:
+        runtime.stop()
     print(f"teleop-rt: stopped; {status}")
     return 1 if runtime.loop_error is not None or policy.error is not None else 0
 
@@ -253,6 +284,14 @@ def build_parser() -> argparse.ArgumentParser:
     auto.add_argument("--port", type=port, default=20000, help="operator link port (default 20000)")
     auto.add_argument("--token", default=None, help="shared secret for v1 clients (the legacy app needs none)")
     auto.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    auto.add_argument(
+        "--mood-zenoh", action=argparse.BooleanOptionalAction, default=True,
+        help="switch the mood from a std_msgs/String on a Zenoh key (default on; own session, see docs/policy.md)",
+    )
+    auto.add_argument("--mood-key", default="teleop/mood", help="Zenoh key of the mood (default teleop/mood, the ROS topic /teleop/mood)")
+    auto.add_argument("--mood-listen", action="append", default=None, metavar="ENDPOINT", help="endpoint the mood session listens on (repeatable; default tcp/127.0.0.1:7451)")
+    auto.add_argument("--mood-connect", action="append", default=None, metavar="ENDPOINT", help="endpoint the mood session connects to, e.g. a router (repeatable)")
+    auto.add_argument("--mood-zenoh-config", type=Path, default=None, help="JSON5 Zenoh config of the mood session (client mode, TLS; its endpoints unless given above)")
     auto.set_defaults(func=_cmd_autonomous)
 
     from teleop_rt.recording.cli import register as register_dataset

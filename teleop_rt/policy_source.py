@@ -33,10 +33,14 @@ step to the current one, i.e. the motion trails the policy by one step
 (100 ms) in exchange for no 10 Hz staircase.
 
 Mood: :meth:`set_mood` (refuses an unknown mood with
-:class:`~policy.flow.errors.UnknownMoodError`), and, if an operator link is
-given, the mood of its newest sample (the authors' app's ``ActionName``)
-or of an episode event. It takes effect from the next requested chunk.
-(A Zenoh key for the mood is not implemented.)
+:class:`~policy.flow.errors.UnknownMoodError`; thread-safe: it only swaps
+the chunker's mood string), called by the CLI's ``--mood``, by
+:class:`teleop_rt.mood_zenoh.MoodZenoh` for the Zenoh key ``teleop/mood``,
+and, if an operator link is given, for its episode events' moods and for a
+*change* of its samples' mood (the authors' app's ``ActionName``: their app
+repeats it in every frame, so only a new value counts, and a mood set over
+Zenoh is not undone by the next frame). The latest change wins. It takes
+effect from the next requested chunk.
 
 ``on_step(targets, mood)`` is called after each published step (on the
 worker thread): the runtime uses it to send the authors' app its
@@ -137,7 +141,7 @@ def interpolate_targets(a: BodyTargets, b: BodyTargets, w: float, stamp_ns: int)
     """``a`` (w = 0) to ``b`` (w = 1): positions, ears, eyes linearly, orientations by slerp."""
     if w >= 1.0:
         return b
-    ears = (1.0 - w) * np.asarray(a.ears) + w * np.asarray(b.ears)
+    ears = np.clip((1.0 - w) * np.asarray(a.ears) + w * np.asarray(b.ears), -math.pi, math.pi)  # two ears at pi can round 1 ulp past it
     return BodyTargets(
         head_orientation=quaternion_slerp(a.head_orientation, b.head_orientation, w),
         left_hand=_lerp_pose(a.left_hand, b.left_hand, w),
@@ -222,6 +226,7 @@ class PolicySource:
         self._stale = False
         self._fresh_since_ns: int | None = None
         self._last_link_sample: object = None
+        self._last_link_mood: str | None = None  # the link samples' mood last seen (a change of it switches the mood)
         self.steps = 0  # steps published
         self.skipped = 0  # due steps not run because the previous one was still running
         self.error: BaseException | None = None  # what stopped the worker (a refused history, a network failure)
@@ -294,7 +299,8 @@ class PolicySource:
         sample = link.latest()
         if sample is not None and sample is not self._last_link_sample:
             self._last_link_sample = sample
-            if sample.mood:
+            if sample.mood and sample.mood != self._last_link_mood:  # a change only: the app repeats ActionName in every frame
+                self._last_link_mood = sample.mood
                 moods.append(sample.mood)
         if moods and moods[-1] != self.chunker.mood:
             try:

@@ -17,6 +17,7 @@ from kinematics.robot_interface import RobotBackend
 from kinematics.targets import BodyTargets
 from policy.dataset import build_features
 from teleop_rt.loop import ControlLoop, LoopConfig
+from teleop_rt.mood_zenoh import MoodZenoh, MoodZenohConfig
 from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
 from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, RecordingSource
 from teleop_rt.retarget import RetargetConfig, Retargeter
@@ -46,6 +47,7 @@ class RuntimeConfig:
     autonomous: bool = False  # the flow-matching policy drives the robot (PolicySource) instead of the operator
     checkpoint: Path | None = None  # autonomous: policy checkpoint; None: the bundled policy/checkpoints/expression_small.pt
     policy: PolicySourceConfig = field(default_factory=PolicySourceConfig)  # autonomous: stepping and chunking
+    mood_zenoh: MoodZenohConfig | None = None  # autonomous: hear the mood on a Zenoh key (teleop/mood); None: not
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -94,6 +96,10 @@ class Runtime:
                 self.description, self.backend, config.checkpoint, config.mood or "calm", config.policy, link=self.link, on_step=self._send_robot_frame
             )
             self.source = self.policy
+        # Mood over Zenoh (teleop_rt/mood_zenoh.py): no I/O here; start() opens its session last, stop() closes it.
+        self.mood_zenoh: MoodZenoh | None = None
+        if self.policy is not None and config.mood_zenoh is not None:
+            self.mood_zenoh = MoodZenoh(self.policy, config.mood_zenoh)
         self.robot_frames_sent = 0
         self.writer: EpisodeWriter | None = None
         self.recorder: Recorder | None = None
@@ -114,7 +120,9 @@ class Runtime:
         if config.dataset is not None:
             self.writer = EpisodeWriter(config.dataset, build_features(self.description.joint_names))
             self.recorder = Recorder(self.writer, self.description, RecorderConfig(default_mood=config.mood), on_change=self.link.publish_status)
-            self.source = RecordingSource(self.teleop, self.recorder, self.backend, expression=lambda: self.loop.last_expression)
+            self.source = RecordingSource(
+                self.teleop, self.recorder, self.backend, expression=lambda: self.loop.last_expression, latency=lambda: self.loop.telemetry.latest()
+            )
         self.loop = ControlLoop(self.description, self.backend, self.source, config.loop, status_sink=status_sink)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -157,6 +165,12 @@ class Runtime:
         self._thread = threading.Thread(target=self._run_loop, name="control-loop", daemon=True)
         self._thread.start()
         log.info("operator link on ws://%s:%d (legacy %s)", self.config.link.host, self.link.port, "on" if self.config.link.allow_legacy else "off")
+        if self.mood_zenoh is not None:
+            try:
+                self.mood_zenoh.start()
+            except BaseException:  # MoodZenohError (endpoint in use, bad config): undo the start, then raise
+                self.stop()
+                raise
         return self
 
     def _run_loop(self) -> None:
@@ -179,6 +193,8 @@ class Runtime:
             self._thread = None
         if self.video is not None:
             self.video.stop()
+        if self.mood_zenoh is not None:
+            self.mood_zenoh.close()
         if self.policy is not None:
             self.policy.close()
         self.link.stop()
