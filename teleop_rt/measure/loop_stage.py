@@ -4,7 +4,7 @@ What runs is the real thing: a :class:`~teleop_rt.runtime.Runtime` (the
 MuJoCo stand-in in real time, optionally rendering its head camera at 30 fps,
 the operator link on a free port with a random token, the teleoperation
 source and the control loop), driven for the whole run by the built-in
-:class:`~teleop_rt.demo.operator_client.OperatorClient` (v1, 60 Hz) over a
+:class:`~teleop_rt.demo.operator_client.OperatorClient` (v1, 72 Hz) over a
 real WebSocket.
 
 Two phases in one invocation, one after the other, each for the full
@@ -98,7 +98,9 @@ class LoopBenchConfig:
     realtime: bool = True  # SCHED_FIFO + mlockall where permitted (LoopConfig.realtime; warns where not)
     seed: int = 0  # the mouse's path
     robot: Path | None = None  # robot description TOML; None: the bundled robot
-    operator_rate_hz: float = 60.0  # the built-in operator's sample rate (a headset's tracking rate)
+    # the built-in operator's sample rate: a Quest's 72 Hz. Not 60: a divisor of the loop's 120 Hz would
+    # phase-lock samples to ticks and measure arrival -> command at one phase only.
+    operator_rate_hz: float = 72.0
     connect_timeout_s: float = 10.0  # for the operator's first sample to arrive
     # (upstream, downstream) teleop_rt.netem.LinkImpairment: the operator's WebSocket goes through
     # a loopback netem proxy (a degraded Wi-Fi); None: straight to the link
