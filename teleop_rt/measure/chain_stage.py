@@ -81,6 +81,7 @@ from numpy.typing import NDArray
 from kinematics.robot_interface import JointCommand, RobotBackend
 from kinematics.rotations import quaternion_multiply
 from kinematics.targets import Pose
+from teleop_rt.measure.loop_stage import StatusLine
 from teleop_rt.measure.report import Figure, StageReport
 from teleop_rt.measure.standin import standin_process, wait_alive
 from teleop_rt.sources import SourceUpdate, TargetSource
@@ -234,30 +235,6 @@ class ChainResult:
     config: ChainBenchConfig | None = None
 
 
-class _Progress:
-    def __init__(self, out: TextIO | None) -> None:
-        self.out = out
-        self._tty = bool(out is not None and hasattr(out, "isatty") and out.isatty())
-        self._last = 0.0
-
-    def update(self, text: str) -> None:
-        if self.out is None:
-            return
-        now = time.monotonic()
-        if self._tty:
-            self.out.write("\r" + text.ljust(78))
-            self.out.flush()
-        elif now - self._last >= 5.0:
-            self.out.write(text + "\n")
-            self.out.flush()
-            self._last = now
-
-    def done(self) -> None:
-        if self.out is not None and self._tty:
-            self.out.write("\n")
-            self.out.flush()
-
-
 # -- the run ----------------------------------------------------------------------------------------
 
 
@@ -287,10 +264,10 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
         if cfg.backend == "zenoh":
             proxy = None if cfg.zenoh_netem is None else (lambda port: _proxy(cfg, port, cfg.zenoh_netem, proxies, "zenoh"))
             _, backend = stack.enter_context(standin_process(cfg.seed, cfg.robot, camera_fps=cfg.camera_fps, proxy=proxy))
-        return _run(cfg, runtime_cfg, backend, proxies, _Progress(progress), token)
+        return _run(cfg, runtime_cfg, backend, proxies, StatusLine(progress), token)
 
 
-def _run(cfg: ChainBenchConfig, runtime_cfg: Any, backend: Any, proxies: list[tuple[Any, str]], bar: _Progress, token: str) -> ChainResult:
+def _run(cfg: ChainBenchConfig, runtime_cfg: Any, backend: Any, proxies: list[tuple[Any, str]], bar: StatusLine, token: str) -> ChainResult:
     """The measured run against ``backend`` (None: the runtime builds the in-process stand-in)."""
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
     from teleop_rt.runtime import Runtime

@@ -260,7 +260,7 @@ class LoopBenchResult:
     config: LoopBenchConfig
 
 
-class _Progress:
+class StatusLine:
     """One status line on stderr, rewritten about once a second (a plain line every 10 s when not a terminal)."""
 
     def __init__(self, out: TextIO | None) -> None:
@@ -326,7 +326,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
     loop.source = _ProbeSource(loop.source, recorder)
     loop.backend = _ProbeBackend(loop.backend, recorder)  # type: ignore[assignment]
     period_ns = round(1e9 / RATE_HZ)
-    bar = _Progress(progress)
+    bar = StatusLine(progress)
 
     # What Runtime.start does, minus its loop thread: the phases drive the loop themselves.
     runtime.backend.connect()
