@@ -150,3 +150,18 @@ def test_cli_with_the_stand_in_as_its_own_process_over_zenoh(tmp_path: Path) -> 
 def test_cli_refuses_bad_flags() -> None:
     proc = subprocess.run([sys.executable, "-m", "teleop_rt", "measure", "chain", "--duration", "nan"], capture_output=True, text=True, check=False, timeout=60)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+def test_against_drivers_that_are_already_running() -> None:
+    """``--connect``: the chain measured against a driver someone else started (the real robot's path)."""
+    from drivers.testing import DriverProcess, free_port
+
+    port = free_port()
+    with DriverProcess(["sim", "--listen", f"tcp/127.0.0.1:{port}", "--cameras", "head"]):
+        cfg = ChainBenchConfig(duration_s=2.0, backend="zenoh", realtime=False, connect=(f"tcp/127.0.0.1:{port}",), drivers=("sim",))
+        result = run_chain_stage(cfg, progress=None)
+    assert result.samples["command_to_state"].size > 0 and result.samples["motion_to_photon"].size > 0
+    assert result.driver_offset_ms is not None and abs(result.driver_offset_ms) <= result.driver_offset_uncertainty_ms
+    assert any("already running at" in note for note in result.report.notes)
+    with pytest.raises(ValueError, match="connect"):
+        ChainBenchConfig(connect=("tcp/127.0.0.1:1",))  # needs backend zenoh

@@ -113,6 +113,10 @@ class ChainBenchConfig:
     netem: tuple[Any, Any] | None = None
     # (runtime -> driver, driver -> runtime) LinkImpairment on the Zenoh link (backend "zenoh" only); None: direct
     zenoh_netem: tuple[Any, Any] | None = None
+    # backend "zenoh": drivers already running at these endpoints (e.g. the real robot's) instead of
+    # spawning the stand-in; ``drivers`` are their liveliness names (the first one answers the clock query)
+    connect: tuple[str, ...] | None = None
+    drivers: tuple[str, ...] = ("sim",)
     connect_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
@@ -129,6 +133,10 @@ class ChainBenchConfig:
             raise ValueError(f"settle_deg ({self.settle_deg:g}) must be below step_deg ({self.step_deg:g})")
         if self.zenoh_netem is not None and self.backend != "zenoh":
             raise ValueError("zenoh_netem needs backend 'zenoh'")
+        if self.connect is not None and (self.backend != "zenoh" or not self.connect or self.zenoh_netem is not None):
+            raise ValueError("connect needs backend 'zenoh', at least one endpoint, and no zenoh_netem (put the proxy in front yourself)")
+        if not self.drivers:
+            raise ValueError("drivers must name at least one driver")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
 
@@ -261,7 +269,12 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
     proxies: list[tuple[Any, str]] = []  # (netem proxy, which link), stopped by _run
     with contextlib.ExitStack() as stack:
         backend = None
-        if cfg.backend == "zenoh":
+        if cfg.connect is not None:
+            from drivers.backend import ZenohBackend, ZenohBackendConfig
+            from kinematics.description import load_description
+
+            backend = ZenohBackend(load_description(cfg.robot), ZenohBackendConfig(connect=cfg.connect, drivers=cfg.drivers, velocity_feedforward=True))
+        elif cfg.backend == "zenoh":
             proxy = None if cfg.zenoh_netem is None else (lambda port: _proxy(cfg, port, cfg.zenoh_netem, proxies, "zenoh"))
             _, backend = stack.enter_context(standin_process(cfg.seed, cfg.robot, camera_fps=cfg.camera_fps, proxy=proxy))
         return _run(cfg, runtime_cfg, backend, proxies, StatusLine(progress), token)
@@ -337,7 +350,7 @@ def _run(cfg: ChainBenchConfig, runtime_cfg: Any, backend: Any, proxies: list[tu
             from kinematics.robot_interface import BackendError
 
             try:  # through netem each exchange takes a round trip of the impaired link, stalls included
-                estimate = runtime.backend.estimate_clock_offset("sim", exchanges=16, timeout_s=5.0 if cfg.zenoh_netem is None else 60.0)  # type: ignore[attr-defined]
+                estimate = runtime.backend.estimate_clock_offset(cfg.drivers[0], exchanges=16, timeout_s=5.0 if cfg.zenoh_netem is None else 60.0)  # type: ignore[attr-defined]
                 driver_offset = (float(estimate.offset_ns), float(estimate.uncertainty_ns))
             except BackendError as exc:  # the hops are still measured, only not split at the driver
                 counts["driver_clock_error"] = str(exc)
@@ -571,7 +584,12 @@ def _build_report(
         report.add_budget("arrival_to_command", "p99", (1e6 / RATE_HZ + ARRIVAL_EXTRA_BUDGET_US) / 1e3)
     if "capture_to_socket" in report.figures:
         report.add_budget("capture_to_socket", "p99", CAPTURE_BUDGET_MS)
-    where = "the stand-in in this process (renders here)" if cfg.backend == "sim" else "the stand-in as its own process over Zenoh (renders there)"
+    if cfg.connect is not None:
+        where = f"drivers {', '.join(cfg.drivers)} already running at {', '.join(cfg.connect)}, over Zenoh"
+    elif cfg.backend == "sim":
+        where = "the stand-in in this process (renders here)"
+    else:
+        where = "the stand-in as its own process over Zenoh (renders there)"
     report.notes.append(f"robot: {where}; operator v1 at {cfg.operator_rate_hz:g} Hz, head yaw steps of {cfg.step_deg:g} deg every {cfg.step_period_s:g} s")
     if offset is None:
         report.notes.append("clock offset: no pong came back, cross-clock figures left out")
@@ -637,7 +655,9 @@ def _cmd_measure_chain(args: Any) -> int:
     try:
         cfg = ChainBenchConfig(
             duration_s=args.duration, backend=args.backend, realtime=args.realtime, seed=args.seed, operator_rate_hz=args.operator_rate,
-            step_deg=args.step_deg, step_period_s=args.step_period, netem=netem, zenoh_netem=netem if args.backend == "zenoh" else None,
+            step_deg=args.step_deg, step_period_s=args.step_period, netem=netem,
+            zenoh_netem=netem if args.backend == "zenoh" and not args.connect else None,
+            connect=tuple(args.connect) if args.connect else None, drivers=tuple(args.driver or ("sim",)),
         )
     except ValueError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
@@ -662,6 +682,10 @@ def register(measure_stages: Any) -> Any:
     p.add_argument("--duration", type=float_in(MIN_DURATION_S, MAX_DURATION_S, "seconds"), default=20.0, help="measured seconds (default 20)")
     p.add_argument("--backend", choices=["sim", "zenoh"], default="sim",
                    help="sim: the stand-in in this process; zenoh: the stand-in as its own process (driver sim) over Zenoh (default sim)")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="with --backend zenoh: drivers already running there (e.g. tcp/192.168.1.20:7447; repeatable) instead of spawning the stand-in")
+    p.add_argument("--driver", action="append", default=None, metavar="NAME",
+                   help="with --connect: the drivers' liveliness names (repeatable; default sim); the first answers the clock query")
     p.add_argument("--operator-rate", type=float_in(1.0, 1000.0, "Hz"), default=72.0, help="the built-in operator's sample rate (default 72, a Quest's)")
     p.add_argument("--step-deg", type=float_in(1.0, 90.0, "degrees"), default=20.0, help="head yaw step of the operator (default 20)")
     p.add_argument("--step-period", type=float_in(0.5, 60.0, "seconds"), default=2.0, help="seconds between head steps (default 2)")
