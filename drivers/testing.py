@@ -106,7 +106,8 @@ class DriverProcess:
             self.proc.wait(10)
 
     def __enter__(self) -> DriverProcess:
-        return self.start()
+        # ``with DriverProcess(...).start():`` must not start a second process (and orphan the first)
+        return self if self.alive() else self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.kill()
