@@ -10,10 +10,16 @@ last ``history`` frames are used, fewer are padded by repeating the oldest
 Refused with :class:`~policy.flow.errors.PolicyError` subclasses: a missing
 or unknown mood (:class:`UnknownMoodError`), a history with NaN / inf, the
 wrong width or no frame (:class:`InvalidObservationError`).
+
+Chunks are computed by the real-time sampler (:class:`~policy.flow.matching.FastSampler`,
+one traced graph per (horizon, steps), built and warmed up when the
+:class:`ChunkPolicy` is made) unless ``fast=False``; where it cannot be built, the
+eager sampler is used and that is logged once (``policy.flow.inference`` logger).
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +32,9 @@ from kinematics.targets import BodyTargets
 from policy.dataset.features import MOODS
 from policy.flow.data import body_targets, observation_vectors
 from policy.flow.errors import InvalidObservationError, PolicyError, UnknownMoodError
-from policy.flow.matching import FlowPolicy
+from policy.flow.matching import FastPathError, FastSampler, FlowPolicy
+
+log = logging.getLogger(__name__)
 
 
 def check_mood(mood: object) -> int:
@@ -71,20 +79,46 @@ class Chunk:
 
 
 class ChunkPolicy:
-    """A trained :class:`FlowPolicy` behind a numpy API; thread-safe (one chunk at a time)."""
+    """A trained :class:`FlowPolicy` behind a numpy API; thread-safe (one chunk at a time).
 
-    def __init__(self, policy: FlowPolicy, steps: int | None = None, threads: int | None = None) -> None:
+    ``fast=True`` (default): chunks come from a :class:`FastSampler` built here (trace, self-check against eager and
+    warm-up: ~1-3 s on the 2-core dev VM, :attr:`fast_build_seconds`), so the first chunk on the control path does not
+    pay for it. If it cannot be built (:class:`FastPathError`) or fails later, the eager sampler is used from then on
+    (logged once per policy). ``fast=False`` always samples eagerly. Both give the same chunk for a seed (within ~1e-6).
+    """
+
+    def __init__(self, policy: FlowPolicy, steps: int | None = None, threads: int | None = None, *, fast: bool = True) -> None:
         self.policy = policy.eval()
         self.config = policy.config
         self.steps = steps or policy.config.steps
         self.threads = threads
         self._lock = threading.Lock()
+        self.fast_sampler: FastSampler | None = None
+        self.fast_build_seconds = 0.0
+        self.fast_error: str | None = None  # why the fast path is not used (None: it is, or fast=False)
+        if fast:
+            if threads:
+                torch.set_num_threads(threads)  # warm up under the thread count the chunks will run with
+            try:
+                self.fast_sampler = FastSampler(self.policy, self.steps)
+                self.fast_build_seconds = self.fast_sampler.build_seconds
+            except FastPathError as exc:
+                self._fall_back(str(exc))
+
+    @property
+    def path(self) -> str:
+        """``"fast"`` or ``"eager"``: the sampler chunks come from."""
+        return "fast" if self.fast_sampler is not None else "eager"
+
+    def _fall_back(self, reason: str) -> None:
+        self.fast_sampler, self.fast_error = None, reason
+        log.warning("policy: real-time sampler unavailable, sampling eagerly (slower): %s", reason)
 
     @classmethod
-    def load(cls, checkpoint: str | Path, steps: int | None = None, threads: int | None = None) -> ChunkPolicy:
+    def load(cls, checkpoint: str | Path, steps: int | None = None, threads: int | None = None, *, fast: bool = True) -> ChunkPolicy:
         from policy.flow.train import load_policy
 
-        return cls(load_policy(checkpoint), steps, threads)
+        return cls(load_policy(checkpoint), steps, threads, fast=fast)
 
     def observation(self, state: ArrayLike, target_pose: ArrayLike) -> NDArray[np.float64]:
         """(history, 33): the validated, padded policy history."""
@@ -107,14 +141,23 @@ class ChunkPolicy:
         """
         idx = check_mood(mood)
         obs = torch.from_numpy(self.observation(state, target_pose)).float()[None]
-        gen = torch.Generator().manual_seed(seed) if seed is not None else None
         with self._lock, torch.inference_mode():
             if self.threads:
                 torch.set_num_threads(self.threads)
-            actions = self.policy.sample(torch.tensor([idx]), obs, self.steps, gen)[0].double().numpy()
+            actions = self._sample(torch.tensor([idx]), obs, seed)[0].double().numpy()
         if not np.all(np.isfinite(actions)):
             raise PolicyError("the network produced non-finite actions")
         return Chunk(MOODS[idx], actions)
+
+    def _sample(self, mood: torch.Tensor, obs: torch.Tensor, seed: int | None) -> torch.Tensor:
+        gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        if self.fast_sampler is not None:
+            try:
+                return self.fast_sampler.sample(mood, obs, gen)
+            except Exception as exc:  # noqa: BLE001 - never lose the chunk to the fast path: redo it eagerly from the same seed
+                self._fall_back(f"{type(exc).__name__}: {exc}")
+                gen = torch.Generator().manual_seed(seed) if seed is not None else None
+        return self.policy.sample(mood, obs, self.steps, gen)
 
 
 class AsyncChunker:

@@ -12,10 +12,17 @@ standardised with the training set's per-dimension mean and std (std floored
 at :data:`STD_FLOOR` so near-constant dimensions, e.g. 6D components of a
 barely turning hand, are not blown up). The statistics are buffers of
 :class:`FlowPolicy`, so they travel in its ``state_dict`` (the checkpoint).
+
+Real-time sampling (issue #7): :meth:`FlowPolicy.compile_for_inference` builds a
+:class:`FastSampler`, the batch-1 Euler loop of one (horizon, steps) as a single
+traced TorchScript graph (the backbone's ``euler_loop``), checked against the
+eager path at build; same noise, same result within float rounding.
 """
 
 from __future__ import annotations
 
+import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -210,3 +217,96 @@ class FlowPolicy(nn.Module):
         """Raw action chunks (B, Tp, action_dim)."""
         x = euler_sample(self.net, self.condition(mood, obs), self.config.horizon, steps or self.config.steps, generator)
         return self.action_norm.inverse(x)
+
+    def compile_for_inference(self, steps: int | None = None, warmup: int = 3) -> FastSampler:
+        """The batch-1 real-time sampler of this policy (a weight snapshot): see :class:`FastSampler`.
+
+        Raises:
+            FastPathError: it cannot be built here, or its result differs from the eager path.
+        """
+        return FastSampler(self, steps or self.config.steps, warmup=warmup)
+
+
+class FastPathError(RuntimeError):
+    """The real-time sampler could not be built (no TorchScript, a backbone without ``euler_loop``) or failed its self-check."""
+
+
+#: Largest accepted ``max |fast - eager| / max |eager|`` of the build-time self-check (observed: 1e-7 .. 7e-7).
+FAST_PATH_TOLERANCE = 1e-4
+
+
+class FastSampler:
+    """:meth:`FlowPolicy.sample` for batch 1, one horizon and one number of Euler steps, as one traced TorchScript graph.
+
+    Why: at batch 1 the eager sampler is dominated by per-operator cost (Python module calls, dispatch, ``thnn`` convolution
+    set-up), not FLOPs. The backbone's ``euler_loop(horizon, steps)`` (:class:`policy.flow.model.UNetEulerLoop`,
+    :class:`policy.flow.transformer.TransformerEulerLoop`) is the same computation with fewer, cheaper operators; it is
+    traced with ``torch.jit.trace`` (the Euler steps unrolled, FiLM / adaLN of all steps in the graph), so no Python runs
+    per operator. The condition (one-hot + normalised history) and the noise are made as in eager, from the same
+    generator, so a seed gives the same chunk as :meth:`FlowPolicy.sample` within float rounding.
+
+    Build (at load, not on the control path): trace (~0.2-1 s), a self-check against the eager path on two random inputs
+    (:data:`FAST_PATH_TOLERANCE`), ``warmup`` calls (TorchScript's profiling executor optimises the graph on its first runs).
+    :attr:`build_seconds` is what it took. Thread-safe for concurrent calls (no state between calls), but callers
+    (``ChunkPolicy``) serialise anyway. TorchScript is deprecated in recent torch (its warning is silenced here); where
+    it is gone, building raises :class:`FastPathError` and callers fall back to eager sampling.
+    """
+
+    def __init__(self, policy: FlowPolicy, steps: int, *, warmup: int = 3) -> None:
+        if steps < 1:
+            raise ValueError(f"steps must be >= 1 (got {steps})")
+        t0 = time.perf_counter()
+        self.policy, self.steps, self.horizon = policy, steps, policy.config.horizon
+        net = policy.net
+        build = getattr(net, "euler_loop", None)
+        if build is None:
+            raise FastPathError(f"{type(net).__name__} has no euler_loop(horizon, steps)")
+        was_training = policy.training
+        policy.eval()
+        try:
+            with torch.no_grad():
+                loop = build(self.horizon, steps).eval()
+                x0 = torch.zeros(1, self.horizon, net.config.action_dim)
+                cond = torch.zeros(1, policy.config.cond_dim)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # TracerWarning (shape checks in film()), torch.jit deprecation
+                    self._graph = torch.jit.trace(loop, (x0, cond), check_trace=False)
+            self.max_error = self._self_check()
+            with torch.inference_mode():
+                for _ in range(warmup):
+                    self._graph(x0, cond)
+        except FastPathError:
+            raise
+        except Exception as exc:  # anything the tracer / TorchScript raises: the caller falls back to eager
+            raise FastPathError(f"tracing the {type(net).__name__} Euler loop failed: {type(exc).__name__}: {exc}") from exc
+        finally:
+            policy.train(was_training)
+        self.build_seconds = time.perf_counter() - t0
+
+    def _self_check(self) -> float:
+        g = torch.Generator().manual_seed(12345)
+        worst = 0.0
+        a, d = self.policy.net.config.action_dim, self.policy.config.cond_dim
+        with torch.no_grad():
+            for _ in range(2):
+                x0, cond = torch.randn(1, self.horizon, a, generator=g), torch.randn(1, d, generator=g)
+                ref = euler_sample(self.policy.net, cond, self.horizon, self.steps, x0=x0)
+                out = self._graph(x0, cond)
+                err = float((out - ref).abs().max() / ref.abs().max().clamp_min(1e-12))
+                if not err <= FAST_PATH_TOLERANCE:  # also NaN
+                    raise FastPathError(f"fast path differs from eager: relative error {err:.3g} > {FAST_PATH_TOLERANCE}")
+                worst = max(worst, err)
+        return worst
+
+    @torch.no_grad()
+    def normalised(self, cond: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """(1, horizon, action_dim) normalised chunk for a condition (1, cond_dim): :func:`euler_sample` at batch 1."""
+        if cond.shape != (1, self.policy.config.cond_dim):
+            raise ValueError(f"the fast sampler takes one condition of {self.policy.config.cond_dim} (got {tuple(cond.shape)})")
+        x0 = torch.randn((1, self.horizon, self.policy.net.config.action_dim), generator=generator, dtype=cond.dtype, device=cond.device)
+        return self._graph(x0, cond)
+
+    @torch.no_grad()
+    def sample(self, mood: Tensor, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """Raw action chunk (1, Tp, action_dim): :meth:`FlowPolicy.sample` of this sampler's ``steps`` for one mood (1,) and history (1, H, obs_dim)."""
+        return self.policy.action_norm.inverse(self.normalised(self.policy.condition(mood, obs), generator))

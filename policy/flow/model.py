@@ -26,6 +26,10 @@ the GroupNorm groups.
 Speed: :meth:`ConditionalUnet1D.film` computes every block's FiLM scale and
 bias once for all Euler steps of a chunk (they depend only on t and the
 condition), so the integration loop runs only the convolution path.
+:meth:`ConditionalUnet1D.euler_loop` builds the batch-1 real-time form of the
+whole Euler loop (:class:`UNetEulerLoop`: same weights, same arithmetic up to
+float rounding, convolutions as single GEMMs) that
+:class:`policy.flow.matching.FastSampler` traces into one TorchScript graph.
 """
 
 from __future__ import annotations
@@ -163,3 +167,233 @@ class ConditionalUnet1D(nn.Module):
             h = res1(h, next(films))
             h = upsample(h)
         return self.final(h).transpose(1, 2)
+
+    def euler_loop(self, horizon: int, steps: int) -> UNetEulerLoop:
+        """The batch-1 Euler loop of this network for chunks of ``horizon`` steps and ``steps`` Euler steps (a weight snapshot).
+
+        Raises:
+            ValueError: a horizon that is not a multiple of ``config.length_multiple``, or ``steps < 1``.
+        """
+        return UNetEulerLoop(self, horizon, steps)
+
+
+# --- batch-1 real-time form (issue #7) ------------------------------------------------------------------------------
+# At batch 1 the eager U-Net costs ~25-40 us per Conv1d (``thnn`` im2col + GEMM + dispatch), ~10x its FLOPs, and ~100 small
+# view / add / module-call operations per evaluation besides. The classes below compute the same function with fewer,
+# cheaper operators. Activations are time-major (L, C) matrices. Every convolution is ONE ``addmm`` of the input with the
+# weights of all k taps side by side (C_in, k * C_out), written into a buffer with zero rows for the padding, then ONE
+# strided sum over the taps (no pad copy, no im2col copy; the sum runs along contiguous channels); a residual block's
+# 1x1 shortcut shares its first convolution's GEMM (same input, extra columns). GroupNorm reads the
+# (L, C) matrix as a channels-last (1, C, 1, L) tensor (its channels-last kernel: no transposing copy either way). Only
+# the summation order inside the convolutions differs from eager (float rounding, ~1e-7 relative). The module is meant
+# to be traced (``torch.jit.trace``) with the Euler loop unrolled, so that no Python runs per operator.
+
+
+def _tap_weight(w: Tensor) -> Tensor:
+    """(C_out, C_in, k) Conv1d weight -> (C_in, k * C_out): column ``j * C_out + o`` is tap j of output channel o."""
+    c_out, c_in, k = w.shape
+    return w.detach().permute(1, 2, 0).reshape(c_in, k * c_out).contiguous()
+
+
+class _TapConv(nn.Module):
+    """``nn.Conv1d`` (any kernel and stride, zero padding) of a time-major (L, C_in) input -> (L_out, C_out).
+
+    ``side``: a 1x1 convolution of the same input (a residual block's shortcut), computed by the same GEMM: its output
+    is the third view of :meth:`buffer`, valid after :meth:`forward` until the next call.
+    """
+
+    def __init__(self, conv: nn.Conv1d, length: int, side: nn.Conv1d | None = None) -> None:
+        super().__init__()
+        (k,), (s,), pad = conv.kernel_size, conv.stride, conv.padding
+        if conv.groups != 1 or conv.dilation != (1,) or not isinstance(pad, tuple) or conv.padding_mode != "zeros":
+            raise ValueError("only plain zero-padded Conv1d layers have a tap form")
+        (p,) = pad
+        self.k, self.s, self.p, self.length, self.c_out = k, s, p, length, conv.out_channels
+        self.l_out = (length + 2 * p - k) // s + 1
+        bias = torch.zeros(k, self.c_out)
+        if conv.bias is not None:
+            bias[min(p, k - 1)] = conv.bias.detach()  # on the centre tap: its input row is never a padding row
+        weight, bias = _tap_weight(conv.weight), bias.reshape(-1)
+        self.c_side = 0
+        if side is not None:
+            if side.kernel_size != (1,) or side.stride != (1,) or s != 1 or side.bias is None:
+                raise ValueError("the side convolution must be 1x1 with a bias, beside a stride-1 convolution")
+            self.c_side = side.out_channels
+            weight = torch.cat([weight, side.weight.detach()[:, :, 0].t()], dim=1).contiguous()
+            bias = torch.cat([bias, side.bias.detach()])
+        self.register_buffer("weight", weight)
+        self.register_buffer("bias", bias)
+
+    def buffer(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Views of a new tap buffer (rows: padding, input steps, padding): the rows the GEMM writes, the taps to sum, the side output.
+
+        Made once per chunk and reused by every Euler step (the padding rows are never written, so they stay zero).
+        """
+        kc = self.k * self.c_out
+        row = kc + self.c_side
+        buf = torch.zeros(self.length + 2 * self.p, row)
+        # out[t, o] = sum_j buf[t * s + j, j * C_out + o]
+        taps = buf.as_strided((self.l_out, self.k, self.c_out), (self.s * row, row + self.c_out, 1))
+        rows = buf[self.p : self.p + self.length]
+        return rows, taps, rows[:, kc:]
+
+    def forward(self, x: Tensor, buf: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+        torch.addmm(self.bias, x, self.weight, out=buf[0])
+        return buf[1].sum(1)
+
+
+class _TapConvTranspose(nn.Module):
+    """``nn.ConvTranspose1d(C, C', 4, stride=2, padding=1)`` (the U-Net's up-sampling) of a time-major (L, C) input -> (2L, C').
+
+    out[2m] = x[m] W1 + x[m-1] W3 and out[2m+1] = x[m+1] W0 + x[m] W2 (W_j: tap j); bias on taps 1 and 2 (never padding).
+    """
+
+    def __init__(self, conv: nn.ConvTranspose1d, length: int) -> None:
+        super().__init__()
+        if conv.kernel_size != (4,) or conv.stride != (2,) or conv.padding != (1,) or conv.output_padding != (0,) or conv.groups != 1:
+            raise ValueError("only ConvTranspose1d(kernel 4, stride 2, padding 1) has a tap form")
+        self.length, self.c_out = length, conv.out_channels
+        self.register_buffer("weight", conv.weight.detach().permute(0, 2, 1).reshape(conv.in_channels, 4 * self.c_out).contiguous())
+        bias = torch.zeros(4, self.c_out)
+        if conv.bias is not None:
+            bias[1] = bias[2] = conv.bias.detach()
+        self.register_buffer("bias", bias.reshape(-1))
+
+    def buffer(self) -> tuple[Tensor, Tensor, Tensor]:
+        """As :meth:`_TapConv.buffer` (no side output: the third view is the second)."""
+        c = self.c_out
+        buf = torch.zeros(self.length + 2, 4 * c)
+        # [m, parity, o, term]: term 0 = tap 3 - parity of buffer row m + parity, term 1 = tap 1 - parity of row m + 1 + parity
+        taps = buf.as_strided((self.length, 2, c, 2), (4 * c, 3 * c, 1, 2 * c), 3 * c)
+        return buf[1 : 1 + self.length], taps, taps
+
+    def forward(self, x: Tensor, buf: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+        torch.addmm(self.bias, x, self.weight, out=buf[0])
+        return buf[1].sum(-1).view(2 * self.length, self.c_out)
+
+
+class _FastConvBlock(nn.Module):
+    """:class:`Conv1dBlock` on time-major (L, C) matrices."""
+
+    def __init__(self, block: Conv1dBlock, length: int, side: nn.Conv1d | None = None) -> None:
+        super().__init__()
+        conv, norm, _ = block
+        self.conv = _TapConv(conv, length, side)
+        self.groups, self.eps, self.length, self.c_out = norm.num_groups, norm.eps, length, conv.out_channels
+        self.register_buffer("norm_weight", norm.weight.detach().clone())
+        self.register_buffer("norm_bias", norm.bias.detach().clone())
+
+    def forward(self, x: Tensor, buf: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+        y = self.conv(x, buf)  # (L, C)
+        n, c = self.length, self.c_out
+        y = nn.functional.group_norm(y.as_strided((1, c, 1, n), (n * c, 1, n * c, c)), self.groups, self.norm_weight, self.norm_bias, self.eps)
+        # channels-last in, channels-last out: back to (L, C) as a view (reshape would copy, correctly, if it were not)
+        return nn.functional.mish(y).permute(0, 2, 3, 1).reshape(n, c)
+
+
+class _FastResidualBlock(nn.Module):
+    """:class:`ConditionalResidualBlock1D` on time-major (L, C) matrices; FiLM scale and bias are (C,) vectors.
+
+    A 1x1 shortcut convolution rides on the first convolution's GEMM (same input).
+    """
+
+    def __init__(self, block: ConditionalResidualBlock1D, length: int) -> None:
+        super().__init__()
+        self.has_residual_conv = isinstance(block.residual, nn.Conv1d)
+        self.block0 = _FastConvBlock(block.block0, length, block.residual if self.has_residual_conv else None)  # type: ignore[arg-type]
+        self.block1 = _FastConvBlock(block.block1, length)
+
+    def buffers_for_chunk(self) -> list[tuple[Tensor, Tensor, Tensor]]:
+        return [self.block0.conv.buffer(), self.block1.conv.buffer()]
+
+    def forward(self, x: Tensor, scale: Tensor, bias: Tensor, bufs: list[tuple[Tensor, Tensor, Tensor]]) -> Tensor:
+        out = torch.addcmul(bias, self.block0(x, bufs[0]), scale)  # FiLM: scale * out + bias
+        out = self.block1(out, bufs[1])
+        return out + (bufs[0][2] if self.has_residual_conv else x)
+
+
+class UNetEulerLoop(nn.Module):
+    """``euler_sample`` of a :class:`ConditionalUnet1D` at batch 1 for a fixed horizon and number of steps, in traceable form.
+
+    ``forward(x0, cond)``: the noise (1, horizon, action_dim) and the condition (1, cond_dim) -> the integrated chunk
+    (1, horizon, action_dim), normalised, as :func:`policy.flow.matching.euler_sample` with ``x0``. The FiLM parameters of
+    all steps are computed in one batch first (as eager); the weights are copied at construction (rebuild after changing them).
+    """
+
+    def __init__(self, net: ConditionalUnet1D, horizon: int, steps: int) -> None:
+        super().__init__()
+        if steps < 1:
+            raise ValueError(f"steps must be >= 1 (got {steps})")
+        if horizon % net.config.length_multiple:
+            raise ValueError(f"chunk length {horizon} must be a multiple of {net.config.length_multiple} for down_dims {net.config.down_dims}")
+        self.net = net  # for film() only: the condition path runs as in eager
+        self.horizon, self.steps = horizon, steps
+        lengths = [horizon // 2**i for i in range(len(net.down))]
+        self.down = nn.ModuleList()
+        self.downsample = nn.ModuleList()
+        for i, (res0, res1, downsample) in enumerate(net.down):  # type: ignore[misc]
+            self.down.append(nn.ModuleList([_FastResidualBlock(res0, lengths[i]), _FastResidualBlock(res1, lengths[i])]))
+            if isinstance(downsample, nn.Conv1d):
+                self.downsample.append(_TapConv(downsample, lengths[i]))
+        self.mid = nn.ModuleList([_FastResidualBlock(blk, lengths[-1]) for blk in net.mid])
+        self.up = nn.ModuleList()
+        self.upsample = nn.ModuleList()
+        for i, (res0, res1, upsample) in enumerate(net.up):  # type: ignore[misc]
+            length = lengths[len(lengths) - 1 - i]
+            self.up.append(nn.ModuleList([_FastResidualBlock(res0, length), _FastResidualBlock(res1, length)]))
+            self.upsample.append(_TapConvTranspose(upsample, length))
+        self.final_block = _FastConvBlock(net.final[0], horizon)
+        final_conv = net.final[1]
+        self.register_buffer("final_weight", final_conv.weight.detach()[:, :, 0].t().contiguous())  # (C, action_dim)
+        self.register_buffer("final_bias", final_conv.bias.detach().clone())
+
+    def _buffers_for_chunk(self) -> tuple[list[list[tuple[Tensor, Tensor, Tensor]]], list[tuple[Tensor, Tensor, Tensor]]]:
+        blocks: list[list[tuple[Tensor, Tensor, Tensor]]] = []
+        for res0, res1 in self.down:  # type: ignore[misc]
+            blocks += [res0.buffers_for_chunk(), res1.buffers_for_chunk()]
+        blocks += [blk.buffers_for_chunk() for blk in self.mid]  # type: ignore[union-attr]
+        for res0, res1 in self.up:  # type: ignore[misc]
+            blocks += [res0.buffers_for_chunk(), res1.buffers_for_chunk()]
+        other = [d.buffer() for d in self.downsample] + [u.buffer() for u in self.upsample] + [self.final_block.conv.buffer()]  # type: ignore[operator]
+        return blocks, other
+
+    def velocity(
+        self, x: Tensor, film: list[tuple[Tensor, Tensor, Tensor]], bufs: list[list[tuple[Tensor, Tensor, Tensor]]], other: list[tuple[Tensor, Tensor, Tensor]]
+    ) -> Tensor:
+        """The network at one Euler step: ``x`` (horizon, action_dim) -> velocity (horizon, action_dim), both time-major."""
+        i, skips = 0, []
+        h = x
+        n_down = len(self.downsample)
+        for level, (res0, res1) in enumerate(self.down):  # type: ignore[misc]
+            h = res0(h, film[i][0], film[i][1], bufs[i])
+            h = res1(h, film[i + 1][0], film[i + 1][1], bufs[i + 1])
+            i += 2
+            skips.append(h)
+            if level < n_down:
+                h = self.downsample[level](h, other[level])
+        for blk in self.mid:
+            h = blk(h, film[i][0], film[i][1], bufs[i])
+            i += 1
+        for j, ((res0, res1), upsample) in enumerate(zip(self.up, self.upsample)):  # type: ignore[misc]
+            h = torch.cat([h, skips.pop()], dim=1)  # channels: as eager's cat along dim 1 of (B, C, L)
+            h = res0(h, film[i][0], film[i][1], bufs[i])
+            h = res1(h, film[i + 1][0], film[i + 1][1], bufs[i + 1])
+            i += 2
+            h = upsample(h, other[n_down + j])
+        h = self.final_block(h, other[-1])
+        return torch.addmm(self.final_bias, h, self.final_weight)
+
+    def forward(self, x0: Tensor, cond: Tensor) -> Tensor:
+        k_steps = self.steps
+        dt = 1.0 / k_steps
+        times = torch.arange(k_steps, dtype=cond.dtype, device=cond.device) * dt
+        films = self.net.film(times, cond.expand(k_steps, -1))  # (K, 2, C, 1) per block, step-major as in euler_sample
+        per_block = []
+        for f in films:
+            scale, bias = f[..., 0].unbind(1)  # (K, C) each
+            per_block.append((scale.unbind(0), bias.unbind(0)))
+        bufs, other = self._buffers_for_chunk()
+        x = x0[0]
+        for k in range(k_steps):
+            x = x + dt * self.velocity(x, [(s[k], b[k]) for s, b in per_block], bufs, other)
+        return x[None]

@@ -20,9 +20,15 @@ modulated LayerNorm and a zero-initialised ``Linear(d_model, action_dim)``.
 Conditioning by modulation instead of prefix tokens keeps the sequence at
 ``Tp`` tokens and makes the whole condition path precomputable (as the
 U-Net's FiLM) for all Euler steps of a chunk at once.
+
+:meth:`ConditionalTransformer1D.euler_loop` builds the batch-1 real-time form of
+the Euler loop (:class:`TransformerEulerLoop`, same weights and arithmetic up to
+float rounding) that :class:`policy.flow.matching.FastSampler` traces.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor, nn
@@ -117,3 +123,101 @@ class ConditionalTransformer1D(nn.Module):
             h = blk(h, f)
         last = film[-1]
         return self.output(_modulate(self.final_norm(h), last[:, 0], last[:, 1]))
+
+    def euler_loop(self, horizon: int, steps: int) -> TransformerEulerLoop:
+        """The batch-1 Euler loop of this network for chunks of ``horizon`` steps and ``steps`` Euler steps (a weight snapshot).
+
+        Raises:
+            ValueError: a horizon longer than ``config.max_len``, or ``steps < 1``.
+        """
+        return TransformerEulerLoop(self, horizon, steps)
+
+
+# --- batch-1 real-time form (issue #7) ------------------------------------------------------------------------------
+# Same function as the eager blocks, with fewer / cheaper operators at batch 1: weights pre-transposed for ``addmm``
+# (MKL is up to ~2x faster on (K, N) than on the transposed (N, K) that ``F.linear`` passes for these shapes), the
+# modulation and the gates as one ``addcmul`` each (``1 + scale`` precomputed for all steps with the rest of the
+# condition path), attention on 4-D (1, heads, n, d_head) tensors (the fused CPU kernel; 3-D inputs take a slower path),
+# and the tanh-GELU as ``x * sigmoid(2u)`` (= ``0.5 x (1 + tanh(u))``, u = sqrt(2/pi) (x + 0.044715 x^3)): ATen's tanh-GELU
+# kernel costs ~2 ns per element, this form ~1.2. Differences from eager: float rounding only (~1e-7 relative).
+
+_GELU_2C = 2.0 * math.sqrt(2.0 / math.pi)
+
+
+def _gelu_tanh(x: Tensor) -> Tensor:
+    u = torch.addcmul(x, x * x, x, value=0.044715)
+    return x * torch.sigmoid_(u.mul_(_GELU_2C))
+
+
+def _linear_weights(layer: nn.Linear) -> tuple[Tensor, Tensor]:
+    """(in, out) weight and bias of a Linear, for ``addmm(bias, x, weight)``."""
+    return layer.weight.detach().t().contiguous(), layer.bias.detach().clone()
+
+
+class TransformerEulerLoop(nn.Module):
+    """``euler_sample`` of a :class:`ConditionalTransformer1D` at batch 1 for a fixed horizon and number of steps, in traceable form.
+
+    ``forward(x0, cond)``: noise (1, horizon, action_dim), condition (1, cond_dim) -> integrated chunk (1, horizon, action_dim),
+    normalised, as :func:`policy.flow.matching.euler_sample` with ``x0`` (eval mode: no dropout). Weights are copied at construction.
+    """
+
+    def __init__(self, net: ConditionalTransformer1D, horizon: int, steps: int) -> None:
+        super().__init__()
+        if steps < 1:
+            raise ValueError(f"steps must be >= 1 (got {steps})")
+        if horizon > net.config.max_len:
+            raise ValueError(f"chunk length {horizon} exceeds the positional embedding's max_len {net.config.max_len}")
+        self.net = net  # for film() only
+        self.horizon, self.steps = horizon, steps
+        self.d, self.n_heads = net.config.d_model, net.config.n_heads
+        w_in, b_in = _linear_weights(net.input)
+        self.register_buffer("input_weight", w_in)
+        self.register_buffer("input_bias", (net.pos.detach()[0, :horizon] + b_in).contiguous())  # positional embedding folded in
+        names = ("qkv", "proj", "mlp0", "mlp1")
+        self.n_layers = len(net.blocks)
+        for i, blk in enumerate(net.blocks):
+            for name, layer in zip(names, (blk.qkv, blk.proj, blk.mlp[0], blk.mlp[3])):
+                w, b = _linear_weights(layer)
+                self.register_buffer(f"b{i}_{name}_weight", w)
+                self.register_buffer(f"b{i}_{name}_bias", b)
+        w_out, b_out = _linear_weights(net.output)
+        self.register_buffer("output_weight", w_out)
+        self.register_buffer("output_bias", b_out)
+
+    def _layer(self, i: int, name: str) -> tuple[Tensor, Tensor]:
+        return getattr(self, f"b{i}_{name}_bias"), getattr(self, f"b{i}_{name}_weight")
+
+    def _norm(self, x: Tensor) -> Tensor:
+        return F.layer_norm(x, (self.d,), eps=1e-6)
+
+    def forward(self, x0: Tensor, cond: Tensor) -> Tensor:
+        k_steps, n, d, heads = self.steps, self.horizon, self.d, self.n_heads
+        dt = 1.0 / k_steps
+        times = torch.arange(k_steps, dtype=cond.dtype, device=cond.device) * dt
+        films = self.net.film(times, cond.expand(k_steps, -1))  # (K, 6, d) per block, (K, 2, d) for the output
+        mods = []
+        for f in films[:-1]:
+            shift1, scale1, gate1, shift2, scale2, gate2 = f.unbind(1)
+            mods.append([m.unbind(0) for m in (shift1, scale1 + 1.0, gate1, shift2, scale2 + 1.0, gate2)])
+        out_shift, out_scale = films[-1].unbind(1)
+        out_shift_k, out_scale_k = out_shift.unbind(0), (out_scale + 1.0).unbind(0)
+        x = x0[0]
+        for k in range(k_steps):
+            h = torch.addmm(self.input_bias, x, self.input_weight)
+            for i in range(self.n_layers):
+                shift1, scale1, gate1, shift2, scale2, gate2 = (m[k] for m in mods[i])
+                u = torch.addcmul(shift1, self._norm(h), scale1)
+                bias, weight = self._layer(i, "qkv")
+                qkv = torch.addmm(bias, u, weight)
+                q, kk, v = qkv.view(n, 3, heads, d // heads).permute(1, 2, 0, 3).unsqueeze(1).unbind(0)
+                a = F.scaled_dot_product_attention(q, kk, v)[0].transpose(0, 1).reshape(n, d)
+                bias, weight = self._layer(i, "proj")
+                h = torch.addcmul(h, gate1, torch.addmm(bias, a, weight))
+                u = torch.addcmul(shift2, self._norm(h), scale2)
+                bias, weight = self._layer(i, "mlp0")
+                u = _gelu_tanh(torch.addmm(bias, u, weight))
+                bias, weight = self._layer(i, "mlp1")
+                h = torch.addcmul(h, gate2, torch.addmm(bias, u, weight))
+            v = torch.addmm(self.output_bias, torch.addcmul(out_shift_k[k], self._norm(h), out_scale_k[k]), self.output_weight)
+            x = x + dt * v
+        return x[None]
