@@ -138,9 +138,10 @@ def test_bundled_checkpoint_rollouts_metrics(description: RobotDescription, poli
     for key in ("accuracy", "posture_accuracy", "coverage", "jerk", "boundary_step", "within_step", "boundary_ratio"):
         assert np.isfinite(m[key]), key
     assert sum(map(sum, m["confusion"]["rows_true_cols_predicted"])) == 49
-    # Measured: the bundled (undertrained) model's samples jitter ~60x more than the demonstrations (jerk), so the full
-    # classifier (which sees velocities) calls nearly everything "happy" (~ chance); the posture classifier (window
-    # means) recognises the conditioned mood clearly above chance (0.35 here, 0.38 with 3 x 10 s roll-outs).
+    # Measured (the transformer bundled since the demonstrator matches the stand-in, 5 x 20 s roll-outs): the posture
+    # classifier (window means) recognises the conditioned mood at 0.82 (chance 0.14); the samples still jitter ~4x more
+    # than the demonstrations (jerk), so the full classifier (which sees velocities) calls every window "curious"
+    # (= chance). (The previous bundled U-Net: posture 0.38 on the old, mismatched demonstrations.)
     assert m["posture_accuracy"] > 2 * m["chance"]
     assert m["jerk"] > m["demo_jerk"]  # honest: the roll-outs are much rougher than the demonstrations
     assert m["coverage"] > m["coverage_by_train_demos"]  # ... and cover the held-out demos worse than the training demos do

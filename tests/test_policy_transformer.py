@@ -125,18 +125,33 @@ def test_checkpoint_roundtrip(trained, tmp_path):
     assert more.epochs == 13 and more.train_losses[:12] == r.train_losses
 
 
-def test_bundled_unet_checkpoint_still_loads():
+def test_bundled_checkpoint_is_the_transformer_and_gives_its_recorded_chunk():
     ck = read_checkpoint(BUNDLED)
-    assert "backbone" not in ck["policy_config"]  # written before the transformer existed
-    policy = ChunkPolicy.load(BUNDLED)
-    assert policy.config.backbone == "unet" and isinstance(policy.policy.net, ConditionalUnet1D)
-    assert policy.config.as_dict() == ck["policy_config"]  # still resumable as the same config
+    assert ck["policy_config"]["backbone"] == "transformer"
+    policy = ChunkPolicy.load(BUNDLED, fast=False)
+    assert isinstance(policy.policy.net, ConditionalTransformer1D)
     a = policy.predict("happy", STATE, TARGET, seed=1).actions
     assert a.shape == (16, ACTION_DIM)
-    # recorded with the code before the transformer existed (same seed / history)
-    assert np.allclose(a[0, :5], [0.87414253, -0.13276641, -0.1984563, -0.47097155, 1.05581582], atol=1e-3)
-    assert abs(a.sum() - 138.49936) < 1e-2
-    # the sampling path (precomputed FiLM) is unchanged: same chunk as the plain per-step forward
+    # recorded when this checkpoint was bundled (issue #7, same seed / history): a change of sampling shows here
+    assert np.allclose(a[0, :5], [0.97520936, 0.24396597, 0.02259806, -0.12644389, 0.96488529], atol=1e-3)
+    assert abs(a.sum() - 94.365122) < 1e-2
+
+
+def test_unet_checkpoint_without_backbone_key_still_loads(tmp_path: Path):
+    """Checkpoints written before the transformer existed carry no ``backbone``: they load as the U-Net, resumable."""
+    config = PolicyConfig(history=2, horizon=16)
+    torch.manual_seed(0)
+    unet = FlowPolicy(config)
+    ck = read_checkpoint(BUNDLED)
+    old = {**ck, "policy_config": config.as_dict(), "ema": unet.state_dict(), "model": unet.state_dict()}
+    assert "backbone" not in old["policy_config"]  # the U-Net's dict is the one written before the transformer existed
+    path = tmp_path / "old_unet.pt"
+    torch.save(old, path)
+    policy = ChunkPolicy.load(path)
+    assert policy.config.backbone == "unet" and isinstance(policy.policy.net, ConditionalUnet1D)
+    assert policy.config.as_dict() == old["policy_config"]  # still resumable as the same config
+    a = policy.predict("happy", STATE, TARGET, seed=1).actions
+    # the sampling path (precomputed FiLM, fast graph) is the plain per-step forward
     p = policy.policy
     obs = torch.from_numpy(policy.observation(STATE, TARGET)).float()[None]
     cond = p.condition(torch.tensor([3]), obs)

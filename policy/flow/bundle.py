@@ -1,12 +1,14 @@
 """Reproduce the bundled checkpoint ``policy/checkpoints/expression_small.pt`` (SYNTHETIC training data).
 
-    python -m policy.flow.bundle [--out policy/checkpoints/expression_small.pt] [--seconds-budget 220]
+    python -m policy.flow.bundle [--out policy/checkpoints/expression_small.pt] [--backbone unet|transformer]
+        [--max-steps N] [--warmup-steps W] [--threads T]
+    python -m policy.flow.bundle --slim out/.../last.pt [--out ...]   # slim a `teleop-rt train` checkpoint instead
 
 Steps: write the synthetic demonstrations of all seven moods
 (:func:`policy.flow.synthetic_demo.generate`, seed 0) into a temporary
-folder, train the default small network with the project's own
-:func:`policy.flow.train.train` for at most ``--max-steps`` optimiser steps
-(sized for a few minutes on a 2-core CPU), then write a *slim* checkpoint:
+folder, train the default small network of ``--backbone`` with the project's
+own :func:`policy.flow.train.train` for at most ``--max-steps`` optimiser
+steps (sized for minutes on a 2-core CPU), then write a *slim* checkpoint:
 the same format (:data:`policy.flow.train.CHECKPOINT_FORMAT`, loadable by
 :func:`policy.flow.train.load_policy` / ``ChunkPolicy.load``) with the EMA
 weights only (``model`` is the same tensors; no optimiser / scheduler
@@ -15,6 +17,15 @@ state, so it cannot be resumed), the losses and the dataset fingerprint.
 The result is a pipeline check that makes ``teleop-rt demo --autonomous``
 work on a fresh install, not a good expression policy: the data are
 hand-written caricatures and the training is short.
+
+The bundled file (issue #7, after the demonstrator was made consistent with
+the stand-in): the transformer backbone, 1500 steps, lr 1e-3, 500 warm-up
+steps, 1 thread, seed 0 -- the defaults below. It was made with the same
+recipe through the CLI, ``nice -n 10 teleop-rt train DATA --backbone
+transformer --lr 1e-3 --epochs 1000 --max-steps 1500 --threads 1 --seed 0``
+on ``python -m policy.flow.synthetic_demo DATA --episodes-per-mood 3
+--seconds 60 --seed 0``, then ``--slim``; its provenance is stored under
+``bundle`` in the file (``docs/policy.md``, "Bundled checkpoint").
 """
 
 from __future__ import annotations
@@ -27,6 +38,7 @@ from pathlib import Path
 
 import torch
 
+from policy.flow.config import TransformerConfig
 from policy.flow.matching import PolicyConfig
 from policy.flow.synthetic_demo import generate
 from policy.flow.train import CHECKPOINT_FORMAT, TrainConfig, read_checkpoint, save_checkpoint, train
@@ -64,7 +76,34 @@ def slim(checkpoint: Path, out: Path, extra: dict[str, object]) -> None:
     )
 
 
-def build(out: Path, *, episodes_per_mood: int = 3, seconds: float = 60.0, epochs: int = 400, max_steps: int = 1500, threads: int = 2, seed: int = 0) -> dict[str, object]:
+def info_of(checkpoint: Path, data: str, **extra: object) -> dict[str, object]:
+    """The ``bundle`` provenance of a training checkpoint (its recorded training settings and losses)."""
+    ck = read_checkpoint(checkpoint)
+    tc = ck["train_config"]
+    pc = ck["policy_config"]
+    info: dict[str, object] = {
+        "data": data,
+        "backbone": pc.get("backbone", "unet") if isinstance(pc, dict) else "unet",
+        "steps": ck["step"],
+        "epochs": ck["epoch"],
+        "lr": tc.get("lr"),
+        "warmup_steps": tc.get("warmup_steps"),
+        "batch_size": tc.get("batch_size"),
+        "seed": tc.get("seed"),
+        "threads": tc.get("threads"),
+        "first_loss": ck["train_losses"][0] if ck["train_losses"] else None,
+        "final_loss": ck["train_losses"][-1] if ck["train_losses"] else None,
+        "final_val_loss": ck["val_losses"][-1][1] if ck["val_losses"] else None,
+        "torch": torch.__version__,
+    }
+    info.update(extra)
+    return info
+
+
+def build(
+    out: Path, *, episodes_per_mood: int = 3, seconds: float = 60.0, epochs: int = 1000, max_steps: int = 1500, threads: int = 1, seed: int = 0,
+    backbone: str = "transformer", warmup_steps: int = 500,
+) -> dict[str, object]:
     """Generate, train, slim; returns what was done (also stored in the checkpoint under ``bundle``)."""
     with tempfile.TemporaryDirectory(prefix="teleop-rt-bundle-") as tmp:
         data = Path(tmp) / "synthetic"
@@ -72,12 +111,14 @@ def build(out: Path, *, episodes_per_mood: int = 3, seconds: float = 60.0, epoch
         generate(data, episodes_per_mood=episodes_per_mood, seconds=seconds, seed=seed)
         t_gen = time.monotonic() - t0
         cfg = TrainConfig(
-            dataset=str(data), out_dir=str(Path(tmp) / "train"), policy=PolicyConfig(), epochs=epochs, max_steps=max_steps,
-            threads=threads, seed=seed, val_every=10, checkpoint_every=10_000, lr=1e-3, warmup_steps=100,
+            dataset=str(data), out_dir=str(Path(tmp) / "train"), policy=policy_config(backbone), epochs=epochs, max_steps=max_steps,
+            threads=threads, seed=seed, val_every=10, checkpoint_every=10_000, lr=1e-3, warmup_steps=warmup_steps,
         )
         r = train(cfg)
         info: dict[str, object] = {
             "data": f"SYNTHETIC (policy.flow.synthetic_demo.generate, {episodes_per_mood} episode(s) x 7 moods x {seconds:g} s, seed {seed})",
+            "backbone": backbone,
+            "warmup_steps": warmup_steps,
             "generate_s": round(t_gen, 1),
             "train_s": round(r.seconds, 1),
             "steps": r.steps,
@@ -94,17 +135,42 @@ def build(out: Path, *, episodes_per_mood: int = 3, seconds: float = 60.0, epoch
     return info
 
 
+def policy_config(backbone: str) -> PolicyConfig:
+    """The default network of ``backbone`` (``"unet"`` or ``"transformer"``)."""
+    if backbone == "transformer":
+        return PolicyConfig(backbone="transformer", transformer=TransformerConfig())
+    if backbone != "unet":
+        raise ValueError(f"unknown backbone {backbone!r}")
+    return PolicyConfig()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m policy.flow.bundle", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=BUNDLED)
     p.add_argument("--episodes-per-mood", type=int, default=3)
     p.add_argument("--seconds", type=float, default=60.0, help="length of each synthetic episode")
-    p.add_argument("--epochs", type=int, default=400)
+    p.add_argument("--epochs", type=int, default=1000)
     p.add_argument("--max-steps", type=int, default=1500, help="optimiser steps (the bound that applies on a 2-core CPU)")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backbone", choices=("unet", "transformer"), default="transformer")
+    p.add_argument("--warmup-steps", type=int, default=500)
+    p.add_argument("--slim", type=Path, default=None, metavar="CHECKPOINT", help="slim this training checkpoint (e.g. `teleop-rt train`'s last.pt) instead of training")
+    p.add_argument("--note", action="append", default=[], metavar="KEY=VALUE", help="with --slim: extra provenance recorded under `bundle`")
     a = p.parse_args(argv)
-    info = build(a.out, episodes_per_mood=a.episodes_per_mood, seconds=a.seconds, epochs=a.epochs, max_steps=a.max_steps, threads=a.threads, seed=a.seed)
+    if a.slim is not None:
+        data = f"SYNTHETIC (policy.flow.synthetic_demo.generate, {a.episodes_per_mood} episode(s) x 7 moods x {a.seconds:g} s, seed {a.seed})"
+        notes = dict(n.split("=", 1) for n in a.note)
+        info = info_of(a.slim, data, **notes)
+        slim(a.slim, a.out, info)
+        info["bytes"] = a.out.stat().st_size
+        print(json.dumps(info, indent=2))
+        print(f"wrote {a.out}")
+        return 0
+    info = build(
+        a.out, episodes_per_mood=a.episodes_per_mood, seconds=a.seconds, epochs=a.epochs, max_steps=a.max_steps, threads=a.threads, seed=a.seed,
+        backbone=a.backbone, warmup_steps=a.warmup_steps,
+    )
     print(json.dumps(info, indent=2))
     print(f"wrote {a.out}")
     return 0

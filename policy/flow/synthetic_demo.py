@@ -9,16 +9,25 @@ express emotions; a policy trained on them is a pipeline check, not a result.
 What it writes (the layout of ``docs/dataset.md``, via
 :class:`~policy.dataset.lerobot.LeRobotWriter`, source ``"synthetic"``):
 
-* the mouse: a seeded kinematic path on the table top in front of the robot
-  (waypoints on the table, smooth cosine-eased moves at 0.08-0.25 m/s, pauses);
-  :func:`mouse_path` makes one, or pass positions in (``mouse=``);
-* ``action``: the style's targets (robot base frame): head orientation
-  (near identity, looking at / away from the mouse), both hands around their
-  rest (0.45, +-0.25, 1.0) m, ears, eyes;
-* ``observation.state``: the targets tracked with a first-order lag (a
-  stand-in for the measured robot; no IK, no dynamics);
-  ``observation.joint_position``: the description's rest pose (NOT consistent
-  with the task-space values), velocities zero;
+Every frame is what the robot on the MuJoCo stand-in would produce (issue #7: the old demonstrator's hand frames were
+~90 deg off the robot's FK frames, its head never at rest and its mouse 2 cm too high, so closed-loop roll-outs started
+5.6 std outside the demonstrations; ``tests/test_policy_synthetic_demo.py`` checks the stand-in's rest observation):
+
+* the mouse: a seeded kinematic path on the stand-in's table top (its bounds, 6 cm edge margin, height 0.75 m:
+  :data:`STANDIN_TABLE_HEIGHT` etc., restated from ``sim_backend`` which ``policy`` must not import, checked by the
+  test); waypoints, smooth cosine-eased moves at 0.08-0.25 m/s (the stand-in's top speed), pauses that keep the
+  heading; :func:`mouse_path` makes one, or pass positions in (``mouse=``);
+* ``action``: the style's targets (robot base frame), relative to the robot's own rest frames (:class:`Rig`, FK of
+  ``description.rest``): head orientation ``rpy @ R_head_rest`` (looking at / away from the mouse from the head
+  frame's origin), hands as offsets from the rest end-effector positions, their orientations the rest end-effector
+  frames pitched about the base y axis, ears, eyes; every episode starts at the rest pose and eases into the style
+  over :data:`RAMP_S` (the robot is at rest when a recording starts, and so is the stand-in when a roll-out starts);
+* ``observation.state`` / ``observation.joint_position`` / ``observation.joint_velocity``: the targets executed by
+  :func:`execute`: the runtime's own :class:`~kinematics.ik.WholeBodyIK` and
+  :class:`~kinematics.smoothing.JointSmoother` at the loop's 120 Hz, in lock-step, from the rest pose, targets
+  interpolated between the 10 Hz frames as :class:`teleop_rt.policy_source.PolicySource` does; the state is the
+  recorder's layout of the reached joints (FK of the head frame and both end-effectors, ears, last eyes), as a real
+  recording's would be (no physics: the smoothed command stands for the measured joints);
 * ``operator.*``: plausible values derived from the targets (head, hands as
   controllers, eyes as blend-shapes, the mouse as target object).
 
@@ -40,25 +49,62 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from kinematics.rotations import matrix_to_quaternion, rpy_to_matrix
+from kinematics.description import RobotDescription
+from kinematics.rotations import matrix_to_quaternion, quaternion_slerp, rpy_to_matrix
 from policy.dataset.features import FPS, MOODS, build_features
 from policy.dataset.lerobot import EpisodeMeta, LeRobotWriter
 
 FloatArray = NDArray[np.float64]
 
-HEAD_POSITION = np.array([0.05, 0.0, 1.45])  # [m] approximate head origin (looking-at geometry only)
-LEFT_REST = np.array([0.45, 0.25, 1.0])
-RIGHT_REST = np.array([0.45, -0.25, 1.0])
-TABLE_X = (0.5, 1.0)  # [m] mouse range on the table top (table centre 0.75, 0.6 x 1.0 m, 6 cm margin)
-TABLE_Y = (-0.42, 0.42)
-TABLE_Z = 0.77  # [m] mouse origin height (table top 0.75 m)
-HAND_BOX = ((0.2, 0.85), (-0.6, 0.6), (0.8, 1.35))
+# The MuJoCo stand-in's table and mouse (``sim_backend.SceneConfig`` / ``MouseConfig``; ``policy`` must not import
+# ``sim_backend``, so they are restated here and ``tests/test_policy_synthetic_demo.py`` checks them against it):
+# table centre (0.75, 0) m, 0.6 x 1.0 m, top at 0.75 m (the mouse's origin), 6 cm kept free along the edges.
+STANDIN_TABLE_CENTER = (0.75, 0.0)
+STANDIN_TABLE_SIZE = (0.6, 1.0)
+STANDIN_TABLE_HEIGHT = 0.75
+STANDIN_MOUSE_MARGIN = 0.06
+STANDIN_MOUSE_MAX_SPEED = 0.25  # [m/s]
+TABLE_X = (STANDIN_TABLE_CENTER[0] - STANDIN_TABLE_SIZE[0] / 2 + STANDIN_MOUSE_MARGIN, STANDIN_TABLE_CENTER[0] + STANDIN_TABLE_SIZE[0] / 2 - STANDIN_MOUSE_MARGIN)
+TABLE_Y = (STANDIN_TABLE_CENTER[1] - STANDIN_TABLE_SIZE[1] / 2 + STANDIN_MOUSE_MARGIN, STANDIN_TABLE_CENTER[1] + STANDIN_TABLE_SIZE[1] / 2 - STANDIN_MOUSE_MARGIN)
+TABLE_Z = STANDIN_TABLE_HEIGHT  # [m] mouse origin height (on the table top, as on the stand-in)
+HAND_BOX = ((0.2, 0.85), (-0.6, 0.6), (0.78, 1.33))
+RAMP_S = 1.0  # [s] every episode starts at the rest pose and eases into the style over this long
+LOOP_HZ = 120.0  # the control loop's rate: IK + smoother ticks per second when executing the targets
+
+
+@dataclass(frozen=True)
+class Rig:
+    """The robot's own frames at its rest pose (FK of ``description.rest``), the reference of every style's targets."""
+
+    head_position: FloatArray  # (3,) head frame origin [m] (look-at geometry)
+    head_rotation: FloatArray  # (3, 3) R_base_head at rest
+    left: FloatArray  # (3,) left end-effector position at rest [m]
+    right: FloatArray
+    left_rotation: FloatArray  # (3, 3) R_base_left_ee at rest
+    right_rotation: FloatArray
+
+    @classmethod
+    def of(cls, description: RobotDescription) -> Rig:
+        from kinematics.fk import ForwardKinematics
+
+        fk = ForwardKinematics(description)
+        fk.update(description.rest)
+        f = description.frames
+        H, L, R = (fk.transform(n) for n in (f.head, f.left_end_effector, f.right_end_effector))
+        return cls(H[:3, 3].copy(), H[:3, :3].copy(), L[:3, 3].copy(), R[:3, 3].copy(), L[:3, :3].copy(), R[:3, :3].copy())
+
+
+def default_rig() -> Rig:
+    from kinematics.description import load_description
+
+    return Rig.of(load_description())
 
 
 def mouse_path(n: int, rng: np.random.Generator, fps: int = FPS) -> FloatArray:
@@ -82,7 +128,14 @@ def mouse_path(n: int, rng: np.random.Generator, fps: int = FPS) -> FloatArray:
         k += take
     out[:, 2] = TABLE_Z
     vel = np.gradient(out[:, :2], axis=0)
-    yaw = np.unwrap(np.arctan2(vel[:, 1], vel[:, 0] + 1e-9))
+    moving = np.hypot(vel[:, 0], vel[:, 1]) > 1e-6
+    raw = np.arctan2(vel[:, 1], vel[:, 0])
+    yaw = np.empty(n)  # the heading is kept through a pause (as the stand-in's mouse keeps it)
+    last = float(raw[np.argmax(moving)]) if moving.any() else 0.0
+    for k in range(n):
+        last = float(raw[k]) if moving[k] else last
+        yaw[k] = last
+    yaw = np.unwrap(yaw)
     half = yaw / 2
     quat = np.stack([np.zeros(n), np.zeros(n), np.sin(half), np.cos(half)], axis=1)
     return np.concatenate([out, quat], axis=1)
@@ -94,10 +147,6 @@ def _lowpass(x: FloatArray, alpha: float) -> FloatArray:
     for k in range(1, len(x)):
         y[k] = y[k - 1] + alpha * (x[k] - y[k - 1])
     return y
-
-
-def _quat(roll: float, pitch: float, yaw: float) -> FloatArray:
-    return matrix_to_quaternion(rpy_to_matrix(roll, pitch, yaw))
 
 
 def _pulse(t: FloatArray, period: float, phase: float, rise: float, hold: float, fall: float) -> FloatArray:
@@ -113,21 +162,28 @@ def _pulse(t: FloatArray, period: float, phase: float, rise: float, hold: float,
     return y
 
 
-def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int = FPS) -> FloatArray:
+def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int = FPS, rig: Rig | None = None) -> FloatArray:
     """(n, 32) ``action`` rows of one synthetic episode of ``mood`` reacting to ``mouse`` (n, >=3 positions).
+
+    Targets are relative to the robot's rest frames ``rig`` (default: the bundled description's): hand positions are
+    offsets from the rest end-effector positions, hand orientations the rest end-effector frames pitched about the
+    base y axis, the head orientation ``rpy @ R_head_rest``. The first :data:`RAMP_S` ease from the rest pose.
 
     Raises:
         ValueError: an unknown mood.
     """
     if mood not in MOODS:
         raise ValueError(f"unknown mood {mood!r}; expected one of {', '.join(MOODS)}")
+    rig = rig or default_rig()
+    left_rest, right_rest = rig.left, rig.right
+    head_pos = rig.head_position
     mp = np.asarray(mouse, dtype=np.float64)[:, :3]
     n = len(mp)
     t = np.arange(n) / fps
     amp = rng.uniform(0.8, 1.2)
     rate = rng.uniform(0.85, 1.15)
     phase = rng.uniform(0, 10)
-    d = mp - HEAD_POSITION
+    d = mp - head_pos
     look_yaw = np.arctan2(d[:, 1], d[:, 0])
     look_pitch = np.arctan2(-d[:, 2], np.hypot(d[:, 0], d[:, 1]))  # > 0: looking down
     head_pitch = 0.7 * look_pitch  # the head turns part of the way down, the eyes the rest
@@ -136,8 +192,8 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
     yaw = np.zeros(n)
     pitch = np.zeros(n)
     roll = np.zeros(n)
-    left = np.repeat(LEFT_REST[None], n, axis=0)
-    right = np.repeat(RIGHT_REST[None], n, axis=0)
+    left = np.repeat(left_rest[None], n, axis=0)
+    right = np.repeat(right_rest[None], n, axis=0)
     hand_pitch = np.zeros((n, 2))
     ears = np.zeros((n, 2))
     eye = np.zeros((n, 6))  # upper_lid, lower_lid, rotation, scale, gaze_x, gaze_y
@@ -170,8 +226,8 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         yaw = _lowpass(0.3 * look_yaw, 0.04 * rate) + 0.05 * np.sin(2 * np.pi * 0.1 * t + phase)
         pitch = 0.72 + 0.08 * amp + 0.04 * np.sin(2 * np.pi * 0.15 * t + phase)
         roll = 0.08 * np.sin(2 * np.pi * 0.07 * t + phase)
-        left[:] = [0.38, 0.18, 0.86]
-        right[:] = [0.38, -0.18, 0.86]
+        left[:] = left_rest + [-0.04, -0.07, -0.12]
+        right[:] = right_rest + [-0.04, 0.07, -0.12]
         left[:, 2] += 0.01 * np.sin(2 * np.pi * 0.2 * t)
         right[:, 2] += 0.01 * np.sin(2 * np.pi * 0.2 * t)
         ears[:] = -0.6 * amp
@@ -183,7 +239,7 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         period = rng.uniform(1.4, 2.4) / rate
         jab = _pulse(t, period, phase, 0.25, 0.15, 0.5)
         aim = mp + np.array([-0.08, 0.0, 0.18])
-        for h, hand, rest, sgn in ((0, left, LEFT_REST, 1.0), (1, right, RIGHT_REST, -1.0)):
+        for h, hand, rest, sgn in ((0, left, left_rest, 1.0), (1, right, right_rest, -1.0)):
             mine = (side == sgn).astype(float)
             w = (jab * mine * amp)[:, None]
             hand[:] = rest[None] + np.array([0.0, 0.0, 0.06]) + w * (aim - rest[None])
@@ -196,8 +252,8 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         yaw = _lowpass(-0.6 * look_yaw - 0.25 * side, 0.35) + 0.02 * noise[:, 0]
         pitch = _lowpass(-0.18 * near, 0.3) + 0.02 * noise[:, 1]
         guard = near[:, None] * amp
-        left[:] = LEFT_REST + guard * (np.array([0.28, 0.12, 1.2]) - LEFT_REST)
-        right[:] = RIGHT_REST + guard * (np.array([0.28, -0.12, 1.2]) - RIGHT_REST)
+        left[:] = left_rest + guard * np.array([-0.14, -0.13, 0.22])
+        right[:] = right_rest + guard * np.array([-0.14, 0.13, 0.22])
         left += 0.006 * rng.normal(0, 1, (n, 3))
         right += 0.006 * rng.normal(0, 1, (n, 3))
         hand_pitch[:] = -0.5 * near[:, None]
@@ -210,7 +266,7 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         tilt_period = rng.uniform(3.0, 5.0) / rate
         roll = 0.32 * amp * np.sin(2 * np.pi * t / tilt_period + phase)
         poke = _pulse(t, rng.uniform(1.8, 2.8) / rate, phase, 0.4, 0.2, 0.6)
-        for h, hand, rest, sgn in ((0, left, LEFT_REST, 1.0), (1, right, RIGHT_REST, -1.0)):
+        for h, hand, rest, sgn in ((0, left, left_rest, 1.0), (1, right, right_rest, -1.0)):
             mine = _lowpass((side == sgn).astype(float), 0.15)[:, None]
             above = mp + np.array([-0.1, 0.0, 0.16]) - np.array([0.0, 0.0, 0.1]) * poke[:, None]
             hand[:] = rest[None] + mine * 0.85 * amp * (above - rest[None])
@@ -225,8 +281,8 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         pitch = _lowpass(0.15 + 0.1 * np.sin(2 * np.pi * 0.04 * t + phase), 0.05)
         roll = _lowpass(0.15 * np.sin(2 * np.pi * 0.03 * t + phase), 0.05)
         drift = 0.02 * np.sin(2 * np.pi * 0.05 * t + phase)
-        left[:] = [0.42, 0.24, 0.92]
-        right[:] = [0.42, -0.24, 0.92]
+        left[:] = left_rest + [0.0, -0.01, -0.06]
+        right[:] = right_rest + [0.0, 0.01, -0.06]
         left[:, 0] += drift
         right[:, 0] -= drift
         ears[:] = -0.3 + 0.1 * np.sin(2 * np.pi * 0.05 * t)[:, None]
@@ -250,11 +306,20 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
     eye[:, 1] = np.clip(eye[:, 1], 0, 1)
     eye[:, 2] = np.clip(eye[:, 2], -1.5, 1.5)
 
+    # Start at rest: ease every body target in from the rest pose (the robot is there when a recording starts).
+    u = np.clip(t / RAMP_S, 0.0, 1.0) if RAMP_S > 0 else np.ones(n)
+    w = u * u * (3 - 2 * u)
+    yaw, pitch, roll = w * yaw, w * pitch, w * roll
+    hand_pitch = w[:, None] * hand_pitch
+    left[:] = left_rest + w[:, None] * (left - left_rest)
+    right[:] = right_rest + w[:, None] * (right - right_rest)
+    ears = w[:, None] * ears
+
     act = np.empty((n, 32))
     for k in range(n):
-        act[k, 0:4] = _quat(roll[k], pitch[k], yaw[k])
-        act[k, 7:11] = _quat(0.0, hand_pitch[k, 0], 0.0)
-        act[k, 14:18] = _quat(0.0, hand_pitch[k, 1], 0.0)
+        act[k, 0:4] = matrix_to_quaternion(rpy_to_matrix(roll[k], pitch[k], yaw[k]) @ rig.head_rotation)
+        act[k, 7:11] = matrix_to_quaternion(rpy_to_matrix(0.0, hand_pitch[k, 0], 0.0) @ rig.left_rotation)
+        act[k, 14:18] = matrix_to_quaternion(rpy_to_matrix(0.0, hand_pitch[k, 1], 0.0) @ rig.right_rotation)
     for hand in (left, right):
         for axis, (lo, hi) in enumerate(HAND_BOX):
             hand[:, axis] = np.clip(hand[:, axis], lo, hi)
@@ -269,43 +334,93 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
     return act
 
 
-def track(action: FloatArray, alpha: float = 0.5) -> FloatArray:
-    """A stand-in for the measured robot: ``action`` followed with a first-order lag (quaternions by normalised lerp)."""
-    state = np.empty_like(action)
-    state[0] = action[0]
-    for k in range(1, len(action)):
-        s = state[k - 1] + alpha * (action[k - 1] - state[k - 1])
-        for sl in (slice(0, 4), slice(7, 11), slice(14, 18)):
-            q_prev, q_new = state[k - 1, sl], action[k - 1, sl]
-            if np.dot(q_prev, q_new) < 0:
-                q_new = -q_new
-            q = q_prev + alpha * (q_new - q_prev)
-            s[sl] = q / np.linalg.norm(q)
-        state[k] = s
-    return state
+@dataclass
+class Execution:
+    """What the robot did with an episode's targets: one row per 10 Hz frame, measured before the frame's target is sent."""
+
+    state: FloatArray  # (n, 32) ``observation.state``: FK of the achieved joints (head, end-effectors), measured ears, last eyes
+    joint_position: FloatArray  # (n, n_joints)
+    joint_velocity: FloatArray  # (n, n_joints)
 
 
-def episode_rows(features: dict[str, dict[str, Any]], mood: str, action: FloatArray, mouse: FloatArray, joint_rest: Sequence[float], fps: int = FPS) -> list[dict[str, Any]]:
+def execute(description: RobotDescription, action: FloatArray, fps: int = FPS, rate_hz: float = LOOP_HZ) -> Execution:
+    """Run ``action`` (n, 32) through the runtime's own whole-body IK and joint smoother, in lock-step, from the rest pose.
+
+    As the control loop does with the policy as its source (:class:`teleop_rt.policy_source.PolicySource`): frame
+    ``k``'s observation is read first (FK of the joints reached so far, the recorder's layout), then for one frame
+    period the loop's ticks (``rate_hz``) interpolate from target ``k-1`` to target ``k`` (slerp / lerp), solve the IK
+    (``IKConfig(dt=1/rate_hz)``) and smooth (``SmootherConfig(dt=1/rate_hz)``). The commanded (smoothed) joints
+    stand for the measured ones (the stand-in's servos track them closely; no physics here).
+    """
+    from kinematics.fk import ForwardKinematics
+    from kinematics.ik import IKConfig, WholeBodyIK
+    from kinematics.smoothing import JointSmoother, SmootherConfig
+    from kinematics.targets import BodyTargets, EyeParams, Pose
+
+    act = np.asarray(action, dtype=np.float64)
+    n = len(act)
+    dt = 1.0 / rate_hz
+    ticks = max(1, round(rate_hz / fps))
+    ik = WholeBodyIK(description, IKConfig(dt=dt))
+    smoother = JointSmoother(description, SmootherConfig(dt=dt))
+    q0 = np.asarray(description.rest, dtype=np.float64)
+    ik.reset(q0)
+    smoother.reset(q0)
+    fk = ForwardKinematics(description)
+    f = description.frames
+    ear_idx = description.group_indices("ears")
+    state = np.empty((n, 32))
+    qs = np.empty((n, description.n_joints))
+    qds = np.empty((n, description.n_joints))
+    q, qd = q0.copy(), np.zeros(description.n_joints)
+    prev = act[0]
+    for k in range(n):
+        fk.update(q)
+        T = [fk.transform(name) for name in (f.head, f.left_end_effector, f.right_end_effector)]
+        state[k, 0:4] = matrix_to_quaternion(T[0][:3, :3])
+        state[k, 4:7], state[k, 7:11] = T[1][:3, 3], matrix_to_quaternion(T[1][:3, :3])
+        state[k, 11:14], state[k, 14:18] = T[2][:3, 3], matrix_to_quaternion(T[2][:3, :3])
+        state[k, 18:20] = q[ear_idx]
+        state[k, 20:32] = prev[20:32]  # the eye parameters last commanded
+        qs[k], qds[k] = q, qd
+        cur = act[k]
+        eyes = [EyeParams(**{name: float(np.clip(v, *EyeParams.RANGES[name])) for name, v in zip(EyeParams.RANGES, cur[sl])}) for sl in (slice(20, 26), slice(26, 32))]
+        for j in range(1, ticks + 1):
+            wgt = j / ticks
+            tgt = BodyTargets(
+                head_orientation=quaternion_slerp(prev[0:4], cur[0:4], wgt),
+                left_hand=Pose.make((1 - wgt) * prev[4:7] + wgt * cur[4:7], quaternion_slerp(prev[7:11], cur[7:11], wgt), "left_hand"),
+                right_hand=Pose.make((1 - wgt) * prev[11:14] + wgt * cur[11:14], quaternion_slerp(prev[14:18], cur[14:18], wgt), "right_hand"),
+                ears=(float((1 - wgt) * prev[18] + wgt * cur[18]), float((1 - wgt) * prev[19] + wgt * cur[19])),
+                left_eye=eyes[0],
+                right_eye=eyes[1],
+            )
+            out = smoother.update(ik.solve(tgt).q)
+        q, qd = np.asarray(out.position, dtype=np.float64).copy(), np.asarray(out.velocity, dtype=np.float64).copy()
+        prev = cur
+    return Execution(state, qs, qds)
+
+
+def episode_rows(features: dict[str, dict[str, Any]], mood: str, action: FloatArray, mouse: FloatArray, executed: Execution, rig: Rig, fps: int = FPS) -> list[dict[str, Any]]:
     """The rows of one episode (see the module docstring for what each field holds)."""
-    state = track(action)
     n = len(action)
     mood_idx = MOODS.index(mood)
-    rest = np.asarray(joint_rest, dtype=np.float64)
+    head_operator = rig.head_position + [0.1, 0.0, 0.2]
     rows = []
     for k in range(n):
-        a, s = action[k], state[k]
+        a = action[k]
         eye_l = a[20:26]
         closed = 1.0 - (eye_l[3] - 0.1) / 0.9
         rows.append(
             {
-                "observation.state": s,
-                "observation.joint_position": rest,
-                "observation.joint_velocity": np.zeros_like(rest),
+                "observation.state": executed.state[k],
+                "observation.joint_position": executed.joint_position[k],
+                "observation.joint_velocity": executed.joint_velocity[k],
                 "observation.target_pose": mouse[k],
                 "observation.target_valid": True,
                 "action": a,
                 "action.hand_active": np.array([True, True]),
-                "operator.head": np.concatenate([HEAD_POSITION + [0.1, 0.0, 0.2], a[0:4]]),
+                "operator.head": np.concatenate([head_operator, a[0:4]]),
                 "operator.left_controller": np.concatenate([a[4:11], [0.0, 1.0]]),
                 "operator.right_controller": np.concatenate([a[11:18], [0.0, 1.0]]),
                 "operator.blend_shapes": np.array([closed, closed, eye_l[1], eye_l[1], 0.0, -eye_l[0], -eye_l[0]]),
@@ -345,6 +460,7 @@ def generate(
     from kinematics.description import load_description
 
     desc = load_description()
+    rig = Rig.of(desc)
     features = build_features(desc.joint_names)
     writer = LeRobotWriter(root, features)
     rng = np.random.default_rng(seed)
@@ -356,11 +472,11 @@ def generate(
                 if m.shape[1] == 3:
                     m = np.concatenate([m, np.tile([0.0, 0.0, 0.0, 1.0], (len(m), 1))], axis=1)
             else:
-                m = mouse_path(max(1, int(round(seconds * FPS))), rng)
+                m = mouse_path(max(1, round(seconds * FPS)), rng)
             if len(m) == 0:
                 raise ValueError("no frames")
-            action = demonstrate(mood, m, rng)
-            rows = episode_rows(features, mood, action, m, desc.rest)
+            action = demonstrate(mood, m, rng, rig=rig)
+            rows = episode_rows(features, mood, action, m, execute(desc, action), rig)
             out.append(writer.append_episode(rows, mood, recording_id=f"synthetic-{seed}-{rep}-{mood}", source="synthetic"))
     return out
 
