@@ -107,7 +107,7 @@ class DriverProcess:
 
     def __enter__(self) -> DriverProcess:
         # ``with DriverProcess(...).start():`` must not start a second process (and orphan the first)
-        return self if self.alive() else self.start()
+        return self if self.alive else self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.kill()
