@@ -78,6 +78,11 @@ class ZenohBackendConfig:
     drivers: tuple[str, ...] = ("sim",)  # liveliness tokens that must exist; () for token-less drivers (bridges)
     state_timeout_s: float = 0.25  # a joint not heard from for this long is a fault
     velocity_feedforward: bool = False  # send positions + velocities (teleop-rt drivers); False: the plain ros2_control interface
+    # False: Zenoh may batch a tick's group puts into fewer writes; True:
+    # each put is written at once. Measured on the 2-core VM against `driver sim`, 2 x 1380 ticks, interleaved:
+    # send_command 322-346 us median with batching against 596-637 us express, command -> ack unchanged
+    # (1067-1151 vs 1083-1204 us median), so batching takes ~0.3 ms off every tick for nothing.
+    express_commands: bool = False
     command_keys: Mapping[str, str] | None = None  # group -> key override (e.g. ros2_kortex controller names)
     cameras: tuple[str, ...] = ("head",)
 
@@ -145,7 +150,7 @@ class ZenohBackend:
         for group in self._groups:
             key = overrides.get(group, self.keys.commands(group))
             self._publishers[group] = s.declare_publisher(
-                key, express=True, priority=zenoh.Priority.INTERACTIVE_HIGH, congestion_control=zenoh.CongestionControl.DROP
+                key, express=cfg.express_commands, priority=zenoh.Priority.INTERACTIVE_HIGH, congestion_control=zenoh.CongestionControl.DROP
             )
         self._eye_pub = s.declare_publisher(self.keys.eye_display, express=True)
         self._entities += list(self._publishers.values()) + [self._eye_pub]
