@@ -30,3 +30,13 @@ def pair() -> Iterator[tuple[Any, Any]]:
     finally:
         b.close()
         a.close()
+
+
+@pytest.fixture()
+def one_torch_thread() -> Iterator[None]:
+    """torch on one CPU thread for the test (restored after): the policy's setting, and steadier on shared cores."""
+    torch = pytest.importorskip("torch")
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

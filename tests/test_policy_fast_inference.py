@@ -31,11 +31,8 @@ TINY_TF = TransformerConfig(d_model=32, n_layers=2, n_heads=2)
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_torch_thread: None) -> None:
+    """Every test here on one torch thread (the project's CPU setting)."""
 
 
 def _policy(backbone: str, horizon: int, net: UNetConfig | TransformerConfig | None = None, history: int = 2) -> FlowPolicy:

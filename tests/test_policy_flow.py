@@ -21,11 +21,8 @@ TINY = UNetConfig(down_dims=(16, 32), kernel_size=5, n_groups=8, time_embed_dim=
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_torch_thread: None) -> None:
+    """Every test here on one torch thread (the project's CPU setting)."""
 
 
 @pytest.fixture(scope="module")

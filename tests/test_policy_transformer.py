@@ -23,11 +23,8 @@ TARGET = np.tile([0.7, 0.1, 0.77, 0, 0, 0, 1.0], (3, 1))
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_torch_thread: None) -> None:
+    """Every test here on one torch thread (the project's CPU setting)."""
 
 
 @pytest.fixture(scope="module")
