@@ -147,9 +147,17 @@ def test_cli_with_the_stand_in_as_its_own_process_over_zenoh(tmp_path: Path) -> 
     assert "command_to_state" in proc.stdout and "clock offset driver - runtime" in proc.stdout
 
 
-def test_cli_refuses_bad_flags() -> None:
-    proc = subprocess.run([sys.executable, "-m", "teleop_rt", "measure", "chain", "--duration", "nan"], capture_output=True, text=True, check=False, timeout=60)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+@pytest.mark.parametrize(
+    ("args", "code", "message"),
+    [
+        (["--duration", "nan"], 2, "duration"),
+        (["--connect", "tcp/127.0.0.1:1"], 2, "connect needs backend 'zenoh'"),
+        (["--backend", "zenoh", "--connect", "not an endpoint", "--duration", "2"], 1, "Endpoints must be of the form"),
+    ],
+)
+def test_cli_refuses_bad_flags(args: list[str], code: int, message: str) -> None:
+    proc = subprocess.run([sys.executable, "-m", "teleop_rt", "measure", "chain", *args], capture_output=True, text=True, check=False, timeout=60)
+    assert proc.returncode == code and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
 
 
 def test_against_drivers_that_are_already_running() -> None:

@@ -663,7 +663,13 @@ def _cmd_measure_chain(args: Any) -> int:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
     print(f"teleop-rt measure chain: {cfg.duration_s:g} s, robot backend {cfg.backend}, head steps of {cfg.step_deg:g} deg every {cfg.step_period_s:g} s", file=sys.stderr)
-    result = run_chain_stage(cfg)
+    from kinematics.robot_interface import BackendError
+
+    try:
+        result = run_chain_stage(cfg)
+    except (RuntimeError, BackendError) as exc:  # no driver, no engagement, the loop died: say so, no traceback
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 1
     result.report.print()
     if args.json is not None:
         result.report.write_json(args.json)
