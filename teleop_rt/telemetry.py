@@ -34,6 +34,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from video.clock import WireClock
+from video.streamer import SampleRing
 
 HOPS = ("link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state")
 DEFAULT_WINDOW = 1024  # per hop: about 8.5 s of ticks at 120 Hz
@@ -50,27 +51,6 @@ class AckingBackend(Protocol):
 
     state_ack: int  # highest command seq acknowledged by a received joint state
     state_ack_ns: int  # monotonic receive time of the state that raised ``state_ack``
-
-
-class _Ring:
-    """The newest ``size`` values of one hop [ns]."""
-
-    __slots__ = ("_buf", "_n")
-
-    def __init__(self, size: int) -> None:
-        self._buf = np.zeros(size, dtype=np.int64)
-        self._n = 0
-
-    def add(self, value_ns: int) -> None:
-        self._buf[self._n % self._buf.size] = value_ns
-        self._n += 1
-
-    def values(self) -> np.ndarray:
-        return self._buf[: min(self._n, self._buf.size)].copy()
-
-    @property
-    def count(self) -> int:
-        return self._n
 
 
 @dataclass(frozen=True)
@@ -108,7 +88,7 @@ class LatencyTelemetry:
         """
         if isinstance(window, bool) or not isinstance(window, int) or window < 1:
             raise ValueError(f"window must be an int >= 1, got {window!r}")
-        self._rings = {hop: _Ring(window) for hop in HOPS}
+        self._rings = {hop: SampleRing(window) for hop in HOPS}
         self._latest: dict[str, int | None] = {hop: None for hop in HOPS}
         self._lock = threading.Lock()  # readers copy under it; the loop holds it for a few stores
         self._wire = wire_clock or WireClock()

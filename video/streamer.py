@@ -162,7 +162,11 @@ class StepResult:
     error: str | None = None
 
 
-class _Ring:
+class SampleRing:
+    """The newest ``size`` integer samples (oldest first is not guaranteed), and how many were ever added."""
+
+    __slots__ = ("_buf", "_n")
+
     def __init__(self, size: int) -> None:
         self._buf = np.zeros(size, dtype=np.int64)
         self._n = 0
@@ -173,6 +177,10 @@ class _Ring:
 
     def values(self) -> NDArray[np.int64]:
         return self._buf[: min(self._n, self._buf.size)].copy()
+
+    @property
+    def count(self) -> int:
+        return self._n
 
 
 def max_camera_rate(history: JointStateHistory) -> float:
@@ -238,9 +246,9 @@ class VideoStreamer:
         self._errors: Counter[str] = Counter()
         self._last_error: str | None = None
         self._last_log: dict[str, float] = {}
-        self._latency = _Ring(self.config.samples)  # capture -> send_binary returned [ns]
-        self._cpu = _Ring(self.config.samples)  # thread CPU per sent frame [ns]
-        self._stages = {k: _Ring(self.config.samples) for k in ("lookup", "reproject", "encode", "send")}
+        self._latency = SampleRing(self.config.samples)  # capture -> send_binary returned [ns]
+        self._cpu = SampleRing(self.config.samples)  # thread CPU per sent frame [ns]
+        self._stages = {k: SampleRing(self.config.samples) for k in ("lookup", "reproject", "encode", "send")}
         self.last_correction: Correction | None = None
         self._operator_meta: OperatorHead | None = None
 

@@ -370,7 +370,9 @@ def _with_head_yaw(state: Any, yaw: float) -> Any:
     """The trace's state with the head turned to ``yaw`` about the vertical, looking down at the table as the trace does."""
     from dataclasses import replace
 
-    pitch = 0.35  # the trace's bias: looking down at the table (positive pitch is down)
+    from teleop_rt.demo.trace import OperatorTrace
+
+    pitch = OperatorTrace().head_pitch_bias  # looking down at the table (positive pitch is down)
     q_pitch = np.array([0.0, math.sin(pitch / 2.0), 0.0, math.cos(pitch / 2.0)])
     return replace(state, head_orientation=quaternion_multiply(_yaw_quaternion(yaw), q_pitch))
 
