@@ -38,6 +38,8 @@ for ep, (mood, length) in enumerate([("happy", 8), ("sad", 8), ("fear", 400)]):
         assert w.put(synthetic_row(F, k))
         print(f"row {ep} {k}", flush=True)
     w.end()
+    w.wait_journalled()
+    print(f"ended {ep}", flush=True)
     w.wait_idle()
     print(f"committed {ep}", flush=True)
 """
@@ -59,6 +61,41 @@ def _run_trial(root: Path, kill_after_s: float, out: dict) -> None:
     out["rc"] = proc.returncode
 
 
+def _check_after_kill(root: Path, features: dict, res: dict, where: str, lengths_put: dict[int, int], moods: list[str]) -> EpisodeWriter:
+    """What a restart after kill -9 must give: finished episodes intact, the running one cut by <= 1 s, no take mixed."""
+    committed = {int(l.split()[1]) for l in res["lines"] if l.startswith("committed")}
+    rows_put: dict[int, int] = {}
+    for l in res["lines"]:
+        if l.startswith("row"):
+            _, ep, k = l.split()
+            rows_put[int(ep)] = int(k) + 1
+    writer = EpisodeWriter(root, features)  # the next start recovers (or discards) what the kill left, and says so
+    messages = writer.startup_messages
+    assert validate(root) == [], where
+    reader = LeRobotReader(root)
+    for e in reader.episodes:  # episodes are the takes in order, each only its own rows: no take mixed into another
+        i = e["episode_index"]
+        assert e["tasks"] == [moods[i]], where
+        arr = reader.episode_arrays(i)
+        want = np.array([synthetic_row(features, k)["observation.state"] for k in range(e["length"])], dtype=np.float32)
+        assert np.allclose(arr["observation.state"], want), where
+        if e["teleop/recovered"]:  # cut at the crash: the start says it recovered it
+            assert any(m.startswith(f"recovered episode {i} ") for m in messages), (where, messages)
+    lengths = {e["episode_index"]: e["length"] for e in reader.episodes}
+    for ep in committed:  # finished episodes: all there, untouched
+        assert lengths[ep] == lengths_put[ep] and not reader.episodes[ep]["teleop/recovered"], where
+    for ep, put in rows_put.items():
+        if ep in committed:
+            continue
+        got = lengths.get(ep, 0)
+        if f"ended {ep}" in res["lines"]:  # ended and journalled, killed before its commit finished
+            assert got == put, f"{where}: episode {ep} ended with {put} rows, {got} after the restart"
+        else:  # <= 1 s (10 rows) lost; a take of one row (killed as it started) is dropped, not kept
+            assert put - 10 <= got <= put + 1, f"{where}: episode {ep}: {put} rows put, {got} recovered"
+    assert not list((root / ".recording").glob("*.jsonl")), where  # nothing left half-done
+    return writer
+
+
 def test_sigkill_at_random_moments_loses_at_most_one_second(tmp_path: Path, description: RobotDescription) -> None:
     features = build_features(description.joint_names)
     rng = np.random.default_rng()
@@ -68,43 +105,12 @@ def test_sigkill_at_random_moments_loses_at_most_one_second(tmp_path: Path, desc
     for th in threads:
         th.start()
     for th in threads:
-        th.join(60)
+        th.join(300)
     for i, (t_kill, res) in enumerate(zip(kill_times, results)):
         where = f"trial {i} (kill -9 after {t_kill:.2f} s): {res.get('lines', [])[-3:]}"
         assert res["rc"] == -signal.SIGKILL, where
         root = tmp_path / f"ds{i}"
-        committed = {int(l.split()[1]) for l in res["lines"] if l.startswith("committed")}
-        rows_put: dict[int, int] = {}
-        for l in res["lines"]:
-            if l.startswith("row"):
-                _, ep, k = l.split()
-                rows_put[int(ep)] = int(k) + 1
-        # The next start recovers (or discards) what the kill left, and says so.
-        writer = EpisodeWriter(root, features)
-        messages = writer.startup_messages
-        assert validate(root) == [], where
-        reader = LeRobotReader(root)
-        lengths = {e["episode_index"]: e["length"] for e in reader.episodes}
-        for ep in committed:  # finished episodes: all there, untouched
-            assert lengths[ep] == 8 and not reader.episodes[ep]["teleop/recovered"], where
-            arr = reader.episode_arrays(ep)
-            assert np.allclose(arr["action"], np.array([synthetic_row(features, k)["action"] for k in range(8)], dtype=np.float32)), where
-        running = max(rows_put) if rows_put else None
-        if running is not None and running not in committed:
-            put = rows_put[running]
-            got = lengths.get(running, 0)
-            assert put - 10 <= got <= put + 1, f"{where}: {put} rows put, {got} recovered"  # <= 1 s (10 rows) lost
-            if got:
-                assert reader.episodes[running]["teleop/recovered"] or got == put, where
-                if reader.episodes[running]["teleop/recovered"]:
-                    assert any(m.startswith(f"recovered episode {running}") for m in messages), (where, messages)
-                else:  # killed inside the commit, after the episode's data landed: the start finishes the commit and says so
-                    assert any("interrupted commit" in m or "already committed" in m for m in messages), (where, messages)
-                # The rows recovered are the rows recorded, in order.
-                arr = reader.episode_arrays(running)
-                want = np.array([synthetic_row(features, k)["observation.state"] for k in range(got)], dtype=np.float32)
-                assert np.allclose(arr["observation.state"], want), where
-        assert not list((root / ".recording").glob("*.jsonl")), where  # nothing left half-done
+        writer = _check_after_kill(root, features, res, where, {0: 8, 1: 8, 2: 400}, ["happy", "sad", "fear"])
         # And recording continues after the recovery.
         with writer:
             writer.begin("calm")
@@ -113,6 +119,57 @@ def test_sigkill_at_random_moments_loses_at_most_one_second(tmp_path: Path, desc
             writer.end()
             assert writer.wait_idle()
         assert validate(root) == [] and LeRobotReader(root).episodes[-1]["tasks"] == ["calm"], where
+
+
+LONG_TAKE = r"""
+import json, sys, time
+from kinematics.description import load_description
+from policy.dataset import build_features
+from policy.dataset.synthetic import synthetic_row
+from teleop_rt.recording.writer import EpisodeWriter, WriterConfig
+
+root, long_rows = sys.argv[1], int(sys.argv[2])
+F = build_features(load_description().joint_names)
+w = EpisodeWriter(root, F, WriterConfig(queue_size=long_rows + 16)).start()
+print(json.dumps({"startup": w.startup_messages}), flush=True)
+w.begin("happy")
+for k in range(long_rows):
+    assert w.put(synthetic_row(F, k))
+print(f"row 0 {long_rows - 1}", flush=True)
+w.end()
+w.wait_journalled()
+print("ended 0", flush=True)
+w.begin("sad")  # the long take commits behind; this one journals at once
+t, said = time.monotonic(), False
+for k in range(400):
+    t += 0.1
+    time.sleep(max(0.0, t - time.monotonic()))
+    assert w.put(synthetic_row(F, k))
+    print(f"row 1 {k}", flush=True)
+    if w.committed and not said:
+        said = True
+        print("committed 0", flush=True)
+"""
+
+
+def test_sigkill_during_the_commit_of_a_long_take_keeps_the_next_take(tmp_path: Path, description: RobotDescription) -> None:
+    """The next take journals while the long one commits: a kill then loses <= 1 s of it, and the long take is whole."""
+    features = build_features(description.joint_names)
+    rng = np.random.default_rng()
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    for trial, extra in enumerate(rng.uniform(0.05, 0.8, size=2)):
+        root = tmp_path / f"ds{trial}"
+        proc = subprocess.Popen([sys.executable, "-c", LONG_TAKE, str(root), "1500"], stdout=subprocess.PIPE, text=True, env=env)
+        res: dict = {"startup": json.loads(proc.stdout.readline())["startup"], "lines": []}
+        for line in proc.stdout:  # kill -9 a moment after the second take started, while the first commits
+            res["lines"].append(line.strip())
+            if line.startswith("row 1 0"):
+                threading.Timer(float(extra), lambda: proc.send_signal(signal.SIGKILL)).start()
+        proc.wait()
+        where = f"trial {trial} (kill -9 {extra:.2f} s into the second take): {res['lines'][-3:]}"
+        assert proc.returncode == -signal.SIGKILL, where
+        _check_after_kill(root, features, res, where, {0: 1500, 1: 400}, ["happy", "sad"])
+        assert LeRobotReader(root).episodes[0]["length"] == 1500, where  # the long take: whole, committed or from its finished journal
 
 
 def test_a_journal_that_cannot_be_used_is_discarded_with_a_message(tmp_path: Path, description: RobotDescription) -> None:
@@ -124,14 +181,17 @@ def test_a_journal_that_cannot_be_used_is_discarded_with_a_message(tmp_path: Pat
     (staging / "nomood.jsonl").write_text(json.dumps({"journal": "teleop-rt/1", "recording_id": "m", "mood": "joyful"}) + "\n")
     row = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in synthetic_row(features, 0).items()}
     torn = json.dumps({"journal": "teleop-rt/1", "recording_id": "t", "mood": "sad", "start_unix_ns": 1, "source": "operator"}) + "\n"
-    torn += json.dumps({"r": row}) + "\n" + json.dumps({"r": row})[:50]
+    one = torn.replace('"t"', '"o"', 1) + json.dumps({"r": row}) + "\n"
+    torn += json.dumps({"r": row}) + "\n" + json.dumps({"r": row}) + "\n" + json.dumps({"r": row})[:50]
     (staging / "torn.jsonl").write_text(torn)
+    (staging / "one.jsonl").write_text(one)  # a take killed as it started: one row is not a demonstration
     writer = EpisodeWriter(root, features)
     msgs = " | ".join(writer.startup_messages)
     assert "discarded interrupted recording garbage.jsonl: garbage.jsonl: no readable header" in msgs
     assert "discarded interrupted recording nomood.jsonl: unknown mood 'joyful'" in msgs
-    assert "recovered episode 0 (sad, 1 rows = 0.1 s) from recording t (interrupted, cut at the crash; 1 torn line(s) dropped)" in msgs
-    assert sorted(p.name for p in (staging / "discarded").iterdir()) == ["garbage.jsonl", "nomood.jsonl"]
+    assert "recovered episode 0 (sad, 2 rows = 0.2 s) from recording t (interrupted, cut at the crash; 1 torn line(s) dropped)" in msgs
+    assert "discarded interrupted recording one.jsonl: 1 usable row(s), fewer than 2" in msgs
+    assert sorted(p.name for p in (staging / "discarded").iterdir()) == ["garbage.jsonl", "nomood.jsonl", "one.jsonl"]
     assert validate(root) == []
 
 

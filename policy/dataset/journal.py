@@ -8,8 +8,8 @@ fsynced at least every ``fsync_interval_s`` (so a power loss loses at most
 that much). Lines::
 
     {"journal": "teleop-rt/1", "recording_id": ..., "mood": ..., "start_unix_ns": ..., "source": ..., "fps": 10}
-    {"r": {<feature>: <value or list>, ...}}          one per row, in time order
-    {"end": {"rows": n, "dropped": k}}                 written when the episode stopped normally
+    {"r": {<feature>: <value or list>, ...}}          one per row, in time order ("rep": true: a repeated 10 Hz slot)
+    {"end": {"rows": n, "dropped": k, "repeated": m}}  written when the episode stopped normally
 
 On the next start, :func:`recover` turns every journal left in
 ``.recording/`` into an episode (a journal without its ``end`` line is a
@@ -67,15 +67,24 @@ class JournalWriter:
         self._sync()
 
     def _write(self, obj: dict[str, Any]) -> None:
-        self._f.write((json.dumps(obj, allow_nan=False, separators=(",", ":")) + "\n").encode("utf-8"))
+        view = memoryview((json.dumps(obj, allow_nan=False, separators=(",", ":")) + "\n").encode("utf-8"))
+        while view:  # an unbuffered write may be short (a file-size limit): the rest then raises EFBIG
+            view = view[self._f.write(view) :]
 
     def _sync(self) -> None:
         os.fsync(self._f.fileno())
         self._last_sync = self._clock()
 
-    def append(self, row: dict[str, Any]) -> None:
-        """One checked row (numpy values allowed)."""
-        self._write({"r": {k: _plain(v) for k, v in row.items()}})
+    def append(self, row: dict[str, Any], repeated: bool = False) -> None:
+        """One checked row (numpy values allowed); ``repeated``: the row repeats a missed 10 Hz slot.
+
+        Raises:
+            OSError: the disk refused the line (ENOSPC, EFBIG); the journal may now end in a torn line.
+        """
+        line: dict[str, Any] = {"r": {k: _plain(v) for k, v in row.items()}}
+        if repeated:
+            line["rep"] = True
+        self._write(line)
         self.rows += 1
         if self._clock() - self._last_sync >= self._interval:
             self._sync()
@@ -85,13 +94,15 @@ class JournalWriter:
         if not self._f.closed and self._clock() - self._last_sync >= self._interval:
             self._sync()
 
-    def close(self, dropped: int = 0) -> None:
-        """Write the ``end`` line and close."""
+    def close(self, dropped: int = 0, repeated: int = 0) -> None:
+        """Write the ``end`` line and close (closed even when the disk refuses the line; the error is raised)."""
         if self._f.closed:
             return
-        self._write({"end": {"rows": self.rows, "dropped": int(dropped)}})
-        self._sync()
-        self._f.close()
+        try:
+            self._write({"end": {"rows": self.rows, "dropped": int(dropped), "repeated": int(repeated)}})
+            self._sync()
+        finally:
+            self._f.close()
 
     def abandon(self) -> None:
         """Close without an end line (the journal then reads as interrupted)."""
@@ -108,6 +119,7 @@ class Journal:
     rows: list[dict[str, Any]] = field(default_factory=list)
     complete: bool = False  # the end line is there
     dropped: int = 0
+    repeated: int = 0  # rows marked "rep" (repeated 10 Hz slots)
     torn: int = 0  # lines after the last good one (a torn write at the crash)
 
 
@@ -138,11 +150,19 @@ def read_journal(path: Path) -> Journal:
         except (json.JSONDecodeError, UnicodeDecodeError):
             j.torn = sum(1 for rest in body[k:] if rest)
             break
+        if not isinstance(obj, dict):
+            j.torn = sum(1 for rest in body[k:] if rest)
+            break
         if "r" in obj:
             j.rows.append(obj["r"])
+            j.repeated += bool(obj.get("rep"))
         elif "end" in obj:
+            end = obj["end"] if isinstance(obj["end"], dict) else {}
             j.complete = True
-            j.dropped = int(obj["end"].get("dropped", 0))
+            try:
+                j.dropped = max(0, int(end.get("dropped", 0)))
+            except (TypeError, ValueError):
+                j.dropped = 0
             break
     return j
 
@@ -154,23 +174,30 @@ def _discard(path: Path, why: str) -> str:
     return f"discarded interrupted recording {path.name}: {why} (kept in {STAGING_DIR}/{DISCARDED_DIR}/)"
 
 
-def recover(writer: LeRobotWriter, min_rows: int = 1) -> list[str]:
+def recover(writer: LeRobotWriter, min_rows: int = 1, min_recovered_rows: int = 2) -> list[str]:
     """Turn leftover journals into episodes or discard them; one message per journal.
 
-    A journal whose recording id is already committed (a crash after the
-    commit, before the journal was removed) is simply removed.
+    Journals are committed in the order they were started. A journal whose
+    recording id is already committed (a crash after the commit, before the
+    journal was removed) is simply removed. A journal cut by a crash (no
+    ``end`` line) needs ``min_recovered_rows`` usable rows (default 2: a
+    single row is a take killed as it started, not a demonstration); a
+    finished one needs ``min_rows``.
     """
     staging = staging_dir(writer.root)
     messages: list[str] = []
     if not staging.exists():
         return messages
     committed = writer.recording_ids()
+    journals: list[Journal] = []
     for path in sorted(staging.glob("*.jsonl")):
         try:
-            j = read_journal(path)
+            journals.append(read_journal(path))
         except (JournalError, OSError) as exc:
             messages.append(_discard(path, str(exc)))
-            continue
+    journals.sort(key=lambda j: (_int(j.header.get("start_unix_ns")), j.path.name))
+    for j in journals:
+        path = j.path
         rid = str(j.header.get("recording_id", path.stem))
         if rid in committed:
             path.unlink()
@@ -185,19 +212,21 @@ def recover(writer: LeRobotWriter, min_rows: int = 1) -> list[str]:
         for row in j.rows:
             try:
                 good.append(check_row(row, writer.features))
-            except RowError:
+            except (RowError, TypeError, ValueError):
                 bad += 1
-        if len(good) < min_rows:
-            messages.append(_discard(path, f"{len(good)} usable row(s), fewer than {min_rows}"))
+        need = min_rows if j.complete else max(min_rows, min_recovered_rows)
+        if len(good) < need:
+            messages.append(_discard(path, f"{len(good)} usable row(s), fewer than {need}"))
             continue
         meta = writer.append_episode(
             good,
-            mood,
+            str(mood),
             recording_id=rid,
-            start_unix_ns=int(j.header.get("start_unix_ns", 0)),
+            start_unix_ns=_int(j.header.get("start_unix_ns")),
             source=str(j.header.get("source", "unknown")),
             recovered=not j.complete,
             rows_dropped=j.dropped + bad,
+            rows_repeated=j.repeated,
         )
         path.unlink()
         fsync_dir(staging)
@@ -207,3 +236,16 @@ def recover(writer: LeRobotWriter, min_rows: int = 1) -> list[str]:
             f"from recording {rid} ({state})"
         )
     return messages
+
+
+def pending(root: str | Path) -> list[Path]:
+    """Journals waiting in ``.recording/`` (being recorded, waiting for their commit, or left by a crash)."""
+    staging = staging_dir(Path(root))
+    return sorted(staging.glob("*.jsonl")) if staging.exists() else []
+
+
+def _int(value: Any) -> int:
+    try:
+        return int(value)
+    except (TypeError, ValueError, OverflowError):
+        return 0

@@ -88,7 +88,10 @@ TELEOP_COLUMNS = {
     "teleop/recovered": pa.bool_(),
     "teleop/rows_dropped": pa.int64(),  # rows lost to a full writer queue or refused as malformed
     "teleop/data_sha256": pa.string(),
+    "teleop/rows_repeated": pa.int64(),  # rows repeating a missed 10 Hz slot (the loop was late)
 }
+#: Values of teleop columns for episodes written before the column existed.
+TELEOP_DEFAULTS: dict[str, Any] = {"teleop/rows_repeated": 0}
 
 _ARROW = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
 _NP = {"float32": np.float32, "float64": np.float64, "int64": np.int64, "bool": np.bool_}
@@ -96,6 +99,18 @@ _NP = {"float32": np.float32, "float64": np.float64, "int64": np.int64, "bool": 
 
 class DatasetError(Exception):
     """The dataset on disk is not what this module wrote (message says what and where)."""
+
+
+class CommittedButStale(OSError):
+    """The episode is committed (in ``meta/episodes``) but the derived metadata could not be rewritten.
+
+    ``meta`` is the committed episode; do not append it again. The derived
+    files are fixed by :meth:`LeRobotWriter.rewrite_derived` or on the next open.
+    """
+
+    def __init__(self, meta: EpisodeMeta, cause: OSError) -> None:
+        super().__init__(cause.errno, f"episode {meta.episode_index} committed, derived metadata not rewritten: {cause.strerror or cause}")
+        self.meta = meta
 
 
 @dataclass(frozen=True)
@@ -112,6 +127,7 @@ class EpisodeMeta:
     source: str
     recovered: bool
     rows_dropped: int
+    rows_repeated: int = 0
 
 
 def data_path(episode_index: int, chunks_size: int = CHUNKS_SIZE) -> str:
@@ -284,6 +300,7 @@ class LeRobotWriter:
         source: str = "cli",
         recovered: bool = False,
         rows_dropped: int = 0,
+        rows_repeated: int = 0,
     ) -> EpisodeMeta:
         """Commit one episode (rows in time order, at ``fps``); returns its metadata.
 
@@ -328,12 +345,21 @@ class LeRobotWriter:
             "teleop/recovered": bool(recovered),
             "teleop/rows_dropped": int(rows_dropped),
             "teleop/data_sha256": _sha256(data),
+            "teleop/rows_repeated": int(rows_repeated),
         }
         self._write_episodes(self._episodes + [record], self._stats + [ep_stats])  # the commit point
         self._episodes.append(record)
         self._stats.append(ep_stats)
+        meta = EpisodeMeta(ep, mood, n, start, start + n, self.root / rel, recording_id, source, recovered, rows_dropped, int(rows_repeated))
+        try:
+            self._write_derived()
+        except OSError as exc:  # committed all the same: the derived files are rewritten by rewrite_derived() or the next open
+            raise CommittedButStale(meta, exc) from exc
+        return meta
+
+    def rewrite_derived(self) -> None:
+        """Rewrite ``info.json``, ``stats.json``, ``tasks.parquet`` from the episode table (after a :class:`CommittedButStale`)."""
         self._write_derived()
-        return EpisodeMeta(ep, mood, n, start, start + n, self.root / rel, recording_id, source, recovered, rows_dropped)
 
     def _write_episodes(self, episodes: list[dict[str, Any]], stats: list[dict[str, dict[str, list[float]]]]) -> None:
         cols: dict[str, pa.Array] = {
@@ -343,7 +369,7 @@ class LeRobotWriter:
         for key in EPISODE_COLUMNS[2:]:
             cols[key] = pa.array([e[key] for e in episodes], pa.int64())
         for key, t in TELEOP_COLUMNS.items():
-            cols[key] = pa.array([e[key] for e in episodes], t)
+            cols[key] = pa.array([e.get(key, TELEOP_DEFAULTS.get(key)) for e in episodes], t)
         for key in stats[0] if stats else ():
             for s in S.STAT_KEYS:
                 t = pa.list_(pa.int64()) if s == "count" else pa.list_(pa.float64())
@@ -548,12 +574,37 @@ def validate(root: str | Path) -> list[str]:
     data_dir = root / "data"
     if data_dir.exists():
         for f in sorted(data_dir.glob("chunk-*/*.parquet")):
-            if f not in referenced:
+            if f not in referenced and not f.name.startswith(TMP_PREFIX):
                 problems.append(f"{f.relative_to(root)}: not referenced by meta/episodes (left over from an interrupted write)")
-    return problems
+    return problems + leftovers(root)
+
+
+def leftovers(root: str | Path) -> list[str]:
+    """Interrupted work in a dataset folder: temp files (``.tmp-*``) and journals waiting in ``.recording/``.
+
+    ``teleop-rt dataset repair`` (or the recorder's next start) resolves them;
+    while a recorder runs, its own running take shows here too.
+    """
+    from policy.dataset.journal import pending  # journal imports this module
+    from policy.dataset.lock import is_locked
+
+    root = Path(root)
+    out = []
+    for sub in ("meta", "data"):
+        if (root / sub).exists():
+            for f in sorted((root / sub).glob(f"**/{TMP_PREFIX}*")):
+                out.append(f"{f.relative_to(root)}: temp file of an interrupted write (dataset repair removes it)")
+    journals = pending(root)
+    if journals:
+        owner = is_locked(root)
+        who = f"; a recorder (pid {owner.get('pid')} on {owner.get('host')!r}) is writing this dataset now" if owner else "; run `teleop-rt dataset repair` to recover them"
+        names = ", ".join(p.name for p in journals[:5]) + (" ..." if len(journals) > 5 else "")
+        out.append(f".recording/: {len(journals)} journal(s) not yet in the dataset ({names}){who}")
+    return out
 
 
 __all__ = [
+    "CommittedButStale",
     "DatasetError",
     "EpisodeMeta",
     "LeRobotReader",

@@ -267,9 +267,9 @@ class Recorder:
         while now_ns >= self._t0 + self._k * self.period_ns:
             if not first:
                 self.repeated_rows += 1
-            first = False
-            if self.writer.put(item):
+            if self.writer.put(item, repeated=not first):
                 self.rows_queued += 1
+            first = False
             self._k += 1
 
     def _begin(self, now_ns: int, mood: str | None, source: str) -> None:
@@ -318,4 +318,6 @@ class Recorder:
             "overflows": w.overflows,
             "rejected_rows": w.rejected_rows,
             "repeated_rows": self.repeated_rows,
+            "pending_commits": w.status()["pending_commits"],
+            "error": w.disk_error,  # None, or why the disk refuses the journal / the commit (retried; see docs/dataset.md)
         }
