@@ -144,7 +144,10 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
     from teleop_rt.operator.server import OperatorLinkConfig
     from teleop_rt.runtime import Runtime
 
-    args.autonomous, args.record = True, None
+    if args.record is not None:  # refused, not ignored: the policy's motion is no demonstration
+        print("teleop-rt: error: --record is not supported in autonomous mode (record demonstrations with teleoperation: teleop-rt serve --record)", file=sys.stderr)
+        return 2
+    args.autonomous = True
     link = OperatorLinkConfig(host=args.host, port=args.port, token=args.token or None, allow_legacy=True)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -352,6 +355,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:  # a dataset refused (in use by another recorder, other features): one line, no traceback
+        from policy.dataset.lerobot import DatasetError
+
+        if not isinstance(exc, DatasetError):
+            raise
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

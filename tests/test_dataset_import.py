@@ -89,8 +89,22 @@ def test_a_bad_line_refuses_the_file_and_writes_nothing(tmp_path: Path, descript
     with pytest.raises(UnityImportError, match=message):
         import_unity([src], root, description)
     assert sorted(p.relative_to(root) for p in root.rglob("*")) == before and validate(root) == []
-    report = import_unity([src], root, description, skip_bad=True)  # or drop the bad line, counted
-    assert [e.length for e in report.episodes] == [3] and len(report.skipped) == 1 and message in report.skipped[0]
+    report = import_unity([src], root, description, skip_bad=True)  # or drop the bad line, counted; the gap ends the episode
+    assert [e.length for e in report.episodes] == [2, 1] and len(report.skipped) == 1 and message in report.skipped[0]
+    assert validate(root) == []  # each piece's timestamps are its own: none closes over the dropped line
+
+
+def test_importing_the_same_file_twice_skips_it_with_a_message(tmp_path: Path, description: RobotDescription) -> None:
+    root = tmp_path / "ds"
+    src = write_lines(tmp_path / "rec.jsonl", [frame(0, "sad"), frame(1, "sad"), frame(2, "calm")])
+    first = import_unity([src], root, description)
+    assert [(e.mood, e.length) for e in first.episodes] == [("sad", 2), ("calm", 1)]
+    again = import_unity([src, src], root, description)
+    assert again.episodes == [] and again.already == [str(src), str(src)]
+    assert f"{src}: already imported into this dataset, skipped" in again.lines()
+    assert LeRobotReader(root).info["total_episodes"] == 2
+    other = write_lines(tmp_path / "other.jsonl", [frame(0, "sad"), frame(1, "happy")])  # another file still imports
+    assert len(import_unity([other], root, description).episodes) == 2
 
 
 def test_frames_without_a_label_need_a_mood(tmp_path: Path, description: RobotDescription) -> None:

@@ -1,4 +1,4 @@
-"""``teleop-rt dataset info | validate | import-unity | replay``.
+"""``teleop-rt dataset info | validate | repair | import-unity | replay``.
 
 Registered by ``teleop_rt/cli.py`` with ``register(sub)`` on its subparsers.
 Each handler returns the exit code: 0 ok, 1 the dataset has problems /
@@ -31,6 +31,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
     for e in reader.episodes:
         flags = " recovered" if e.get("teleop/recovered") else ""
         dropped = f", {e['teleop/rows_dropped']} dropped" if e.get("teleop/rows_dropped") else ""
+        dropped += f", {e['teleop/rows_repeated']} repeated" if e.get("teleop/rows_repeated") else ""
         print(f"  episode {e['episode_index']:4d}: {', '.join(e['tasks'])}, {e['length']} rows ({e['length'] / info['fps']:.1f} s), {e.get('teleop/source', '?')}{flags}{dropped}")
     return 0
 
@@ -48,8 +49,29 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_repair(args: argparse.Namespace) -> int:
+    from kinematics.description import load_description
+    from policy.dataset import build_features
+    from policy.dataset.lerobot import DatasetError
+    from policy.dataset.repair import repair
+
+    if not args.root.is_dir():
+        print(f"teleop-rt: error: {args.root}: no such folder", file=sys.stderr)
+        return 2
+    try:
+        messages = repair(args.root, build_features(load_description(args.robot).joint_names))
+    except DatasetError as exc:  # DatasetLockedError too: a recorder writes it now
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
+    for m in messages:
+        print(f"  {m}")
+    print(f"{args.root}: {'repaired' if messages else 'nothing to repair'}")
+    return 0
+
+
 def _cmd_import_unity(args: argparse.Namespace) -> int:
     from kinematics.description import load_description
+    from policy.dataset.lerobot import DatasetError
     from teleop_rt.recording.unity_import import UnityImportError, import_unity
 
     for p in args.files:
@@ -58,7 +80,7 @@ def _cmd_import_unity(args: argparse.Namespace) -> int:
             return 2
     try:
         report = import_unity(args.files, args.out, load_description(args.robot), mood=args.mood, split_on_label=not args.no_split, skip_bad=args.skip_bad)
-    except (UnityImportError, ValueError) as exc:
+    except (UnityImportError, ValueError, DatasetError) as exc:  # DatasetLockedError: a recorder writes it now
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
     print("\n".join(report.lines()))
@@ -109,7 +131,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:  # type: ignore[type-arg]
     """Add ``dataset`` and its subcommands to the ``teleop-rt`` parser."""
-    dataset = subparsers.add_parser("dataset", help="demonstration datasets (LeRobot v3.0): info, validate, import-unity, replay")
+    dataset = subparsers.add_parser("dataset", help="demonstration datasets (LeRobot v3.0): info, validate, repair, import-unity, replay")
     sub = dataset.add_subparsers(dest="dataset_command", required=True)
 
     info = sub.add_parser("info", help="totals and episodes of a dataset")
@@ -120,6 +142,11 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     val = sub.add_parser("validate", help="check the LeRobot v3.0 layout, indices, checksums; exit 1 on problems")
     val.add_argument("root", type=Path)
     val.set_defaults(func=_cmd_validate)
+
+    rep_ = sub.add_parser("repair", help="do what the recorder's next start would: recover journals, remove temp and orphan files")
+    rep_.add_argument("root", type=Path)
+    rep_.add_argument("--robot", type=Path, default=None, help="robot description TOML, for a folder without meta/info.json yet (default: the bundled robot)")
+    rep_.set_defaults(func=_cmd_repair)
 
     imp = sub.add_parser("import-unity", help="import the authors' JSON-lines recordings (Unity frames) as episodes")
     imp.add_argument("files", type=Path, nargs="+")

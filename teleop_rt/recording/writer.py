@@ -134,7 +134,8 @@ class EpisodeWriter:
         self._episode_dropped = 0
         self._pending = 0  # takes ended and not yet committed (or given up)
         self._commit_error: str | None = None  # the commit thread's current problem (None: commits go through)
-        self._journal_error: str | None = None  # the running take's journal problem
+        self._journal_error: str | None = None  # a journal problem of a take not yet committed
+        self._journal_error_rid: str | None = None  # ... of this take (cleared once it is committed)
         self._error_since: float | None = None
         self._last_log: dict[str, float] = {}
         self.error: BaseException | None = None
@@ -379,6 +380,7 @@ class EpisodeWriter:
             take.journal.abandon()
             take.journal = None
         take.journal_error = f"{type(exc).__name__}: {exc}"
+        self._journal_error_rid = take.rid
         self._problem("journal", f"journal of take {take.rid} refused by the disk ({exc}); the take goes on in memory only (not crash-safe)")
 
     def _finish(self, take: _Take) -> None:
@@ -393,30 +395,54 @@ class EpisodeWriter:
     # -- the commit thread ------------------------------------------------------------
 
     def _commit_run(self) -> None:
+        """Commit takes in the order they ended; a refused one is retried with back-off without holding up the others.
+
+        (A take too large for a file-size limit may never fit; later, smaller
+        takes still commit. Episode indices then follow commit order;
+        ``teleop/start_unix_ns`` keeps the recording order.)
+        """
+        waiting: list[_Take] = []
+        delay = self.config.retry_initial_s
+        quitting = False
         while True:
-            take = self._commits.get()
             try:
-                if take is None:
-                    return
-                delay = self.config.retry_initial_s
-                while True:
+                item = self._commits.get(timeout=delay) if waiting else self._commits.get()
+            except queue.Empty:
+                item = None
+                got = False
+            else:
+                got = True
+                if item is None:
+                    quitting = True
+                else:
+                    waiting.append(item)
+            try:
+                last_chance = quitting or self._closing.is_set()
+                failed = False
+                for take in list(waiting):
                     try:
                         self._commit(take)
-                        break
                     except Exception as exc:  # noqa: BLE001 - ENOSPC, EFBIG, EIO...: reported and retried, never fatal
+                        failed = True
                         with self._lock:
                             self.commit_failures += 1
                         self.error = exc
-                        if self._closing.is_set():
-                            self._leave_for_recovery(take, exc)
-                            break
-                        self._problem("commit", f"commit of take {take.rid} ({take.header['mood']}, {len(take.rows)} rows) failed: {exc}; retrying in {delay:g} s")
-                        self._closing.wait(delay)  # close() wakes it for a last attempt
-                        delay = min(delay * 2, self.config.retry_max_s)
-                with self._lock:
-                    self._pending = max(0, self._pending - 1)
+                        if not last_chance:
+                            self._problem("commit", f"commit of take {take.rid} ({take.header['mood']}, {len(take.rows)} rows) failed: {exc}; retrying in {delay:g} s")
+                            continue
+                        self._leave_for_recovery(take, exc)
+                    waiting.remove(take)
+                    with self._lock:
+                        self._pending = max(0, self._pending - 1)
+                    self._commits.task_done()  # the take's own task: wait_idle waits for its commit (or give-up)
+                delay = min(delay * 2, self.config.retry_max_s) if failed else self.config.retry_initial_s
+                if not failed:
+                    self._commits_clear()
+                if quitting:
+                    return
             finally:
-                self._commits.task_done()
+                if got and item is None:
+                    self._commits.task_done()
 
     def _commit(self, take: _Take) -> None:
         path = staging_dir(self.root) / f"{take.rid}.jsonl"
@@ -447,8 +473,14 @@ class EpisodeWriter:
             log.info("recorded episode %d (%s, %d rows, %d dropped, %d repeated) -> %s", meta.episode_index, meta.mood, meta.length, dropped, take.repeated, meta.path)
         path.unlink(missing_ok=True)
         with self._lock:
+            if take.rid == self._journal_error_rid:
+                self._journal_error = self._journal_error_rid = None
+
+    def _commits_clear(self) -> None:
+        """Every waiting take is committed: the commit problem is over."""
+        with self._lock:
             if self._commit_error is not None:
-                log.warning("recording: commits go through again (take %s committed)", take.rid)
+                log.warning("recording: commits go through again")
             self._commit_error = None
             if self._journal_error is None:
                 self._error_since = None
