@@ -89,7 +89,6 @@ def _runtime_config(args: argparse.Namespace, link: object) -> object:
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     import os
-    import signal
     import threading
 
     from teleop_rt.operator.server import OperatorLinkConfig
@@ -101,16 +100,21 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         return 2
     link = OperatorLinkConfig(host=args.host, port=args.port, token=token or None, allow_legacy=args.allow_legacy)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    from teleop_rt.operator.summary import SummaryPrinter, link_summary as summary_line
+    from teleop_rt.shutdown import install_stop_signals
+
+    install_stop_signals(stop)  # Ctrl-C: an orderly stop, bounded; a second Ctrl-C exits at once
+    summary = SummaryPrinter(lambda line: print(f"teleop-rt: {line}", flush=True))
     with Runtime(_runtime_config(args, link)) as runtime:  # type: ignore[arg-type]
         print(f"teleop-rt: serving on ws://{args.host}:{runtime.link.port} with the {args.backend} backend; Ctrl-C stops", flush=True)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             stop.wait(0.2)
+            summary.tick(runtime.link.stats(), time.monotonic())
             if runtime.loop_error is not None:
                 break
         status = runtime.loop.status()
+        print(f"teleop-rt: {summary_line(runtime.link.stats())}", flush=True)
     print(f"teleop-rt: stopped; {status}")
     return 1 if runtime.loop_error is not None else 0
 

@@ -253,7 +253,7 @@ def test_status_and_binary_reach_the_v1_client(make_server: Callable[..., Operat
         assert server.publish_status({"bad": float("nan")}) is False
         assert server.send_legacy_robot_frame({"Head": {}}) is False  # legacy-only
     assert results == [True]
-    assert status == {"mode": "teleop", "latency_ms": 11.5, "type": "status"}
+    assert status == {"mode": "teleop", "latency_ms": 11.5, "link_rejections": {"total": 0, "by_reason": {}}, "type": "status"}
     assert binary == b"\x89PNG..."
     stats = wait_until(lambda: (st := server.stats()).sent["binary"] == 1 and st, "the send counters")
     assert stats.unserialisable == 1 and stats.sent["status"] == 1

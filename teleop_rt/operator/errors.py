@@ -30,6 +30,7 @@ SCHEMA_VIOLATION = "schema violation"  # any other schema keyword
 OVERSIZED = "oversized"  # > max_message_bytes: websockets closes with 1009
 INVALID_UTF8 = "invalid utf-8"  # text frame that is not UTF-8: websockets closes with 1007
 PROTOCOL_ERROR = "protocol error"  # any other WebSocket protocol violation
+STALLED = "stalled peer"  # a peer that stopped reading: a send waited over write_timeout_s; the connection is dropped
 
 # Refusals at the start of a connection (closed with 1008, policy violation).
 NO_HELLO = "no hello"  # first message is neither a v1 hello nor the legacy app's, or none in time
@@ -37,6 +38,7 @@ BAD_TOKEN = "bad token"
 NO_TOKEN_CONFIGURED = "no token configured"  # v1 hello while the server has no token: v1 is off
 UNSUPPORTED_VERSION = "unsupported version"
 LEGACY_DISABLED = "legacy protocol disabled"
+OPERATOR_ACTIVE = "authenticated operator active"  # a token-less legacy peer while a v1 operator is connected: never replaces it
 
 
 class RejectedMessage(Exception):

@@ -29,7 +29,10 @@ text for legacy) and a close with 1008 (policy violation). One operator is
 active at a time and the newest identified connection wins: a headset that
 reconnects after a Wi-Fi drop takes over at once instead of waiting for the
 old, half-open connection to time out; the replaced connection is closed
-with 4001 and messages still arriving on it are dropped.
+with 4001 and messages still arriving on it are dropped. Except: a
+token-less legacy peer never replaces an authenticated v1 operator (it is
+refused, ``authenticated operator active``); a v1 operator does replace a
+legacy one.
 
 Rejections
 ----------
@@ -108,6 +111,10 @@ class OperatorLinkConfig:
             (cross-site WebSocket hijacking). ``None`` disables the check.
         ping_interval_s, ping_timeout_s: websockets keepalive; a dead peer is
             dropped after about their sum. ``None`` disables.
+        write_timeout_s: a send that waits longer than this (a peer that
+            stopped reading: its TCP window is full) drops the connection,
+            counted as ``stalled peer``. websockets' keepalive cannot catch
+            that peer: its ping waits behind the same full buffer.
         close_timeout_s: how long a closing handshake may take.
         stop_timeout_s: bound on the thread join in :meth:`~OperatorLinkServer.stop`.
         log_interval_s: at most one log line per rejection reason per interval.
@@ -124,6 +131,7 @@ class OperatorLinkConfig:
     allowed_origins: tuple[str, ...] | None = ()
     ping_interval_s: float | None = 20.0
     ping_timeout_s: float | None = 20.0
+    write_timeout_s: float = 10.0
     close_timeout_s: float = 2.0
     stop_timeout_s: float = 5.0
     log_interval_s: float = 5.0
@@ -139,7 +147,7 @@ class OperatorLinkConfig:
             raise ValueError("status_hz must be >= 0")
         if self.event_capacity < 1:
             raise ValueError("event_capacity must be >= 1")
-        for name in ("hello_timeout_s", "close_timeout_s", "stop_timeout_s"):
+        for name in ("hello_timeout_s", "close_timeout_s", "stop_timeout_s", "write_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0")
 
@@ -214,6 +222,7 @@ class _Client:
         self.recentre_held = False
         self.mood: str | None = None
         self.replaced = False
+        self.stalled = False
         self.slots: dict[str, Payload] = {}
         self.wake = asyncio.Event()
         self.last_status_ns: int | None = None
@@ -456,16 +465,23 @@ class OperatorLinkServer:
         client = self._active
         return None if client is None else client.protocol
 
+    def rejection_counts(self) -> dict[str, Any]:
+        """``{"total": n, "by_reason": {reason: n}}``: what the status message's ``link_rejections`` carries."""
+        with self._stats_lock:
+            by_reason = dict(sorted(self._rejected.items()))
+        return {"total": sum(by_reason.values()), "by_reason": by_reason}
+
     def publish_status(self, status: Mapping[str, Any]) -> bool:
         """Send ``{"type": "status", **status}`` to the v1 operator; newest wins, at most ``status_hz``.
 
-        Thread-safe and non-blocking (the dict is serialised here). Returns False
-        (and counts it) if it will not be sent: no v1 operator is connected, the
-        server is not running, or the dict is not JSON-serialisable (NaN and inf
-        are refused).
+        The link adds ``link_rejections`` (:meth:`rejection_counts`) so the
+        operator sees what the link refused. Thread-safe and non-blocking (the
+        dict is serialised here). Returns False (and counts it) if it will not
+        be sent: no v1 operator is connected, the server is not running, or
+        the dict is not JSON-serialisable (NaN and inf are refused).
         """
         try:
-            text = _json({**status, "type": "status"})
+            text = _json({**status, "link_rejections": self.rejection_counts(), "type": "status"})
         except (TypeError, ValueError):
             with self._stats_lock:
                 self._unserialisable += 1
@@ -601,7 +617,15 @@ class OperatorLinkServer:
                     if kind is None:
                         break
                     message = payload() if callable(payload) else payload
-                    await client.ws.send(message)
+                    try:
+                        await asyncio.wait_for(client.ws.send(message), timeout=self.config.write_timeout_s)
+                    except TimeoutError:  # the peer stopped reading: drop it (a close handshake would wait behind the same buffer)
+                        self._count(R.STALLED)
+                        self._log.warning(R.STALLED, "operator link %s: dropped, a send waited over %g s (peer not reading)", client.describe(), self.config.write_timeout_s)
+                        client.stalled = True
+                        if client.ws.transport is not None:
+                            client.ws.transport.abort()
+                        return
                     with self._stats_lock:
                         self._sent[kind] += 1
                 if due_s is None:
@@ -659,7 +683,7 @@ class OperatorLinkServer:
             try:
                 obj = decode_json(first)
             except RejectedMessage as exc:
-                await self._refuse(ws, None, R.NO_HELLO, f"first message is not a hello ({exc.reason})")
+                await self._refuse(ws, None, R.NO_HELLO, f"first message is not a hello ({exc})")
                 return None
         if legacy_first or (isinstance(obj, dict) and "type" not in obj):
             if not cfg.allow_legacy:
@@ -713,6 +737,11 @@ class OperatorLinkServer:
             client = await self._identify(ws, first, receive_ns)
             if client is None:
                 return
+            active = self._active
+            if client.protocol == "legacy" and active is not None and active.protocol == "v1":
+                await self._refuse(ws, "legacy", R.OPERATOR_ACTIVE, f"an authenticated operator ({active.describe()}) is connected; a token-less peer cannot replace it")
+                client = None  # never a session: no connected / disconnected events
+                return
             self._activate(client, receive_ns)  # before the welcome: a client that has it is the active one
             if client.protocol == "v1":
                 welcome = {"type": "welcome", "version": PROTOCOL_VERSION, "server": f"teleop-rt {teleop_rt.__version__}",
@@ -750,6 +779,8 @@ class OperatorLinkServer:
             if client is not None:
                 if client.replaced:
                     end = "replaced"
+                elif client.stalled:
+                    end = R.STALLED
                 if self._active is client:
                     self._active = None
                 logger.info("operator link: %s disconnected (%s)", client.describe(), end)

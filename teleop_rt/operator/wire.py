@@ -94,7 +94,7 @@ def decode_json(data: str | bytes) -> Any:
             ``non-finite number`` or ``duplicate key``.
     """
     try:
-        return json.loads(data, parse_constant=_reject_constant, parse_float=_finite_float, object_pairs_hook=_no_duplicates)
+        obj = json.loads(data, parse_constant=_reject_constant, parse_float=_finite_float, object_pairs_hook=_no_duplicates)
     except RejectedMessage:
         raise
     except RecursionError:
@@ -103,6 +103,26 @@ def decode_json(data: str | bytes) -> Any:
         raise RejectedMessage(R.MALFORMED_JSON, str(exc)) from None
     except TypeError as exc:
         raise RejectedMessage(R.MALFORMED_JSON, str(exc)) from None
+    if (b"\\u" if isinstance(data, bytes) else "\\u") in data:  # only a \u escape can smuggle in a lone surrogate
+        _no_lone_surrogates(obj)
+    return obj
+
+
+def _no_lone_surrogates(obj: Any) -> None:
+    """Refuse strings that are not Unicode (a lone ``\\ud800`` escape): they cannot be encoded, logged as UTF-8 or compared."""
+    stack = [obj]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, str):
+            try:
+                item.encode("utf-8")
+            except UnicodeEncodeError:
+                raise RejectedMessage(R.MALFORMED_JSON, "a string holds a lone surrogate escape (\\ud800-\\udfff): not Unicode") from None
+        elif isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
 
 
 # ---------------------------------------------------------------- schemas
