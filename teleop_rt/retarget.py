@@ -9,6 +9,15 @@
   forward = a gripper pointing forward).
 * Face: :mod:`teleop_rt.face`.
 
+Head beyond reach: the operator can turn around, the neck cannot. The
+operator's heading (relative to neutral) is tracked *unwrapped* (a turn past
+180 deg keeps counting: 200 deg, not -160 deg) and clamped to the neck's yaw
+range (the description's neck yaw joint, less a small margin); pitch and roll
+keep following. So the robot holds its yaw at the limit on the side the
+operator turned to, never wraps to the other side and never swings through
+the back; :attr:`Retargeter.reach` says so (``beyond``: the side, and the hint
+"turn back ..."), for the status. Turning back (or a re-centre) ends it.
+
 Because the robot head follows the operator head, "in the head frame, then
 relative to the robot head" comes down to
 ``p_hand = anchor + s * R_yaw^T (p_ctrl - p_head)``, with ``anchor`` the robot
@@ -25,6 +34,7 @@ Pure: no clock, no I/O; the loop calls it once per tick with the newest sample.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,6 +58,9 @@ class RetargetConfig:
     hand_scale: float = 1.5  # the paper's factor: the robot reaches further than the operator
     clutch_threshold: float = 0.5  # grip above this holds the arm (the clutch)
     face: FaceMappingConfig = field(default_factory=FaceMappingConfig)
+    # Head yaw range [rad] relative to neutral; None: the neck yaw joint's limits less ``head_yaw_margin_rad``.
+    head_yaw_range: tuple[float, float] | None = None
+    head_yaw_margin_rad: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -57,6 +70,55 @@ class RetargetResult:
     targets: BodyTargets
     clutched: tuple[bool, bool]  # (left, right) arm frozen this tick
     clamped_blend_shapes: int
+    head_beyond: str | None = None  # "left" / "right": the operator's heading is past the neck's yaw range that way
+
+
+@dataclass(frozen=True)
+class HeadReach:
+    """Where the operator's heading is relative to what the neck can follow (the status's ``head_reach``)."""
+
+    operator_yaw_rad: float  # unwrapped heading relative to neutral (+: left, may pass +-pi)
+    robot_yaw_rad: float  # what the head is asked for: the heading clamped to the range
+    yaw_range: tuple[float, float]
+    beyond: str | None  # None, "left" or "right"
+
+    @property
+    def hint(self) -> str | None:
+        """What to tell the operator: "turn back right" when beyond on the left, and vice versa."""
+        return None if self.beyond is None else f"turn back {'right' if self.beyond == 'left' else 'left'}"
+
+    def status(self) -> dict[str, object]:
+        return {
+            "beyond": self.beyond,
+            "hint": self.hint,
+            "operator_yaw_deg": round(math.degrees(self.operator_yaw_rad), 1),
+            "robot_yaw_deg": round(math.degrees(self.robot_yaw_rad), 1),
+            "yaw_range_deg": [round(math.degrees(v), 1) for v in self.yaw_range],
+        }
+
+
+def _zyx(R: FloatArray) -> tuple[float, float, float]:
+    """(yaw, pitch, roll) of R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    pitch = math.atan2(-R[2, 0], math.hypot(R[2, 1], R[2, 2]))
+    roll = math.atan2(R[2, 1], R[2, 2])
+    return yaw, pitch, roll
+
+
+def _rot_z(a: float) -> FloatArray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _head_yaw_range(description: RobotDescription, margin: float) -> tuple[float, float]:
+    """The neck yaw joint's range less ``margin`` (a robot without one: no limit)."""
+    neck = description.groups.get("neck", ())
+    yaw_joints = [n for n in neck if "yaw" in n]
+    if not yaw_joints:
+        return (-math.inf, math.inf)
+    i = description.joint_names.index(yaw_joints[0])
+    rest = float(description.rest[i])
+    return (float(description.lower[i]) - rest + margin, float(description.upper[i]) - rest - margin)
 
 
 def _yaw_only(R: FloatArray) -> FloatArray:
@@ -91,6 +153,10 @@ class Retargeter:
         self._held: dict[str, Pose | None] = {side: None for side in SIDES}
         self._last: dict[str, Pose | None] = {side: None for side in SIDES}
         self._last_head = matrix_to_quaternion(self._R_head_rest)
+        self._yaw_range = self.config.head_yaw_range or _head_yaw_range(description, self.config.head_yaw_margin_rad)
+        self._yaw_raw: float | None = None  # previous wrapped heading, to unwrap the next
+        self._yaw_unwrapped = 0.0
+        self.reach = HeadReach(0.0, 0.0, self._yaw_range, None)
 
     @property
     def calibrated(self) -> bool:
@@ -106,6 +172,9 @@ class Retargeter:
         """
         self._R_neutral_yaw = _yaw_only(quaternion_to_matrix(sample.head.orientation))
         self._calibrated = True
+        self._yaw_raw = None  # forward is here now: the turn count starts again
+        self._yaw_unwrapped = 0.0
+        self.reach = HeadReach(0.0, 0.0, self._yaw_range, None)
         for side in SIDES:
             self._offset_p[side] = np.zeros(3)
             self._offset_R[side] = np.eye(3)
@@ -138,7 +207,7 @@ class Retargeter:
         if not self._calibrated:
             self.recentre(sample)
         if sample.head.tracked:
-            R_head = self._R_neutral_yaw.T @ quaternion_to_matrix(sample.head.orientation)
+            R_head = self._within_reach(self._R_neutral_yaw.T @ quaternion_to_matrix(sample.head.orientation))
             head_q = matrix_to_quaternion(self._R_head_rest @ R_head)
             self._last_head = head_q
         else:
@@ -160,7 +229,25 @@ class Retargeter:
             right_eye=face.right_eye,
             stamp_ns=sample.receive_ns,
         )
-        return RetargetResult(targets=targets, clutched=(clutched[0], clutched[1]), clamped_blend_shapes=face.clamped)
+        return RetargetResult(targets=targets, clutched=(clutched[0], clutched[1]), clamped_blend_shapes=face.clamped, head_beyond=self.reach.beyond)
+
+    def _within_reach(self, R_head: FloatArray) -> FloatArray:
+        """R_head (relative to neutral) with its heading unwrapped and clamped to the neck's yaw range."""
+        yaw, pitch, roll = _zyx(R_head)
+        if self._yaw_raw is None:
+            self._yaw_unwrapped = yaw
+        else:
+            step = (yaw - self._yaw_raw + math.pi) % (2 * math.pi) - math.pi  # the short way from the previous heading
+            self._yaw_unwrapped += step
+        self._yaw_raw = yaw
+        lo, hi = self._yaw_range
+        held = min(max(self._yaw_unwrapped, lo), hi)
+        beyond = "left" if self._yaw_unwrapped > hi else "right" if self._yaw_unwrapped < lo else None
+        self.reach = HeadReach(self._yaw_unwrapped, held, self._yaw_range, beyond)
+        if beyond is None:
+            return R_head
+        # Same pitch and roll, the heading held at the limit: R = Rz(held) Ry(pitch) Rx(roll) = Rz(held - yaw) R_head.
+        return _rot_z(held - yaw) @ R_head
 
     def _map_hand(self, side: str, controller: ControllerInput, head_position: FloatArray, with_offset: bool = True) -> tuple[FloatArray, FloatArray]:
         """Hand position [m] and rotation in the robot base frame."""

@@ -140,6 +140,7 @@ class Runtime:
             extra.update(self.video.status_fields())
         if self.recorder is not None:
             extra["recording"] = self.recorder.status()
+        extra.update(self.teleop.status_fields())  # head_reach
         self.link.publish_status({**status, **extra})
 
     def _operator_head(self) -> OperatorHead | None:

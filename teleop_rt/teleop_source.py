@@ -94,6 +94,10 @@ class TeleopSource:
             sample_sent_ns=current.sent_ns,
         )
 
+    def status_fields(self) -> dict[str, object]:
+        """``head_reach``: is the operator's heading past what the neck can follow (``beyond``, ``hint``)."""
+        return {"head_reach": self.retargeter.reach.status()}
+
     def _legacy_streak(self, now_ns: int, sample_ns: int) -> bool:
         """True once legacy input has arrived without a stale gap for ``legacy_reengage_s``."""
         if now_ns - sample_ns > int(self.config.legacy_stale_after_s * 1e9):
