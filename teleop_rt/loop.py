@@ -163,6 +163,8 @@ class ControlLoop:
             backend_ok=not dead,
             fault_detail=", ".join(f"{h.name}: {h.detail or 'dead'}" for h in dead),
             stale_after_s=update.stale_after_s,
+            sample_sent_ns=update.sample_sent_ns,
+            sample_seq=update.sample_seq,
         )
         if decision.engaged_now:
             self._engage()
@@ -245,6 +247,9 @@ class ControlLoop:
             "ik_failures": self.counters.ik_failures,
             "backend_errors": self.counters.backend_errors,
             "holds": self.supervisor.holds,
+            "hold_cause": self.supervisor.hold_cause,
+            "hold_causes": dict(self.supervisor.hold_causes),
+            "auto_resumes": self.supervisor.auto_resumes,
             "faults": [h.name for h in self.backend.health() if not h.alive],
             **self.telemetry.status_fields(),
         }
