@@ -392,10 +392,15 @@ class LeRobotReader:
         if not info_file.exists():
             raise DatasetError(f"{self.root}: not a dataset (no {INFO_PATH})")
         try:
-            self.info: dict[str, Any] = json.loads(info_file.read_text())
-        except json.JSONDecodeError as exc:
+            self.info: dict[str, Any] = json.loads(info_file.read_bytes().decode("utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError) as exc:
             raise DatasetError(f"{info_file}: not JSON ({exc})") from None
-        self.features: dict[str, dict[str, Any]] = self.info.get("features", {})
+        if not isinstance(self.info, dict):
+            raise DatasetError(f"{info_file}: not a JSON object")
+        features = self.info.get("features", {})
+        if not isinstance(features, dict) or not all(isinstance(v, dict) for v in features.values()):
+            raise DatasetError(f"{info_file}: 'features' is not an object of feature objects")
+        self.features: dict[str, dict[str, Any]] = features
         self.fps = self.info.get("fps")
         ep_dir = self.root / "meta" / "episodes"
         files = sorted(ep_dir.glob("chunk-*/file-*.parquet")) if ep_dir.exists() else []
@@ -403,10 +408,12 @@ class LeRobotReader:
         for f in files:
             try:
                 table = pq.read_table(f)
-            except (pa.ArrowInvalid, OSError) as exc:
-                raise DatasetError(f"{f.relative_to(self.root)}: unreadable parquet ({exc})") from None
-            keep = [c for c in table.column_names if not c.startswith("stats/")]
-            rows.extend(table.select(keep).to_pylist())
+                keep = [c for c in table.column_names if not c.startswith("stats/")]
+                rows.extend(table.select(keep).to_pylist())
+            except (pa.ArrowException, OSError, UnicodeDecodeError, ValueError) as exc:  # a damaged footer can garble names too
+                raise DatasetError(f"{f.relative_to(self.root)}: unreadable parquet ({type(exc).__name__}: {exc})") from None
+        if not all(isinstance(e.get("episode_index"), int) for e in rows):
+            raise DatasetError(f"{EPISODES_PATH}: an episode without an integer episode_index")
         self.episodes = sorted(rows, key=lambda e: e["episode_index"])
 
     def __len__(self) -> int:
@@ -467,8 +474,16 @@ def validate(root: str | Path) -> list[str]:
 
     Returns:
         Problems, one clear sentence each, naming the file; empty when valid.
+        Never raises on a damaged dataset.
     """
-    root = Path(root)
+    try:
+        return _validate(Path(root))
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError, pa.ArrowException, OSError) as exc:
+        # Metadata of the right syntax but the wrong shape (a null where a number belongs, ...): say so, do not crash.
+        return [f"{root}: metadata of an unexpected shape ({type(exc).__name__}: {exc})"]
+
+
+def _validate(root: Path) -> list[str]:
     problems: list[str] = []
     try:
         reader = LeRobotReader(root)
