@@ -163,29 +163,56 @@ def unity_frame(yaw_left_deg: float, right_forward: float) -> dict[str, object]:
     }
 
 
-def test_legacy_unity_frames_land_in_robot_directions(runtime_and_token: tuple[Runtime, str]) -> None:
-    runtime, _ = runtime_and_token
-    url = f"ws://127.0.0.1:{runtime.link.port}"
-    with connect(url) as ws:
+def test_legacy_unity_frames_land_in_robot_directions() -> None:
+    """Directions, not timing: each pose is streamed until the robot has settled on it (a generous hang guard only).
+
+    The staleness bound is raised for this test so that a loaded machine
+    cannot turn a late frame into a hold (and a re-anchoring of the hands)
+    in the middle of a move: holds are tested below and in test_hold_cause.py.
+    """
+    import threading
+
+    from teleop_rt.teleop_source import TeleopSourceConfig
+
+    config = RuntimeConfig(
+        link=OperatorLinkConfig(port=0, token=secrets.token_urlsafe(12), allow_legacy=True),
+        loop=LoopConfig(realtime=False),
+        teleop=TeleopSourceConfig(legacy_stale_after_s=30.0),
+    )
+    with Runtime(config) as runtime, connect(f"ws://127.0.0.1:{runtime.link.port}") as ws:
         ws.send("Hello from Unity!")
         ws.send("start_transmit")
+        pose = {"yaw": 0.0, "forward": 0.0}
+        done = threading.Event()
 
-        def stream(yaw: float, forward: float, seconds: float) -> None:
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
-                ws.send(json.dumps(unity_frame(yaw, forward)))
+        def stream() -> None:  # the app's 30 Hz, whatever pose is current
+            while not done.is_set():
+                ws.send(json.dumps(unity_frame(pose["yaw"], pose["forward"])))
                 time.sleep(1 / 30)
 
-        stream(0.0, 0.0, 1.5)
-        assert runtime.loop.last_decision is not None and runtime.loop.last_decision.mode is Mode.ACTIVE
-        before = hand_position(runtime, "right")
-        stream(30.0, 0.0, 2.0)  # the operator looks 30 deg to the left
-        assert head_yaw(runtime) == pytest.approx(math.radians(30), abs=0.005)
-        stream(30.0, 0.10, 2.5)  # right controller 10 cm further forward (Unity +z)
-        moved = hand_position(runtime, "right") - before
-        assert np.allclose(moved, [0.15, 0.0, 0.0], atol=0.01), moved
-    sample = runtime.link.latest()
-    assert sample is not None and sample.protocol == "legacy" and sample.mood == "curious"
+        sender = threading.Thread(target=stream, daemon=True)
+        sender.start()
+
+        def settled_on(condition: Callable[[], bool]) -> bool:
+            state = runtime.backend.read_state()
+            return state is not None and float(np.max(np.abs(state.velocity))) < 1e-3 and condition()
+
+        try:
+            assert wait_for(lambda: runtime.loop.last_decision is not None and runtime.loop.last_decision.mode is Mode.ACTIVE, 120)
+            assert wait_for(lambda: settled_on(lambda: True), 120)
+            before = hand_position(runtime, "right")
+            pose["yaw"] = 30.0  # the operator looks 30 deg to the left
+            assert wait_for(lambda: settled_on(lambda: abs(head_yaw(runtime) - math.radians(30)) < 0.005), 120), head_yaw(runtime)
+            pose["forward"] = 0.10  # right controller 10 cm further forward (Unity +z): 15 cm for the robot, along its x
+            assert wait_for(lambda: settled_on(lambda: np.allclose(hand_position(runtime, "right") - before, [0.15, 0.0, 0.0], atol=0.01)), 120), (
+                hand_position(runtime, "right") - before
+            )
+            assert runtime.loop.supervisor.holds == 0 and runtime.loop.counters.engagements == 1  # one engagement: no re-anchoring
+        finally:
+            done.set()
+            sender.join(5)
+        sample = runtime.link.latest()
+        assert sample is not None and sample.protocol == "legacy" and sample.mood == "curious"
 
 
 def test_stale_input_brakes_and_resumes_only_after_re_engagement(runtime_and_token: tuple[Runtime, str]) -> None:
