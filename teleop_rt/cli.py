@@ -333,6 +333,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_measure_fuzz(stages)
 
+    from teleop_rt.measure.reliability import register as register_measure_reliability
+
+    register_measure_reliability(stages)
+
     from teleop_rt.evaluate import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
 
     register_evaluate(sub)

@@ -262,6 +262,11 @@ class EpisodeWriter:
         return False
 
     @property
+    def error_since(self) -> float | None:
+        """``time.monotonic()`` when the current disk problem began (None: none)."""
+        return self._error_since
+
+    @property
     def disk_error(self) -> str | None:
         """The current problem writing the dataset (None: everything reaches the disk)."""
         return self._commit_error or self._journal_error
