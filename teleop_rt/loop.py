@@ -163,11 +163,12 @@ class ControlLoop:
             backend_ok=not dead,
             fault_detail=", ".join(f"{h.name}: {h.detail or 'dead'}" for h in dead),
             stale_after_s=update.stale_after_s,
-            sample_sent_ns=update.sample_sent_ns,
-            sample_seq=update.sample_seq,
+            send_gap_ns=update.send_gap_ns,
         )
         if decision.engaged_now:
             self._engage()
+        elif decision.resumed:
+            self._resume()
 
         t2 = clock.now_ns()
         if decision.mode is Mode.ACTIVE and update.targets is not None:
@@ -228,6 +229,12 @@ class ControlLoop:
         self.smoother.release()
         self.source.anchor({side: hand_pose_of(self.ik, side) for side in ("left", "right")})
         log.info("engaged: %s drives the robot", self.source.name)
+
+    def _resume(self) -> None:
+        """Resume after a hold the runtime caused: the mapping continues as it was (no re-anchoring, no re-centre)."""
+        self.ik.reset(self.smoother.position)
+        self.smoother.release()
+        log.info("resumed: the hold was the runtime's (%s)", self.supervisor.hold_causes.most_common(1))
 
     # -- status -------------------------------------------------------------------
 

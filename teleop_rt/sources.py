@@ -25,6 +25,7 @@ class SourceUpdate:
     info: str = ""  # short human-readable state (for status messages)
     sample_seq: int | None = None  # the operator sample's ``seq`` (teleoperation; None otherwise)
     sample_sent_ns: int | None = None  # its ``sent_ns``, the sender's realtime clock (v1 only)
+    send_gap_ns: int | None = None  # largest gap between the sender's stamps of consecutive samples since the last poll (v1; hold causes)
 
 
 class TargetSource(Protocol):

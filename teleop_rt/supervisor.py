@@ -15,18 +15,19 @@ States:
 Hold causes (``hold_cause``, counted in ``hold_causes``): a stale hold is not
 always the operator's doing. When the hold begins, a tick that came more than
 half the staleness bound after the previous one means the runtime itself was
-late (``loop late``). When input resumes, the operator's own send stamps and
-sequence numbers (v1 ``sent_ns``, ``seq``) tell the rest: if, between the
-last sample before the hold and the first after it, the operator sent at
-least one sample per staleness bound on average, it kept sending and the
+late (``loop late``). When input resumes, the operator's own send stamps
+(v1 ``sent_ns``) tell the rest: the link reports the largest gap between
+the stamps of consecutive samples (``send_gap_ns``); if no gap among the
+samples that arrived during the hold (the first after it reaching back to
+the last before) exceeds the bound, the operator kept sending and the
 samples arrived late or bunched (``samples late``: the network, or this
-process starved; or ``loop late`` when the tick was late too); otherwise,
-or without stamps (the authors' app; a late tick then stays ``loop late``),
-it is ``operator silent``. A hold the runtime caused (``loop late``, ``samples
-late``) and shorter than ``auto_resume_max_s`` resumes on the first fresh
-sample by itself, without costing the operator a re-centre (the mapping is
-re-anchored, the heading kept); ``operator silent`` still needs the
-operator's consent.
+process starved; ``loop late`` when the tick was late too). A gap over the
+bound (an operator that paused, even if its client then sends a burst), or
+no stamps (the authors' app; a late tick then stays ``loop late``), is
+``operator silent``. A hold the runtime caused and shorter than
+``auto_resume_max_s`` resumes on the first fresh sample by itself
+(``Decision.resumed``: the mapping continues as it was, no re-anchoring, no
+re-centre); ``operator silent`` still needs the operator's consent.
 
 Pure: it is given times and facts, it keeps no clock.
 """
@@ -76,6 +77,7 @@ class Decision:
     mode: Mode
     engaged_now: bool  # True on the tick the source (re-)engages: re-anchor the mapping
     reason: str  # why this mode (for status and logs)
+    resumed: bool = False  # True on the tick a hold the runtime caused ends by itself: continue, no re-anchoring
 
 
 class SafetySupervisor:
@@ -93,8 +95,7 @@ class SafetySupervisor:
         self._last_tick_ns: int | None = None
         self._hold_start_ns = 0
         self._last_sample_ns: int | None = None  # newest sample seen while following
-        self._last_sent_ns: int | None = None  # ... and its sender's stamp
-        self._last_seq: int | None = None  # ... and sequence number
+        self._hold_gap_ns: int | None = None  # largest send-stamp gap of the samples that arrived during this hold
         self._counted = True  # the current hold's cause is counted (no hold: nothing to count)
 
     def update(
@@ -105,8 +106,7 @@ class SafetySupervisor:
         backend_ok: bool,
         fault_detail: str = "",
         stale_after_s: float | None = None,
-        sample_sent_ns: int | None = None,
-        sample_seq: int | None = None,
+        send_gap_ns: int | None = None,
     ) -> Decision:
         """Advance the state machine by one tick.
 
@@ -117,14 +117,16 @@ class SafetySupervisor:
             backend_ok: every backend component is alive.
             fault_detail: what is dead, when not ``backend_ok``.
             stale_after_s: the source's own staleness bound, overriding the configured one.
-            sample_sent_ns: the sender's stamp of that sample (v1 ``sent_ns``; None: unknown).
-            sample_seq: the sender's sequence number of that sample (None: unknown).
+            send_gap_ns: the largest gap between the sender's stamps of consecutive
+                samples that arrived since the last tick (None: none arrived, or no stamps).
         """
         stale_s = self.config.stale_after_s if stale_after_s is None else stale_after_s
         stale_ns = int(stale_s * 1e9)
         fresh = sample_ns is not None and now_ns - sample_ns <= stale_ns
         tick_gap_ns = None if self._last_tick_ns is None else now_ns - self._last_tick_ns
         self._last_tick_ns = now_ns
+        if self.mode is not Mode.ACTIVE and send_gap_ns is not None:
+            self._hold_gap_ns = send_gap_ns if self._hold_gap_ns is None else max(self._hold_gap_ns, send_gap_ns)
         if not backend_ok:
             if self.mode is not Mode.FAULT:
                 self.faults += 1
@@ -133,7 +135,7 @@ class SafetySupervisor:
             return self._set(Mode.FAULT, False, f"backend fault: {fault_detail or 'component lost'}")
         if self.mode is Mode.ACTIVE:
             if fresh:
-                self._last_sample_ns, self._last_sent_ns, self._last_seq = sample_ns, sample_sent_ns, sample_seq
+                self._last_sample_ns = sample_ns
                 return self._set(Mode.ACTIVE, False, "following the source")
             self.holds += 1
             late = tick_gap_ns is not None and tick_gap_ns > stale_ns // 2
@@ -141,17 +143,22 @@ class SafetySupervisor:
             why = f"this loop's tick came {tick_gap_ns / 1e6:.0f} ms after the previous one" if late else f"no fresh input for {stale_s * 1e3:.0f} ms"  # type: ignore[operator]
             return self._set(Mode.HOLD, False, f"{why}: holding")
         if self.mode is Mode.HOLD and not self._counted and fresh and sample_ns != self._last_sample_ns:
-            cause = self._cause_at_resume(sample_sent_ns, sample_seq, stale_ns)
+            cause = self._cause_at_resume(stale_ns)
             self._settle(cause)
             if cause in (LOOP_LATE, SAMPLES_LATE) and now_ns - self._hold_start_ns <= int(self.config.auto_resume_max_s * 1e9):
                 self.auto_resumes += 1
-                return self._follow(sample_ns, sample_sent_ns, sample_seq, f"resumed: the hold was the runtime's ({cause}), not the operator's")
+                self.hold_cause = None
+                self._last_sample_ns = sample_ns
+                self.mode, self.reason = Mode.ACTIVE, f"resumed: the hold was the runtime's ({cause}), not the operator's"
+                return Decision(mode=Mode.ACTIVE, engaged_now=False, reason=self.reason, resumed=True)
             self.reason = f"{cause}: waiting for the operator to re-engage"
         # WAITING, HOLD or recovering from FAULT: engage only on fresh input plus consent.
         if fresh and engage_requested:
             if self.hold_cause is not None and not self._counted:
                 self._settle(OPERATOR_SILENT if self.hold_cause == NO_INPUT else self.hold_cause)
-            return self._follow(sample_ns, sample_sent_ns, sample_seq, "engaged")
+            self.hold_cause = None
+            self._last_sample_ns = sample_ns
+            return self._set(Mode.ACTIVE, True, "engaged")
         if self.mode is Mode.FAULT:
             return self._set(Mode.HOLD, False, "backend recovered: waiting for the operator to re-engage")
         return self._set(self.mode, False, self.reason)
@@ -160,6 +167,7 @@ class SafetySupervisor:
         self._hold_start_ns = now_ns
         self.hold_cause = cause
         self._counted = False
+        self._hold_gap_ns = None
 
     def _settle(self, cause: str) -> None:
         """The current hold's cause is known: count it (once per hold)."""
@@ -168,27 +176,20 @@ class SafetySupervisor:
             self.hold_causes[cause] += 1
             self._counted = True
 
-    def _follow(self, sample_ns: int | None, sent_ns: int | None, seq: int | None, reason: str) -> Decision:
-        self.hold_cause = None
-        self._last_sample_ns, self._last_sent_ns, self._last_seq = sample_ns, sent_ns, seq
-        return self._set(Mode.ACTIVE, True, reason)
+    def _cause_at_resume(self, stale_ns: int) -> str:
+        """Why the hold that ends now happened (see the module docstring).
 
-    def _cause_at_resume(self, sent_ns: int | None, seq: int | None, stale_ns: int) -> str:
-        """Why the hold that ends with this sample happened (see the module docstring).
-
-        With send stamps and sequence numbers on both sides of the gap, the
-        operator's mean send interval across it decides: within the bound,
-        the operator kept sending (the runtime or the network was late);
-        longer, the operator was silent.
+        The largest gap between the sender's stamps of the samples that
+        arrived during the hold (including the first after it, whose gap
+        reaches back to the last one before) decides: within the bound, the
+        operator kept sending; longer, it was silent. Without stamps a late
+        tick stays the runtime's; anything else counts as the operator's.
         """
-        stamps = None not in (sent_ns, seq, self._last_sent_ns, self._last_seq)
-        if stamps:
-            n = seq - self._last_seq  # type: ignore[operator]
-            sending = n > 0 and 0 <= sent_ns - self._last_sent_ns <= n * stale_ns  # type: ignore[operator]
-            if not sending:
-                return OPERATOR_SILENT
-            return LOOP_LATE if self.hold_cause == LOOP_LATE else SAMPLES_LATE
-        return LOOP_LATE if self.hold_cause == LOOP_LATE else OPERATOR_SILENT
+        if self._hold_gap_ns is None:
+            return LOOP_LATE if self.hold_cause == LOOP_LATE else OPERATOR_SILENT
+        if self._hold_gap_ns > stale_ns:
+            return OPERATOR_SILENT
+        return LOOP_LATE if self.hold_cause == LOOP_LATE else SAMPLES_LATE
 
     def _set(self, mode: Mode, engaged: bool, reason: str) -> Decision:
         self.mode = mode

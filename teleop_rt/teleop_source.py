@@ -78,6 +78,7 @@ class TeleopSource:
             else:
                 self._targets = result.targets
                 self.clamped_blend_shapes += result.clamped_blend_shapes
+        send_gap = self.link.take_max_send_gap_ns()
         stale = None
         if sample is not None and sample.protocol == "legacy":
             stale = self.config.legacy_stale_after_s
@@ -92,6 +93,7 @@ class TeleopSource:
             stale_after_s=stale,
             sample_seq=current.seq,
             sample_sent_ns=current.sent_ns,
+            send_gap_ns=send_gap,
         )
 
     def status_fields(self) -> dict[str, object]:

@@ -36,6 +36,7 @@ class ScriptedOperator:
         self.delivered = delivered
         self.engage_at_ns = sorted(engage_at_ns)
         self.anchors = 0
+        self._polled_ns = -1
 
     def _targets(self, sent_ns: int) -> BodyTargets:
         yaw = 0.3 * math.sin((sent_ns - START_NS) / 1e9)
@@ -43,20 +44,26 @@ class ScriptedOperator:
 
     def poll(self, now_ns: int) -> SourceUpdate:
         newest = None
-        k = seq = 0
+        gaps = []
+        prev_sent = None
+        k = 0
         while START_NS + k * SEND_NS <= now_ns:
             sent = START_NS + k * SEND_NS
             got = self.delivered(sent)
-            if got is not None:  # sent (seq counts what the operator sent) ...
-                if got <= now_ns:  # ... and arrived
-                    newest = (seq, sent, got)
-                seq += 1
+            if got is not None:  # sent ...
+                if self._polled_ns < got <= now_ns and prev_sent is not None:  # ... arrived since the last poll: the link's gap
+                    gaps.append(sent - prev_sent)
+                if got <= now_ns:
+                    newest = (k, sent, got)
+                prev_sent = sent
             k += 1
+        self._polled_ns = now_ns
         engage = any(t <= now_ns < t + 50 * MS for t in self.engage_at_ns)  # the operator holds the button 50 ms
         if newest is None:
             return SourceUpdate(targets=None, sample_ns=None, engage_requested=engage)
         seq, sent, got = newest
-        return SourceUpdate(targets=self._targets(sent), sample_ns=got, engage_requested=engage, sample_seq=seq, sample_sent_ns=sent)
+        return SourceUpdate(targets=self._targets(sent), sample_ns=got, engage_requested=engage, sample_seq=seq, sample_sent_ns=sent,
+                            send_gap_ns=max(gaps) if gaps else None)
 
     def anchor(self, hands: dict[str, Pose]) -> None:
         self.anchors += 1
@@ -100,7 +107,7 @@ def test_bunched_samples_resume_without_a_recentre(description: RobotDescription
     assert s.holds == 1 and dict(s.hold_causes) == {SAMPLES_LATE: 1} and s.auto_resumes == 1
     assert Mode.HOLD in _held_then(modes, 1100)
     assert _held_then(modes, 1300) and set(_held_then(modes, 1300)) == {Mode.ACTIVE}  # following again, nobody re-engaged
-    assert loop.counters.engagements == 2 and source.anchors == 2  # re-anchored (no jump), the heading kept
+    assert loop.counters.engagements == 1 and source.anchors == 1  # no re-engagement: the mapping simply continues
     status = loop.status()
     assert status["hold_cause"] is None and status["hold_causes"] == {SAMPLES_LATE: 1} and status["auto_resumes"] == 1
 
@@ -127,31 +134,30 @@ def test_an_operator_who_goes_silent_must_re_engage(description: RobotDescriptio
 
 
 @pytest.mark.parametrize(
-    "last, first, cause",
+    "gaps, cause",
     [
-        ((10, 1_000 * MS), (25, 1_250 * MS), SAMPLES_LATE),  # 15 samples in 250 ms: it kept sending
-        ((10, 1_000 * MS), (11, 1_250 * MS), OPERATOR_SILENT),  # one sample after 250 ms: it was silent
-        ((10, 1_000 * MS), (None, None), OPERATOR_SILENT),  # no stamps (the authors' app): cannot tell, the operator's
+        ([16 * MS, 17 * MS, 16 * MS], SAMPLES_LATE),  # the operator's spacing held: the samples were late
+        ([250 * MS, 16 * MS, 16 * MS], OPERATOR_SILENT),  # a 250 ms hole in its stamps, then a burst: it was silent
+        ([None], OPERATOR_SILENT),  # no stamps (the authors' app): cannot tell, the operator's
     ],
 )
-def test_the_cause_comes_from_the_operators_stamps(last: tuple[int, int], first: tuple[int | None, int | None], cause: str) -> None:
+def test_the_cause_comes_from_the_operators_send_gaps(gaps: list[int | None], cause: str) -> None:
     s = SafetySupervisor()
-    t = 0
-    s.update(t, t, True, True, sample_sent_ns=last[1], sample_seq=last[0])
+    s.update(0, 0, True, True)
     for t in range(10 * MS, 250 * MS, 10 * MS):  # ticks on time, no new sample (stale after 100 ms)
-        d = s.update(t, 0, False, True, sample_sent_ns=last[1], sample_seq=last[0])
+        d = s.update(t, 0, False, True)
         assert d.mode is (Mode.HOLD if t > 100 * MS else Mode.ACTIVE)
     assert s.hold_cause == "no fresh input"
-    d = s.update(260 * MS, 255 * MS, False, True, sample_sent_ns=first[1], sample_seq=first[0])
+    d = s.update(260 * MS, 255 * MS, False, True, send_gap_ns=max(gaps) if None not in gaps else None)
     assert s.hold_causes == {cause: 1}
-    assert d.mode is (Mode.ACTIVE if cause == SAMPLES_LATE else Mode.HOLD)
+    assert d.mode is (Mode.ACTIVE if cause == SAMPLES_LATE else Mode.HOLD) and d.resumed is (cause == SAMPLES_LATE)
     assert (s.hold_cause is None) if cause == SAMPLES_LATE else (s.hold_cause == cause)
 
 
 def test_a_long_hold_needs_the_operator_even_when_the_runtime_caused_it() -> None:
     s = SafetySupervisor()
-    s.update(0, 0, True, True, sample_sent_ns=0, sample_seq=0)
+    s.update(0, 0, True, True)
     for t in np.arange(10, 3000, 10) * MS:
-        s.update(int(t), 0, False, True, sample_sent_ns=0, sample_seq=0)
-    d = s.update(3000 * MS, 2999 * MS, False, True, sample_sent_ns=2999 * MS, sample_seq=180)  # kept sending, but 3 s > 2 s
+        s.update(int(t), 0, False, True)
+    d = s.update(3000 * MS, 2999 * MS, False, True, send_gap_ns=16 * MS)  # kept sending, but 3 s > 2 s
     assert d.mode is Mode.HOLD and s.hold_causes == {SAMPLES_LATE: 1} and s.auto_resumes == 0

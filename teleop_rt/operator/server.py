@@ -226,6 +226,7 @@ class _Client:
         self.slots: dict[str, Payload] = {}
         self.wake = asyncio.Event()
         self.last_status_ns: int | None = None
+        self.last_sent_ns: int | None = None  # v1: the previous sample's sent_ns
 
     def describe(self) -> str:
         return f"#{self.number} {self.protocol} {self.name or '?'} from {self.peer}"
@@ -289,6 +290,7 @@ class OperatorLinkServer:
         self._superseded: Counter[str] = Counter()
         self._undeliverable: Counter[str] = Counter()
         self._unserialisable = 0
+        self._max_send_gap_ns: int | None = None  # see take_max_send_gap_ns
         # cross-thread outbox: newest payload per kind, and whether a flush is scheduled
         self._outbox_lock = threading.Lock()
         self._outbox: dict[str, Payload] = {}
@@ -458,6 +460,17 @@ class OperatorLinkServer:
                 undeliverable=Counter(self._undeliverable),
                 unserialisable=self._unserialisable,
             )
+
+    def take_max_send_gap_ns(self) -> int | None:
+        """The largest gap between the ``sent_ns`` of consecutive v1 samples that arrived since the last call (None: none).
+
+        Tells a hold's cause: samples that arrive late or bunched still have
+        their sender's regular spacing; an operator who stopped sending leaves
+        a gap. Thread-safe; resets on each call (one consumer: the loop).
+        """
+        with self._stats_lock:
+            gap, self._max_send_gap_ns = self._max_send_gap_ns, None
+        return gap
 
     @property
     def active_protocol(self) -> Protocol | None:
@@ -831,6 +844,11 @@ class OperatorLinkServer:
                 self._reject(client, RejectedMessage(R.SEQ_NOT_INCREASING, f"seq {parsed.seq} after {client.last_seq}"))
                 return
             client.last_seq = parsed.seq
+            if client.last_sent_ns is not None:  # the sender's own spacing: did it keep sending? (hold causes)
+                with self._stats_lock:
+                    gap = parsed.sent_ns - client.last_sent_ns
+                    self._max_send_gap_ns = gap if self._max_send_gap_ns is None else max(self._max_send_gap_ns, gap)
+            client.last_sent_ns = parsed.sent_ns
             if parsed.recentre and not client.recentre_held:
                 self._emit("recentre", client, receive_ns)
             client.recentre_held = parsed.recentre

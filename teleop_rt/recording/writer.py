@@ -439,6 +439,8 @@ class EpisodeWriter:
                     waiting.remove(take)
                     with self._lock:
                         self._pending = max(0, self._pending - 1)
+                    if not failed and not waiting:
+                        self._commits_clear()  # before task_done: whoever waits on the commits sees the error gone
                     self._commits.task_done()  # the take's own task: wait_idle waits for its commit (or give-up)
                 delay = min(delay * 2, self.config.retry_max_s) if failed else self.config.retry_initial_s
                 if not failed:
