@@ -40,6 +40,7 @@ from typing import Any, Mapping
 import numpy as np
 import zenoh
 
+from drivers.command_publisher import CommandPublisher, OutgoingCommand
 from drivers.clock_sync import ClockOffset, ClockQueryError, measure_clock_offset
 from drivers.imaging import decode_jpeg
 from drivers.protocol import (
@@ -84,6 +85,9 @@ class ZenohBackendConfig:
     # (1067-1151 vs 1083-1204 us median), so batching takes ~0.3 ms off every tick for nothing.
     express_commands: bool = False
     command_keys: Mapping[str, str] | None = None  # group -> key override (e.g. ros2_kortex controller names)
+    # True: send_command hands the command to a publisher thread (drivers/command_publisher.py) and returns at
+    # once; the tick no longer pays for the CDR encoding and five puts. False: put in the caller's thread.
+    threaded_commands: bool = True
     cameras: tuple[str, ...] = ("head",)
 
 
@@ -105,6 +109,7 @@ class ZenohBackend:
         self._entities: list[Any] = []
         self._publishers: dict[str, Any] = {}
         self._eye_pub: Any = None
+        self._outbox: CommandPublisher | None = None
         self._connected = False
         self._groups = {g: description.group_indices(g) for g in description.groups}
         self._lock = threading.Lock()  # state merge (callback threads), never taken by the loop for long
@@ -162,6 +167,8 @@ class ZenohBackend:
         # A driver acknowledges the highest seq it has applied, and outlives runtimes: start the numbering
         # at the realtime clock's microseconds, so a restarted runtime's commands are newer than the last one's.
         self._seq = max(self._seq, time.time_ns() // 1000)
+        self._outbox = CommandPublisher(self._put_command)
+        self._outbox.start()
         self._connected = True
 
     def disconnect(self) -> None:
@@ -171,6 +178,9 @@ class ZenohBackend:
         try:
             self.brake()
         finally:
+            if self._outbox is not None:
+                self._outbox.stop()
+                self._outbox = None
             for e in reversed(self._entities):
                 try:
                     e.undeclare()
@@ -210,16 +220,25 @@ class ZenohBackend:
             raise BackendError(f"malformed command: expected {d.n_joints} finite positions and velocities")
         q = np.clip(q, d.lower, d.upper)
         v = np.clip(v, -d.velocity, d.velocity)
-        self._seq += 1
-        attachment = Attachment(self._seq, time.time_ns()).encode()
-        ff = self.config.velocity_feedforward
-        for group, idx in self._groups.items():
-            payload = encode_command(group, q[idx], v[idx] if ff else None)
-            self._publishers[group].put(payload, attachment=attachment)
-        self.counters["commands"] += 1
         q.setflags(write=False)
         v.setflags(write=False)
-        return JointCommand(stamp_ns=int(command.stamp_ns), position=q, velocity=v)
+        self._seq += 1
+        effective = command.effective_ns
+        outgoing = OutgoingCommand(self._seq, q, v, None if effective is None else self.clock.to_wire(int(effective)))
+        if self._outbox is not None and self.config.threaded_commands:
+            self._outbox.offer(outgoing)  # the puts happen on the publisher's thread
+        else:
+            self._put_command(outgoing)
+        self.counters["commands"] += 1
+        return JointCommand(stamp_ns=int(command.stamp_ns), position=q, velocity=v, effective_ns=effective)
+
+    def _put_command(self, command: OutgoingCommand) -> None:
+        """One Float64MultiArray per group, all with the same attachment (seq, send time, effective time)."""
+        attachment = Attachment(command.seq, time.time_ns(), effective_time_ns=command.effective_wire_ns).encode()
+        ff = self.config.velocity_feedforward
+        for group, idx in self._groups.items():
+            payload = encode_command(group, command.position[idx], command.velocity[idx] if ff else None)
+            self._publishers[group].put(payload, attachment=attachment)
 
     @property
     def last_seq(self) -> int:
@@ -238,7 +257,15 @@ class ZenohBackend:
         if not self._connected or state is None:
             return
         try:
-            self.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=state.position, velocity=np.zeros_like(state.position)))
+            d = self.description
+            q = np.clip(np.asarray(state.position, dtype=np.float64), d.lower, d.upper)
+            self._seq += 1
+            brake = OutgoingCommand(self._seq, q, np.zeros_like(q), None)
+            if self._outbox is not None:
+                self._outbox.publish_now(brake)  # on the wire before brake() returns (disconnect undeclares next)
+            else:
+                self._put_command(brake)
+            self.counters["commands"] += 1
         except Exception as exc:
             log.warning("brake failed: %s", exc)
 

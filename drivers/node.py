@@ -86,7 +86,11 @@ class JointDevice(Protocol):
 
     def read(self) -> DeviceState | None: ...
 
-    def command(self, group: str, position: FloatArray, velocity: FloatArray) -> None: ...
+    def command(self, group: str, position: FloatArray, velocity: FloatArray, effective_ns: int | None = None) -> None:
+        """Command ``group`` (clipped to its limits). ``effective_ns``: this process's monotonic time at which the
+        joints should be there (from the command's attachment), None: on arrival; the device follows commands in
+        time and within its velocity and acceleration limits (kinematics.command_follower)."""
+        ...
 
     def hold(self, groups: Sequence[str]) -> None:
         """Brake ``groups`` within their limits and hold the measured position."""
@@ -176,7 +180,7 @@ class DriverNode:
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
-                handler(sample.payload.to_bytes(), sample_attachment(sample))
+                handler(sample.payload.to_bytes(), sample_attachment(sample, command=True))
             except CommandRejected as rej:
                 self._count_reject(rej.kind, f"{key}: {rej.reason}")
             except Exception as exc:  # never let a callback die silently
@@ -349,8 +353,9 @@ class DriverNode:
                 raise CommandRejected("limits", f"{group}: outside the limits: {names}")
             q = np.clip(q, lo, hi)
             v = np.clip(v, -vmax, vmax)
+            effective = None if attachment is None or attachment.effective_time_ns is None else self.clock.from_wire(attachment.effective_time_ns)
             with self._lock:
-                device.command(group, q, v)
+                device.command(group, q, v, effective)
                 self._last_cmd_ns[group] = time.monotonic_ns()
                 self._held.discard(group)
                 self.counters.applied += 1

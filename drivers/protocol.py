@@ -37,7 +37,9 @@ eye's; ``layout.dim`` = ``[("eye", 2, 12), ("param", 6, 6)]``.
 Attachment (optional on receive; bridges carry none): little-endian
 ``uint64 seq, int64 send_time_ns`` (realtime clock) and, on joint states,
 ``uint64 ack``: the highest command ``seq`` the driver had applied when it
-read that state (0: none). 16 bytes on commands, 24 on states.
+read that state (0: none); on commands optionally ``int64
+effective_time_ns`` (realtime clock): when the joints should be at the
+commanded positions. 16 or 24 bytes on commands, 24 on states.
 
 Time on the wire is the realtime clock (``header.stamp`` as ROS has it);
 inside a process the monotonic clock. :class:`WallClock` converts with one
@@ -166,31 +168,37 @@ class Attachment:
 
     seq: int
     send_time_ns: int  # realtime clock
-    ack: int | None = None
+    ack: int | None = None  # joint states only
+    effective_time_ns: int | None = None  # commands only: realtime clock; None: take effect on arrival
 
     def encode(self) -> bytes:
-        if self.ack is None:
-            return _ATTACH_CMD.pack(self.seq, self.send_time_ns)
-        return _ATTACH_STATE.pack(self.seq, self.send_time_ns, self.ack)
+        if self.ack is not None:
+            return _ATTACH_STATE.pack(self.seq, self.send_time_ns, self.ack)
+        if self.effective_time_ns is not None:
+            return _ATTACH_STATE.pack(self.seq, self.send_time_ns, self.effective_time_ns)  # the same three 8-byte fields
+        return _ATTACH_CMD.pack(self.seq, self.send_time_ns)
 
     @classmethod
-    def decode(cls, raw: bytes | None) -> Attachment | None:
-        """None for no attachment or one of another shape (foreign publishers)."""
+    def decode(cls, raw: bytes | None, command: bool = False) -> Attachment | None:
+        """None for no attachment or one of another shape (foreign publishers).
+
+        ``command``: the third field of 24 bytes is a command's effective time, not a state's ack.
+        """
         if raw is None:
             return None
         if len(raw) == _ATTACH_CMD.size:
             seq, t = _ATTACH_CMD.unpack(raw)
             return cls(seq, t)
         if len(raw) == _ATTACH_STATE.size:
-            seq, t, ack = _ATTACH_STATE.unpack(raw)
-            return cls(seq, t, ack)
+            seq, t, third = _ATTACH_STATE.unpack(raw)
+            return cls(seq, t, effective_time_ns=third) if command else cls(seq, t, third)
         return None
 
 
-def sample_attachment(sample: Any) -> Attachment | None:
-    """The :class:`Attachment` of a zenoh sample, if it has one of the documented shape."""
+def sample_attachment(sample: Any, command: bool = False) -> Attachment | None:
+    """The :class:`Attachment` of a zenoh sample, if it has one of the documented shape (``command``: on a command key)."""
     att = sample.attachment
-    return None if att is None else Attachment.decode(att.to_bytes())
+    return None if att is None else Attachment.decode(att.to_bytes(), command)
 
 
 # --- clock --------------------------------------------------------------------------------

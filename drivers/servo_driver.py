@@ -37,13 +37,14 @@ import math
 import threading
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from drivers.node import DeviceState, DriverNode, FloatArray, NodeConfig
+from kinematics.command_follower import CommandFollower, FollowerCounters
 from kinematics.description import RobotDescription
 
 log = logging.getLogger(__name__)
@@ -178,6 +179,11 @@ class ServoDevice:
         self.lower = np.array(description.lower[idx], dtype=np.float64)
         self.upper = np.array(description.upper[idx], dtype=np.float64)
         self.velocity_limit = np.array(description.velocity[idx], dtype=np.float64)
+        # The goal positions written to the bus come from a follower stepped at the node's rate (step()), so the
+        # servos never get a goal that moves faster than the description's velocity and acceleration limits,
+        # whatever the arrival pattern of the commands.
+        self._follower = CommandFollower(self.lower, self.upper, self.velocity_limit, np.array(description.acceleration[idx], dtype=np.float64))
+        self._last_step_ns: int | None = None
         for s, lo, hi in zip(self.servos, self.lower, self.upper):
             t = sorted((config.to_ticks(s, lo), config.to_ticks(s, hi)))
             if t[0] < 0 or t[1] > config.ticks_per_rev - 1:
@@ -266,6 +272,8 @@ class ServoDevice:
                 self._reader.addParam(s.id)
             pos, _ = self._sync_read()
             self._present, self._have_present = pos, True
+            self._follower.reset([cfg.to_rad(s, int(t)) for s, t in zip(self.servos, pos)])
+            self._last_step_ns = None
             self._sync_write_goal(range(len(self.servos)), pos)  # no jump when torque comes on
             for s in self.servos:
                 self._write1(s, ADDR_TORQUE_ENABLE, 1, "torque on")
@@ -304,27 +312,40 @@ class ServoDevice:
         qd = np.array([s.direction * v * VELOCITY_UNIT_RPM * 2 * math.pi / 60.0 for s, v in zip(self.servos, vel)])
         return DeviceState(time.monotonic_ns(), q, qd)
 
-    def command(self, group: str, position: FloatArray, velocity: FloatArray) -> None:
+    def command(self, group: str, position: FloatArray, velocity: FloatArray, effective_ns: int | None = None) -> None:
+        """Offer the group's command to the follower; :meth:`step` writes the limited goals."""
         idx = self._group_servos[group]
-        ticks = [self.config.to_ticks(self.servos[i], float(q)) for i, q in zip(idx, position)]
+        now = time.monotonic_ns()
         with self._lock:
-            if self._port is None:
-                return
-            try:
-                self._sync_write_goal(idx, ticks)
-            except ServoBusError as exc:
-                self._bus_error(str(exc))
+            f = self._follower
+            q, v = f.reference()
+            q[idx], v[idx] = position, velocity
+            f.submit(q, v, now if effective_ns is None else effective_ns, now)
 
     def hold(self, groups: Sequence[str]) -> None:
-        """Brake: goal = the last present position read."""
+        """Brake: the goals decelerate to rest within the acceleration limits (all servos: one bus, one follower)."""
+        with self._lock:
+            self._follower.brake()
+
+    def step(self) -> None:
+        """Write the follower's goal positions (the node calls this at its rate)."""
+        now = time.monotonic_ns()
         with self._lock:
             if self._port is None or not self._have_present:
                 return
-            idx = [i for g in groups for i in self._group_servos[g]]
+            dt = 0.0 if self._last_step_ns is None else (now - self._last_step_ns) * 1e-9
+            self._last_step_ns = now
+            q, _ = self._follower.step(now, min(dt, 0.1))
+            ticks = [self.config.to_ticks(s, float(x)) for s, x in zip(self.servos, q)]
             try:
-                self._sync_write_goal(idx, [int(self._present[i]) for i in idx])
+                self._sync_write_goal(range(len(self.servos)), ticks)
             except ServoBusError as exc:
                 self._bus_error(str(exc))
+
+    @property
+    def command_counters(self) -> FollowerCounters:
+        with self._lock:
+            return replace(self._follower.counters)
 
     def health(self) -> tuple[bool, str]:
         with self._lock:
@@ -350,4 +371,6 @@ class ServoDriverConfig:
 def build_servo_driver(session: Any, description: RobotDescription, config: ServoDriverConfig) -> DriverNode:
     """The servos as a :class:`DriverNode` (not started; the bus opens on start)."""
     device = ServoDevice(description, config.bus)
-    return DriverNode(session, config.node, device)
+    node = DriverNode(session, config.node, device)
+    node.every(1.0 / config.node.rate_hz, device.step, name="servo-goals")
+    return node

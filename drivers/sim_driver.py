@@ -68,12 +68,14 @@ class SimJointDevice:
         state = self.sim.read_state()
         return None if state is None else DeviceState(state.stamp_ns, state.position, state.velocity)
 
-    def command(self, group: str, position: FloatArray, velocity: FloatArray) -> None:
+    def command(self, group: str, position: FloatArray, velocity: FloatArray, effective_ns: int | None = None) -> None:
+        # A tick's groups arrive as separate messages with one effective time: the stand-in's follower takes
+        # each merged vector as a refinement of that tick's command (kinematics.command_follower).
         idx = self._idx[group]
         target, vel = self._target.copy(), self._velocity.copy()
         target[idx], vel[idx] = position, velocity
         self._target, self._velocity = target, vel
-        self.sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=target, velocity=vel))
+        self.sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=target, velocity=vel, effective_ns=effective_ns))
 
     def hold(self, groups: Sequence[str]) -> None:
         state = self.sim.read_state()

@@ -50,11 +50,15 @@ class JointCommand:
         stamp_ns: monotonic time the command was computed.
         position: (n,) [rad], inside the position limits.
         velocity: (n,) [rad/s] feed-forward, inside the velocity limits.
+        effective_ns: the sender's monotonic time at which the joints should be at ``position`` (the control
+            loop: its tick + one period, the time the smoother's output refers to); None: on arrival. Drivers
+            follow commands by these times (:class:`kinematics.command_follower.CommandFollower`).
     """
 
     stamp_ns: int
     position: FloatArray
     velocity: FloatArray
+    effective_ns: int | None = None
 
 
 @dataclass(frozen=True)

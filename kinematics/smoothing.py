@@ -26,6 +26,7 @@ from kinematics.errors import InvalidTargetError, KinematicsError
 FloatArray = NDArray[np.float64]
 
 _LIMIT_TOLERANCE = 1e-6  # [rad] IK outputs sit on limits up to QP tolerance
+_MIN_STEP_S = 1e-4  # [s] the shortest step update() takes (ticks closer than this are bunched, not a new instant)
 
 
 @dataclass(frozen=True)
@@ -34,12 +35,15 @@ class SmootherConfig:
 
     dt: float = 1.0 / 120.0  # [s] control period
     rest_velocity: float = 1e-4  # [rad/s] below this on every joint, the robot counts as at rest
+    limit_scale: float = 0.95  # the plan's velocity and acceleration limits, as a fraction of the description's
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise KinematicsError(f"SmootherConfig.dt must be > 0, got {self.dt}")
         if not (math.isfinite(self.rest_velocity) and self.rest_velocity > 0):
             raise KinematicsError("SmootherConfig.rest_velocity must be > 0")
+        if not (math.isfinite(self.limit_scale) and 0 < self.limit_scale <= 1):
+            raise KinematicsError(f"SmootherConfig.limit_scale must be in (0, 1], got {self.limit_scale}")
 
 
 @dataclass(frozen=True)
@@ -84,8 +88,11 @@ class JointSmoother:
         self._otg = ruckig.Ruckig(n, self.config.dt)
         self._inp = ruckig.InputParameter(n)
         self._out = ruckig.OutputParameter(n)
-        self._inp.max_velocity = description.velocity.tolist()
-        self._inp.max_acceleration = description.acceleration.tolist()
+        # Plan a little inside the limits the drivers enforce (kinematics.command_follower, 98 % of them), so a
+        # driver's limiter only acts on what went wrong between here and there, not on the plan itself.
+        scale = self.config.limit_scale
+        self._inp.max_velocity = (description.velocity * scale).tolist()
+        self._inp.max_acceleration = (description.acceleration * scale).tolist()
         self._inp.max_jerk = description.jerk.tolist()
         # Joints move independently: a slow neck must not slow the arms down.
         self._inp.synchronization = ruckig.Synchronization.No
@@ -175,17 +182,26 @@ class JointSmoother:
 
     # -- the tick ------------------------------------------------------------
 
-    def update(self, target: ArrayLike | None = None) -> SmootherOutput:
-        """Advance one tick toward ``target`` (n,) [rad]; never raises.
+    def update(self, target: ArrayLike | None = None, dt: float | None = None) -> SmootherOutput:
+        """Advance toward ``target`` (n,) [rad] by ``dt`` seconds; never raises.
 
         Args:
             target: joint target; ``None`` keeps the last good target. Ignored
                 while braking.
+            dt: the time since the last update [s], so the trajectory follows
+                the wall clock rather than the tick count (a late tick takes
+                the longer step it is owed, a whole missed period included);
+                ``None``: the configured period. Bounded to
+                [0.1 ms, 12 periods] (0.1 s at 120 Hz).
 
         Returns:
             The new command. An invalid target is refused (``rejected`` says
             why) and the last good target is kept.
         """
+        period = self.config.dt
+        step = period if dt is None or not math.isfinite(dt) else min(max(dt, _MIN_STEP_S), 12.0 * period)
+        if step != self._otg.delta_time:
+            self._otg.delta_time = step
         rejected: str | None = None
         if not self._braking and target is not None:
             try:

@@ -26,12 +26,19 @@ the two agree exactly, which the head-orientation interpolation at capture
 time relies on. In lock-step the anchor is the fixed
 ``SimConfig.lockstep_start_ns``, so stamps are deterministic.
 
-Commands: latest wins; the caller's thread validates and clips, then swaps
-one reference under a lock that guards nothing else; the physics thread
-picks it up at its next wake-up (at most one chunk, 4 ms by default,
-later). Velocity feed-forward enters as ``ctrl = q_d + lead_time * v_d``
-(see :mod:`sim_backend.scene`), which makes the position servo apply
-``kp (q_d - q) + kv (v_d - qdot)``.
+Commands: the caller's thread validates and clips, then offers the command
+to a :class:`~kinematics.command_follower.CommandFollower` under a lock that
+guards nothing else. At every physics wake-up (one chunk, 4 ms by default)
+the follower gives the servo reference: the newest command at its
+``effective_ns`` (mapped onto the sim's clock), extrapolated by its velocity
+to the chunk's end, moved toward with every joint's velocity and
+acceleration limits (98 % of them: the servo tracking it overshoots a
+little; the runtime's smoother plans at 95 %). So however commands arrive (bunched after a stall, late,
+duplicated, reordered), the stand-in never moves faster than its limits;
+what it had to limit or drop is counted (:meth:`SimBackend.command_counters`).
+Velocity and acceleration feed-forward enter as ``ctrl = q_ref + lead_time
+* v_ref + a_ref / w^2`` (see :mod:`sim_backend.scene`), which makes the
+position servo apply ``kp (q_ref - q) + kv (v_ref - qdot) + I_max a_ref``.
 
 Threads share ``MjModel``/``MjData`` under one lock held for a physics
 chunk (< 0.1 ms) or a scene update (~0.1 ms), never for the GL work.
@@ -50,6 +57,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
+from kinematics.command_follower import CommandFollower, FollowerConfig, FollowerCounters
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import CameraFrame, CameraIntrinsics, ComponentHealth, Expression, JointCommand, JointState
 from kinematics.rotations import matrix_to_quaternion, quaternion_to_matrix
@@ -84,6 +92,7 @@ class SimConfig:
     lockstep_start_ns: int = 1_000_000_000  # lock-step stamp at sim time 0: fixed, so tests see the same stamps every run
     join_timeout_s: float = 2.0  # [s] disconnect waits this long for each thread (a chunk or a frame takes milliseconds)
     initial_position: tuple[float, ...] | None = None  # [rad] canonical order; None: the description's rest pose
+    follower: FollowerConfig = field(default_factory=FollowerConfig)  # how commands are followed in time and limited
 
     def __post_init__(self) -> None:
         for name in ("chunk_steps", "width", "height"):
@@ -125,7 +134,9 @@ class SimBackend:
         ids = self.scene.ids
         self._qadr, self._dadr, self._act = ids.qpos_adr, ids.dof_adr, ids.actuator_ids
         self._lower, self._upper, self._vmax = description.lower, description.upper, description.velocity
-        self._lead = self.scene.gains.lead_time
+        gains = self.scene.gains
+        self._lead = gains.lead_time
+        self._accel_lead = gains.inertia_max / gains.kp  # [s^2] 1 / w^2: ctrl offset that makes kp (ctrl - q) = I a
         self._dt_ns = scene_cfg.timestep_ns
         self._mouse = MouseTrajectory(scene_cfg.table_bounds(config.mouse.margin), z=self.scene.table_top_z, config=config.mouse)
         self._R_base_world = self.scene.T_world_base[:3, :3].T.copy()
@@ -142,8 +153,9 @@ class SimBackend:
 
         q0 = self._initial_position()
         self._data.qpos[self._qadr] = q0
-        self._pending_ctrl: FloatArray = q0.copy()
-        self._applied_ctrl: FloatArray | None = None
+        d = description
+        self._follower = CommandFollower(d.lower, d.upper, d.velocity, d.acceleration, config.follower)  # guarded by _swap
+        self._follower.reset(q0)
         self._braking = False
         self._last_command: JointCommand | None = None
         self._expression = Expression()
@@ -151,7 +163,7 @@ class SimBackend:
         self._state: JointState | None = None
         self._mouse_world: tuple[FloatArray, FloatArray] | None = None
         with self._lock:
-            self._apply_pending()
+            self._apply_pending(0)
             self._set_mouse(0.0)
             mujoco.mj_forward(self._model, self._data)
 
@@ -220,7 +232,7 @@ class SimBackend:
         self._threads = [t for t in self._threads if t.is_alive()]
         if not self._threads:
             with self._lock:
-                self._apply_pending()  # the brake holds when the sim resumes
+                self._apply_pending(0)  # the brake holds when the sim resumes
         if self._renderer is not None and self._renderer_thread == threading.get_ident():
             self._renderer.close()
             self._renderer = None
@@ -260,16 +272,19 @@ class SimBackend:
             raise InvalidCommandError("command.stamp_ns", f"expected an int [ns], got {type(command.stamp_ns).__name__}")
         position = self._joint_vector(command.position, "command.position")
         velocity = self._joint_vector(command.velocity, "command.velocity")
+        effective = command.effective_ns
+        if effective is not None and (isinstance(effective, bool) or not isinstance(effective, (int, np.integer))):
+            raise InvalidCommandError("command.effective_ns", f"expected an int [ns] or None, got {type(effective).__name__}")
         position = np.clip(position, self._lower, self._upper)
         velocity = np.clip(velocity, -self._vmax, self._vmax)
-        ctrl = np.clip(position + self._lead * velocity, self._lower, self._upper)
         position.setflags(write=False)
         velocity.setflags(write=False)
-        applied = JointCommand(stamp_ns=int(command.stamp_ns), position=position, velocity=velocity)
+        arrival = self._now_ns()
+        applied = JointCommand(stamp_ns=int(command.stamp_ns), position=position, velocity=velocity, effective_ns=None if effective is None else int(effective))
         with self._swap:
-            self._pending_ctrl = ctrl
-            self._braking = False
-            self._last_command = applied
+            if self._follower.submit(position, velocity, arrival if effective is None else int(effective), arrival):
+                self._braking = False
+                self._last_command = applied
         return applied
 
     def set_expression(self, expression: Expression) -> None:
@@ -284,25 +299,21 @@ class SimBackend:
             self._expression = expression
 
     def brake(self) -> None:
-        """Hold the measured position (zero velocity) until the next command.
-
-        The servos decelerate within their force limits. Never raises.
-        """
-        state = self._state
-        if state is None:
-            with self._lock:
-                q = self._data.qpos[self._qadr].copy()
-        else:
-            q = np.array(state.position)
-        q = np.clip(q, self._lower, self._upper)
-        held = q.copy()
+        """Stop every joint within its acceleration limit and hold there, until the next command. Never raises."""
+        with self._swap:
+            self._follower.brake()
+            held = self._follower.limiter.position.copy()
+            self._braking = True
         held.setflags(write=False)
         zeros = np.zeros_like(held)
         zeros.setflags(write=False)
         with self._swap:
-            self._pending_ctrl = q
-            self._braking = True
             self._last_command = JointCommand(stamp_ns=self._now_ns(), position=held, velocity=zeros)
+
+    def command_counters(self) -> FollowerCounters:
+        """What the command follower accepted, dropped as stale, saw late and had to limit (a copy)."""
+        with self._swap:
+            return replace(self._follower.counters)
 
     def latest_frame(self, camera: str = HEAD_CAMERA) -> CameraFrame | None:
         """The newest frame of ``camera`` (read-only image), or None if there is none (or no such camera)."""
@@ -463,19 +474,21 @@ class SimBackend:
     def _advance(self, nsteps: int) -> None:
         """Apply the latest command/expression, move the mouse, step ``nsteps``, publish the state."""
         with self._lock:
-            self._apply_pending()
+            self._apply_pending(nsteps)
             self._set_mouse((self._steps + nsteps) * self._dt_ns * 1e-9)
             mujoco.mj_step(self._model, self._data, nstep=nsteps)
             self._steps += nsteps
             self._publish_state()
 
-    def _apply_pending(self) -> None:
-        """Hand the latest command and expression to MuJoCo (caller holds ``_lock``)."""
+    def _apply_pending(self, nsteps: int) -> None:
+        """The servo reference for the next ``nsteps`` physics steps, and the latest expression, to MuJoCo (caller holds ``_lock``)."""
+        end_ns = self._anchor_ns + (self._steps + nsteps) * self._dt_ns
         with self._swap:
-            ctrl, expression = self._pending_ctrl, self._expression
-        if ctrl is not self._applied_ctrl:
-            self._data.ctrl[self._act] = ctrl
-            self._applied_ctrl = ctrl
+            q_ref, v_ref = self._follower.step(end_ns, nsteps * self._dt_ns * 1e-9)
+            a_ref = self._follower.acceleration if nsteps else np.zeros_like(v_ref)
+            expression = self._expression
+        # Velocity and acceleration feed-forward (the reference's own): the servo tracks it without lag or overshoot.
+        self._data.ctrl[self._act] = np.clip(q_ref + self._lead * v_ref + self._accel_lead * a_ref, self._lower, self._upper)
         if expression is not self._applied_expression:
             m, eye_ids = self._model, self.scene.ids.eye_geom_ids
             layout = self.scene.config.eyes
@@ -566,7 +579,7 @@ class SimBackend:
 
     def _prepare_render(self) -> None:
         """Kinematics at the current qpos (after mj_step they lag one step) and pending eyes (caller holds ``_lock``)."""
-        self._apply_pending()
+        self._apply_pending(0)
         mujoco.mj_kinematics(self._model, self._data)
         mujoco.mj_camlight(self._model, self._data)
 

@@ -148,12 +148,12 @@ class Demonstrations:
     root_is_train_only: bool  # False: root holds the held-out episodes too
 
 
-def load_demonstrations(dataset: Path | None, workdir: Path) -> Demonstrations:
+def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60.0) -> Demonstrations:
     """The demonstrations, split by episode.
 
-    Default (``dataset`` None): SYNTHETIC, written under ``workdir``: training = 3 episodes x 7 moods x 60 s, seed 0 (the
-    bundled checkpoint's data); held out = 1 episode x 7 moods x 60 s, seed 1. A dataset: held out = the last episode of
-    each mood that has more than one.
+    Default (``dataset`` None): SYNTHETIC, written under ``workdir`` (reused when a complete copy is there): training =
+    3 episodes x 7 moods x ``seconds``, seed 0 (at 60 s, the bundled checkpoint's data); held out = 1 episode x 7 moods x
+    ``seconds``, seed 1. A dataset: held out = the last episode of each mood that has more than one.
     """
     from policy.flow.data import load_episodes
 
@@ -161,12 +161,15 @@ def load_demonstrations(dataset: Path | None, workdir: Path) -> Demonstrations:
         from policy.flow.synthetic_demo import generate
 
         root, held_root = workdir / "synthetic_train", workdir / "synthetic_held_out"
-        if not root.exists():
-            generate(root, episodes_per_mood=3, seconds=60.0, seed=0)
-        if not held_root.exists():
-            generate(held_root, episodes_per_mood=1, seconds=60.0, seed=1)
-        source = "SYNTHETIC (policy.flow.synthetic_demo.generate: training 3 episodes x 7 moods x 60 s seed 0; held out 1 x 7 x 60 s seed 1)"
-        return Demonstrations(source, load_episodes(root), load_episodes(held_root), root, True)
+        _generate_once(generate, root, episodes_per_mood=3, seconds=seconds, seed=0)
+        _generate_once(generate, held_root, episodes_per_mood=1, seconds=seconds, seed=1)
+        eps, held = load_episodes(root), load_episodes(held_root)
+        per_episode = len(eps[0].actions) / FPS if eps else 0.0  # a --work folder may hold another length than asked
+        source = (
+            f"SYNTHETIC (policy.flow.synthetic_demo.generate: training 3 episodes x 7 moods x {per_episode:g} s seed 0; "
+            f"held out 1 x 7 x {per_episode:g} s seed 1)"
+        )
+        return Demonstrations(source, eps, held, root, True)
     eps = load_episodes(dataset)
     last: dict[int, int] = {}
     for i, e in enumerate(eps):
@@ -174,6 +177,22 @@ def load_demonstrations(dataset: Path | None, workdir: Path) -> Demonstrations:
     counts = {m: sum(e.mood == m for e in eps) for m in last}
     held = {i for m, i in last.items() if counts[m] > 1}
     return Demonstrations(str(dataset), [e for i, e in enumerate(eps) if i not in held], [e for i, e in enumerate(eps) if i in held], dataset, False)
+
+
+def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds: float, seed: int) -> None:
+    """Write the synthetic demonstrations at ``root`` unless a complete copy is there already.
+
+    They are written beside ``root`` and renamed into place when complete, so a run killed mid-way never leaves a
+    partial folder that a later ``--work`` run would take for finished.
+    """
+    import shutil
+
+    if root.exists():
+        return
+    partial = root.with_name(root.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    generate(partial, episodes_per_mood=episodes_per_mood, seconds=seconds, seed=seed)
+    partial.rename(root)
 
 
 # -- metrics ----------------------------------------------------------------------------------------
@@ -442,7 +461,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     desc = load_description()
     with tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp:
         try:
-            demos = load_demonstrations(args.dataset, Path(tmp))
+            demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp))
             ev = Evaluator(demos, settings)
             if not args.study:
                 from policy.flow.bundle import bundled_checkpoint
@@ -507,6 +526,10 @@ def register(sub: Any) -> None:
     e.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder: report.md, metrics.json (default out/evaluate)")
     e.add_argument("--checkpoint", type=Path, default=None, help="policy checkpoint (default: the bundled one; not with --study)")
     e.add_argument("--dataset", type=Path, default=None, help="demonstrations (LeRobot dataset; default: the synthetic demonstrator's, seed 0)")
+    e.add_argument(
+        "--work", type=Path, default=None,
+        help="keep the synthetic demonstrations in this folder and reuse them on later runs (default: a temporary folder, regenerated, ~2 min)",
+    )
     e.add_argument("--rollouts", type=_positive_int, default=3, help="roll-outs per mood (default 3)")
     e.add_argument("--seconds", type=_positive_float, default=10.0, help="length of each roll-out (default 10)")
     e.add_argument("--moods", nargs="+", default=list(MOODS), help="moods to roll out (default all seven)")

@@ -123,6 +123,8 @@ class ControlLoop:
         self.last_decision: Decision | None = None
         self._last_expression: Expression | None = None
         self._status_every = max(1, round(self.config.rate_hz / self.config.status_hz))
+        self._period_ns = int(round(1e9 / self.config.rate_hz))
+        self._last_tick_ns: int | None = None  # the smoother steps by the time between ticks, not by their count
         self._started = False
 
     @property
@@ -140,6 +142,7 @@ class ControlLoop:
         self.ik.reset(q)
         self.smoother.reset(q)
         self.smoother.brake()
+        self._last_tick_ns = None
         self._started = True
 
     # -- the tick ---------------------------------------------------------------
@@ -167,6 +170,8 @@ class ControlLoop:
         if decision.engaged_now:
             self._engage()
 
+        step_s = (now_ns - self._last_tick_ns) * 1e-9 if self._last_tick_ns is not None else None
+        self._last_tick_ns = now_ns
         t2 = clock.now_ns()
         if decision.mode is Mode.ACTIVE and update.targets is not None:
             result = self.ik.solve(update.targets)
@@ -174,12 +179,12 @@ class ControlLoop:
                 self.counters.ik_failures += 1
                 self.counters.last_ik_reason = result.reason
             t3 = clock.now_ns()
-            out = self.smoother.update(result.q)
+            out = self.smoother.update(result.q, dt=step_s)
             expression = Expression(update.targets.left_eye, update.targets.right_eye)
         else:
             t3 = clock.now_ns()
             self.smoother.brake()  # stale, faulted or not engaged: stop within limits and hold
-            out = self.smoother.update()
+            out = self.smoother.update(dt=step_s)
             expression = None
         if out.rejected:
             self.counters.smoother_rejections += 1
@@ -187,7 +192,8 @@ class ControlLoop:
         self.times.add("ik", t3 - t2)
         self.times.add("smoothing", t4 - t3)
 
-        command = JointCommand(stamp_ns=t4, position=out.position, velocity=out.velocity)
+        # The smoother's output is where the joints should be one period after this tick.
+        command = JointCommand(stamp_ns=t4, position=out.position, velocity=out.velocity, effective_ns=now_ns + self._period_ns)
         try:
             self.last_command = self.backend.send_command(command)
             self._note_latency(now_ns, clock.now_ns(), update if expression is not None else None)

@@ -43,7 +43,7 @@ class FakeDevice:
     def read(self) -> DeviceState:
         return DeviceState(time.monotonic_ns(), self.q.copy(), np.zeros(3))
 
-    def command(self, group: str, position: np.ndarray, velocity: np.ndarray) -> None:
+    def command(self, group: str, position: np.ndarray, velocity: np.ndarray, effective_ns: int | None = None) -> None:
         idx = [self.joint_names.index(j) for j in self.groups[group]]
         self.q[idx] = position
         self.commands.append((group, position.tolist(), velocity.tolist()))

@@ -102,3 +102,30 @@ def test_backend_commands_stay_within_limits_for_wild_targets(description: Robot
         assert np.all(np.abs(t.command_velocity) <= description.velocity + 1e-9)
         assert loop.last_command is not None and description.within_limits(loop.last_command.position)
     assert loop.counters.ik_failures == 0
+
+
+def test_irregular_ticks_never_command_faster_than_the_limits(description: RobotDescription, backend: SimBackend) -> None:
+    """Late ticks (3 periods) and bunched ones (a tenth of a period) on a fast head sweep: every command's step over
+    the time since the one before stays within the velocity limits, and so does the stand-in."""
+    clock = SyntheticClock(start_ns=START_NS, read_ns=1)
+    yaws = np.clip(np.cumsum(np.full(360, 0.05)), -1.3, 1.3) * np.where(np.arange(360) < 180, 1, -1)  # 6 rad/s asked
+    loop = ControlLoop(description, backend, ReplaySource(head_sweep(description, yaws, PERIOD_NS), start_ns=START_NS), LoopConfig(rate_hz=RATE), clock=clock)
+    rng = np.random.default_rng(7)
+    last: tuple[int, np.ndarray] | None = None
+    worst_ratio, worst_measured = 0.0, 0.0
+    for k in range(300):
+        gap_ns = int(PERIOD_NS * rng.choice([1.0, 3.0, 0.1], p=[0.8, 0.1, 0.1]))
+        now = clock.t_ns
+        loop.tick(now)
+        command = loop.last_command
+        assert command is not None and command.effective_ns == now + PERIOD_NS
+        if last is not None:
+            speed = np.abs(command.position - last[1]) / ((command.effective_ns - last[0]) * 1e-9)
+            worst_ratio = max(worst_ratio, float(np.max(speed / description.velocity)))
+        last = (command.effective_ns, command.position.copy())
+        state = backend.step(gap_ns * 1e-9)
+        worst_measured = max(worst_measured, float(np.max(np.abs(state.velocity) / description.velocity)))
+        clock.t_ns += gap_ns
+    assert worst_ratio <= 1.0 + 1e-6
+    assert worst_measured <= 1.0
+    assert worst_ratio > 0.5  # the sweep did drive the neck near its limit

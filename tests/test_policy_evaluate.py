@@ -42,7 +42,8 @@ def _one_thread() -> Iterator[None]:
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
-    return load_demonstrations(None, tmp_path_factory.mktemp("demos"))
+    # 20 s per episode instead of the default 60 s: a third of the generation (through the real IK), the same moods.
+    return load_demonstrations(None, tmp_path_factory.mktemp("demos"), seconds=20.0)
 
 
 @pytest.fixture(scope="module")
@@ -160,10 +161,12 @@ def test_study_trains_and_tabulates(tmp_path: Path, description: RobotDescriptio
 # -- the command --------------------------------------------------------------------------------------
 
 
-def test_evaluate_command(tmp_path: Path) -> None:
+def test_evaluate_command(tmp_path: Path, demos) -> None:  # type: ignore[no-untyped-def]
+    # --work: the module's synthetic demonstrations (generated once through the IK, ~2 min) instead of a second copy.
     out = tmp_path / "ev"
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(out), "--rollouts", "1", "--seconds", "3"], capture_output=True, text=True, timeout=180
+        [sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(out), "--rollouts", "1", "--seconds", "3", "--work", str(demos.root.parent)],
+        capture_output=True, text=True, timeout=1200,  # a hang guard only: a loaded 2-core machine takes minutes
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "Recognisability" in (out / "report.md").read_text()

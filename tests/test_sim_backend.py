@@ -20,6 +20,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from kinematics.command_follower import FollowerConfig  # noqa: E402
 from kinematics.fk import ForwardKinematics  # noqa: E402
 from kinematics.robot_interface import BackendError, CameraFrame, Expression, JointCommand, RobotBackend  # noqa: E402
 from kinematics.targets import EyeParams, Pose  # noqa: E402
@@ -131,12 +132,19 @@ def test_servo_gains_are_stable_at_the_timestep(scene) -> None:
 
 # --- servos --------------------------------------------------------------------------------------
 
-def test_a_step_on_every_joint_settles_within_half_a_second(description, sim) -> None:
+def time_to_reach(distance: np.ndarray, description, margin: float = FollowerConfig().margin) -> np.ndarray:
+    """The time-optimal duration of a rest-to-rest move of ``distance`` under the velocity and acceleration limits."""
+    v, a = description.velocity * margin, description.acceleration * margin
+    d = np.abs(distance)
+    return np.where(d < v**2 / a, 2 * np.sqrt(d / a), d / v + v / a)
+
+
+def test_a_step_on_every_joint_settles_within_the_time_its_limits_allow(description, sim) -> None:
     q0 = np.array(sim.read_state().position)
     target = q0 + np.where(q0 + 0.25 <= description.upper, 0.25, -0.25)  # arms, torso, neck, ears: every joint
     applied = sim.send_command(command(target))
     np.testing.assert_array_equal(applied.position, target)
-    np.testing.assert_allclose(sim.step(0.5).position, target, atol=2e-3)
+    np.testing.assert_allclose(sim.step(float(time_to_reach(target - q0, description).max()) + 0.3).position, target, atol=2e-3)
 
 
 @pytest.mark.parametrize("joint", ["torso_yaw", "left_joint_2", "right_joint_4", "left_joint_6", "neck_pitch", "right_ear"])
@@ -144,13 +152,50 @@ def test_one_joint_step_settles_without_overshoot(description, sim, joint) -> No
     i = description.index(joint)
     q0 = np.array(sim.read_state().position)
     target = q0.copy()
-    # 0.2 rad: larger steps hit the URDF effort limit (the torso asks 17 kN m/rad * 0.3 rad of 100 N m),
-    # and a torque-saturated servo overshoots a little, as a real one does; the loop sends smoothed commands.
     target[i] += 0.2 if q0[i] + 0.2 <= description.upper[i] else -0.2
     sim.send_command(command(target))
-    progress = np.array([(sim.step(0.002).position[i] - q0[i]) / (target[i] - q0[i]) for _ in range(250)])
-    assert progress.max() < 1.02  # critically damped at the largest inertia, over-damped below
-    assert abs(progress[-1] - 1.0) < 0.01  # within 2 mrad after 0.5 s
+    steps = int((time_to_reach(target - q0, description)[i] + 0.3) / 0.002)
+    progress = np.array([(sim.step(0.002).position[i] - q0[i]) / (target[i] - q0[i]) for _ in range(steps)])
+    assert progress.max() < 1.02  # the followed reference brakes onto the target; the servo tracks it without overshoot
+    assert abs(progress[-1] - 1.0) < 0.01  # within 2 mrad, 0.3 s after the limits' own time
+
+
+def test_the_stand_in_never_moves_faster_than_its_limits(description, sim) -> None:
+    """A 1.8 rad neck-yaw step (27 rad/s in the stand-in before commands were followed), then bunched commands:
+    after a 100 ms silence, twelve commands at once, each a full tick of motion at 1.4 x the limit."""
+    i = description.index("neck_yaw")
+    vmax = description.velocity
+    q = np.array(sim.read_state().position)
+    q[i] = -0.9
+    sim.send_command(command(q))
+    speeds = [np.abs(sim.step(0.002).velocity) for _ in range(1000)]
+    target = np.array(q)
+    zeros = np.zeros(description.n_joints)
+    for burst in range(4):
+        sim.step(0.1)
+        now = sim.read_state().stamp_ns
+        for k in range(12):  # the backlog: each meant for its own tick, all in the past
+            target[i] = min(target[i] + 1.4 * vmax[i] / 120.0, description.upper[i])
+            sim.send_command(JointCommand(stamp_ns=now, position=target.copy(), velocity=zeros, effective_ns=now - (11 - k) * 8_333_333))
+        speeds += [np.abs(sim.step(0.002).velocity) for _ in range(100)]
+    speeds = np.array(speeds)
+    assert np.all(speeds <= vmax), (speeds.max(axis=0) / vmax).round(3).tolist()
+    assert speeds[:, i].max() > 0.9 * vmax[i]  # it did move as fast as allowed
+    counters = sim.command_counters()
+    assert counters.limited_steps > 0 and counters.accepted == 1 + 48 and counters.late > 0
+
+
+def test_a_late_stale_or_repeated_command_changes_nothing_it_should_not(description, sim) -> None:
+    i = description.index("neck_yaw")
+    q_new, q_old = np.array(description.rest), np.array(description.rest)
+    q_new[i], q_old[i] = 0.3, -0.3
+    t = sim.read_state().stamp_ns
+    sim.send_command(JointCommand(stamp_ns=t, position=q_new, velocity=np.zeros(description.n_joints), effective_ns=t + 8_000_000))
+    sim.send_command(JointCommand(stamp_ns=t, position=q_old, velocity=np.zeros(description.n_joints), effective_ns=t))  # reordered: older
+    assert sim.command_counters().stale == 1
+    assert sim.step(1.5).position[i] == pytest.approx(0.3, abs=2e-3)
+    with pytest.raises(InvalidCommandError):
+        sim.send_command(JointCommand(stamp_ns=t, position=q_new, velocity=np.zeros(description.n_joints), effective_ns=1.5))  # type: ignore[arg-type]
 
 
 def test_the_rest_pose_holds_under_gravity(description, sim) -> None:
@@ -168,7 +213,9 @@ def test_servos_hold_the_arms_even_without_gravity_compensation(description) -> 
     np.testing.assert_allclose(state.position, description.rest, atol=0.05)
 
 
-def test_velocity_feed_forward_removes_the_tracking_lag(description) -> None:
+def test_a_ramp_is_tracked_without_lag_with_or_without_velocity_in_the_command(description) -> None:
+    """The servo's velocity feed-forward is the followed trajectory's own velocity, so a position-only stream (a
+    plain ros2_control user) is tracked as closely as one that carries its velocity."""
     def worst_error(feed_forward: bool) -> float:
         with SimBackend(description, LOCKSTEP) as backend:
             i = description.index("neck_yaw")
@@ -176,14 +223,16 @@ def test_velocity_feed_forward_removes_the_tracking_lag(description) -> None:
             for k in range(150):
                 t = k * 0.004
                 q, v = np.array(description.rest), np.zeros(description.n_joints)
-                q[i] += speed * (t + 0.004)
+                q[i] += speed * t
                 v[i] = speed if feed_forward else 0.0
-                backend.send_command(command(q, v))
+                now = backend.read_state().stamp_ns
+                backend.send_command(JointCommand(stamp_ns=now, position=q, velocity=v, effective_ns=now))
                 state = backend.step(0.004)
-                errors.append(abs(state.position[i] - q[i]))
+                errors.append(abs(state.position[i] - (q[i] + speed * 0.004)))
             return max(errors[100:])
 
-    assert worst_error(True) < 0.2 * worst_error(False)
+    with_v, without_v = worst_error(True), worst_error(False)
+    assert with_v < 2e-3 and without_v < 2e-3, (with_v, without_v)  # 4 ms of the ramp
 
 
 def test_lockstep_runs_are_identical(description) -> None:
@@ -260,8 +309,11 @@ def test_out_of_limit_commands_are_clipped_and_reported(description, sim) -> Non
     assert applied.position[i] == description.upper[i]
     assert applied.velocity[j] == -description.velocity[j]
     assert description.within_limits(applied.position)
-    sim.step(0.004)
-    assert sim.data.ctrl[sim.scene.ids.actuator_ids[i]] == description.upper[i]
+    ctrl = []
+    for _ in range(400):
+        sim.step(0.004)
+        ctrl.append(sim.data.ctrl[sim.scene.ids.actuator_ids[i]])
+    assert max(ctrl) <= description.upper[i] and ctrl[-1] == pytest.approx(description.upper[i])
 
 
 def test_commands_need_a_connection(description) -> None:
@@ -272,23 +324,31 @@ def test_commands_need_a_connection(description) -> None:
     assert not any(h.alive for h in backend.health())
 
 
-def test_brake_holds_the_measured_position(description, sim) -> None:
+def test_brake_stops_within_the_acceleration_limit_and_holds(description, sim) -> None:
     i = description.index("left_joint_1")
     q = np.array(description.rest)
     q[i] += 1.0
     sim.send_command(command(q))
-    moving = sim.step(0.1)
-    assert abs(moving.velocity[i]) > 0.1
+    moving = sim.step(0.3)
+    v0 = moving.velocity[i]
+    assert abs(v0) > 0.5
     sim.brake()
     held = sim.last_command
-    np.testing.assert_array_equal(held.position, moving.position)
     np.testing.assert_array_equal(held.velocity, 0.0)
-    state = sim.step(1.0)
-    np.testing.assert_allclose(state.position, moving.position, atol=2e-3)
+    velocities = np.array([sim.step(0.002).velocity[i] for _ in range(500)])
+    state = sim.read_state()
+    a = description.acceleration[i]
+    stop = int(np.argmax(np.abs(velocities) < 1e-3))
+    assert abs(v0 - velocities[stop]) / (0.002 * (stop + 1)) <= 1.05 * a  # on average, the reference's deceleration (0.98 a)
+    # At the switch from cruising to braking the servo overshoots the reference's deceleration for a few ms (its
+    # acceleration feed-forward is sized for the joint's largest inertia): 20 ms windows stay within 1.25 a
+    # (the old brake, a position hold, decelerated at 9.4 a).
+    assert np.max(np.abs(velocities[10:] - velocities[:-10])) / 0.02 <= 1.25 * a
+    assert abs(state.position[i] - moving.position[i]) <= v0**2 / (2 * 0.98 * a) + 0.01  # the stopping distance
     np.testing.assert_allclose(state.velocity, 0.0, atol=1e-3)
     assert "braking" in sim.health()[0].detail
     sim.send_command(command(q))  # the next command releases the brake
-    np.testing.assert_allclose(sim.step(1.0).position[i], q[i], atol=2e-3)
+    np.testing.assert_allclose(sim.step(1.5).position[i], q[i], atol=2e-3)
 
 
 def test_it_is_a_robot_backend(sim) -> None:

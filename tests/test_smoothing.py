@@ -154,3 +154,30 @@ def test_reset_refuses_invalid_states(description: RobotDescription) -> None:
         assert np.array_equal(smoother.position, before)
     smoother.reset(d.rest, velocity=d.velocity * 0.5)
     assert np.allclose(smoother.velocity, d.velocity * 0.5)
+
+
+def test_the_trajectory_follows_the_time_between_updates_not_their_count(description: RobotDescription) -> None:
+    """A late tick takes the longer step it is owed: one update of 3 periods lands where three updates of one do."""
+    target = np.clip(np.array(description.rest) + 0.4, description.lower, description.upper)
+    on_time, late = JointSmoother(description), JointSmoother(description)
+    for _ in range(10):
+        on_time.update(target)
+        late.update(target)
+    for _ in range(3):
+        a = on_time.update(target)
+    b = late.update(target, dt=3.0 / 120.0)
+    np.testing.assert_allclose(b.position, a.position, atol=1e-9)
+    np.testing.assert_allclose(b.velocity, a.velocity, atol=1e-9)
+    for _ in range(5):  # and it goes on at the normal period afterwards
+        a, b = on_time.update(target), late.update(target)
+    np.testing.assert_allclose(b.position, a.position, atol=1e-9)
+
+
+def test_an_absurd_time_step_is_bounded(description: RobotDescription) -> None:
+    target = np.clip(np.array(description.rest) + 0.4, description.lower, description.upper)
+    twelve_periods = JointSmoother(description).update(target, dt=12.0 / 120.0)
+    one_period = JointSmoother(description).update(target)
+    np.testing.assert_allclose(JointSmoother(description).update(target, dt=1e6).position, twelve_periods.position)  # capped
+    for dt in (float("nan"), float("inf")):  # not a time: the configured period
+        np.testing.assert_allclose(JointSmoother(description).update(target, dt=dt).position, one_period.position)
+    assert np.all(np.abs(twelve_periods.velocity) <= description.velocity + 1e-9)
