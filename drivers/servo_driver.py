@@ -323,9 +323,15 @@ class ServoDevice:
             f.submit(q, v, now if effective_ns is None else effective_ns, now)
 
     def hold(self, groups: Sequence[str]) -> None:
-        """Brake: the goals decelerate to rest within the acceleration limits (all servos: one bus, one follower)."""
+        """Brake: the held groups' goals become the last present positions read (where the servos are, not where
+        their goals had got to: a stalled servo is not driven on); the servos stop by their own profile."""
         with self._lock:
-            self._follower.brake()
+            if not self._have_present:
+                return
+            idx = [i for g in groups for i in self._group_servos[g]]
+            self._follower.hold_at(idx, [self.config.to_rad(self.servos[i], int(self._present[i])) for i in idx])
+            if set(groups) >= set(self.groups):
+                self._follower.brake()
 
     def step(self) -> None:
         """Write the follower's goal positions (the node calls this at its rate)."""

@@ -274,6 +274,21 @@ class CommandFollower:
         self._braking = True
         self._ref_local_ns = None
 
+    def hold_at(self, indices: ArrayLike, position: ArrayLike) -> None:
+        """Hold these joints at a measured position, at rest (a stalled joint is not driven on toward where the
+        output had got to); the others go on. The next command for them moves them from there, within the limits."""
+        idx = np.asarray(indices, dtype=np.intp)
+        q = np.clip(np.asarray(position, dtype=np.float64), self.limiter.lower[idx], self.limiter.upper[idx])
+        lim = self.limiter
+        lim.position[idx], lim.velocity[idx], lim.acceleration[idx] = q, 0.0, 0.0
+        self._ref_position[idx] = q
+        for arr in (self._cmd_velocity, self._ref_velocity, self._ref_acceleration):
+            arr[idx] = 0.0
+        if self._prev is not None:  # no motion across the hold: the next command's finite difference starts here
+            self._prev[0][idx] = q
+            self._prev = (self._prev[0], None, self._prev[2])
+        self._v_mid = None
+
     @property
     def acceleration(self) -> FloatArray:
         """The output's acceleration over the last step (a copy)."""
