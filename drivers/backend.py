@@ -118,6 +118,7 @@ class ZenohBackend:
         self._vel = np.zeros(n)
         self._heard_ns = np.zeros(n, dtype=np.int64)  # monotonic receive time per joint, 0: never
         self._state: JointState | None = None
+        self._peak_speed = np.zeros(n)  # highest |velocity| in the states received since reset_peak_speed()
         self._name_maps: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray]] = {}
         self._alive: dict[str, bool] = {d: False for d in config.drivers}
         self._seq = 0
@@ -239,6 +240,13 @@ class ZenohBackend:
         for group, idx in self._groups.items():
             payload = encode_command(group, command.position[idx], command.velocity[idx] if ff else None)
             self._publishers[group].put(payload, attachment=attachment)
+
+    def peak_speed(self) -> np.ndarray:
+        """The highest |velocity| of every joint [rad/s] in the joint states received since :meth:`reset_peak_speed` (a copy)."""
+        return self._peak_speed.copy()
+
+    def reset_peak_speed(self) -> None:
+        self._peak_speed = np.zeros(self.description.n_joints)
 
     @property
     def last_seq(self) -> int:
@@ -397,6 +405,7 @@ class ZenohBackend:
             pos.setflags(write=False)
             vel.setflags(write=False)
             self._state = JointState(stamp_ns=self.clock.from_wire(msg.stamp_ns), position=pos, velocity=vel)
+            self._peak_speed = np.maximum(self._peak_speed, np.abs(vel))
         att = sample_attachment(sample)
         if att is not None and att.ack is not None and att.ack > self.state_ack:
             with self._ack_cond:

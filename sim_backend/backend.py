@@ -161,6 +161,7 @@ class SimBackend:
         self._expression = Expression()
         self._applied_expression: Expression | None = None
         self._state: JointState | None = None
+        self._peak_speed = np.zeros(description.n_joints)  # highest |joint velocity| seen since the last reset_peak_speed()
         self._mouse_world: tuple[FloatArray, FloatArray] | None = None
         with self._lock:
             self._apply_pending(0)
@@ -309,6 +310,13 @@ class SimBackend:
         zeros.setflags(write=False)
         with self._swap:
             self._last_command = JointCommand(stamp_ns=self._now_ns(), position=held, velocity=zeros)
+
+    def peak_speed(self) -> FloatArray:
+        """The highest measured |velocity| of every joint [rad/s], at every physics chunk, since :meth:`reset_peak_speed` (a copy)."""
+        return self._peak_speed.copy()
+
+    def reset_peak_speed(self) -> None:
+        self._peak_speed = np.zeros(self.description.n_joints)
 
     def command_counters(self) -> FollowerCounters:
         """What the command follower accepted, dropped as stale, saw late and had to limit (a copy)."""
@@ -514,6 +522,7 @@ class SimBackend:
         q.setflags(write=False)
         v.setflags(write=False)
         self._state = JointState(stamp_ns=self._anchor_ns + self._steps * self._dt_ns, position=q, velocity=v)
+        self._peak_speed = np.maximum(self._peak_speed, np.abs(v))
 
     def _physics_loop(self) -> None:
         chunk = self.config.chunk_steps

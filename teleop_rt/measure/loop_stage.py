@@ -105,6 +105,8 @@ class LoopBenchConfig:
     # (upstream, downstream) teleop_rt.netem.LinkImpairment: the operator's WebSocket goes through
     # a loopback netem proxy (a degraded Wi-Fi); None: straight to the link
     netem: tuple[Any, Any] | None = None
+    # [s] each machine-floor probe (teleop_rt.measure.floor) before the phases; None: min(2 s, duration_s); 0: none
+    floor_s: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and MIN_DURATION_S <= self.duration_s <= MAX_DURATION_S):
@@ -293,12 +295,30 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
         RuntimeError: the operator never got through, or the loop died.
     """
     cfg = config or LoopBenchConfig()
+    from teleop_rt.measure.floor import measure_floor
+
+    floor_s = min(2.0, cfg.duration_s) if cfg.floor_s is None else cfg.floor_s
+    floor = measure_floor(floor_s) if floor_s > 0 else None  # before anything of ours runs
     if cfg.backend == "zenoh":
         from teleop_rt.measure.standin import standin_process
 
         with standin_process(cfg.seed, cfg.robot, render=cfg.render) as (_, backend):
-            return _run_phases(cfg, progress, backend)
-    return _run_phases(cfg, progress, None)
+            result = _run_phases(cfg, progress, backend)
+    else:
+        result = _run_phases(cfg, progress, None)
+    if floor is not None:
+        add_floor(result.report, floor)
+    return result
+
+
+def add_floor(report: StageReport, floor: Any) -> None:
+    """Put the machine floor (a :class:`teleop_rt.measure.floor.MachineFloor`) beside the loop's figures, with the ratios."""
+    report.baselines.update(floor.figures())
+    report.notes.append(floor.note())
+    f, b = report.figures, report.baselines
+    if "wake_error" in f and b["floor_sleep_wake_error"].p99 > 0:
+        ratio = report.add_ratio("wake_error", "floor_sleep_wake_error", "p99")
+        report.notes.append(f"wake-up error p99 / the bare sleep loop's: {ratio:.2f} (goal <= 1.5: {'holds' if ratio <= 1.5 else 'missed'})")
 
 
 def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBackend | None) -> LoopBenchResult:
@@ -336,6 +356,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
     phase_name = ["ours"]
     phase_t0 = [time.monotonic()]
     scheduling: list[str] = []
+    peaks: dict[str, NDArray[np.float64] | None] = {}
     stop = threading.Event()  # set when the caller is interrupted: both phases end at once
     worker: threading.Thread | None = None
     proxy: Any = None
@@ -364,8 +385,10 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
         def phases() -> None:
             try:
                 recorder.begin()
+                _reset_peak_speed(runtime.backend)
                 t0 = phase_t0[0] = time.monotonic()
                 loop.run(duration_s=cfg.duration_s, stop=stop)  # ours: LoopTimer pacing, as Runtime's loop thread runs it
+                peaks["ours"] = _peak_speed(runtime.backend)
                 wake = loop.timer.stats()
                 results["ours"] = PhaseResult(
                     name="ours",
@@ -382,6 +405,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
                 phase_name[0] = "naive"
                 loop.times = StageTimes(history)  # the naive phase's stage times, apart from ours
                 recorder.begin()
+                _reset_peak_speed(runtime.backend)
                 period_s = period_ns / 1e9
                 overshoot: list[int] = []
                 t0 = phase_t0[0] = time.monotonic()
@@ -391,6 +415,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
                     before = time.monotonic_ns()
                     time.sleep(period_s)
                     overshoot.append(time.monotonic_ns() - before - period_ns)
+                peaks["naive"] = _peak_speed(runtime.backend)
                 runtime.backend.brake()
                 results["naive"] = PhaseResult(
                     name="naive",
@@ -444,7 +469,35 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
         runtime.stop()  # no loop thread to join: stops the link, then the backend (which brakes)
 
     report = _build_report(results["ours"], results["naive"], cfg, counts, scheduling[0] if scheduling else "unknown")
+    add_peak_speeds(report, runtime.description, peaks.get("ours"), peaks.get("naive"))
     return LoopBenchResult(report=report, ours=results["ours"], naive=results["naive"], config=cfg)
+
+
+def _reset_peak_speed(backend: RobotBackend) -> None:
+    reset = getattr(backend, "reset_peak_speed", None)  # the stand-in and the Zenoh backend keep it; other backends do not
+    if reset is not None:
+        reset()
+
+
+def _peak_speed(backend: RobotBackend) -> NDArray[np.float64] | None:
+    peak = getattr(backend, "peak_speed", None)
+    return None if peak is None else np.asarray(peak(), dtype=np.float64)
+
+
+def add_peak_speeds(report: StageReport, description: Any, ours: NDArray[np.float64] | None, naive: NDArray[np.float64] | None) -> None:
+    """The highest joint speed measured at the robot, as a multiple of that joint's limit (budget: <= 1)."""
+    if ours is None:
+        return
+    ratio = ours / description.velocity
+    report.figures["peak_joint_speed"] = Figure.of([float(ratio.max())], "x limit")
+    report.add_budget("peak_joint_speed", "max", 1.0)
+    worst = int(np.argmax(ratio))
+    text = f"peak joint speed measured at the robot: {description.joint_names[worst]} {ours[worst]:.3f} rad/s = {ratio[worst]:.3f} x its limit"
+    if naive is not None:
+        n_ratio = naive / description.velocity
+        report.baselines["naive_peak_joint_speed"] = Figure.of([float(n_ratio.max())], "x limit")
+        text += f"; naive loop: {description.joint_names[int(np.argmax(n_ratio))]} {n_ratio.max():.3f} x"
+    report.notes.append(text)
 
 
 def _scheduling_of_this_thread() -> str:
