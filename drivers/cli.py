@@ -420,6 +420,9 @@ def add_measure_command(measure_stages: Any) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m drivers <driver> ...``."""
+    from drivers.testing import exit_with_parent
+
+    exit_with_parent()  # started by a runtime or a benchmark: never outlive it
     parser = argparse.ArgumentParser(prog="python -m drivers", description="teleop-rt driver processes (Zenoh).")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     sub = parser.add_subparsers(dest="driver", required=True)

@@ -32,27 +32,55 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-class DriverProcess:
-    """``python -m drivers <args>`` as a child process; :meth:`start` waits for its ``ready`` line.
+PARENT_ENV = "TELEOP_RT_PARENT_PID"  # set for every child a DriverProcess starts
 
-    Use as a context manager (or call :meth:`kill` in ``finally``): the child never outlives the test.
+
+def exit_with_parent() -> None:
+    """Called first thing by a child's main: SIGTERM when the parent process dies (Linux PR_SET_PDEATHSIG), so no
+    child outlives a killed runtime. Done after exec, in the child (a preexec hook is unsafe in a threaded parent);
+    a parent that died before this line is caught by comparing the parent pid."""
+    expected = os.environ.get(PARENT_ENV)
+    if not expected:
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the parent's finally still stops it
+        return
+    if str(os.getppid()) != expected:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+class DriverProcess:
+    """``python -m drivers <args>`` (or another ``module``) as a child process; :meth:`start` waits for its ``ready`` line.
+
+    Use as a context manager (or call :meth:`kill` in ``finally``): the child never outlives the test. It also gets
+    SIGTERM if this process dies without a chance to stop it (its main calls :func:`exit_with_parent`).
     """
 
-    def __init__(self, args: Sequence[str], ready_timeout_s: float = 30.0) -> None:
+    def __init__(
+        self, args: Sequence[str], ready_timeout_s: float = 30.0, module: str = "drivers", env: dict[str, str] | None = None, stdin: bool = False
+    ) -> None:
         self.args = list(args)
         self.ready_timeout_s = ready_timeout_s
+        self.module = module
+        self.env = env or {}
+        self.stdin = stdin  # keep a pipe to the child's stdin (``send_line``)
         self.proc: subprocess.Popen[str] | None = None
         self.output: list[str] = []
         self._lines: queue.Queue[str | None] = queue.Queue()
 
     def start(self) -> DriverProcess:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{PARENT_ENV: str(os.getpid())}, **self.env)
         self.output = []
         self._lines = queue.Queue()
+        prefix = ["--log-level", "WARNING"] if self.module == "drivers" else []
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "drivers", "--log-level", "WARNING", *self.args],
+            [sys.executable, "-m", self.module, *prefix, *self.args],
             cwd=REPO_ROOT,
             env=env,
+            stdin=subprocess.PIPE if self.stdin else subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,
@@ -80,6 +108,17 @@ class DriverProcess:
     @property
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
+
+    def send_line(self, line: str) -> bool:
+        """Write one line to the child's stdin (``stdin=True``); False if it is gone."""
+        if self.proc is None or self.proc.stdin is None:
+            return False
+        try:
+            self.proc.stdin.write(line.rstrip("\n") + "\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, ValueError, OSError):
+            return False
+        return True
 
     def sigkill(self) -> None:
         """Kill without any chance to clean up (what a crash looks like)."""

@@ -194,6 +194,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             seed=args.seed,
             runtime=runtime,  # type: ignore[arg-type]
             autonomous=args.autonomous,
+            layout=args.layout,
         )
     )
     print("\n".join(summary.lines()))
@@ -274,6 +275,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
     demo.add_argument("--autonomous", action="store_true", help="the policy drives the robot (use --mood; the built-in operator becomes a passive app)")
     demo.add_argument("--checkpoint", type=Path, default=None, help="with --autonomous: policy checkpoint (default: the bundled one)")
+    demo.add_argument(
+        "--layout", choices=["processes", "threads"], default="processes",
+        help="processes (default): the stand-in, the MP4 composer and the built-in operator each in a process of their own; "
+        "threads: everything in this process (the in-process stand-in)",
+    )
     demo.set_defaults(func=_cmd_demo)
 
     auto = sub.add_parser("autonomous", help="the flow-matching policy drives the robot; the authors' app shows it (legacy link)")

@@ -222,7 +222,7 @@ class PolicySource:
         self._requested = -1  # highest step index handed to the worker
         self._current: _Step | None = None
         self._previous: _Step | None = None
-        self._engage = True  # the first step engages
+        self._engage = True  # the first steps ask to engage, until the loop has (anchor)
         self._stale = False
         self._fresh_since_ns: int | None = None
         self._last_link_sample: object = None
@@ -387,8 +387,7 @@ class PolicySource:
 
     def _engagement(self, now_ns: int, sample_ns: int) -> bool:
         """True on the first step, and after a stale spell once steps were on time for ``reengage_after_s``."""
-        if self._engage:
-            self._engage = False
+        if self._engage:  # asked on every step until the loop engages (anchor()): a robot still starting up (a fault) does not lose it
             return True
         if now_ns - sample_ns > int(self.config.stale_after_s * 1e9):
             self._stale, self._fresh_since_ns = True, None
@@ -403,8 +402,9 @@ class PolicySource:
         return False
 
     def anchor(self, hands: dict[str, Pose]) -> None:
-        """The policy's targets are absolute: nothing to re-anchor (recorded for inspection)."""
+        """The loop engaged. The policy's targets are absolute: nothing to re-anchor (recorded for inspection)."""
         self.anchored = hands
+        self._engage = False
 
     @property
     def latest_targets(self) -> BodyTargets | None:

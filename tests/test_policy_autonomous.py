@@ -107,8 +107,10 @@ def targets_of(description: RobotDescription, backend: SimBackend, policy: Chunk
             source.set_mood(switch[1])
         update = source.poll(START_NS + k * 100_000_000)
         assert update.targets is not None and update.sample_ns == START_NS + k * 100_000_000
-        assert update.engage_requested == (k == 0)
+        assert update.engage_requested  # asked on every step until a loop engages (anchor), so a fault at start-up does not lose it
         out.append(update.targets)
+    source.anchor({})
+    assert not source.poll(START_NS + steps * 100_000_000).engage_requested
     return out
 
 

@@ -13,7 +13,7 @@ import secrets
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -39,6 +39,10 @@ class DemoConfig:
     video_fps: float = 30.0
     seed: int = 0
     autonomous: bool = False  # the policy drives (runtime.autonomous); the built-in operator is a passive legacy app
+    # "processes": the stand-in (physics, rendering), the MP4 composer and the built-in operator each run in a process
+    # of their own, so the control loop's process holds the loop, the link and the video stream only.
+    # "threads": all in this process (the in-process stand-in; tests and comparisons).
+    layout: Literal["processes", "threads"] = "processes"
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
 
@@ -63,8 +67,19 @@ class DemoSummary:
 
 def run_demo(config: DemoConfig) -> DemoSummary:
     """Run the demo end to end and write its outputs."""
-    import cv2
+    if config.layout == "threads" or config.runtime.backend != "sim":  # threads, or drivers already running (--backend zenoh)
+        return _run(config, backend=None)
+    from teleop_rt.measure.standin import standin_process
 
+    cameras = ("head", "overview") if config.video else ("head",)
+    with standin_process(config.seed, config.runtime.robot, cameras=cameras) as (_, backend):
+        return _run(config, backend=backend)
+
+
+def _run(config: DemoConfig, backend: Any) -> DemoSummary:
+    """The demo on ``backend`` (None: the one the runtime config names). On a Zenoh backend (a stand-in process, or
+    drivers already running) the operator and the composer run as processes too, the composer on the backend's
+    first endpoint."""
     out_dir = Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     token = secrets.token_urlsafe(16)
@@ -72,27 +87,31 @@ def run_demo(config: DemoConfig) -> DemoSummary:
     link = replace(config.runtime.link, port=0, token=token, allow_legacy=config.protocol == "legacy" or config.autonomous)
     runtime_cfg = replace(config.runtime, link=link, stream_cameras=cameras, sim_seed=config.seed, autonomous=config.autonomous or config.runtime.autonomous)
     video_path = out_dir / "demo.mp4" if config.video else None
-    writer = None
     head_errors: list[float] = []
-    frames_written = 0
-    with Runtime(runtime_cfg) as runtime:
-        hook = None
-        if runtime_cfg.dataset is not None and config.protocol == "v1":
-            # Record one episode: the operator holds the right trigger from 1 s until 1 s before the end.
-            def hook(t: float, state: OperatorState) -> OperatorState:
-                pressed = 1.0 <= t <= config.duration_s - 1.0
-                return replace(state, trigger=(0.0, 1.0 if pressed else 0.0))
+    with Runtime(runtime_cfg, backend=backend) as runtime:
+        from drivers.backend import ZenohBackend
 
-        client: OperatorClient | _PassiveApp
+        separate = isinstance(runtime.backend, ZenohBackend)  # the robot is another process: so are operator and composer
+        if separate:
+            from teleop_rt.measure.standin import wait_alive
+
+            wait_alive(runtime.backend, 30.0)  # the operator's first samples engage: the robot must be there
+        url = f"ws://127.0.0.1:{runtime.link.port}"
+        record = runtime_cfg.dataset is not None and config.protocol == "v1"
+        client: _Operator
         if runtime.policy is not None:  # autonomous: an app that only watches the robot frames coming back
-            client = _PassiveApp(f"ws://127.0.0.1:{runtime.link.port}")
+            client = _PassiveApp(url)
+        elif separate:
+            client = _OperatorChild(url, config, token, record)
         else:
-            client = OperatorClient(
-                OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", protocol=config.protocol, token=token, rate_hz=config.operator_rate_hz),
-                hook=hook,
-            )
+            client = _OperatorThread(url, config, token, record)
+        composer: _Composer | None = None
+        if video_path is not None:
+            composer = _ComposerChild(runtime.backend.config.connect[0], video_path, config) if separate else _ComposerThread(runtime, video_path)
         fk = ForwardKinematics(runtime.description)
         head_frame = runtime.description.frames.head
+        if composer is not None:
+            composer.start()
         client.start()
         try:
             t0 = time.monotonic()
@@ -100,22 +119,16 @@ def run_demo(config: DemoConfig) -> DemoSummary:
             k = 0
             while (now := time.monotonic()) - t0 < config.duration_s:
                 head_errors.extend(_head_error(runtime, fk, head_frame))
-                if config.video:
-                    frame = _compose(runtime, now - t0)
-                    if frame is not None:
-                        if writer is None:
-                            h, w = frame.shape[:2]
-                            writer = cv2.VideoWriter(str(video_path), cv2.VideoWriter_fourcc(*"mp4v"), config.video_fps, (w, h))
-                        writer.write(frame)
-                        frames_written += 1
+                if composer is not None:
+                    decision = runtime.loop.last_decision
+                    composer.frame(now - t0, decision.mode.value if decision else "starting")
                 k += 1
                 delay = t0 + k * period - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
         finally:
             client.stop()
-            if writer is not None:
-                writer.release()
+            frames_written = composer.stop() if composer is not None else 0
         loop = runtime.loop
         wake = loop.timer.stats()
         link_stats = runtime.link.stats()
@@ -125,21 +138,27 @@ def run_demo(config: DemoConfig) -> DemoSummary:
         }
         if head_errors:
             figures["head_tracking_error_deg"] = Figure.of(np.degrees(head_errors), "deg")
+        peak = getattr(runtime.backend, "peak_speed", None)
         counts: dict[str, object] = {
+            "layout": config.layout,
             "ticks": wake.ticks,
             "achieved_rate_hz": round(wake.achieved_rate_hz, 2),
             "overruns": wake.overruns,
+            "overrun_percent": round(100.0 * wake.overruns / max(1, wake.ticks), 3),
             "engagements": loop.counters.engagements,
             "holds": loop.supervisor.holds,
             "ik_failures": loop.counters.ik_failures,
+            "peak_joint_speed": None if peak is None else _peak_text(peak(), runtime.description),
             "samples_sent": client.sent,
             "samples_accepted": link_stats.accepted,
             "rejected": dict(link_stats.rejected),
-            "statuses_received": len(client.statuses()),
+            "statuses_received": client.statuses_received,
             "stream_frames_received": client.received_binary,  # compensated head-camera frames on the link
             "video_frames": frames_written,
             "operator_error": client.error,
         }
+        if composer is not None and composer.error:
+            counts["composer_error"] = composer.error
         if runtime.recorder is not None:
             counts["recording"] = runtime.recorder.status()
         if runtime.policy is not None:
@@ -156,6 +175,177 @@ def run_demo(config: DemoConfig) -> DemoSummary:
     return DemoSummary(figures=figures, counts=counts, video_path=video_path if frames_written else None, summary_path=summary_path)
 
 
+# -- the built-in operator, in this process or its own ---------------------------------------------------------
+
+
+class _Operator(Protocol):
+    sent: int
+    received_binary: int
+    error: str | None
+
+    @property
+    def statuses_received(self) -> int: ...
+
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+
+class _OperatorThread:
+    """The built-in operator on a thread of this process (``layout="threads"``)."""
+
+    def __init__(self, url: str, config: DemoConfig, token: str, record: bool) -> None:
+        from teleop_rt.demo.operator_process import HoldTrigger
+
+        self._client = OperatorClient(
+            OperatorClientConfig(url=url, protocol=config.protocol, token=token, rate_hz=config.operator_rate_hz),
+            hook=HoldTrigger(config.duration_s) if record else None,
+        )
+
+    sent = property(lambda self: self._client.sent)
+    received_binary = property(lambda self: self._client.received_binary)
+    error = property(lambda self: self._client.error)
+    statuses_received = property(lambda self: len(self._client.statuses()))
+
+    def start(self) -> None:
+        self._client.start()
+
+    def stop(self) -> None:
+        self._client.stop()
+
+
+class _OperatorChild:
+    """The built-in operator as ``python -m teleop_rt.demo.operator_process`` (a headset is another machine too)."""
+
+    def __init__(self, url: str, config: DemoConfig, token: str, record: bool) -> None:
+        from drivers.testing import DriverProcess
+
+        args = ["--url", url, "--protocol", config.protocol, "--rate", f"{config.operator_rate_hz:g}", "--duration", f"{config.duration_s + 30:g}"]
+        self._proc = DriverProcess(args + (["--record"] if record else []), module="teleop_rt.demo.operator_process", env={"TELEOP_RT_TOKEN": token}, stdin=True)
+        self.sent = self.received_binary = self.statuses_received = 0
+        self.error: str | None = None
+        self._duration_s = config.duration_s
+
+    def start(self) -> None:
+        self._proc.start()
+
+    def stop(self) -> None:
+        result = _stop_child(self._proc)
+        if result is None:
+            self.error = "the operator process ended without a summary: " + "".join(self._proc.output[-5:]).strip()
+            return
+        self.sent, self.received_binary, self.statuses_received = int(result["sent"]), int(result["received_binary"]), int(result["statuses"])
+        self.error = result.get("error")  # type: ignore[assignment]
+
+
+# -- the MP4 composer, in this process or its own ------------------------------------------------------------------
+
+
+class _Composer(Protocol):
+    error: str | None
+
+    def start(self) -> None: ...
+
+    def frame(self, t_s: float, mode: str) -> None: ...
+
+    def stop(self) -> int: ...
+
+
+class _ComposerThread:
+    """Composes in the demo's own loop (``layout="threads"``): both cameras from the in-process stand-in."""
+
+    def __init__(self, runtime: Runtime, path: Path) -> None:
+        self._runtime, self._path = runtime, path
+        self._writer: Any = None
+        self.frames = 0
+        self.error: str | None = None
+
+    def start(self) -> None:
+        pass
+
+    def frame(self, t_s: float, mode: str) -> None:
+        import cv2
+
+        from teleop_rt.demo.composer import compose
+
+        head = self._runtime.backend.latest_frame("head")
+        outside = self._runtime.backend.latest_frame("overview")
+        if head is None or outside is None:
+            return
+        image = compose(np.asarray(head.image), np.asarray(outside.image), t_s, mode)
+        if self._writer is None:
+            h, w = image.shape[:2]
+            self._writer = cv2.VideoWriter(str(self._path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (w, h))
+        self._writer.write(image)
+        self.frames += 1
+
+    def stop(self) -> int:
+        if self._writer is not None:
+            self._writer.release()
+        return self.frames
+
+
+class _ComposerChild:
+    """``python -m teleop_rt.demo.composer`` on the stand-in's camera keys; the loop's mode is forwarded on change."""
+
+    def __init__(self, endpoint: str, path: Path, config: DemoConfig) -> None:
+        from drivers.testing import DriverProcess
+
+        args = ["--connect", endpoint, "--out", str(path), "--fps", f"{config.video_fps:g}", "--duration", f"{config.duration_s + 30:g}"]
+        self._proc = DriverProcess(args, module="teleop_rt.demo.composer", stdin=True)
+        self._mode: str | None = None
+        self.error: str | None = None
+
+    def start(self) -> None:
+        self._proc.start()
+
+    def frame(self, t_s: float, mode: str) -> None:
+        if mode != self._mode and self._proc.send_line(f"mode {mode}"):
+            self._mode = mode
+
+    def stop(self) -> int:
+        result = _stop_child(self._proc)
+        if result is None:
+            self.error = "the composer ended without a summary: " + "".join(self._proc.output[-5:]).strip()
+            return 0
+        self.error = result.get("error")  # type: ignore[assignment]
+        return int(result["frames"])  # type: ignore[call-overload]
+
+
+def _stop_child(proc: Any, timeout_s: float = 20.0) -> dict[str, object] | None:
+    """Close the child's stdin (it finishes and prints its JSON summary), wait for it, return the summary."""
+    import subprocess
+
+    if proc.proc is not None and proc.proc.stdin is not None:
+        try:
+            proc.proc.stdin.close()
+        except OSError:
+            pass
+    try:
+        if proc.proc is not None:
+            proc.proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+    deadline = time.monotonic() + 2.0  # the pump thread may still be reading its last lines
+    while time.monotonic() < deadline:
+        for line in reversed(proc.output):
+            if line.startswith("{"):
+                try:
+                    parsed: dict[str, object] = json.loads(line)
+                    return parsed
+                except ValueError:
+                    return None
+        time.sleep(0.02)
+    return None
+
+
+def _peak_text(peak: np.ndarray, description: Any) -> str:
+    """The fastest joint measured at the robot, against its velocity limit."""
+    ratio = peak / description.velocity
+    i = int(np.argmax(ratio))
+    return f"{description.joint_names[i]} {peak[i]:.3f} rad/s = {ratio[i]:.3f} x its limit"
+
+
 def _head_error(runtime: Runtime, fk: ForwardKinematics, head_frame: str) -> list[float]:
     """Angle [rad] between the operator's (retargeted) head target and the robot's measured head."""
     targets = runtime.source.latest_targets
@@ -164,27 +354,6 @@ def _head_error(runtime: Runtime, fk: ForwardKinematics, head_frame: str) -> lis
         return []
     R = fk.frame_transform(state.position, head_frame)[:3, :3]
     return [quaternion_angle(matrix_to_quaternion(R), targets.head_orientation)]
-
-
-def _compose(runtime: Runtime, t_s: float) -> np.ndarray | None:
-    """Head camera beside the outside view, BGR, with the loop's mode written on it."""
-    import cv2
-
-    head = runtime.backend.latest_frame("head")
-    outside = runtime.backend.latest_frame("overview")
-    if head is None or outside is None:
-        return None
-    left = cv2.cvtColor(np.asarray(head.image), cv2.COLOR_RGB2BGR)
-    right = cv2.cvtColor(np.asarray(outside.image), cv2.COLOR_RGB2BGR)
-    if right.shape != left.shape:
-        right = cv2.resize(right, (left.shape[1], left.shape[0]))
-    frame = np.hstack([left, right])
-    decision = runtime.loop.last_decision
-    mode = decision.mode.value if decision else "starting"
-    cv2.putText(frame, f"t={t_s:5.1f}s  {mode}", (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
-    cv2.putText(frame, "head camera", (10, left.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
-    cv2.putText(frame, "outside view", (left.shape[1] + 10, left.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
-    return frame
 
 
 class _PassiveApp:
@@ -208,8 +377,7 @@ class _PassiveApp:
         self._stop.set()
         self._thread.join(3.0)
 
-    def statuses(self) -> list[dict[str, object]]:
-        return []
+    statuses_received = 0  # the authors' app shows no status
 
     def _run(self) -> None:
         from websockets.sync.client import connect

@@ -20,9 +20,17 @@ PortProxy = Callable[[int], ContextManager[int]]
 
 @contextmanager
 def standin_process(
-    seed: int = 0, robot: Path | None = None, render: bool = True, camera_fps: float = 30.0, proxy: PortProxy | None = None
+    seed: int = 0,
+    robot: Path | None = None,
+    render: bool = True,
+    camera_fps: float = 30.0,
+    proxy: PortProxy | None = None,
+    cameras: tuple[str, ...] = ("head",),
 ) -> Iterator[tuple[Any, RobotBackend]]:
     """Start ``python -m drivers sim`` on a free loopback port and yield (the process, a ZenohBackend for it, not connected).
+
+    ``cameras``: what the stand-in renders and streams when ``render`` (the demo adds ``overview``); the backend's
+    ``config.connect[0]`` is the endpoint other processes (the demo's composer) connect to.
 
     Stops the process (SIGTERM, then SIGKILL) on exit.
 
@@ -35,7 +43,7 @@ def standin_process(
 
     port = free_port()
     args = ["sim", "--listen", f"tcp/127.0.0.1:{port}", "--seed", str(seed)]
-    args += ["--cameras", "head", "--camera-fps", f"{camera_fps:g}"] if render else ["--cameras", "none"]
+    args += ["--cameras", ",".join(cameras), "--camera-fps", f"{camera_fps:g}"] if render else ["--cameras", "none"]
     if robot is not None:
         args += ["--robot", str(robot)]
     driver = DriverProcess(args).start()
