@@ -36,9 +36,10 @@ acceleration limits (98 % of them: the servo tracking it overshoots a
 little; the runtime's smoother plans at 95 %). So however commands arrive (bunched after a stall, late,
 duplicated, reordered), the stand-in never moves faster than its limits;
 what it had to limit or drop is counted (:meth:`SimBackend.command_counters`).
-Velocity and acceleration feed-forward enter as ``ctrl = q_ref + lead_time
-* v_ref + a_ref / w^2`` (see :mod:`sim_backend.scene`), which makes the
-position servo apply ``kp (q_ref - q) + kv (v_ref - qdot) + I_max a_ref``.
+Velocity feed-forward enters as ``ctrl = q_ref + lead_time * v_ref`` (see
+:mod:`sim_backend.scene`), which makes the position servo apply ``kp (q_ref
+- q) + kv (v_ref - qdot)``; the reference's acceleration is applied as the
+computed torque ``M(q) a_ref``, so the joints do not throw each other.
 
 Threads share ``MjModel``/``MjData`` under one lock held for a physics
 chunk (< 0.1 ms) or a scene update (~0.1 ms), never for the GL work.
@@ -134,9 +135,9 @@ class SimBackend:
         ids = self.scene.ids
         self._qadr, self._dadr, self._act = ids.qpos_adr, ids.dof_adr, ids.actuator_ids
         self._lower, self._upper, self._vmax = description.lower, description.upper, description.velocity
-        gains = self.scene.gains
-        self._lead = gains.lead_time
-        self._accel_lead = gains.inertia_max / gains.kp  # [s^2] 1 / w^2: ctrl offset that makes kp (ctrl - q) = I a
+        self._lead = self.scene.gains.lead_time
+        self._accel_full = np.zeros(self._model.nv)  # reference accelerations at the robot's dofs, for M(q) a
+        self._torque_full = np.zeros(self._model.nv)
         self._dt_ns = scene_cfg.timestep_ns
         self._mouse = MouseTrajectory(scene_cfg.table_bounds(config.mouse.margin), z=self.scene.table_top_z, config=config.mouse)
         self._R_base_world = self.scene.T_world_base[:3, :3].T.copy()
@@ -495,8 +496,17 @@ class SimBackend:
             q_ref, v_ref = self._follower.step(end_ns, nsteps * self._dt_ns * 1e-9)
             a_ref = self._follower.acceleration if nsteps else np.zeros_like(v_ref)
             expression = self._expression
-        # Velocity and acceleration feed-forward (the reference's own): the servo tracks it without lag or overshoot.
-        self._data.ctrl[self._act] = np.clip(q_ref + self._lead * v_ref + self._accel_lead * a_ref, self._lower, self._upper)
+        # Velocity feed-forward through the position target, and the reference's acceleration as computed torque
+        # M(q) a_ref: the servo tracks the reference without lag, and one joint's acceleration does not throw
+        # another (the light wrists overshot their speed limit by 20 % when the big joints accelerated).
+        self._data.ctrl[self._act] = np.clip(q_ref + self._lead * v_ref, self._lower, self._upper)
+        self._accel_full[:] = 0.0
+        self._accel_full[self._dadr] = a_ref
+        mujoco.mj_mulM(self._model, self._data, self._torque_full, self._accel_full)
+        data = self._data
+        # + Coriolis and centrifugal forces (the bias less gravity, which gravcomp carries), from the last step.
+        coriolis = data.qfrc_bias[self._dadr] - data.qfrc_gravcomp[self._dadr] if self.scene.config.gravity_compensation else 0.0
+        data.qfrc_applied[self._dadr] = self._torque_full[self._dadr] + coriolis
         if expression is not self._applied_expression:
             m, eye_ids = self._model, self.scene.ids.eye_geom_ids
             layout = self.scene.config.eyes
