@@ -225,7 +225,7 @@ class ZenohBackend:
         v.setflags(write=False)
         self._seq += 1
         effective = command.effective_ns
-        outgoing = OutgoingCommand(self._seq, q, v, None if effective is None else self.clock.to_wire(int(effective)))
+        outgoing = OutgoingCommand(self._seq, q, v, None if effective is None else self.clock.to_wire(int(effective)), time.monotonic_ns())
         if self._outbox is not None and self.config.threaded_commands:
             self._outbox.offer(outgoing)  # the puts happen on the publisher's thread
         else:
@@ -240,6 +240,10 @@ class ZenohBackend:
         for group, idx in self._groups.items():
             payload = encode_command(group, command.position[idx], command.velocity[idx] if ff else None)
             self._publishers[group].put(payload, attachment=attachment)
+
+    def command_handoffs_ns(self) -> np.ndarray:
+        """For the last commands: from send_command handing each over to its last group put on the wire [ns] (a copy)."""
+        return np.array(self._outbox.handoff_ns if self._outbox is not None else [], dtype=np.int64)
 
     def peak_speed(self) -> np.ndarray:
         """The highest |velocity| of every joint [rad/s] in the joint states received since :meth:`reset_peak_speed` (a copy)."""

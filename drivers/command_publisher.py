@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
@@ -35,6 +36,7 @@ class OutgoingCommand:
     position: FloatArray
     velocity: FloatArray
     effective_wire_ns: int | None  # realtime clock; None: on arrival
+    handed_ns: int = 0  # monotonic time send_command handed it over (0: not recorded)
 
 
 PutCommand = Callable[[OutgoingCommand], None]
@@ -55,6 +57,7 @@ class CommandPublisher:
         self.put_errors = 0
         self.last_put_ns = 0  # monotonic time the last command was on the wire
         self.last_put_seq = 0
+        self.handoff_ns: deque[int] = deque(maxlen=1 << 16)  # handed over -> every group put, per command (benchmarks)
 
     def start(self) -> None:
         """Start the publishing thread (idempotent)."""
@@ -114,4 +117,6 @@ class CommandPublisher:
                 return
             self.last_put_ns = time.monotonic_ns()
             self.last_put_seq = command.seq
+            if command.handed_ns:
+                self.handoff_ns.append(self.last_put_ns - command.handed_ns)
 

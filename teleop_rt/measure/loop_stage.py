@@ -457,6 +457,8 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
         }
         if proxy is not None:
             counts["netem"] = proxy.summary()
+        handoffs_of = getattr(runtime.backend, "command_handoffs_ns", None)  # before the disconnect drops the publisher
+        handoffs = handoffs_of() if handoffs_of is not None else np.zeros(0, dtype=np.int64)
     finally:
         bar.done()
         stop.set()
@@ -470,6 +472,9 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
 
     report = _build_report(results["ours"], results["naive"], cfg, counts, scheduling[0] if scheduling else "unknown")
     add_peak_speeds(report, runtime.description, peaks.get("ours"), peaks.get("naive"))
+    if handoffs.size:  # Zenoh: send_command returns before the puts; this is the rest of the way
+        report.figures["command_handoff_to_wire"] = Figure.of(_us(handoffs), "us")
+        report.notes.append("command_handoff_to_wire: send_command's hand-over to the publisher thread -> its last group put (both phases)")
     return LoopBenchResult(report=report, ours=results["ours"], naive=results["naive"], config=cfg)
 
 
