@@ -85,12 +85,12 @@ class SimJointDevice:
             self.sim.brake()
             self._target, self._velocity = np.array(state.position), np.zeros(self.description.n_joints)
             return
+        # Brake the held groups within their limits (not a new command, which would also move the others on).
+        idx = np.concatenate([self._idx[g] for g in groups])
+        self.sim.brake_joints(idx)
         target, vel = self._target.copy(), self._velocity.copy()
-        for g in groups:
-            idx = self._idx[g]
-            target[idx], vel[idx] = state.position[idx], 0.0
+        target[idx], vel[idx] = state.position[idx], 0.0
         self._target, self._velocity = target, vel
-        self.sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=target, velocity=vel))
 
     def health(self) -> tuple[bool, str]:
         parts = self.sim.health()

@@ -257,6 +257,7 @@ class CommandFollower:
             self._v_mid = None
             return self._cmd_velocity.copy(), np.zeros_like(self._cmd_velocity)
         v_mid = (self._ref_position - p0) / gap  # the mean velocity over the gap: the velocity at its middle
+        v_mid[np.abs(v_mid) > self.limiter.vmax] = 0.0  # faster than the joint can go: a step to reach, not a motion to carry on
         self._v_mid = v_mid
         if v_mid0 is None:
             return v_mid, np.zeros_like(v_mid)
@@ -274,6 +275,24 @@ class CommandFollower:
         self._braking = True
         self._ref_local_ns = None
 
+    def brake_joints(self, indices: ArrayLike) -> None:
+        """Brake these joints within their acceleration limits and hold them where they stop; the others go on."""
+        idx = np.asarray(indices, dtype=np.intp)
+        lim = self.limiter
+        v = lim.velocity[idx]
+        stop = np.clip(lim.position[idx] + v * np.abs(v) / (2.0 * lim.amax[idx]), lim.lower[idx], lim.upper[idx])
+        self._freeze(idx, stop)
+
+    def _freeze(self, idx: NDArray[np.intp], position: FloatArray) -> None:
+        """The reference of these joints: ``position``, at rest, with no motion carried across."""
+        self._ref_position[idx] = position
+        for arr in (self._cmd_velocity, self._ref_velocity, self._ref_acceleration):
+            arr[idx] = 0.0
+        if self._prev is not None:
+            self._prev[0][idx] = position
+            self._prev = (self._prev[0], None, self._prev[2])
+        self._v_mid = None
+
     def hold_at(self, indices: ArrayLike, position: ArrayLike) -> None:
         """Hold these joints at a measured position, at rest (a stalled joint is not driven on toward where the
         output had got to); the others go on. The next command for them moves them from there, within the limits."""
@@ -281,13 +300,7 @@ class CommandFollower:
         q = np.clip(np.asarray(position, dtype=np.float64), self.limiter.lower[idx], self.limiter.upper[idx])
         lim = self.limiter
         lim.position[idx], lim.velocity[idx], lim.acceleration[idx] = q, 0.0, 0.0
-        self._ref_position[idx] = q
-        for arr in (self._cmd_velocity, self._ref_velocity, self._ref_acceleration):
-            arr[idx] = 0.0
-        if self._prev is not None:  # no motion across the hold: the next command's finite difference starts here
-            self._prev[0][idx] = q
-            self._prev = (self._prev[0], None, self._prev[2])
-        self._v_mid = None
+        self._freeze(idx, q)  # no motion across the hold: the next command's finite difference starts here
 
     @property
     def acceleration(self) -> FloatArray:

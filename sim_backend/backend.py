@@ -312,6 +312,11 @@ class SimBackend:
         with self._swap:
             self._last_command = JointCommand(stamp_ns=self._now_ns(), position=held, velocity=zeros)
 
+    def brake_joints(self, indices: object) -> None:
+        """Brake only these joints (canonical indices) within their acceleration limits and hold them; the others go on."""
+        with self._swap:
+            self._follower.brake_joints(np.asarray(indices, dtype=np.intp))
+
     def peak_speed(self) -> FloatArray:
         """The highest measured |velocity| of every joint [rad/s], at every physics chunk, since :meth:`reset_peak_speed` (a copy)."""
         return self._peak_speed.copy()

@@ -176,3 +176,25 @@ def test_the_robot_description_limits_are_usable() -> None:
     for k in range(1, 400):
         p, v = f.step(int(k * DT * 1e9), DT)
         assert np.all(np.abs(v) <= d.velocity) and d.within_limits(p)
+
+
+def test_braking_some_joints_stops_them_within_their_limits_while_the_others_go_on() -> None:
+    f = follower()
+    f.submit(np.array([1.3, 0.9]), np.zeros(2), 0, 0)
+    ps1, vs1 = run(f, 0, 0.4)
+    assert np.all(np.abs(vs1[-1]) > 0.1)
+    f.brake_joints([0])
+    ps2, vs2 = run(f, int(0.4e9), 2.5)
+    ps, vs = np.concatenate([ps1, ps2]), np.concatenate([vs1, vs2])
+    assert_within_limits(ps, vs)
+    assert abs(vs2[-1, 0]) < 1e-9 and ps2[-1, 0] < 1.3  # joint 0 stopped short of its target ...
+    np.testing.assert_allclose(ps2[-1, 1], 0.9, atol=1e-6)  # ... joint 1 went on to its own
+
+
+def test_a_jump_between_two_commands_is_not_taken_for_a_velocity_beyond_the_limits() -> None:
+    f = follower()
+    f.submit(np.zeros(2), np.zeros(2), 0, 0)
+    f.submit(np.array([1.0, 0.8]), np.zeros(2), PERIOD_NS, PERIOD_NS)  # 1 rad in one tick: 120 rad/s by its finite difference
+    _, ps, vs = simulate(f, [], 2.0)
+    assert_within_limits(ps, vs)
+    np.testing.assert_allclose(ps[-1], [1.0, 0.8], atol=1e-3)  # it settles on the command, after no overshoot to speak of
