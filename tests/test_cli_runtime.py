@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -31,6 +32,41 @@ def test_demo_writes_a_video_and_a_summary(tmp_path: Path) -> None:
     assert ok and frame.shape == (480, 1280, 3)
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == counts["video_frames"] > 30
     assert "video:" in proc.stdout and "tick_us" in proc.stdout
+    assert counts["layout"] == "processes" and "x its limit" in counts["peak_joint_speed"]
+
+
+def _children(pid: int) -> set[int]:
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
+    return {int(x) for x in out.split()}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}/stat").exists() and Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+
+
+def test_the_demo_runs_its_stand_in_composer_and_operator_as_children_that_never_outlive_it(tmp_path: Path) -> None:
+    demo = subprocess.Popen([sys.executable, "-m", "teleop_rt", "demo", "--duration", "60", "--out", str(tmp_path), "--no-realtime"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120  # a hang guard: the stand-in renders its first frames on a loaded machine too
+        children: set[int] = set()
+        while len(children) < 3 and time.monotonic() < deadline and demo.poll() is None:
+            time.sleep(0.2)
+            children = _children(demo.pid)
+        assert len(children) == 3, children  # the stand-in, the composer, the operator
+        demo.kill()  # no chance to clean up: the children must still go
+        demo.wait(10)
+        deadline = time.monotonic() + 30
+        while any(_alive(c) for c in children) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [c for c in children if _alive(c)]
+    finally:
+        if demo.poll() is None:
+            demo.kill()
 
 
 def test_serve_accepts_a_v1_headset_and_reports_status(tmp_path: Path) -> None:
