@@ -257,6 +257,9 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
     from teleop_rt.runtime import RuntimeConfig
 
     cfg = config or ChainBenchConfig()
+    from teleop_rt.measure.floor import measure_floor
+
+    floor = measure_floor(min(2.0, cfg.duration_s))  # the machine's own floor, before anything of ours runs
     token = secrets.token_urlsafe(16)
     runtime_cfg = RuntimeConfig(
         robot=cfg.robot,
@@ -277,7 +280,11 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
         elif cfg.backend == "zenoh":
             proxy = None if cfg.zenoh_netem is None else (lambda port: _proxy(cfg, port, cfg.zenoh_netem, proxies, "zenoh"))
             _, backend = stack.enter_context(standin_process(cfg.seed, cfg.robot, camera_fps=cfg.camera_fps, proxy=proxy))
-        return _run(cfg, runtime_cfg, backend, proxies, StatusLine(progress), token)
+        result = _run(cfg, runtime_cfg, backend, proxies, StatusLine(progress), token)
+    from teleop_rt.measure.floor import add_floor_to
+
+    add_floor_to(result.report, floor)
+    return result
 
 
 def _run(cfg: ChainBenchConfig, runtime_cfg: Any, backend: Any, proxies: list[tuple[Any, str]], bar: StatusLine, token: str) -> ChainResult:

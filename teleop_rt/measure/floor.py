@@ -124,3 +124,9 @@ def measure_floor(seconds: float = 2.0, gap_threshold_us: float = 50.0, rate_hz:
         sleep_overshoot_us=np.asarray(sleep["overshoot"], dtype=np.float64) / 1e3,
         scheduling=str(sleep["scheduling"]),
     )
+
+
+def add_floor_to(report: object, floor: MachineFloor) -> None:
+    """The floor's figures among a report's baselines (a :class:`~teleop_rt.measure.report.StageReport`), and its note."""
+    report.baselines.update(floor.figures())  # type: ignore[attr-defined]
+    report.notes.append(floor.note())  # type: ignore[attr-defined]

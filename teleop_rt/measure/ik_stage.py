@@ -38,6 +38,7 @@ class IKBenchConfig:
     seed: int = 0
     hand_amplitude: float = 0.12  # [m] per axis, around the rest hand pose
     rotation_amplitude: float = 0.35  # [rad]
+    floor_s: float = 1.0  # [s] each machine-floor probe after the solvers (teleop_rt.measure.floor); 0: none
 
 
 def synthetic_targets(description: RobotDescription, config: IKBenchConfig) -> list[BodyTargets]:
@@ -156,4 +157,8 @@ def run_ik_stage(description: RobotDescription, config: IKBenchConfig | None = N
     report.add_ratio("ik_no_self_collision", "dls_two_arms", "median")
     report.add_ratio("ik_self_collision_hand_error", "dls_two_arms_hand_error", "median")
     report.add_budget("ik_self_collision", "p99", IK_P99_BUDGET_US)
+    if cfg.floor_s > 0:  # what the machine itself did, beside the solver's tail
+        from teleop_rt.measure.floor import add_floor_to, measure_floor
+
+        add_floor_to(report, measure_floor(cfg.floor_s))
     return report

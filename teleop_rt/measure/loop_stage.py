@@ -313,8 +313,9 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
 
 def add_floor(report: StageReport, floor: Any) -> None:
     """Put the machine floor (a :class:`teleop_rt.measure.floor.MachineFloor`) beside the loop's figures, with the ratios."""
-    report.baselines.update(floor.figures())
-    report.notes.append(floor.note())
+    from teleop_rt.measure.floor import add_floor_to
+
+    add_floor_to(report, floor)
     f, b = report.figures, report.baselines
     if "wake_error" in f and b["floor_sleep_wake_error"].p99 > 0:
         ratio = report.add_ratio("wake_error", "floor_sleep_wake_error", "p99")
