@@ -203,7 +203,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
-    p.add_argument("--backend", choices=["sim", "zenoh"], default="sim", help="robot backend: the in-process stand-in, or drivers over Zenoh")
+    p.add_argument(
+        "--backend", choices=["sim", "standin", "zenoh"], default="sim",
+        help="robot backend: the in-process stand-in, the stand-in as a child process over Zenoh, or drivers over Zenoh",
+    )
     p.add_argument("--stale-ms", type=positive_float, default=100.0, help="hold the robot after this long without fresh input (default 100)")
     p.add_argument(
         "--realtime",

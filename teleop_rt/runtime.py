@@ -11,6 +11,7 @@ import logging
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from kinematics.description import RobotDescription, load_description
 from kinematics.robot_interface import RobotBackend
@@ -26,6 +27,9 @@ from teleop_rt.sources import TargetSource
 from teleop_rt.teleop_source import TeleopSource, TeleopSourceConfig
 from video import BackendFrameSource, OperatorHead, VideoConfig, VideoService, robot_flags_from_mode
 
+if TYPE_CHECKING:
+    from teleop_rt.standin import StandInProcess
+
 log = logging.getLogger(__name__)
 
 
@@ -34,7 +38,9 @@ class RuntimeConfig:
     """Everything ``teleop-rt serve`` needs."""
 
     robot: Path | None = None  # robot description TOML; None: the bundled robot
-    backend: str = "sim"  # "sim": the in-process MuJoCo stand-in; "zenoh": drivers over Zenoh (loopback peer by default)
+    # "sim": the in-process MuJoCo stand-in; "standin": the stand-in as a child process over Zenoh (started and stopped
+    # with the runtime); "zenoh": drivers over Zenoh (loopback peer by default)
+    backend: str = "sim"
     link: OperatorLinkConfig = field(default_factory=OperatorLinkConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     retarget: RetargetConfig = field(default_factory=RetargetConfig)
@@ -68,7 +74,7 @@ def build_backend(description: RobotDescription, config: RuntimeConfig) -> Robot
         from drivers.backend import ZenohBackend, ZenohBackendConfig
 
         return ZenohBackend(description, ZenohBackendConfig())
-    raise ValueError(f"unknown backend {config.backend!r}; available: sim, zenoh")
+    raise ValueError(f"unknown backend {config.backend!r}; available: sim, standin, zenoh")
 
 
 class Runtime:
@@ -84,6 +90,12 @@ class Runtime:
     def __init__(self, config: RuntimeConfig, backend: RobotBackend | None = None) -> None:
         self.config = config
         self.description = load_description(config.robot)
+        self.standin: StandInProcess | None = None
+        if backend is None and config.backend == "standin":
+            from teleop_rt.standin import StandInProcess
+
+            self.standin = StandInProcess(config.sim_seed, config.robot, config.stream_cameras)
+            backend = self.standin.backend
         self.backend = backend or build_backend(self.description, config)
         self.link = OperatorLinkServer(config.link)
         self.teleop = TeleopSource(self.link, Retargeter(self.description, config.retarget), config.teleop)
@@ -154,11 +166,15 @@ class Runtime:
         """Connect the backend, open the link (and the dataset), start the loop thread."""
         if self.writer is not None:
             self.writer.start()  # what it recovered from an earlier crash it has logged already
+        if self.standin is not None:
+            self.standin.start()  # the robot first: the backend connects to it
         self.backend.connect()
         try:
             self.link.start()
         except OSError:
             self.backend.disconnect()
+            if self.standin is not None:
+                self.standin.stop()
             raise
         if self.video is not None:
             self.video.start()
@@ -199,6 +215,8 @@ class Runtime:
             self.policy.close()
         self.link.stop()
         self.backend.disconnect()
+        if self.standin is not None:
+            self.standin.stop()
         if self.writer is not None:
             self.writer.close()  # commits a running episode
 

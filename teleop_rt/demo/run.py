@@ -67,19 +67,14 @@ class DemoSummary:
 
 def run_demo(config: DemoConfig) -> DemoSummary:
     """Run the demo end to end and write its outputs."""
-    if config.layout == "threads" or config.runtime.backend != "sim":  # threads, or drivers already running (--backend zenoh)
-        return _run(config, backend=None)
-    from teleop_rt.measure.standin import standin_process
-
-    cameras = ("head", "overview") if config.video else ("head",)
-    with standin_process(config.seed, config.runtime.robot, cameras=cameras) as (_, backend):
-        return _run(config, backend=backend)
+    if config.layout == "processes" and config.runtime.backend == "sim":  # the stand-in becomes a child process
+        config = replace(config, runtime=replace(config.runtime, backend="standin"))
+    return _run(config)
 
 
-def _run(config: DemoConfig, backend: Any) -> DemoSummary:
-    """The demo on ``backend`` (None: the one the runtime config names). On a Zenoh backend (a stand-in process, or
-    drivers already running) the operator and the composer run as processes too, the composer on the backend's
-    first endpoint."""
+def _run(config: DemoConfig) -> DemoSummary:
+    """The demo on the runtime config's backend. On a Zenoh backend (the stand-in as a child, or drivers already
+    running) the operator and the composer run as processes too, the composer on the backend's first endpoint."""
     out_dir = Path(config.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     token = secrets.token_urlsafe(16)
@@ -88,7 +83,7 @@ def _run(config: DemoConfig, backend: Any) -> DemoSummary:
     runtime_cfg = replace(config.runtime, link=link, stream_cameras=cameras, sim_seed=config.seed, autonomous=config.autonomous or config.runtime.autonomous)
     video_path = out_dir / "demo.mp4" if config.video else None
     head_errors: list[float] = []
-    with Runtime(runtime_cfg, backend=backend) as runtime:
+    with Runtime(runtime_cfg) as runtime:
         from drivers.backend import ZenohBackend
 
         separate = isinstance(runtime.backend, ZenohBackend)  # the robot is another process: so are operator and composer

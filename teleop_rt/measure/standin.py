@@ -37,26 +37,18 @@ def standin_process(
     Raises:
         RuntimeError: the driver did not get ready.
     """
-    from drivers.backend import ZenohBackend, ZenohBackendConfig
-    from drivers.testing import DriverProcess, free_port
-    from kinematics.description import load_description
+    from teleop_rt.standin import StandInProcess
 
-    port = free_port()
-    args = ["sim", "--listen", f"tcp/127.0.0.1:{port}", "--seed", str(seed)]
-    args += ["--cameras", ",".join(cameras), "--camera-fps", f"{camera_fps:g}"] if render else ["--cameras", "none"]
-    if robot is not None:
-        args += ["--robot", str(robot)]
-    driver = DriverProcess(args).start()
+    standin = StandInProcess(seed, robot, cameras if render else (), camera_fps)
+    standin.start()
     try:
         if proxy is None:
-            yield driver, ZenohBackend(load_description(robot), ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True))
+            yield standin.process, standin.backend
         else:
-            with proxy(port) as connect_port:
-                yield driver, ZenohBackend(
-                    load_description(robot), ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{connect_port}",), velocity_feedforward=True)
-                )
+            with proxy(standin.port) as connect_port:
+                yield standin.process, standin.backend_via(connect_port)
     finally:
-        driver.terminate()
+        standin.stop()
 
 
 def wait_alive(backend: RobotBackend, timeout_s: float, failed: Callable[[], object] = lambda: None) -> None:

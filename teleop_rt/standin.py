@@ -1,0 +1,49 @@
+"""The MuJoCo stand-in as a process of its own (``python -m drivers sim``) and the Zenoh backend that drives it.
+
+The runtime's ``backend="standin"``, the demo's process layout and the
+benchmarks' separate conditions use it: physics, rendering and JPEG
+encoding happen in the child, so the control loop's process shares its
+interpreter lock with none of them. The child never outlives its parent
+(:func:`drivers.testing.exit_with_parent`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from drivers.backend import ZenohBackend, ZenohBackendConfig
+from drivers.testing import DriverProcess, free_port
+from kinematics.description import load_description
+
+
+class StandInProcess:
+    """A ``python -m drivers sim`` child on a free loopback port, and a (not connected) ZenohBackend for it."""
+
+    def __init__(self, seed: int = 0, robot: Path | None = None, cameras: tuple[str, ...] = ("head",), camera_fps: float = 30.0) -> None:
+        """``cameras``: () renders none."""
+        self.robot = robot
+        self.port = free_port()
+        args = ["sim", "--listen", f"tcp/127.0.0.1:{self.port}", "--seed", str(seed)]
+        args += ["--cameras", ",".join(cameras), "--camera-fps", f"{camera_fps:g}"] if cameras else ["--cameras", "none"]
+        if robot is not None:
+            args += ["--robot", str(robot)]
+        self.process = DriverProcess(args)
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.backend = self.backend_via(self.port)
+
+    def backend_via(self, port: int) -> ZenohBackend:
+        """A (not connected) backend for this stand-in that connects to ``port`` (its own, or a proxy's in front of it)."""
+        return ZenohBackend(load_description(self.robot), ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True))
+
+    def start(self) -> StandInProcess:
+        """Start the child and wait for its ready line.
+
+        Raises:
+            RuntimeError: it did not get ready.
+        """
+        self.process.start()
+        return self
+
+    def stop(self) -> None:
+        """SIGTERM, then SIGKILL if it does not stop."""
+        self.process.terminate()
