@@ -141,8 +141,13 @@ def test_bad_matrices_and_6d_are_refused() -> None:
 def test_robot_to_unity_inverts_unity_to_robot() -> None:
     from kinematics.rotations import robot_position_to_unity, robot_quaternion_to_unity
 
+    def same_rotation(a: np.ndarray, b: np.ndarray) -> bool:
+        # Component-wise, up to the sign of q: an angle from acos(|a . b|) cannot resolve below ~3e-8 rad in floats,
+        # so `quaternion_angle(...) < 1e-9` failed for some draws (which ones depended on the tests run before).
+        return min(np.linalg.norm(a - b), np.linalg.norm(a + b)) < 1e-12
+
     for q in random_quaternions(50):
-        assert quaternion_angle(unity_quaternion_to_robot(robot_quaternion_to_unity(q)), q) < 1e-9
-        assert quaternion_angle(robot_quaternion_to_unity(unity_quaternion_to_robot(q)), q) < 1e-9
+        assert same_rotation(unity_quaternion_to_robot(robot_quaternion_to_unity(q)), q)
+        assert same_rotation(robot_quaternion_to_unity(unity_quaternion_to_robot(q)), q)
     p = rng.normal(size=3)
     assert np.allclose(unity_position_to_robot(robot_position_to_unity(p)), p)
