@@ -159,6 +159,9 @@ def _import_sdk() -> Any:
     return dynamixel_sdk
 
 
+_TRIES = 3  # start-up transactions: a lost status packet is tried again, this many times in all
+
+
 class ServoDevice:
     """The served groups' joints on one Dynamixel bus (a :class:`~drivers.node.JointDevice`)."""
 
@@ -212,7 +215,12 @@ class ServoDevice:
             raise ServoBusError(f"{what}: {self._ph.getRxPacketError(error)}")
 
     def _write1(self, s: ServoJoint, addr: int, value: int, what: str) -> None:
-        result, error = self._ph.write1ByteTxRx(self._port, s.id, addr, value)
+        # A start-up or shutdown transaction whose status packet was lost (a busy host, a noisy bus) is tried
+        # again: writing the same register twice is harmless, and one lost packet must not fail the driver.
+        for attempt in range(_TRIES):
+            result, error = self._ph.write1ByteTxRx(self._port, s.id, addr, value)
+            if result == self._sdk.COMM_SUCCESS or attempt == _TRIES - 1:
+                break
         self._check(f"{what} on servo {s.id} ({s.name})", result, error)
 
     def _sync_write_goal(self, indices: Sequence[int], ticks: Sequence[int]) -> None:
@@ -256,13 +264,19 @@ class ServoDevice:
         try:
             missing = []
             for s in self.servos:
-                _, result, error = self._ph.ping(self._port, s.id)
+                for _ in range(_TRIES):
+                    _, result, error = self._ph.ping(self._port, s.id)
+                    if result == sdk.COMM_SUCCESS:
+                        break
                 if result != sdk.COMM_SUCCESS:
                     missing.append(f"{s.id} ({s.name})")
             if missing:
                 raise ServoBusError(f"servos not answering on {cfg.port} at {cfg.baud} baud: {', '.join(missing)}")
             for s in self.servos:
-                mode, result, error = self._ph.read1ByteTxRx(self._port, s.id, ADDR_OPERATING_MODE)
+                for _ in range(_TRIES):
+                    mode, result, error = self._ph.read1ByteTxRx(self._port, s.id, ADDR_OPERATING_MODE)
+                    if result == sdk.COMM_SUCCESS:
+                        break
                 self._check(f"read operating mode of servo {s.id}", result, error)
                 if mode != POSITION_MODE:
                     self._write1(s, ADDR_TORQUE_ENABLE, 0, "torque off (to set the mode)")
