@@ -84,6 +84,8 @@ class ZenohBackendConfig:
     # (1067-1151 vs 1083-1204 us median), so batching takes ~0.3 ms off every tick for nothing.
     express_commands: bool = False
     command_keys: Mapping[str, str] | None = None  # group -> key override (e.g. ros2_kortex controller names)
+    # group -> "positions" or "positions+velocities" (overrides velocity_feedforward for that group; the deployment file's layout)
+    group_layouts: Mapping[str, str] | None = None
     cameras: tuple[str, ...] = ("head",)
 
 
@@ -107,6 +109,8 @@ class ZenohBackend:
         self._eye_pub: Any = None
         self._connected = False
         self._groups = {g: description.group_indices(g) for g in description.groups}
+        layouts = dict(config.group_layouts or {})
+        self._feedforward = {g: layouts.get(g, "positions+velocities" if config.velocity_feedforward else "positions") == "positions+velocities" for g in self._groups}
         self._lock = threading.Lock()  # state merge (callback threads), never taken by the loop for long
         n = description.n_joints
         self._pos = np.array(description.rest, dtype=np.float64)
@@ -212,9 +216,8 @@ class ZenohBackend:
         v = np.clip(v, -d.velocity, d.velocity)
         self._seq += 1
         attachment = Attachment(self._seq, time.time_ns()).encode()
-        ff = self.config.velocity_feedforward
         for group, idx in self._groups.items():
-            payload = encode_command(group, q[idx], v[idx] if ff else None)
+            payload = encode_command(group, q[idx], v[idx] if self._feedforward[group] else None)
             self._publishers[group].put(payload, attachment=attachment)
         self.counters["commands"] += 1
         q.setflags(write=False)

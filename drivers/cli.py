@@ -28,13 +28,17 @@ log = logging.getLogger("drivers")
 
 def _session_flags(p: argparse.ArgumentParser, driver: str | None) -> None:
     default_listen = [loopback_endpoint(DRIVER_PORTS[driver])] if driver in DRIVER_PORTS else None
-    p.add_argument("--config", type=Path, default=None, help="Zenoh JSON5 config (default: config/zenoh/peer-loopback.json5)")
+    p.add_argument(
+        "--config", type=Path, default=None,
+        help="deployment TOML (docs/deployment.md): session and settings from its [drivers.<name>] table; a .json5/.json file here is read as --zenoh-config",
+    )
+    p.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 session config (default: config/zenoh/peer-loopback.json5)")
     p.add_argument("--mode", choices=["peer", "client", "router"], default=None, help="override the config's mode")
     p.add_argument(
         "--listen", action="append", default=None, help=f"endpoint to listen on (repeatable; default {default_listen or 'the config'})"
     )
     p.add_argument("--connect", action="append", default=None, help="endpoint to connect to (repeatable; default: the config's)")
-    p.add_argument("--namespace", default="robot", help="key prefix of this robot (default robot)")
+    p.add_argument("--namespace", default=None, help="key prefix of this robot (default: the deployment's, else robot)")
     p.set_defaults(default_listen=default_listen)
 
 
@@ -43,22 +47,55 @@ def _node_flags(p: argparse.ArgumentParser, name: str, rate: float) -> None:
     p.add_argument("--rate", type=positive_float, default=rate, help=f"joint states per second at least (default {rate:g})")
     p.add_argument("--watchdog-ms", type=positive_float, default=50.0, help="hold and brake after this long without a command (default 50)")
     p.add_argument("--out-of-limits", choices=["reject", "clamp"], default="reject", help="what to do with commands outside the limits (default reject)")
+    p.add_argument(
+        "--watchdog", choices=["brake", "hold-last"], default="brake",
+        help="commands without the teleop-rt attachment (plain ros2_control): brake after --watchdog-ms (default), or hold-last: latched, brake after --hold-last-ms",
+    )
+    p.add_argument("--hold-last-ms", type=positive_float, default=1000.0, help="with --watchdog hold-last: brake after this long without a plain command (default 1000)")
     p.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
+
+
+def _deployment(args: argparse.Namespace) -> Any:
+    """The deployment of ``--config`` (None without one); a .json5/.json ``--config`` is the Zenoh config (older spelling)."""
+    if "deployment" not in vars(args):
+        from drivers.deployment import load_deployment
+
+        cfg = args.config
+        if cfg is not None and cfg.suffix in (".json5", ".json"):
+            args.zenoh_config, args.config = args.zenoh_config or cfg, None
+        args.deployment = load_deployment(args.config) if args.config is not None else None
+        if args.namespace is None:
+            args.namespace = args.deployment.namespace if args.deployment is not None else "robot"
+    return args.deployment
 
 
 def _open(args: argparse.Namespace) -> Any:
     from drivers.session import open_session
 
+    dep = _deployment(args)
+    path, mode, listen, connect = args.zenoh_config, args.mode, args.listen, args.connect
+    if dep is not None and "name" in vars(args):
+        own = dep.driver(args.name).session  # the driver's [drivers.<name>.zenoh]; flags given override it
+        path = path or own.config
+        mode = mode or own.mode
+        listen = listen if listen is not None else (None if own.listen is None else list(own.listen))
+        connect = connect if connect is not None else (None if own.connect is None else list(own.connect))
     # The per-driver loopback port only with the default config: a given config keeps its own endpoints.
-    listen = args.listen if args.listen is not None else (args.default_listen if args.config is None else None)
-    return open_session(path=args.config, mode=args.mode, listen=listen, connect=args.connect)
+    if listen is None and path is None:
+        listen = args.default_listen
+    return open_session(path=path, mode=mode, listen=listen, connect=connect)
 
 
 def _node_config(args: argparse.Namespace) -> Any:
     from drivers.node import NodeConfig
 
+    dep = _deployment(args)
+    if dep is not None:  # the file's [drivers.<name>] settings
+        d = dep.driver(args.name)
+        args.rate, args.watchdog, args.watchdog_ms, args.hold_last_ms = d.rate_hz, d.watchdog, d.watchdog_ms, d.hold_last_ms
     return NodeConfig(
-        name=args.name, namespace=args.namespace, rate_hz=args.rate, watchdog_s=args.watchdog_ms * 1e-3, out_of_limits=args.out_of_limits
+        name=args.name, namespace=args.namespace, rate_hz=args.rate, watchdog_s=args.watchdog_ms * 1e-3, out_of_limits=args.out_of_limits,
+        watchdog=args.watchdog, hold_last_s=args.hold_last_ms * 1e-3,
     )
 
 
@@ -74,8 +111,11 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from drivers.sim_driver import SimDriverConfig, build_sim_driver
     from kinematics.description import load_description
 
+    dep = _deployment(args)
+    if args.cameras is None:
+        args.cameras = ",".join(dep.driver(args.name).cameras) if dep is not None else "head"
     cameras = tuple(c for c in args.cameras.split(",") if c and c != "none")
-    description = load_description(args.robot)
+    description = load_description(args.robot or (dep.robot if dep is not None else None))
     session = _open(args)
     config = SimDriverConfig(node=_node_config(args), cameras=cameras, camera_fps=args.camera_fps, seed=args.seed)
     node = build_sim_driver(session, description, config)
@@ -90,7 +130,8 @@ def _cmd_router(args: argparse.Namespace) -> int:
 
     from drivers.session import CONFIG_DIR, open_session
 
-    config = args.config or CONFIG_DIR / "router.json5"
+    _deployment(args)
+    config = args.zenoh_config or CONFIG_DIR / "router.json5"
     listen = args.listen if args.listen is not None else None
     session = open_session(path=config, mode="router", listen=listen, connect=args.connect)
     stop = threading.Event()
@@ -142,6 +183,7 @@ def _key_chunk(text: str) -> str:
 def _plain_node_config(args: argparse.Namespace, watchdog_s: float = 0.05) -> Any:
     from drivers.node import NodeConfig
 
+    _deployment(args)
     return NodeConfig(name=args.name, namespace=args.namespace, watchdog_s=watchdog_s)
 
 
@@ -221,7 +263,7 @@ def add_driver_commands(sub: Any) -> None:
     _session_flags(sim, "sim")
     _node_flags(sim, "sim", 250.0)
     sim.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
-    sim.add_argument("--cameras", default="head", help="comma-separated cameras to stream, or 'none' (default head)")
+    sim.add_argument("--cameras", default=None, help="comma-separated cameras to stream, or 'none' (default: the deployment's, else head)")
     sim.add_argument("--camera-fps", type=positive_float, default=30.0, help="camera frames per second (default 30)")
     sim.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
     sim.set_defaults(func=_cmd_sim)
@@ -366,13 +408,18 @@ def _cmd_clock(args: argparse.Namespace) -> int:
     from drivers.protocol import Keys, WallClock
     from drivers.session import open_session
 
+    dep = _deployment(args)
     keys = Keys(args.namespace)
     connect = args.connect
-    if connect is None and args.config is None:  # the default config: the driver's own loopback port, else all of them
+    zenoh_config, mode = args.zenoh_config, args.mode
+    if dep is not None:  # the runtime's session of the file
+        zenoh_config, mode = zenoh_config or dep.session.config, mode or dep.session.mode
+        connect = connect if connect is not None else (None if dep.session.connect is None else list(dep.session.connect))
+    if connect is None and zenoh_config is None:  # the default config: the driver's own loopback port, else all of them
         connect = [loopback_endpoint(DRIVER_PORTS[args.name])] if args.name in DRIVER_PORTS else [loopback_endpoint(p) for p in DRIVER_PORTS.values()]
     clock = WallClock()  # the runtime's wire clock: the offset is the one to apply to this driver's stamps
     deadline = time.monotonic() + args.timeout
-    with open_session(path=args.config, mode=args.mode, listen=args.listen, connect=connect) as session:
+    with open_session(path=zenoh_config, mode=mode, listen=args.listen, connect=connect) as session:
         # Wait (bounded) for the driver's liveliness token: its queryables are declared before it.
         token = keys.liveliness(args.name)
         while not [r for r in session.liveliness().get(token, timeout=0.5) if r.ok is not None]:
@@ -428,8 +475,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_measure_command(measure.add_subparsers(dest="stage", required=True))
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from drivers.deployment import DeploymentError
+
     try:
         return int(args.func(args))
+    except DeploymentError as exc:
+        print(f"python -m drivers: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
 

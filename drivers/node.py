@@ -42,7 +42,7 @@ import zenoh
 from numpy.typing import NDArray
 
 from drivers.clock_sync import serve_clock_query
-from drivers.protocol import Attachment, Keys, ProtocolError, WallClock, decode_float64_array, encode_joint_state, sample_attachment
+from drivers.protocol import Attachment, Keys, ProtocolError, WallClock, decode_command, encode_joint_state, sample_attachment
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +94,9 @@ class JointDevice(Protocol):
     def health(self) -> tuple[bool, str]: ...
 
 
+WATCHDOG_MODES = ("brake", "hold-last")
+
+
 @dataclass(frozen=True)
 class NodeConfig:
     """Settings shared by every driver."""
@@ -105,12 +108,20 @@ class NodeConfig:
     out_of_limits: str = "reject"  # or "clamp"
     tolerance: float = 1e-6  # [rad] a command this far outside the limits still passes (clipped)
     state_on_command: bool = True  # publish the state right after applying a command (once per command seq)
+    # What a command without the teleop-rt attachment (a plain ros2_control publisher, a bridge) gets:
+    # "brake" -- the same watchdog_s brake as the runtime's; "hold-last" -- latched like a stock
+    # forward_command_controller, braking only after hold_last_s without one. The runtime's own
+    # commands (with the attachment) always get the watchdog_s brake.
+    watchdog: str = "brake"
+    hold_last_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.out_of_limits not in ("reject", "clamp"):
             raise ValueError(f"out_of_limits must be 'reject' or 'clamp', got {self.out_of_limits!r}")
-        if not (self.rate_hz > 0 and self.watchdog_s > 0 and self.tolerance >= 0):
-            raise ValueError("rate_hz and watchdog_s must be > 0, tolerance >= 0")
+        if self.watchdog not in WATCHDOG_MODES:
+            raise ValueError(f"watchdog must be one of {', '.join(WATCHDOG_MODES)}, got {self.watchdog!r}")
+        if not (self.rate_hz > 0 and self.watchdog_s > 0 and self.hold_last_s > 0 and self.tolerance >= 0):
+            raise ValueError("rate_hz, watchdog_s and hold_last_s must be > 0, tolerance >= 0")
         if not self.name or any(c in self.name for c in "/*$?#@ "):
             raise ValueError(f"driver name must be one key chunk, got {self.name!r}")
 
@@ -123,6 +134,7 @@ class NodeCounters:
     rejected_malformed: int = 0
     rejected_limits: int = 0
     watchdog_trips: int = 0
+    rejected_key: int = 0  # a put on a wildcard key that matched a command key: never executed
     states_published: int = 0
     last_reject: str = ""
     extra: dict[str, int] = field(default_factory=dict)
@@ -153,7 +165,10 @@ class DriverNode:
         self._state_seq = 0
         self._ack = 0
         self._last_state_ns = 0
-        self._last_cmd_ns: dict[str, int] = {}
+        self._last_stamp_ns: int | None = None  # device stamp of the last published state: states only for new readings
+        self._pub_lock = threading.Lock()  # one state at a time, read to put: stamps leave in order
+        self._ack_pending = threading.Event()  # a command applied since the last published reading
+        self._deadline_ns: dict[str, int] = {}  # group -> monotonic time its watchdog trips
         self._held: set[str] = set()
         self._periodic: list[tuple[float, Callable[[], None], str]] = []
         self._health: Callable[[], tuple[bool, str]] | None = None
@@ -174,7 +189,15 @@ class DriverNode:
         counted as malformed and logged.
         """
 
+        exact = not any(c in key for c in "*$?#")
+
         def on_sample(sample: zenoh.Sample) -> None:
+            if exact and str(sample.key_expr) != key:
+                # A put on a wildcard (robot/**) reaches every subscriber it intersects: one put must not move every group.
+                with self._lock:
+                    self.counters.rejected_key += 1
+                self._count_reject("malformed", f"{key}: put on {sample.key_expr}, not on the exact key")
+                return
             try:
                 handler(sample.payload.to_bytes(), sample_attachment(sample))
             except CommandRejected as rej:
@@ -224,6 +247,9 @@ class DriverNode:
             for group in self.device.groups:
                 self.subscribe(self.keys.commands(group), self._command_handler(group))
             self.every(1.0 / cfg.rate_hz, self._joint_tick, "joints")
+            ack = threading.Thread(target=self._run_ack, name=f"{cfg.name}-ack", daemon=True)
+            self._threads.append(ack)
+            ack.start()
         self._entities.append(self.session.declare_queryable(self.keys.status(cfg.name), self._on_status_query))
         self._entities.append(self.session.declare_queryable(self.keys.clock(cfg.name), self._on_clock_query))
         for period, fn, name in self._periodic:
@@ -288,6 +314,8 @@ class DriverNode:
                 "rejected_malformed": c.rejected_malformed,
                 "rejected_limits": c.rejected_limits,
                 "watchdog_trips": c.watchdog_trips,
+                "watchdog": self.config.watchdog,
+                "rejected_key": c.rejected_key,
                 "states_published": c.states_published,
                 "held_groups": sorted(self._held),
                 "last_reject": c.last_reject,
@@ -300,7 +328,8 @@ class DriverNode:
         return out
 
     def _on_status_query(self, query: zenoh.Query) -> None:
-        query.reply(query.key_expr, json.dumps(self.status()))
+        # On this driver's own key (not the query's, which may be robot/drivers/*/status): the reply says who answered.
+        query.reply(self.keys.status(self.config.name), json.dumps(self.status()))
 
     def _on_clock_query(self, query: zenoh.Query) -> None:
         # t2/t3 on the clock this node stamps with (WallClock), so the offset is the one its stamps carry.
@@ -326,22 +355,17 @@ class DriverNode:
         n = idx.size
         tol = self.config.tolerance
         clamp = self.config.out_of_limits == "clamp"
+        brake_ns = int(self.config.watchdog_s * 1e9)
+        foreign_ns = int(self.config.hold_last_s * 1e9) if self.config.watchdog == "hold-last" else brake_ns
 
         def handle(payload: bytes, attachment: Attachment | None) -> None:
             with self._lock:
                 self.counters.received += 1
             try:
-                data = decode_float64_array(payload)
+                q, v_or_none = decode_command(payload, n, group)
             except ProtocolError as exc:
                 raise CommandRejected("malformed", str(exc)) from None
-            if data.size == n:
-                q, v = data, np.zeros(n)
-            elif data.size == 2 * n:
-                q, v = data[:n], data[n:]
-            else:
-                raise CommandRejected("malformed", f"{group}: expected {n} positions (or {n} + {n} velocities), got {data.size} values")
-            if not np.all(np.isfinite(data)):
-                raise CommandRejected("malformed", f"{group}: non-finite values")
+            v = np.zeros(n) if v_or_none is None else v_or_none
             outside = (q < lo - tol) | (q > hi + tol) | (np.abs(v) > vmax + tol)
             clamped = bool(np.any(outside))
             if clamped and not clamp:
@@ -351,7 +375,8 @@ class DriverNode:
             v = np.clip(v, -vmax, vmax)
             with self._lock:
                 device.command(group, q, v)
-                self._last_cmd_ns[group] = time.monotonic_ns()
+                # The runtime's commands (attachment) brake after watchdog_s; a plain ros2_control one per `watchdog`.
+                self._deadline_ns[group] = time.monotonic_ns() + (brake_ns if attachment is not None else foreign_ns)
                 self._held.discard(group)
                 self.counters.applied += 1
                 self.counters.clamped += int(clamped)
@@ -361,7 +386,7 @@ class DriverNode:
                 if attachment is not None:
                     self._ack = max(self._ack, attachment.seq)
             if publish and self.config.state_on_command:
-                self._publish_state()
+                self._ack_pending.set()  # the first new reading after this command carries its ack
 
         return handle
 
@@ -369,25 +394,40 @@ class DriverNode:
         device = self.device
         assert device is not None
         now = time.monotonic_ns()
-        timeout_ns = int(self.config.watchdog_s * 1e9)
         with self._lock:
-            stale = [g for g in device.groups if g not in self._held and now - self._last_cmd_ns.get(g, 0) > timeout_ns]
+            stale = [g for g in device.groups if g not in self._held and now > self._deadline_ns.get(g, 0)]
             if stale:
                 device.hold(stale)
                 self._held.update(stale)
                 self.counters.watchdog_trips += len(stale)
         if stale:
-            log.warning("watchdog: no command for %.0f ms on %s: holding", self.config.watchdog_s * 1e3, stale)
+            log.warning("watchdog: no fresh command on %s: holding", stale)
         if now - self._last_state_ns >= 0.5e9 / self.config.rate_hz:
             self._publish_state()
 
-    def _publish_state(self) -> None:
+    def _run_ack(self) -> None:
+        """Publish the first new device reading after an applied command (its ack), polling briefly for it."""
+        while not self._stop.is_set():
+            if not self._ack_pending.wait(0.1):
+                continue
+            self._ack_pending.clear()
+            deadline = time.monotonic_ns() + int(2e9 / self.config.rate_hz)  # the periodic state takes over after that
+            while not self._publish_state() and time.monotonic_ns() < deadline and not self._stop.is_set():
+                time.sleep(0.0002)
+
+    def _publish_state(self) -> bool:
+        """Publish the device's reading if it is a new one (stamp later than the last published); True if sent."""
+        with self._pub_lock:
+            return self._publish_state_locked()
+
+    def _publish_state_locked(self) -> bool:
         device = self.device
         assert device is not None and self._state_pub is not None
         with self._lock:
             state = device.read()
-            if state is None:
-                return
+            if state is None or (self._last_stamp_ns is not None and state.stamp_ns <= self._last_stamp_ns):
+                return False  # the same reading again: never repeat a message, stamps strictly increase
+            self._last_stamp_ns = state.stamp_ns
             self._state_seq += 1
             seq, ack = self._state_seq, self._ack
             self._last_state_ns = time.monotonic_ns()
@@ -395,6 +435,7 @@ class DriverNode:
         stamp = self.clock.to_wire(state.stamp_ns)
         payload = encode_joint_state(stamp, self._names, state.position, state.velocity)
         self._state_pub.put(payload, attachment=Attachment(seq, time.time_ns(), ack).encode())
+        return True
 
     def _run_periodic(self, period_s: float, fn: Callable[[], None]) -> None:
         period_ns = int(period_s * 1e9)

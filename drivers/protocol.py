@@ -338,12 +338,44 @@ def decode_float64_array(raw: bytes) -> FloatArray:
     return np.asarray(msg.data, dtype=np.float64)
 
 
+#: ``layout.dim[0].label`` of a command that carries positions then velocities (``size`` 2, ``stride`` 2 n).
+INTERFACE_DIM = "interface"
+
+
 def encode_command(group: str, position: FloatArray, velocity: FloatArray | None = None) -> bytes:
-    """A group's command: positions, or positions then velocity feed-forward."""
+    """A group's command: positions, or positions then velocity feed-forward (``layout.dim[0] = interface, 2, 2 n``)."""
     n = len(position)
     if velocity is None:
         return encode_float64_array(position, [(group, n, n)])
-    return encode_float64_array(np.concatenate([position, velocity]), [("interface", 2, 2 * n), (group, n, n)])
+    return encode_float64_array(np.concatenate([position, velocity]), [(INTERFACE_DIM, 2, 2 * n), (group, n, n)])
+
+
+def decode_command(raw: bytes, n: int, group: str = "group") -> tuple[FloatArray, FloatArray | None]:
+    """A group command of ``n`` joints: (positions, velocities or None), by its layout, never by its length.
+
+    ``data`` is ``n`` positions, unless ``layout.dim[0]`` is ``("interface", 2, 2 n)``: then ``n`` positions
+    followed by ``n`` velocities. Any other size is an error (so ``[a, b]`` to a one-joint group is refused,
+    not read as position + velocity).
+
+    Raises:
+        ProtocolError: does not decode, nonzero ``data_offset``, a size the layout does not say, non-finite values.
+    """
+    msg = _deserialize(raw, FLOAT64_MULTI_ARRAY)
+    if msg.layout.data_offset != 0:
+        raise ProtocolError("Float64MultiArray: data_offset must be 0")
+    data = np.asarray(msg.data, dtype=np.float64)
+    dims = list(msg.layout.dim)
+    with_velocity = bool(dims) and dims[0].label == INTERFACE_DIM
+    if with_velocity:
+        if int(dims[0].size) != 2 or data.size != 2 * n:
+            raise ProtocolError(
+                f"{group}: layout dim 'interface' must be size 2 with {2 * n} values (positions then velocities), got size {int(dims[0].size)} and {data.size} values"
+            )
+    elif data.size != n:
+        raise ProtocolError(f"{group}: expected {n} positions, got {data.size} values (velocities need layout.dim[0] = ('interface', 2, {2 * n}))")
+    if not np.all(np.isfinite(data)):
+        raise ProtocolError(f"{group}: non-finite values")
+    return (data[:n], data[n:]) if with_velocity else (data, None)
 
 
 def encode_eye_params(left: FloatArray, right: FloatArray) -> bytes:

@@ -111,3 +111,15 @@ class DriverProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.kill()
+
+
+def make_test_certs(d: Path) -> None:
+    """A throwaway CA (``ca.pem``) and a router certificate for localhost/127.0.0.1 (``router.key``, ``router.pem``) in ``d``; needs openssl."""
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
+
+    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1", "-subj", "/CN=teleop-rt test CA")
+    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=localhost")
+    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "router.pem", "-days", "1", "-extfile", "ext.cnf")

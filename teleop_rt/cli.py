@@ -81,10 +81,24 @@ def _runtime_config(args: argparse.Namespace, link: object) -> object:
         raise argparse.ArgumentTypeError("--record is not supported in autonomous mode (record demonstrations with teleoperation)")
     if checkpoint is not None and not Path(checkpoint).is_file():
         raise argparse.ArgumentTypeError(f"--checkpoint {checkpoint}: no such file")
+    deployment = _load_deployment(args)
     return RuntimeConfig(  # type: ignore[arg-type]
         robot=args.robot, backend=args.backend, link=link, loop=loop, dataset=args.record, mood=args.mood,
-        autonomous=autonomous, checkpoint=checkpoint,
+        autonomous=autonomous, checkpoint=checkpoint, deployment=deployment,
     )
+
+
+def _load_deployment(args: argparse.Namespace) -> object:
+    """``--config FILE``: the deployment (robot, backend, drivers, keys); --robot/--backend given on the line win."""
+    if getattr(args, "config", None) is None:
+        args.backend = args.backend or "sim"
+        return None
+    from drivers.deployment import load_deployment
+
+    deployment = load_deployment(args.config)
+    args.robot = args.robot or deployment.robot
+    args.backend = args.backend or deployment.backend
+    return deployment
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -202,7 +216,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
-    p.add_argument("--backend", choices=["sim", "zenoh"], default="sim", help="robot backend: the in-process stand-in, or drivers over Zenoh")
+    p.add_argument("--backend", choices=["sim", "zenoh"], default=None, help="robot backend: the in-process stand-in, or drivers over Zenoh (default: the deployment's, else sim)")
+    p.add_argument("--config", type=Path, default=None, help="deployment TOML: robot, Zenoh session, drivers, command keys, cameras (docs/deployment.md; examples in config/deploy/)")
     p.add_argument("--stale-ms", type=positive_float, default=100.0, help="hold the robot after this long without fresh input (default 100)")
     p.add_argument(
         "--realtime",
@@ -334,10 +349,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(max(logging.WARNING, logging.getLevelName(args.log_level)))
+    from drivers.deployment import DeploymentError
     from kinematics.errors import KinematicsError
 
     try:
         return int(args.func(args))
+    except DeploymentError as exc:  # names the file and the field
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
     except argparse.ArgumentTypeError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2

@@ -12,6 +12,8 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from kinematics.description import RobotDescription, load_description
 from kinematics.robot_interface import RobotBackend
 from kinematics.targets import BodyTargets
@@ -25,6 +27,9 @@ from teleop_rt.policy_source import PolicySource, PolicySourceConfig, legacy_fra
 from teleop_rt.sources import TargetSource
 from teleop_rt.teleop_source import TeleopSource, TeleopSourceConfig
 from video import BackendFrameSource, OperatorHead, VideoConfig, VideoService, robot_flags_from_mode
+
+if TYPE_CHECKING:
+    from drivers.deployment import Deployment
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +53,7 @@ class RuntimeConfig:
     checkpoint: Path | None = None  # autonomous: policy checkpoint; None: the bundled policy/checkpoints/expression_small.pt
     policy: PolicySourceConfig = field(default_factory=PolicySourceConfig)  # autonomous: stepping and chunking
     mood_zenoh: MoodZenohConfig | None = None  # autonomous: hear the mood on a Zenoh key (teleop/mood); None: not
+    deployment: Deployment | None = None  # the --config file: the zenoh backend's session, drivers, keys (docs/deployment.md)
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -67,7 +73,7 @@ def build_backend(description: RobotDescription, config: RuntimeConfig) -> Robot
     if config.backend == "zenoh":
         from drivers.backend import ZenohBackend, ZenohBackendConfig
 
-        return ZenohBackend(description, ZenohBackendConfig())
+        return ZenohBackend(description, config.deployment.backend_config() if config.deployment is not None else ZenohBackendConfig())
     raise ValueError(f"unknown backend {config.backend!r}; available: sim, zenoh")
 
 
