@@ -337,6 +337,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_measure_chain(stages)
 
+    from teleop_rt.check import register as register_check
+
+    register_check(sub)
+
     from teleop_rt.evaluate import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
 
     register_evaluate(sub)
