@@ -192,3 +192,26 @@ def test_drivers_and_viewers_cannot_command_and_a_wildcard_put_moves_nothing(set
     after = obs.status()
     assert after["received"] - before["received"] == 1, (before, after)
     assert after["rejected_key"] == before["rejected_key"]  # the wildcard never even reached the driver
+
+
+@pytest.mark.parametrize("user,permitted", [("runtime", True), ("viewer", False)])
+def test_check_says_whether_this_sessions_commands_are_permitted(setup: Setup, user: str, permitted: bool) -> None:
+    from drivers.deployment import load_deployment
+    from teleop_rt.check import run_check
+
+    cfg = {
+        "mode": "client",
+        "connect": {"endpoints": [setup.endpoint]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tls": {"root_ca_certificate": str(setup.d / "ca.pem")}}, "auth": {"usrpwd": {"user": user, "password": USERS[user]}}},
+    }
+    (setup.d / f"{user}.json5").write_text(json.dumps(cfg))
+    path = setup.d / f"deploy-{user}.toml"
+    path.write_text(
+        f'backend = "zenoh"\n[zenoh]\nconfig = "{user}.json5"\n[drivers.sim]\ngroups = ["torso", "left_arm", "right_arm", "neck", "ears"]\n'
+    )
+    report = run_check(load_deployment(path), timeout_s=10.0)
+    assert report.detail["commands"]["sim"]["permitted"] is permitted, report.text()
+    assert report.ok is permitted, report.text()
+    if not permitted:
+        assert any("ACL" in f for f in report.failures)
