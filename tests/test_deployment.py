@@ -99,3 +99,61 @@ def test_serve_with_a_bad_file_says_which_field_and_exits_2(tmp_path: Path) -> N
     )
     assert out.returncode == 2, out.stderr
     assert "zenoh.connect" in out.stderr and str(p) in out.stderr
+
+
+def test_driver_and_runtime_meet_through_one_file(tmp_path: Path) -> None:
+    """``driver sim --config F`` listens where F says; the runtime's backend built from F (serve's path) reaches it."""
+    from drivers.testing import DriverProcess, free_port, wait_for
+    from kinematics.description import load_description
+    from teleop_rt.runtime import RuntimeConfig, build_backend
+
+    port = free_port()
+    p = write(tmp_path, f"""
+backend = "zenoh"
+[zenoh]
+connect = ["tcp/127.0.0.1:{port}"]
+[drivers.sim]
+groups = ["torso", "left_arm", "right_arm", "neck", "ears"]
+watchdog = "hold-last"
+hold_last_ms = 2000
+[drivers.sim.zenoh]
+listen = ["tcp/127.0.0.1:{port}"]
+[groups.neck]
+layout = "positions+velocities"
+""")
+    d = load_deployment(p)
+    with DriverProcess(["sim", "--config", str(p), "--cameras", "none"]):
+        backend = build_backend(load_description(), RuntimeConfig(backend="zenoh", deployment=d))
+        backend.connect()
+        try:
+            wait_for(lambda: backend.read_state() is not None and all(h.alive for h in backend.health()), what="the driver of the file")
+            assert [h.name for h in backend.health()] == ["driver.sim", "zenoh.joint_states"]
+            import json
+
+            st = json.loads([r.ok for r in backend._session.get("robot/drivers/sim/status", timeout=5.0) if r.ok is not None][0].payload.to_bytes())  # type: ignore[union-attr]
+            assert st["watchdog"] == "hold-last"  # the driver took its settings from the file
+        finally:
+            backend.disconnect()
+
+
+def test_measure_chain_takes_the_deployment(tmp_path: Path) -> None:
+    from drivers.testing import DriverProcess, free_port
+
+    port = free_port()
+    p = write(tmp_path, f"""
+backend = "zenoh"
+[zenoh]
+connect = ["tcp/127.0.0.1:{port}"]
+[drivers.sim]
+groups = ["torso", "left_arm", "right_arm", "neck", "ears"]
+cameras = ["head"]
+[drivers.sim.zenoh]
+listen = ["tcp/127.0.0.1:{port}"]
+""")
+    with DriverProcess(["sim", "--config", str(p)]):
+        out = subprocess.run(
+            [sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "measure", "chain", "--config", str(p), "--duration", "2", "--no-realtime"],
+            cwd=REPO_ROOT, capture_output=True, text=True, timeout=600,
+        )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "command_to_state" in out.stdout and str(p) in out.stdout

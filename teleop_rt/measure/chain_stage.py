@@ -118,6 +118,8 @@ class ChainBenchConfig:
     connect: tuple[str, ...] | None = None
     drivers: tuple[str, ...] = ("sim",)
     connect_timeout_s: float = 30.0
+    # --config: a drivers.deployment.Deployment whose session, drivers, keys and layouts the runtime uses (drivers already running)
+    deployment: Any | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and MIN_DURATION_S <= self.duration_s <= MAX_DURATION_S):
@@ -133,7 +135,9 @@ class ChainBenchConfig:
             raise ValueError(f"settle_deg ({self.settle_deg:g}) must be below step_deg ({self.step_deg:g})")
         if self.zenoh_netem is not None and self.backend != "zenoh":
             raise ValueError("zenoh_netem needs backend 'zenoh'")
-        if self.connect is not None and (self.backend != "zenoh" or not self.connect or self.zenoh_netem is not None):
+        if self.deployment is not None and (self.backend != "zenoh" or self.zenoh_netem is not None):
+            raise ValueError("a deployment needs backend 'zenoh' and no zenoh_netem")
+        if self.connect is not None and self.deployment is None and (self.backend != "zenoh" or not self.connect or self.zenoh_netem is not None):
             raise ValueError("connect needs backend 'zenoh', at least one endpoint, and no zenoh_netem (put the proxy in front yourself)")
         if not self.drivers:
             raise ValueError("drivers must name at least one driver")
@@ -269,11 +273,12 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
     proxies: list[tuple[Any, str]] = []  # (netem proxy, which link), stopped by _run
     with contextlib.ExitStack() as stack:
         backend = None
-        if cfg.connect is not None:
+        if cfg.connect is not None or cfg.deployment is not None:
             from drivers.backend import ZenohBackend, ZenohBackendConfig
             from kinematics.description import load_description
 
-            backend = ZenohBackend(load_description(cfg.robot), ZenohBackendConfig(connect=cfg.connect, drivers=cfg.drivers, velocity_feedforward=True))
+            zcfg = cfg.deployment.backend_config() if cfg.deployment is not None else ZenohBackendConfig(connect=cfg.connect, drivers=cfg.drivers, velocity_feedforward=True)
+            backend = ZenohBackend(load_description(cfg.robot), zcfg)
         elif cfg.backend == "zenoh":
             proxy = None if cfg.zenoh_netem is None else (lambda port: _proxy(cfg, port, cfg.zenoh_netem, proxies, "zenoh"))
             _, backend = stack.enter_context(standin_process(cfg.seed, cfg.robot, camera_fps=cfg.camera_fps, proxy=proxy))
@@ -586,7 +591,9 @@ def _build_report(
         report.add_budget("arrival_to_command", "p99", (1e6 / RATE_HZ + ARRIVAL_EXTRA_BUDGET_US) / 1e3)
     if "capture_to_socket" in report.figures:
         report.add_budget("capture_to_socket", "p99", CAPTURE_BUDGET_MS)
-    if cfg.connect is not None:
+    if cfg.deployment is not None:
+        where = f"drivers {', '.join(cfg.drivers)} of {cfg.deployment.path}, over Zenoh"
+    elif cfg.connect is not None:
         where = f"drivers {', '.join(cfg.drivers)} already running at {', '.join(cfg.connect)}, over Zenoh"
     elif cfg.backend == "sim":
         where = "the stand-in in this process (renders here)"
@@ -654,11 +661,24 @@ def _cmd_measure_chain(args: Any) -> int:
         except NetemError as exc:
             print(f"teleop-rt: error: {exc}", file=sys.stderr)
             return 2
+    deployment = None
+    if args.config is not None:  # the drivers of the file, already running
+        from drivers.deployment import DeploymentError, load_deployment
+
+        try:
+            deployment = load_deployment(args.config)
+        except DeploymentError as exc:
+            print(f"teleop-rt: error: {exc}", file=sys.stderr)
+            return 2
+        args.backend = "zenoh"
+        args.driver = args.driver or list(deployment.required_tokens or ("sim",))
+        args.robot = deployment.robot
     try:
         cfg = ChainBenchConfig(
+            deployment=deployment, robot=getattr(args, "robot", None),
             duration_s=args.duration, backend=args.backend, realtime=args.realtime, seed=args.seed, operator_rate_hz=args.operator_rate,
             step_deg=args.step_deg, step_period_s=args.step_period, netem=netem,
-            zenoh_netem=netem if args.backend == "zenoh" and not args.connect else None,
+            zenoh_netem=netem if args.backend == "zenoh" and not args.connect and deployment is None else None,
             connect=tuple(args.connect) if args.connect else None, drivers=tuple(args.driver or ("sim",)),
         )
     except ValueError as exc:
@@ -692,6 +712,8 @@ def register(measure_stages: Any) -> Any:
                    help="sim: the stand-in in this process; zenoh: the stand-in as its own process (driver sim) over Zenoh (default sim)")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="with --backend zenoh: drivers already running there (e.g. tcp/192.168.1.20:7447; repeatable) instead of spawning the stand-in")
+    p.add_argument("--config", type=Path, default=None,
+                   help="deployment TOML (docs/deployment.md): the runtime's session, drivers (already running), keys and layouts; implies --backend zenoh")
     p.add_argument("--driver", action="append", default=None, metavar="NAME",
                    help="with --connect: the drivers' liveliness names (repeatable; default sim); the first answers the clock query")
     p.add_argument("--operator-rate", type=float_in(1.0, 1000.0, "Hz"), default=72.0, help="the built-in operator's sample rate (default 72, a Quest's)")
