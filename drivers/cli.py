@@ -325,6 +325,8 @@ def add_driver_commands(sub: Any) -> None:
 ROUND_TRIP_BUDGET_US = 1000.0  # DESIGN.md: Zenoh command -> state round trip on loopback, p99 < 1 ms
 ROUND_TRIP = "command->state round trip (tick: 5 groups -> JointState ack)"
 CLOCK_ROUND_TRIP = "clock exchange round trip (8 B query -> 24 B reply, hold excluded)"
+ROUTED_ROUND_TRIP = "command->state round trip through a tcp router (clean)"
+SECURED_ROUND_TRIP = "command->state round trip through the secured router (TLS + user/password + ACL)"
 
 
 def clock_line(who: str, offset: Any) -> str:
@@ -363,6 +365,17 @@ def zenoh_report(result: Any, samples: dict[str, Any] | None = None) -> Any:
         r.notes.append(clock_line("sim", result.clock) + f" ({result.clock_lost} of the exchanges unanswered)")
     r.notes.append(f"payloads: commands {result.command_bytes} B per tick (5 messages), state {result.state_bytes} B")
     r.notes.append(f"lost round trips: ours {result.lost}, raw {result.raw_lost}")
+    if result.secured_rtt_us is not None and result.routed_rtt_us is not None:
+        figure(ROUTED_ROUND_TRIP, result.routed_rtt_us, baseline=True)  # the same hop without the security: its baseline
+        figure(SECURED_ROUND_TRIP, result.secured_rtt_us)
+        r.add_ratio(SECURED_ROUND_TRIP, ROUTED_ROUND_TRIP, "median")
+        r.ratios[f"{SECURED_ROUND_TRIP}/{ROUND_TRIP}"] = float(np.median(result.secured_rtt_us) / np.median(result.rtt_us))
+        r.notes.append(
+            f"clean vs secured side by side (median / p99 us): direct peers {np.median(result.rtt_us):.0f} / {np.percentile(result.rtt_us, 99):.0f}, "
+            f"through a tcp router {np.median(result.routed_rtt_us):.0f} / {np.percentile(result.routed_rtt_us, 99):.0f}, "
+            f"through the secured router {np.median(result.secured_rtt_us):.0f} / {np.percentile(result.secured_rtt_us, 99):.0f} "
+            f"(lost: routed {result.routed_lost}, secured {result.secured_lost}); router, driver and runtime in three processes"
+        )
     n_rt = result.rtt_us.size
     r.notes.append(f"message rates in the round-trip run: {n_rt} ticks -> {5 * n_rt} commands and {n_rt} on-command states (one per tick seq) plus the 250 Hz periodic ones")
     return r
@@ -371,7 +384,7 @@ def zenoh_report(result: Any, samples: dict[str, Any] | None = None) -> Any:
 def _cmd_measure_zenoh(args: argparse.Namespace) -> int:
     from drivers.measure import ZenohBenchConfig, run_zenoh_bench
 
-    config = ZenohBenchConfig(samples=args.samples, port=args.port, impaired_samples=args.netem_samples)
+    config = ZenohBenchConfig(samples=args.samples, port=args.port, impaired_samples=args.netem_samples, secured=args.secured, secured_samples=args.secured_samples)
     if args.netem:
         # The proxy lives in teleop_rt (drivers stay free of it); this is the CLI glue only.
         from teleop_rt.measure.zenoh_netem import run_zenoh_netem, zenoh_netem_report
@@ -461,6 +474,8 @@ def add_measure_command(measure_stages: Any) -> None:
     z.add_argument("--netem", action="store_true", help="also measure with the runtime connected through a netem proxy on loopback (the flags below), beside the clean run")
     z.add_argument("--netem-samples", type=int_in(1, 100_000, "a number of round trips"), default=200, help="round trips through netem (default 200; each takes at least twice --delay-ms)")
     z.add_argument("--seed", type=int, default=0, help="seed of the netem draws")
+    z.add_argument("--secured", action="store_true", help="also through a router process: plain tcp, then TLS + user/password + ACL (config/zenoh/secure-*.json5, throwaway certificates; needs openssl)")
+    z.add_argument("--secured-samples", type=int_in(1, 1_000_000, "a number of round trips"), default=1000, help="round trips per router run (default 1000)")
     add_impairment_flags(z)
     z.set_defaults(func=_cmd_measure_zenoh, delay_ms=40.0, jitter_ms=10.0, loss=0.01)  # as measure all --netem
 

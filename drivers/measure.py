@@ -63,9 +63,11 @@ class ZenohBenchConfig:
     impaired_samples: int = 200  # round trips through the proxy (each is at least the added delay)
     impaired_warmup: int = 10
     impaired_ack_timeout_s: float = 5.0  # a stalled chunk (netem "loss") holds a round trip for its RTO
+    secured: bool = False  # also through a router: plain tcp, then TLS + user/password + the ACL of secure-router.json5
+    secured_samples: int = 1000  # round trips per router run
 
     def __post_init__(self) -> None:
-        for name in ("samples", "impaired_samples", "clock_exchanges"):
+        for name in ("samples", "impaired_samples", "clock_exchanges", "secured_samples"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
@@ -99,6 +101,10 @@ class ZenohBenchResult:
     impaired_clock: ClockOffset | None = None
     impaired_clock_rtt_us: np.ndarray | None = None
     impaired_clock_lost: int = 0
+    routed_rtt_us: np.ndarray | None = None  # through a plain tcp router (the hop alone; None: not measured)
+    secured_rtt_us: np.ndarray | None = None  # through the secured router: TLS + user/password + ACL
+    routed_lost: int = 0
+    secured_lost: int = 0
 
 
 def _echo_main(port: int, pong_size: int) -> None:
@@ -121,6 +127,75 @@ def _echo_main(port: int, pong_size: int) -> None:
     finally:
         sub.undeclare()
         s.close()
+
+
+def _router_main(config_path: str, listen: str, extra_json: str) -> None:
+    """A router process for the routed runs: ``config_path`` with ``listen`` and ``extra`` settings, until stdin closes."""
+    from drivers.session import session_config
+
+    s = zenoh.open(session_config(config_path, mode="router", listen=[listen], extra=json.loads(extra_json)))
+    print("driver router: ready", flush=True)
+    try:
+        sys.stdin.read()
+    finally:
+        s.close()
+
+
+def _routed_round_trips(d: Any, config: ZenohBenchConfig, secure: bool) -> tuple[list[float], int]:
+    """The round trip with router, driver and runtime in three processes; ``secure``: TLS + user/password + ACL."""
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    from drivers.backend import ZenohBackend, ZenohBackendConfig
+    from drivers.session import CONFIG_DIR
+    from drivers.testing import make_test_certs
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t = Path(tmp)
+        port = free_port()
+        if secure:
+            make_test_certs(t)
+            (t / "users.txt").write_text("runtime:rt-bench\ndriver:drv-bench\n")
+            endpoint, router_cfg = f"tls/localhost:{port}", CONFIG_DIR / "secure-router.json5"
+            extra: dict[str, Any] = {
+                "transport/link/tls/listen_private_key": str(t / "router.key"),
+                "transport/link/tls/listen_certificate": str(t / "router.pem"),
+                "transport/auth/usrpwd/dictionary_file": str(t / "users.txt"),
+            }
+            tls = {"link": {"tls": {"root_ca_certificate": str(t / "ca.pem")}}}
+            drv_transport = {**tls, "auth": {"usrpwd": {"user": "driver", "password": "drv-bench"}}}
+            rt_extra: dict[str, Any] = {"transport/link/tls/root_ca_certificate": str(t / "ca.pem"), "transport/auth/usrpwd/user": "runtime", "transport/auth/usrpwd/password": "rt-bench"}
+            rt_config = str(CONFIG_DIR / "secure-client.json5")
+        else:
+            endpoint, router_cfg, extra, drv_transport = f"tcp/127.0.0.1:{port}", CONFIG_DIR / "router.json5", {}, {}
+            rt_extra, rt_config = {}, str(CONFIG_DIR / "client.json5")
+        (t / "driver.json5").write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}}, "transport": drv_transport}))
+        router = subprocess.Popen(
+            [sys.executable, "-c", f"from drivers.measure import _router_main; _router_main({str(router_cfg)!r}, {endpoint!r}, {json.dumps(extra)!r})"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )
+        try:
+            assert router.stdout is not None
+            if "ready" not in router.stdout.readline():
+                raise RuntimeError("the router did not start")
+            with DriverProcess(["sim", "--zenoh-config", str(t / "driver.json5"), "--cameras", "none"]):
+                b = ZenohBackend(d, ZenohBackendConfig(config_path=rt_config, connect=(endpoint,), session_extra=rt_extra, velocity_feedforward=True))
+                b.connect()
+                try:
+                    state = _wait_state(b, 30.0)
+                    rtt, _, lost = _round_trips(b, np.array(state.position), config.secured_samples + config.warmup, config.warmup, config.spacing_s, 0.5)
+                finally:
+                    b.disconnect()
+        finally:
+            if router.stdin is not None:
+                router.stdin.close()
+            try:
+                router.wait(5)
+            except subprocess.TimeoutExpired:
+                router.kill()
+                router.wait(5)
+    return rtt, lost
 
 
 def _wait_state(b: Any, timeout_s: float) -> Any:
@@ -237,6 +312,12 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
                 finally:
                     bi.disconnect()
 
+    routed = secured = None
+    routed_lost = secured_lost = 0
+    if config.secured:  # interleaved would be fairer; sequential keeps one driver process at a time on two cores
+        routed, routed_lost = _routed_round_trips(d, config, secure=False)
+        secured, secured_lost = _routed_round_trips(d, config, secure=True)
+
     # The floor: raw zenoh, same sizes, an echo process in the same language.
     raw, raw_lost = _raw_pingpong(n_total, config, ping_size=max(cmd_sizes), pong_size=len(state_payload))
     return ZenohBenchResult(
@@ -258,6 +339,10 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
         impaired_clock=imp_clock,
         impaired_clock_rtt_us=imp_clock_rtt,
         impaired_clock_lost=imp_clock_lost,
+        routed_rtt_us=None if routed is None else np.asarray(routed),
+        secured_rtt_us=None if secured is None else np.asarray(secured),
+        routed_lost=routed_lost,
+        secured_lost=secured_lost,
     )
 
 
