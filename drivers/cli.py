@@ -80,10 +80,16 @@ def _open(args: argparse.Namespace) -> Any:
         mode = mode or own.mode
         listen = listen if listen is not None else (None if own.listen is None else list(own.listen))
         connect = connect if connect is not None else (None if own.connect is None else list(own.connect))
-    # The per-driver loopback port only with the default config: a given config keeps its own endpoints.
-    if listen is None and path is None:
+    # The per-driver loopback port only with the default config and no deployment: those keep their own endpoints.
+    if listen is None and path is None and (dep is None or mode is None):
         listen = args.default_listen
-    return open_session(path=path, mode=mode, listen=listen, connect=connect)
+    import zenoh
+
+    try:
+        return open_session(path=path, mode=mode, listen=listen, connect=connect)
+    except zenoh.ZError as exc:  # no router where the file says, refused credentials: say so, no traceback
+        print(f"driver {getattr(args, 'name', '')}: error: zenoh session: {str(exc).split(' at /')[0]}", file=sys.stderr, flush=True)
+        raise SystemExit(1) from None
 
 
 def _node_config(args: argparse.Namespace) -> Any:
