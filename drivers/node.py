@@ -7,10 +7,15 @@ A :class:`DriverNode` owns one Zenoh session's driver side:
 - for a :class:`JointDevice`: a subscriber per joint group on
   ``<ns>/<group>_controller/commands``, the joint states on
   ``<ns>/joint_states`` at the driver's rate and right after every applied
-  command (so command -> state costs one hop each way, not a period), and a
-  watchdog per group: no fresh command within ``watchdog_s`` (default 50 ms)
-  -> the device holds that group and brakes within its limits, until the
-  next valid command;
+  command (so command -> state costs one hop each way, not a period), one
+  message per new device reading (stamps strictly increase, nothing
+  repeats), and a watchdog per group: no fresh command within
+  ``watchdog_s`` (default 50 ms) -> the device holds that group and brakes
+  within its limits, until the next valid command; with
+  ``watchdog="hold-last"`` a plain ros2_control command (no attachment) is
+  latched for ``hold_last_s`` instead;
+- commands only from a put on the exact key (a wildcard put is rejected),
+  in the layout the message states (``protocol.decode_command``);
 - limits: a command outside the position limits (beyond ``tolerance``) is
   rejected (``out_of_limits="reject"``, the default) or clipped
   (``"clamp"``); a malformed one (does not decode, wrong size, non-finite)

@@ -338,8 +338,10 @@ def build_parser() -> argparse.ArgumentParser:
     register_measure_chain(stages)
 
     from teleop_rt.check import register as register_check
+    from teleop_rt.measure.check_stage import register as register_measure_check
 
     register_check(sub)
+    register_measure_check(stages)
 
     from teleop_rt.evaluate import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
 

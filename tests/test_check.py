@@ -140,3 +140,11 @@ def test_a_frozen_driver_fails_although_its_token_is_there(standin: tuple[Path, 
         proc.proc.send_signal(signal.SIGCONT)
     assert not report.ok
     assert any("no joint state" in f for f in report.failures), report.failures
+
+
+def test_measure_check_reports_the_check_beside_its_floor() -> None:
+    from teleop_rt.measure.check_stage import COMMAND, FLOOR, IN_PROCESS, run_check_stage
+
+    report = run_check_stage(runs=1, command_runs=1)
+    assert report.figures[IN_PROCESS].n == 1 and report.figures[COMMAND].n == 1 and report.baselines[FLOOR].n == 1
+    assert "2 of 2 checks said ready" in " ".join(report.notes)
