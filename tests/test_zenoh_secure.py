@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import time
 from pathlib import Path
 
@@ -21,23 +20,11 @@ import zenoh
 from drivers.backend import ZenohBackend, ZenohBackendConfig
 from drivers.protocol import encode_command
 from drivers.session import CONFIG_DIR, session_config
-from drivers.testing import DriverProcess, free_port, wait_for
+from drivers.testing import DriverProcess, free_port, make_test_certs, wait_for
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointCommand
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl to make throwaway certificates")
-
-
-def make_certs(d: Path) -> None:
-    def run(*args: str) -> None:
-        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
-
-    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1", "-subj", "/CN=teleop-rt test CA")
-    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=localhost")
-    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "router.pem", "-days", "1", "-extfile", "ext.cnf")
-
-
 
 
 def client_settings(d: Path, user: str | None, password: str | None) -> dict[str, object]:
@@ -54,7 +41,7 @@ def status(session: zenoh.Session) -> dict:
 
 
 def test_only_the_runtime_can_move_the_robot(tmp_path: Path, description: RobotDescription) -> None:
-    make_certs(tmp_path)
+    make_test_certs(tmp_path)
     (tmp_path / "users.txt").write_text("runtime:rt-secret\ndriver:drv-secret\ncamera:cam-secret\n")
     port = free_port()
     endpoint = f"tls/localhost:{port}"
@@ -80,7 +67,7 @@ def test_only_the_runtime_can_move_the_robot(tmp_path: Path, description: RobotD
         },
     }
     (tmp_path / "driver.json5").write_text(json.dumps(driver_cfg))
-    proc = DriverProcess(["sim", "--config", str(tmp_path / "driver.json5"), "--cameras", "none"])
+    proc = DriverProcess(["sim", "--zenoh-config", str(tmp_path / "driver.json5"), "--cameras", "none"])
     backend = ZenohBackend(
         description,
         ZenohBackendConfig(config_path=str(CONFIG_DIR / "secure-client.json5"), connect=(endpoint,), session_extra=client_settings(tmp_path, "runtime", "rt-secret")),
