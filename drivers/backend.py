@@ -86,6 +86,9 @@ class ZenohBackendConfig:
     command_keys: Mapping[str, str] | None = None  # group -> key override (e.g. ros2_kortex controller names)
     # group -> "positions" or "positions+velocities" (overrides velocity_feedforward for that group; the deployment file's layout)
     group_layouts: Mapping[str, str] | None = None
+    # driver -> the groups it serves (the deployment file's): a driver whose token is there but whose joints went
+    # silent is reported frozen by name (a SIGSTOPped process keeps its token for the session lease)
+    driver_groups: Mapping[str, tuple[str, ...]] | None = None
     cameras: tuple[str, ...] = ("head",)
 
 
@@ -269,11 +272,18 @@ class ZenohBackend:
         return self._target
 
     def health(self) -> list[ComponentHealth]:
-        out = [ComponentHealth(f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)") for name, alive in self._alive.items()]
         now = time.monotonic_ns()
         heard = self._heard_ns
         never = heard == 0
         stale = (now - heard) > int(self.config.state_timeout_s * 1e9)
+        out = []
+        served = self.config.driver_groups or {}
+        for name, alive in self._alive.items():
+            idx = [i for g in served.get(name, ()) if g in self._groups for i in self._groups[g]]
+            if alive and idx and bool(np.all(stale[idx] & ~never[idx])):
+                out.append(ComponentHealth(f"driver.{name}", False, f"frozen: liveliness token present but no joint state within {self.config.state_timeout_s * 1e3:.0f} ms"))
+            else:
+                out.append(ComponentHealth(f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)"))
         if not self._connected:
             out.append(ComponentHealth(STATE_COMPONENT, False, "not connected"))
         elif np.any(never | stale):

@@ -117,6 +117,7 @@ class Deployment:
             command_keys={g.name: g.key for g in self.groups.values()},
             group_layouts={g.name: g.layout for g in self.groups.values()},
             cameras=tuple(self.cameras),
+            driver_groups={d.name: d.groups for d in self.drivers.values() if d.groups},
         )
 
 

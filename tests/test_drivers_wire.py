@@ -217,7 +217,8 @@ class Still:
 
 def test_a_frozen_driver_faults_the_loop_from_its_state_stream(description: RobotDescription) -> None:
     proc, port = start_driver()
-    backend = ZenohBackend(description, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True))
+    served = {"sim": tuple(description.groups)}  # as a deployment file says
+    backend = ZenohBackend(description, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True, driver_groups=served))
     assert proc.proc is not None
     try:
         backend.connect()
@@ -232,7 +233,8 @@ def test_a_frozen_driver_faults_the_loop_from_its_state_stream(description: Robo
         try:
             tick_until(Mode.FAULT, "the fault")
             dead = {h.name: h for h in backend.health() if not h.alive}
-            assert "zenoh.joint_states" in dead and "driver.sim" not in dead, dead  # the token is still there: the state stream told
+            assert "zenoh.joint_states" in dead, dead
+            assert "frozen" in dead["driver.sim"].detail, dead  # its token is still there: the state stream told, by name
         finally:
             proc.proc.send_signal(signal.SIGCONT)
         wait_for(lambda: all(h.alive for h in backend.health()), what="the driver back")
