@@ -250,7 +250,8 @@ def _cmd_servo(args: argparse.Namespace) -> int:
 
     try:
         bus = load_servo_config(args.config_file, port=args.port, baud=args.baud)
-        description = load_description(args.robot)
+        dep = _deployment(args)
+        description = load_description(args.robot or (dep.robot if dep is not None else None))
         node = build_servo_driver(_open(args), description, ServoDriverConfig(node=_node_config(args), bus=bus))
     except (FileNotFoundError, ServoConfigError) as exc:
         args.parser.error(str(exc))
