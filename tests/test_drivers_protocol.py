@@ -100,3 +100,26 @@ def test_wall_clock_round_trips() -> None:
     import time
 
     assert abs(c.to_wire(time.monotonic_ns()) - time.time_ns()) < 50_000_000
+
+
+def test_decode_command_takes_the_layout_from_the_message_not_the_length() -> None:
+    import math
+
+    from drivers.protocol import ProtocolError, decode_command, encode_command, encode_float64_array
+
+    q, v = decode_command(encode_command("neck", np.array([0.1, 0.2, 0.3])), 3)
+    assert v is None and np.allclose(q, [0.1, 0.2, 0.3])
+    q, v = decode_command(encode_command("neck", np.array([0.1, 0.2, 0.3]), np.array([1.0, 2.0, 3.0])), 3)
+    assert v is not None and np.allclose(q, [0.1, 0.2, 0.3]) and np.allclose(v, [1.0, 2.0, 3.0])
+    q, v = decode_command(encode_float64_array(np.array([0.5])), 1)  # no layout at all: positions
+    assert v is None and q.tolist() == [0.5]
+    for raw, n in (
+        (encode_float64_array(np.array([0.5, 0.1])), 1),  # 2 values, no 'interface': not position + velocity
+        (encode_float64_array(np.array([0.5, 0.1]), [("interface", 3, 2)]), 1),  # interface of another size
+        (encode_float64_array(np.array([0.5, 0.1, 0.2]), [("interface", 2, 2)]), 1),  # interface, wrong count
+        (encode_float64_array(np.zeros(0)), 2),  # empty (check's probe)
+        (encode_float64_array(np.array([0.1, math.inf])), 2),  # non-finite
+        (b"\x00\x01garbage", 1),
+    ):
+        with pytest.raises(ProtocolError):
+            decode_command(raw, n)
