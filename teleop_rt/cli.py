@@ -208,6 +208,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             seed=args.seed,
             runtime=runtime,  # type: ignore[arg-type]
             autonomous=args.autonomous,
+            layout=args.layout,
         )
     )
     print("\n".join(summary.lines()))
@@ -216,7 +217,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
-    p.add_argument("--backend", choices=["sim", "zenoh"], default=None, help="robot backend: the in-process stand-in, or drivers over Zenoh (default: the deployment's, else sim)")
+    p.add_argument(
+        "--backend", choices=["sim", "standin", "zenoh"], default=None,
+        help="robot backend: the in-process stand-in, the stand-in as a child process over Zenoh, or drivers over Zenoh (default: the deployment's, else sim)",
+    )
     p.add_argument("--config", type=Path, default=None, help="deployment TOML: robot, Zenoh session, drivers, command keys, cameras (docs/deployment.md; examples in config/deploy/)")
     p.add_argument("--stale-ms", type=positive_float, default=100.0, help="hold the robot after this long without fresh input (default 100)")
     p.add_argument(
@@ -289,6 +293,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
     demo.add_argument("--autonomous", action="store_true", help="the policy drives the robot (use --mood; the built-in operator becomes a passive app)")
     demo.add_argument("--checkpoint", type=Path, default=None, help="with --autonomous: policy checkpoint (default: the bundled one)")
+    demo.add_argument(
+        "--layout", choices=["processes", "threads"], default="processes",
+        help="processes (default): the stand-in, the MP4 composer and the built-in operator each in a process of their own; "
+        "threads: everything in this process (the in-process stand-in)",
+    )
     demo.set_defaults(func=_cmd_demo)
 
     auto = sub.add_parser("autonomous", help="the flow-matching policy drives the robot; the authors' app shows it (legacy link)")
