@@ -150,6 +150,8 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
         raise ValueError(f"zenoh session: {exc}") from None
     listener = _Listener()
     entities: list[Any] = []
+    phases: dict[str, float] = {"session_open_s": time.monotonic() - t0}
+    rep.detail["phases"] = phases
     try:
         entities.append(session.declare_subscriber(keys.joint_states, listener.on_state))
         for cam in deployment.cameras:
@@ -157,8 +159,22 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
             entities.append(session.declare_subscriber(keys.camera_info(cam), lambda smp, c=cam: listener.on_info(c, smp)))
         token_drivers = [dr for dr in deployment.drivers.values() if dr.token]
 
+        # A liveliness subscriber with history (not a get, which may wait out its whole timeout): tokens as they come and go.
+        alive_tokens: set[str] = set()
+
+        def on_token(sample: Any) -> None:
+            try:
+                name = keys.driver_of_liveliness_key(str(sample.key_expr))
+            except ValueError:
+                return
+            with listener.lock:
+                (alive_tokens.add if sample.kind == zenoh.SampleKind.PUT else alive_tokens.discard)(name)
+
+        entities.append(session.liveliness().declare_subscriber(keys.all_liveliness, on_token, history=True))
+
         def tokens() -> set[str]:
-            return {keys.driver_of_liveliness_key(str(r.ok.key_expr)) for r in session.liveliness().get(keys.all_liveliness, timeout=0.5) if r.ok is not None}
+            with listener.lock:
+                return set(alive_tokens)
 
         def heard() -> set[str]:
             with listener.lock:
@@ -173,6 +189,7 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
             if time.monotonic() > deadline:
                 break
             time.sleep(0.02)
+        phases["drivers_seen_s"] = time.monotonic() - t0
         listen_start = time.monotonic_ns()
         time.sleep(window_s)  # the rates' window
         present = tokens()
@@ -223,8 +240,10 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
         missing = [j for j in d.joint_names if not any(j in names for names in states)]
         if missing:
             rep.fail(f"no joint state names {', '.join(missing[:6])}{' ...' if len(missing) > 6 else ''}: the loop never gets a complete state")
+        phases["status_clock_joints_s"] = time.monotonic() - t0
         if probe:
             _probe_commands(rep, session, deployment, keys, statuses, encode_float64_array)
+        phases["probe_s"] = time.monotonic() - t0
     finally:
         for e in reversed(entities):
             try:

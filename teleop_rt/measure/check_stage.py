@@ -4,7 +4,7 @@ The stand-in runs as its own process (``driver sim --config``, a deployment writ
 loopback port). Figures: ``run_check`` in this process (session open to verdict, the 0.5 s
 listening window included), and the whole ``teleop-rt check`` command as a new process (Python
 start-up and imports included: what an operator waits for). Baseline, same run: the least any
-check needs (a session opened with the same file, one liveliness get and one status get, closed).
+check needs (a session opened with the same file, the driver's liveliness token seen, one status get, closed).
 Budget: the command < 2 s (issue 14), p99.
 """
 
@@ -13,6 +13,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,7 @@ from typing import Any
 CHECK_BUDGET_S = 2.0
 IN_PROCESS = "check, in process (session -> verdict, 0.5 s window)"
 COMMAND = "teleop-rt check, the whole command (new process)"
-FLOOR = "session open + liveliness get + status get + close"
+FLOOR = "session open + the driver's token + status get + close"
 
 DEPLOYMENT = """backend = "zenoh"
 [zenoh]
@@ -46,9 +47,11 @@ def _floor(deployment: Any) -> float:
     t0 = time.perf_counter()
     session = zenoh.open(session_config(s.config, mode=s.mode, listen=s.listen, connect=s.connect))
     try:
-        while not [r for r in session.liveliness().get(keys.liveliness("sim"), timeout=1.0) if r.ok is not None]:
-            pass
+        seen = threading.Event()  # as check does: a liveliness subscriber with history (a get may wait out its timeout)
+        sub = session.liveliness().declare_subscriber(keys.liveliness("sim"), lambda _s: seen.set(), history=True)
+        seen.wait(5.0)
         [r for r in session.get(keys.status("sim"), timeout=1.0)]
+        sub.undeclare()
     finally:
         session.close()
     return time.perf_counter() - t0
