@@ -88,6 +88,11 @@ class ZenohBackendConfig:
     # True: send_command hands the command to a publisher thread (drivers/command_publisher.py) and returns at
     # once; the tick no longer pays for the CDR encoding and five puts. False: put in the caller's thread.
     threaded_commands: bool = True
+    # group -> "positions" or "positions+velocities" (overrides velocity_feedforward for that group; the deployment file's layout)
+    group_layouts: Mapping[str, str] | None = None
+    # driver -> the groups it serves (the deployment file's): a driver whose token is there but whose joints went
+    # silent is reported frozen by name (a SIGSTOPped process keeps its token for the session lease)
+    driver_groups: Mapping[str, tuple[str, ...]] | None = None
     cameras: tuple[str, ...] = ("head",)
 
 
@@ -112,6 +117,8 @@ class ZenohBackend:
         self._outbox: CommandPublisher | None = None
         self._connected = False
         self._groups = {g: description.group_indices(g) for g in description.groups}
+        layouts = dict(config.group_layouts or {})
+        self._feedforward = {g: layouts.get(g, "positions+velocities" if config.velocity_feedforward else "positions") == "positions+velocities" for g in self._groups}
         self._lock = threading.Lock()  # state merge (callback threads), never taken by the loop for long
         n = description.n_joints
         self._pos = np.array(description.rest, dtype=np.float64)
@@ -236,9 +243,8 @@ class ZenohBackend:
     def _put_command(self, command: OutgoingCommand) -> None:
         """One Float64MultiArray per group, all with the same attachment (seq, send time, effective time)."""
         attachment = Attachment(command.seq, time.time_ns(), effective_time_ns=command.effective_wire_ns).encode()
-        ff = self.config.velocity_feedforward
         for group, idx in self._groups.items():
-            payload = encode_command(group, command.position[idx], command.velocity[idx] if ff else None)
+            payload = encode_command(group, command.position[idx], command.velocity[idx] if self._feedforward[group] else None)
             self._publishers[group].put(payload, attachment=attachment)
 
     def command_handoffs_ns(self) -> np.ndarray:
@@ -305,11 +311,18 @@ class ZenohBackend:
         return self._target
 
     def health(self) -> list[ComponentHealth]:
-        out = [ComponentHealth(f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)") for name, alive in self._alive.items()]
         now = time.monotonic_ns()
         heard = self._heard_ns
         never = heard == 0
         stale = (now - heard) > int(self.config.state_timeout_s * 1e9)
+        out = []
+        served = self.config.driver_groups or {}
+        for name, alive in self._alive.items():
+            idx = [i for g in served.get(name, ()) if g in self._groups for i in self._groups[g]]
+            if alive and idx and bool(np.all(stale[idx] & ~never[idx])):
+                out.append(ComponentHealth(f"driver.{name}", False, f"frozen: liveliness token present but no joint state within {self.config.state_timeout_s * 1e3:.0f} ms"))
+            else:
+                out.append(ComponentHealth(f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)"))
         if not self._connected:
             out.append(ComponentHealth(STATE_COMPONENT, False, "not connected"))
         elif np.any(never | stale):
