@@ -268,3 +268,28 @@ def robot_quaternion_to_unity(q_robot: ArrayLike) -> FloatArray:
     v = UNITY_TO_ROBOT.T @ q[:3]
     out = np.array([-v[0], -v[1], -v[2], q[3]])
     return -out if out[3] < 0 else out
+
+
+# WebXR reference spaces are right-handed, x right, y up, z toward the viewer
+# (the viewer looks along -z); Unity (the v1 wire frame) is the same with z
+# forward. Mirroring z is conjugation by a half turn about z for rotations, so
+# it maps products to products. The JS twin is teleop_rt/webxr/static/js/convert.js.
+
+
+def webxr_position_to_unity(p_webxr: ArrayLike) -> FloatArray:
+    """A WebXR position (x right, y up, z backward) in the v1 wire's Unity axes (z forward)."""
+    p = as_vector(p_webxr, 3, "webxr_position")
+    return np.array([p[0], p[1], -p[2]])
+
+
+def webxr_quaternion_to_unity(q_webxr: ArrayLike) -> FloatArray:
+    """A WebXR orientation ``(x, y, z, w)`` in Unity axes: ``R_unity = S R_webxr S`` with ``S = diag(1, 1, -1)``.
+
+    Component-wise ``(-x, -y, z, w)``. Normalised; the sign is kept as given so
+    a client's quaternion stream stays continuous.
+    """
+    q = as_vector(q_webxr, 4, "webxr_rotation")
+    n = float(np.linalg.norm(q))
+    if abs(n - 1.0) > _QUAT_NORM_TOLERANCE:
+        raise InvalidTargetError("webxr_rotation", f"norm {n:.3f} is not close to 1")
+    return np.array([-q[0], -q[1], q[2], q[3]]) / n

@@ -100,11 +100,18 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print("teleop-rt: error: v1 clients need a token (--token or TELEOP_RT_TOKEN); or pass --allow-legacy for the authors' app", file=sys.stderr)
         return 2
     link = OperatorLinkConfig(host=args.host, port=args.port, token=token or None, allow_legacy=args.allow_legacy)
+    webxr = _webxr_link(args, link)  # None without --webxr
+    if webxr is not None:
+        link = webxr.link
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with Runtime(_runtime_config(args, link)) as runtime:  # type: ignore[arg-type]
-        print(f"teleop-rt: serving on ws://{args.host}:{runtime.link.port} with the {args.backend} backend; Ctrl-C stops", flush=True)
+        print(f"teleop-rt: serving on {'wss' if webxr else 'ws'}://{args.host}:{runtime.link.port} with the {args.backend} backend; Ctrl-C stops", flush=True)
+        if webxr is not None:
+            from teleop_rt.webxr.cli import announce
+
+            announce(webxr, args.host, runtime.link.port)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             stop.wait(0.2)
@@ -113,6 +120,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         status = runtime.loop.status()
     print(f"teleop-rt: stopped; {status}")
     return 1 if runtime.loop_error is not None else 0
+
+
+def _webxr_link(args: argparse.Namespace, link: object) -> object:
+    """``serve --webxr``: the link over HTTPS with the page (teleop_rt/webxr); None without the flag."""
+    from teleop_rt.webxr.cli import webxr_link_from_args
+
+    return webxr_link_from_args(args, link)
 
 
 def _mood_zenoh_config(args: argparse.Namespace) -> object:
@@ -262,6 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--token", default=None, help="shared secret v1 clients must present (or TELEOP_RT_TOKEN)")
     serve.add_argument("--allow-legacy", action="store_true", help="accept the authors' token-less Quest app protocol")
     serve.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    from teleop_rt.webxr.cli import add_serve_flags as add_webxr_flags
+
+    add_webxr_flags(serve)
     serve.set_defaults(func=_cmd_serve)
 
     demo = sub.add_parser("demo", help="the stand-in driven through the operator link by a built-in operator; writes an MP4 and a summary")

@@ -111,6 +111,9 @@ class OperatorLinkConfig:
         close_timeout_s: how long a closing handshake may take.
         stop_timeout_s: bound on the thread join in :meth:`~OperatorLinkServer.stop`.
         log_interval_s: at most one log line per rejection reason per interval.
+        ssl_context: serve TLS (``wss://``) with this context; None: plain ``ws://``.
+        process_request: websockets' HTTP hook, called before each handshake
+            (the WebXR page's files and same-origin check, ``teleop_rt.webxr``).
     """
 
     host: str = "127.0.0.1"
@@ -127,6 +130,8 @@ class OperatorLinkConfig:
     close_timeout_s: float = 2.0
     stop_timeout_s: float = 5.0
     log_interval_s: float = 5.0
+    ssl_context: Any = field(default=None, repr=False, compare=False)  # ssl.SSLContext | None
+    process_request: Callable[..., Any] | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.port, int) or not 0 <= self.port <= 65535:
@@ -402,6 +407,8 @@ class OperatorLinkServer:
             ping_timeout=cfg.ping_timeout_s,
             close_timeout=cfg.close_timeout_s,
             open_timeout=cfg.hello_timeout_s,
+            process_request=cfg.process_request,
+            ssl=cfg.ssl_context,
         )
         try:
             self._port = int(server.sockets[0].getsockname()[1])
