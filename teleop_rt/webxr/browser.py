@@ -59,17 +59,28 @@ class EmulatedHeadset:
         token: put in the URL fragment (never sent to the server in a request).
         emulate: install IWER (False: the desktop mode, no headset).
         viewport: the window (and, emulated, the headset view) size.
+        share: open this tab in another headset's browser (its own context:
+            storage and all) instead of starting a browser; closing it closes
+            only the tab.
     """
 
-    def __init__(self, base_url: str, token: str, emulate: bool = True, viewport: tuple[int, int] = (960, 720), chromium: str | None = None) -> None:
-        from playwright.sync_api import sync_playwright
+    def __init__(
+        self, base_url: str, token: str, emulate: bool = True, viewport: tuple[int, int] = (960, 720),
+        chromium: str | None = None, share: EmulatedHeadset | None = None,
+    ) -> None:
+        self._owner = share is None
+        if share is not None:
+            self._pw, self.browser = share._pw, share.browser
+        else:
+            from playwright.sync_api import sync_playwright
 
-        executable = chromium or find_chromium()
-        if executable is None:
-            raise FileNotFoundError("no Chromium found (apt-get install chromium, or set TELEOP_RT_CHROMIUM)")
-        self._pw = sync_playwright().start()
+            executable = chromium or find_chromium()
+            if executable is None:
+                raise FileNotFoundError("no Chromium found (apt-get install chromium, or set TELEOP_RT_CHROMIUM)")
+            self._pw = sync_playwright().start()
         try:
-            self.browser = self._pw.chromium.launch(executable_path=executable, headless=True, args=list(CHROMIUM_ARGS))
+            if self._owner:
+                self.browser = self._pw.chromium.launch(executable_path=executable, headless=True, args=list(CHROMIUM_ARGS))
             self.context = self.browser.new_context(ignore_https_errors=True, viewport={"width": viewport[0], "height": viewport[1]})
             self.page = self.context.new_page()
             self.console: list[str] = []
@@ -131,16 +142,19 @@ class EmulatedHeadset:
         self.frames(frames)
 
     def close(self) -> None:
-        for closer in (getattr(self, "browser", None), None):
+        """Close the tab; the browser too when this headset started it."""
+        closers = [getattr(self, "context", None)] + ([getattr(self, "browser", None)] if self._owner else [])
+        for closer in closers:
             if closer is not None:
                 try:
                     closer.close()
                 except Exception:  # noqa: BLE001 - best effort at teardown
                     pass
-        try:
-            self._pw.stop()
-        except Exception:  # noqa: BLE001
-            pass
+        if self._owner:
+            try:
+                self._pw.stop()
+            except Exception:  # noqa: BLE001
+                pass
 
     def __enter__(self) -> EmulatedHeadset:
         return self

@@ -13,15 +13,17 @@ function pressed(gamepad, i) {
   return b ? b.pressed : false;
 }
 
-// One controller this XR frame, or null when the headset has none on that hand.
-export function readController(frame, source, refSpace) {
+// One controller this XR frame. tracked: a pose whose position is measured, not
+// estimated (emulatedPosition: the headset lost the controller and guesses);
+// ignoreEmulated for IWER, which marks every space emulated.
+export function readController(frame, source, refSpace, ignoreEmulated = false) {
   const space = source.gripSpace || source.targetRaySpace;
   const pose = space ? frame.getPose(space, refSpace) : null;
   const gp = source.gamepad;
   return {
     position: pose ? pose.transform.position : null,
     orientation: pose ? pose.transform.orientation : null,
-    tracked: !!pose && !pose.emulatedPosition,
+    tracked: !!pose && (ignoreEmulated || !pose.emulatedPosition),
     trigger: value(gp, 0),
     grip: value(gp, 1),
     primary: pressed(gp, 4), // A (right), X (left)

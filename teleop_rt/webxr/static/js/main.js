@@ -13,7 +13,8 @@ const $ = (id) => document.getElementById(id);
 
 // ---------------------------------------------------------------- fragment: token, emulation
 const fragment = new URLSearchParams(location.hash.slice(1));
-if (fragment.get('emulate')) await import('./emulate.js');
+const EMULATED = !!fragment.get('emulate');
+if (EMULATED) await import('./emulate.js');
 if (fragment.get('token')) {
   localStorage.setItem(TOKEN_KEY, fragment.get('token'));
   fragment.delete('token'); // out of the address bar and history
@@ -232,7 +233,7 @@ function controllers(frame, refSpace) {
   const out = { left: null, right: null };
   for (const source of frame.session.inputSources) {
     if (source.handedness !== 'left' && source.handedness !== 'right') continue;
-    const c = readController(frame, source, refSpace);
+    const c = readController(frame, source, refSpace, EMULATED);
     if (c.position) out[source.handedness] = c;
   }
   return out;
@@ -246,7 +247,7 @@ function tick(time, frame) {
   if (frame) {
     const refSpace = renderer.xr.getReferenceSpace();
     const viewer = frame.getViewerPose(refSpace);
-    if (viewer) head = { position: viewer.transform.position, orientation: viewer.transform.orientation, tracked: !viewer.emulatedPosition };
+    if (viewer) head = { position: viewer.transform.position, orientation: viewer.transform.orientation, tracked: EMULATED || !viewer.emulatedPosition };
     hands = controllers(frame, refSpace);
     const r = hands.right;
     const l = hands.left;
@@ -278,7 +279,7 @@ function tick(time, frame) {
     if (S.frame) {
       const p = placement(S.frame, headHistory, { position, orientation }, S.headLocked);
       screen.place(p);
-      S.screen = { ...p, quaternionUnity: webxrQuaternionToUnity(p.quaternion), frameId: S.frame.frameId, operatorSeq: S.frame.operatorSeq };
+      S.screen = { ...p, quaternionUnity: webxrQuaternionToUnity(p.quaternion), frameId: S.frame.frameId, operatorSeq: S.frame.operatorSeq, headerHex: S.lastHeaderHex };
     }
   }
   recentRenders.push(time);
