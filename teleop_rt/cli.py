@@ -198,6 +198,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from teleop_rt.operator.server import OperatorLinkConfig
 
     runtime = _runtime_config(args, OperatorLinkConfig())
+    if args.webxr:  # the WebXR page on an emulated Quest instead of the Python operator
+        from teleop_rt.webxr.demo import WebXRDemoConfig, run_webxr_demo
+
+        out = args.out if args.out != Path("out/demo") else Path("out/demo-webxr")
+        print("\n".join(run_webxr_demo(WebXRDemoConfig(duration_s=args.duration, out_dir=out, runtime=runtime))))  # type: ignore[arg-type]
+        return 0
     summary = run_demo(
         DemoConfig(
             duration_s=args.duration,
@@ -291,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
     demo.add_argument("--autonomous", action="store_true", help="the policy drives the robot (use --mood; the built-in operator becomes a passive app)")
     demo.add_argument("--checkpoint", type=Path, default=None, help="with --autonomous: policy checkpoint (default: the bundled one)")
+    demo.add_argument("--webxr", action="store_true", help="drive it with the WebXR page on an emulated Quest in headless Chromium (docs/webxr.md)")
     demo.set_defaults(func=_cmd_demo)
 
     auto = sub.add_parser("autonomous", help="the flow-matching policy drives the robot; the authors' app shows it (legacy link)")

@@ -51,6 +51,7 @@ const S = {
   banner: '',
   screen: null, // {mode, quaternion (WebXR), quaternionUnity, position, headSeq, head, frameId}
   frameToTextureMs: [], // receive -> texture on the GPU, the newest 300
+  tickMs: [], // the page's work per rendered frame (poses, sample, placement, HUD, render call), the newest 120
   robotHead: null,
 };
 const recentFrames = [];
@@ -241,6 +242,7 @@ function controllers(frame, refSpace) {
 
 // ---------------------------------------------------------------- per rendered frame
 function tick(time, frame) {
+  const tickStart = performance.now();
   let head;
   let hands = { left: null, right: null };
   let recentre = false;
@@ -292,6 +294,8 @@ function tick(time, frame) {
   S.xr = renderer.xr.isPresenting ? S.xr : null;
   hud.update(S, renderer.xr.isPresenting);
   renderer.render(scene, camera);
+  S.tickMs.push(performance.now() - tickStart);
+  if (S.tickMs.length > 120) S.tickMs.shift();
   if (frame) window.dispatchEvent(new Event('teleop-xr-frame'));
 }
 renderer.setAnimationLoop(tick);
