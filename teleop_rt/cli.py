@@ -346,6 +346,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_measure_chain(stages)
 
+    from teleop_rt.webxr.measure import register as register_measure_webxr
+
+    register_measure_webxr(stages)
+
     from teleop_rt.evaluate import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
 
     register_evaluate(sub)

@@ -55,12 +55,25 @@ const S = {
   robotHead: null,
 };
 const recentFrames = [];
+// For `teleop-rt measure webxr`: what was sent and received when, on the page's realtime clock [ns].
+const LOG_CAP = 30000;
+const LOG = { sends: [], frames: [] }; // sends: [seq, sent_ns]; frames: [received_ns, operator_seq, frame_id, receive_to_texture_ms]
+function logPush(list, row) {
+  if (list.length < LOG_CAP) list.push(row);
+}
 const recentRenders = [];
 
 function snapshot() {
   return JSON.parse(JSON.stringify({ ...S, errors: { ...S.errors } }, (k, v) => (typeof v === 'bigint' ? v.toString() : v)));
 }
-Object.defineProperty(window, 'teleop', { value: Object.freeze({ get state() { return snapshot(); } }) });
+Object.defineProperty(window, 'teleop', {
+  value: Object.freeze({
+    get state() {
+      return snapshot();
+    },
+    log: () => ({ sends: LOG.sends.slice(), frames: LOG.frames.slice() }),
+  }),
+});
 
 // ---------------------------------------------------------------- three.js scene
 const renderer = new THREE.WebGLRenderer({ antialias: false, preserveDrawingBuffer: true });
@@ -164,6 +177,7 @@ function showFrame(item, bitmap) {
   screen.layout(h);
   screen.setImage(renderer, bitmap);
   const dt = performance.now() - item.receivedAt;
+  logPush(LOG.frames, [item.receivedNs, h.operatorSeq, h.frameId, dt]);
   S.frameToTextureMs.push(dt);
   if (S.frameToTextureMs.length > 300) S.frameToTextureMs.shift();
   S.frames += 1;
@@ -274,7 +288,9 @@ function tick(time, frame) {
       } else {
         S.seq += 1;
         headHistory.push(S.seq, position, orientation);
-        link.send(buildSample(S.seq, realtimeNs(), { position, orientation, tracked: head.tracked }, hands.left, hands.right, S.mood, recentre));
+        const sentNs = realtimeNs();
+        link.send(buildSample(S.seq, sentNs, { position, orientation, tracked: head.tracked }, hands.left, hands.right, S.mood, recentre));
+        logPush(LOG.sends, [S.seq, sentNs]);
         S.samplesSent += 1;
       }
     }
