@@ -109,10 +109,18 @@ class EmulatedHeadset:
         self.wait_for("s.xr === 'immersive-vr'")
 
     def screenshot(self, path: Path) -> Path:
-        """The emulated headset's view (the page's canvas fills the window)."""
+        """The emulated headset's view: the page's WebGL canvas as a PNG.
+
+        Read back from the canvas (its drawing buffer is kept), not a page
+        screenshot, which stalls the page's frames for a second or more on a
+        loaded machine, long enough for the runtime to call the input stale.
+        """
+        import base64
+
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.page.screenshot(path=str(path))
+        url = self.page.evaluate("() => document.querySelector('canvas').toDataURL('image/png')")
+        path.write_bytes(base64.b64decode(url.split(",", 1)[1]))
         return path
 
     # ------------------------------------------------------------ emulated device (WebXR axes)
@@ -130,9 +138,13 @@ class EmulatedHeadset:
     def set_stick(self, hand: str, x: float, y: float = 0.0) -> None:
         self.page.evaluate("([h, x, y]) => window.teleopEmulator.setStick(h, x, y)", [hand, float(x), float(y)])
 
-    def frames(self, n: int = 1) -> int:
-        """Wait for ``n`` more rendered XR frames; returns the page's XR frame count."""
-        return int(self.page.evaluate("(n) => window.teleopEmulator.frames(n)", int(n)))
+    def frames(self, n: int = 1, timeout_s: float = 60.0) -> int:
+        """Wait for ``n`` more rendered XR frames; returns the page's XR frame count.
+
+        Raises:
+            playwright.sync_api.Error: no such frames within ``timeout_s`` (a hang guard).
+        """
+        return int(self.page.evaluate("([n, t]) => window.teleopEmulator.frames(n, t)", [int(n), float(timeout_s) * 1e3]))
 
     def press(self, hand: str, button: str, frames: int = 3) -> None:
         """Hold a button for a few XR frames, then release it."""

@@ -2,7 +2,9 @@
 
 One runtime (the MuJoCo stand-in, video on) serves the page over HTTPS. Phase 1:
 headless Chromium loads it with an emulated Quest 3 (IWER), enters VR,
-engages and turns its head in yaw steps for ``duration_s``. Phase 2: the
+engages and turns its head in yaw steps for ``duration_s``; then the same
+page in desktop mode (no emulation: the browser's own frame loop) for
+``duration_s``, which takes over as the newest operator. Phase 2: the
 built-in Python operator (``teleop_rt.demo.operator_client``, v1 at 72 Hz,
 over the same ``wss://``) does the same for ``duration_s``. Figures:
 
@@ -135,7 +137,7 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
     with rt, _SamplePoller(rt.link) as poller:
         port = rt.link.port
         # ---- phase 1: the page on an emulated Quest
-        print(f"teleop-rt measure webxr: {duration_s:g} s of the WebXR page (emulated Quest, headless Chromium), then {duration_s:g} s of the Python client", file=sys.stderr, flush=True)
+        print(f"teleop-rt measure webxr: {duration_s:g} s each of the WebXR page on an emulated Quest, the page in desktop mode, the Python client", file=sys.stderr, flush=True)
         with EmulatedHeadset(f"https://127.0.0.1:{port}/", token, viewport=(640, 480)) as headset:
             headset.wait_for("s.link === 'open' && s.frames > 0")
             headset.enter_vr()
@@ -150,6 +152,16 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
             page_rows = poller.take()
             log = headset.page.evaluate("() => window.teleop.log()")
             page_state = headset.state()
+            # ---- phase 1b: the same page in desktop mode (no emulated headset: the browser's own frame loop)
+            with EmulatedHeadset(f"https://127.0.0.1:{port}/", token, emulate=False, viewport=(640, 480), share=headset) as desk:
+                desk.wait_for("s.link === 'open' && s.frames > 0")
+                poller.take()
+                n0 = len(desk.page.evaluate("() => window.teleop.log().sends"))
+                time.sleep(duration_s)
+                desk_rows = poller.take()
+                desk_log = desk.page.evaluate("() => window.teleop.log()")
+                desk_log = {"sends": desk_log["sends"][n0:], "frames": desk_log["frames"]}
+                desk_state = desk.state()
         # ---- phase 2: the built-in Python client, same runtime, same wss://
         previous = os.environ.get("SSL_CERT_FILE")
         os.environ["SSL_CERT_FILE"] = str(webxr.certificate.cert_path)  # the client verifies the generated certificate
@@ -183,13 +195,19 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
     texture = np.array([r[3] for r in log["frames"]], dtype=np.float64)
     page_mtp_texture = _mtp_to_texture(page_sends, log["frames"])
     py_mtp = motion_to_photon_ms(py_sends, py_frame_rows)
-    page_iv, py_iv = intervals_ms(page_rows), intervals_ms(py_rows)
+    page_iv, py_iv, desk_iv = intervals_ms(page_rows), intervals_ms(py_rows), intervals_ms(desk_rows)
+    desk_frames = [(int(r[0]), int(r[1])) for r in desk_log["frames"]]
+    desk_sends = [(int(a), int(b)) for a, b in desk_log["sends"]]
     figures = {
         "page_sample_interval": Figure.of(page_iv),
+        "desktop_page_sample_interval": Figure.of(desk_iv),
         "python_sample_interval": Figure.of(py_iv),
         "page_frame_receive_to_texture": Figure.of(texture),
+        "desktop_page_frame_receive_to_texture": Figure.of([r[3] for r in desk_log["frames"]]),
         "page_motion_to_photon": Figure.of(page_mtp),
         "page_motion_to_photon_texture": Figure.of(page_mtp_texture),
+        "desktop_page_motion_to_photon": Figure.of(motion_to_photon_ms(desk_sends, desk_frames)),
+        "desktop_page_motion_to_photon_texture": Figure.of(_mtp_to_texture(desk_sends, desk_log["frames"])),
         "python_motion_to_photon": Figure.of(py_mtp),
     }
     added = figures["page_motion_to_photon"].median - figures["python_motion_to_photon"].median
@@ -200,6 +218,8 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
         "python_sample_rate_hz": 1e3 / figures["python_sample_interval"].median if py_iv.size else math.nan,
         "python_sample_jitter_ms_std": float(np.std(py_iv)) if py_iv.size else math.nan,
         "page_xr_fps": page_state["renderFps"],
+        "desktop_page_fps": desk_state["renderFps"],
+        "desktop_added_motion_to_photon_median_ms": figures["desktop_page_motion_to_photon"].median - figures["python_motion_to_photon"].median,
         "page_added_motion_to_photon_median_ms": added,
         "budget_added_motion_to_photon_ms": BUDGET_ADDED_MTP_MS,
         "duration_s": duration_s,
@@ -219,6 +239,7 @@ def print_report(result: dict[str, Any]) -> None:
     for name, f in result["figures"].items():
         print(f"{name:34} {f['median']:8.2f} {f['unit']} {f['p99']:8.2f} {f['unit']} {f['n']:6d}")
     print(f"page samples: {result['page_sample_rate_hz']:.1f} Hz (std of the interval {result['page_sample_jitter_ms_std']:.2f} ms; the emulated headset renders {result['page_xr_fps']} fps in software)")
+    print(f"desktop page: {result['desktop_page_fps']} fps; adds {result['desktop_added_motion_to_photon_median_ms']:+.2f} ms median motion-to-photon over the Python client")
     print(f"python client samples: {result['python_sample_rate_hz']:.1f} Hz (std {result['python_sample_jitter_ms_std']:.2f} ms)")
     added, budget = result["page_added_motion_to_photon_median_ms"], result["budget_added_motion_to_photon_ms"]
     verdict = "holds" if added < budget else "MISSED"

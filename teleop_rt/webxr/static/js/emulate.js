@@ -29,8 +29,12 @@ window.teleopEmulator = Object.freeze({
   setController: (hand, p, q) => set(device.controllers[hand], p, q),
   setButton: (hand, id, value) => device.controllers[hand].updateButtonValue(id, value),
   setStick: (hand, x, y) => device.controllers[hand].updateAxes('thumbstick', x, y),
-  // Resolves after n more XR frames have been rendered by the page.
-  frames: (n = 1) => new Promise((resolve) => waiters.push({ at: frames + n, resolve })),
+  // Resolves after n more XR frames have been rendered by the page; rejects after timeoutMs.
+  frames: (n = 1, timeoutMs = 60000) =>
+    new Promise((resolve, reject) => {
+      waiters.push({ at: frames + n, resolve });
+      setTimeout(() => reject(new Error(`no ${n} XR frames within ${timeoutMs} ms (at frame ${frames})`)), timeoutMs);
+    }),
   get frameCount() {
     return frames;
   },

@@ -76,7 +76,7 @@ Object.defineProperty(window, 'teleop', {
 });
 
 // ---------------------------------------------------------------- three.js scene
-const renderer = new THREE.WebGLRenderer({ antialias: false, preserveDrawingBuffer: true });
+const renderer = new THREE.WebGLRenderer({ antialias: false, alpha: true, preserveDrawingBuffer: true }); // alpha: passthrough AR
 renderer.setPixelRatio(Math.min(window.devicePixelRatio, 2));
 renderer.setSize(window.innerWidth, window.innerHeight);
 renderer.xr.enabled = true;
@@ -84,7 +84,8 @@ renderer.xr.setReferenceSpaceType('local-floor');
 document.body.appendChild(renderer.domElement);
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x202428);
-scene.add(new THREE.GridHelper(10, 20, 0x556070, 0x333a44)); // a floor: the world the screen is fixed in
+const grid = new THREE.GridHelper(10, 20, 0x556070, 0x333a44); // a floor: the world the screen is fixed in
+scene.add(grid);
 const camera = new THREE.PerspectiveCamera(70, window.innerWidth / window.innerHeight, 0.05, 50);
 camera.position.set(0, 1.6, 0);
 scene.add(camera);
@@ -317,11 +318,20 @@ function tick(time, frame) {
 renderer.setAnimationLoop(tick);
 
 // ---------------------------------------------------------------- XR sessions
+const background = scene.background;
+
 async function enter(mode) {
   const session = await navigator.xr.requestSession(mode, { requiredFeatures: ['local-floor'] });
-  S.xr = mode;
-  session.addEventListener('end', () => (S.xr = null));
+  const passthrough = mode === 'immersive-ar';
+  scene.background = passthrough ? null : background; // the room shows through where nothing is drawn
+  grid.visible = !passthrough;
+  session.addEventListener('end', () => {
+    S.xr = null;
+    scene.background = background;
+    grid.visible = true;
+  });
   await renderer.xr.setSession(session);
+  S.xr = mode; // once presenting
 }
 
 async function offerXR() {
