@@ -177,6 +177,36 @@ def test_js_conversions_match_python(rig) -> None:
         base64.b64encode(packet).decode(),
     )
     assert "magic" in bad
+    # screen placement (docs/video_stream.md steps 2-4) and the flags' tint, on the page's own module
+    head, qdiff = _unit(rng), _unit(rng)
+    placed = headset.page.evaluate(
+        """async ([head, qdiff]) => {
+          const s = await import('/js/screen.js');
+          const THREE = await import('/vendor/three/three.module.min.js');
+          const q = (a) => ({x: a[0], y: a[1], z: a[2], w: a[3]});
+          const history = new s.HeadHistory();
+          history.push(7, {x: 0, y: 1.6, z: 0}, q(head));
+          const now = {position: {x: 0.1, y: 1.5, z: 0}, orientation: {x: 0, y: 0, z: 0, w: 1}};
+          const frame = (flags, operatorSeq) => ({flags, operatorSeq, qDiff: q(qdiff)});
+          const screen = new s.VirtualScreen(new THREE.Scene());
+          return {
+            known: s.placement(frame(0, 7), history, now, false),
+            unknown: s.placement(frame(0, 99), history, now, false),
+            reprojected: s.placement(frame(4, 7), history, now, false),
+            locked: s.placement(frame(0, 7), history, now, true),
+            tints: [screen.tint(0), screen.tint(1), screen.tint(2), screen.tint(3)],
+          };
+        }""",
+        [head, qdiff],
+    )
+    step2 = robot_quaternion_to_unity(screen_orientation(unity_quaternion_to_robot(webxr_quaternion_to_unity(head)), qdiff))
+    assert placed["known"]["mode"] == "compensated" and angle_deg(webxr_quaternion_to_unity(_q(placed["known"]["quaternion"])), step2) < 1e-6
+    step3 = robot_quaternion_to_unity(screen_orientation([0.0, 0.0, 0.0, 1.0], qdiff))  # the current head is the identity
+    assert placed["unknown"]["mode"] == "compensated (current head)" and angle_deg(webxr_quaternion_to_unity(_q(placed["unknown"]["quaternion"])), step3) < 1e-6
+    for case in ("reprojected", "locked"):  # step 4 / the operator's toggle: head-locked, q_diff ignored
+        assert angle_deg(_q(placed[case]["quaternion"]), [0.0, 0.0, 0.0, 1.0]) < 1e-9
+    assert placed["reprojected"]["mode"] == "reprojected" and placed["locked"]["mode"] == "head-locked"
+    assert placed["tints"] == ["none", "braked", "faulted", "faulted"]
 
 
 def test_braked_until_engaged_then_the_robot_head_follows(rig) -> None:

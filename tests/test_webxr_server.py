@@ -148,3 +148,19 @@ def test_announce_prints_url_and_fingerprint_not_the_token(served, capsys: pytes
     assert f"https://127.0.0.1:{link.port}/" in out
     assert webxr.certificate.fingerprint in out
     assert TOKEN not in out
+
+
+def test_serve_webxr_prints_the_page_and_fingerprint(tmp_path: Path) -> None:
+    """The real command: `serve --webxr` on the stand-in, a generated certificate under XDG_CONFIG_HOME."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XDG_CONFIG_HOME": str(tmp_path), "LP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    cmd = [sys.executable, "-m", "teleop_rt", "serve", "--webxr", "--token", TOKEN, "--port", "0", "--duration", "1", "--no-realtime"]
+    done = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    cert = ensure_certificate(config_dir=tmp_path / "teleop-rt")  # the one serve generated, reused
+    assert "serving on wss://127.0.0.1:" in done.stdout
+    assert "WebXR page at https://127.0.0.1:" in done.stdout and cert.fingerprint in done.stdout
+    assert TOKEN not in done.stdout + done.stderr

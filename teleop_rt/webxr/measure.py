@@ -235,9 +235,9 @@ def _mtp_to_texture(sends: list[tuple[int, int]], frames: list[list[float]]) -> 
 
 
 def print_report(result: dict[str, Any]) -> None:
-    print("figure                               median       p99      n")
+    print(f"{'figure':40} {'median':>11} {'p99':>11} {'n':>6}")
     for name, f in result["figures"].items():
-        print(f"{name:34} {f['median']:8.2f} {f['unit']} {f['p99']:8.2f} {f['unit']} {f['n']:6d}")
+        print(f"{name:40} {f['median']:8.2f} {f['unit']} {f['p99']:8.2f} {f['unit']} {f['n']:6d}")
     print(f"page samples: {result['page_sample_rate_hz']:.1f} Hz (std of the interval {result['page_sample_jitter_ms_std']:.2f} ms; the emulated headset renders {result['page_xr_fps']} fps in software)")
     print(f"desktop page: {result['desktop_page_fps']} fps; adds {result['desktop_added_motion_to_photon_median_ms']:+.2f} ms median motion-to-photon over the Python client")
     print(f"python client samples: {result['python_sample_rate_hz']:.1f} Hz (std {result['python_sample_jitter_ms_std']:.2f} ms)")
