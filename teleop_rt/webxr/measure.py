@@ -14,8 +14,8 @@ over the same ``wss://``) does the same for ``duration_s``. Figures:
 * frame received -> screen texture on the GPU, in the page (``performance.now()``);
 * motion-to-photon as ``measure chain`` defines it: the client sends sample
   ``s`` -> it receives the first frame whose correction used ``s`` or a newer
-  sample (the page: the first frame it showed); for the page also to the
-  texture. The budget: the page adds < 2 ms median over the Python client.
+  sample; for the page also to the texture of the first such frame it showed
+  (a frame that arrives while another decodes replaces the waiting one). The budget: the page adds < 2 ms median over the Python client.
 
 The emulated headset renders in software (swiftshader), so its frame rate is
 the machine's, not a Quest's 72-90 Hz: the figures measure the page's own
@@ -99,9 +99,15 @@ def intervals_ms(rows: list[tuple[int, int]]) -> np.ndarray:
 
 
 def motion_to_photon_ms(sends: list[tuple[int, int]], frames: list[tuple[int, int]]) -> np.ndarray:
-    """Per sample: its send -> the first frame (receive order) whose operator seq is >= it [ms]; unanswered left out."""
+    """Per sample: its send -> the first frame (receive order) whose operator seq is >= it [ms]; unanswered left out.
+
+    Frames naming a seq this client never sent (another connection's, before
+    this one engaged) are left out: they answer someone else's samples.
+    """
     from teleop_rt.measure.chain_stage import first_frame_at_or_after
 
+    mine = {s for s, _ in sends}
+    frames = [f for f in frames if f[1] in mine]
     if not sends or not frames:
         return np.zeros(0)
     seqs = np.array([s for s, _ in sends], dtype=np.int64)
@@ -144,23 +150,26 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
             headset.press("right", "a-button")
             headset.wait_for("s.mode === 'active'")
             poller.take()
+            n_page = len(headset.page.evaluate("() => window.teleop.log().sends"))
             pitch = OperatorTrace().head_pitch_bias  # down at the table, as the Python client's trace
             t0 = time.monotonic()
             while (t := time.monotonic() - t0) < duration_s:
                 headset.set_head(HEAD, look(_step_yaw(t), -pitch))
                 headset.frames(1)
             page_rows = poller.take()
-            log = headset.page.evaluate("() => window.teleop.log()")
+            log = _window(headset.page.evaluate("() => window.teleop.log()"), n_page)
             page_state = headset.state()
             # ---- phase 1b: the same page in desktop mode (no emulated headset: the browser's own frame loop)
             with EmulatedHeadset(f"https://127.0.0.1:{port}/", token, emulate=False, viewport=(640, 480), share=headset) as desk:
                 desk.wait_for("s.link === 'open' && s.frames > 0")
+                desk.page.keyboard.down("Space")  # engage (re-centre), as the headset's A
+                desk.wait_for("s.mode === 'active'")
+                desk.page.keyboard.up("Space")
                 poller.take()
                 n0 = len(desk.page.evaluate("() => window.teleop.log().sends"))
                 time.sleep(duration_s)
                 desk_rows = poller.take()
-                desk_log = desk.page.evaluate("() => window.teleop.log()")
-                desk_log = {"sends": desk_log["sends"][n0:], "frames": desk_log["frames"]}
+                desk_log = _window(desk.page.evaluate("() => window.teleop.log()"), n0)
                 desk_state = desk.state()
         # ---- phase 2: the built-in Python client, same runtime, same wss://
         previous = os.environ.get("SSL_CERT_FILE")
@@ -189,14 +198,14 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
     from video.packet import parse_header
 
     py_frame_rows = [(f.receive_ns, parse_header(f.header).operator_seq) for f in py_frames]
-    page_frames = [(int(r[0]), int(r[1])) for r in log["frames"]]
+    page_frames = [(int(r[0]), int(r[1])) for r in log["received"]]  # every frame that arrived, as measure chain counts
     page_sends = [(int(s), int(t)) for s, t in log["sends"]]
     page_mtp = motion_to_photon_ms(page_sends, page_frames)
     texture = np.array([r[3] for r in log["frames"]], dtype=np.float64)
     page_mtp_texture = _mtp_to_texture(page_sends, log["frames"])
     py_mtp = motion_to_photon_ms(py_sends, py_frame_rows)
     page_iv, py_iv, desk_iv = intervals_ms(page_rows), intervals_ms(py_rows), intervals_ms(desk_rows)
-    desk_frames = [(int(r[0]), int(r[1])) for r in desk_log["frames"]]
+    desk_frames = [(int(r[0]), int(r[1])) for r in desk_log["received"]]
     desk_sends = [(int(a), int(b)) for a, b in desk_log["sends"]]
     figures = {
         "page_sample_interval": Figure.of(page_iv),
@@ -219,6 +228,7 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
         "python_sample_jitter_ms_std": float(np.std(py_iv)) if py_iv.size else math.nan,
         "page_xr_fps": page_state["renderFps"],
         "desktop_page_fps": desk_state["renderFps"],
+        "desktop_page_sample_jitter_ms_std": float(np.std(desk_iv)) if desk_iv.size else math.nan,
         "desktop_added_motion_to_photon_median_ms": figures["desktop_page_motion_to_photon"].median - figures["python_motion_to_photon"].median,
         "page_added_motion_to_photon_median_ms": added,
         "budget_added_motion_to_photon_ms": BUDGET_ADDED_MTP_MS,
@@ -226,6 +236,16 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
     }
     (out_dir / "measure_webxr.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def _window(log: dict[str, list[list[float]]], first_send: int) -> dict[str, list[list[float]]]:
+    """The page's log from its ``first_send``-th sample on: frames received before it belong to another
+    connection's seqs (the runtime's operator head of the previous client) or to the warm-up."""
+    sends = log["sends"][first_send:]
+    if not sends:
+        return {"sends": [], "received": [], "frames": []}
+    t0 = sends[0][1]
+    return {"sends": sends, "received": [r for r in log["received"] if r[0] >= t0], "frames": [r for r in log["frames"] if r[0] >= t0]}
 
 
 def _mtp_to_texture(sends: list[tuple[int, int]], frames: list[list[float]]) -> np.ndarray:
@@ -239,7 +259,7 @@ def print_report(result: dict[str, Any]) -> None:
     for name, f in result["figures"].items():
         print(f"{name:40} {f['median']:8.2f} {f['unit']} {f['p99']:8.2f} {f['unit']} {f['n']:6d}")
     print(f"page samples: {result['page_sample_rate_hz']:.1f} Hz (std of the interval {result['page_sample_jitter_ms_std']:.2f} ms; the emulated headset renders {result['page_xr_fps']} fps in software)")
-    print(f"desktop page: {result['desktop_page_fps']} fps; adds {result['desktop_added_motion_to_photon_median_ms']:+.2f} ms median motion-to-photon over the Python client")
+    print(f"desktop page: {result['desktop_page_fps']} fps, std of the sample interval {result['desktop_page_sample_jitter_ms_std']:.2f} ms; adds {result['desktop_added_motion_to_photon_median_ms']:+.2f} ms median motion-to-photon over the Python client")
     print(f"python client samples: {result['python_sample_rate_hz']:.1f} Hz (std {result['python_sample_jitter_ms_std']:.2f} ms)")
     added, budget = result["page_added_motion_to_photon_median_ms"], result["budget_added_motion_to_photon_ms"]
     verdict = "holds" if added < budget else "MISSED"

@@ -57,7 +57,9 @@ const S = {
 const recentFrames = [];
 // For `teleop-rt measure webxr`: what was sent and received when, on the page's realtime clock [ns].
 const LOG_CAP = 30000;
-const LOG = { sends: [], frames: [] }; // sends: [seq, sent_ns]; frames: [received_ns, operator_seq, frame_id, receive_to_texture_ms]
+// sends: [seq, sent_ns]; received: [received_ns, operator_seq] of every frame that arrived;
+// frames: [received_ns, operator_seq, frame_id, receive_to_texture_ms] of every frame shown
+const LOG = { sends: [], received: [], frames: [] };
 function logPush(list, row) {
   if (list.length < LOG_CAP) list.push(row);
 }
@@ -71,7 +73,7 @@ Object.defineProperty(window, 'teleop', {
     get state() {
       return snapshot();
     },
-    log: () => ({ sends: LOG.sends.slice(), frames: LOG.frames.slice() }),
+    log: () => ({ sends: LOG.sends.slice(), received: LOG.received.slice(), frames: LOG.frames.slice() }),
   }),
 });
 
@@ -149,6 +151,7 @@ function onFrame({ buffer, receivedAt, receivedNs }) {
     return;
   }
   recentFrames.push(receivedAt);
+  logPush(LOG.received, [receivedNs, header.operatorSeq]);
   pendingFrame = { header, buffer, receivedAt, receivedNs };
   if (!decoding) decodeNext();
 }
