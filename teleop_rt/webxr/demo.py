@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import secrets
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +28,12 @@ HEAD = (0.0, 1.6, 0.0)
 
 @dataclass(frozen=True)
 class WebXRDemoConfig:
-    duration_s: float = 20.0
-    out_dir: Path = Path("out/demo-webxr")
-    runtime: RuntimeConfig = RuntimeConfig()
-    viewport: tuple[int, int] = (800, 600)
+    """What ``demo --webxr`` runs and writes."""
+
+    duration_s: float = 20.0  # of the scripted look-around, after the headset engaged
+    out_dir: Path = Path("out/demo-webxr")  # screenshots, summary.json, the demo's own certificate
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)  # its link's port and token are replaced (free port, fresh token)
+    viewport: tuple[int, int] = (800, 600)  # the emulated headset's view [px]
 
 
 def look(yaw_rad: float, pitch_rad: float) -> tuple[float, float, float, float]:
