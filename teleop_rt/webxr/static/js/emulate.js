@@ -2,6 +2,35 @@
 // demo --webxr` and `teleop-rt measure webxr`: loaded only with #emulate=quest3.
 import { XRDevice, metaQuest3 } from '../vendor/iwer/iwer.module.min.js';
 
+// IWER reads the clear colour, depth and stencil back (gl.getParameter) at every
+// frame to restore them after its own clear; each read is a synchronous round trip
+// to the GPU process, which with software WebGL waits for the frame: 84 % of the
+// page's main thread in a profile. Answer those three from a shadow of what was
+// set (exactly the GL state: nothing else changes them), emulation only.
+for (const proto of [WebGLRenderingContext.prototype, globalThis.WebGL2RenderingContext?.prototype].filter(Boolean)) {
+  const shadow = new WeakMap();
+  const state = (gl) => shadow.get(gl) ?? shadow.set(gl, { color: new Float32Array([0, 0, 0, 0]), depth: 1, stencil: 0 }).get(gl);
+  const { clearColor, clearDepth, clearStencil, getParameter } = proto;
+  proto.clearColor = function (r, g, b, a) {
+    state(this).color = new Float32Array([r, g, b, a]);
+    return clearColor.call(this, r, g, b, a);
+  };
+  proto.clearDepth = function (d) {
+    state(this).depth = Math.min(1, Math.max(0, d));
+    return clearDepth.call(this, d);
+  };
+  proto.clearStencil = function (s) {
+    state(this).stencil = s;
+    return clearStencil.call(this, s);
+  };
+  proto.getParameter = function (pname) {
+    if (pname === this.COLOR_CLEAR_VALUE) return new Float32Array(state(this).color);
+    if (pname === this.DEPTH_CLEAR_VALUE) return state(this).depth;
+    if (pname === this.STENCIL_CLEAR_VALUE) return state(this).stencil;
+    return getParameter.call(this, pname);
+  };
+}
+
 const device = new XRDevice(metaQuest3);
 device.installRuntime({ forceInstall: true });
 device.position.set(0, 1.6, 0);
