@@ -114,11 +114,18 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print("teleop-rt: error: v1 clients need a token (--token or TELEOP_RT_TOKEN); or pass --allow-legacy for the authors' app", file=sys.stderr)
         return 2
     link = OperatorLinkConfig(host=args.host, port=args.port, token=token or None, allow_legacy=args.allow_legacy)
+    webxr = _webxr_link(args, link)  # None without --webxr
+    if webxr is not None:
+        link = webxr.link
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with Runtime(_runtime_config(args, link)) as runtime:  # type: ignore[arg-type]
-        print(f"teleop-rt: serving on ws://{args.host}:{runtime.link.port} with the {args.backend} backend; Ctrl-C stops", flush=True)
+        print(f"teleop-rt: serving on {'wss' if webxr else 'ws'}://{args.host}:{runtime.link.port} with the {args.backend} backend; Ctrl-C stops", flush=True)
+        if webxr is not None:
+            from teleop_rt.webxr.cli import announce
+
+            announce(webxr, args.host, runtime.link.port)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             stop.wait(0.2)
@@ -127,6 +134,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         status = runtime.loop.status()
     print(f"teleop-rt: stopped; {status}")
     return 1 if runtime.loop_error is not None else 0
+
+
+def _webxr_link(args: argparse.Namespace, link: object) -> object:
+    """``serve --webxr``: the link over HTTPS with the page (teleop_rt/webxr); None without the flag."""
+    from teleop_rt.webxr.cli import webxr_link_from_args
+
+    return webxr_link_from_args(args, link)
 
 
 def _mood_zenoh_config(args: argparse.Namespace) -> object:
@@ -198,6 +212,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from teleop_rt.operator.server import OperatorLinkConfig
 
     runtime = _runtime_config(args, OperatorLinkConfig())
+    if args.webxr:  # the WebXR page on an emulated Quest instead of the Python operator
+        from teleop_rt.webxr.demo import WebXRDemoConfig, run_webxr_demo
+
+        out = args.out if args.out != Path("out/demo") else Path("out/demo-webxr")
+        print("\n".join(run_webxr_demo(WebXRDemoConfig(duration_s=args.duration, out_dir=out, runtime=runtime))))  # type: ignore[arg-type]
+        return 0
     summary = run_demo(
         DemoConfig(
             duration_s=args.duration,
@@ -281,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--token", default=None, help="shared secret v1 clients must present (or TELEOP_RT_TOKEN)")
     serve.add_argument("--allow-legacy", action="store_true", help="accept the authors' token-less Quest app protocol")
     serve.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    from teleop_rt.webxr.cli import add_serve_flags as add_webxr_flags
+
+    add_webxr_flags(serve)
     serve.set_defaults(func=_cmd_serve)
 
     demo = sub.add_parser("demo", help="the stand-in driven through the operator link by a built-in operator; writes an MP4 and a summary")
@@ -298,6 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="processes (default): the stand-in, the MP4 composer and the built-in operator each in a process of their own; "
         "threads: everything in this process (the in-process stand-in)",
     )
+    demo.add_argument("--webxr", action="store_true", help="drive it with the WebXR page on an emulated Quest in headless Chromium (docs/webxr.md)")
     demo.set_defaults(func=_cmd_demo)
 
     auto = sub.add_parser("autonomous", help="the flow-matching policy drives the robot; the authors' app shows it (legacy link)")
@@ -348,9 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     from teleop_rt.check import register as register_check
     from teleop_rt.measure.check_stage import register as register_measure_check
+    from teleop_rt.webxr.measure import register as register_measure_webxr
 
     register_check(sub)
     register_measure_check(stages)
+    register_measure_webxr(stages)
 
     from teleop_rt.evaluate import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
 
