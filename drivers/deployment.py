@@ -19,7 +19,7 @@ from typing import Any, Mapping
 from drivers.protocol import FLOAT64_MULTI_ARRAY, Keys
 
 LAYOUTS = ("positions", "positions+velocities")
-BACKENDS = ("sim", "zenoh")
+BACKENDS = ("sim", "standin", "zenoh")
 MODES = ("peer", "client", "router")
 WATCHDOGS = ("brake", "hold-last")
 DEPLOY_DIR = Path(__file__).resolve().parent.parent / "config" / "deploy"
