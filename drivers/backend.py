@@ -40,6 +40,7 @@ from typing import Any, Mapping
 import numpy as np
 import zenoh
 
+from drivers.command_publisher import CommandPublisher, OutgoingCommand
 from drivers.clock_sync import ClockOffset, ClockQueryError, measure_clock_offset
 from drivers.imaging import decode_jpeg
 from drivers.protocol import (
@@ -84,6 +85,14 @@ class ZenohBackendConfig:
     # (1067-1151 vs 1083-1204 us median), so batching takes ~0.3 ms off every tick for nothing.
     express_commands: bool = False
     command_keys: Mapping[str, str] | None = None  # group -> key override (e.g. ros2_kortex controller names)
+    # True: send_command hands the command to a publisher thread (drivers/command_publisher.py) and returns at
+    # once; the tick no longer pays for the CDR encoding and five puts. False: put in the caller's thread.
+    threaded_commands: bool = True
+    # group -> "positions" or "positions+velocities" (overrides velocity_feedforward for that group; the deployment file's layout)
+    group_layouts: Mapping[str, str] | None = None
+    # driver -> the groups it serves (the deployment file's): a driver whose token is there but whose joints went
+    # silent is reported frozen by name (a SIGSTOPped process keeps its token for the session lease)
+    driver_groups: Mapping[str, tuple[str, ...]] | None = None
     cameras: tuple[str, ...] = ("head",)
 
 
@@ -105,14 +114,18 @@ class ZenohBackend:
         self._entities: list[Any] = []
         self._publishers: dict[str, Any] = {}
         self._eye_pub: Any = None
+        self._outbox: CommandPublisher | None = None
         self._connected = False
         self._groups = {g: description.group_indices(g) for g in description.groups}
+        layouts = dict(config.group_layouts or {})
+        self._feedforward = {g: layouts.get(g, "positions+velocities" if config.velocity_feedforward else "positions") == "positions+velocities" for g in self._groups}
         self._lock = threading.Lock()  # state merge (callback threads), never taken by the loop for long
         n = description.n_joints
         self._pos = np.array(description.rest, dtype=np.float64)
         self._vel = np.zeros(n)
         self._heard_ns = np.zeros(n, dtype=np.int64)  # monotonic receive time per joint, 0: never
         self._state: JointState | None = None
+        self._peak_speed = np.zeros(n)  # highest |velocity| in the states received since reset_peak_speed()
         self._name_maps: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray]] = {}
         self._alive: dict[str, bool] = {d: False for d in config.drivers}
         self._seq = 0
@@ -162,6 +175,8 @@ class ZenohBackend:
         # A driver acknowledges the highest seq it has applied, and outlives runtimes: start the numbering
         # at the realtime clock's microseconds, so a restarted runtime's commands are newer than the last one's.
         self._seq = max(self._seq, time.time_ns() // 1000)
+        self._outbox = CommandPublisher(self._put_command)
+        self._outbox.start()
         self._connected = True
 
     def disconnect(self) -> None:
@@ -171,6 +186,9 @@ class ZenohBackend:
         try:
             self.brake()
         finally:
+            if self._outbox is not None:
+                self._outbox.stop()
+                self._outbox = None
             for e in reversed(self._entities):
                 try:
                     e.undeclare()
@@ -210,16 +228,35 @@ class ZenohBackend:
             raise BackendError(f"malformed command: expected {d.n_joints} finite positions and velocities")
         q = np.clip(q, d.lower, d.upper)
         v = np.clip(v, -d.velocity, d.velocity)
-        self._seq += 1
-        attachment = Attachment(self._seq, time.time_ns()).encode()
-        ff = self.config.velocity_feedforward
-        for group, idx in self._groups.items():
-            payload = encode_command(group, q[idx], v[idx] if ff else None)
-            self._publishers[group].put(payload, attachment=attachment)
-        self.counters["commands"] += 1
         q.setflags(write=False)
         v.setflags(write=False)
-        return JointCommand(stamp_ns=int(command.stamp_ns), position=q, velocity=v)
+        self._seq += 1
+        effective = command.effective_ns
+        outgoing = OutgoingCommand(self._seq, q, v, None if effective is None else self.clock.to_wire(int(effective)), time.monotonic_ns())
+        if self._outbox is not None and self.config.threaded_commands:
+            self._outbox.offer(outgoing)  # the puts happen on the publisher's thread
+        else:
+            self._put_command(outgoing)
+        self.counters["commands"] += 1
+        return JointCommand(stamp_ns=int(command.stamp_ns), position=q, velocity=v, effective_ns=effective)
+
+    def _put_command(self, command: OutgoingCommand) -> None:
+        """One Float64MultiArray per group, all with the same attachment (seq, send time, effective time)."""
+        attachment = Attachment(command.seq, time.time_ns(), effective_time_ns=command.effective_wire_ns).encode()
+        for group, idx in self._groups.items():
+            payload = encode_command(group, command.position[idx], command.velocity[idx] if self._feedforward[group] else None)
+            self._publishers[group].put(payload, attachment=attachment)
+
+    def command_handoffs_ns(self) -> np.ndarray:
+        """For the last commands: from send_command handing each over to its last group put on the wire [ns] (a copy)."""
+        return np.array(self._outbox.handoff_ns if self._outbox is not None else [], dtype=np.int64)
+
+    def peak_speed(self) -> np.ndarray:
+        """The highest |velocity| of every joint [rad/s] in the joint states received since :meth:`reset_peak_speed` (a copy)."""
+        return self._peak_speed.copy()
+
+    def reset_peak_speed(self) -> None:
+        self._peak_speed = np.zeros(self.description.n_joints)
 
     @property
     def last_seq(self) -> int:
@@ -238,7 +275,15 @@ class ZenohBackend:
         if not self._connected or state is None:
             return
         try:
-            self.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=state.position, velocity=np.zeros_like(state.position)))
+            d = self.description
+            q = np.clip(np.asarray(state.position, dtype=np.float64), d.lower, d.upper)
+            self._seq += 1
+            brake = OutgoingCommand(self._seq, q, np.zeros_like(q), None)
+            if self._outbox is not None:
+                self._outbox.publish_now(brake)  # on the wire before brake() returns (disconnect undeclares next)
+            else:
+                self._put_command(brake)
+            self.counters["commands"] += 1
         except Exception as exc:
             log.warning("brake failed: %s", exc)
 
@@ -266,11 +311,18 @@ class ZenohBackend:
         return self._target
 
     def health(self) -> list[ComponentHealth]:
-        out = [ComponentHealth(f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)") for name, alive in self._alive.items()]
         now = time.monotonic_ns()
         heard = self._heard_ns
         never = heard == 0
         stale = (now - heard) > int(self.config.state_timeout_s * 1e9)
+        out = []
+        served = self.config.driver_groups or {}
+        for name, alive in self._alive.items():
+            idx = [i for g in served.get(name, ()) if g in self._groups for i in self._groups[g]]
+            if alive and idx and bool(np.all(stale[idx] & ~never[idx])):
+                out.append(ComponentHealth(f"driver.{name}", False, f"frozen: liveliness token present but no joint state within {self.config.state_timeout_s * 1e3:.0f} ms"))
+            else:
+                out.append(ComponentHealth(f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)"))
         if not self._connected:
             out.append(ComponentHealth(STATE_COMPONENT, False, "not connected"))
         elif np.any(never | stale):
@@ -370,6 +422,7 @@ class ZenohBackend:
             pos.setflags(write=False)
             vel.setflags(write=False)
             self._state = JointState(stamp_ns=self.clock.from_wire(msg.stamp_ns), position=pos, velocity=vel)
+            self._peak_speed = np.maximum(self._peak_speed, np.abs(vel))
         att = sample_attachment(sample)
         if att is not None and att.ack is not None and att.ack > self.state_ack:
             with self._ack_cond:

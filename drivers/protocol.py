@@ -37,7 +37,9 @@ eye's; ``layout.dim`` = ``[("eye", 2, 12), ("param", 6, 6)]``.
 Attachment (optional on receive; bridges carry none): little-endian
 ``uint64 seq, int64 send_time_ns`` (realtime clock) and, on joint states,
 ``uint64 ack``: the highest command ``seq`` the driver had applied when it
-read that state (0: none). 16 bytes on commands, 24 on states.
+read that state (0: none); on commands optionally ``int64
+effective_time_ns`` (realtime clock): when the joints should be at the
+commanded positions. 16 or 24 bytes on commands, 24 on states.
 
 Time on the wire is the realtime clock (``header.stamp`` as ROS has it);
 inside a process the monotonic clock. :class:`WallClock` converts with one
@@ -166,31 +168,37 @@ class Attachment:
 
     seq: int
     send_time_ns: int  # realtime clock
-    ack: int | None = None
+    ack: int | None = None  # joint states only
+    effective_time_ns: int | None = None  # commands only: realtime clock; None: take effect on arrival
 
     def encode(self) -> bytes:
-        if self.ack is None:
-            return _ATTACH_CMD.pack(self.seq, self.send_time_ns)
-        return _ATTACH_STATE.pack(self.seq, self.send_time_ns, self.ack)
+        if self.ack is not None:
+            return _ATTACH_STATE.pack(self.seq, self.send_time_ns, self.ack)
+        if self.effective_time_ns is not None:
+            return _ATTACH_STATE.pack(self.seq, self.send_time_ns, self.effective_time_ns)  # the same three 8-byte fields
+        return _ATTACH_CMD.pack(self.seq, self.send_time_ns)
 
     @classmethod
-    def decode(cls, raw: bytes | None) -> Attachment | None:
-        """None for no attachment or one of another shape (foreign publishers)."""
+    def decode(cls, raw: bytes | None, command: bool = False) -> Attachment | None:
+        """None for no attachment or one of another shape (foreign publishers).
+
+        ``command``: the third field of 24 bytes is a command's effective time, not a state's ack.
+        """
         if raw is None:
             return None
         if len(raw) == _ATTACH_CMD.size:
             seq, t = _ATTACH_CMD.unpack(raw)
             return cls(seq, t)
         if len(raw) == _ATTACH_STATE.size:
-            seq, t, ack = _ATTACH_STATE.unpack(raw)
-            return cls(seq, t, ack)
+            seq, t, third = _ATTACH_STATE.unpack(raw)
+            return cls(seq, t, effective_time_ns=third) if command else cls(seq, t, third)
         return None
 
 
-def sample_attachment(sample: Any) -> Attachment | None:
-    """The :class:`Attachment` of a zenoh sample, if it has one of the documented shape."""
+def sample_attachment(sample: Any, command: bool = False) -> Attachment | None:
+    """The :class:`Attachment` of a zenoh sample, if it has one of the documented shape (``command``: on a command key)."""
     att = sample.attachment
-    return None if att is None else Attachment.decode(att.to_bytes())
+    return None if att is None else Attachment.decode(att.to_bytes(), command)
 
 
 # --- clock --------------------------------------------------------------------------------
@@ -338,12 +346,44 @@ def decode_float64_array(raw: bytes) -> FloatArray:
     return np.asarray(msg.data, dtype=np.float64)
 
 
+#: ``layout.dim[0].label`` of a command that carries positions then velocities (``size`` 2, ``stride`` 2 n).
+INTERFACE_DIM = "interface"
+
+
 def encode_command(group: str, position: FloatArray, velocity: FloatArray | None = None) -> bytes:
-    """A group's command: positions, or positions then velocity feed-forward."""
+    """A group's command: positions, or positions then velocity feed-forward (``layout.dim[0] = interface, 2, 2 n``)."""
     n = len(position)
     if velocity is None:
         return encode_float64_array(position, [(group, n, n)])
-    return encode_float64_array(np.concatenate([position, velocity]), [("interface", 2, 2 * n), (group, n, n)])
+    return encode_float64_array(np.concatenate([position, velocity]), [(INTERFACE_DIM, 2, 2 * n), (group, n, n)])
+
+
+def decode_command(raw: bytes, n: int, group: str = "group") -> tuple[FloatArray, FloatArray | None]:
+    """A group command of ``n`` joints: (positions, velocities or None), by its layout, never by its length.
+
+    ``data`` is ``n`` positions, unless ``layout.dim[0]`` is ``("interface", 2, 2 n)``: then ``n`` positions
+    followed by ``n`` velocities. Any other size is an error (so ``[a, b]`` to a one-joint group is refused,
+    not read as position + velocity).
+
+    Raises:
+        ProtocolError: does not decode, nonzero ``data_offset``, a size the layout does not say, non-finite values.
+    """
+    msg = _deserialize(raw, FLOAT64_MULTI_ARRAY)
+    if msg.layout.data_offset != 0:
+        raise ProtocolError("Float64MultiArray: data_offset must be 0")
+    data = np.asarray(msg.data, dtype=np.float64)
+    dims = list(msg.layout.dim)
+    with_velocity = bool(dims) and dims[0].label == INTERFACE_DIM
+    if with_velocity:
+        if int(dims[0].size) != 2 or data.size != 2 * n:
+            raise ProtocolError(
+                f"{group}: layout dim 'interface' must be size 2 with {2 * n} values (positions then velocities), got size {int(dims[0].size)} and {data.size} values"
+            )
+    elif data.size != n:
+        raise ProtocolError(f"{group}: expected {n} positions, got {data.size} values (velocities need layout.dim[0] = ('interface', 2, {2 * n}))")
+    if not np.all(np.isfinite(data)):
+        raise ProtocolError(f"{group}: non-finite values")
+    return (data[:n], data[n:]) if with_velocity else (data, None)
 
 
 def encode_eye_params(left: FloatArray, right: FloatArray) -> bytes:

@@ -37,13 +37,14 @@ import math
 import threading
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
 from drivers.node import DeviceState, DriverNode, FloatArray, NodeConfig
+from kinematics.command_follower import CommandFollower, FollowerCounters
 from kinematics.description import RobotDescription
 
 log = logging.getLogger(__name__)
@@ -158,6 +159,9 @@ def _import_sdk() -> Any:
     return dynamixel_sdk
 
 
+_TRIES = 3  # start-up transactions: a lost status packet is tried again, this many times in all
+
+
 class ServoDevice:
     """The served groups' joints on one Dynamixel bus (a :class:`~drivers.node.JointDevice`)."""
 
@@ -178,6 +182,11 @@ class ServoDevice:
         self.lower = np.array(description.lower[idx], dtype=np.float64)
         self.upper = np.array(description.upper[idx], dtype=np.float64)
         self.velocity_limit = np.array(description.velocity[idx], dtype=np.float64)
+        # The goal positions written to the bus come from a follower stepped at the node's rate (step()), so the
+        # servos never get a goal that moves faster than the description's velocity and acceleration limits,
+        # whatever the arrival pattern of the commands.
+        self._follower = CommandFollower(self.lower, self.upper, self.velocity_limit, np.array(description.acceleration[idx], dtype=np.float64))
+        self._last_step_ns: int | None = None
         for s, lo, hi in zip(self.servos, self.lower, self.upper):
             t = sorted((config.to_ticks(s, lo), config.to_ticks(s, hi)))
             if t[0] < 0 or t[1] > config.ticks_per_rev - 1:
@@ -206,7 +215,12 @@ class ServoDevice:
             raise ServoBusError(f"{what}: {self._ph.getRxPacketError(error)}")
 
     def _write1(self, s: ServoJoint, addr: int, value: int, what: str) -> None:
-        result, error = self._ph.write1ByteTxRx(self._port, s.id, addr, value)
+        # A start-up or shutdown transaction whose status packet was lost (a busy host, a noisy bus) is tried
+        # again: writing the same register twice is harmless, and one lost packet must not fail the driver.
+        for attempt in range(_TRIES):
+            result, error = self._ph.write1ByteTxRx(self._port, s.id, addr, value)
+            if result == self._sdk.COMM_SUCCESS or attempt == _TRIES - 1:
+                break
         self._check(f"{what} on servo {s.id} ({s.name})", result, error)
 
     def _sync_write_goal(self, indices: Sequence[int], ticks: Sequence[int]) -> None:
@@ -250,13 +264,19 @@ class ServoDevice:
         try:
             missing = []
             for s in self.servos:
-                _, result, error = self._ph.ping(self._port, s.id)
+                for _ in range(_TRIES):
+                    _, result, error = self._ph.ping(self._port, s.id)
+                    if result == sdk.COMM_SUCCESS:
+                        break
                 if result != sdk.COMM_SUCCESS:
                     missing.append(f"{s.id} ({s.name})")
             if missing:
                 raise ServoBusError(f"servos not answering on {cfg.port} at {cfg.baud} baud: {', '.join(missing)}")
             for s in self.servos:
-                mode, result, error = self._ph.read1ByteTxRx(self._port, s.id, ADDR_OPERATING_MODE)
+                for _ in range(_TRIES):
+                    mode, result, error = self._ph.read1ByteTxRx(self._port, s.id, ADDR_OPERATING_MODE)
+                    if result == sdk.COMM_SUCCESS:
+                        break
                 self._check(f"read operating mode of servo {s.id}", result, error)
                 if mode != POSITION_MODE:
                     self._write1(s, ADDR_TORQUE_ENABLE, 0, "torque off (to set the mode)")
@@ -266,6 +286,8 @@ class ServoDevice:
                 self._reader.addParam(s.id)
             pos, _ = self._sync_read()
             self._present, self._have_present = pos, True
+            self._follower.reset([cfg.to_rad(s, int(t)) for s, t in zip(self.servos, pos)])
+            self._last_step_ns = None
             self._sync_write_goal(range(len(self.servos)), pos)  # no jump when torque comes on
             for s in self.servos:
                 self._write1(s, ADDR_TORQUE_ENABLE, 1, "torque on")
@@ -304,27 +326,46 @@ class ServoDevice:
         qd = np.array([s.direction * v * VELOCITY_UNIT_RPM * 2 * math.pi / 60.0 for s, v in zip(self.servos, vel)])
         return DeviceState(time.monotonic_ns(), q, qd)
 
-    def command(self, group: str, position: FloatArray, velocity: FloatArray) -> None:
+    def command(self, group: str, position: FloatArray, velocity: FloatArray, effective_ns: int | None = None) -> None:
+        """Offer the group's command to the follower; :meth:`step` writes the limited goals."""
         idx = self._group_servos[group]
-        ticks = [self.config.to_ticks(self.servos[i], float(q)) for i, q in zip(idx, position)]
+        now = time.monotonic_ns()
         with self._lock:
-            if self._port is None:
-                return
-            try:
-                self._sync_write_goal(idx, ticks)
-            except ServoBusError as exc:
-                self._bus_error(str(exc))
+            f = self._follower
+            q, v = f.reference()
+            q[idx], v[idx] = position, velocity
+            f.submit(q, v, now if effective_ns is None else effective_ns, now)
 
     def hold(self, groups: Sequence[str]) -> None:
-        """Brake: goal = the last present position read."""
+        """Brake: the held groups' goals become the last present positions read (where the servos are, not where
+        their goals had got to: a stalled servo is not driven on); the servos stop by their own profile."""
+        with self._lock:
+            if not self._have_present:
+                return
+            idx = [i for g in groups for i in self._group_servos[g]]
+            self._follower.hold_at(idx, [self.config.to_rad(self.servos[i], int(self._present[i])) for i in idx])
+            if set(groups) >= set(self.groups):
+                self._follower.brake()
+
+    def step(self) -> None:
+        """Write the follower's goal positions (the node calls this at its rate)."""
+        now = time.monotonic_ns()
         with self._lock:
             if self._port is None or not self._have_present:
                 return
-            idx = [i for g in groups for i in self._group_servos[g]]
+            dt = 0.0 if self._last_step_ns is None else (now - self._last_step_ns) * 1e-9
+            self._last_step_ns = now
+            q, _ = self._follower.step(now, min(dt, 0.1))
+            ticks = [self.config.to_ticks(s, float(x)) for s, x in zip(self.servos, q)]
             try:
-                self._sync_write_goal(idx, [int(self._present[i]) for i in idx])
+                self._sync_write_goal(range(len(self.servos)), ticks)
             except ServoBusError as exc:
                 self._bus_error(str(exc))
+
+    @property
+    def command_counters(self) -> FollowerCounters:
+        with self._lock:
+            return replace(self._follower.counters)
 
     def health(self) -> tuple[bool, str]:
         with self._lock:
@@ -350,4 +391,6 @@ class ServoDriverConfig:
 def build_servo_driver(session: Any, description: RobotDescription, config: ServoDriverConfig) -> DriverNode:
     """The servos as a :class:`DriverNode` (not started; the bus opens on start)."""
     device = ServoDevice(description, config.bus)
-    return DriverNode(session, config.node, device)
+    node = DriverNode(session, config.node, device)
+    node.every(1.0 / config.node.rate_hz, device.step, name="servo-goals")
+    return node

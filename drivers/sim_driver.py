@@ -68,12 +68,14 @@ class SimJointDevice:
         state = self.sim.read_state()
         return None if state is None else DeviceState(state.stamp_ns, state.position, state.velocity)
 
-    def command(self, group: str, position: FloatArray, velocity: FloatArray) -> None:
+    def command(self, group: str, position: FloatArray, velocity: FloatArray, effective_ns: int | None = None) -> None:
+        # A tick's groups arrive as separate messages with one effective time: the stand-in's follower takes
+        # each merged vector as a refinement of that tick's command (kinematics.command_follower).
         idx = self._idx[group]
         target, vel = self._target.copy(), self._velocity.copy()
         target[idx], vel[idx] = position, velocity
         self._target, self._velocity = target, vel
-        self.sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=target, velocity=vel))
+        self.sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=target, velocity=vel, effective_ns=effective_ns))
 
     def hold(self, groups: Sequence[str]) -> None:
         state = self.sim.read_state()
@@ -83,12 +85,12 @@ class SimJointDevice:
             self.sim.brake()
             self._target, self._velocity = np.array(state.position), np.zeros(self.description.n_joints)
             return
+        # Brake the held groups within their limits (not a new command, which would also move the others on).
+        idx = np.concatenate([self._idx[g] for g in groups])
+        self.sim.brake_joints(idx)
         target, vel = self._target.copy(), self._velocity.copy()
-        for g in groups:
-            idx = self._idx[g]
-            target[idx], vel[idx] = state.position[idx], 0.0
+        target[idx], vel[idx] = state.position[idx], 0.0
         self._target, self._velocity = target, vel
-        self.sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=target, velocity=vel))
 
     def health(self) -> tuple[bool, str]:
         parts = self.sim.health()

@@ -81,10 +81,24 @@ def _runtime_config(args: argparse.Namespace, link: object) -> object:
         raise argparse.ArgumentTypeError("--record is not supported in autonomous mode (record demonstrations with teleoperation)")
     if checkpoint is not None and not Path(checkpoint).is_file():
         raise argparse.ArgumentTypeError(f"--checkpoint {checkpoint}: no such file")
+    deployment = _load_deployment(args)
     return RuntimeConfig(  # type: ignore[arg-type]
         robot=args.robot, backend=args.backend, link=link, loop=loop, dataset=args.record, mood=args.mood,
-        autonomous=autonomous, checkpoint=checkpoint,
+        autonomous=autonomous, checkpoint=checkpoint, deployment=deployment,
     )
+
+
+def _load_deployment(args: argparse.Namespace) -> object:
+    """``--config FILE``: the deployment (robot, backend, drivers, keys); --robot/--backend given on the line win."""
+    if getattr(args, "config", None) is None:
+        args.backend = args.backend or "sim"
+        return None
+    from drivers.deployment import load_deployment
+
+    deployment = load_deployment(args.config)
+    args.robot = args.robot or deployment.robot
+    args.backend = args.backend or deployment.backend
+    return deployment
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -99,6 +113,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print("teleop-rt: error: v1 clients need a token (--token or TELEOP_RT_TOKEN); or pass --allow-legacy for the authors' app", file=sys.stderr)
         return 2
     link = OperatorLinkConfig(host=args.host, port=args.port, token=token or None, allow_legacy=args.allow_legacy)
+    webxr = _webxr_link(args, link)  # None without --webxr
+    if webxr is not None:
+        link = webxr.link
     stop = threading.Event()
     from teleop_rt.operator.summary import SummaryPrinter, link_summary as summary_line
     from teleop_rt.shutdown import install_stop_signals
@@ -106,7 +123,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     install_stop_signals(stop)  # Ctrl-C: an orderly stop, bounded; a second Ctrl-C exits at once
     summary = SummaryPrinter(lambda line: print(f"teleop-rt: {line}", flush=True))
     with Runtime(_runtime_config(args, link)) as runtime:  # type: ignore[arg-type]
-        print(f"teleop-rt: serving on ws://{args.host}:{runtime.link.port} with the {args.backend} backend; Ctrl-C stops", flush=True)
+        print(f"teleop-rt: serving on {'wss' if webxr else 'ws'}://{args.host}:{runtime.link.port} with the {args.backend} backend; Ctrl-C stops", flush=True)
+        if webxr is not None:
+            from teleop_rt.webxr.cli import announce
+
+            announce(webxr, args.host, runtime.link.port)
         deadline = None if args.duration is None else time.monotonic() + args.duration
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             stop.wait(0.2)
@@ -117,6 +138,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print(f"teleop-rt: {summary_line(runtime.link.stats())}", flush=True)
     print(f"teleop-rt: stopped; {status}")
     return 1 if runtime.loop_error is not None else 0
+
+
+def _webxr_link(args: argparse.Namespace, link: object) -> object:
+    """``serve --webxr``: the link over HTTPS with the page (teleop_rt/webxr); None without the flag."""
+    from teleop_rt.webxr.cli import webxr_link_from_args
+
+    return webxr_link_from_args(args, link)
 
 
 def _mood_zenoh_config(args: argparse.Namespace) -> object:
@@ -191,6 +219,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from teleop_rt.operator.server import OperatorLinkConfig
 
     runtime = _runtime_config(args, OperatorLinkConfig())
+    if args.webxr:  # the WebXR page on an emulated Quest instead of the Python operator
+        from teleop_rt.webxr.demo import WebXRDemoConfig, run_webxr_demo
+
+        out = args.out if args.out != Path("out/demo") else Path("out/demo-webxr")
+        print("\n".join(run_webxr_demo(WebXRDemoConfig(duration_s=args.duration, out_dir=out, runtime=runtime))))  # type: ignore[arg-type]
+        return 0
     summary = run_demo(
         DemoConfig(
             duration_s=args.duration,
@@ -201,6 +235,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             seed=args.seed,
             runtime=runtime,  # type: ignore[arg-type]
             autonomous=args.autonomous,
+            layout=args.layout,
         )
     )
     print("\n".join(summary.lines()))
@@ -209,7 +244,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
-    p.add_argument("--backend", choices=["sim", "zenoh"], default="sim", help="robot backend: the in-process stand-in, or drivers over Zenoh")
+    p.add_argument(
+        "--backend", choices=["sim", "standin", "zenoh"], default=None,
+        help="robot backend: the in-process stand-in, the stand-in as a child process over Zenoh, or drivers over Zenoh (default: the deployment's, else sim)",
+    )
+    p.add_argument("--config", type=Path, default=None, help="deployment TOML: robot, Zenoh session, drivers, command keys, cameras (docs/deployment.md; examples in config/deploy/)")
     p.add_argument("--stale-ms", type=positive_float, default=100.0, help="hold the robot after this long without fresh input (default 100)")
     p.add_argument(
         "--realtime",
@@ -269,6 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--token", default=None, help="shared secret v1 clients must present (or TELEOP_RT_TOKEN)")
     serve.add_argument("--allow-legacy", action="store_true", help="accept the authors' token-less Quest app protocol")
     serve.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    from teleop_rt.webxr.cli import add_serve_flags as add_webxr_flags
+
+    add_webxr_flags(serve)
     serve.set_defaults(func=_cmd_serve)
 
     demo = sub.add_parser("demo", help="the stand-in driven through the operator link by a built-in operator; writes an MP4 and a summary")
@@ -281,6 +323,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
     demo.add_argument("--autonomous", action="store_true", help="the policy drives the robot (use --mood; the built-in operator becomes a passive app)")
     demo.add_argument("--checkpoint", type=Path, default=None, help="with --autonomous: policy checkpoint (default: the bundled one)")
+    demo.add_argument(
+        "--layout", choices=["processes", "threads"], default="processes",
+        help="processes (default): the stand-in, the MP4 composer and the built-in operator each in a process of their own; "
+        "threads: everything in this process (the in-process stand-in)",
+    )
+    demo.add_argument("--webxr", action="store_true", help="drive it with the WebXR page on an emulated Quest in headless Chromium (docs/webxr.md)")
     demo.set_defaults(func=_cmd_demo)
 
     auto = sub.add_parser("autonomous", help="the flow-matching policy drives the robot; the authors' app shows it (legacy link)")
@@ -337,6 +385,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_measure_reliability(stages)
 
+    from teleop_rt.check import register as register_check
+    from teleop_rt.measure.check_stage import register as register_measure_check
+    from teleop_rt.webxr.measure import register as register_measure_webxr
+
+    register_check(sub)
+    register_measure_check(stages)
+    register_measure_webxr(stages)
+
     from teleop_rt.evaluate import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
 
     register_evaluate(sub)
@@ -349,10 +405,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(max(logging.WARNING, logging.getLevelName(args.log_level)))
+    from drivers.deployment import DeploymentError
     from kinematics.errors import KinematicsError
 
     try:
         return int(args.func(args))
+    except DeploymentError as exc:  # names the file and the field
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
     except argparse.ArgumentTypeError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
