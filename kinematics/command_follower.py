@@ -46,7 +46,7 @@ FloatArray = NDArray[np.float64]
 class FollowerConfig:
     """How a driver follows timed commands."""
 
-    margin: float = 0.98  # fraction of the velocity/acceleration limits the output may use (a servo tracking it overshoots a little)
+    margin: float = 0.96  # fraction of the velocity/acceleration limits the output may use (the stand-in's light ears overshot 0.98 by 2 %)
     offset_window_s: float = 2.0  # [s] the sender->driver clock offset is the smallest arrival - effective over this window
     late_after_s: float = 0.010  # [s] a command arriving this much after its time counts as late (still used)
     extrapolate_s: float = 0.025  # [s] the newest command is extrapolated by its velocity for at most this long, then held

@@ -88,7 +88,7 @@ class JointSmoother:
         self._otg = ruckig.Ruckig(n, self.config.dt)
         self._inp = ruckig.InputParameter(n)
         self._out = ruckig.OutputParameter(n)
-        # Plan a little inside the limits the drivers enforce (kinematics.command_follower, 98 % of them), so a
+        # Plan a little inside the limits the drivers enforce (kinematics.command_follower, 96 % of them), so a
         # driver's limiter only acts on what went wrong between here and there, not on the plan itself.
         scale = self.config.limit_scale
         self._inp.max_velocity = (description.velocity * scale).tolist()

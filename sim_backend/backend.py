@@ -32,7 +32,7 @@ guards nothing else. At every physics wake-up (one chunk, 4 ms by default)
 the follower gives the servo reference: the newest command at its
 ``effective_ns`` (mapped onto the sim's clock), extrapolated by its velocity
 to the chunk's end, moved toward with every joint's velocity and
-acceleration limits (98 % of them: the servo tracking it overshoots a
+acceleration limits (96 % of them: the servo tracking it overshoots a
 little; the runtime's smoother plans at 95 %). So however commands arrive (bunched after a stall, late,
 duplicated, reordered), the stand-in never moves faster than its limits;
 what it had to limit or drop is counted (:meth:`SimBackend.command_counters`).

@@ -339,12 +339,12 @@ def test_brake_stops_within_the_acceleration_limit_and_holds(description, sim) -
     state = sim.read_state()
     a = description.acceleration[i]
     stop = int(np.argmax(np.abs(velocities) < 1e-3))
-    assert abs(v0 - velocities[stop]) / (0.002 * (stop + 1)) <= 1.05 * a  # on average, the reference's deceleration (0.98 a)
+    assert abs(v0 - velocities[stop]) / (0.002 * (stop + 1)) <= 1.05 * a  # on average, the reference's deceleration (0.96 a)
     # At the switch from cruising to braking the servo overshoots the reference's deceleration for a few ms (its
     # acceleration feed-forward is sized for the joint's largest inertia): 20 ms windows stay within 1.25 a
     # (the old brake, a position hold, decelerated at 9.4 a).
     assert np.max(np.abs(velocities[10:] - velocities[:-10])) / 0.02 <= 1.25 * a
-    assert abs(state.position[i] - moving.position[i]) <= v0**2 / (2 * 0.98 * a) + 0.01  # the stopping distance
+    assert abs(state.position[i] - moving.position[i]) <= v0**2 / (2 * 0.96 * a) + 0.01  # the stopping distance
     np.testing.assert_allclose(state.velocity, 0.0, atol=1e-3)
     assert "braking" in sim.health()[0].detail
     sim.send_command(command(q))  # the next command releases the brake
