@@ -20,7 +20,6 @@ import numpy as np
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import matrix_to_quaternion, quaternion_angle
 from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
-from teleop_rt.demo.trace import OperatorState
 from teleop_rt.measure.report import Figure
 from teleop_rt.runtime import Runtime, RuntimeConfig
 
@@ -102,7 +101,8 @@ def _run(config: DemoConfig) -> DemoSummary:
             client = _OperatorThread(url, config, token, record)
         composer: _Composer | None = None
         if video_path is not None:
-            composer = _ComposerChild(runtime.backend.config.connect[0], video_path, config) if separate else _ComposerThread(runtime, video_path)
+            endpoint = _camera_endpoint(runtime) if separate else None
+            composer = _ComposerChild(endpoint, video_path, config) if endpoint else _ComposerThread(runtime, video_path, config.video_fps)
         fk = ForwardKinematics(runtime.description)
         head_frame = runtime.description.frames.head
         if composer is not None:
@@ -249,8 +249,8 @@ class _Composer(Protocol):
 class _ComposerThread:
     """Composes in the demo's own loop (``layout="threads"``): both cameras from the in-process stand-in."""
 
-    def __init__(self, runtime: Runtime, path: Path) -> None:
-        self._runtime, self._path = runtime, path
+    def __init__(self, runtime: Runtime, path: Path, fps: float) -> None:
+        self._runtime, self._path, self._fps = runtime, path, fps
         self._writer: Any = None
         self.frames = 0
         self.error: str | None = None
@@ -270,7 +270,7 @@ class _ComposerThread:
         image = compose(np.asarray(head.image), np.asarray(outside.image), t_s, mode)
         if self._writer is None:
             h, w = image.shape[:2]
-            self._writer = cv2.VideoWriter(str(self._path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (w, h))
+            self._writer = cv2.VideoWriter(str(self._path), cv2.VideoWriter_fourcc(*"mp4v"), self._fps, (w, h))
         self._writer.write(image)
         self.frames += 1
 
@@ -305,6 +305,15 @@ class _ComposerChild:
             return 0
         self.error = result.get("error")  # type: ignore[assignment]
         return int(result["frames"])  # type: ignore[call-overload]
+
+
+def _camera_endpoint(runtime: Runtime) -> str | None:
+    """Where a composer process finds the cameras: the stand-in child's endpoint, or the backend's first; None: unknown
+    (a deployment's session file names them), then the composer runs in this process on the backend's frames."""
+    if runtime.standin is not None:
+        return runtime.standin.endpoint
+    connect = getattr(runtime.backend, "config", None) and runtime.backend.config.connect  # type: ignore[attr-defined]
+    return connect[0] if connect else None
 
 
 def _stop_child(proc: Any, timeout_s: float = 20.0) -> dict[str, object] | None:
