@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import pytest
 
@@ -40,3 +40,22 @@ def one_torch_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture
+def make_server(request: pytest.FixtureRequest) -> Iterator[Callable[..., Any]]:
+    """Start operator link servers on free ports (the requesting module's ``TOKEN`` by default); stopped after the test."""
+    from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
+
+    servers: list[OperatorLinkServer] = []
+
+    def make(**kwargs: Any) -> OperatorLinkServer:
+        kwargs.setdefault("port", 0)
+        kwargs.setdefault("token", getattr(request.module, "TOKEN", None))
+        server = OperatorLinkServer(OperatorLinkConfig(**kwargs)).start()
+        servers.append(server)
+        return server
+
+    yield make
+    for server in servers:
+        assert server.stop()

@@ -14,14 +14,14 @@ import os
 import socket
 import struct
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
-from teleop_rt.operator import OperatorLinkConfig, OperatorLinkServer
+from teleop_rt.operator import OperatorLinkServer
 
 TOKEN = "hostile-test-token-0123"
 DEADLINE_S = 60.0
@@ -36,22 +36,6 @@ def wait_until(predicate: Callable[[], Any], what: str, deadline_s: float = DEAD
             return value
         time.sleep(0.005)
     raise AssertionError(f"timed out waiting for {what}")
-
-
-@pytest.fixture
-def make_server() -> Iterator[Callable[..., OperatorLinkServer]]:
-    servers: list[OperatorLinkServer] = []
-
-    def make(**kwargs: Any) -> OperatorLinkServer:
-        kwargs.setdefault("port", 0)
-        kwargs.setdefault("token", TOKEN)
-        server = OperatorLinkServer(OperatorLinkConfig(**kwargs)).start()
-        servers.append(server)
-        return server
-
-    yield make
-    for server in servers:
-        assert server.stop()
 
 
 def client(server: OperatorLinkServer) -> ClientConnection:

@@ -40,22 +40,6 @@ def wait_until(predicate: Callable[[], Any], what: str) -> Any:
     raise AssertionError(f"timed out waiting for {what}")
 
 
-@pytest.fixture
-def make_server() -> Iterator[Callable[..., OperatorLinkServer]]:
-    servers: list[OperatorLinkServer] = []
-
-    def make(**kwargs: Any) -> OperatorLinkServer:
-        kwargs.setdefault("port", 0)
-        kwargs.setdefault("token", TOKEN)
-        server = OperatorLinkServer(OperatorLinkConfig(**kwargs)).start()
-        servers.append(server)
-        return server
-
-    yield make
-    for server in servers:
-        assert server.stop()
-
-
 def client(server: OperatorLinkServer, **kwargs: Any) -> ClientConnection:
     return connect(f"ws://127.0.0.1:{server.port}", open_timeout=DEADLINE_S, close_timeout=1, **kwargs)
 
