@@ -198,3 +198,19 @@ def test_a_jump_between_two_commands_is_not_taken_for_a_velocity_beyond_the_limi
     _, ps, vs = simulate(f, [], 2.0)
     assert_within_limits(ps, vs)
     np.testing.assert_allclose(ps[-1], [1.0, 0.8], atol=1e-3)  # it settles on the command, after no overshoot to speak of
+
+
+def test_hostile_effective_times_change_nothing_beyond_the_limits() -> None:
+    """Effective times at the int64 extremes and far in the past or future, then a normal stream: never faster than
+    the limits, and the normal stream is followed again."""
+    f = follower()
+    commands = [(0, np.array([0.2, 0.1]), np.zeros(2), 0)]
+    for k, eff in enumerate([2**63 - 1, -(2**63), 0, 10**18, -(10**15)]):
+        commands.append(((k + 1) * 10_000_000, np.array([-0.3, 0.4]) * (-1) ** k, np.zeros(2), eff))
+    t_normal = 200_000_000
+    for k in range(120):
+        eff = t_normal + k * PERIOD_NS
+        commands.append((eff, np.array([0.5, -0.5]), np.zeros(2), eff))
+    _, ps, vs = simulate(f, commands, 4.0)
+    assert_within_limits(ps, vs)
+    np.testing.assert_allclose(ps[-1], [0.5, -0.5], atol=1e-6)
