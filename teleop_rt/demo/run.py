@@ -61,6 +61,8 @@ class DemoSummary:
         if self.video_path is not None:
             out.append(f"video: {self.video_path}")
         out.append(f"summary: {self.summary_path}")
+        if self.video_path is not None:
+            out.append(f"to watch it: open {self.video_path} in any video player (or a browser), e.g. ffplay {self.video_path}")
         return out
 
 
