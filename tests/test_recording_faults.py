@@ -23,6 +23,7 @@ from kinematics.description import RobotDescription
 from policy.dataset import LeRobotReader, build_features, validate
 from policy.dataset.lock import DatasetLockedError
 from policy.dataset.synthetic import synthetic_row
+from teleop_rt.measure.reliability import fill_disk
 from teleop_rt.recording.writer import EpisodeWriter, WriterConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -114,26 +115,12 @@ def small_disk(tmp_path: Path):
         subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
-def _fill(disk: Path, leave: int) -> Path:
-    """Fill the disk, then give back ``leave`` bytes."""
-    filler = disk / "filler"
-    with open(filler, "wb") as f:
-        try:
-            while True:
-                f.write(b"\0" * 65536)
-                f.flush()
-        except OSError:
-            pass
-    os.truncate(filler, max(0, filler.stat().st_size - leave))
-    return filler
-
-
 def test_a_full_disk_is_reported_and_both_takes_commit_once_space_is_freed(small_disk: Path, description: RobotDescription) -> None:
     features = build_features(description.joint_names)
     root = small_disk / "ds"
     writer = EpisodeWriter(root, features, WriterConfig(queue_size=1000, retry_initial_s=0.05, retry_max_s=0.2)).start()
     try:
-        filler = _fill(small_disk, 40 * 1024)
+        filler = fill_disk(small_disk, 40 * 1024)
         writer.begin("happy")
         for k in range(200):
             writer.put(synthetic_row(features, k))
@@ -161,7 +148,7 @@ def test_closing_on_a_full_disk_leaves_the_take_for_the_next_start(small_disk: P
     features = build_features(description.joint_names)
     root = small_disk / "ds"
     writer = EpisodeWriter(root, features, WriterConfig(retry_initial_s=0.05, retry_max_s=0.2)).start()
-    filler = _fill(small_disk, 96 * 1024)  # room for the journal (about 2.5 kB a row), not for the commit's files
+    filler = fill_disk(small_disk, 96 * 1024)  # room for the journal (about 2.5 kB a row), not for the commit's files
     writer.begin("curious")
     for k in range(20):
         writer.put(synthetic_row(features, k))

@@ -286,15 +286,7 @@ def run_reliability(kills: int, fsize_runs: int, enospc_runs: int, fuzz: int, lo
                 report.skipped.append("ENOSPC runs: need root and tmpfs")
                 break
             try:
-                filler = mnt / "filler"
-                with open(filler, "wb") as f:
-                    try:
-                        while True:
-                            f.write(b"\0" * 65536)
-                            f.flush()
-                    except OSError:
-                        pass
-                os.truncate(filler, max(0, filler.stat().st_size - 120 * 1024))  # room for the dataset's start and some rows
+                filler = fill_disk(mnt, 120 * 1024)  # room for the dataset's start and some rows
                 report.faults.append(_fault_run("ENOSPC", mnt / "ds", 0, filler, features))
             finally:
                 subprocess.run(["umount", "-l", str(mnt)], check=False)
@@ -326,3 +318,17 @@ def _cmd(args: Any) -> int:
     print("\n".join(report.lines()))
     print(f"{'PASS' if report.ok else 'FAIL'} in {time.monotonic() - t0:.0f} s")
     return 0 if report.ok else 1
+
+
+def fill_disk(disk: Path, leave: int) -> Path:
+    """Fill the file system at ``disk`` with one file, then give back ``leave`` bytes; returns the file."""
+    filler = disk / "filler"
+    with open(filler, "wb") as f:
+        try:
+            while True:
+                f.write(b"\0" * 65536)
+                f.flush()
+        except OSError:
+            pass
+    os.truncate(filler, max(0, filler.stat().st_size - leave))
+    return filler
