@@ -231,10 +231,14 @@ def test_braked_until_engaged_then_the_robot_head_follows(rig) -> None:
             shot = headset.screenshot(Path(os.environ.get("TELEOP_RT_WEBXR_SHOTS", folder)) / "webxr_head_turn.png")
     assert shot is not None and shot.stat().st_size > 10_000
     print(f"screenshot of the emulated headset during the head turn: {shot}")
+    final_seq = headset.state()["seq"]  # samples after this one carry the final, 30 deg pose
 
     def settled() -> bool:
-        targets = runtime.teleop.latest_targets
-        return targets is not None and quaternion_angle(_robot_head(runtime, fk), targets.head_orientation) < math.radians(2.0)
+        # On the final pose's targets, not on a mid-turn one that a slow page had not yet superseded.
+        sample, targets = runtime.teleop.last_sample, runtime.teleop.latest_targets
+        if sample is None or sample.seq <= final_seq or targets is None:
+            return False
+        return quaternion_angle(_robot_head(runtime, fk), targets.head_orientation) < math.radians(2.0)
 
     assert wait_until(settled, GUARD_S), f"the robot head did not reach the operator's head ({runtime.loop.last_decision})"
     f0, f1 = _forward(start), _forward(_robot_head(runtime, fk))
