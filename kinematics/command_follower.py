@@ -114,20 +114,13 @@ class JointLimiter:
         closing = a_dt * (np.sqrt(0.25 + 2.0 * np.abs(e) / (a_dt * dt)) - 0.5)
         wanted = v_ref + np.clip(e / dt - v_ref, -closing, closing)
         v_des = np.clip(wanted, -self.vmax, self.vmax)
-        dv = np.clip(v_des - self.velocity, -self.amax * dt, self.amax * dt)
-        v_new = self.velocity + dv
+        v_new = self.velocity + np.clip(v_des - self.velocity, -a_dt, a_dt)
         # Within one step's acceleration of the reference (position relative to its own motion, and velocity):
-        # lock onto it. Without this the discrete approach chatters around a reached target by +-a dt^2.
+        # lock onto it, landing on it exactly and leaving at its velocity. Without this the discrete approach
+        # chatters around a reached target by +-a dt^2.
         lock = (np.abs(e - v_ref * dt) <= a_dt * dt) & (np.abs(v_ref - self.velocity) <= a_dt) & (np.abs(e) <= self.vmax * dt)
         limited = bool(np.any(~lock & ((np.abs(wanted) > self.vmax * (1.0 + tolerance)) | (np.abs(v_des - self.velocity) > a_dt * (1.0 + tolerance)))))
-        if np.any(lock):
-            v_step = np.where(lock, e / dt, v_new)  # the locked joints land on the reference exactly
-            self.position = np.clip(self.position + v_step * dt, self.lower, self.upper)
-            v_final = np.where(lock, v_ref, v_new)
-            self.acceleration = (v_final - self.velocity) / dt
-            self.velocity = v_final
-            return limited
-        self._integrate(v_new, dt)
+        self._integrate(np.where(lock, e / dt, v_new), dt, np.where(lock, v_ref, v_new))
         return limited
 
     def brake(self, dt: float) -> None:
@@ -137,14 +130,15 @@ class JointLimiter:
         dv = np.clip(-self.velocity, -self.amax * dt, self.amax * dt)
         self._integrate(self.velocity + dv, dt)
 
-    def _integrate(self, v_new: FloatArray, dt: float) -> None:
-        # Semi-implicit Euler: the position moves by exactly v_new * dt, so the bounds on v_new bound the motion.
-        # Braking toward a reference inside the limits keeps the position inside them but for the last step's
-        # rounding (< a dt^2); the clip absorbs that, and the velocity still decays within the acceleration
-        # limit over the next step instead of jumping to zero.
-        self.position = np.clip(self.position + v_new * dt, self.lower, self.upper)
-        self.acceleration = (v_new - self.velocity) / dt
-        self.velocity = v_new
+    def _integrate(self, v_step: FloatArray, dt: float, v_end: FloatArray | None = None) -> None:
+        # Semi-implicit Euler: the position moves by exactly v_step * dt, so the bounds on it bound the motion;
+        # the step ends at v_end (default v_step). Braking toward a reference inside the limits keeps the position
+        # inside them but for the last step's rounding (< a dt^2); the clip absorbs that, and the velocity still
+        # decays within the acceleration limit over the next step instead of jumping to zero.
+        v_end = v_step if v_end is None else v_end
+        self.position = np.clip(self.position + v_step * dt, self.lower, self.upper)
+        self.acceleration = (v_end - self.velocity) / dt
+        self.velocity = v_end
 
 
 class _SlidingMin:
