@@ -247,6 +247,11 @@ class ZenohBackend:
             payload = encode_command(group, command.position[idx], command.velocity[idx] if self._feedforward[group] else None)
             self._publishers[group].put(payload, attachment=attachment)
 
+    @property
+    def commands_superseded(self) -> int:
+        """Commands replaced in the publisher's slot by a newer one before they were put (since connect)."""
+        return self._outbox.superseded if self._outbox is not None else 0
+
     def command_handoffs_ns(self) -> np.ndarray:
         """For the last commands: from send_command handing each over to its last group put on the wire [ns] (a copy)."""
         return np.array(self._outbox.handoff_ns if self._outbox is not None else [], dtype=np.int64)

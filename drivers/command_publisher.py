@@ -55,8 +55,6 @@ class CommandPublisher:
         self._thread: threading.Thread | None = None
         self.superseded = 0  # commands replaced in the slot before they were put
         self.put_errors = 0
-        self.last_put_ns = 0  # monotonic time the last command was on the wire
-        self.last_put_seq = 0
         self.handoff_ns: deque[int] = deque(maxlen=1 << 16)  # handed over -> every group put, per command (benchmarks)
 
     def start(self) -> None:
@@ -115,8 +113,6 @@ class CommandPublisher:
                 if self.put_errors == 1 or self.put_errors % 1000 == 0:
                     log.warning("command put failed (%d so far): %s", self.put_errors, exc)
                 return
-            self.last_put_ns = time.monotonic_ns()
-            self.last_put_seq = command.seq
             if command.handed_ns:
-                self.handoff_ns.append(self.last_put_ns - command.handed_ns)
+                self.handoff_ns.append(time.monotonic_ns() - command.handed_ns)
 

@@ -1,0 +1,60 @@
+"""The runtime's command outbox: newest wins, nothing queued, a failed put counted, the brake put at once."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from drivers.command_publisher import CommandPublisher, OutgoingCommand
+
+
+def command(seq: int) -> OutgoingCommand:
+    return OutgoingCommand(seq, np.zeros(2), np.zeros(2), None, time.monotonic_ns())
+
+
+def test_newest_wins_and_what_it_replaced_is_counted() -> None:
+    put: list[int] = []
+    busy, release = threading.Event(), threading.Event()
+
+    def held_put(c: OutgoingCommand) -> None:
+        busy.set()
+        release.wait(10)  # the first put stays on the wire until the test has offered the rest
+        put.append(c.seq)
+
+    pub = CommandPublisher(held_put)
+    pub.start()
+    pub.offer(command(1))
+    assert busy.wait(10)  # the thread is inside the first put
+    for seq in range(2, 6):
+        pub.offer(command(seq))
+    release.set()
+    pub.stop(timeout_s=10)  # puts what is pending, then stops
+    assert put == [1, 5] and pub.superseded == 3
+    assert len(pub.handoff_ns) == 2 and min(pub.handoff_ns) > 0
+
+
+def test_publish_now_puts_in_the_callers_thread_and_drops_what_was_pending() -> None:
+    callers: list[tuple[int, str]] = []
+    pub = CommandPublisher(lambda c: callers.append((c.seq, threading.current_thread().name)))  # not started: nothing drains
+    pub.offer(command(1))
+    pub.publish_now(command(2))
+    assert callers == [(2, threading.current_thread().name)]
+    pub.start()
+    pub.stop(timeout_s=10)
+    assert callers == [(2, threading.current_thread().name)]  # the superseded seq 1 was never put
+
+
+def test_a_failing_put_is_counted_and_the_next_goes_on() -> None:
+    put: list[int] = []
+
+    def flaky(c: OutgoingCommand) -> None:
+        if c.seq == 1:
+            raise RuntimeError("session closed")
+        put.append(c.seq)
+
+    pub = CommandPublisher(flaky)
+    pub.publish_now(command(1))
+    pub.publish_now(command(2))
+    assert pub.put_errors == 1 and put == [2]
