@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from teleop_rt.measure.report import Figure
+from teleop_rt.measure.report import Figure, StageReport
 
 _PROBE = r"""
 import json, os, sys, time
@@ -126,7 +126,7 @@ def measure_floor(seconds: float = 2.0, gap_threshold_us: float = 50.0, rate_hz:
     )
 
 
-def add_floor_to(report: object, floor: MachineFloor) -> None:
-    """The floor's figures among a report's baselines (a :class:`~teleop_rt.measure.report.StageReport`), and its note."""
-    report.baselines.update(floor.figures())  # type: ignore[attr-defined]
-    report.notes.append(floor.note())  # type: ignore[attr-defined]
+def add_floor_to(report: StageReport, floor: MachineFloor) -> None:
+    """The floor's figures among a report's baselines, and its note."""
+    report.baselines.update(floor.figures())
+    report.notes.append(floor.note())

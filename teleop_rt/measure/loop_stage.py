@@ -69,6 +69,7 @@ from numpy.typing import NDArray
 
 from kinematics.robot_interface import JointCommand, RobotBackend
 from kinematics.targets import Pose
+from teleop_rt.measure.floor import MachineFloor, add_floor_to, measure_floor
 from teleop_rt.measure.report import Figure, StageReport
 from teleop_rt.sources import SourceUpdate, TargetSource
 
@@ -295,8 +296,6 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
         RuntimeError: the operator never got through, or the loop died.
     """
     cfg = config or LoopBenchConfig()
-    from teleop_rt.measure.floor import measure_floor
-
     floor_s = min(2.0, cfg.duration_s) if cfg.floor_s is None else cfg.floor_s
     floor = measure_floor(floor_s) if floor_s > 0 else None  # before anything of ours runs
     if cfg.backend == "zenoh":
@@ -311,10 +310,8 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
     return result
 
 
-def add_floor(report: StageReport, floor: Any) -> None:
-    """Put the machine floor (a :class:`teleop_rt.measure.floor.MachineFloor`) beside the loop's figures, with the ratios."""
-    from teleop_rt.measure.floor import add_floor_to
-
+def add_floor(report: StageReport, floor: MachineFloor) -> None:
+    """Put the machine floor beside the loop's figures, with the wake-up ratio to it."""
     add_floor_to(report, floor)
     f, b = report.figures, report.baselines
     if "wake_error" in f and b["floor_sleep_wake_error"].p99 > 0:
