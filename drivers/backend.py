@@ -58,7 +58,7 @@ from drivers.protocol import (
 )
 from drivers.session import default_driver_endpoints, session_config
 from kinematics.description import RobotDescription
-from kinematics.robot_interface import BackendError, CameraFrame, CameraIntrinsics, ComponentHealth, Expression, JointCommand, JointState
+from kinematics.robot_interface import BackendError, CameraFrame, CameraIntrinsics, CommandAck, ComponentHealth, Expression, JointCommand, JointState
 from kinematics.targets import Pose
 
 log = logging.getLogger(__name__)
@@ -129,9 +129,9 @@ class ZenohBackend:
         self._name_maps: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray]] = {}
         self._alive: dict[str, bool] = {d: False for d in config.drivers}
         self._seq = 0
-        self.state_ack = 0  # highest command seq acknowledged by a driver's state
-        self.state_ack_ns = 0  # monotonic receive time of the state that raised state_ack
-        self.state_ack_sent_ns = 0  # that state's send time on the driver's wire clock (its attachment)
+        # (highest command seq acknowledged by a driver's state, monotonic receive time of the state that raised it,
+        # that state's send time on the driver's wire clock): one tuple, replaced whole, so a reader never sees a mix
+        self._acked: tuple[int, int, int] = (0, 0, 0)
         self._ack_cond = threading.Condition()
         self._frames_raw: dict[str, tuple[int, bytes, int]] = {}  # camera -> (monotonic stamp, jpeg, seq)
         self._frames: dict[str, CameraFrame] = {}
@@ -267,6 +267,26 @@ class ZenohBackend:
     def last_seq(self) -> int:
         """Sequence number of the last command sent."""
         return self._seq
+
+    def command_ack(self) -> CommandAck:
+        """The last command's seq and the newest acknowledgement a driver's state carried (the contract's ack)."""
+        acked = self._acked
+        return CommandAck(self._seq, acked[0], acked[1], acked[2])
+
+    @property
+    def state_ack(self) -> int:
+        """Highest command seq acknowledged by a driver's state (0: none yet)."""
+        return self._acked[0]
+
+    @property
+    def state_ack_ns(self) -> int:
+        """Monotonic receive time of the state that raised :attr:`state_ack`."""
+        return self._acked[1]
+
+    @property
+    def state_ack_sent_ns(self) -> int:
+        """That state's send time on the driver's wire clock (its attachment)."""
+        return self._acked[2]
 
     def set_expression(self, expression: Expression) -> None:
         """Publish the eye parameters (latest wins)."""
@@ -429,12 +449,11 @@ class ZenohBackend:
             self._state = JointState(stamp_ns=self.clock.from_wire(msg.stamp_ns), position=pos, velocity=vel)
             self._peak_speed = np.maximum(self._peak_speed, np.abs(vel))
         att = sample_attachment(sample)
-        if att is not None and att.ack is not None and att.ack > self.state_ack:
+        if att is not None and att.ack is not None and att.ack > self._acked[0]:
             with self._ack_cond:
-                self.state_ack_ns = now
-                self.state_ack_sent_ns = att.send_time_ns
-                self.state_ack = att.ack
-                self._ack_cond.notify_all()
+                if att.ack > self._acked[0]:  # again under the lock: another callback thread may have raised it meanwhile
+                    self._acked = (att.ack, now, att.send_time_ns)
+                    self._ack_cond.notify_all()
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         try:

@@ -13,7 +13,7 @@ Arrays are in the description's canonical joint order.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -113,6 +113,24 @@ class ComponentHealth:
     detail: str = ""
 
 
+class CommandAck(NamedTuple):
+    """How far a backend's joint states acknowledge its commands (the Zenoh drivers echo each command's seq in their states).
+
+    A NamedTuple, not a frozen dataclass: the loop reads one every tick, and it is built in half the time.
+
+    Attributes:
+        sent_seq: sequence number of the last command sent (the Zenoh backend numbers from the realtime clock's microseconds at connect).
+        acked_seq: highest command seq acknowledged by a received joint state (0: none yet).
+        acked_ns: monotonic receive time of the state that raised ``acked_seq`` (0: none yet).
+        acked_sent_ns: that state's send time on its sender's wire clock (0: unknown).
+    """
+
+    sent_seq: int
+    acked_seq: int
+    acked_ns: int
+    acked_sent_ns: int
+
+
 class BackendError(Exception):
     """Root of backend failures (connection lost, component dead, refused command)."""
 
@@ -157,3 +175,10 @@ class RobotBackend(Protocol):
 
     def health(self) -> list[ComponentHealth]:
         """Liveness of every component; any ``alive=False`` is a fault."""
+
+    def command_ack(self) -> CommandAck | None:
+        """How far the joint states acknowledge the commands sent, read without waiting.
+
+        None: this backend applies commands directly and has nothing to
+        acknowledge (the in-process stand-in); there is no command -> state hop.
+        """

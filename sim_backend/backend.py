@@ -60,7 +60,7 @@ from numpy.typing import NDArray
 
 from kinematics.command_follower import CommandFollower, FollowerConfig, FollowerCounters
 from kinematics.description import RobotDescription
-from kinematics.robot_interface import CameraFrame, CameraIntrinsics, ComponentHealth, Expression, JointCommand, JointState
+from kinematics.robot_interface import CameraFrame, CameraIntrinsics, CommandAck, ComponentHealth, Expression, JointCommand, JointState
 from kinematics.rotations import matrix_to_quaternion, quaternion_to_matrix
 from kinematics.targets import Pose
 from sim_backend import render as _render  # sets the MUJOCO_GL / LP_NUM_THREADS defaults before any GL context exists
@@ -376,6 +376,10 @@ class SimBackend:
         elif not render_thread_ok:
             rdetail = "render thread stopped"
         return [ComponentHealth(PHYSICS_COMPONENT, physics_alive, detail), ComponentHealth(RENDER_COMPONENT, render_alive, rdetail)]
+
+    def command_ack(self) -> CommandAck | None:
+        """None: commands are applied in this process, directly; nothing acknowledges them."""
+        return None
 
     # --- beyond the contract -------------------------------------------------------------------
 

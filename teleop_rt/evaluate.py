@@ -106,7 +106,8 @@ def rollout(description: RobotDescription, policy: Any, mood: str, seconds: floa
     """One lock-step closed-loop roll-out of ``policy`` (a :class:`ChunkPolicy`) conditioned on ``mood``."""
     from policy.flow.inference import AsyncChunker
     from sim_backend import MouseConfig, SimBackend, SimConfig
-    from teleop_rt.loop import ControlLoop, LoopConfig
+    from teleop_rt.loop import LoopConfig
+    from teleop_rt.loop_factory import build_loop
     from teleop_rt.policy_source import PolicySource, PolicySourceConfig
     from teleop_rt.timing import SyntheticClock
 
@@ -118,7 +119,7 @@ def rollout(description: RobotDescription, policy: Any, mood: str, seconds: floa
         chunker = _RecordingChunker(AsyncChunker(policy, mood, lead=lead, blend=blend, seed=seed, threaded=False))
         source = PolicySource(description, sim, chunker, cfg)
         clock = SyntheticClock(start_ns=5_000_000_000, read_ns=1)
-        loop = ControlLoop(description, sim, source, LoopConfig(rate_hz=rate_hz, gil_switch_interval_s=None), clock=clock)
+        loop = build_loop(description, sim, source, LoopConfig(rate_hz=rate_hz, gil_switch_interval_s=None), clock=clock)
         published = 0
         try:
             while len(actions) < steps:

@@ -5,26 +5,32 @@ a :class:`~kinematics.robot_interface.RobotBackend`), in the spirit of
 LeRobot's ``teleop_loop``. The tick never waits on a socket, a render or a
 lock held by slow work: sources and backends hand over their newest data by
 reference. One :class:`~teleop_rt.timing.LoopTimer` owns the pacing.
+
+The loop is given its parts: the IK, the smoother and its tick observers
+(telemetry, a benchmark's probes; :mod:`teleop_rt.observers`). Whoever runs
+a loop composes them (:func:`teleop_rt.loop_factory.build_loop`, or the
+runtime through it).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import sys
 import threading
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
-from kinematics.ik import IKConfig, WholeBodyIK, hand_pose_of
+from kinematics.ik import WholeBodyIK, hand_pose_of
 from kinematics.robot_interface import BackendError, Expression, JointCommand, RobotBackend
-from kinematics.smoothing import JointSmoother, SmootherConfig
-from teleop_rt.sources import SourceUpdate, TargetSource
+from kinematics.smoothing import JointSmoother
+from teleop_rt.observers import TickObserver, TickRecord
+from teleop_rt.sources import TargetSource
 from teleop_rt.supervisor import Decision, Mode, SafetySupervisor, SupervisorConfig
-from teleop_rt.telemetry import AckingBackend, LatencyTelemetry
 from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock, apply_realtime
 
 log = logging.getLogger(__name__)
@@ -84,40 +90,53 @@ class LoopCounters:
 
 
 class ControlLoop:
-    """Runs the tick at a fixed rate, owns IK, smoother, supervisor and timer."""
+    """Runs the tick at a fixed rate with the IK and smoother it is given; owns supervisor and timer."""
 
     def __init__(
         self,
         description: RobotDescription,
         backend: RobotBackend,
         source: TargetSource,
+        ik: WholeBodyIK,
+        smoother: JointSmoother,
         config: LoopConfig | None = None,
         clock: Clock | None = None,
         status_sink: StatusSink | None = None,
+        observers: Sequence[TickObserver] = (),
     ) -> None:
         """Args:
         description: the robot.
         backend: where commands go and state comes from (connected by the caller).
         source: the active target source.
+        ik: the whole-body IK of ``description``, stepping one period (``IKConfig.dt == 1 / rate_hz``).
+        smoother: the joint smoother of ``description``, stepping one period (``SmootherConfig.dt``).
         config: loop settings.
         clock: time source (default: the monotonic clock; tests pass a synthetic one).
         status_sink: called with a status dict at ``status_hz`` (must not block).
+        observers: hear every tick, in this order (telemetry, probes); each adds its status fields.
+
+        Raises:
+            ValueError: ``ik`` or ``smoother`` is of another robot or steps another period than the loop's.
         """
+        self.config = config or LoopConfig()
+        dt = 1.0 / self.config.rate_hz
+        for name, part in (("ik", ik), ("smoother", smoother)):
+            if part.description is not description:
+                raise ValueError(f"the {name} is of another robot description than the loop's")
+            if not math.isclose(part.config.dt, dt, rel_tol=1e-9):
+                raise ValueError(f"the {name} steps {part.config.dt!r} s, the loop {dt!r} s (1 / rate_hz)")
         self.description = description
         self.backend = backend
         self.source = source
-        self.config = config or LoopConfig()
-        dt = 1.0 / self.config.rate_hz
         self.clock: Clock = clock or MonotonicClock()
-        self.ik = WholeBodyIK(description, IKConfig(dt=dt))
-        self.smoother = JointSmoother(description, SmootherConfig(dt=dt))
+        self.ik = ik
+        self.smoother = smoother
+        self.observers: tuple[TickObserver, ...] = tuple(observers)
+        self._tick_record = TickRecord()  # rewritten every tick, handed to the observers
         self.supervisor = SafetySupervisor(self.config.supervisor)
         self.timer = LoopTimer(LoopTimerConfig(rate_hz=self.config.rate_hz, spin_ns=self.config.spin_ns), self.clock)
         self.times = StageTimes(self.config.history)
         self.counters = LoopCounters()
-        self.telemetry = LatencyTelemetry()
-        # backends whose states acknowledge commands (Zenoh drivers) give the command -> state hop
-        self._acking = isinstance(backend, AckingBackend)
         self.status_sink = status_sink
         self.last_command: JointCommand | None = None
         self.last_decision: Decision | None = None
@@ -197,15 +216,24 @@ class ControlLoop:
 
         # The smoother's output is where the joints should be one period after this tick.
         command = JointCommand(stamp_ns=t4, position=out.position, velocity=out.velocity, effective_ns=now_ns + self._period_ns)
+        observers = self.observers
+        record = self._tick_record
+        record.command_ns = record.ack = None
         try:
             self.last_command = self.backend.send_command(command)
-            self._note_latency(now_ns, clock.now_ns(), update if expression is not None else None)
+            if observers:
+                record.command_ns = clock.now_ns()
+                record.ack = self.backend.command_ack()
             if expression is not None and expression != self._last_expression:
                 self.backend.set_expression(expression)
                 self._last_expression = expression
         except BackendError as exc:
             self.counters.backend_errors += 1
             self.counters.last_backend_error = str(exc)
+        if observers:
+            record.tick_ns, record.update, record.decision, record.tracking = now_ns, update, decision, expression is not None
+            for observer in observers:
+                observer.on_tick(record)
         t5 = clock.now_ns()
         self.times.add("backend_io", t5 - t4)
         self.times.add("tick", t5 - t0)
@@ -215,17 +243,6 @@ class ControlLoop:
         if self.status_sink is not None and self.counters.ticks % self._status_every == 0:
             self.status_sink(self.status())
         return decision
-
-    def _note_latency(self, tick_ns: int, command_ns: int, update: SourceUpdate | None) -> None:
-        """Feed the telemetry: the command just sent, the sample behind it (None: not tracking), acks."""
-        backend = self.backend
-        command_seq = backend.last_seq if self._acking else None  # type: ignore[attr-defined]
-        if update is None:
-            self.telemetry.on_command(tick_ns, command_ns, None, command_seq=command_seq)
-        else:
-            self.telemetry.on_command(tick_ns, command_ns, update.sample_ns, update.sample_seq, update.sample_sent_ns, command_seq)
-        if self._acking:
-            self.telemetry.on_ack(backend.state_ack, backend.state_ack_ns)  # type: ignore[attr-defined]
 
     def _engage(self) -> None:
         """(Re-)engage: continue from the commanded pose, no jump."""
@@ -249,7 +266,7 @@ class ControlLoop:
         wake = self.timer.stats()
         tick_ns = self.times.samples("tick")
         decision = self.last_decision
-        return {
+        status: dict[str, object] = {
             "mode": decision.mode.value if decision else "starting",
             "reason": decision.reason if decision else "",
             "source": self.source.name,
@@ -264,8 +281,10 @@ class ControlLoop:
             "hold_causes": dict(self.supervisor.hold_causes),
             "auto_resumes": self.supervisor.auto_resumes,
             "faults": [h.name for h in self.backend.health() if not h.alive],
-            **self.telemetry.status_fields(),
         }
+        for observer in self.observers:
+            status.update(observer.status_fields())
+        return status
 
     # -- running ------------------------------------------------------------------
 

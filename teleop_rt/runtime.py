@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -18,12 +19,15 @@ from kinematics.robot_interface import RobotBackend
 from kinematics.targets import BodyTargets
 from policy.dataset import build_features
 from teleop_rt.loop import ControlLoop, LoopConfig
+from teleop_rt.loop_factory import build_loop
 from teleop_rt.mood_zenoh import MoodZenoh, MoodZenohConfig
+from teleop_rt.observers import TickObserver
 from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
+from teleop_rt.policy_source import PolicySource, PolicySourceConfig, legacy_frame_of
 from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, RecordingSource
 from teleop_rt.retarget import RetargetConfig, Retargeter
-from teleop_rt.policy_source import PolicySource, PolicySourceConfig, legacy_frame_of
 from teleop_rt.sources import TargetSource
+from teleop_rt.telemetry import LatencyTelemetry
 from teleop_rt.teleop_source import TeleopSource, TeleopSourceConfig
 from video import BackendFrameSource, OperatorHead, VideoConfig, VideoService, robot_flags_from_mode
 
@@ -89,7 +93,14 @@ class Runtime:
     virtual robot.
     """
 
-    def __init__(self, config: RuntimeConfig, backend: RobotBackend | None = None) -> None:
+    loop: ControlLoop  # declared here: the video and recording callbacks built before it refer to it
+
+    def __init__(self, config: RuntimeConfig, backend: RobotBackend | None = None, observers: Sequence[TickObserver] = ()) -> None:
+        """Args:
+        config: what to build.
+        backend: use this backend instead of the one ``config.backend`` names (not connected yet).
+        observers: tick observers beside the runtime's latency telemetry (a benchmark's probes).
+        """
         self.config = config
         self.description = load_description(config.robot)
         self.standin: StandInProcess | None = None
@@ -131,13 +142,14 @@ class Runtime:
                 config=config.video,
             )
         status_sink = self._publish_status
+        self.telemetry = LatencyTelemetry()  # the loop's per-hop latencies, in every status message and recording row
         if config.dataset is not None:
             self.writer = EpisodeWriter(config.dataset, build_features(self.description.joint_names))
-            self.recorder = Recorder(self.writer, self.description, RecorderConfig(default_mood=config.mood), on_change=self.link.publish_status)
+            self.recorder = Recorder(self.writer, self.description, RecorderConfig(default_mood=config.mood), on_change=self._publish_recording_status)
             self.source = RecordingSource(
-                self.teleop, self.recorder, self.backend, expression=lambda: self.loop.last_expression, latency=lambda: self.loop.telemetry.latest()
+                self.teleop, self.recorder, self.backend, expression=lambda: self.loop.last_expression, latency=self.telemetry.latest
             )
-        self.loop = ControlLoop(self.description, self.backend, self.source, config.loop, status_sink=status_sink)
+        self.loop = build_loop(self.description, self.backend, self.source, config.loop, status_sink=status_sink, observers=(self.telemetry, *observers))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
@@ -156,6 +168,10 @@ class Runtime:
             extra["recording"] = self.recorder.status()
         extra.update(self.teleop.status_fields())  # head_reach
         self.link.publish_status({**status, **extra})
+
+    def _publish_recording_status(self, status: dict[str, object]) -> None:
+        """The recorder's state changed: tell the headset at once (dropped when no client is connected)."""
+        self.link.publish_status(status)
 
     def _operator_head(self) -> OperatorHead | None:
         """The operator head mapped into the robot frame, and the sample it came from."""

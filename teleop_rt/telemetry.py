@@ -1,7 +1,8 @@
 """Per-hop latency telemetry the runtime measures about itself, for status messages and recording rows.
 
-The loop feeds :class:`LatencyTelemetry` once per tick (a few integer
-stores, no allocation on the hot path beyond a bounded deque); whoever
+:class:`LatencyTelemetry` is one of the loop's tick observers
+(:mod:`teleop_rt.observers`): fed once per tick (a few integer stores, no
+allocation on the hot path beyond a bounded deque); whoever
 publishes status reads :meth:`LatencyTelemetry.status_fields`, which a
 headset can show as its own latency, and the recorder reads
 :meth:`LatencyTelemetry.latest`.
@@ -14,9 +15,9 @@ Hops, all on the runtime's monotonic clock (one clock, no offset):
 - ``arrival_to_command``: the two together (DESIGN.md's "operator sample
   arrival -> command on the wire");
 - ``command_to_state``: a command handed to the backend -> the first joint
-  state that acknowledges it received back (backends that acknowledge
-  commands: :class:`AckingBackend`, e.g. the Zenoh drivers; the in-process
-  stand-in applies commands directly and has no such hop).
+  state that acknowledges it received back (backends whose ``command_ack``
+  reports acknowledgements, e.g. the Zenoh drivers; the in-process stand-in
+  applies commands directly, reports None and has no such hop).
 
 ``last_sample`` in the status carries the stamps of the newest sample that
 drove a command, as realtime-clock ns (the wire's clock), next to the
@@ -29,28 +30,16 @@ from __future__ import annotations
 import collections
 import threading
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from teleop_rt.observers import TickRecord
 from video.clock import WireClock
 from video.streamer import SampleRing
 
 HOPS = ("link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state")
 DEFAULT_WINDOW = 1024  # per hop: about 8.5 s of ticks at 120 Hz
 MAX_PENDING_COMMANDS = 256  # commands awaiting an acknowledgement (about 2 s at 120 Hz): older ones are dropped
-
-
-@runtime_checkable
-class AckingBackend(Protocol):
-    """A backend whose joint states acknowledge the commands they reflect (``drivers.backend.ZenohBackend``)."""
-
-    @property
-    def last_seq(self) -> int:
-        """Sequence number of the last command sent."""
-
-    state_ack: int  # highest command seq acknowledged by a received joint state
-    state_ack_ns: int  # monotonic receive time of the state that raised ``state_ack``
 
 
 @dataclass(frozen=True)
@@ -98,6 +87,21 @@ class LatencyTelemetry:
         self._acked_through = 0
 
     # -- the loop thread -----------------------------------------------------------------------
+
+    def on_tick(self, tick: TickRecord) -> None:
+        """The tick observer: the command just sent, the sample behind it (when it drove the command), the backend's ack."""
+        command_ns = tick.command_ns
+        if command_ns is None:  # send_command failed: no command, no hop
+            return
+        ack = tick.ack
+        command_seq = None if ack is None else ack.sent_seq
+        if tick.tracking:
+            u = tick.update
+            self.on_command(tick.tick_ns, command_ns, u.sample_ns, u.sample_seq, u.sample_sent_ns, command_seq)
+        else:
+            self.on_command(tick.tick_ns, command_ns, None, command_seq=command_seq)
+        if ack is not None:
+            self.on_ack(ack.acked_seq, ack.acked_ns)
 
     def on_command(
         self,

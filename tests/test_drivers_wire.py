@@ -24,7 +24,8 @@ from drivers.backend import ZenohBackend, ZenohBackendConfig
 from drivers.testing import DriverProcess, free_port, wait_for
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointCommand
-from teleop_rt.loop import ControlLoop, LoopConfig
+from teleop_rt.loop import LoopConfig
+from teleop_rt.loop_factory import build_loop
 from teleop_rt.sources import SourceUpdate
 from teleop_rt.supervisor import Mode
 
@@ -223,7 +224,7 @@ def test_a_frozen_driver_faults_the_loop_from_its_state_stream(description: Robo
     try:
         backend.connect()
         wait_for(lambda: backend.read_state() is not None and all(h.alive for h in backend.health()), what="the sim driver")
-        loop = ControlLoop(description, backend, Still(description), LoopConfig(rate_hz=120.0, gil_switch_interval_s=None))
+        loop = build_loop(description, backend, Still(description), LoopConfig(rate_hz=120.0, gil_switch_interval_s=None))
 
         def tick_until(mode: Mode, what: str) -> None:
             wait_for(lambda: loop.tick(time.monotonic_ns()).mode is mode or time.sleep(1 / 120.0) or False, timeout_s=30.0, what=what)

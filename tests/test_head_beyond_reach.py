@@ -17,7 +17,8 @@ from kinematics.description import RobotDescription
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import matrix_to_quaternion
 from sim_backend import SimBackend, SimConfig
-from teleop_rt.loop import ControlLoop, LoopConfig
+from teleop_rt.loop import LoopConfig
+from teleop_rt.loop_factory import build_loop
 from teleop_rt.operator.sample import OperatorSample, TrackedPose
 from teleop_rt.retarget import Retargeter, _zyx
 from teleop_rt.sources import ReplaySource
@@ -85,7 +86,7 @@ def test_turning_around_holds_the_yaw_at_the_limit_and_keeps_pitch_and_roll(desc
     fk = ForwardKinematics(description)
     measured = []
     with SimBackend(description, SimConfig(realtime=False, stream_cameras=())) as backend:
-        loop = ControlLoop(description, backend, ReplaySource(targets, start_ns=START_NS), LoopConfig(rate_hz=RATE), clock=clock)
+        loop = build_loop(description, backend, ReplaySource(targets, start_ns=START_NS), LoopConfig(rate_hz=RATE), clock=clock)
         for _ in range(int(len(trace) / SAMPLE_HZ * RATE)):
             now = clock.t_ns
             loop.tick(now)

@@ -17,6 +17,7 @@ from kinematics.rotations import axis_angle_to_quaternion
 from kinematics.targets import BodyTargets, Pose
 from sim_backend import SimBackend, SimConfig
 from teleop_rt.loop import ControlLoop, LoopConfig
+from teleop_rt.loop_factory import build_loop
 from teleop_rt.sources import SourceUpdate
 from teleop_rt.supervisor import LOOP_LATE, OPERATOR_SILENT, SAMPLES_LATE, Mode, SafetySupervisor
 
@@ -73,7 +74,7 @@ def run(description: RobotDescription, source: ScriptedOperator, seconds: float,
     """Tick for ``seconds``; ``skip`` = (from, to) loop times [ns] with no tick at all (the loop thread was late)."""
     modes = []
     with SimBackend(description, SimConfig(realtime=False, stream_cameras=())) as backend:
-        loop = ControlLoop(description, backend, source, LoopConfig(rate_hz=RATE))
+        loop = build_loop(description, backend, source, LoopConfig(rate_hz=RATE))
         now = START_NS
         while now < START_NS + int(seconds * 1e9):
             if skip is None or not skip[0] <= now < skip[1]:

@@ -14,6 +14,7 @@ from kinematics.rotations import axis_angle_to_quaternion
 from kinematics.targets import BodyTargets
 from sim_backend import SimBackend, SimConfig
 from teleop_rt.loop import ControlLoop, LoopConfig
+from teleop_rt.loop_factory import build_loop
 from teleop_rt.sources import ReplaySource
 from teleop_rt.supervisor import Decision, Mode
 from teleop_rt.timing import SyntheticClock
@@ -62,7 +63,7 @@ def test_stale_source_holds_after_the_threshold_and_brakes_within_the_limits(des
     clock = SyntheticClock(start_ns=START_NS, read_ns=1)  # clock reads (stage timing) cost ~nothing
     # 1 s of 60 Hz targets sweeping the head fast, then silence.
     source = ReplaySource(head_sweep(description, np.linspace(0.0, 1.3, 60), 2 * PERIOD_NS), start_ns=START_NS)
-    loop = ControlLoop(description, backend, source, LoopConfig(rate_hz=RATE), clock=clock)
+    loop = build_loop(description, backend, source, LoopConfig(rate_hz=RATE), clock=clock)
     ticks = run_ticks(loop, backend, clock, 360)
     assert ticks[0].decision.mode is Mode.ACTIVE and ticks[0].decision.engaged_now
     last_sample_tick = 2 * 59  # the 60th target plays on tick 118
@@ -97,7 +98,7 @@ def test_backend_commands_stay_within_limits_for_wild_targets(description: Robot
         )
         for k in range(240)
     ]
-    loop = ControlLoop(description, backend, ReplaySource(targets, start_ns=START_NS), LoopConfig(rate_hz=RATE), clock=clock)
+    loop = build_loop(description, backend, ReplaySource(targets, start_ns=START_NS), LoopConfig(rate_hz=RATE), clock=clock)
     for t in run_ticks(loop, backend, clock, 240):
         assert np.all(np.abs(t.command_velocity) <= description.velocity + 1e-9)
         assert loop.last_command is not None and description.within_limits(loop.last_command.position)
@@ -109,7 +110,7 @@ def test_irregular_ticks_never_command_faster_than_the_limits(description: Robot
     the time since the one before stays within the velocity limits, and so does the stand-in."""
     clock = SyntheticClock(start_ns=START_NS, read_ns=1)
     yaws = np.clip(np.cumsum(np.full(360, 0.05)), -1.3, 1.3) * np.where(np.arange(360) < 180, 1, -1)  # 6 rad/s asked
-    loop = ControlLoop(description, backend, ReplaySource(head_sweep(description, yaws, PERIOD_NS), start_ns=START_NS), LoopConfig(rate_hz=RATE), clock=clock)
+    loop = build_loop(description, backend, ReplaySource(head_sweep(description, yaws, PERIOD_NS), start_ns=START_NS), LoopConfig(rate_hz=RATE), clock=clock)
     rng = np.random.default_rng(7)
     last: tuple[int, np.ndarray] | None = None
     worst_ratio, worst_measured = 0.0, 0.0

@@ -23,6 +23,7 @@ from policy.flow.errors import UnknownMoodError  # noqa: E402
 from policy.flow.inference import ChunkPolicy  # noqa: E402
 from sim_backend import SimBackend, SimConfig  # noqa: E402
 from teleop_rt.loop import ControlLoop, LoopConfig  # noqa: E402
+from teleop_rt.loop_factory import build_loop  # noqa: E402
 from teleop_rt.policy_source import PolicySource, PolicySourceConfig, legacy_frame_of  # noqa: E402
 from teleop_rt.supervisor import Mode  # noqa: E402
 from teleop_rt.timing import SyntheticClock  # noqa: E402
@@ -78,7 +79,7 @@ def test_the_bundled_checkpoint_is_small_and_loads(policy: ChunkPolicy) -> None:
 def test_policy_drives_the_lockstep_stand_in_within_limits(description: RobotDescription, backend: SimBackend, policy: ChunkPolicy) -> None:
     clock = SyntheticClock(start_ns=START_NS, read_ns=1)
     source = source_of(description, backend, policy, "curious")
-    loop = ControlLoop(description, backend, source, LoopConfig(rate_hz=RATE), clock=clock)
+    loop = build_loop(description, backend, source, LoopConfig(rate_hz=RATE), clock=clock)
     neck = [description.index(n) for n in description.joint_names if n.startswith("neck")]
     q0 = backend.read_state().position.copy()
     heads = []
@@ -174,7 +175,7 @@ def test_a_stalled_policy_makes_the_loop_hold(description: RobotDescription, bac
     chunker = StallingChunker(rest, good=5)
     source = PolicySource(description, backend, chunker, PolicySourceConfig(threaded=True))  # steps on the worker thread
     clock = SyntheticClock(start_ns=START_NS, read_ns=1)
-    loop = ControlLoop(description, backend, source, LoopConfig(rate_hz=RATE), clock=clock)
+    loop = build_loop(description, backend, source, LoopConfig(rate_hz=RATE), clock=clock)
     try:
         # Lock-step: after each tick give the worker its step (a stalled one times out at once).
         modes = run_loop(loop, backend, clock, 240, lambda: source.wait_idle(0.5 if chunker.calls < chunker.good else 0.001))

@@ -23,7 +23,8 @@ from kinematics.targets import BodyTargets
 from policy.dataset import MOODS, LeRobotReader, build_features, validate
 from sim_backend import SimBackend, SimConfig
 from teleop_rt.demo.trace import OperatorState, v1_sample
-from teleop_rt.loop import ControlLoop, LoopConfig
+from teleop_rt.loop import LoopConfig
+from teleop_rt.loop_factory import build_loop
 from teleop_rt.operator.sample import BLEND_SHAPES, ControllerInput, OperatorSample, TrackedPose
 from teleop_rt.operator.server import OperatorLinkConfig
 from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, RecordingSource
@@ -167,7 +168,7 @@ def test_lockstep_rows_are_resampled_at_10_hz_on_the_loop_clock(tmp_path: Path, 
     recorder = Recorder(writer, description, RecorderConfig(default_mood="happy"), on_change=notices.append)
     tick_times: list[int] = []
     with SimBackend(description, SimConfig(realtime=False)) as sim:
-        loop = ControlLoop(description, sim, RecordingSource(inner, recorder, sim), LoopConfig(rate_hz=120), clock=clock)
+        loop = build_loop(description, sim, RecordingSource(inner, recorder, sim), LoopConfig(rate_hz=120), clock=clock)
         for tick in range(320):
             if tick == 12:
                 recorder.start()  # the CLI: default mood

@@ -27,6 +27,7 @@ from kinematics.robot_interface import JointCommand
 from kinematics.rotations import axis_angle_to_quaternion, quaternion_to_matrix
 from kinematics.targets import BodyTargets, Pose
 from teleop_rt.loop import ControlLoop, LoopConfig
+from teleop_rt.loop_factory import build_loop
 from teleop_rt.sources import ReplaySource, SourceUpdate
 from teleop_rt.supervisor import Mode
 
@@ -117,7 +118,7 @@ def test_loop_over_zenoh_tracks_neck_and_both_arms(description: RobotDescription
     targets, final = operator_script(description, seconds=3.0)
     start = time.monotonic_ns() + 50_000_000
     source = ReplaySource(targets, start_ns=start)
-    loop = ControlLoop(description, backend, source, LoopConfig(rate_hz=RATE, gil_switch_interval_s=None))
+    loop = build_loop(description, backend, source, LoopConfig(rate_hz=RATE, gil_switch_interval_s=None))
     modes = tick_realtime(loop, int(3.0 * RATE))
     assert Mode.ACTIVE in modes and modes[-1] is Mode.ACTIVE, modes[-5:]
     wait_for(lambda: backend.state_ack >= backend.last_seq, what="the last command acknowledged")
@@ -175,7 +176,7 @@ def test_killed_driver_faults_the_loop_which_holds_and_resumes_after_restart_and
             return BodyTargets(head_orientation=axis_angle_to_quaternion([0, 0, 1], yaw), left_hand=left0, right_hand=right0, stamp_ns=now_ns)
 
         source = ScriptedOperator(sweep)
-        loop = ControlLoop(description, b, source, LoopConfig(rate_hz=RATE, gil_switch_interval_s=None))
+        loop = build_loop(description, b, source, LoopConfig(rate_hz=RATE, gil_switch_interval_s=None))
         modes = tick_realtime(loop, 60)
         assert modes[-1] is Mode.ACTIVE
 

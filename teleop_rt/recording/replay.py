@@ -24,6 +24,7 @@ from kinematics.targets import BodyTargets
 from policy.dataset.lerobot import LeRobotReader
 from policy.dataset.targets import targets_from_action
 from teleop_rt.loop import ControlLoop, LoopConfig
+from teleop_rt.loop_factory import build_loop
 from teleop_rt.sources import ReplaySource, SourceUpdate
 from teleop_rt.timing import SyntheticClock
 
@@ -73,7 +74,7 @@ def replay_lockstep(root: Path, episode_index: int, description: RobotDescriptio
     fk = ForwardKinematics(description)
     errors = []
     with SimBackend(description, SimConfig(realtime=False)) as backend:
-        loop = ControlLoop(description, backend, DatasetReplaySource(targets, start_ns, float(reader.fps)), LoopConfig(rate_hz=rate_hz), clock=clock)
+        loop = build_loop(description, backend, DatasetReplaySource(targets, start_ns, float(reader.fps)), LoopConfig(rate_hz=rate_hz), clock=clock)
         frame_ns = 1e9 / float(reader.fps)
         n_ticks = int((len(targets) * frame_ns / 1e9 + settle_s) * rate_hz)
         next_frame = 1
@@ -107,7 +108,7 @@ def replay_realtime(root: Path, episode_index: int, description: RobotDescriptio
             raise BackendError(f"backend not ready after 10 s (state: {backend.read_state() is not None}, dead: {dead})")
         time.sleep(0.02)
     start = time.monotonic_ns() + 200_000_000
-    loop = ControlLoop(description, backend, DatasetReplaySource(targets, start, float(reader.fps)), config or LoopConfig(realtime=False))
+    loop = build_loop(description, backend, DatasetReplaySource(targets, start, float(reader.fps)), config or LoopConfig(realtime=False))
     duration = (start - time.monotonic_ns()) / 1e9 + len(targets) / float(reader.fps) + 0.5
     loop.run(duration_s=duration)
     return loop
