@@ -116,13 +116,13 @@ class ControlLoop:
         observers: hear every tick, in this order (telemetry, probes); each adds its status fields.
 
         Raises:
-            ValueError: ``ik`` or ``smoother`` is of another robot or steps another period than the loop's.
+            ValueError: ``ik`` or ``smoother`` is of another robot (joint names) or steps another period than the loop's.
         """
         self.config = config or LoopConfig()
         dt = 1.0 / self.config.rate_hz
         for name, part in (("ik", ik), ("smoother", smoother)):
-            if part.description is not description:
-                raise ValueError(f"the {name} is of another robot description than the loop's")
+            if part.description.joint_names != description.joint_names:
+                raise ValueError(f"the {name} is of another robot than the loop's (joint names differ)")
             if not math.isclose(part.config.dt, dt, rel_tol=1e-9):
                 raise ValueError(f"the {name} steps {part.config.dt!r} s, the loop {dt!r} s (1 / rate_hz)")
         self.description = description

@@ -122,6 +122,10 @@ def test_loop_over_zenoh_tracks_neck_and_both_arms(description: RobotDescription
     modes = tick_realtime(loop, int(3.0 * RATE))
     assert Mode.ACTIVE in modes and modes[-1] is Mode.ACTIVE, modes[-5:]
     wait_for(lambda: backend.state_ack >= backend.last_seq, what="the last command acknowledged")
+    ack = backend.command_ack()  # the contract's acknowledgement: the same numbers, one snapshot
+    assert ack.sent_seq == backend.last_seq and ack.acked_seq >= ack.sent_seq and ack.acked_ns > 0
+    hops = loop.status()["latency"]  # the loop's telemetry observer heard those acknowledgements
+    assert hops["command_to_state"]["n"] > 0  # type: ignore[index]  # status values are typed object
     time.sleep(0.3)  # let the servos settle on the last target
     state = backend.read_state()
     assert state is not None
