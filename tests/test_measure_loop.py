@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teleop_rt.measure.loop_stage import LoopBenchConfig, default_png_path, percentile_999, schedule_errors
+from teleop_rt.measure.loop_phases import percentile_999, schedule_errors
+from teleop_rt.measure.loop_stage import LoopBenchConfig, default_png_path
 
 FIGURE_KEYS = {"unit", "median", "p99", "max", "n"}
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -132,7 +133,7 @@ def test_percentile_999_and_config_bounds() -> None:
 
 
 def test_phase_drift_leaves_out_skipped_periods() -> None:
-    from teleop_rt.measure.loop_stage import PhaseResult
+    from teleop_rt.measure.loop_phases import PhaseResult
 
     period = round(1e9 / 120)
     starts = np.array([0, period, 2 * period + 40, 4 * period + 25], dtype=np.int64)  # one period skipped before the last tick

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teleop_rt.measure.loop_stage import schedule_errors
+from teleop_rt.measure.loop_phases import schedule_errors
 from teleop_rt.measure.report import Budget, Figure, StageReport
 from teleop_rt.measure.suite import (
     DESIGN_BUDGETS,
