@@ -12,7 +12,8 @@ import pytest
 
 from kinematics.robot_interface import CameraIntrinsics
 from teleop_rt.demo.operator_client import Pong, ReceivedFrame
-from teleop_rt.measure.chain_stage import ChainBenchConfig, _TickLog, analyse, first_frame_at_or_after, head_step_yaw, run_chain_stage
+from teleop_rt.measure.chain_analysis import TickLog, analyse, first_frame_at_or_after, head_step_yaw
+from teleop_rt.measure.chain_stage import ChainBenchConfig, run_chain_stage
 from video.packet import HEADER_SIZE, FrameHeader, pack_frame
 
 MS = 1_000_000
@@ -21,13 +22,13 @@ DRIVER_OFFSET = 7 * MS  # driver clock - runtime clock
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 
 
-def synthetic_run() -> tuple[ChainBenchConfig, _TickLog, list[tuple[int, int]], list[ReceivedFrame], list[Pong]]:
+def synthetic_run() -> tuple[ChainBenchConfig, TickLog, list[tuple[int, int]], list[ReceivedFrame], list[Pong]]:
     """A 2 s run at 100 Hz with known delays on every hop (the runtime's realtime == monotonic here)."""
     cfg = ChainBenchConfig(duration_s=2.0, operator_rate_hz=100.0, step_period_s=1.0, step_deg=20.0, settle_deg=2.0)
     n = 200
     sends = [(k, 1_000 * MS + 10 * MS * k) for k in range(n)]
     receive = [sent + OFFSET + 2 * MS for _, sent in sends]  # 2 ms on the way
-    ticks = _TickLog(2 * n)
+    ticks = TickLog(2 * n)
     i = 0
     for k in range(n):
         for extra in (3 * MS, 8 * MS):  # two ticks see each sample: only the first one counts

@@ -10,9 +10,13 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, ContextManager, Iterator
+from typing import TYPE_CHECKING, Callable, ContextManager, Iterator
 
 from kinematics.robot_interface import RobotBackend
+
+if TYPE_CHECKING:
+    from drivers.backend import ZenohBackend
+    from drivers.testing import DriverProcess
 
 #: (driver port) -> a context giving the port the runtime connects to (e.g. a netem proxy in front)
 PortProxy = Callable[[int], ContextManager[int]]
@@ -26,7 +30,7 @@ def standin_process(
     camera_fps: float = 30.0,
     proxy: PortProxy | None = None,
     cameras: tuple[str, ...] = ("head",),
-) -> Iterator[tuple[Any, RobotBackend]]:
+) -> Iterator[tuple[DriverProcess, ZenohBackend]]:
     """Start ``python -m drivers sim`` on a free loopback port and yield (the process, a ZenohBackend for it, not connected).
 
     ``cameras``: what the stand-in renders and streams when ``render`` (the demo adds ``overview``); the backend's

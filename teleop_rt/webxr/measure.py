@@ -104,7 +104,7 @@ def motion_to_photon_ms(sends: list[tuple[int, int]], frames: list[tuple[int, in
     Frames naming a seq this client never sent (another connection's, before
     this one engaged) are left out: they answer someone else's samples.
     """
-    from teleop_rt.measure.chain_stage import first_frame_at_or_after
+    from teleop_rt.measure.chain_analysis import first_frame_at_or_after
 
     mine = {s for s, _ in sends}
     frames = [f for f in frames if f[1] in mine]
