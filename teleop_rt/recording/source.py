@@ -36,7 +36,7 @@ class RecordingSource:
         recorder: where rows go.
         backend: read for the joint state and the mouse pose when a row is due.
         expression: the eye parameters last shown (e.g. ``lambda: loop.last_expression``).
-        latency: the loop's newest per-hop latencies (e.g. ``lambda: loop.telemetry.latest()``).
+        latency: the loop's newest per-hop latencies (e.g. ``runtime.telemetry.latest``).
         """
         self.inner = inner
         self.recorder = recorder
