@@ -34,14 +34,15 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import zenoh
 
-from drivers.command_publisher import CommandPublisher, OutgoingCommand
 from drivers.clock_sync import ClockOffset, ClockQueryError, measure_clock_offset
+from drivers.command_publisher import CommandPublisher, OutgoingCommand
 from drivers.imaging import decode_jpeg
 from drivers.protocol import (
     Attachment,
@@ -58,7 +59,16 @@ from drivers.protocol import (
 )
 from drivers.session import default_driver_endpoints, session_config
 from kinematics.description import RobotDescription
-from kinematics.robot_interface import BackendError, CameraFrame, CameraIntrinsics, CommandAck, ComponentHealth, Expression, JointCommand, JointState
+from kinematics.robot_interface import (
+    BackendError,
+    CameraFrame,
+    CameraIntrinsics,
+    CommandAck,
+    ComponentHealth,
+    Expression,
+    JointCommand,
+    JointState,
+)
 from kinematics.targets import Pose
 
 log = logging.getLogger(__name__)
