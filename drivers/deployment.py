@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 from drivers.protocol import FLOAT64_MULTI_ARRAY, Keys
 

@@ -39,8 +39,9 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 import zenoh
@@ -356,9 +357,14 @@ class DriverNode:
             self.counters.last_reject = reason[:300]
         log.warning("rejected command: %s", reason)
 
+    def _joint_device(self) -> JointDevice:
+        """The device behind the joint parts (subscribers, watchdog, state); a node built without one has none."""
+        if self.device is None:
+            raise RuntimeError(f"driver {self.config.name!r} has no joint device: it serves no joints")
+        return self.device
+
     def _command_handler(self, group: str) -> Callable[[bytes, Attachment | None], None]:
-        device = self.device
-        assert device is not None
+        device = self._joint_device()
         idx = self._group_idx[group]
         lo, hi, vmax = device.lower[idx], device.upper[idx], device.velocity_limit[idx]
         n = idx.size
@@ -401,8 +407,7 @@ class DriverNode:
         return handle
 
     def _joint_tick(self) -> None:
-        device = self.device
-        assert device is not None
+        device = self._joint_device()
         now = time.monotonic_ns()
         with self._lock:
             stale = [g for g in device.groups if g not in self._held and now > self._deadline_ns.get(g, 0)]
@@ -431,8 +436,9 @@ class DriverNode:
             return self._publish_state_locked()
 
     def _publish_state_locked(self) -> bool:
-        device = self.device
-        assert device is not None and self._state_pub is not None
+        device = self._joint_device()
+        if self._state_pub is None:
+            raise RuntimeError(f"driver {self.config.name!r}: joint states before start()")
         with self._lock:
             state = device.read()
             if state is None or (self._last_stamp_ns is not None and state.stamp_ns <= self._last_stamp_ns):

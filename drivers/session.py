@@ -10,8 +10,9 @@ still declared keeps a process from exiting: whoever opens one closes it
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import zenoh
 

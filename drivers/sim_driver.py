@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
+import zenoh
 
 from drivers.imaging import encode_jpeg
 from drivers.node import CommandRejected, DeviceState, DriverNode, FloatArray, NodeConfig
@@ -34,16 +36,20 @@ from kinematics.errors import InvalidTargetError
 from kinematics.robot_interface import Expression, JointCommand
 from kinematics.targets import EyeParams
 
+if TYPE_CHECKING:
+    from sim_backend import SimBackend
+
 log = logging.getLogger(__name__)
 
 
 class SimJointDevice:
     """All joints of the stand-in, one command group per description group."""
 
-    def __init__(self, sim: object) -> None:
-        from sim_backend import SimBackend
+    def __init__(self, sim: SimBackend) -> None:
+        from sim_backend import SimBackend  # here, not at the top: importing drivers must not load MuJoCo
 
-        assert isinstance(sim, SimBackend)
+        if not isinstance(sim, SimBackend):
+            raise TypeError(f"SimJointDevice needs a sim_backend.SimBackend, got {type(sim).__name__}")
         self.sim = sim
         d: RobotDescription = sim.description
         self.description = d
@@ -109,15 +115,14 @@ class SimDriverConfig:
     target_pose_hz: float = 30.0
 
 
-def build_sim_driver(session: object, description: RobotDescription, config: SimDriverConfig = SimDriverConfig()) -> DriverNode:
+def build_sim_driver(session: zenoh.Session, description: RobotDescription, config: SimDriverConfig = SimDriverConfig()) -> DriverNode:
     """The stand-in as a :class:`DriverNode` (not started)."""
     from dataclasses import replace
 
-    import zenoh
-
     from sim_backend import SimBackend, SimConfig
 
-    assert isinstance(session, zenoh.Session)
+    if not isinstance(session, zenoh.Session):
+        raise TypeError(f"build_sim_driver needs an open zenoh.Session, got {type(session).__name__}")
     sim_cfg = SimConfig(realtime=True, stream_cameras=tuple(config.cameras), camera_fps=config.camera_fps, width=config.width, height=config.height)
     sim_cfg = replace(sim_cfg, mouse=replace(sim_cfg.mouse, seed=config.seed))
     sim = SimBackend(description, sim_cfg)
@@ -145,7 +150,7 @@ def build_sim_driver(session: object, description: RobotDescription, config: Sim
         last_id = [0]
         frame_id = description.frames.head_camera_optical if camera == "head" else camera
 
-        def publish_frame(camera: str = camera, image_pub: object = image_pub, info_pub: object = info_pub, last_id: list[int] = last_id, frame_id: str = frame_id) -> None:
+        def publish_frame(camera: str = camera, image_pub: zenoh.Publisher = image_pub, info_pub: zenoh.Publisher = info_pub, last_id: list[int] = last_id, frame_id: str = frame_id) -> None:
             frame = sim.latest_frame(camera)
             if frame is None or frame.frame_id == last_id[0]:
                 return
@@ -156,8 +161,8 @@ def build_sim_driver(session: object, description: RobotDescription, config: Sim
             jpeg = encode_jpeg(frame.image, config.jpeg_quality, rgb=True)
             k = frame.intrinsics
             att = Attachment(frame.frame_id, time.time_ns()).encode()
-            image_pub.put(encode_compressed_image(stamp, frame_id, jpeg), attachment=att)  # type: ignore[attr-defined]
-            info_pub.put(encode_camera_info(stamp, frame_id, k.width, k.height, k.fx, k.fy, k.cx, k.cy))  # type: ignore[attr-defined]
+            image_pub.put(encode_compressed_image(stamp, frame_id, jpeg), attachment=att)
+            info_pub.put(encode_camera_info(stamp, frame_id, k.width, k.height, k.fx, k.fy, k.cx, k.cy))
             node.count(f"{camera}_frames")
 
         node.every(0.5 / config.camera_fps, publish_frame, f"camera-{camera}")

@@ -12,8 +12,9 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from typing import Literal
 
 from teleop_rt.demo.trace import OperatorState, OperatorTrace, legacy_frame, v1_sample
 from video.packet import HEADER_SIZE

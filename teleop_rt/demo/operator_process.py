@@ -15,8 +15,8 @@ import json
 import os
 import sys
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Sequence
 
 from teleop_rt.demo.trace import OperatorState
 

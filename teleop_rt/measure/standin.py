@@ -8,14 +8,15 @@ runtime's process holds only the loop, the link and the video stream.
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
-from typing import Any, Callable, ContextManager, Iterator
+from typing import Any
 
 from kinematics.robot_interface import RobotBackend
 
 #: (driver port) -> a context giving the port the runtime connects to (e.g. a netem proxy in front)
-PortProxy = Callable[[int], ContextManager[int]]
+PortProxy = Callable[[int], AbstractContextManager[int]]
 
 
 @contextmanager

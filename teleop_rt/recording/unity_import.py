@@ -36,7 +36,6 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
-
 from kinematics.description import RobotDescription
 from kinematics.errors import InvalidTargetError
 from kinematics.ik import IKConfig, WholeBodyIK

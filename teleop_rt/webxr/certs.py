@@ -115,7 +115,7 @@ def _still_good(path: Path, names: tuple[str, ...]) -> bool:
         cert = x509.load_pem_x509_certificate(path.read_bytes())
     except (OSError, ValueError):
         return False
-    if cert.not_valid_after_utc - dt.timedelta(days=1) < dt.datetime.now(dt.timezone.utc):
+    if cert.not_valid_after_utc - dt.timedelta(days=1) < dt.datetime.now(dt.UTC):
         return False
     try:
         have = set(_load(path, path, True).names)
@@ -139,7 +139,7 @@ def generate_certificate(cert_path: Path, key_path: Path, names: tuple[str, ...]
             alt.append(x509.IPAddress(ipaddress.ip_address(name)))
         except ValueError:
             alt.append(x509.DNSName(name))
-    now = dt.datetime.now(dt.timezone.utc)
+    now = dt.datetime.now(dt.UTC)
     cert = (
         x509.CertificateBuilder()
         .subject_name(subject)
