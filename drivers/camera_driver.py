@@ -86,6 +86,11 @@ class CameraConfig:
     reconnect_max_s: float = 5.0
     stale_s: float = 1.0  # no good frame for this long (while open) -> unhealthy
 
+    @property
+    def size(self) -> tuple[int, int] | None:
+        """(width, height) published, None: as captured."""
+        return None if self.width is None or self.height is None else (self.width, self.height)
+
     def __post_init__(self) -> None:
         if (self.width is None) != (self.height is None):
             raise ValueError("give both width and height, or neither")
@@ -164,9 +169,9 @@ class CameraCapture:
             cap.release()
             self._fail("open_failures", "cannot open the source (unplugged, busy, unreadable or unsupported)")
             return None
-        if index is not None and cfg.width is not None:
-            cap.set(cv2.CAP_PROP_FRAME_WIDTH, cfg.width)
-            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, cfg.height)
+        if index is not None and cfg.size is not None:
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, cfg.size[0])
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, cfg.size[1])
         if index is not None:
             cap.set(cv2.CAP_PROP_FPS, cfg.fps)
         return cap
@@ -246,8 +251,8 @@ class CameraCapture:
             frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
         elif frame.shape[2] == 4:
             frame = cv2.cvtColor(frame, cv2.COLOR_BGRA2BGR)
-        if cfg.width is not None and (frame.shape[1], frame.shape[0]) != (cfg.width, cfg.height):
-            frame = cv2.resize(frame, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
+        if cfg.size is not None and (frame.shape[1], frame.shape[0]) != cfg.size:
+            frame = cv2.resize(frame, cfg.size, interpolation=cv2.INTER_AREA)
         stamp = self.node.clock.to_wire(t_ns)
         jpeg = encode_jpeg(frame, cfg.jpeg_quality, rgb=False)
         self._seq += 1

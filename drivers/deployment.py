@@ -15,7 +15,7 @@ import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 from drivers.protocol import FLOAT64_MULTI_ARRAY, Keys
 
@@ -141,7 +141,14 @@ class _Fields:
         name = f"{self.prefix}.{key}" if self.prefix and key else (self.prefix or key)
         return DeploymentError(f"{self.path}: {name}: {why}")
 
-    def str(self, key: str, default: str | None = None, choices: tuple[str, ...] | None = None) -> str | None:
+    # (Named text/flag/integer, not str/bool/int: a method named after a builtin hides it from the annotations below.)
+    @overload
+    def text(self, key: str, default: str, choices: tuple[str, ...] | None = None) -> str: ...
+
+    @overload
+    def text(self, key: str, default: None = None, choices: tuple[str, ...] | None = None) -> str | None: ...
+
+    def text(self, key: str, default: str | None = None, choices: tuple[str, ...] | None = None) -> str | None:
         v = self.t.get(key, default)
         if v is None:
             return None
@@ -151,7 +158,7 @@ class _Fields:
             raise self.error(key, f"expected one of {', '.join(choices)}, got {v!r}")
         return v
 
-    def bool(self, key: str, default: bool) -> bool:
+    def flag(self, key: str, default: bool) -> bool:
         v = self.t.get(key, default)
         if not isinstance(v, bool):
             raise self.error(key, f"expected true or false, got {v!r}")
@@ -165,7 +172,7 @@ class _Fields:
             raise self.error(key, f"expected a number > {lo:g} and <= {hi:g}, got {v!r}")
         return float(v)
 
-    def int(self, key: str, lo: int = 1, hi: int = 100_000) -> int | None:
+    def integer(self, key: str, lo: int = 1, hi: int = 100_000) -> int | None:
         v = self.t.get(key)
         if v is None:
             return None
@@ -190,7 +197,7 @@ class _Fields:
         return tuple(v)
 
     def file(self, key: str) -> Path | None:
-        v = self.str(key)
+        v = self.text(key)
         if v is None:
             return None
         p = Path(v).expanduser()
@@ -201,7 +208,7 @@ class _Fields:
 
 
 def _session(f: _Fields) -> ZenohSession:
-    return ZenohSession(config=f.file("config"), mode=f.str("mode", choices=MODES), connect=f.endpoints("connect"), listen=f.endpoints("listen"))
+    return ZenohSession(config=f.file("config"), mode=f.text("mode", choices=MODES), connect=f.endpoints("connect"), listen=f.endpoints("listen"))
 
 
 _SESSION_FIELDS = ("config", "mode", "connect", "listen")
@@ -224,9 +231,8 @@ def load_deployment(path: str | Path) -> Deployment:
     p = p.resolve()
     top = _Fields(p, "", spec, ("robot", "backend", "namespace", "state_timeout_ms", "zenoh", "drivers", "groups", "cameras"))
     robot = top.file("robot")
-    backend = top.str("backend", "zenoh", BACKENDS)
-    namespace = top.str("namespace", "robot")
-    assert backend is not None and namespace is not None
+    backend = top.text("backend", "zenoh", BACKENDS)
+    namespace = top.text("namespace", "robot")
     try:
         keys = Keys(namespace)
     except ValueError as exc:
@@ -244,13 +250,13 @@ def load_deployment(path: str | Path) -> Deployment:
         f = _Fields(p, f"drivers.{name}", table, ("token", "required", "groups", "cameras", "eye_display", "rate_hz", "watchdog", "watchdog_ms", "hold_last_ms", "zenoh"))
         drivers[name] = DriverSpec(
             name=name,
-            token=f.bool("token", True),
-            required=f.bool("required", True),
+            token=f.flag("token", True),
+            required=f.flag("required", True),
             groups=f.names("groups"),
             cameras=f.names("cameras"),
-            eye_display=f.bool("eye_display", False),
+            eye_display=f.flag("eye_display", False),
             rate_hz=f.number("rate_hz", 250.0, 0.0, 10_000.0) or 250.0,
-            watchdog=f.str("watchdog", "brake", WATCHDOGS) or "brake",
+            watchdog=f.text("watchdog", "brake", WATCHDOGS),
             watchdog_ms=f.number("watchdog_ms", 50.0, 0.0, 60_000.0) or 50.0,
             hold_last_ms=f.number("hold_last_ms", 1000.0, 0.0, 600_000.0) or 1000.0,
             session=_session(_Fields(p, f"drivers.{name}.zenoh", table.get("zenoh", {}), _SESSION_FIELDS)),
@@ -285,13 +291,13 @@ def load_deployment(path: str | Path) -> Deployment:
             raise top.error(f"groups.{name}", f"the description has no joint group {name!r} (groups: {', '.join(description.groups)})")
     for name in description.groups:
         f = _Fields(p, f"groups.{name}", gtab.get(name, {}), ("key", "message", "layout"))
-        key = f.str("key", keys.commands(name)) or keys.commands(name)
+        key = f.text("key", keys.commands(name))
         if any(c in key for c in "*$?#") or key.startswith("/") or key.endswith("/"):
             raise f.error("key", f"expected a plain key expression (no wildcards), got {key!r}")
-        message = f.str("message", FLOAT64_MULTI_ARRAY) or FLOAT64_MULTI_ARRAY
+        message = f.text("message", FLOAT64_MULTI_ARRAY)
         if message != FLOAT64_MULTI_ARRAY:
             raise f.error("message", f"only {FLOAT64_MULTI_ARRAY} (a ros2_control forward command controller) is supported, got {message!r}")
-        groups[name] = GroupSpec(name, key, message, f.str("layout", "positions", LAYOUTS) or "positions", served.get(name, ""))
+        groups[name] = GroupSpec(name, key, message, f.text("layout", "positions", LAYOUTS), served.get(name, ""))
 
     cameras: dict[str, CameraSpec] = {}
     ctab = spec.get("cameras", {})
@@ -299,9 +305,9 @@ def load_deployment(path: str | Path) -> Deployment:
         raise top.error("cameras", "expected a table of [cameras.<camera>] tables")
     for name, table in ctab.items():
         f = _Fields(p, f"cameras.{name}", table, ("driver", "width", "height", "fps"))
-        drv = f.str("driver", "") if "driver" in table else ""
+        drv = f.text("driver", "") if "driver" in table else ""
         if drv and drv not in drivers:
             raise f.error("driver", f"no [drivers.{drv}] table")
-        cameras[name] = CameraSpec(name, drv or "", f.int("width", 1, 16384), f.int("height", 1, 16384), f.number("fps", None, 0.0, 1000.0))
+        cameras[name] = CameraSpec(name, drv or "", f.integer("width", 1, 16384), f.integer("height", 1, 16384), f.number("fps", None, 0.0, 1000.0))
 
     return Deployment(p, robot, backend, namespace, session, drivers, groups, cameras, (state_timeout or 250.0) * 1e-3)

@@ -200,7 +200,7 @@ class SimulatedServoBus:
                 self._answer(pkt)
 
     def _packets(self, buf: bytearray) -> list[tuple[int, int, bytes]]:
-        out = []
+        out: list[tuple[int, int, bytes]] = []
         while True:
             start = buf.find(HEADER)
             if start < 0:

@@ -245,7 +245,7 @@ class EyeDisplay:
             # A snapshot of every new drawing, at most one per snapshot_every_s (the latest one wins).
             if cfg.snapshot_dir is not None and self._snapshot_version != self._drawn_version:
                 if self._last_snapshot_ns == 0 or now - self._last_snapshot_ns >= cfg.snapshot_every_s * 1e9:
-                    self._write_snapshot(image)
+                    self._write_snapshot(cfg.snapshot_dir, image)
                     self._last_snapshot_ns, self._snapshot_version = now, self._drawn_version
             if cfg.window:
                 cv2.imshow(f"{self.node.config.name}", image)
@@ -256,9 +256,8 @@ class EyeDisplay:
             self.node.count("output_errors")
             log.error("eye display output failed: %s", self._error)
 
-    def _write_snapshot(self, image: NDArray[np.uint8]) -> None:
-        assert self.config.snapshot_dir is not None
-        final = self.config.snapshot_dir / "eye_display.png"
+    def _write_snapshot(self, directory: Path, image: NDArray[np.uint8]) -> None:
+        final = directory / "eye_display.png"
         tmp = final.with_suffix(".tmp.png")
         if not cv2.imwrite(str(tmp), image):
             raise OSError(f"cannot write {tmp}")

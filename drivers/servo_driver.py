@@ -37,7 +37,7 @@ import math
 import threading
 import time
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -224,7 +224,7 @@ class ServoDevice:
                 break
         self._check(f"{what} on servo {s.id} ({s.name})", result, error)
 
-    def _sync_write_goal(self, indices: Sequence[int], ticks: Sequence[int]) -> None:
+    def _sync_write_goal(self, indices: Iterable[int], ticks: Iterable[int]) -> None:
         sdk = self._sdk
         writer = sdk.GroupSyncWrite(self._port, self._ph, ADDR_GOAL_POSITION, 4)
         for i, t in zip(indices, ticks):

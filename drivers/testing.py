@@ -12,6 +12,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import IO
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -85,7 +86,9 @@ class DriverProcess:
             stderr=subprocess.STDOUT,
             text=True,
         )
-        threading.Thread(target=self._pump, args=(self.proc, self._lines), daemon=True).start()
+        if self.proc.stdout is None:  # cannot happen with stdout=PIPE; a check rather than an assert
+            raise RuntimeError(f"{self.module} {self.args}: started without a stdout pipe")
+        threading.Thread(target=self._pump, args=(self.proc.stdout, self._lines), daemon=True).start()
         deadline = time.monotonic() + self.ready_timeout_s
         while True:
             try:
@@ -98,9 +101,8 @@ class DriverProcess:
             if line.strip().endswith(": ready"):
                 return self
 
-    def _pump(self, proc: subprocess.Popen[str], lines: queue.Queue[str | None]) -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
+    def _pump(self, stdout: IO[str], lines: queue.Queue[str | None]) -> None:
+        for line in stdout:
             self.output.append(line)
             lines.put(line)
         lines.put(None)

@@ -198,12 +198,12 @@ class CommandFollower:
 
     def submit(self, position: FloatArray, velocity: FloatArray, effective_ns: int, arrival_ns: int) -> bool:
         """Offer a command (checked finite and of the right shape by the caller). False: dropped as stale."""
-        newest = self._newest_effective
-        if newest is not None and effective_ns == newest and not self._braking:
+        newest, ref_local_ns = self._newest_effective, self._ref_local_ns
+        # (ref_local_ns is set with newest and cleared only with braking: not braking implies it is set.)
+        if newest is not None and effective_ns == newest and not self._braking and ref_local_ns is not None:
             # The same command again, or more of it (drivers that get a tick's joint groups as separate messages
             # merge them into one vector): a refinement of the reference, not a new point in time.
-            assert self._ref_local_ns is not None  # set with newest, cleared only with braking
-            self._set_reference(position, velocity, self._ref_local_ns)
+            self._set_reference(position, velocity, ref_local_ns)
             return True
         if newest is not None and effective_ns <= newest:
             if newest - effective_ns <= self.config.offset_window_s * 1e9:

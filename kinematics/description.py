@@ -186,9 +186,9 @@ def load_description(path: str | Path | None = None) -> RobotDescription:
     if unknown_rest:
         raise DescriptionError(f"{toml_path}: [rest] names unknown joints {unknown_rest}")
     rest = [float(rest_spec.get(j, 0.0)) for j in joint_names]
-    for j, value, lo, hi in zip(joint_names, rest, lower, upper):
+    for name, value, lo, hi in zip(joint_names, rest, lower, upper):
         if not lo <= value <= hi:
-            raise DescriptionError(f"{toml_path}: rest position of {j!r} ({value}) is outside [{lo}, {hi}]")
+            raise DescriptionError(f"{toml_path}: rest position of {name!r} ({value}) is outside [{lo}, {hi}]")
 
     return RobotDescription(
         name=urdf_path.stem,

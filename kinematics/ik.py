@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -115,10 +116,10 @@ class _TaskTargets:
     ears: FloatArray  # (2,) [rad]
 
 
-def _cylinders_to_capsules(collision_model: object) -> None:
+def _cylinders_to_capsules(collision_model: Any) -> None:  # a pinocchio.GeometryModel (untyped)
     import coal  # ships with Pinocchio (hpp-fcl's successor)
 
-    for geometry_object in collision_model.geometryObjects:  # type: ignore[attr-defined]
+    for geometry_object in collision_model.geometryObjects:
         shape = geometry_object.geometry
         if isinstance(shape, coal.Cylinder):
             geometry_object.geometry = coal.Capsule(shape.radius, 2.0 * shape.halfLength)

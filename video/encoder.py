@@ -7,6 +7,7 @@ the GIL inside ``resize``, ``cvtColor`` and ``imencode``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import cv2
 import numpy as np
@@ -93,7 +94,7 @@ class JpegEncoder:
             return image, intrinsics
         shrink = w < image.shape[1] and h < image.shape[0]
         resized = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-        return resized, scale_intrinsics(intrinsics, w, h)
+        return cast(NDArray[np.uint8], resized), scale_intrinsics(intrinsics, w, h)  # OpenCV keeps the dtype; its stubs do not say so
 
     def encode(self, image: NDArray[np.uint8]) -> bytes:
         """JPEG bytes of an RGB image.
@@ -135,4 +136,4 @@ def decode_jpeg(data: bytes | bytearray | memoryview) -> NDArray[np.uint8]:
         raise DecodeError(f"corrupt JPEG ({len(raw)} bytes): {exc}") from None
     if bgr is None or bgr.size == 0:
         raise DecodeError(f"corrupt JPEG ({len(raw)} bytes): OpenCV cannot decode it")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return cast(NDArray[np.uint8], cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))  # imdecode gives uint8; OpenCV's stubs do not say so

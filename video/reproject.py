@@ -18,6 +18,8 @@ did not see come out black.
 
 from __future__ import annotations
 
+from typing import cast
+
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -65,4 +67,5 @@ def reproject(
     if (w, h) != (intrinsics.width, intrinsics.height):
         raise InvalidFrameError(f"image is {w}x{h} but its intrinsics are for {intrinsics.width}x{intrinsics.height}")
     H = reprojection_homography(intrinsics, q_diff, optical_in_camera)
-    return cv2.warpPerspective(image, H, (w, h), flags=interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    warped = cv2.warpPerspective(image, H, (w, h), flags=interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cast(NDArray[np.uint8], warped)  # OpenCV keeps the input's dtype; its stubs do not say so

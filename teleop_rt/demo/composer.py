@@ -19,8 +19,9 @@ import json
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,7 +46,7 @@ def compose(head: NDArray[np.uint8], outside: NDArray[np.uint8], t_s: float, mod
     right = cv2.cvtColor(outside, cv2.COLOR_RGB2BGR)
     if right.shape != left.shape:
         right = cv2.resize(right, (left.shape[1], left.shape[0]))
-    frame = np.hstack([left, right])
+    frame = cast(NDArray[np.uint8], np.hstack([left, right]))  # OpenCV keeps the uint8 it is given; its stubs do not say so
     cv2.putText(frame, f"t={t_s:5.1f}s  {mode}", (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
     cv2.putText(frame, "head camera", (10, left.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
     cv2.putText(frame, "outside view", (left.shape[1] + 10, left.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
@@ -66,7 +67,7 @@ def run(connect: str, namespace: str, out: Path, fps: float, duration_s: float) 
     mode = ["starting"]
     closed = threading.Event()
 
-    def on_image(camera: str) -> object:
+    def on_image(camera: str) -> Callable[[zenoh.Sample], None]:
         def handle(sample: zenoh.Sample) -> None:
             try:
                 latest.jpeg[camera] = decode_compressed_image(sample.payload.to_bytes()).data
@@ -103,7 +104,7 @@ def run(connect: str, namespace: str, out: Path, fps: float, duration_s: float) 
                 else:
                     if writer is None:
                         h, w = frame.shape[:2]
-                        writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                        writer = cv2.VideoWriter(str(out), cv2.VideoWriter.fourcc(*"mp4v"), fps, (w, h))
                     writer.write(frame)
                     frames += 1
             k += 1

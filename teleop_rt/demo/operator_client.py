@@ -12,9 +12,9 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from teleop_rt.demo.trace import OperatorState, OperatorTrace, legacy_frame, v1_sample
 from video.packet import HEADER_SIZE
@@ -149,9 +149,9 @@ class OperatorClient:
             self.error = f"{type(exc).__name__}: {exc}"
             log.warning("demo operator stopped: %s", self.error)
 
-    def _read(self, ws: object) -> None:
+    def _read(self, ws: Iterable[str | bytes]) -> None:  # a websockets connection: its messages until it closes
         try:
-            for message in ws:  # type: ignore[attr-defined]
+            for message in ws:
                 receive_ns = time.time_ns()
                 if isinstance(message, bytes):
                     self.received_binary += 1
@@ -171,9 +171,9 @@ class OperatorClient:
         except Exception:  # the connection closed: reading ends with it
             return
 
-    def _note_pong(self, pong: dict[str, object], receive_ns: int) -> None:
+    def _note_pong(self, pong: dict[str, Any], receive_ns: int) -> None:  # a parsed JSON object: its fields are checked here
         try:
-            exchange = Pong(int(pong["t"]), int(pong["server_receive_ns"]), int(pong["server_send_ns"]), receive_ns)  # type: ignore[call-overload]
+            exchange = Pong(int(pong["t"]), int(pong["server_receive_ns"]), int(pong["server_send_ns"]), receive_ns)
         except (KeyError, TypeError, ValueError):
             log.warning("demo operator: malformed pong ignored: %r", pong)
             return

@@ -95,8 +95,9 @@ def _run(config: DemoConfig) -> DemoSummary:
         url = f"ws://127.0.0.1:{runtime.link.port}"
         record = runtime_cfg.dataset is not None and config.protocol == "v1"
         client: _Operator
+        passive: _PassiveApp | None = None
         if runtime.policy is not None:  # autonomous: an app that only watches the robot frames coming back
-            client = _PassiveApp(url)
+            client = passive = _PassiveApp(url)
         elif separate:
             client = _OperatorChild(url, config, token, record)
         else:
@@ -162,7 +163,7 @@ def _run(config: DemoConfig) -> DemoSummary:
             p = runtime.policy
             counts.update(
                 mood=p.mood, policy_steps=p.steps, policy_skipped=p.skipped, policy_error=str(p.error) if p.error else None,
-                robot_frames_sent=runtime.robot_frames_sent, robot_frames_received=client.received_frames,  # type: ignore[union-attr]
+                robot_frames_sent=runtime.robot_frames_sent, robot_frames_received=passive.received_frames if passive is not None else None,
             )
     summary_path = out_dir / "summary.json"
     summary_path.write_text(
@@ -232,7 +233,7 @@ class _OperatorChild:
             self.error = "the operator process ended without a summary: " + "".join(self._proc.output[-5:]).strip()
             return
         self.sent, self.received_binary, self.statuses_received = int(result["sent"]), int(result["received_binary"]), int(result["statuses"])
-        self.error = result.get("error")  # type: ignore[assignment]
+        self.error = _error_of(result)
 
 
 # -- the MP4 composer, in this process or its own ------------------------------------------------------------------
@@ -272,7 +273,7 @@ class _ComposerThread:
         image = compose(np.asarray(head.image), np.asarray(outside.image), t_s, mode)
         if self._writer is None:
             h, w = image.shape[:2]
-            self._writer = cv2.VideoWriter(str(self._path), cv2.VideoWriter_fourcc(*"mp4v"), self._fps, (w, h))
+            self._writer = cv2.VideoWriter(str(self._path), cv2.VideoWriter.fourcc(*"mp4v"), self._fps, (w, h))
         self._writer.write(image)
         self.frames += 1
 
@@ -305,8 +306,8 @@ class _ComposerChild:
         if result is None:
             self.error = "the composer ended without a summary: " + "".join(self._proc.output[-5:]).strip()
             return 0
-        self.error = result.get("error")  # type: ignore[assignment]
-        return int(result["frames"])  # type: ignore[call-overload]
+        self.error = _error_of(result)
+        return int(result["frames"])
 
 
 def _camera_endpoint(runtime: Runtime) -> str | None:
@@ -314,11 +315,20 @@ def _camera_endpoint(runtime: Runtime) -> str | None:
     (a deployment's session file names them), then the composer runs in this process on the backend's frames."""
     if runtime.standin is not None:
         return runtime.standin.endpoint
-    connect = getattr(runtime.backend, "config", None) and runtime.backend.config.connect  # type: ignore[attr-defined]
+    from drivers.backend import ZenohBackend
+
+    backend = runtime.backend
+    connect = backend.config.connect if isinstance(backend, ZenohBackend) else None
     return connect[0] if connect else None
 
 
-def _stop_child(proc: Any, timeout_s: float = 20.0) -> dict[str, object] | None:
+def _error_of(summary: dict[str, Any]) -> str | None:
+    """A child's summary's ``error`` (None: it had none)."""
+    error = summary.get("error")
+    return None if error is None else str(error)
+
+
+def _stop_child(proc: Any, timeout_s: float = 20.0) -> dict[str, Any] | None:
     """Close the child's stdin (it finishes and prints its JSON summary), wait for it, return the summary."""
     import subprocess
 
@@ -337,7 +347,7 @@ def _stop_child(proc: Any, timeout_s: float = 20.0) -> dict[str, object] | None:
         for line in reversed(proc.output):
             if line.startswith("{"):
                 try:
-                    parsed: dict[str, object] = json.loads(line)
+                    parsed: dict[str, Any] = json.loads(line)  # a JSON object of the child's counts
                     return parsed
                 except ValueError:
                     return None
@@ -354,7 +364,8 @@ def _peak_text(peak: np.ndarray, description: Any) -> str:
 
 def _head_error(runtime: Runtime, fk: ForwardKinematics, head_frame: str) -> list[float]:
     """Angle [rad] between the operator's (retargeted) head target and the robot's measured head."""
-    targets = runtime.source.latest_targets
+    # The operator's targets, or the policy's when it drives (the source the loop polls, maybe wrapped by a recorder).
+    targets = runtime.policy.latest_targets if runtime.policy is not None else runtime.teleop.latest_targets
     state = runtime.backend.read_state()
     if targets is None or state is None:
         return []

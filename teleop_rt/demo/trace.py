@@ -20,7 +20,7 @@ FloatArray = NDArray[np.float64]
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 
 # (mood, blend-shapes) the operator acts out in turn, a few seconds each.
-EXPRESSIONS = (
+EXPRESSIONS: tuple[tuple[str, dict[str, float]], ...] = (
     ("happy", {"DimplerL": 0.8, "DimplerR": 0.8}),
     ("angry", {"BrowLowererL": 0.9, "BrowLowererR": 0.9, "ChinRaiserB": 0.3}),
     ("sad", {"ChinRaiserB": 0.7, "EyesClosedL": 0.4, "EyesClosedR": 0.4}),
