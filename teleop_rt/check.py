@@ -24,6 +24,7 @@ import json
 import threading
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -155,8 +156,8 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
     try:
         entities.append(session.declare_subscriber(keys.joint_states, listener.on_state))
         for cam in deployment.cameras:
-            entities.append(session.declare_subscriber(keys.image(cam), lambda smp, c=cam: listener.on_image(c, smp)))
-            entities.append(session.declare_subscriber(keys.camera_info(cam), lambda smp, c=cam: listener.on_info(c, smp)))
+            entities.append(session.declare_subscriber(keys.image(cam), partial(listener.on_image, cam)))
+            entities.append(session.declare_subscriber(keys.camera_info(cam), partial(listener.on_info, cam)))
         token_drivers = [dr for dr in deployment.drivers.values() if dr.token]
 
         # A liveliness subscriber with history (not a get, which may wait out its whole timeout): tokens as they come and go.

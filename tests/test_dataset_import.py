@@ -168,6 +168,24 @@ def test_replay_follows_the_recorded_head(tmp_path: Path, description: RobotDesc
     assert result.head_error_rad[-1] < math.radians(2.0)  # settled on the last recorded head orientation
 
 
+@pytest.mark.parametrize("fps", [None, 0, -10, "fast", True])
+def test_replay_of_a_dataset_without_a_usable_fps_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str], fps: object) -> None:
+    # A foreign (or hand-edited) dataset: the replay says what is wrong instead of failing inside float().
+    root = tmp_path / "ds"
+    assert run_cli(["dataset", "import-unity", str(write_lines(tmp_path / "rec.jsonl", [frame(k, "calm") for k in range(4)])), "--out", str(root)]) == 0
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    if fps is None:
+        del info["fps"]
+    else:
+        info["fps"] = fps
+    info_path.write_text(json.dumps(info))
+    capsys.readouterr()
+    assert run_cli(["dataset", "replay", str(root), "--episode", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "meta/info.json: 'fps' must be a positive number to replay in time" in err and "Traceback" not in err
+
+
 def test_cli_replay_over_zenoh_drives_the_driver_process(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from drivers.session import DRIVER_PORTS
     from drivers.testing import DriverProcess

@@ -13,6 +13,7 @@ every rejection counted. The whole file stays around half a minute.
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -25,8 +26,19 @@ from kinematics.description import RobotDescription
 from policy.dataset import LeRobotWriter, build_features, validate
 from policy.dataset.journal import JournalError, read_journal, recover
 from policy.dataset.synthetic import synthetic_row
-from teleop_rt.measure.fuzz import REASONS, mutate, oracle_legacy, oracle_v1, run_campaign, valid_legacy_frame, valid_v1_sample
+from teleop_rt.measure.fuzz import (
+    REASONS,
+    OracleViolation,
+    check_accepted,
+    mutate,
+    oracle_legacy,
+    oracle_v1,
+    run_campaign,
+    valid_legacy_frame,
+    valid_v1_sample,
+)
 from teleop_rt.operator.errors import RejectedMessage
+from teleop_rt.operator.sample import ControllerInput, OperatorSample, TrackedPose
 from teleop_rt.operator.wire import decode_json
 from teleop_rt.recording.unity_import import UnityImportError, read_unity_frames
 
@@ -203,6 +215,28 @@ def test_validate_reports_any_damage_without_raising(tmp_path_factory: pytest.Te
     if bytes(raw) != (good_dataset / victim.relative_to(root)).read_bytes() and victim.parts[-3] == "data":  # checksummed
         assert problems, f"{victim.relative_to(root)} damaged, validate says valid"
     shutil.rmtree(root.parent)
+
+
+# ------------------------------------------------------------------ the oracle's own checks
+
+
+def _sample(position: list[float], orientation: list[float], trigger: float = 0.0, face: float = 0.3) -> OperatorSample:
+    pose = TrackedPose(np.array(position), np.array(orientation))
+    return OperatorSample(1, "v1", 1, None, pose, ControllerInput(pose, trigger=trigger), None, {"DimplerL": face})
+
+
+def test_the_oracle_names_what_a_parser_let_through() -> None:
+    # A real check (kept under python -O), with the offending value in the message, not a bare assert.
+    check_accepted(_sample([0.1, 1.6, 0.2], [0.0, 0.0, 0.0, 1.0]))
+    for bad, words in [
+        (_sample([float("nan"), 1.6, 0.2], [0.0, 0.0, 0.0, 1.0]), "position that is not finite"),
+        (_sample([0.1, 1e6, 0.2], [0.0, 0.0, 0.0, 1.0]), "beyond 100 m"),
+        (_sample([0.1, 1.6, 0.2], [0.0, 0.0, 0.0, 2.0]), "not a unit quaternion"),
+        (_sample([0.1, 1.6, 0.2], [0.0, 0.0, 0.0, 1.0], trigger=1.5), "trigger/grip outside [0, 1]"),
+        (_sample([0.1, 1.6, 0.2], [0.0, 0.0, 0.0, 1.0], face=float("inf")), "blend-shape that is not finite"),
+    ]:
+        with pytest.raises(OracleViolation, match=re.escape(words)):
+            check_accepted(bad)
 
 
 # ------------------------------------------------------------------ a short campaign through a real server

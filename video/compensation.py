@@ -231,6 +231,7 @@ class ScreenCompensator:
         dt_ns = None if self._last_ns is None else max(0, int(capture_ns) - self._last_ns)
         self._last_ns = int(capture_ns) if self._last_ns is None else max(self._last_ns, int(capture_ns))
         rate_limited = held = False
+        screen: FloatArray | None
         if q_robot is not None:
             measured = normalize_quaternion(q_robot, "q_robot")
             if self._screen is None or dt_ns is None or dt_ns > self._resync_ns:

@@ -360,9 +360,9 @@ class VideoStreamer:
             if not ready:
                 self._counts["no_consumer"] += 1
                 return StepResult("no_consumer", frame_id=fid, correction=correction)
-            data = self._encode(frame, correction, flags)
+            encoded = self._encode(frame, correction, flags)
             t_send = self.clock()
-            data = self._stamp_send(data, t_send)
+            data = self._stamp_send(encoded, t_send)
             ok = bool(self.send_binary(data))
             t_done = self.clock()
         except VideoError as exc:

@@ -61,9 +61,9 @@ class NeckTraceConfig:
     seed: int = 0
 
 
-def _min_jerk(s: NDArray[np.float64]) -> NDArray[np.float64]:
-    s = np.clip(s, 0.0, 1.0)
-    return s**3 * (10 - 15 * s + 6 * s * s)
+def _min_jerk(s: ArrayLike) -> NDArray[np.float64]:
+    u = np.clip(np.asarray(s, dtype=np.float64), 0.0, 1.0)
+    return u**3 * (10 - 15 * u + 6 * u * u)
 
 
 class NeckTrace:
@@ -172,7 +172,7 @@ class SkyScene:
                 ks = np.concatenate([ks, fine * rng.uniform(60, 150, waves)[:, None]])
                 amps = np.concatenate([amps, np.full(waves, detail / waves)])
             self._k.append(ks)
-            self._phase.append(rng.uniform(0, 2 * np.pi, ks.shape[0]))
+            self._phase.append(rng.uniform(0, 2 * np.pi, int(ks.shape[0])))
             self._amp.append(amps)
 
     def render(self, q_camera: ArrayLike, intrinsics: CameraIntrinsics, optical_in_camera: ArrayLike = OPTICAL_IN_CAMERA) -> NDArray[np.uint8]:
@@ -290,9 +290,9 @@ def replay_lockstep(trace: NeckTrace, config: ReplayConfig | None = None, scene:
         events.append((t0_ns + int(round(i * 1e9 / c.state_hz)), 0, i))
     n_frames = int((trace.duration_s - c.processing_s - 0.05) * c.camera_fps)
     for j in range(n_frames):
-        t_cap = int(round((j / c.camera_fps + c.camera_phase_s) * 1e9))
-        events.append((t0_ns + t_cap, 1, j))
-        events.append((t0_ns + t_cap + int(c.processing_s * 1e9), 2, j))
+        cap_ns = int(round((j / c.camera_fps + c.camera_phase_s) * 1e9))
+        events.append((t0_ns + cap_ns, 1, j))
+        events.append((t0_ns + cap_ns + int(c.processing_s * 1e9), 2, j))
     events.sort()
     frames: dict[int, CameraFrame] = {}
     for t_ns, kind, idx in events:

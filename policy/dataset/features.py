@@ -120,7 +120,7 @@ def row_keys(features: dict[str, dict[str, Any]]) -> list[str]:
     return [k for k in features if k not in DEFAULT_FEATURES]
 
 
-_NP = {"float32": np.float32, "float64": np.float64, "int64": np.int64, "bool": np.bool_}
+_NP: dict[str, type[np.generic]] = {"float32": np.float32, "float64": np.float64, "int64": np.int64, "bool": np.bool_}
 
 
 class RowError(ValueError):

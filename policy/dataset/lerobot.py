@@ -94,7 +94,7 @@ TELEOP_COLUMNS = {
 TELEOP_DEFAULTS: dict[str, Any] = {"teleop/rows_repeated": 0}
 
 _ARROW = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
-_NP = {"float32": np.float32, "float64": np.float64, "int64": np.int64, "bool": np.bool_}
+_NP: dict[str, type[np.generic]] = {"float32": np.float32, "float64": np.float64, "int64": np.int64, "bool": np.bool_}
 
 
 class DatasetError(Exception):
@@ -163,7 +163,7 @@ def frames_table(features: dict[str, dict[str, Any]], columns: dict[str, NDArray
 
 def rows_to_columns(rows: Sequence[dict[str, Any]], features: dict[str, dict[str, Any]]) -> dict[str, NDArray[Any]]:
     """Stack checked rows (see :func:`~policy.dataset.features.check_row`) into per-feature arrays."""
-    out = {}
+    out: dict[str, NDArray[Any]] = {}
     for key in row_keys(features):
         spec = features[key]
         out[key] = np.array([r[key] for r in rows], dtype=_NP[spec["dtype"]])

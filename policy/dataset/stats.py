@@ -10,8 +10,8 @@ from numpy.typing import NDArray
 STAT_KEYS = ("min", "max", "mean", "std", "count")
 
 
-def column_stats(values: NDArray[Any]) -> dict[str, list[float] | list[int]]:
-    """Statistics of one feature's values (frames, dim) or (frames,)."""
+def column_stats(values: NDArray[Any]) -> dict[str, list[float]]:
+    """Statistics of one feature's values (frames, dim) or (frames,); ``count`` holds ints."""
     x = np.asarray(values, dtype=np.float64)
     if x.ndim == 1:
         x = x[:, None]

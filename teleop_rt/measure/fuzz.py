@@ -125,35 +125,57 @@ def mutate(base: dict[str, Any], rng: np.random.Generator) -> str | bytes:
     return text
 
 
+class OracleViolation(AssertionError):
+    """The link broke a rule the campaign checks: a parser let bad input through, a rejection carried an
+    undocumented reason, or a rejected message moved the server's newest sample. (An AssertionError, so a
+    property test fails on it; raised, not asserted, so it holds under ``python -O`` too.)"""
+
+
+def _require(ok: bool, what: str) -> None:
+    if not ok:
+        raise OracleViolation(what)
+
+
 def check_accepted(sample: OperatorSample) -> None:
     """What an accepted sample guarantees: finite values, unit quaternions, bounded positions.
 
     Raises:
-        AssertionError: it does not (a parser let bad input through).
+        OracleViolation: it does not (a parser let bad input through).
     """
     poses = [sample.head] + [c.pose for c in (sample.left, sample.right) if c is not None]
     if sample.target_object is not None:
         poses.append(sample.target_object)
     for pose in poses:
-        assert np.all(np.isfinite(pose.position)) and np.all(np.abs(pose.position) <= 100.0), pose.position
-        assert np.all(np.isfinite(pose.orientation)) and abs(float(np.linalg.norm(pose.orientation)) - 1.0) < 1e-6, pose.orientation
+        _require(bool(np.all(np.isfinite(pose.position)) and np.all(np.abs(pose.position) <= 100.0)), f"accepted a position that is not finite or beyond 100 m: {pose.position}")
+        _require(
+            bool(np.all(np.isfinite(pose.orientation))) and abs(float(np.linalg.norm(pose.orientation)) - 1.0) < 1e-6,
+            f"accepted an orientation that is not a unit quaternion: {pose.orientation}",
+        )
     for c in (sample.left, sample.right):
         if c is not None:
-            assert 0.0 <= c.trigger <= 1.0 and 0.0 <= c.grip <= 1.0
+            _require(0.0 <= c.trigger <= 1.0 and 0.0 <= c.grip <= 1.0, f"accepted a trigger/grip outside [0, 1]: {c.trigger}, {c.grip}")
     if sample.gaze is not None:
-        assert abs(float(np.linalg.norm(sample.gaze)) - 1.0) < 1e-6
-    assert all(math.isfinite(v) for v in sample.face.values())
+        _require(abs(float(np.linalg.norm(sample.gaze)) - 1.0) < 1e-6, f"accepted a gaze that is not a unit quaternion: {sample.gaze}")
+    _require(all(math.isfinite(v) for v in sample.face.values()), f"accepted a blend-shape that is not finite: {sample.face}")
+
+
+def _documented(exc: RejectedMessage) -> str:
+    _require(exc.reason in REASONS, f"a rejection with an undocumented reason: {exc.reason!r}")
+    return exc.reason
 
 
 def oracle_v1(message: str | bytes, receive_ns: int = 1) -> tuple[str, Any]:
-    """What the server must make of a message on an identified v1 connection: ("accepted"|"event"|"pong"|reason, parsed)."""
+    """What the server must make of a message on an identified v1 connection: ("accepted"|"event"|"pong"|reason, parsed).
+
+    Raises:
+        OracleViolation: an accepted sample is unsound, or a rejection's reason is undocumented.
+    """
     if isinstance(message, bytes):
         return R.BINARY_MESSAGE, None
     try:
         parsed = parse_v1(decode_json(message), receive_ns)
     except RejectedMessage as exc:
-        assert exc.reason in REASONS, exc.reason
-        return exc.reason, None
+        return _documented(exc), None
     if isinstance(parsed, OperatorSample):
         check_accepted(parsed)
         return "accepted", parsed
@@ -161,17 +183,16 @@ def oracle_v1(message: str | bytes, receive_ns: int = 1) -> tuple[str, Any]:
         return R.UNEXPECTED_HELLO, None
     if isinstance(parsed, Episode):
         return "event", parsed
-    assert isinstance(parsed, Ping)
+    _require(isinstance(parsed, Ping), f"parse_v1 returned a {type(parsed).__name__}")
     return "pong", parsed
 
 
 def oracle_legacy(message: str | bytes, receive_ns: int = 1) -> tuple[str, Any]:
-    """The same for the authors' app's connection."""
+    """The same for the authors' app's connection (raises the same)."""
     try:
         parsed = parse_legacy(message, receive_ns, 0)
     except RejectedMessage as exc:
-        assert exc.reason in REASONS, exc.reason
-        return exc.reason, None
+        return _documented(exc), None
     if isinstance(parsed, LegacyControl):
         return "event", parsed
     check_accepted(parsed)
@@ -242,7 +263,10 @@ def run_campaign(messages: int, seed: int = 0, batch: int = 500) -> FuzzReport:
         def session_v1() -> Any:
             ws = connect(url, open_timeout=30, close_timeout=2, max_size=2**20)
             ws.send(json.dumps({"type": "hello", "version": 1, "token": token, "client": "fuzz"}))
-            assert json.loads(ws.recv(timeout=30))["type"] == "welcome"
+            reply = ws.recv(timeout=30)
+            if not _is_welcome(reply):  # the campaign cannot start: not a finding about the messages
+                ws.close()
+                raise RuntimeError(f"the server did not welcome the fuzz client: {reply!r:.300}")
             return ws
 
         ws = session_v1()
@@ -279,7 +303,8 @@ def run_campaign(messages: int, seed: int = 0, batch: int = 500) -> FuzzReport:
                 ws = session_v1()
                 last_seq = -1  # seq is per connection
             latest = server.latest()
-            assert latest is None or latest.protocol != "v1" or latest.seq == last_seq, (latest.seq, last_seq)  # nothing rejected moved it
+            if latest is not None and latest.protocol == "v1":  # nothing rejected moved it
+                _require(latest.seq == last_seq, f"the newest sample has seq {latest.seq}, the newest accepted one {last_seq}: a rejected message moved it")
         ws.close()
         # Legacy: the v1 operator is gone, the app may connect; no replies, so wait on the counters.
         deadline = time.monotonic() + 30
@@ -322,6 +347,14 @@ def run_campaign(messages: int, seed: int = 0, batch: int = 500) -> FuzzReport:
     return report
 
 
+def _is_welcome(reply: str | bytes) -> bool:
+    try:
+        parsed = json.loads(reply)
+    except ValueError:
+        return False
+    return isinstance(parsed, dict) and parsed.get("type") == "welcome"
+
+
 def register(measure_stages: Any) -> Any:
     """Add ``fuzz`` to the ``measure`` stage sub-parsers."""
     from teleop_rt.cli_args import int_in, seed
@@ -334,6 +367,10 @@ def register(measure_stages: Any) -> Any:
 
 
 def _cmd(args: Any) -> int:
-    report = run_campaign(args.messages, args.seed)
+    try:
+        report = run_campaign(args.messages, args.seed)
+    except OracleViolation as exc:
+        print(f"FAIL: {exc}")
+        return 1
     print("\n".join(report.lines()))
     return 0 if report.ok else 1

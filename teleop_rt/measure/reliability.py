@@ -203,8 +203,13 @@ def _kill_trial(root: Path, trial: KillTrial, long_rows: int, features: dict) ->
     from teleop_rt.recording.writer import EpisodeWriter
 
     proc = subprocess.Popen([sys.executable, "-c", _KILL_CHILD, str(root), str(long_rows)], stdout=subprocess.PIPE, text=True, env=_env())
-    assert proc.stdout is not None
-    assert proc.stdout.readline().strip() == "ready"
+    if proc.stdout is None:  # cannot happen with stdout=PIPE; a check rather than an assert
+        raise RuntimeError("the recording child has no stdout pipe")
+    first = proc.stdout.readline().strip()
+    if first != "ready":  # it failed to start (an import error, a locked dataset): say so, leave no child behind
+        proc.kill()
+        proc.wait()
+        raise RuntimeError(f"the recording child did not get ready (said {first!r}, exit status {proc.returncode})")
     lines: list[str] = []
     timer = None
     if not trial.during_long_commit:
@@ -223,8 +228,8 @@ def _kill_trial(root: Path, trial: KillTrial, long_rows: int, features: dict) ->
     put: dict[int, int] = {}
     for line in lines:
         if line.startswith("row"):
-            _, ep, k = line.split()
-            put[int(ep)] = int(k) + 1
+            _, ep_text, k_text = line.split()
+            put[int(ep_text)] = int(k_text) + 1
     ended = {int(line.split()[1]) for line in lines if line.startswith("ended")}
     EpisodeWriter(root, features).close()  # the restart: recovery
     problems = validate(root)

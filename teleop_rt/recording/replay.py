@@ -21,17 +21,33 @@ from kinematics.fk import ForwardKinematics
 from kinematics.robot_interface import BackendError, RobotBackend
 from kinematics.rotations import matrix_to_quaternion, quaternion_angle
 from kinematics.targets import BodyTargets
-from policy.dataset.lerobot import LeRobotReader
+from policy.dataset.lerobot import DatasetError, LeRobotReader
 from policy.dataset.targets import targets_from_action
 from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.sources import ReplaySource, SourceUpdate
 from teleop_rt.timing import SyntheticClock
 
 
+def dataset_fps(reader: LeRobotReader) -> float:
+    """The dataset's frame rate [Hz] (``fps`` of meta/info.json).
+
+    Raises:
+        DatasetError: it has none, or not a positive finite number (a foreign dataset cannot be replayed in time).
+    """
+    fps = reader.fps
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+        raise DatasetError(f"{reader.root}: meta/info.json: 'fps' must be a positive number to replay in time, got {fps!r}")
+    return float(fps)
+
+
 def episode_targets(reader: LeRobotReader, episode_index: int) -> list[BodyTargets]:
-    """The episode's actions as targets, ``stamp_ns`` = frame time since the episode start."""
+    """The episode's actions as targets, ``stamp_ns`` = frame time since the episode start.
+
+    Raises:
+        DatasetError: the dataset has no usable ``fps`` (:func:`dataset_fps`).
+    """
+    period = 1e9 / dataset_fps(reader)
     arr = reader.episode_arrays(episode_index)
-    period = 1e9 / float(reader.fps)
     active = arr.get("action.hand_active", np.ones((len(arr["action"]), 2), dtype=bool))
     return [targets_from_action(a, h, stamp_ns=int(round(k * period))) for k, (a, h) in enumerate(zip(arr["action"], active))]
 
@@ -62,19 +78,24 @@ class ReplayResult:
 
 
 def replay_lockstep(root: Path, episode_index: int, description: RobotDescription, rate_hz: float = 120.0, settle_s: float = 0.5) -> ReplayResult:
-    """Replay an episode on the in-process MuJoCo stand-in, stepped tick by tick."""
+    """Replay an episode on the in-process MuJoCo stand-in, stepped tick by tick.
+
+    Raises:
+        DatasetError: the dataset has no usable ``fps`` (:func:`dataset_fps`).
+    """
     from sim_backend import SimBackend, SimConfig
 
     reader = LeRobotReader(root)
     targets = episode_targets(reader, episode_index)
+    fps = dataset_fps(reader)
     start_ns = 5_000_000_000
     period_ns = round(1e9 / rate_hz)
     clock = SyntheticClock(start_ns=start_ns, read_ns=1)
     fk = ForwardKinematics(description)
     errors = []
     with SimBackend(description, SimConfig(realtime=False)) as backend:
-        loop = ControlLoop(description, backend, DatasetReplaySource(targets, start_ns, float(reader.fps)), LoopConfig(rate_hz=rate_hz), clock=clock)
-        frame_ns = 1e9 / float(reader.fps)
+        loop = ControlLoop(description, backend, DatasetReplaySource(targets, start_ns, fps), LoopConfig(rate_hz=rate_hz), clock=clock)
+        frame_ns = 1e9 / fps
         n_ticks = int((len(targets) * frame_ns / 1e9 + settle_s) * rate_hz)
         next_frame = 1
         for _ in range(n_ticks):
@@ -94,11 +115,13 @@ def replay_realtime(root: Path, episode_index: int, description: RobotDescriptio
 
     Raises:
         BackendError: the backend has no state or a dead component after 10 s.
+        DatasetError: the dataset has no usable ``fps`` (:func:`dataset_fps`).
     """
     import time
 
     reader = LeRobotReader(root)
     targets = episode_targets(reader, episode_index)
+    fps = dataset_fps(reader)
     # Drivers over Zenoh take a moment to be seen: replaying into a faulted backend would hold throughout.
     deadline = time.monotonic() + 10.0
     while not (backend.read_state() is not None and all(h.alive for h in backend.health())):
@@ -107,7 +130,7 @@ def replay_realtime(root: Path, episode_index: int, description: RobotDescriptio
             raise BackendError(f"backend not ready after 10 s (state: {backend.read_state() is not None}, dead: {dead})")
         time.sleep(0.02)
     start = time.monotonic_ns() + 200_000_000
-    loop = ControlLoop(description, backend, DatasetReplaySource(targets, start, float(reader.fps)), config or LoopConfig(realtime=False))
-    duration = (start - time.monotonic_ns()) / 1e9 + len(targets) / float(reader.fps) + 0.5
+    loop = ControlLoop(description, backend, DatasetReplaySource(targets, start, fps), config or LoopConfig(realtime=False))
+    duration = (start - time.monotonic_ns()) / 1e9 + len(targets) / fps + 0.5
     loop.run(duration_s=duration)
     return loop

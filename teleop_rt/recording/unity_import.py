@@ -33,8 +33,10 @@ from __future__ import annotations
 
 import hashlib
 import logging
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from kinematics.description import RobotDescription
 from kinematics.errors import InvalidTargetError
@@ -120,7 +122,7 @@ def read_unity_frames(
     return frames
 
 
-def _episodes_of(frames: list[tuple[int, OperatorSample, str]], split_on_label: bool, gaps: set[int] = frozenset()) -> list[list[tuple[int, OperatorSample, str]]]:  # type: ignore[assignment]
+def _episodes_of(frames: list[tuple[int, OperatorSample, str]], split_on_label: bool, gaps: AbstractSet[int] = frozenset()) -> list[list[tuple[int, OperatorSample, str]]]:
     runs: list[list[tuple[int, OperatorSample, str]]] = []
     for k, f in enumerate(frames):
         if runs and k not in gaps and (not split_on_label or runs[-1][-1][2] == f[2]):
@@ -172,9 +174,9 @@ def import_unity(
         retargeter = Retargeter(description)
         ik = WholeBodyIK(description, IKConfig(dt=1.0 / (FPS * IK_STEPS_PER_FRAME)))
         q_prev = ik.q.copy()
-        rows_by_episode: list[tuple[str, list[dict]]] = []
+        rows_by_episode: list[tuple[str, list[dict[str, Any]]]] = []
         for run in _episodes_of(frames, split_on_label, gaps):
-            rows = []
+            rows: list[dict[str, Any]] = []
             for lineno, sample, _ in run:
                 try:
                     targets = retargeter.retarget(sample).targets

@@ -106,8 +106,7 @@ class EpisodeWriter:
         self.config = config or WriterConfig()
         self.lock = DatasetLock(root, "recording").acquire()
         try:
-            kwargs = {} if robot_type is None else {"robot_type": robot_type}
-            self.dataset = LeRobotWriter(root, features, **kwargs)
+            self.dataset = LeRobotWriter(root, features) if robot_type is None else LeRobotWriter(root, features, robot_type=robot_type)
             stale = self.lock.stale_message()
             self.root = self.dataset.root
             self.features = features
@@ -157,14 +156,13 @@ class EpisodeWriter:
         A take the disk still refuses after one more attempt stays in
         ``.recording/`` (recovered at the next start or by ``dataset repair``).
         """
-        if self._thread is not None:
+        if self._thread is not None and self._committer is not None:  # started (start() makes both)
             if self.recording_id is not None:
                 self.end()
             self._q.put(("quit", None))
             deadline = time.monotonic() + timeout_s
             self._thread.join(timeout_s)
             self._closing.set()  # a failing commit gets one more attempt, then waits for the next start
-            assert self._committer is not None
             self._committer.join(max(0.1, deadline - time.monotonic()))
             if self._thread.is_alive() or self._committer.is_alive():
                 log.error("recording writer did not finish within %.0f s; the dataset stays locked until this process exits", timeout_s)
@@ -362,7 +360,7 @@ class EpisodeWriter:
 
     def _row(self, take: _Take, item: dict[str, Any] | RowSource, repeated: bool) -> None:
         try:
-            row = check_row(item.to_row() if hasattr(item, "to_row") else item, self.features)  # type: ignore[union-attr]
+            row = check_row(item.to_row() if hasattr(item, "to_row") else item, self.features)
         except (RowError, ValueError) as exc:
             take.bad += 1
             with self._lock:

@@ -17,7 +17,10 @@ import os
 import shutil
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from playwright.sync_api import Browser, Playwright
 
 Vec = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -69,6 +72,8 @@ class EmulatedHeadset:
         chromium: str | None = None, share: EmulatedHeadset | None = None,
     ) -> None:
         self._owner = share is None
+        self._pw: Playwright
+        self.browser: Browser
         if share is not None:
             self._pw, self.browser = share._pw, share.browser
         else:

@@ -39,7 +39,8 @@ class WebXRDemoConfig:
 def look(yaw_rad: float, pitch_rad: float) -> tuple[float, float, float, float]:
     """A WebXR head orientation: yaw about up (positive left), then pitch (negative down)."""
     q = quaternion_multiply(axis_angle_to_quaternion([0.0, 1.0, 0.0], yaw_rad), axis_angle_to_quaternion([1.0, 0.0, 0.0], pitch_rad))
-    return tuple(float(v) for v in q)  # type: ignore[return-value]
+    x, y, z, w = (float(v) for v in q)
+    return (x, y, z, w)
 
 
 def run_webxr_demo(config: WebXRDemoConfig) -> list[str]:
