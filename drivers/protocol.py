@@ -330,7 +330,7 @@ def encode_float64_array(values: FloatArray, dims: Sequence[tuple[str, int, int]
     """CDR of a Float64MultiArray with ``layout.dim`` = ``dims`` of (label, size, stride)."""
     T = _types()
     Dim = T["std_msgs/msg/MultiArrayDimension"]
-    layout = T["std_msgs/msg/MultiArrayLayout"](dim=[Dim(label=l, size=s, stride=st) for l, s, st in dims], data_offset=0)
+    layout = T["std_msgs/msg/MultiArrayLayout"](dim=[Dim(label=label, size=s, stride=st) for label, s, st in dims], data_offset=0)
     return _serialize(T[FLOAT64_MULTI_ARRAY](layout=layout, data=np.asarray(values, dtype=np.float64)), FLOAT64_MULTI_ARRAY)
 
 

@@ -13,6 +13,11 @@ what each should become. The campaign passes when:
   rejected message moved anything: ``latest()`` only ever holds accepted samples);
 * every other message is counted under a documented reason.
 
+A broken rule found on the way (an unsound accepted sample, an undocumented
+reason, a rejected message that moved ``latest()``) raises
+:class:`OracleViolation`; ``teleop-rt measure fuzz`` prints ``FAIL: <what>``
+and exits 1, as it does for a report that is not ok.
+
 The in-suite property tests (``tests/test_fuzz_properties.py``) use the same
 oracle with ``hypothesis`` at a bounded example count.
 """
