@@ -19,7 +19,7 @@ import numpy as np
 
 from drivers.session import DRIVER_PORTS, loopback_endpoint
 
-from teleop_rt.cli_args import int_in, positive_float  # CLI glue: the shared argument types
+from kinematics.support.cli_args import int_in, positive_float  # CLI glue: the shared argument types
 
 log = logging.getLogger("drivers")
 

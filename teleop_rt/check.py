@@ -371,7 +371,7 @@ def register(sub: Any) -> None:
     """``teleop-rt check`` on the top-level subparsers."""
     import argparse
 
-    from teleop_rt.cli_args import float_in
+    from kinematics.support.cli_args import float_in
 
     p = sub.add_parser("check", help="pre-flight of a deployment file: drivers, joints, limits, clocks, rates, cameras, command ACL; moves nothing")
     p.add_argument("--config", type=Path, required=True, help="deployment TOML (docs/deployment.md)")

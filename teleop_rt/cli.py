@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from teleop_rt.cli_args import float_in, int_in, port, positive_float, seed
+from kinematics.support.cli_args import float_in, int_in, port, positive_float, seed
 from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
 
 log = logging.getLogger("teleop_rt")

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from kinematics.support.cli_args import positive_float
 from kinematics.description import RobotDescription
 from kinematics.targets import BodyTargets
 
@@ -433,13 +434,6 @@ def _positive_int(s: str) -> int:
     return v
 
 
-def _positive_float(s: str) -> float:
-    v = float(s)
-    if not v > 0 or not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be a positive number (got {s})")
-    return v
-
-
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
@@ -531,13 +525,13 @@ def register(sub: Any) -> None:
         help="keep the synthetic demonstrations in this folder and reuse them on later runs (default: a temporary folder, regenerated, ~2 min)",
     )
     e.add_argument("--rollouts", type=_positive_int, default=3, help="roll-outs per mood (default 3)")
-    e.add_argument("--seconds", type=_positive_float, default=10.0, help="length of each roll-out (default 10)")
+    e.add_argument("--seconds", type=positive_float, default=10.0, help="length of each roll-out (default 10)")
     e.add_argument("--moods", nargs="+", default=list(MOODS), help="moods to roll out (default all seven)")
     e.add_argument("--seed", type=int, default=0, help="noise seed of the first roll-out (the i-th: seed + 1000 i)")
     e.add_argument("--mouse-seed", type=int, default=0, help="the stand-in mouse's path (the shared condition)")
     e.add_argument("--window", type=int, default=20, help="classifier / coverage window in 10 Hz steps (default 20 = 2 s)")
     e.add_argument("--stride", type=_positive_int, default=5, help="window stride in steps (default 5)")
-    e.add_argument("--rate", type=_positive_float, default=120.0, help="control loop rate of the roll-outs (default 120 Hz)")
+    e.add_argument("--rate", type=positive_float, default=120.0, help="control loop rate of the roll-outs (default 120 Hz)")
     e.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads (default 1)")
     e.add_argument("--study", action="store_true", help="train and evaluate the history x horizon grid instead of one checkpoint")
     e.add_argument("--steps", type=_positive_int, default=None, help="with --study: training steps per model (default 300)")

@@ -47,7 +47,7 @@ import threading
 from dataclasses import dataclass, field
 from typing import Any, Literal, Self
 
-from teleop_rt.cli_args import float_in, int_in
+from kinematics.support.cli_args import float_in, int_in
 
 log = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from teleop_rt.cli_args import float_in, int_in, seed  # CLI glue: the shared argument types
+from kinematics.support.cli_args import float_in, int_in, seed  # CLI glue: the shared argument types
 
 if TYPE_CHECKING:
     from video.bench import VideoBenchResult

@@ -710,7 +710,7 @@ def register(measure_stages: Any) -> Any:
     """Add ``chain`` to the ``measure`` stage sub-parsers."""
     import argparse
 
-    from teleop_rt.cli_args import float_in, int_in
+    from kinematics.support.cli_args import float_in, int_in
     from teleop_rt.netem import add_impairment_flags
 
     p = measure_stages.add_parser("chain", help="every hop of an operator sample (link, tick, command, state, frame, client) and motion-to-photon")

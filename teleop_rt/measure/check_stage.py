@@ -103,7 +103,7 @@ def _cmd(args: Any) -> int:
 
 
 def register(measure_stages: Any) -> None:
-    from teleop_rt.cli_args import int_in
+    from kinematics.support.cli_args import int_in
 
     p = measure_stages.add_parser("check", help="teleop-rt check against the stand-in process, in process and as a command, beside a bare session's floor")
     p.add_argument("--runs", type=int_in(1, 1000, "a number of runs"), default=10, help="in-process checks (default 10)")

@@ -324,7 +324,7 @@ def run_campaign(messages: int, seed: int = 0, batch: int = 500) -> FuzzReport:
 
 def register(measure_stages: Any) -> Any:
     """Add ``fuzz`` to the ``measure`` stage sub-parsers."""
-    from teleop_rt.cli_args import int_in, seed
+    from kinematics.support.cli_args import int_in, seed
 
     p = measure_stages.add_parser("fuzz", help="mutated operator-link messages through a real server: 0 handler crashes, every rejection counted")
     p.add_argument("--messages", type=int_in(100, 10_000_000, "a number of messages"), default=100_000, help="messages to send (default 100000)")

@@ -299,7 +299,7 @@ def run_reliability(kills: int, fsize_runs: int, enospc_runs: int, fuzz: int, lo
 
 def register(measure_stages: Any) -> Any:
     """Add ``reliability`` to the ``measure`` stage sub-parsers."""
-    from teleop_rt.cli_args import int_in, seed
+    from kinematics.support.cli_args import int_in, seed
 
     p = measure_stages.add_parser("reliability", help="the recorder under kill -9, file-size limits and a full disk; the link under fuzz (bounded campaign)")
     p.add_argument("--kills", type=int_in(0, 10_000, "a number of trials"), default=50, help="kill -9 trials (default 50; a third during a long commit)")

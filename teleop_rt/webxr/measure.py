@@ -281,7 +281,7 @@ def _cmd(args: argparse.Namespace) -> int:
 
 def register(stages: Any) -> None:
     """``teleop-rt measure webxr``."""
-    from teleop_rt.cli_args import float_in
+    from kinematics.support.cli_args import float_in
 
     p = stages.add_parser("webxr", help="the WebXR page on an emulated Quest: sample rate, frame -> texture, motion-to-photon beside the Python client")
     p.add_argument("--duration", type=float_in(3.0, 600.0, "a number of seconds"), default=15.0, help="seconds per phase (default 15)")

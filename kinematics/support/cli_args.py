@@ -1,8 +1,10 @@
-"""Argument types shared by every ``teleop-rt`` subcommand: bounded, finite, with a clear message.
+"""Argument types shared by every command line of the project: bounded, finite, with a clear message.
 
 Each factory returns a parser for ``argparse``'s ``type=``; a bad value
-becomes an ``argparse`` error (exit 2, no traceback). The parts' CLI glue
-modules (``drivers/cli.py``, ``video/cli.py``, ...) use these too.
+becomes an ``argparse`` error (exit 2, no traceback). They live here, at the
+bottom of the layering, because the parts' own command lines
+(``teleop-rt driver ...`` in ``drivers/cli.py``, ``train``) use them as much
+as ``teleop_rt`` does. Pure: no I/O.
 """
 
 from __future__ import annotations
