@@ -48,8 +48,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from kinematics.support.cli_args import positive_float
 from kinematics.description import RobotDescription
+from kinematics.support.cli_args import positive_float
 from kinematics.targets import BodyTargets
 
 FPS = 10
