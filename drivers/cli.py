@@ -395,7 +395,7 @@ def _cmd_measure_zenoh(args: argparse.Namespace) -> int:
     if args.netem:
         # The proxy lives in teleop_rt (drivers stay free of it); this is the CLI glue only.
         from teleop_rt.measure.zenoh_netem import run_zenoh_netem, zenoh_netem_report
-        from teleop_rt.netem import NetemError, impairments_from_args
+        from teleop_rt.measure.netem import NetemError, impairments_from_args
 
         try:
             up, down = impairments_from_args(args)
@@ -472,7 +472,7 @@ def register(subparsers: Any, measure_stages: Any | None = None) -> None:
 
 def add_measure_command(measure_stages: Any) -> None:
     """``measure zenoh`` on a ``measure`` stage subparsers object."""
-    from teleop_rt.netem import add_impairment_flags  # CLI glue: the same flags as netem and measure all
+    from teleop_rt.measure.netem import add_impairment_flags  # CLI glue: the same flags as netem and measure all
 
     z = measure_stages.add_parser("zenoh", help="command -> state round trip over Zenoh on loopback vs. a raw zenoh ping-pong (--netem: also through a degraded link)")
     z.add_argument("--samples", type=int_in(1, 1_000_000, "a number of round trips"), default=2000, help="round trips per figure (default 2000)")

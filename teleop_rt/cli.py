@@ -365,7 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_policy(sub, stages)
 
-    from teleop_rt.netem import register as register_netem
+    from teleop_rt.measure.netem import register as register_netem
 
     register_netem(sub)
 

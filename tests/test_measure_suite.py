@@ -27,7 +27,7 @@ from teleop_rt.measure.suite import (
     variant_name,
     write_outputs,
 )
-from teleop_rt.netem import LinkImpairment
+from teleop_rt.measure.netem import LinkImpairment
 
 MACHINE = {"cpu_model": "test cpu", "cpus": 2, "platform": "test", "python": "3.11"}
 

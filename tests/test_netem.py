@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 
-from teleop_rt.netem import ChunkScheduler, LinkImpairment, NetemConfig, NetemError, NetemProxy, require_loopback
+from teleop_rt.measure.netem import ChunkScheduler, LinkImpairment, NetemConfig, NetemError, NetemProxy, require_loopback
 
 # -- the model on synthetic clocks -------------------------------------------------------------
 

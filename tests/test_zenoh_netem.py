@@ -16,7 +16,7 @@ import pytest
 from drivers.backend import ZenohBackend, ZenohBackendConfig
 from drivers.testing import DriverProcess, free_port, wait_for
 from kinematics.description import RobotDescription
-from teleop_rt.netem import LinkImpairment, NetemConfig, NetemProxy
+from teleop_rt.measure.netem import LinkImpairment, NetemConfig, NetemProxy
 
 DELAY_MS = 30.0
 MS = 1_000_000
@@ -76,7 +76,7 @@ def test_one_way_delay_shows_up_as_an_offset_inside_the_uncertainty(description:
 
 def test_measure_zenoh_takes_the_netem_flags() -> None:
     from teleop_rt.cli import build_parser
-    from teleop_rt.netem import impairments_from_args
+    from teleop_rt.measure.netem import impairments_from_args
 
     args = build_parser().parse_args(["measure", "zenoh", "--netem", "--delay-ms", "30", "--jitter-ms", "0", "--loss", "0", "--direction", "upstream", "--netem-samples", "8"])
     up, down = impairments_from_args(args)

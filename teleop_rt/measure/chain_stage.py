@@ -109,7 +109,7 @@ class ChainBenchConfig:
     step_period_s: float = 2.0
     settle_deg: float = 2.0  # a frame answers a step when the robot camera is this close to the operator's head
     camera_fps: float = 30.0
-    # (upstream, downstream) teleop_rt.netem.LinkImpairment on the operator WebSocket; None: direct
+    # (upstream, downstream) teleop_rt.measure.netem.LinkImpairment on the operator WebSocket; None: direct
     netem: tuple[Any, Any] | None = None
     # (runtime -> driver, driver -> runtime) LinkImpairment on the Zenoh link (backend "zenoh" only); None: direct
     zenoh_netem: tuple[Any, Any] | None = None
@@ -396,7 +396,7 @@ def _proxy(cfg: ChainBenchConfig, target_port: int, impairment: tuple[Any, Any],
 
 
 def _start_proxy(cfg: ChainBenchConfig, target_port: int, impairment: tuple[Any, Any], proxies: list[Any], what: str = "operator") -> int:
-    from teleop_rt.netem import NetemConfig, NetemProxy
+    from teleop_rt.measure.netem import NetemConfig, NetemProxy
 
     up, down = impairment
     proxy = NetemProxy(NetemConfig(listen_port=0, target_port=target_port, upstream=up, downstream=down, duration_s=cfg.duration_s + 300, seed=cfg.seed))
@@ -659,7 +659,7 @@ def write_samples(result: ChainResult, path: Path) -> Path:
 
 
 def _cmd_measure_chain(args: Any) -> int:
-    from teleop_rt.netem import NetemError, impairments_from_args
+    from teleop_rt.measure.netem import NetemError, impairments_from_args
 
     netem = None
     if args.netem:
@@ -711,7 +711,7 @@ def register(measure_stages: Any) -> Any:
     import argparse
 
     from kinematics.support.cli_args import float_in, int_in
-    from teleop_rt.netem import add_impairment_flags
+    from teleop_rt.measure.netem import add_impairment_flags
 
     p = measure_stages.add_parser("chain", help="every hop of an operator sample (link, tick, command, state, frame, client) and motion-to-photon")
     p.add_argument("--duration", type=float_in(MIN_DURATION_S, MAX_DURATION_S, "seconds"), default=20.0, help="measured seconds (default 20)")

@@ -103,7 +103,7 @@ class LoopBenchConfig:
     # phase-lock samples to ticks and measure arrival -> command at one phase only.
     operator_rate_hz: float = 72.0
     connect_timeout_s: float = 10.0  # for the operator's first sample to arrive
-    # (upstream, downstream) teleop_rt.netem.LinkImpairment: the operator's WebSocket goes through
+    # (upstream, downstream) teleop_rt.measure.netem.LinkImpairment: the operator's WebSocket goes through
     # a loopback netem proxy (a degraded Wi-Fi); None: straight to the link
     netem: tuple[Any, Any] | None = None
     # [s] each machine-floor probe (teleop_rt.measure.floor) before the phases; None: min(2 s, duration_s); 0: none
@@ -363,7 +363,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
         runtime.link.start()
         operator_port = runtime.link.port
         if cfg.netem is not None:
-            from teleop_rt.netem import NetemConfig, NetemProxy
+            from teleop_rt.measure.netem import NetemConfig, NetemProxy
 
             up, down = cfg.netem
             proxy = NetemProxy(

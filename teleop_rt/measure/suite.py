@@ -708,7 +708,7 @@ def _condition_list(text: str) -> tuple[str, ...]:
 
 
 def _cmd_measure_all(args: argparse.Namespace) -> int:
-    from teleop_rt.netem import NetemError, impairments_from_args
+    from teleop_rt.measure.netem import NetemError, impairments_from_args
 
     netem = None
     if "netem" in args.conditions:
@@ -729,7 +729,7 @@ def _cmd_measure_all(args: argparse.Namespace) -> int:
 
 def register(measure_stages: Any) -> argparse.ArgumentParser:
     """Add ``all`` to the ``measure`` stage sub-parsers."""
-    from teleop_rt.netem import add_impairment_flags
+    from teleop_rt.measure.netem import add_impairment_flags
 
     p = measure_stages.add_parser("all", help="every stage in one run: report.md, per-stage JSON, raw samples, PNGs and a budget summary in --out")
     p.add_argument("--out", type=Path, required=True, help="output folder")

@@ -1,7 +1,7 @@
 """``teleop-rt measure zenoh --netem``: the Zenoh round trip through the netem proxy, beside the clean one.
 
 The driver (the sim stand-in, its own process) listens on ``tcp/127.0.0.1:A``;
-a :class:`~teleop_rt.netem.NetemProxy` listens on ``P`` and forwards to ``A``;
+a :class:`~teleop_rt.measure.netem.NetemProxy` listens on ``P`` and forwards to ``A``;
 the runtime-side session of the impaired run connects to ``P`` only
 (multicast scouting off, no listen endpoint of its own), so every byte
 between the two sessions crosses the proxy. The clean run (a first backend
@@ -32,7 +32,7 @@ import numpy as np
 
 from drivers.measure import PortProxy, ZenohBenchConfig, ZenohBenchResult, run_zenoh_bench
 from teleop_rt.measure.report import Figure, StageReport
-from teleop_rt.netem import LinkImpairment, NetemConfig, NetemProxy
+from teleop_rt.measure.netem import LinkImpairment, NetemConfig, NetemProxy
 
 IMPAIRED_ROUND_TRIP = "command->state round trip through netem"
 CLEAN_ROUND_TRIP = "command->state round trip, clean loopback (same run)"
