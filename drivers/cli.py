@@ -1,7 +1,6 @@
-"""Command-line glue of the drivers: ``teleop-rt driver <name>``, ``driver clock`` and ``teleop-rt measure zenoh``.
+"""Command-line glue of the drivers: ``teleop-rt driver <name>`` and ``driver clock``.
 
-``register(subparsers, measure_stages)`` adds them to the ``teleop-rt``
-parser; ``python -m drivers <name> ...`` runs the same driver commands
+``register(subparsers)`` adds them to the ``teleop-rt`` parser; ``python -m drivers <name> ...`` runs the same driver commands
 without the runtime (a robot computer needs only ``drivers``,
 ``kinematics`` and, for the stand-in, ``sim_backend``).
 """
@@ -12,14 +11,12 @@ import argparse
 import logging
 import sys
 import threading
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
-
-import numpy as np
+from typing import Any
 
 from drivers.session import DRIVER_PORTS, loopback_endpoint
-
-from kinematics.support.cli_args import int_in, positive_float  # CLI glue: the shared argument types
+from kinematics.support.cli_args import int_in, positive_float
 
 log = logging.getLogger("drivers")
 
@@ -329,102 +326,12 @@ def add_driver_commands(sub: Any) -> None:
 
 
 
-ROUND_TRIP_BUDGET_US = 1000.0  # DESIGN.md: Zenoh command -> state round trip on loopback, p99 < 1 ms
-ROUND_TRIP = "command->state round trip (tick: 5 groups -> JointState ack)"
-CLOCK_ROUND_TRIP = "clock exchange round trip (8 B query -> 24 B reply, hold excluded)"
-ROUTED_ROUND_TRIP = "command->state round trip through a tcp router (clean)"
-SECURED_ROUND_TRIP = "command->state round trip through the secured router (TLS + user/password + ACL)"
-
-
-def clock_line(who: str, offset: Any) -> str:
-    """``clock offset <who>: ...; contains 0: yes`` (one machine: it must)."""
-    return f"clock offset {who} (driver - runtime): {offset.describe()}; 0 within the uncertainty: {'yes' if offset.contains(0.0) else 'NO'}"
-
-
-def zenoh_report(result: Any, samples: dict[str, Any] | None = None) -> Any:
-    """The measure-zenoh figures in the stable StageReport shape (teleop_rt glue: only here).
-
-    ``samples``, when given, receives the raw samples of every figure and baseline by name.
-    """
-    from teleop_rt.measure.report import Figure, StageReport
-
-    r = StageReport("zenoh")
-    raw_samples: dict[str, Any] = {} if samples is None else samples
-
-    def figure(name: str, values: Any, baseline: bool = False) -> None:
-        (r.baselines if baseline else r.figures)[name] = Figure.of(values, "us")
-        raw_samples[name] = np.asarray(values, dtype=np.float64)
-
-    figure(ROUND_TRIP, result.rtt_us)
-    figure("send_command (loop cost: encode + 5 puts)", result.send_us)
-    figure("CDR encode, 5 group commands", result.encode_us)
-    figure("CDR decode, 20-joint JointState", result.decode_us)
-    if result.state_interval_us.size:
-        figure("idle joint_states inter-arrival", result.state_interval_us)
-        r.notes.append(f"idle joint_states rate: {1e6 / float(np.median(result.state_interval_us)):.0f} Hz (driver --rate 250)")
-    if result.clock_rtt_us is not None and result.clock_rtt_us.size:
-        figure(CLOCK_ROUND_TRIP, result.clock_rtt_us)
-    raw = "raw zenoh ping-pong, same payload sizes"
-    figure(raw, result.raw_rtt_us, baseline=True)
-    r.add_ratio(ROUND_TRIP, raw, "median")
-    r.add_budget(ROUND_TRIP, "p99", ROUND_TRIP_BUDGET_US)
-    if result.clock is not None:
-        r.notes.append(clock_line("sim", result.clock) + f" ({result.clock_lost} of the exchanges unanswered)")
-    r.notes.append(f"payloads: commands {result.command_bytes} B per tick (5 messages), state {result.state_bytes} B")
-    r.notes.append(f"lost round trips: ours {result.lost}, raw {result.raw_lost}")
-    if result.secured_rtt_us is not None and result.routed_rtt_us is not None:
-        figure(ROUTED_ROUND_TRIP, result.routed_rtt_us, baseline=True)  # the same hop without the security: its baseline
-        figure(SECURED_ROUND_TRIP, result.secured_rtt_us)
-        r.add_ratio(SECURED_ROUND_TRIP, ROUTED_ROUND_TRIP, "median")
-        r.ratios[f"{SECURED_ROUND_TRIP}/{ROUND_TRIP}"] = float(np.median(result.secured_rtt_us) / np.median(result.rtt_us))
-        r.notes.append(
-            f"clean vs secured side by side (median / p99 us): direct peers {np.median(result.rtt_us):.0f} / {np.percentile(result.rtt_us, 99):.0f}, "
-            f"through a tcp router {np.median(result.routed_rtt_us):.0f} / {np.percentile(result.routed_rtt_us, 99):.0f}, "
-            f"through the secured router {np.median(result.secured_rtt_us):.0f} / {np.percentile(result.secured_rtt_us, 99):.0f} "
-            f"(lost: routed {result.routed_lost}, secured {result.secured_lost}); router, driver and runtime in three processes"
-        )
-    n_rt = result.rtt_us.size
-    r.notes.append(f"message rates in the round-trip run: {n_rt} ticks -> {5 * n_rt} commands and {n_rt} on-command states (one per tick seq) plus the 250 Hz periodic ones")
-    return r
-
-
-def _cmd_measure_zenoh(args: argparse.Namespace) -> int:
-    from drivers.measure import ZenohBenchConfig, run_zenoh_bench
-
-    config = ZenohBenchConfig(samples=args.samples, port=args.port, impaired_samples=args.netem_samples, secured=args.secured, secured_samples=args.secured_samples)
-    if args.netem:
-        # The proxy lives in teleop_rt (drivers stay free of it); this is the CLI glue only.
-        from teleop_rt.measure.zenoh_netem import run_zenoh_netem, zenoh_netem_report
-        from teleop_rt.measure.netem import NetemError, impairments_from_args
-
-        try:
-            up, down = impairments_from_args(args)
-        except NetemError as exc:
-            print(f"teleop-rt: error: {exc}", file=sys.stderr)
-            return 2
-        print(
-            f"teleop-rt measure zenoh: {args.samples} round trips through the sim driver, {args.netem_samples} more through netem "
-            f"(upstream {up.describe()}, downstream {down.describe()}), then {args.samples} raw ping-pongs",
-            file=sys.stderr,
-            flush=True,
-        )
-        report = zenoh_netem_report(run_zenoh_netem(config, up, down, seed=args.seed))
-    else:
-        print(f"teleop-rt measure zenoh: {args.samples} round trips through the sim driver, then {args.samples} raw ping-pongs", file=sys.stderr, flush=True)
-        report = zenoh_report(run_zenoh_bench(config))
-    report.print()
-    if args.json:
-        report.write_json(args.json)
-        print(f"wrote {args.json}")
-    return 0
-
-
 def _cmd_clock(args: argparse.Namespace) -> int:
     """``driver clock``: query a running driver's clock queryable and print its offset."""
     import json
     import time
 
-    from drivers.clock_sync import ClockQueryError, measure_clock_offset
+    from drivers.clock_sync import ClockQueryError, clock_line, measure_clock_offset
     from drivers.protocol import Keys, WallClock
     from drivers.session import open_session
 
@@ -462,29 +369,10 @@ def _cmd_clock(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: Any, measure_stages: Any | None = None) -> None:
-    """Add ``driver ...`` to the ``teleop-rt`` subcommands and ``zenoh`` to its ``measure`` stages."""
+def register(subparsers: Any) -> None:
+    """Add ``driver ...`` to the ``teleop-rt`` subcommands (its benchmark, ``measure zenoh``, is teleop_rt's)."""
     driver = subparsers.add_parser("driver", help="run a driver process (the sim stand-in, a camera, servos, the eye display, a router)")
     add_driver_commands(driver.add_subparsers(dest="driver", required=True))
-    if measure_stages is not None:
-        add_measure_command(measure_stages)
-
-
-def add_measure_command(measure_stages: Any) -> None:
-    """``measure zenoh`` on a ``measure`` stage subparsers object."""
-    from teleop_rt.measure.netem import add_impairment_flags  # CLI glue: the same flags as netem and measure all
-
-    z = measure_stages.add_parser("zenoh", help="command -> state round trip over Zenoh on loopback vs. a raw zenoh ping-pong (--netem: also through a degraded link)")
-    z.add_argument("--samples", type=int_in(1, 1_000_000, "a number of round trips"), default=2000, help="round trips per figure (default 2000)")
-    z.add_argument("--port", type=int_in(0, 65535, "a port number"), default=0, help="loopback port of the driver (default: a free one)")
-    z.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
-    z.add_argument("--netem", action="store_true", help="also measure with the runtime connected through a netem proxy on loopback (the flags below), beside the clean run")
-    z.add_argument("--netem-samples", type=int_in(1, 100_000, "a number of round trips"), default=200, help="round trips through netem (default 200; each takes at least twice --delay-ms)")
-    z.add_argument("--seed", type=int, default=0, help="seed of the netem draws")
-    z.add_argument("--secured", action="store_true", help="also through a router process: plain tcp, then TLS + user/password + ACL (config/zenoh/secure-*.json5, throwaway certificates; needs openssl)")
-    z.add_argument("--secured-samples", type=int_in(1, 1_000_000, "a number of round trips"), default=1000, help="round trips per router run (default 1000)")
-    add_impairment_flags(z)
-    z.set_defaults(func=_cmd_measure_zenoh, delay_ms=40.0, jitter_ms=10.0, loss=0.01)  # as measure all --netem
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -496,8 +384,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     sub = parser.add_subparsers(dest="driver", required=True)
     add_driver_commands(sub)
-    measure = sub.add_parser("measure", help="benchmarks of the drivers' protocol")
-    add_measure_command(measure.add_subparsers(dest="stage", required=True))
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from drivers.deployment import DeploymentError

@@ -458,6 +458,11 @@ def measure_clock_offset(
     return est.estimate()
 
 
+def clock_line(who: str, offset: ClockOffset) -> str:
+    """``clock offset <who> (driver - runtime): ...; 0 within the uncertainty: yes`` (on one machine it must be)."""
+    return f"clock offset {who} (driver - runtime): {offset.describe()}; 0 within the uncertainty: {'yes' if offset.contains(0.0) else 'NO'}"
+
+
 __all__ = [
     "CLOCK_REPLY",
     "CLOCK_REQUEST",
@@ -467,6 +472,7 @@ __all__ = [
     "ClockSyncEstimator",
     "Exchange",
     "clock_exchanges",
+    "clock_line",
     "decode_clock_reply",
     "decode_clock_request",
     "encode_clock_reply",

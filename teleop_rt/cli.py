@@ -9,56 +9,17 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from kinematics.support.cli_args import float_in, int_in, port, positive_float, seed
-from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
+from kinematics.support.cli_args import port, positive_float
 
 log = logging.getLogger("teleop_rt")
 
 
 
 
-def _cmd_measure_ik(args: argparse.Namespace) -> int:
-    from kinematics.description import load_description
-    from teleop_rt.measure.ik_stage import IKBenchConfig, run_ik_stage
-
-    description = load_description(args.robot)
-    report = run_ik_stage(description, IKBenchConfig(ticks=args.ticks, seed=args.seed))
-    report.print()
-    if args.json:
-        report.write_json(args.json)
-        print(f"wrote {args.json}")
-    return 0
 
 
 
 
-
-
-def _cmd_measure_loop(args: argparse.Namespace) -> int:
-    from teleop_rt.measure.loop_stage import LoopBenchConfig, budget_summary, default_png_path, run_loop_stage, write_histogram
-
-    config = LoopBenchConfig(duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot, backend=args.backend)
-    print(
-        f"teleop-rt measure loop: {args.duration:g} s of our loop, then {args.duration:g} s of the naive time.sleep loop "
-        f"(backend {args.backend}, render {'on' if args.render else 'off'}, realtime {'on' if args.realtime else 'off'})",
-        file=sys.stderr,
-        flush=True,
-    )
-    try:
-        result = run_loop_stage(config)
-    except RuntimeError as exc:  # the operator never got through, or the loop died: say so, no traceback
-        print(f"teleop-rt: error: {exc}", file=sys.stderr)
-        return 1
-    report = result.report
-    report.print()
-    if args.json:
-        report.write_json(args.json)
-        print(f"wrote {args.json}")
-    png = args.png or default_png_path(args.json)
-    write_histogram(result, png)
-    print(f"wrote {png}")
-    print(budget_summary(report))
-    return 0
 
 
 
@@ -266,40 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     sub = parser.add_subparsers(dest="command", required=True)
 
-    measure = sub.add_parser("measure", help="benchmarks: figures beside a naive baseline measured in the same run")
-    stages = measure.add_subparsers(dest="stage", required=True)
-    ik = stages.add_parser("ik", help="whole-body IK and smoothing cost vs. a two-arm DLS baseline")
-    ik.add_argument("--ticks", type=int_in(1, 10_000_000, "a number of ticks"), default=3000, help="length of the target stream (default 3000 = 25 s at 120 Hz)")
-    ik.add_argument("--seed", type=int, default=0, help="seed of the synthetic target stream")
-    ik.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
-    ik.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
-    ik.set_defaults(func=_cmd_measure_ik)
+    from teleop_rt.measure.cli import register as register_measure  # every `measure <stage>`
 
-    loop = stages.add_parser("loop", help="loop wake-up error, overruns, drift and tick cost in the running runtime vs. a naive sleep loop")
-    loop.add_argument(
-        "--duration",
-        type=float_in(MIN_DURATION_S, MAX_DURATION_S, "a number of seconds"),
-        default=30.0,
-        help="seconds each phase runs, ours then the naive baseline: the run takes twice this (default 30; 600: the 10-min drift check)",
-    )
-    loop.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
-    loop.add_argument("--png", type=Path, default=None, help="histogram PNG (default: next to --json, else out/measure_loop.png)")
-    loop.add_argument(
-        "--render", action=argparse.BooleanOptionalAction, default=True, help="the stand-in renders its head camera at 30 fps (default on)"
-    )
-    loop.add_argument(
-        "--realtime",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="SCHED_FIFO and locked memory for the loop thread where permitted (warns where not; default on)",
-    )
-    loop.add_argument("--seed", type=seed, default=0, help="seed of the mouse's path")
-    loop.add_argument(
-        "--backend", choices=["sim", "zenoh"], default="sim",
-        help="sim: the stand-in steps and renders in this process; zenoh: in its own process (driver sim) over Zenoh (default sim)",
-    )
-    loop.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
-    loop.set_defaults(func=_cmd_measure_loop)
+    register_measure(sub)
 
     serve = sub.add_parser("serve", help="run the robot backend and wait for a headset on the operator link")
     _add_runtime_flags(serve)
@@ -353,45 +283,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_dataset(sub)
 
-    from video.cli import register_measure_video
-
-    register_measure_video(stages)
-
     from drivers.cli import register as register_drivers
 
-    register_drivers(sub, stages)
+    register_drivers(sub)
 
     from policy.flow.cli import register as register_policy  # torch itself loads only when a policy command runs
 
-    register_policy(sub, stages)
+    register_policy(sub)
 
     from teleop_rt.measure.netem import register as register_netem
 
     register_netem(sub)
 
-    from teleop_rt.measure.suite import register as register_measure_all
-
-    register_measure_all(stages)
-
-    from teleop_rt.measure.chain_stage import register as register_measure_chain
-
-    register_measure_chain(stages)
-
-    from teleop_rt.measure.fuzz import register as register_measure_fuzz
-
-    register_measure_fuzz(stages)
-
-    from teleop_rt.measure.reliability import register as register_measure_reliability
-
-    register_measure_reliability(stages)
-
     from teleop_rt.check import register as register_check
-    from teleop_rt.measure.check_stage import register as register_measure_check
-    from teleop_rt.webxr.measure import register as register_measure_webxr
 
     register_check(sub)
-    register_measure_check(stages)
-    register_measure_webxr(stages)
 
     from teleop_rt.evaluate import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
 

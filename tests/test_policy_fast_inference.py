@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 
-from policy.flow.cli import measure_policy, time_chunk_paths
 from policy.flow.config import TransformerConfig, UNetConfig
 from policy.flow.data import ACTION_DIM, OBS_DIM
 from policy.flow.errors import InvalidObservationError, UnknownMoodError
@@ -22,6 +21,7 @@ from policy.flow.model import ConditionalUnet1D
 from policy.flow.synthetic_demo import generate
 from policy.flow.train import TrainConfig, load_policy, train
 from policy.flow.transformer import ConditionalTransformer1D
+from teleop_rt.measure.policy_stage import measure_policy, time_chunk_paths
 
 BUNDLED = Path(__file__).resolve().parents[1] / "policy" / "checkpoints" / "expression_small.pt"
 STATE = np.tile(np.r_[0, 0, 0, 1, 0.45, 0.25, 1.0, 0, 0, 0, 1, 0.45, -0.25, 1.0, 0, 0, 0, 1, np.zeros(14)], (3, 1))

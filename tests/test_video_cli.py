@@ -1,4 +1,4 @@
-"""``teleop-rt measure video`` glue: the subcommand registers, runs one short real benchmark and writes the stable JSON shape."""
+"""``teleop-rt measure video``: the subcommand registers, runs one short real benchmark and writes the stable JSON shape."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from video.cli import main, register_measure_video
+from teleop_rt.cli import main
+from teleop_rt.measure.video_stage import register
 
 FIGURE_KEYS = {"unit", "median", "p99", "max", "n"}
 
@@ -18,7 +19,7 @@ FIGURE_KEYS = {"unit", "median", "p99", "max", "n"}
 def test_registers_on_a_measure_subparser() -> None:
     parser = argparse.ArgumentParser()
     stages = parser.add_subparsers(dest="stage", required=True)
-    register_measure_video(stages)
+    register(stages)
     args = parser.parse_args(["video", "--duration", "2", "--rate", "20", "--quality", "70", "--reproject", "--json", "x.json"])
     assert (args.duration, args.rate, args.quality, args.reproject, args.json) == (2.0, 20.0, 70, True, Path("x.json"))
     assert callable(args.func)
@@ -27,7 +28,7 @@ def test_registers_on_a_measure_subparser() -> None:
 @pytest.mark.parametrize("flags", [["--duration", "0"], ["--duration", "nan"], ["--quality", "101"], ["--rate", "abc"]])
 def test_bad_flags_exit_2_with_a_clear_error(flags, capsys) -> None:
     with pytest.raises(SystemExit) as exc:
-        main(["video", *flags])
+        main(["measure", "video", *flags])
     assert exc.value.code == 2
     assert "error" in capsys.readouterr().err
 
@@ -35,7 +36,7 @@ def test_bad_flags_exit_2_with_a_clear_error(flags, capsys) -> None:
 def test_one_short_run_writes_figures_baselines_ratios_and_budgets(tmp_path: Path) -> None:
     out = tmp_path / "video.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "video.cli", "video", "--duration", "1", "--json", str(out)], capture_output=True, text=True, timeout=240
+        [sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "measure", "video", "--duration", "1", "--json", str(out)], capture_output=True, text=True, timeout=240
     )
     assert proc.returncode == 0, proc.stderr
     data = json.loads(out.read_text())

@@ -89,8 +89,8 @@ def test_measure_zenoh_takes_the_netem_flags() -> None:
 
 
 def test_zenoh_bench_through_netem_reports_clean_and_impaired_round_trips_with_their_ratio(tmp_path: Path) -> None:
-    from drivers.measure import ZenohBenchConfig
-    from teleop_rt.measure.zenoh_netem import CLEAN_ROUND_TRIP, IMPAIRED_CLOCK_ROUND_TRIP, IMPAIRED_ROUND_TRIP, run_zenoh_netem, zenoh_netem_report
+    from teleop_rt.measure.zenoh_bench import ZenohBenchConfig
+    from teleop_rt.measure.zenoh_stage import CLEAN_ROUND_TRIP, IMPAIRED_CLOCK_ROUND_TRIP, IMPAIRED_ROUND_TRIP, run_zenoh_netem, zenoh_netem_report
 
     link = LinkImpairment(delay_ms=DELAY_MS)
     config = ZenohBenchConfig(samples=20, warmup=5, idle_s=0.2, clock_exchanges=8, impaired_samples=8, impaired_warmup=2)

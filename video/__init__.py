@@ -12,14 +12,14 @@ Public API (docs/video_stream.md has the wire format and how a client places its
 * :class:`VideoStreamer` (its own thread, newest frame wins) and :class:`VideoService` (what the runtime owns).
 * :class:`RobotHeadPublisher` (:mod:`video.head`): the robot head orientation stream.
 
-This package imports ``kinematics`` (and numpy, OpenCV) only; ``video.cli`` is the one
-module that imports ``teleop_rt`` (the ``measure video`` CLI glue).
+This package imports ``kinematics`` (and numpy, OpenCV) only; its benchmark, ``teleop-rt measure video``,
+is teleop_rt's (:mod:`teleop_rt.measure.video_stage`).
 """
 
 import importlib
 from typing import Any
 
-# Names resolve lazily (PEP 562): ``import video.cli`` for the CLI parser does not pay for OpenCV,
+# Names resolve lazily (PEP 562): ``import video`` for a CLI parser does not pay for OpenCV,
 # Pinocchio and numpy until a command runs.
 _EXPORTS = {
     "angle_deg": "video.compensation",

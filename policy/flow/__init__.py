@@ -7,7 +7,7 @@
 * :mod:`policy.flow.train`: :func:`train` (AdamW, warm-up + cosine, EMA, validation, resumable checkpoints).
 * :mod:`policy.flow.inference`: :class:`ChunkPolicy` (one chunk -> BodyTargets), :class:`AsyncChunker` (real-time chunking).
 * :mod:`policy.flow.synthetic_demo`: SYNTHETIC demonstrations of the seven moods.
-* :mod:`policy.flow.cli`: ``teleop-rt train`` and ``teleop-rt measure policy``.
+* :mod:`policy.flow.cli`: ``teleop-rt train`` (its benchmark, ``teleop-rt measure policy``, is teleop_rt's).
 
 Imports torch (the ``policy`` extra); :mod:`policy.dataset` does not.
 """

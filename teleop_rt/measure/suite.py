@@ -259,8 +259,8 @@ def _run_chain(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> Stage
 def _run_video(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
     from kinematics.description import load_description
     from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
-    from video.bench import RESOLUTIONS, VideoBenchConfig, run_video_bench
-    from video.cli import build_report
+    from teleop_rt.measure.video_bench import RESOLUTIONS, VideoBenchConfig, run_video_bench
+    from teleop_rt.measure.video_stage import build_report
 
     config = VideoBenchConfig(
         duration_s=1.5 if cfg.quick else 8.0, resolutions=RESOLUTIONS[:1] if cfg.quick else RESOLUTIONS, seed=cfg.seed
@@ -295,20 +295,20 @@ def _run_video(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> Stage
 
 
 def _run_zenoh(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
-    from drivers.measure import ZenohBenchConfig
+    from teleop_rt.measure.zenoh_bench import ZenohBenchConfig
 
     config = ZenohBenchConfig(samples=200, warmup=50, idle_s=0.3, impaired_samples=30) if cfg.quick else ZenohBenchConfig()
     name = variant_name("zenoh", cfg.condition)
     samples: dict[str, Any] = {}
     if cfg.netem is not None and cfg.condition == "netem":
         # The same driver measured clean and through the netem proxy, in this stage's report.
-        from teleop_rt.measure.zenoh_netem import run_zenoh_netem, zenoh_netem_report
+        from teleop_rt.measure.zenoh_stage import run_zenoh_netem, zenoh_netem_report
 
         up, down = cfg.netem
         report = zenoh_netem_report(run_zenoh_netem(config, up, down, seed=cfg.seed), samples)
     else:
-        from drivers.cli import zenoh_report
-        from drivers.measure import run_zenoh_bench
+        from teleop_rt.measure.zenoh_bench import run_zenoh_bench
+        from teleop_rt.measure.zenoh_stage import zenoh_report
 
         report = zenoh_report(run_zenoh_bench(config), samples)
     report.stage = name
@@ -316,7 +316,7 @@ def _run_zenoh(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> Stage
 
 
 def _run_policy(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
-    from policy.flow.cli import measure_policy
+    from teleop_rt.measure.policy_stage import measure_policy
 
     report = measure_policy(repeats=5 if cfg.quick else 50, reference_repeats=2 if cfg.quick else 5)
     return StageRun("policy", report)  # the stage hands out its figures only

@@ -1,13 +1,8 @@
-"""``teleop-rt measure video``: CLI glue (the only module of ``video`` that imports ``teleop_rt``).
+"""``teleop-rt measure video``: the stage's report and its command line.
 
-``teleop_rt/cli.py`` registers it with one call::
-
-    from video.cli import register_measure_video
-    register_measure_video(stages)   # stages = measure.add_subparsers(dest="stage", ...)
-
-The engine is :mod:`video.bench`; this module starts a real
-:class:`~teleop_rt.operator.server.OperatorLinkServer` on a free loopback
-port, runs the benchmark through it and fills a
+The engine is :mod:`teleop_rt.measure.video_bench`; :func:`cmd_measure_video`
+starts a real :class:`~teleop_rt.operator.server.OperatorLinkServer` on a
+free loopback port, runs the benchmark through it and fills a
 :class:`~teleop_rt.measure.report.StageReport` (the JSON shape of DESIGN.md).
 """
 
@@ -19,10 +14,11 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from kinematics.support.cli_args import float_in, int_in, seed  # CLI glue: the shared argument types
+from kinematics.support.cli_args import float_in, int_in, seed
+from teleop_rt.measure.report import Budget, Figure, StageReport
 
 if TYPE_CHECKING:
-    from video.bench import VideoBenchResult
+    from teleop_rt.measure.video_bench import VideoBenchResult
 
 LATENCY_BUDGET_MS = 12.0  # DESIGN.md: camera capture -> encoded frame on the socket, 640x480, p99
 RESIDUAL_BUDGET_DEG = 0.5  # DESIGN.md: screen compensation residual, neck lagging 300 ms, RMS
@@ -36,7 +32,7 @@ RESIDUAL_BUDGET_DEG = 0.5  # DESIGN.md: screen compensation residual, neck laggi
 
 
 
-def register_measure_video(stages: Any) -> argparse.ArgumentParser:
+def register(stages: Any) -> argparse.ArgumentParser:
     """Add ``video`` to the ``measure`` stage sub-parsers; returns its parser."""
     p = stages.add_parser(
         "video",
@@ -55,12 +51,11 @@ def register_measure_video(stages: Any) -> argparse.ArgumentParser:
     return p
 
 
-def build_report(result: VideoBenchResult) -> Any:
+def build_report(result: VideoBenchResult) -> StageReport:
     """The StageReport of one run."""
     import numpy as np
 
-    from teleop_rt.measure.report import Budget, Figure, StageReport
-    from video.bench import summary_lines
+    from teleop_rt.measure.video_bench import summary_lines
     from video.compensation import rms
 
     report = StageReport(stage="video")
@@ -121,8 +116,8 @@ def build_report(result: VideoBenchResult) -> Any:
 def cmd_measure_video(args: argparse.Namespace) -> int:
     """Run the benchmark through a real operator link; print and (with --json) write the report."""
     from kinematics.description import load_description
+    from teleop_rt.measure.video_bench import VideoBenchConfig, run_video_bench
     from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
-    from video.bench import VideoBenchConfig, run_video_bench
 
     description = load_description(args.robot)
     config = VideoBenchConfig(
@@ -152,25 +147,3 @@ def cmd_measure_video(args: argparse.Namespace) -> int:
         report.write_json(args.json)
         print(f"wrote {args.json}")
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Standalone entry (``python -m video.cli``) until ``teleop-rt measure video`` is registered."""
-    import logging
-
-    parser = argparse.ArgumentParser(prog="python -m video.cli")
-    sub = parser.add_subparsers(dest="stage", required=True)
-    register_measure_video(sub)
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from kinematics.errors import KinematicsError
-
-    try:
-        return int(args.func(args))
-    except KinematicsError as exc:
-        print(f"video.cli: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

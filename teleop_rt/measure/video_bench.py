@@ -1,4 +1,4 @@
-"""The video benchmark's engine (``teleop-rt measure video``; :mod:`video.cli` is the CLI glue).
+"""The video benchmark's engine (``teleop-rt measure video``; :mod:`teleop_rt.measure.video_stage` is its report and CLI).
 
 One run, in real time, over a real operator link (the caller passes its
 ``send_binary`` and a URL + token a v1 client can connect to):
@@ -29,8 +29,8 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,7 +41,7 @@ from video.clock import WireClock
 from video.compensation import ComfortConfig, angle_deg, rms, rotation_difference, screen_orientation
 from video.encoder import EncoderConfig, JpegEncoder
 from video.history import JointStateHistory
-from video.packet import FrameHeader, Flags, pack_frame, parse_frame
+from video.packet import Flags, FrameHeader, pack_frame, parse_frame
 from video.reproject import reproject
 from video.sources import PushFrameSource, guess_intrinsics
 from video.streamer import OperatorHead, VideoStreamConfig, VideoStreamer

@@ -1,4 +1,6 @@
-"""`teleop-rt measure zenoh`: command -> state round trip over Zenoh on loopback, beside a raw zenoh ping-pong.
+"""The engine of ``teleop-rt measure zenoh``: command -> state round trip over Zenoh on loopback, beside a raw zenoh ping-pong.
+
+(:mod:`teleop_rt.measure.zenoh_stage` turns its result into the stage's report and holds the CLI.)
 
 Ours: the runtime's :class:`~drivers.backend.ZenohBackend` sends one tick's
 command (one ``Float64MultiArray`` per joint group, velocity feed-forward
@@ -20,11 +22,11 @@ driver's clock offset against the runtime's (NTP-style exchanges on its
 machine it must contain 0.
 
 Impaired link: with ``proxy`` (a callable ``driver port -> context manager
-yielding the port to connect to``, e.g. teleop_rt's netem proxy in
-``teleop_rt/measure/zenoh_netem.py``: this module stays free of teleop_rt),
-the same driver process is measured a second time by a second backend that
-connects through that port only; the clean and the impaired round trips
-come from the same run.
+yielding the port to connect to``, e.g. the netem proxy of
+:func:`teleop_rt.measure.zenoh_stage.netem_port_proxy`), the same driver
+process is measured a second time by a second backend that connects
+through that port only; the clean and the impaired round trips come from
+the same run.
 """
 
 from __future__ import annotations
@@ -33,9 +35,10 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -172,7 +175,7 @@ def _routed_round_trips(d: Any, config: ZenohBenchConfig, secure: bool) -> tuple
             rt_extra, rt_config = {}, str(CONFIG_DIR / "client.json5")
         (t / "driver.json5").write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}}, "transport": drv_transport}))
         router = subprocess.Popen(
-            [sys.executable, "-c", f"from drivers.measure import _router_main; _router_main({str(router_cfg)!r}, {endpoint!r}, {json.dumps(extra)!r})"],
+            [sys.executable, "-c", f"from teleop_rt.measure.zenoh_bench import _router_main; _router_main({str(router_cfg)!r}, {endpoint!r}, {json.dumps(extra)!r})"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
         )
         try:
@@ -351,7 +354,7 @@ def _raw_pingpong(n: int, config: ZenohBenchConfig, ping_size: int, pong_size: i
 
     port = free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-c", f"from drivers.measure import _echo_main; _echo_main({port}, {pong_size})"],
+        [sys.executable, "-c", f"from teleop_rt.measure.zenoh_bench import _echo_main; _echo_main({port}, {pong_size})"],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,

@@ -1,0 +1,111 @@
+"""``teleop-rt measure <stage>``: every benchmark stage registered in one place.
+
+``teleop_rt/cli.py`` calls :func:`register` once; each stage module adds its
+own sub-parser (``register(stages)``) and runs its benchmark only when the
+stage is chosen, so building the parser loads neither torch, zenoh nor OpenCV.
+The stages appear in ``teleop-rt measure --help`` in the order they are added here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from kinematics.support.cli_args import float_in, int_in, seed
+from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
+
+
+def _cmd_measure_ik(args: argparse.Namespace) -> int:
+    from kinematics.description import load_description
+    from teleop_rt.measure.ik_stage import IKBenchConfig, run_ik_stage
+
+    description = load_description(args.robot)
+    report = run_ik_stage(description, IKBenchConfig(ticks=args.ticks, seed=args.seed))
+    report.print()
+    if args.json:
+        report.write_json(args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_measure_loop(args: argparse.Namespace) -> int:
+    from teleop_rt.measure.loop_stage import LoopBenchConfig, budget_summary, default_png_path, run_loop_stage, write_histogram
+
+    config = LoopBenchConfig(duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot, backend=args.backend)
+    print(
+        f"teleop-rt measure loop: {args.duration:g} s of our loop, then {args.duration:g} s of the naive time.sleep loop "
+        f"(backend {args.backend}, render {'on' if args.render else 'off'}, realtime {'on' if args.realtime else 'off'})",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        result = run_loop_stage(config)
+    except RuntimeError as exc:  # the operator never got through, or the loop died: say so, no traceback
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 1
+    report = result.report
+    report.print()
+    if args.json:
+        report.write_json(args.json)
+        print(f"wrote {args.json}")
+    png = args.png or default_png_path(args.json)
+    write_histogram(result, png)
+    print(f"wrote {png}")
+    print(budget_summary(report))
+    return 0
+
+
+def _add_ik(stages: Any) -> None:
+    ik = stages.add_parser("ik", help="whole-body IK and smoothing cost vs. a two-arm DLS baseline")
+    ik.add_argument("--ticks", type=int_in(1, 10_000_000, "a number of ticks"), default=3000, help="length of the target stream (default 3000 = 25 s at 120 Hz)")
+    ik.add_argument("--seed", type=int, default=0, help="seed of the synthetic target stream")
+    ik.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    ik.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+    ik.set_defaults(func=_cmd_measure_ik)
+
+
+def _add_loop(stages: Any) -> None:
+    loop = stages.add_parser("loop", help="loop wake-up error, overruns, drift and tick cost in the running runtime vs. a naive sleep loop")
+    loop.add_argument(
+        "--duration",
+        type=float_in(MIN_DURATION_S, MAX_DURATION_S, "a number of seconds"),
+        default=30.0,
+        help="seconds each phase runs, ours then the naive baseline: the run takes twice this (default 30; 600: the 10-min drift check)",
+    )
+    loop.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+    loop.add_argument("--png", type=Path, default=None, help="histogram PNG (default: next to --json, else out/measure_loop.png)")
+    loop.add_argument(
+        "--render", action=argparse.BooleanOptionalAction, default=True, help="the stand-in renders its head camera at 30 fps (default on)"
+    )
+    loop.add_argument(
+        "--realtime",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="SCHED_FIFO and locked memory for the loop thread where permitted (warns where not; default on)",
+    )
+    loop.add_argument("--seed", type=seed, default=0, help="seed of the mouse's path")
+    loop.add_argument(
+        "--backend", choices=["sim", "zenoh"], default="sim",
+        help="sim: the stand-in steps and renders in this process; zenoh: in its own process (driver sim) over Zenoh (default sim)",
+    )
+    loop.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    loop.set_defaults(func=_cmd_measure_loop)
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``measure`` and all its stages to the ``teleop-rt`` subcommands; returns the ``measure`` parser."""
+    from teleop_rt.measure import chain_stage, check_stage, fuzz, policy_stage, reliability, suite, video_stage, zenoh_stage
+    from teleop_rt.webxr import measure as webxr_stage
+
+    measure = subparsers.add_parser("measure", help="benchmarks: figures beside a naive baseline measured in the same run")
+    stages = measure.add_subparsers(dest="stage", required=True)
+    _add_ik(stages)
+    _add_loop(stages)
+    for stage in (video_stage, zenoh_stage, policy_stage, suite, chain_stage, fuzz, reliability, check_stage, webxr_stage):
+        stage.register(stages)
+    return measure
+
+
+__all__ = ["register"]
