@@ -16,12 +16,12 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
 from kinematics.ik import IKConfig, WholeBodyIK, hand_pose_of
 from kinematics.robot_interface import BackendError, Expression, JointCommand, RobotBackend
 from kinematics.smoothing import JointSmoother, SmootherConfig
+from kinematics.support.samples import SampleRings
 from teleop_rt.sources import SourceUpdate, TargetSource
 from teleop_rt.supervisor import Decision, Mode, SafetySupervisor, SupervisorConfig
 from teleop_rt.telemetry import AckingBackend, LatencyTelemetry
@@ -49,25 +49,6 @@ class LoopConfig:
     gil_switch_interval_s: float | None = 0.0002
     history: int = 1 << 16  # per-stage timing samples kept (~9 min at 120 Hz)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
-
-
-class StageTimes:
-    """Ring buffers of per-stage durations [ns]."""
-
-    def __init__(self, history: int) -> None:
-        self._buf = {stage: np.zeros(history, dtype=np.int64) for stage in STAGES}
-        self._n = {stage: 0 for stage in STAGES}
-        self._history = history
-
-    def add(self, stage: str, duration_ns: int) -> None:
-        """Record one duration."""
-        n = self._n[stage]
-        self._buf[stage][n % self._history] = duration_ns
-        self._n[stage] = n + 1
-
-    def samples(self, stage: str) -> NDArray[np.int64]:
-        """The kept durations of ``stage`` [ns] (oldest first is not guaranteed)."""
-        return self._buf[stage][: min(self._n[stage], self._history)].copy()
 
 
 @dataclass
@@ -113,7 +94,7 @@ class ControlLoop:
         self.smoother = JointSmoother(description, SmootherConfig(dt=dt))
         self.supervisor = SafetySupervisor(self.config.supervisor)
         self.timer = LoopTimer(LoopTimerConfig(rate_hz=self.config.rate_hz, spin_ns=self.config.spin_ns), self.clock)
-        self.times = StageTimes(self.config.history)
+        self.times = SampleRings(self.config.history)  # per-stage durations [ns]
         self.counters = LoopCounters()
         self.telemetry = LatencyTelemetry()
         # backends whose states acknowledge commands (Zenoh drivers) give the command -> state hop

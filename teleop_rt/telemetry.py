@@ -33,8 +33,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from kinematics.support.samples import SampleRing
 from video.clock import WireClock
-from video.streamer import SampleRing
 
 HOPS = ("link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state")
 DEFAULT_WINDOW = 1024  # per hop: about 8.5 s of ticks at 120 Hz

@@ -11,62 +11,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kinematics.support.samples import percentile, summarise
 from teleop_rt.measure.loop_stage import schedule_errors
-from teleop_rt.measure.report import Budget, Figure, StageReport
-from teleop_rt.measure.suite import (
-    DESIGN_BUDGETS,
-    StageRun,
-    SuiteConfig,
-    budget_rows,
-    comparison_rows,
-    percentile,
-    plan,
-    render_report,
-    summarize,
-    summary_text,
-    variant_name,
-    write_outputs,
-)
 from teleop_rt.measure.netem import LinkImpairment
+from teleop_rt.measure.report import Budget, Figure, StageReport
+from teleop_rt.measure.suite_plan import StageRun, SuiteConfig, plan, variant_name
+from teleop_rt.measure.suite_report import DESIGN_BUDGETS, budget_rows, comparison_rows, render_report, summary_text, write_outputs
 
 MACHINE = {"cpu_model": "test cpu", "cpus": 2, "platform": "test", "python": "3.11"}
-
-
-# -- statistics on known arrays ----------------------------------------------------------------
-
-
-def test_percentiles_of_a_known_ramp() -> None:
-    ramp = np.arange(1, 1001, dtype=float)  # 1..1000: percentile q (linear) = 1 + q/100 * 999
-    s = summarize(ramp)
-    assert s["median"] == pytest.approx(500.5)
-    assert s["p90"] == pytest.approx(1 + 0.9 * 999)
-    assert s["p99"] == pytest.approx(1 + 0.99 * 999)
-    assert s["p99.9"] == pytest.approx(1 + 0.999 * 999)
-    assert s["max"] == 1000.0 and s["n"] == 1000
-    assert percentile([5.0], 99.9) == 5.0
-    with pytest.raises(ValueError):
-        summarize([])
-    with pytest.raises(ValueError):
-        percentile([1.0], 101)
-
-
-def test_percentiles_agree_with_figure() -> None:
-    rng = np.random.default_rng(0)
-    x = rng.exponential(100.0, 5000)
-    f = Figure.of(x, "us")
-    s = summarize(x)
-    assert (s["median"], s["p99"], s["max"]) == pytest.approx((f.median, f.p99, f.max))
-
-
-def test_tail_of_a_trace_with_known_outliers() -> None:
-    # 10000 samples of 1.0 with exactly 5 of 100.0: p99 is 1, p99.9 lies among the outliers' interpolation, max is 100.
-    x = np.ones(10000)
-    x[[10, 2000, 4000, 6000, 8000]] = 100.0
-    s = summarize(x)
-    assert s["median"] == 1.0 and s["p90"] == 1.0 and s["p99"] == 1.0
-    assert s["max"] == 100.0
-    assert 1.0 < s["p99.9"] <= 100.0 or s["p99.9"] == pytest.approx(1.0)  # 5 of 10000 is 0.05 % < 0.1 %
-    assert s["p99.9"] == pytest.approx(float(np.percentile(x, 99.9)))
 
 
 def test_stamps_on_a_synthetic_clock_give_back_the_known_delays() -> None:
@@ -77,8 +29,8 @@ def test_stamps_on_a_synthetic_clock_give_back_the_known_delays() -> None:
     err = schedule_errors(starts, period)
     assert np.array_equal(err.grid_error_ns, late_ns)
     assert np.array_equal(err.period_error_ns, np.abs(np.diff(late_ns)))
-    s = summarize(err.grid_error_ns / 1e3)
-    assert s["max"] == 250.0 and s["median"] == 0.0
+    s = summarise(err.grid_error_ns / 1e3)
+    assert s.max == 250.0 and s.median == 0.0
 
 
 # -- the report writer on synthetic StageReports --------------------------------------------------

@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from kinematics.robot_interface import CameraFrame
 from kinematics.rotations import normalize_quaternion
+from kinematics.support.samples import SampleRing
 from video.clock import WireClock
 from video.compensation import ComfortConfig, Correction, ScreenCompensator
 from video.encoder import EncoderConfig, JpegEncoder, validate_frame
@@ -160,27 +161,6 @@ class StepResult:
     correction: Correction | None = None
     packet_size: int = 0
     error: str | None = None
-
-
-class SampleRing:
-    """The newest ``size`` integer samples (oldest first is not guaranteed), and how many were ever added."""
-
-    __slots__ = ("_buf", "_n")
-
-    def __init__(self, size: int) -> None:
-        self._buf = np.zeros(size, dtype=np.int64)
-        self._n = 0
-
-    def add(self, value: int) -> None:
-        self._buf[self._n % self._buf.size] = value
-        self._n += 1
-
-    def values(self) -> NDArray[np.int64]:
-        return self._buf[: min(self._n, self._buf.size)].copy()
-
-    @property
-    def count(self) -> int:
-        return self._n
 
 
 def max_camera_rate(history: JointStateHistory) -> float:

@@ -320,8 +320,9 @@ def add_floor(report: StageReport, floor: MachineFloor) -> None:
 
 
 def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBackend | None) -> LoopBenchResult:
+    from kinematics.support.samples import SampleRings
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
-    from teleop_rt.loop import STAGES, LoopConfig, StageTimes
+    from teleop_rt.loop import STAGES, LoopConfig
     from teleop_rt.operator.server import OperatorLinkConfig
     from teleop_rt.runtime import Runtime, RuntimeConfig
     from teleop_rt.supervisor import Mode
@@ -401,7 +402,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
                 )
                 scheduling.append(_scheduling_of_this_thread())
                 phase_name[0] = "naive"
-                loop.times = StageTimes(history)  # the naive phase's stage times, apart from ours
+                loop.times = SampleRings(history)  # the naive phase's stage times, apart from ours
                 recorder.begin()
                 _reset_peak_speed(runtime.backend)
                 period_s = period_ns / 1e9

@@ -16,11 +16,14 @@ import json
 import os
 import platform
 import sys
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable, TextIO
+from typing import TextIO
 
 import numpy as np
+
+from kinematics.support.samples import summarise
 
 
 @dataclass(frozen=True)
@@ -35,15 +38,13 @@ class Figure:
 
     @classmethod
     def of(cls, samples: Iterable[float], unit: str) -> Figure:
-        """Summarise samples (already in ``unit``).
+        """Summarise samples (already in ``unit``) with the project's one summary, :func:`kinematics.support.samples.summarise`.
 
         Raises:
             ValueError: no samples.
         """
-        arr = np.asarray(list(samples), dtype=np.float64)
-        if arr.size == 0:
-            raise ValueError("no samples to summarise")
-        return cls(unit=unit, median=float(np.median(arr)), p99=float(np.percentile(arr, 99)), max=float(arr.max()), n=int(arr.size))
+        s = summarise(samples)
+        return cls(unit=unit, median=s.median, p99=s.p99, max=s.max, n=s.n)
 
     def stat(self, name: str) -> float:
         """One statistic by name (median, p99, max)."""

@@ -46,135 +46,22 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import importlib.util
-import json
-import math
 import os
 import secrets
 import sys
 import time
 import traceback
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
 from teleop_rt.measure.conditions import BusyLoad, PolicyLoad
-from teleop_rt.measure.report import Figure, StageReport, machine_info
-
-STAGES = ("ik", "loop", "video", "zenoh", "policy", "chain")
-CONDITIONS = ("busy", "netem", "policy", "separate")
-#: condition -> the stages it adds a variant of (``<stage>_<condition>``)
-CONDITION_STAGES: dict[str, tuple[str, ...]] = {
-    "busy": ("ik", "loop", "chain"),
-    "netem": ("loop", "zenoh", "chain"),
-    "policy": ("loop",),
-    "separate": ("loop", "chain"),
-}
-STAT_COLUMNS = ("median", "p90", "p99", "p99.9", "max")
-
-# The DESIGN.md budget table, row by row, and the stage + budget key that checks it.
-DESIGN_BUDGETS: tuple[tuple[str, str, str], ...] = (
-    ("whole-body IK solve (20 DoF, self-collision on): p99 < 0.3 ms", "ik", "ik_self_collision.p99"),
-    ("one tick's compute (retarget + IK + smoothing + backend I/O): p99 < 1 ms", "loop", "tick_compute.p99"),
-    ("loop wake-up error: p99 < 0.25 ms", "loop", "wake_error.p99"),
-    ("loop: no drift", "loop", "drift.max"),
-    ("loop: < 0.1 % overruns", "loop", "overrun_percent.max"),
-    ("operator sample arrival -> command on the wire: p99 < one tick + 1 ms", "loop", "arrival_to_command.p99"),
-    ("camera capture -> encoded frame on the socket, 640x480: p99 < 12 ms", "video", "capture_to_socket_640x480.p99"),
-    ("screen compensation residual, neck lagging 300 ms: < 0.5 deg RMS", "video", "screen_residual.rms"),
-    ("policy: one action chunk (Tp=32, 10 Euler steps) on CPU: < 10 ms", "policy", "chunk_tp32_steps10.p99"),
-    ("Zenoh command -> state round trip on loopback: p99 < 1 ms", "zenoh", "command->state round trip (tick: 5 groups -> JointState ack).p99"),
-)
-
-
-# -- statistics ---------------------------------------------------------------------------------
-
-
-def percentile(samples: Iterable[float] | np.ndarray, q: float) -> float:
-    """The ``q``-th percentile with linear interpolation (as :class:`Figure`'s p99).
-
-    Raises:
-        ValueError: no samples, or ``q`` outside [0, 100].
-    """
-    arr = np.asarray(list(samples) if not isinstance(samples, np.ndarray) else samples, dtype=np.float64)
-    if arr.size == 0:
-        raise ValueError("no samples")
-    if not 0.0 <= q <= 100.0:
-        raise ValueError(f"percentile must be in [0, 100], got {q}")
-    return float(np.percentile(arr, q))
-
-
-def summarize(samples: Iterable[float] | np.ndarray) -> dict[str, float]:
-    """median, p90, p99, p99.9, max and n of raw samples."""
-    arr = np.asarray(list(samples) if not isinstance(samples, np.ndarray) else samples, dtype=np.float64)
-    if arr.size == 0:
-        raise ValueError("no samples")
-    return {
-        "median": float(np.median(arr)),
-        "p90": percentile(arr, 90),
-        "p99": percentile(arr, 99),
-        "p99.9": percentile(arr, 99.9),
-        "max": float(arr.max()),
-        "n": float(arr.size),
-    }
-
-
-def _stats_of(figure: Figure, samples: np.ndarray | None) -> dict[str, float | None]:
-    if samples is not None and samples.size == figure.n and samples.size > 0:
-        return dict(summarize(samples))
-    return {"median": figure.median, "p90": None, "p99": figure.p99, "p99.9": None, "max": figure.max, "n": float(figure.n)}
-
-
-# -- one stage's outcome ------------------------------------------------------------------------
-
-
-@dataclass
-class StageRun:
-    """What one stage gave: its report, the raw samples by figure name, its plots, or why it did not run."""
-
-    name: str
-    report: StageReport | None = None
-    samples: dict[str, np.ndarray] = field(default_factory=dict)
-    pngs: list[str] = field(default_factory=list)  # file names inside the output folder
-    skipped: str | None = None  # the reason, for a stage that did not run
-    failed: str | None = None  # the error, for a stage that broke
-    seconds: float = 0.0
-
-
-@dataclass(frozen=True)
-class SuiteConfig:
-    """What ``measure all`` runs."""
-
-    out_dir: Path
-    stages: tuple[str, ...] = STAGES
-    quick: bool = False
-    seed: int = 0
-    busy: int = 2  # busy-spinning processes of the "busy" condition (CPU contention)
-    netem: tuple[Any, Any] | None = None  # (upstream, downstream) LinkImpairment of the "netem" condition
-    realtime: bool = True
-    conditions: tuple[str, ...] = CONDITIONS  # variants to add beside the idle stages
-    condition: str | None = None  # the variant a runner is running now (set by run_suite)
-
-    def __post_init__(self) -> None:
-        bad = [c for c in self.conditions if c not in CONDITIONS]
-        if bad:
-            raise ValueError(f"unknown condition(s) {', '.join(bad)}; available: {', '.join(CONDITIONS)}")
-        if "netem" in self.conditions and self.netem is None:
-            raise ValueError("the netem condition needs impairments (netem=(upstream, downstream))")
-
-
-def _baseline_of(report: StageReport, figure: str) -> tuple[str, float] | None:
-    """The baseline a ratio pairs with ``figure`` and the ratio (the first one recorded)."""
-    for key, ratio in report.ratios.items():
-        num, _, den = key.partition("/")
-        if num == figure and den in report.baselines:
-            return den, ratio
-    return None
-
+from teleop_rt.measure.suite_plan import CONDITIONS, STAGES, StageRun, SuiteConfig, describe_conditions, plan, variant_name
+from teleop_rt.measure.suite_report import summary_text, write_outputs
 
 # -- the stages ---------------------------------------------------------------------------------
 
@@ -192,11 +79,6 @@ def _run_ik(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun
     return StageRun("ik", report, {k: _arr(v) for k, v in raw.items()})
 
 
-def variant_name(stage: str, condition: str | None) -> str:
-    """The report's name of ``stage`` under ``condition`` (``loop_busy``; the idle run keeps the stage's name)."""
-    return stage if condition is None else f"{stage}_{condition}"
-
-
 def _loop_run(name: str, cfg: SuiteConfig, out: Path, netem: tuple[Any, Any] | None) -> StageRun:
     from teleop_rt.measure.loop_stage import LoopBenchConfig, run_loop_stage, write_histogram
 
@@ -206,7 +88,10 @@ def _loop_run(name: str, cfg: SuiteConfig, out: Path, netem: tuple[Any, Any] | N
     report = result.report
     report.stage = name
     ours, naive = result.ours, result.naive
-    us = lambda a: _arr(a) / 1e3
+
+    def us(ns: Any) -> np.ndarray:
+        return _arr(ns) / 1e3
+
     samples = {
         "wake_error": us(ours.wake_errors_ns),
         "period_error": us(ours.schedule.period_error_ns),
@@ -258,9 +143,9 @@ def _run_chain(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> Stage
 
 def _run_video(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
     from kinematics.description import load_description
-    from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
     from teleop_rt.measure.video_bench import RESOLUTIONS, VideoBenchConfig, run_video_bench
     from teleop_rt.measure.video_stage import build_report
+    from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
 
     config = VideoBenchConfig(
         duration_s=1.5 if cfg.quick else 8.0, resolutions=RESOLUTIONS[:1] if cfg.quick else RESOLUTIONS, seed=cfg.seed
@@ -377,197 +262,7 @@ class ProgressBar:
             self.out.flush()
 
 
-# -- writing ------------------------------------------------------------------------------------
-
-
-def _fmt(v: float | None) -> str:
-    if v is None:
-        return "-"
-    if not math.isfinite(v):
-        return str(v)
-    return f"{v:.4g}"
-
-
-def write_samples(run: StageRun, out: Path) -> list[str]:
-    """``<stage>_samples.json`` (series -> unit, values) and ``<stage>_samples.csv`` (series, index, value, unit)."""
-    if not run.samples or run.report is None:
-        return []
-    units = {k: f.unit for k, f in {**run.report.figures, **run.report.baselines}.items()}
-    data = {k: {"unit": units.get(k, ""), "values": [float(x) for x in v]} for k, v in run.samples.items()}
-    (out / f"{run.name}_samples.json").write_text(json.dumps(data) + "\n")
-    with (out / f"{run.name}_samples.csv").open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["series", "index", "value", "unit"])
-        for k, v in run.samples.items():
-            for i, x in enumerate(v):
-                w.writerow([k, i, repr(float(x)), units.get(k, "")])
-    return [f"{run.name}_samples.json", f"{run.name}_samples.csv"]
-
-
-def _plotted(run: StageRun, limit: int = 8) -> list[tuple[str, str | None]]:
-    """(figure, its baseline or None) pairs with raw samples, pairs with a baseline first."""
-    assert run.report is not None
-    with_samples = [k for k in run.report.figures if k in run.samples and run.samples[k].size > 1]
-    paired = [(k, b[0]) for k in with_samples if (b := _baseline_of(run.report, k)) and b[0] in run.samples]
-    alone = [(k, None) for k in with_samples if k not in {p for p, _ in paired}]
-    seen = {b for _, b in paired}
-    alone += [(k, None) for k in run.report.baselines if k in run.samples and k not in seen and run.samples[k].size > 1]
-    return (paired + alone)[:limit]
-
-
-def write_plots(run: StageRun, out: Path) -> list[str]:
-    """``<stage>_hist.png`` (each figure beside its baseline) and ``<stage>_series.png`` (samples in time order)."""
-    if run.report is None or not run.samples:
-        return []
-    pairs = _plotted(run)
-    if not pairs:
-        return []
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    written = []
-    cols = min(4, len(pairs))
-    rows = math.ceil(len(pairs) / cols)
-    for kind in ("hist", "series"):
-        fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows), squeeze=False)
-        for ax in axes.flat[len(pairs) :]:
-            ax.axis("off")
-        for ax, (name, base) in zip(axes.flat, pairs):
-            unit = run.report.figures[name].unit if name in run.report.figures else run.report.baselines[name].unit
-            series = [(name, run.samples[name], "tab:blue")] + ([(base, run.samples[base], "tab:orange")] if base else [])
-            if kind == "hist":
-                lo = min(float(np.min(s)) for _, s, _ in series)
-                hi = max(float(np.max(s)) for _, s, _ in series)
-                bins = np.linspace(lo, hi if hi > lo else lo + 1, 60)
-                for label, s, color in series:
-                    ax.hist(s, bins=bins, histtype="step", linewidth=1.4, color=color, label=f"{label[:40]} (p99 {np.percentile(s, 99):.3g})")
-                ax.set_yscale("log")
-                ax.set_xlabel(unit)
-                ax.set_ylabel("samples")
-            else:
-                for label, s, color in series:
-                    ax.plot(np.arange(s.size), s, linewidth=0.8, color=color, label=label[:40])
-                ax.set_xlabel("sample (time order)")
-                ax.set_ylabel(unit)
-            ax.set_title(name[:48], fontsize=9)
-            ax.legend(fontsize=7)
-        fig.suptitle(f"teleop-rt measure {run.name}: {'histograms' if kind == 'hist' else 'samples over time'} (ours blue, baseline orange)")
-        fig.tight_layout()
-        name = f"{run.name}_{kind}.png"
-        fig.savefig(out / name, dpi=90)
-        plt.close(fig)
-        written.append(name)
-    return written
-
-
-def budget_rows(runs: Sequence[StageRun]) -> list[tuple[str, str, str]]:
-    """(DESIGN.md budget, verdict, measured) for every budget row, in DESIGN.md's order, then any other budget a stage checked."""
-    by_stage = {r.name: r for r in runs}
-    rows = []
-    covered: set[tuple[str, str]] = set()
-    for text, stage, key in DESIGN_BUDGETS:
-        run = by_stage.get(stage)
-        if run is None:
-            rows.append((text, "not measured", f"stage {stage} not selected"))
-        elif run.report is None:
-            rows.append((text, "not measured", run.skipped or f"failed: {run.failed}"))
-        elif key not in run.report.budgets:
-            rows.append((text, "not measured", f"{stage} did not check {key}"))
-        else:
-            b = run.report.budgets[key]
-            rows.append((text, "holds" if b.holds else "MISSED", f"{b.value:.4g} (limit {b.limit:g})"))
-            covered.add((stage, key))
-    for run in runs:
-        if run.report is None:
-            continue
-        for key, b in run.report.budgets.items():
-            if (run.name, key) not in covered:
-                rows.append((f"{run.name}: {key} < {b.limit:g}", "holds" if b.holds else "MISSED", f"{b.value:.4g}"))
-    return rows
-
-
-def summary_text(runs: Sequence[StageRun], conditions: str = "") -> str:
-    """``summary.txt``: one line per budget, then the stages that did not run."""
-    rows = budget_rows(runs)
-    held = sum(v == "holds" for _, v, _ in rows)
-    missed = sum(v == "MISSED" for _, v, _ in rows)
-    lines = [f"teleop-rt measure all: {held} budgets hold, {missed} missed, {len(rows) - held - missed} not measured" + (f" ({conditions})" if conditions else "")]
-    lines += [f"  {verdict:>12}  {text}: {value}" for text, verdict, value in rows]
-    for run in runs:
-        if run.skipped or run.failed:
-            lines.append(f"  stage {run.name}: {run.skipped or 'FAILED: ' + str(run.failed)}")
-    return "\n".join(lines) + "\n"
-
-
-def render_report(runs: Sequence[StageRun], conditions: str = "", machine: Mapping[str, object] | None = None) -> str:
-    """``report.md``: summary of budgets, then a section per stage."""
-    m = dict(machine if machine is not None else machine_info())
-    md = ["# teleop-rt measure all", ""]
-    md.append(f"Machine: {m.get('cpu_model')}, {m.get('cpus')} CPUs, {m.get('platform')}, Python {m.get('python')}.")
-    md.append(f"Conditions: {conditions or 'idle machine'}.")
-    md += ["", "## Budgets (DESIGN.md)", "", "| budget | verdict | measured |", "|---|---|---|"]
-    md += [f"| {t} | {v} | {x} |" for t, v, x in budget_rows(runs)]
-    md += _comparison_markdown(runs)
-    for run in runs:
-        md += ["", f"## Stage `{run.name}`", ""]
-        if run.report is None:
-            md.append(f"Not run: {run.skipped or 'FAILED: ' + str(run.failed)}")
-            continue
-        r = run.report
-        md.append(f"{run.seconds:.1f} s. Statistics from the raw samples where the stage hands them out; `-`: the stage gives only median, p99 and max.")
-        md += ["", "### Figures", ""]
-        head = "| figure | unit | " + " | ".join(STAT_COLUMNS) + " | n | baseline | baseline median | baseline p99 | ratio |"
-        md += [head, "|" + "---|" * (len(STAT_COLUMNS) + 7)]
-        for name, fig in r.figures.items():
-            st = _stats_of(fig, run.samples.get(name))
-            pair = _baseline_of(r, name)
-            if pair:
-                base, ratio = pair
-                bf = r.baselines[base]
-                tail = f"{base} | {_fmt(bf.median)} | {_fmt(bf.p99)} | {ratio:.3g}"
-            else:
-                tail = "- | - | - | -"
-            md.append(f"| {name} | {fig.unit} | " + " | ".join(_fmt(st[c]) for c in STAT_COLUMNS) + f" | {int(fig.n)} | {tail} |")
-        md += ["", "### Baselines (naive, same run)", ""]
-        md += ["| baseline | unit | " + " | ".join(STAT_COLUMNS) + " | n |", "|" + "---|" * (len(STAT_COLUMNS) + 3)]
-        for name, fig in r.baselines.items():
-            st = _stats_of(fig, run.samples.get(name))
-            md.append(f"| {name} | {fig.unit} | " + " | ".join(_fmt(st[c]) for c in STAT_COLUMNS) + f" | {int(fig.n)} |")
-        md += ["", "### Ratios", "", "| figure / baseline | ratio |", "|---|---|"]
-        md += [f"| {k} | {v:.3g} |" for k, v in r.ratios.items()] or ["| (none) | |"]
-        md += ["", "### Budgets", "", "| budget | limit | measured | verdict |", "|---|---|---|---|"]
-        md += [f"| {k} | {b.limit:g} | {b.value:.4g} | {'holds' if b.holds else 'MISSED'} |" for k, b in r.budgets.items()] or ["| (none for this stage) | | | |"]
-        md += ["", "### Notes", ""]
-        md += [f"- {n}" for n in r.notes] or ["- (none)"]
-        if run.pngs:
-            md += ["", "### Plots", ""]
-            md += [f"![{p}]({p})" for p in run.pngs]
-        files = [f"{run.name}.json"] + ([f"{run.name}_samples.json", f"{run.name}_samples.csv"] if run.samples else [])
-        md += ["", "Raw data: " + ", ".join(f"[{f}]({f})" for f in files)]
-    return "\n".join(md) + "\n"
-
-
-def write_outputs(runs: Sequence[StageRun], out: Path, conditions: str = "") -> None:
-    """Every file of the report (the runs' JSON, samples and plots, report.md, summary.txt)."""
-    out.mkdir(parents=True, exist_ok=True)
-    for run in runs:
-        if run.report is None:
-            continue
-        run.report.write_json(out / f"{run.name}.json")
-        write_samples(run, out)
-        run.pngs += [p for p in write_plots(run, out) if p not in run.pngs]
-    (out / "report.md").write_text(render_report(runs, conditions))
-    (out / "summary.txt").write_text(summary_text(runs, conditions))
-
-
-def plan(cfg: SuiteConfig) -> list[tuple[str, str | None]]:
-    """(stage, condition) in run order: the selected stages idle, then each condition's variants of them."""
-    runs: list[tuple[str, str | None]] = [(stage, None) for stage in cfg.stages]
-    for condition in cfg.conditions:
-        runs += [(stage, condition) for stage in CONDITION_STAGES[condition] if stage in cfg.stages]
-    return runs
+# -- running ------------------------------------------------------------------------------------
 
 
 @contextlib.contextmanager
@@ -596,7 +291,7 @@ def run_suite(cfg: SuiteConfig, progress: TextIO | None = sys.stderr) -> list[St
     todo = plan(cfg)
     bar = ProgressBar(len(todo), progress)
     runs: list[StageRun] = []
-    conditions = _conditions(cfg)
+    conditions = describe_conditions(cfg)
     try:
         for i, (stage, condition) in enumerate(todo):
             name = variant_name(stage, condition)
@@ -625,55 +320,6 @@ def run_suite(cfg: SuiteConfig, progress: TextIO | None = sys.stderr) -> list[St
         bar.done()
     write_outputs(runs, out, conditions)
     return runs
-
-
-def _conditions(cfg: SuiteConfig) -> str:
-    parts = ["quick (short runs)" if cfg.quick else "full length", "stages without a suffix: idle machine"]
-    if "busy" in cfg.conditions:
-        parts.append(f"_busy: CPU contention, {cfg.busy} busy processes on {os.cpu_count()} CPUs")
-    if "netem" in cfg.conditions and cfg.netem is not None:
-        parts.append(f"_netem: links through netem ({cfg.netem[0].describe()} upstream, {cfg.netem[1].describe()} downstream)")
-    if "policy" in cfg.conditions:
-        parts.append("_policy: the policy inferring at 10 Hz in the loop's process")
-    if "separate" in cfg.conditions:
-        parts.append("_separate: the stand-in in its own process (Zenoh), rendering there")
-    return "; ".join(parts)
-
-
-# -- conditions compared ------------------------------------------------------------------------
-
-
-def comparison_rows(runs: Sequence[StageRun]) -> dict[str, tuple[list[str], list[list[str]]]]:
-    """Per stage that ran under conditions: (column names, rows of ``figure, median / p99 per variant``)."""
-    by_name = {r.name: r for r in runs if r.report is not None}
-    tables: dict[str, tuple[list[str], list[list[str]]]] = {}
-    for stage in STAGES:
-        base = by_name.get(stage)
-        variants = [by_name[variant_name(stage, c)] for c in CONDITIONS if variant_name(stage, c) in by_name]
-        if base is None or not variants:
-            continue
-        columns = [stage] + [v.name for v in variants]
-        rows = []
-        assert base.report is not None
-        for figure, fig in base.report.figures.items():
-            cells = [figure, fig.unit]
-            for run in [base, *variants]:
-                f = run.report.figures.get(figure) if run.report is not None else None
-                cells.append("-" if f is None else f"{_fmt(f.median)} / {_fmt(f.p99)}")
-            rows.append(cells)
-        tables[stage] = (columns, rows)
-    return tables
-
-
-def _comparison_markdown(runs: Sequence[StageRun]) -> list[str]:
-    tables = comparison_rows(runs)
-    if not tables:
-        return []
-    md = ["", "## Conditions compared", "", "Median / p99 of each figure, idle (the stage's own name) beside each condition, same invocation."]
-    for stage, (columns, rows) in tables.items():
-        md += ["", f"### `{stage}`", "", "| figure | unit | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 2)]
-        md += ["| " + " | ".join(r) + " |" for r in rows]
-    return md
 
 
 # -- CLI ----------------------------------------------------------------------------------------
@@ -721,7 +367,7 @@ def _cmd_measure_all(args: argparse.Namespace) -> int:
         out_dir=args.out, stages=args.stages, quick=args.quick, seed=args.seed, busy=args.busy, netem=netem, realtime=args.realtime, conditions=args.conditions
     )
     runs = run_suite(cfg)
-    text = summary_text(runs, _conditions(cfg))
+    text = summary_text(runs, describe_conditions(cfg))
     print(text, end="")
     print(f"wrote {args.out / 'report.md'}, {args.out / 'summary.txt'} and the stages' JSON, samples and PNGs")
     return 0
@@ -751,20 +397,4 @@ def register(measure_stages: Any) -> argparse.ArgumentParser:
     return p
 
 
-__all__ = [
-    "CONDITIONS",
-    "DESIGN_BUDGETS",
-    "STAGES",
-    "StageRun",
-    "SuiteConfig",
-    "budget_rows",
-    "missing_extra",
-    "percentile",
-    "plan",
-    "register",
-    "render_report",
-    "run_suite",
-    "summarize",
-    "summary_text",
-    "write_outputs",
-]
+__all__ = ["missing_extra", "register", "run_suite"]

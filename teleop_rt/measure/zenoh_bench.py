@@ -179,8 +179,7 @@ def _routed_round_trips(d: Any, config: ZenohBenchConfig, secure: bool) -> tuple
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
         )
         try:
-            assert router.stdout is not None
-            if "ready" not in router.stdout.readline():
+            if router.stdout is None or "ready" not in router.stdout.readline():
                 raise RuntimeError("the router did not start")
             with DriverProcess(["sim", "--zenoh-config", str(t / "driver.json5"), "--cameras", "none"]):
                 b = ZenohBackend(d, ZenohBackendConfig(config_path=rt_config, connect=(endpoint,), session_extra=rt_extra, velocity_feedforward=True))
@@ -360,8 +359,7 @@ def _raw_pingpong(n: int, config: ZenohBenchConfig, ping_size: int, pong_size: i
         text=True,
     )
     try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
+        line = proc.stdout.readline() if proc.stdout is not None else ""
         if "ready" not in line:
             raise RuntimeError(f"echo peer did not start: {line!r}")
         conf = zenoh.Config()

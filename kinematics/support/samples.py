@@ -1,0 +1,139 @@
+"""Sample statistics and a ring of the newest samples: one percentile, one summary, one ring for the whole project.
+
+* :func:`percentile` and :func:`summarise`: the statistics every benchmark figure, every
+  telemetry hop and every report uses (linear interpolation, numpy's default), so a p99 in a
+  report, a status message and a plot is the same number computed the same way.
+* :class:`SampleRing`: the newest ``size`` integer samples (durations in ns) with a count of
+  all ever added; :class:`SampleRings` keeps one per name (the loop's per-stage times).
+
+Pure: no I/O, no threads. The rings are not locked: one writer, and a reader that takes a
+copy (:meth:`SampleRing.values`) may see a sample being replaced, which statistics tolerate.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+#: The statistics of a :class:`Summary` by name, in report column order.
+STATISTICS = ("median", "p90", "p99", "p99.9", "max")
+
+
+def _as_array(samples: Iterable[float] | NDArray[Any]) -> NDArray[np.float64]:
+    values = samples if isinstance(samples, np.ndarray) else list(samples)
+    arr = np.asarray(values, dtype=np.float64).ravel()
+    if arr.size == 0:
+        raise ValueError("no samples to summarise")
+    return arr
+
+
+def percentile(samples: Iterable[float] | NDArray[Any], q: float) -> float:
+    """The ``q``-th percentile of ``samples`` with linear interpolation.
+
+    Raises:
+        ValueError: no samples, or ``q`` outside [0, 100] (or not a number).
+    """
+    if not 0.0 <= q <= 100.0:  # also refuses NaN
+        raise ValueError(f"percentile must be in [0, 100], got {q}")
+    return float(np.percentile(_as_array(samples), q))
+
+
+@dataclass(frozen=True)
+class Summary:
+    """median, p90, p99, p99.9, max and count of some samples (in their unit)."""
+
+    median: float
+    p90: float
+    p99: float
+    p999: float
+    max: float
+    n: int
+
+    def stat(self, name: str) -> float:
+        """One statistic by its report name (``median``, ``p90``, ``p99``, ``p99.9``, ``max``)."""
+        if name not in STATISTICS:
+            raise ValueError(f"unknown statistic {name!r}; known: {', '.join(STATISTICS)}")
+        return float(getattr(self, "p999" if name == "p99.9" else name))
+
+    def as_dict(self) -> dict[str, float]:
+        """``{"median", "p90", "p99", "p99.9", "max", "n"}`` (n as a float, like the rest)."""
+        return {**{name: self.stat(name) for name in STATISTICS}, "n": float(self.n)}
+
+
+def summarise(samples: Iterable[float] | NDArray[Any]) -> Summary:
+    """The :class:`Summary` of ``samples`` (one sort for all percentiles).
+
+    Raises:
+        ValueError: no samples.
+    """
+    arr = _as_array(samples)
+    p90, p99, p999 = (float(v) for v in np.percentile(arr, [90.0, 99.0, 99.9]))
+    return Summary(median=float(np.median(arr)), p90=p90, p99=p99, p999=p999, max=float(arr.max()), n=int(arr.size))
+
+
+class SampleRing:
+    """The newest ``size`` integer samples (oldest first is not guaranteed), and how many were ever added."""
+
+    __slots__ = ("_buf", "_n")
+
+    def __init__(self, size: int) -> None:
+        """Raises: ValueError: ``size`` < 1."""
+        if size < 1:
+            raise ValueError(f"a sample ring holds at least 1 sample, got size {size}")
+        self._buf = np.zeros(size, dtype=np.int64)
+        self._n = 0
+
+    def add(self, value: int) -> None:
+        """Keep ``value``, replacing the oldest once the ring is full."""
+        self._buf[self._n % self._buf.size] = value
+        self._n += 1
+
+    def values(self) -> NDArray[np.int64]:
+        """A copy of the kept samples."""
+        return self._buf[: min(self._n, self._buf.size)].copy()
+
+    @property
+    def count(self) -> int:
+        """Samples ever added (kept or replaced)."""
+        return self._n
+
+    @property
+    def size(self) -> int:
+        """How many samples the ring keeps."""
+        return int(self._buf.size)
+
+
+class SampleRings:
+    """One :class:`SampleRing` of ``size`` per name (e.g. per loop stage), made on its first sample."""
+
+    __slots__ = ("_rings", "_size")
+
+    def __init__(self, size: int) -> None:
+        """Raises: ValueError: ``size`` < 1."""
+        if size < 1:
+            raise ValueError(f"a sample ring holds at least 1 sample, got size {size}")
+        self._size = size
+        self._rings: dict[str, SampleRing] = {}
+
+    def add(self, name: str, value: int) -> None:
+        """Keep one sample of ``name``."""
+        ring = self._rings.get(name)
+        if ring is None:
+            ring = self._rings[name] = SampleRing(self._size)
+        ring.add(value)
+
+    def samples(self, name: str) -> NDArray[np.int64]:
+        """A copy of the kept samples of ``name`` (empty for a name never added)."""
+        ring = self._rings.get(name)
+        return ring.values() if ring is not None else np.zeros(0, dtype=np.int64)
+
+    def names(self) -> tuple[str, ...]:
+        """The names with at least one sample, in the order of their first."""
+        return tuple(self._rings)
+
+
+__all__ = ["STATISTICS", "SampleRing", "SampleRings", "Summary", "percentile", "summarise"]
