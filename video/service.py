@@ -24,10 +24,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-import numpy as np
-
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointState
+from kinematics.support.samples import summarise
 from video.clock import WireClock
 from video.errors import VideoConfigError
 from video.head import RobotHeadPublisher
@@ -233,11 +232,8 @@ class VideoService:
         video: dict[str, Any] = {"sent": s.sent, "dropped": s.dropped, "errors": sum(s.errors.values()), "source_alive": s.source.alive}
         latencies_ms = self.streamer.latencies_ns() / 1e6  # the streamer's window of sent frames
         if latencies_ms.size:
-            video["capture_to_send_ms"] = {
-                "median_ms": round(float(np.median(latencies_ms)), 3),
-                "p99_ms": round(float(np.percentile(latencies_ms, 99)), 3),
-                "n": int(latencies_ms.size),
-            }
+            s = summarise(latencies_ms)
+            video["capture_to_send_ms"] = {"median_ms": round(s.median, 3), "p99_ms": round(s.p99, 3), "n": s.n}
         return {**self.head.status_fields(), "video": video}
 
     def stats(self) -> VideoStats:

@@ -17,6 +17,8 @@ from typing import Any, Self
 
 import numpy as np
 
+from kinematics.support.samples import summarise
+
 log = logging.getLogger(__name__)
 
 
@@ -132,9 +134,9 @@ class PolicyLoad:
         """One line: chunks, their median / p99 time, the periods missed."""
         if not self.chunk_ms:
             return f"policy load: no chunk computed ({self.error or 'not started'})"
-        a = np.asarray(self.chunk_ms)
+        s = summarise(self.chunk_ms)
         return (
-            f"policy inferring beside the loop at {self.rate_hz:g} Hz in this process: {a.size} chunks, "
-            f"{np.median(a):.1f} ms median, {np.percentile(a, 99):.1f} ms p99, {self.late} periods missed"
+            f"policy inferring beside the loop at {self.rate_hz:g} Hz in this process: {s.n} chunks, "
+            f"{s.median:.1f} ms median, {s.p99:.1f} ms p99, {self.late} periods missed"
             + (f", stopped: {self.error}" if self.error else "")
         )

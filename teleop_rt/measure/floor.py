@@ -16,12 +16,14 @@ one after the other:
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from dataclasses import dataclass
 
 import numpy as np
 
+from kinematics.support.samples import summarise
 from teleop_rt.measure.report import Figure, StageReport
 
 _PROBE = r"""
@@ -90,13 +92,15 @@ class MachineFloor:
 
     def note(self) -> str:
         g = self.spin_gaps_us
+        wake = summarise(self.sleep_wake_errors_us) if self.sleep_wake_errors_us.size else None
+        over = summarise(self.sleep_overshoot_us) if self.sleep_overshoot_us.size else None
         return (
             f"machine floor (a child process, no project code): spin probe {self.spin_seconds:g} s saw {g.size} gaps over "
             f"{self.gap_threshold_us:g} us ({g.sum() / 1e3:.1f} ms in all, {100 * self.stolen_fraction:.2f} %, longest "
             f"{(g.max() if g.size else 0) / 1e3:.2f} ms); bare 120 Hz sleep loop ({self.scheduling}) wake-up error median "
-            f"{np.median(self.sleep_wake_errors_us):.1f} us, p99 {np.percentile(self.sleep_wake_errors_us, 99):.1f} us; its sleeps "
-            f"returned {np.median(self.sleep_overshoot_us) if self.sleep_overshoot_us.size else 0:.0f} us late at the median, "
-            f"{np.percentile(self.sleep_overshoot_us, 99) if self.sleep_overshoot_us.size else 0:.0f} us at p99"
+            f"{wake.median if wake else math.nan:.1f} us, p99 {wake.p99 if wake else math.nan:.1f} us; its sleeps "
+            f"returned {over.median if over else 0:.0f} us late at the median, "
+            f"{over.p99 if over else 0:.0f} us at p99"
         )
 
 

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from kinematics.support.samples import summarise
 from teleop_rt.runtime import Runtime, RuntimeConfig
 
 BUDGET_ADDED_MTP_MS = 2.0
@@ -55,7 +56,8 @@ class Figure:
         a = np.asarray(values, dtype=np.float64)
         if a.size == 0:
             return Figure(math.nan, math.nan, 0, unit)
-        return Figure(float(np.median(a)), float(np.percentile(a, 99)), int(a.size), unit)
+        s = summarise(a)
+        return Figure(s.median, s.p99, s.n, unit)
 
 
 class _SamplePoller:
