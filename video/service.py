@@ -232,8 +232,8 @@ class VideoService:
         video: dict[str, Any] = {"sent": s.sent, "dropped": s.dropped, "errors": sum(s.errors.values()), "source_alive": s.source.alive}
         latencies_ms = self.streamer.latencies_ns() / 1e6  # the streamer's window of sent frames
         if latencies_ms.size:
-            s = summarise(latencies_ms)
-            video["capture_to_send_ms"] = {"median_ms": round(s.median, 3), "p99_ms": round(s.p99, 3), "n": s.n}
+            lat = summarise(latencies_ms)
+            video["capture_to_send_ms"] = {"median_ms": round(lat.median, 3), "p99_ms": round(lat.p99, 3), "n": lat.n}
         return {**self.head.status_fields(), "video": video}
 
     def stats(self) -> VideoStats:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import Callable
+from collections.abc import Callable
 
 
 def float_in(lo: float, hi: float, what: str = "a number", open_low: bool = False) -> Callable[[str], float]:

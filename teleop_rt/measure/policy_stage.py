@@ -27,6 +27,13 @@ def _policy_config(net: UNetConfig | TransformerConfig, **kw: Any) -> Any:
     return PolicyConfig(unet=net, **kw)
 
 
+def _n_params(net: UNetConfig | TransformerConfig) -> int:
+    from policy.flow.matching import FlowPolicy
+
+    module: Any = FlowPolicy(_policy_config(net)).net  # an nn.Module attribute: mypy sees Tensor | Module
+    return int(module.n_params())
+
+
 def _timing_policy(net: UNetConfig | TransformerConfig, horizon: int, steps: int, history: int) -> Any:
     from policy.flow.matching import FlowPolicy
 
@@ -110,7 +117,7 @@ def measure_policy(
     import torch
 
     ours = unet or UNetConfig()
-    ref = UNetConfig(**REFERENCE_UNET)
+    ref = UNetConfig(**REFERENCE_UNET)  # type: ignore[arg-type]  # REFERENCE_UNET is typed dict[str, object] in policy.flow.config
     report = StageReport("policy")
     builds: list[float] = []
     errors: list[float] = []
@@ -135,11 +142,7 @@ def measure_policy(
     report.add_ratio("chunk_tp32_steps10", "reference_chunk_tp32_steps10")
     report.add_budget("chunk_tp32_steps10", "median", BUDGET_MS)
     report.add_budget("chunk_tp32_steps10", "p99", BUDGET_MS)
-    from policy.flow.matching import FlowPolicy
-
-    n_ours = FlowPolicy(_policy_config(ours)).net.n_params()
-    n_tf = FlowPolicy(_policy_config(tf)).net.n_params()
-    n_ref = FlowPolicy(_policy_config(ref)).net.n_params()
+    n_ours, n_tf, n_ref = _n_params(ours), _n_params(tf), _n_params(ref)
     report.notes.append(f"ours: down_dims {ours.down_dims}, kernel {ours.kernel_size}, {n_ours / 1e6:.2f} M params; reference: down_dims {ref.down_dims}, {n_ref / 1e6:.1f} M params (eager sampler)")
     report.notes.append(
         f"transformer: d_model {tf.d_model}, {tf.n_layers} layers, {tf.n_heads} heads, {n_tf / 1e6:.2f} M params (adaLN modulation of all steps precomputed); "

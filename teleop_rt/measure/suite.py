@@ -303,8 +303,12 @@ def run_suite(cfg: SuiteConfig, progress: TextIO | None = sys.stderr) -> list[St
                 continue
             t0 = time.monotonic()
             try:
+
+                def say(text: str, name: str = name) -> None:
+                    bar.note(f"{name}: {text}")
+
                 with _condition_load(cfg, condition) as notes:
-                    run = RUNNERS[stage](replace(cfg, condition=condition), out, lambda s, n=name: bar.note(f"{n}: {s}"))
+                    run = RUNNERS[stage](replace(cfg, condition=condition), out, say)
                 run.name = name
                 if run.report is not None:
                     run.report.stage = name

@@ -295,6 +295,11 @@ class _NaiveStreamer:
             self.sent += 1
 
 
+def _ms(ns: object) -> FloatArray:
+    """Nanoseconds -> milliseconds, as float64."""
+    return np.asarray(ns, dtype=np.float64) * 1e-6
+
+
 def _score(rig: _Rig, received: list[tuple[int, bytes]], wire: WireClock) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, int]:
     latency: list[float] = []
     residual: list[float] = []
@@ -383,10 +388,10 @@ def run_video_bench(
                 streamer.start()
                 time.sleep(config.duration_s)
                 streamer.stop()
-                handoff = streamer.latencies_ns() * 1e-6
-                cpu = streamer.cpu_ns() * 1e-6
-                enc = streamer.stage_ns("encode") * 1e-6
-                rep = streamer.stage_ns("reproject") * 1e-6
+                handoff = _ms(streamer.latencies_ns())
+                cpu = _ms(streamer.cpu_ns())
+                enc = _ms(streamer.stage_ns("encode"))
+                rep = _ms(streamer.stage_ns("reproject"))
                 st = streamer.stats()
                 sent, dropped, errors = st.sent, st.dropped, st.errors
             else:
@@ -394,9 +399,9 @@ def run_video_bench(
                 naive.start()
                 time.sleep(config.duration_s)
                 naive.stop()
-                handoff = np.array(naive.handoff_ns) * 1e-6
-                cpu = np.array(naive.cpu_ns) * 1e-6
-                enc, rep = np.array([]), np.array([])
+                handoff = _ms(naive.handoff_ns)
+                cpu = _ms(naive.cpu_ns)
+                enc, rep = _ms([]), _ms([])
                 sent, dropped, errors = naive.sent, 0, {}
             time.sleep(0.2)  # the last packets arrive
             rig.stop()

@@ -291,7 +291,10 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
             # Idle state rate: the driver publishes at its rate when not commanded.
             arrivals: list[int] = []
             time.sleep(0.2)  # the watchdog has braked: idle
-            sub = b._session.declare_subscriber(b.keys.joint_states, lambda s: arrivals.append(time.monotonic_ns()))
+            session = b._session  # the backend's own session: the same transport the states arrive on
+            if session is None:
+                raise RuntimeError("the Zenoh backend has no session after connect()")
+            sub = session.declare_subscriber(b.keys.joint_states, lambda s: arrivals.append(time.monotonic_ns()))
             time.sleep(config.idle_s)
             sub.undeclare()
             intervals = list(np.diff(arrivals) / 1e3)
