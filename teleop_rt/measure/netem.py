@@ -1,5 +1,8 @@
 """``teleop-rt netem``: a loopback TCP proxy that degrades a link (delay, jitter, stalls, bursts).
 
+(About 500 lines on purpose: one tool, its impairment model, scheduler, proxy and flags together, so the
+model described here, the code and the flags that set it cannot drift apart.)
+
 Both links of the project are TCP (the operator WebSocket and the Zenoh
 ``tcp/`` endpoints), so one proxy serves both: put it between the two ends
 (``--listen P`` in front, ``--target Q`` behind) and point the client at P::
