@@ -8,8 +8,8 @@ bounds on time.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 
@@ -90,7 +90,13 @@ def test_measure_zenoh_takes_the_netem_flags() -> None:
 
 def test_zenoh_bench_through_netem_reports_clean_and_impaired_round_trips_with_their_ratio(tmp_path: Path) -> None:
     from teleop_rt.measure.zenoh_bench import ZenohBenchConfig
-    from teleop_rt.measure.zenoh_stage import CLEAN_ROUND_TRIP, IMPAIRED_CLOCK_ROUND_TRIP, IMPAIRED_ROUND_TRIP, run_zenoh_netem, zenoh_netem_report
+    from teleop_rt.measure.zenoh_stage import (
+        CLEAN_ROUND_TRIP,
+        IMPAIRED_CLOCK_ROUND_TRIP,
+        IMPAIRED_ROUND_TRIP,
+        run_zenoh_netem,
+        zenoh_netem_report,
+    )
 
     link = LinkImpairment(delay_ms=DELAY_MS)
     config = ZenohBenchConfig(samples=20, warmup=5, idle_s=0.2, clock_exchanges=8, impaired_samples=8, impaired_warmup=2)
