@@ -40,6 +40,11 @@ A stage whose extra is missing
 (torch for ``policy``, eclipse-zenoh for ``zenoh``) is skipped with a note;
 a stage that fails is reported as failed and the others still run. The
 command exits 0 whether or not budgets hold.
+
+This module runs the plan (each stage's runner, the conditions' loads, the
+progress line) and holds the command line; what runs and in which order is
+:mod:`teleop_rt.measure.suite_plan`, the files written are
+:mod:`teleop_rt.measure.suite_report`.
 """
 
 from __future__ import annotations
