@@ -8,15 +8,15 @@ bounds on time.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 
 from drivers.backend import ZenohBackend, ZenohBackendConfig
 from drivers.testing import DriverProcess, free_port, wait_for
 from kinematics.description import RobotDescription
-from teleop_rt.netem import LinkImpairment, NetemConfig, NetemProxy
+from teleop_rt.measure.netem import LinkImpairment, NetemConfig, NetemProxy
 
 DELAY_MS = 30.0
 MS = 1_000_000
@@ -76,7 +76,7 @@ def test_one_way_delay_shows_up_as_an_offset_inside_the_uncertainty(description:
 
 def test_measure_zenoh_takes_the_netem_flags() -> None:
     from teleop_rt.cli import build_parser
-    from teleop_rt.netem import impairments_from_args
+    from teleop_rt.measure.netem import impairments_from_args
 
     args = build_parser().parse_args(["measure", "zenoh", "--netem", "--delay-ms", "30", "--jitter-ms", "0", "--loss", "0", "--direction", "upstream", "--netem-samples", "8"])
     up, down = impairments_from_args(args)
@@ -89,8 +89,14 @@ def test_measure_zenoh_takes_the_netem_flags() -> None:
 
 
 def test_zenoh_bench_through_netem_reports_clean_and_impaired_round_trips_with_their_ratio(tmp_path: Path) -> None:
-    from drivers.measure import ZenohBenchConfig
-    from teleop_rt.measure.zenoh_netem import CLEAN_ROUND_TRIP, IMPAIRED_CLOCK_ROUND_TRIP, IMPAIRED_ROUND_TRIP, run_zenoh_netem, zenoh_netem_report
+    from teleop_rt.measure.zenoh_bench import ZenohBenchConfig
+    from teleop_rt.measure.zenoh_stage import (
+        CLEAN_ROUND_TRIP,
+        IMPAIRED_CLOCK_ROUND_TRIP,
+        IMPAIRED_ROUND_TRIP,
+        run_zenoh_netem,
+        zenoh_netem_report,
+    )
 
     link = LinkImpairment(delay_ms=DELAY_MS)
     config = ZenohBenchConfig(samples=20, warmup=5, idle_s=0.2, clock_exchanges=8, impaired_samples=8, impaired_warmup=2)

@@ -97,7 +97,7 @@ class LoopBenchConfig:
     # phase-lock samples to ticks and measure arrival -> command at one phase only.
     operator_rate_hz: float = 72.0
     connect_timeout_s: float = 10.0  # for the operator's first sample to arrive
-    # (upstream, downstream) teleop_rt.netem.LinkImpairment: the operator's WebSocket goes through
+    # (upstream, downstream) teleop_rt.measure.netem.LinkImpairment: the operator's WebSocket goes through
     # a loopback netem proxy (a degraded Wi-Fi); None: straight to the link
     netem: tuple[Any, Any] | None = None
     # [s] each machine-floor probe (teleop_rt.measure.floor) before the phases; None: min(2 s, duration_s); 0: none
@@ -165,8 +165,9 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
 
 
 def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBackend | None) -> LoopBenchResult:
+    from kinematics.support.samples import SampleRings
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
-    from teleop_rt.loop import STAGES, LoopConfig, StageTimes
+    from teleop_rt.loop import STAGES, LoopConfig
     from teleop_rt.measure.standin import wait_alive
     from teleop_rt.operator.server import OperatorLinkConfig
     from teleop_rt.runtime import Runtime, RuntimeConfig
@@ -204,7 +205,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
         runtime.link.start()
         operator_port = runtime.link.port
         if cfg.netem is not None:
-            from teleop_rt.netem import NetemConfig, NetemProxy
+            from teleop_rt.measure.netem import NetemConfig, NetemProxy
 
             up, down = cfg.netem
             proxy = NetemProxy(
@@ -242,7 +243,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
                 )
                 scheduling.append(_scheduling_of_this_thread())
                 phase_name[0] = "naive"
-                loop.times = StageTimes(history)  # the naive phase's stage times, apart from ours
+                loop.times = SampleRings(history)  # the naive phase's stage times, apart from ours
                 recorder.begin()
                 _reset_peak_speed(runtime.backend)
                 period_s = period_ns / 1e9
