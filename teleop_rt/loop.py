@@ -27,7 +27,7 @@ from kinematics.description import RobotDescription
 from kinematics.ik import WholeBodyIK, hand_pose_of
 from kinematics.robot_interface import BackendError, Expression, JointCommand, RobotBackend
 from kinematics.smoothing import JointSmoother
-from kinematics.support.samples import SampleRings
+from kinematics.support.samples import SampleRings, percentile
 from teleop_rt.observers import TickObserver, TickRecord
 from teleop_rt.sources import TargetSource
 from teleop_rt.supervisor import Decision, Mode, SafetySupervisor, SupervisorConfig
@@ -254,7 +254,7 @@ class ControlLoop:
             "rate_hz": round(wake.achieved_rate_hz, 2),
             "ticks": self.counters.ticks,
             "overruns": wake.overruns,
-            "tick_p99_us": float(np.percentile(tick_ns, 99) / 1e3) if tick_ns.size else None,
+            "tick_p99_us": percentile(tick_ns, 99) / 1e3 if tick_ns.size else None,
             "ik_failures": self.counters.ik_failures,
             "backend_errors": self.counters.backend_errors,
             "holds": self.supervisor.holds,

@@ -31,9 +31,7 @@ import collections
 import threading
 from dataclasses import dataclass
 
-import numpy as np
-
-from kinematics.support.samples import SampleRing
+from kinematics.support.samples import SampleRing, percentile
 from teleop_rt.observers import TickRecord
 from video.clock import WireClock
 
@@ -174,7 +172,7 @@ class LatencyTelemetry:
         if values.size == 0:
             return None
         ms = values / 1e6
-        return HopSummary(float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.max()), int(values.size), total)
+        return HopSummary(percentile(ms, 50), percentile(ms, 99), float(ms.max()), int(values.size), total)
 
     def latest(self) -> LatestHops:
         """The newest value of the hops a recording row carries."""

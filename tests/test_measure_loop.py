@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teleop_rt.measure.loop_phases import percentile_999, schedule_errors
+from teleop_rt.measure.loop_phases import schedule_errors
 from teleop_rt.measure.loop_stage import LoopBenchConfig, default_png_path
 
 FIGURE_KEYS = {"unit", "median", "p99", "max", "n"}
@@ -121,8 +121,7 @@ def test_schedule_errors_refuse_bad_input() -> None:
         schedule_errors([5, 3], 10)
 
 
-def test_percentile_999_and_config_bounds() -> None:
-    assert percentile_999(np.arange(1001)) == pytest.approx(999.0)
+def test_config_bounds() -> None:
     for bad in (0.0, -1.0, float("nan"), float("inf"), 1e9):
         with pytest.raises(ValueError):
             LoopBenchConfig(duration_s=bad)

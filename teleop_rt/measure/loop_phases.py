@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,11 +48,6 @@ def schedule_errors(starts_ns: NDArray[np.int64] | list[int], period_ns: int) ->
     k = np.arange(t.size, dtype=np.int64)
     grid = t - (t[0] + k * int(period_ns))
     return ScheduleErrors(period_error_ns=np.abs(dt - int(period_ns)), grid_error_ns=grid, drift_ns=int(grid[-1]))
-
-
-def percentile_999(samples: NDArray[Any]) -> float:
-    """The 99.9th percentile (linear interpolation, as ``Figure``'s p99)."""
-    return float(np.percentile(np.asarray(samples, dtype=np.float64), 99.9))
 
 
 class PhaseProbe:

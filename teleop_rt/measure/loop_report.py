@@ -7,8 +7,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from kinematics.support.samples import percentile
 from teleop_rt.measure.floor import MachineFloor, add_floor_to
-from teleop_rt.measure.loop_phases import RATE_HZ, PhaseResult, percentile_999
+from teleop_rt.measure.loop_phases import RATE_HZ, PhaseResult
 from teleop_rt.measure.report import Figure, StageReport
 
 if TYPE_CHECKING:
@@ -125,7 +126,7 @@ def build_report(ours: PhaseResult, naive: PhaseResult, cfg: LoopBenchConfig, co
     p999 = {"wake_error": ours.wake_errors_ns, "period_error": ours.schedule.period_error_ns, "tick_compute": ours.stages_ns["tick"]}
     p999 |= {"naive_sleep_overshoot": naive.sleep_overshoot_ns, "naive_period_error": naive.schedule.period_error_ns}
     p999 |= {"naive_wake_error_vs_grid": naive.schedule.grid_error_ns, "naive_tick_compute": naive.stages_ns["tick"]}
-    n.append("p99.9 [us]: " + ", ".join(f"{k} {percentile_999(v) / 1e3:.1f}" for k, v in p999.items()))
+    n.append("p99.9 [us]: " + ", ".join(f"{k} {percentile(v, 99.9) / 1e3:.1f}" for k, v in p999.items()))
     n.append(
         f"ours: {ours.starts_ns.size} ticks, {ours.achieved_rate_hz:.3f} Hz, overruns {ours.overruns} of {ours.timer_ticks} "
         f"({overrun_percent:.3f} %), periods skipped {ours.skipped}, drift {ours.phase_drift_ns / 1e3:+.1f} us over "

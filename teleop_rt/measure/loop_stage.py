@@ -72,6 +72,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics.robot_interface import RobotBackend
+from kinematics.support.samples import percentile
 from teleop_rt.measure.floor import measure_floor
 from teleop_rt.measure.loop_phases import RATE_HZ, LoopBenchResult, PhaseProbe, PhaseResult
 from teleop_rt.measure.loop_report import STAGE_NAMES, TICK_P99_BUDGET_US, WAKE_P99_BUDGET_US, add_floor, add_peak_speeds, build_report, us
@@ -380,7 +381,7 @@ def write_histogram(result: LoopBenchResult, path: str | Path) -> Path:
     bins = np.logspace(math.log10(floor_us), math.log10(max(top, 10 * floor_us)) + 0.05, 80)
     ax = axes[0]
     for label, s, color in series:
-        label = f"{label} (p99 {np.percentile(s, 99):.0f} us)"
+        label = f"{label} (p99 {percentile(s, 99):.0f} us)"
         ax.hist(np.clip(np.abs(s), floor_us, None), bins=bins, histtype="step", linewidth=1.6, label=label, color=color)
     ax.axvline(WAKE_P99_BUDGET_US, color="k", linestyle="--", linewidth=1, label=f"budget p99 < {WAKE_P99_BUDGET_US:g} us")
     ax.set_xscale("log")
