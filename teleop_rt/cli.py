@@ -396,6 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
     from teleop_rt.evaluate import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
 
     register_evaluate(sub)
+
+    from teleop_rt.progress import install as install_progress  # --quiet, and the renderer the parts' handlers use
+
+    install_progress(parser, [sub.choices["train"], sub.choices["evaluate"], stages.choices["all"]])
     return parser
 
 

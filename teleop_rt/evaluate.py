@@ -49,7 +49,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
+from kinematics.support.progress import ProgressCallback, no_progress
 from kinematics.targets import BodyTargets
+from teleop_rt.progress import progress_of
 
 FPS = 10
 DT = 1.0 / FPS
@@ -260,8 +262,8 @@ class Evaluator:
             return np.empty((0, self.settings.window, 38)), np.empty(0, dtype=np.int64)
         return np.concatenate(ws), np.concatenate(ys)
 
-    def run(self, description: RobotDescription, policy: Any, progress: Any = None) -> tuple[dict[str, Any], list[Rollout]]:
-        """Roll out every mood ``rollouts`` times and compute the metrics."""
+    def run(self, description: RobotDescription, policy: Any, progress: ProgressCallback = no_progress) -> tuple[dict[str, Any], list[Rollout]]:
+        """Roll out every mood ``rollouts`` times and compute the metrics; ``progress(i, n, mood=...)`` after each roll-out."""
         from policy.dataset.features import MOODS
         from policy.flow.evaluate import boundary_jump, confusion_matrix, coverage, diversity, mean_jerk, per_class_accuracy, windows
 
@@ -270,8 +272,7 @@ class Evaluator:
         for mood in s.moods:
             for i in range(s.rollouts):
                 rolls.append(rollout(description, policy, mood, s.seconds, s.seed + 1000 * i, mouse_seed=s.mouse_seed, rate_hz=s.rate_hz, blend=s.blend, lead=s.lead))
-                if progress:
-                    progress(f"roll-out {mood} #{i}")
+                progress(len(rolls), len(s.moods) * s.rollouts, mood=mood)
         true, pred, pred_p = [], [], []
         per_mood: dict[str, Any] = {}
         jerks, bj_b, bj_w = [], [], []
@@ -457,9 +458,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         window=args.window, stride=args.stride, rate_hz=args.rate,
     )
     t0 = time.monotonic()
-    log = (lambda msg: print(msg, file=sys.stderr)) if args.verbose else None
     desc = load_description()
-    with tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp, progress_of(args, "evaluate --study" if args.study else "evaluate", "model" if args.study else "roll-out") as log:
         try:
             demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp))
             ev = Evaluator(demos, settings)
@@ -494,8 +494,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_study(ev: Evaluator, description: RobotDescription, histories: list[int], horizons: list[int], steps: int, workdir: Path, threads: int | None, progress: Any = None) -> list[dict[str, Any]]:
-    """Train and evaluate one small model per (history, horizon)."""
+def run_study(
+    ev: Evaluator, description: RobotDescription, histories: list[int], horizons: list[int], steps: int, workdir: Path, threads: int | None,
+    progress: ProgressCallback = no_progress,
+) -> list[dict[str, Any]]:
+    """Train and evaluate one small model per (history, horizon); ``progress(k, n, model=..., accuracy=...)`` after each."""
     from policy.flow.inference import ChunkPolicy
     from policy.flow.matching import PolicyConfig
     from policy.flow.train import TrainConfig, train
@@ -511,10 +514,9 @@ def run_study(ev: Evaluator, description: RobotDescription, histories: list[int]
                 checkpoint_every=10_000, threads=threads,
             )
             r = train(cfg)
-            metrics, _ = ev.run(description, ChunkPolicy.load(r.checkpoint, threads=threads), progress)
+            metrics, _ = ev.run(description, ChunkPolicy.load(r.checkpoint, threads=threads))
             rows.append({"history": h, "horizon": tp, "steps": r.steps, "final_loss": r.train_losses[-1], "train_s": round(r.seconds, 1), "metrics": metrics})
-            if progress:
-                progress(f"study H={h} Tp={tp}: accuracy {metrics['accuracy']:.3f}")
+            progress(len(rows), len(histories) * len(horizons), model=f"H={h} Tp={tp}", accuracy=float(metrics["accuracy"]))
     return rows
 
 
@@ -543,7 +545,6 @@ def register(sub: Any) -> None:
     e.add_argument("--steps", type=_positive_int, default=None, help="with --study: training steps per model (default 300)")
     e.add_argument("--histories", type=int, nargs="+", default=list(STUDY_HISTORIES), help="with --study: histories (default 1 2 4 16)")
     e.add_argument("--horizons", type=int, nargs="+", default=list(STUDY_HORIZONS), help="with --study: horizons Tp (default 16 32)")
-    e.add_argument("-v", "--verbose", action="store_true", help="progress on stderr")
     e.set_defaults(func=_run, _evaluate_parser=e)
 
 

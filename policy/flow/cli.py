@@ -10,10 +10,12 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from kinematics.support.progress import ProgressCallback, no_progress
 from policy.flow.config import BACKBONES, REFERENCE_UNET, TransformerConfig, UNetConfig
 
 BUDGET_MS = 10.0  # DESIGN.md: one chunk, Tp=32, 10 Euler steps, on CPU
@@ -35,13 +37,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
         seed=args.seed, max_steps=args.max_steps, threads=args.threads, resume=args.resume, val_every=args.val_every,
     )
     try:
-        r = train(cfg)
+        with _progress(args, "train", "step") as progress:
+            r = train(cfg, progress=progress)
     except PolicyError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
     val = f", val {r.val_losses[-1][1]:.4f}" if r.val_losses else ""
     print(f"{r.checkpoint}: {r.epochs} epoch(s), {r.steps} step(s), loss {r.train_losses[0]:.4f} -> {r.train_losses[-1]:.4f}{val}, {r.seconds:.1f} s")
     return 0
+
+
+def _progress(args: argparse.Namespace, label: str, unit: str) -> AbstractContextManager[ProgressCallback]:
+    """The renderer teleop_rt's CLI injected (``args.make_progress``, honouring ``--quiet``); none when run on its own."""
+    make = getattr(args, "make_progress", None)
+    if make is None:
+        return nullcontext(no_progress)
+    return make(label, quiet=bool(getattr(args, "quiet", False)), unit=unit)
 
 
 def _policy_config(net: UNetConfig | TransformerConfig, **kw: Any) -> Any:

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,6 +59,7 @@ from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
 from kinematics.rotations import matrix_to_quaternion, quaternion_slerp, rpy_to_matrix
+from kinematics.support.progress import ProgressCallback, no_progress
 from policy.dataset.features import FPS, MOODS, build_features
 from policy.dataset.lerobot import EpisodeMeta, LeRobotWriter
 
@@ -449,10 +451,12 @@ def generate(
     seed: int = 0,
     moods: Sequence[str] = MOODS,
     mouse: FloatArray | None = None,
+    progress: ProgressCallback = no_progress,
 ) -> list[EpisodeMeta]:
     """Write synthetic episodes (every mood x ``episodes_per_mood``) into the dataset at ``root``.
 
     ``mouse``: (n, 7) or (n, 3) mouse positions used for every episode (default: a fresh seeded path per episode).
+    ``progress``: called after each episode (episodes written, episodes in all, its mood).
 
     Raises:
         ValueError: an unknown mood, or no frames.
@@ -478,6 +482,7 @@ def generate(
             action = demonstrate(mood, m, rng, rig=rig)
             rows = episode_rows(features, mood, action, m, execute(desc, action), rig)
             out.append(writer.append_episode(rows, mood, recording_id=f"synthetic-{seed}-{rep}-{mood}", source="synthetic"))
+            progress(len(out), episodes_per_mood * len(moods), mood=mood)
     return out
 
 
@@ -487,8 +492,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--episodes-per-mood", type=int, default=1)
     p.add_argument("--seconds", type=float, default=60.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
     a = p.parse_args(argv)
-    metas = generate(a.root, episodes_per_mood=a.episodes_per_mood, seconds=a.seconds, seed=a.seed)
+
+    def say(done: int, total: int | None, **fields: float | int | str) -> None:  # plain lines; `teleop-rt dataset synthetic` draws a bar
+        if not a.quiet:
+            print(f"synthetic demo: episode {done}/{total} ({fields.get('mood')})", file=sys.stderr, flush=True)
+
+    metas = generate(a.root, episodes_per_mood=a.episodes_per_mood, seconds=a.seconds, seed=a.seed, progress=say)
     print(f"{a.root}: wrote {len(metas)} synthetic episode(s), {sum(m.length for m in metas)} frames")
     return 0
 

@@ -64,6 +64,7 @@ import numpy as np
 
 from teleop_rt.measure.conditions import BusyLoad, PolicyLoad
 from teleop_rt.measure.report import Figure, StageReport, machine_info
+from teleop_rt.progress import ProgressRenderer
 
 STAGES = ("ik", "loop", "video", "zenoh", "policy", "chain")
 CONDITIONS = ("busy", "netem", "policy", "separate")
@@ -202,7 +203,7 @@ def _loop_run(name: str, cfg: SuiteConfig, out: Path, netem: tuple[Any, Any] | N
 
     duration = 2.0 if cfg.quick else 20.0
     backend = "zenoh" if cfg.condition == "separate" else "sim"
-    result = run_loop_stage(LoopBenchConfig(duration_s=duration, render=not cfg.quick, realtime=cfg.realtime, seed=cfg.seed, netem=netem, backend=backend))
+    result = run_loop_stage(LoopBenchConfig(duration_s=duration, render=not cfg.quick, realtime=cfg.realtime, seed=cfg.seed, netem=netem, backend=backend), progress=None)  # the suite's bar shows the stage
     report = result.report
     report.stage = name
     ours, naive = result.ours, result.naive
@@ -342,39 +343,6 @@ def missing_extra(stage: str, condition: str | None = None) -> str | None:
             if importlib.util.find_spec(module) is None:
                 return f"skipped: {what} is not installed (pip install 'teleop-rt[{key}]')"
     return None
-
-
-# -- progress -----------------------------------------------------------------------------------
-
-
-class ProgressBar:
-    """``[#####.....] 2/5 loop 12 s`` on stderr: rewritten in place on a terminal, a line per step otherwise."""
-
-    def __init__(self, total: int, out: TextIO | None = sys.stderr, width: int = 20) -> None:
-        self.total = max(1, total)
-        self.out = out
-        self.width = width
-        self.tty = bool(out is not None and out.isatty())
-        self.t0 = time.monotonic()
-
-    def show(self, done: int, text: str) -> None:
-        if self.out is None:
-            return
-        filled = round(self.width * done / self.total)
-        line = f"[{'#' * filled}{'.' * (self.width - filled)}] {done}/{self.total} {text} ({time.monotonic() - self.t0:.0f} s)"
-        self.out.write(f"\r{line:<90}" if self.tty else line + "\n")
-        self.out.flush()
-
-    def note(self, text: str) -> None:
-        if self.out is None:
-            return
-        self.out.write(("\n" if self.tty else "") + f"  {text}\n")
-        self.out.flush()
-
-    def done(self) -> None:
-        if self.out is not None and self.tty:
-            self.out.write("\n")
-            self.out.flush()
 
 
 # -- writing ------------------------------------------------------------------------------------
@@ -594,13 +562,13 @@ def run_suite(cfg: SuiteConfig, progress: TextIO | None = sys.stderr) -> list[St
     out = cfg.out_dir
     out.mkdir(parents=True, exist_ok=True)
     todo = plan(cfg)
-    bar = ProgressBar(len(todo), progress)
+    bar = ProgressRenderer("measure all", unit="stage", stream=progress, quiet=progress is None)
     runs: list[StageRun] = []
     conditions = _conditions(cfg)
     try:
         for i, (stage, condition) in enumerate(todo):
             name = variant_name(stage, condition)
-            bar.show(i, f"{name}: running")
+            bar(i, len(todo), stage=name, condition=condition or "idle")
             reason = missing_extra(stage, condition)
             if reason is not None:
                 bar.note(f"{name}: {reason}")
@@ -620,9 +588,9 @@ def run_suite(cfg: SuiteConfig, progress: TextIO | None = sys.stderr) -> list[St
                 (out / f"{name}_error.txt").write_text(traceback.format_exc())
             run.seconds = time.monotonic() - t0
             runs.append(run)
-        bar.show(len(todo), "writing the report")
+        bar(len(todo), len(todo), stage="writing the report")
     finally:
-        bar.done()
+        bar.close()
     write_outputs(runs, out, conditions)
     return runs
 
@@ -720,7 +688,7 @@ def _cmd_measure_all(args: argparse.Namespace) -> int:
     cfg = SuiteConfig(
         out_dir=args.out, stages=args.stages, quick=args.quick, seed=args.seed, busy=args.busy, netem=netem, realtime=args.realtime, conditions=args.conditions
     )
-    runs = run_suite(cfg)
+    runs = run_suite(cfg, None if args.quiet else sys.stderr)
     text = summary_text(runs, _conditions(cfg))
     print(text, end="")
     print(f"wrote {args.out / 'report.md'}, {args.out / 'summary.txt'} and the stages' JSON, samples and PNGs")

@@ -1,4 +1,4 @@
-"""``teleop-rt dataset info | validate | repair | import-unity | replay``.
+"""``teleop-rt dataset info | validate | repair | import-unity | replay | synthetic``.
 
 Registered by ``teleop_rt/cli.py`` with ``register(sub)`` on its subparsers.
 Each handler returns the exit code: 0 ok, 1 the dataset has problems /
@@ -11,6 +11,9 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+from teleop_rt.cli_args import float_in, int_in, seed
+from teleop_rt.progress import add_quiet_flag, progress_of
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -79,11 +82,28 @@ def _cmd_import_unity(args: argparse.Namespace) -> int:
             print(f"teleop-rt: error: {p}: no such file", file=sys.stderr)
             return 2
     try:
-        report = import_unity(args.files, args.out, load_description(args.robot), mood=args.mood, split_on_label=not args.no_split, skip_bad=args.skip_bad)
+        with progress_of(args, "import-unity", "frame") as progress:
+            report = import_unity(
+                args.files, args.out, load_description(args.robot), mood=args.mood, split_on_label=not args.no_split, skip_bad=args.skip_bad, progress=progress
+            )
     except (UnityImportError, ValueError, DatasetError) as exc:  # DatasetLockedError: a recorder writes it now
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
     print("\n".join(report.lines()))
+    return 0
+
+
+def _cmd_synthetic(args: argparse.Namespace) -> int:
+    from policy.dataset.lerobot import DatasetError
+    from policy.flow.synthetic_demo import generate
+
+    try:
+        with progress_of(args, "synthetic demo", "episode") as progress:
+            metas = generate(args.root, episodes_per_mood=args.episodes_per_mood, seconds=args.seconds, seed=args.seed, progress=progress)
+    except (DatasetError, ValueError) as exc:  # DatasetLockedError: a recorder writes it now
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"{args.root}: wrote {len(metas)} synthetic episode(s), {sum(m.length for m in metas)} frames")
     return 0
 
 
@@ -101,7 +121,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
             backend = build_backend(description, RuntimeConfig(backend="zenoh"))
             backend.connect()
             try:
-                loop = replay_realtime(args.root, args.episode, description, backend)
+                with progress_of(args, "replay", "tick") as progress:
+                    loop = replay_realtime(args.root, args.episode, description, backend, progress=progress)
             finally:
                 backend.disconnect()
             print(
@@ -114,11 +135,12 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
             from sim_backend import SimBackend, SimConfig
 
-            with SimBackend(description, replace(SimConfig(realtime=True), stream_cameras=())) as backend:
-                loop = replay_realtime(args.root, args.episode, description, backend)
+            with SimBackend(description, replace(SimConfig(realtime=True), stream_cameras=())) as backend, progress_of(args, "replay", "tick") as progress:
+                loop = replay_realtime(args.root, args.episode, description, backend, progress=progress)
             print(f"replayed episode {args.episode} in real time: {loop.counters.ticks} ticks, {loop.counters.ik_failures} IK holds")
             return 0
-        result = replay_lockstep(args.root, args.episode, description)
+        with progress_of(args, "replay", "tick") as progress:
+            result = replay_lockstep(args.root, args.episode, description, progress=progress)
     except (DatasetError, BackendError) as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
@@ -131,7 +153,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:  # type: ignore[type-arg]
     """Add ``dataset`` and its subcommands to the ``teleop-rt`` parser."""
-    dataset = subparsers.add_parser("dataset", help="demonstration datasets (LeRobot v3.0): info, validate, repair, import-unity, replay")
+    dataset = subparsers.add_parser("dataset", help="demonstration datasets (LeRobot v3.0): info, validate, repair, import-unity, replay, synthetic")
     sub = dataset.add_subparsers(dest="dataset_command", required=True)
 
     info = sub.add_parser("info", help="totals and episodes of a dataset")
@@ -155,6 +177,7 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     imp.add_argument("--no-split", action="store_true", help="one episode per file instead of one per run of the same ActionName")
     imp.add_argument("--skip-bad", action="store_true", help="drop bad lines (counted) instead of refusing the file")
     imp.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    add_quiet_flag(imp)
     imp.set_defaults(func=_cmd_import_unity)
 
     rep = sub.add_parser("replay", help="play an episode's actions through the control loop on the stand-in")
@@ -163,5 +186,14 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     rep.add_argument("--realtime", action="store_true", help="run the stand-in in real time instead of lock-step")
     rep.add_argument("--backend", choices=["sim", "zenoh"], default="sim", help="sim: the in-process stand-in; zenoh: whatever drivers are up (real time)")
     rep.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    add_quiet_flag(rep)
     rep.set_defaults(func=_cmd_replay)
+
+    syn = sub.add_parser("synthetic", help="write SYNTHETIC demonstrations of the seven moods (policy.flow.synthetic_demo) with a progress bar")
+    syn.add_argument("root", type=Path, help="dataset folder (created or appended to)")
+    syn.add_argument("--episodes-per-mood", type=int_in(1, 1000, "a number of episodes"), default=1, help="episodes of each mood (default 1)")
+    syn.add_argument("--seconds", type=float_in(0.1, 3600.0, "a number of seconds"), default=60.0, help="length of each episode (default 60)")
+    syn.add_argument("--seed", type=seed, default=0, help="seed of the mouse's paths and the demonstrator's noise")
+    add_quiet_flag(syn)
+    syn.set_defaults(func=_cmd_synthetic)
     return dataset

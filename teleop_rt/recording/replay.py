@@ -11,6 +11,7 @@ deterministic: the default) or in real time on any connected backend.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from kinematics.description import RobotDescription
 from kinematics.fk import ForwardKinematics
 from kinematics.robot_interface import BackendError, RobotBackend
 from kinematics.rotations import matrix_to_quaternion, quaternion_angle
+from kinematics.support.progress import ProgressCallback, no_progress
 from kinematics.targets import BodyTargets
 from policy.dataset.lerobot import LeRobotReader
 from policy.dataset.targets import targets_from_action
@@ -61,8 +63,10 @@ class ReplayResult:
         return math.degrees(float(np.median(self.head_error_rad))) if self.head_error_rad else 0.0
 
 
-def replay_lockstep(root: Path, episode_index: int, description: RobotDescription, rate_hz: float = 120.0, settle_s: float = 0.5) -> ReplayResult:
-    """Replay an episode on the in-process MuJoCo stand-in, stepped tick by tick."""
+def replay_lockstep(
+    root: Path, episode_index: int, description: RobotDescription, rate_hz: float = 120.0, settle_s: float = 0.5, progress: ProgressCallback = no_progress
+) -> ReplayResult:
+    """Replay an episode on the in-process MuJoCo stand-in, stepped tick by tick; ``progress(tick, ticks)`` every 60 ticks."""
     from sim_backend import SimBackend, SimConfig
 
     reader = LeRobotReader(root)
@@ -77,7 +81,9 @@ def replay_lockstep(root: Path, episode_index: int, description: RobotDescriptio
         frame_ns = 1e9 / float(reader.fps)
         n_ticks = int((len(targets) * frame_ns / 1e9 + settle_s) * rate_hz)
         next_frame = 1
-        for _ in range(n_ticks):
+        for i in range(n_ticks):
+            if i % 60 == 0:
+                progress(i, n_ticks)
             now = clock.t_ns
             loop.tick(now)
             state = backend.step(1.0 / rate_hz)
@@ -86,11 +92,17 @@ def replay_lockstep(root: Path, episode_index: int, description: RobotDescriptio
                 R = fk.frame_transform(state.position, description.frames.head)[:3, :3]
                 errors.append(quaternion_angle(targets[next_frame - 1].head_orientation, matrix_to_quaternion(R)))
                 next_frame += 1
+        progress(n_ticks, n_ticks)
     return ReplayResult(frames=len(targets), ticks=n_ticks, head_error_rad=errors, ik_failures=loop.counters.ik_failures)
 
 
-def replay_realtime(root: Path, episode_index: int, description: RobotDescription, backend: RobotBackend, config: LoopConfig | None = None) -> ControlLoop:
+def replay_realtime(
+    root: Path, episode_index: int, description: RobotDescription, backend: RobotBackend, config: LoopConfig | None = None,
+    progress: ProgressCallback = no_progress,
+) -> ControlLoop:
     """Replay on a connected backend in real time (the loop thread is the caller's); returns the loop after it finished.
+
+    ``progress(tick, ticks)`` twice a second from a watcher thread (it only reads the loop's tick count).
 
     Raises:
         BackendError: the backend has no state or a dead component after 10 s.
@@ -109,5 +121,19 @@ def replay_realtime(root: Path, episode_index: int, description: RobotDescriptio
     start = time.monotonic_ns() + 200_000_000
     loop = ControlLoop(description, backend, DatasetReplaySource(targets, start, float(reader.fps)), config or LoopConfig(realtime=False))
     duration = (start - time.monotonic_ns()) / 1e9 + len(targets) / float(reader.fps) + 0.5
-    loop.run(duration_s=duration)
+    ticks = max(1, round(duration * loop.config.rate_hz))
+    finished = threading.Event()
+
+    def watch() -> None:
+        while not finished.wait(0.5):
+            progress(min(loop.counters.ticks, ticks), ticks)
+
+    watcher = threading.Thread(target=watch, name="replay-progress", daemon=True)
+    watcher.start()
+    try:
+        loop.run(duration_s=duration)
+    finally:
+        finished.set()
+        watcher.join()
+    progress(ticks, ticks)
     return loop

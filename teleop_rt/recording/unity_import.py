@@ -41,6 +41,7 @@ from kinematics.description import RobotDescription
 from kinematics.errors import InvalidTargetError
 from kinematics.ik import IKConfig, WholeBodyIK
 from kinematics.robot_interface import Expression, JointState
+from kinematics.support.progress import ProgressCallback, no_progress
 from policy.dataset.features import FPS, MOODS, build_features, mood_index
 from policy.dataset.lerobot import EpisodeMeta, LeRobotWriter
 from policy.dataset.lock import DatasetLock
@@ -143,6 +144,7 @@ def import_unity(
     mood: str | None = None,
     split_on_label: bool = True,
     skip_bad: bool = False,
+    progress: ProgressCallback = no_progress,
 ) -> ImportReport:
     """Import the authors' JSON-lines recordings into the dataset at ``root``.
 
@@ -151,6 +153,8 @@ def import_unity(
 
     Raises:
         UnityImportError: see :func:`read_unity_frames`; also a frame the retargeting refuses.
+
+    ``progress``: frames converted of the file's frames (``file``: its name), every 100 frames and at its end.
     """
     report = ImportReport()
     builder = RowBuilder(description)
@@ -174,9 +178,13 @@ def import_unity(
         ik = WholeBodyIK(description, IKConfig(dt=1.0 / (FPS * IK_STEPS_PER_FRAME)))
         q_prev = ik.q.copy()
         rows_by_episode: list[tuple[str, list[dict]]] = []
+        converted = 0
         for run in _episodes_of(frames, split_on_label, gaps):
             rows = []
             for lineno, sample, _ in run:
+                converted += 1
+                if converted % 100 == 0 or converted == len(frames):
+                    progress(converted, len(frames), file=Path(path).name)
                 try:
                     targets = retargeter.retarget(sample).targets
                 except InvalidTargetError as exc:
