@@ -6,11 +6,21 @@ import argparse
 import logging
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING
 
 from teleop_rt.cli_args import float_in, int_in, port, positive_float, seed
 from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
+
+if TYPE_CHECKING:
+    import threading
+
+    from drivers.deployment import Deployment
+    from teleop_rt.mood_zenoh import MoodZenohConfig
+    from teleop_rt.operator.server import OperatorLinkConfig
+    from teleop_rt.runtime import Runtime, RuntimeConfig
+    from teleop_rt.webxr.link import WebXRLink
 
 log = logging.getLogger("teleop_rt")
 
@@ -65,12 +75,11 @@ def _cmd_measure_loop(args: argparse.Namespace) -> int:
 
 
 
-def _runtime_config(args: argparse.Namespace, link: object) -> object:
+def _runtime_config(args: argparse.Namespace, link: OperatorLinkConfig) -> RuntimeConfig:
     from teleop_rt.loop import LoopConfig
+    from teleop_rt.operator.sample import MOODS
     from teleop_rt.runtime import RuntimeConfig
     from teleop_rt.supervisor import SupervisorConfig
-
-    from teleop_rt.operator.sample import MOODS
 
     if args.mood is not None and args.mood not in MOODS:
         raise argparse.ArgumentTypeError(f"--mood must be one of {', '.join(MOODS)}, got {args.mood!r}")
@@ -82,13 +91,13 @@ def _runtime_config(args: argparse.Namespace, link: object) -> object:
     if checkpoint is not None and not Path(checkpoint).is_file():
         raise argparse.ArgumentTypeError(f"--checkpoint {checkpoint}: no such file")
     deployment = _load_deployment(args)
-    return RuntimeConfig(  # type: ignore[arg-type]
+    return RuntimeConfig(
         robot=args.robot, backend=args.backend, link=link, loop=loop, dataset=args.record, mood=args.mood,
         autonomous=autonomous, checkpoint=checkpoint, deployment=deployment,
     )
 
 
-def _load_deployment(args: argparse.Namespace) -> object:
+def _load_deployment(args: argparse.Namespace) -> Deployment | None:
     """``--config FILE``: the deployment (robot, backend, drivers, keys); --robot/--backend given on the line win."""
     if getattr(args, "config", None) is None:
         args.backend = args.backend or "sim"
@@ -117,37 +126,47 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if webxr is not None:
         link = webxr.link
     stop = threading.Event()
-    from teleop_rt.operator.summary import SummaryPrinter, link_summary as summary_line
+    from teleop_rt.operator.summary import link_summary
     from teleop_rt.shutdown import install_stop_signals
 
     install_stop_signals(stop)  # Ctrl-C: an orderly stop, bounded; a second Ctrl-C exits at once
-    summary = SummaryPrinter(lambda line: print(f"teleop-rt: {line}", flush=True))
-    with Runtime(_runtime_config(args, link)) as runtime:  # type: ignore[arg-type]
-        print(f"teleop-rt: serving on {'wss' if webxr else 'ws'}://{args.host}:{runtime.link.port} with the {args.backend} backend; Ctrl-C stops", flush=True)
+    with Runtime(_runtime_config(args, link)) as runtime:
+        url = f"{'wss' if webxr else 'ws'}://{args.host}:{runtime.link.port}"
+        print(f"teleop-rt: serving on {url} with the {args.backend} backend; Ctrl-C stops", flush=True)
         if webxr is not None:
             from teleop_rt.webxr.cli import announce
 
             announce(webxr, args.host, runtime.link.port)
-        deadline = None if args.duration is None else time.monotonic() + args.duration
-        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            stop.wait(0.2)
-            summary.tick(runtime.link.stats(), time.monotonic())
-            if runtime.loop_error is not None:
-                break
+        _wait_until_stopped(runtime, stop, args, f"teleop-rt serve: {url}, {args.backend} backend")
         status = runtime.loop.status()
-        print(f"teleop-rt: {summary_line(runtime.link.stats())}", flush=True)
+        print(f"teleop-rt: {link_summary(runtime.link.stats())}", flush=True)
     print(f"teleop-rt: stopped; {status}")
     return 1 if runtime.loop_error is not None else 0
 
 
-def _webxr_link(args: argparse.Namespace, link: object) -> object:
+def _wait_until_stopped(runtime: Runtime, stop: threading.Event, args: argparse.Namespace, title: str) -> None:
+    """``serve`` / ``autonomous``: run until Ctrl-C, ``--duration`` or a dead loop, showing the status panel meanwhile
+    (a live panel when stdout is a terminal, else a summary line every few seconds; ``--no-panel``: lines)."""
+    from teleop_rt.panel import StatusPanel
+
+    terminal = sys.stdout.isatty() and not args.no_panel
+    deadline = None if args.duration is None else time.monotonic() + args.duration
+    with StatusPanel(runtime, title, terminal=terminal) as panel:
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            stop.wait(0.2)
+            panel.poll(time.monotonic())
+            if runtime.loop_error is not None:
+                break
+
+
+def _webxr_link(args: argparse.Namespace, link: OperatorLinkConfig) -> WebXRLink | None:
     """``serve --webxr``: the link over HTTPS with the page (teleop_rt/webxr); None without the flag."""
     from teleop_rt.webxr.cli import webxr_link_from_args
 
     return webxr_link_from_args(args, link)
 
 
-def _mood_zenoh_config(args: argparse.Namespace) -> object:
+def _mood_zenoh_config(args: argparse.Namespace) -> MoodZenohConfig | None:
     """``autonomous``: the Zenoh mood key's config from the flags (None: ``--no-mood-zenoh``)."""
     from teleop_rt.mood_zenoh import DEFAULT_MOOD_LISTEN, MoodZenohConfig
 
@@ -185,7 +204,7 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
-        runtime = Runtime(replace(_runtime_config(args, link), mood_zenoh=_mood_zenoh_config(args)))  # type: ignore[type-var]
+        runtime = Runtime(replace(_runtime_config(args, link), mood_zenoh=_mood_zenoh_config(args)))
     except PolicyError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
@@ -197,14 +216,11 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
     try:  # started above (not `with runtime`, whose __enter__ would start it again)
         mood_key = "" if runtime.mood_zenoh is None else f"; mood on Zenoh key {runtime.mood_zenoh.config.key!r}"
         print(f"teleop-rt: autonomous ({args.mood}) with the {args.backend} backend; the authors' app on ws://{args.host}:{runtime.link.port}{mood_key}; Ctrl-C stops", flush=True)
-        deadline = None if args.duration is None else time.monotonic() + args.duration
-        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            stop.wait(0.2)
-            if runtime.loop_error is not None:
-                break
+        _wait_until_stopped(runtime, stop, args, f"teleop-rt autonomous ({args.mood}): ws://{args.host}:{runtime.link.port}, {args.backend} backend")
         status = runtime.loop.status()
         policy = runtime.policy
-        assert policy is not None
+        if policy is None:  # autonomous=True always builds the policy source
+            raise RuntimeError("autonomous runtime without a policy")
         status.update(policy_steps=policy.steps, policy_skipped=policy.skipped, policy_error=str(policy.error) if policy.error else None, robot_frames_sent=runtime.robot_frames_sent)
         if runtime.mood_zenoh is not None:
             status.update(mood=policy.mood, mood_zenoh=runtime.mood_zenoh.status())
@@ -223,7 +239,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         from teleop_rt.webxr.demo import WebXRDemoConfig, run_webxr_demo
 
         out = args.out if args.out != Path("out/demo") else Path("out/demo-webxr")
-        print("\n".join(run_webxr_demo(WebXRDemoConfig(duration_s=args.duration, out_dir=out, runtime=runtime))))  # type: ignore[arg-type]
+        print("\n".join(run_webxr_demo(WebXRDemoConfig(duration_s=args.duration, out_dir=out, runtime=runtime))))
+        print(_outputs_line(out, "open the headset_*.png screenshots in an image viewer"))
         return 0
     summary = run_demo(
         DemoConfig(
@@ -233,13 +250,21 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             operator_rate_hz=args.operator_rate,
             video=not args.no_video,
             seed=args.seed,
-            runtime=runtime,  # type: ignore[arg-type]
+            runtime=runtime,
             autonomous=args.autonomous,
             layout=args.layout,
         )
     )
     print("\n".join(summary.lines()))
+    print(_outputs_line(args.out, None if summary.video_path is None else f"play {summary.video_path} in any video player or a browser (e.g. ffplay, xdg-open)"))
     return 0
+
+
+def _outputs_line(out: Path, view: str | None) -> str:
+    """``demo``'s last words: where its outputs are and how to look at them."""
+    files = ", ".join(sorted(p.name for p in out.iterdir() if p.is_file())) if out.is_dir() else ""
+    how = view or f"python -m json.tool {out / 'summary.json'}"
+    return f"teleop-rt: outputs in {out.resolve()}/ ({files}); to view: {how}"
 
 
 def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
@@ -308,6 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--token", default=None, help="shared secret v1 clients must present (or TELEOP_RT_TOKEN)")
     serve.add_argument("--allow-legacy", action="store_true", help="accept the authors' token-less Quest app protocol")
     serve.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    serve.add_argument("--no-panel", action="store_true", help="no live status panel on the terminal: a summary line every 5 s instead (the default when stdout is not a terminal)")
     from teleop_rt.webxr.cli import add_serve_flags as add_webxr_flags
 
     add_webxr_flags(serve)
@@ -339,6 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     auto.add_argument("--port", type=port, default=20000, help="operator link port (default 20000)")
     auto.add_argument("--token", default=None, help="shared secret for v1 clients (the legacy app needs none)")
     auto.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    auto.add_argument("--no-panel", action="store_true", help="no live status panel on the terminal: a summary line every 5 s instead (the default when stdout is not a terminal)")
     auto.add_argument(
         "--mood-zenoh", action=argparse.BooleanOptionalAction, default=True,
         help="switch the mood from a std_msgs/String on a Zenoh key (default on; own session, see docs/policy.md)",

@@ -141,6 +141,7 @@ class Runtime:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
+        self.last_status: dict[str, object] | None = None  # the newest status the headset was sent (set by the loop's thread)
 
     def _send_robot_frame(self, targets: BodyTargets, mood: str) -> None:
         """A policy step to the authors' app (their autonomous-mode frame; dropped when no legacy app is connected)."""
@@ -155,7 +156,8 @@ class Runtime:
         if self.recorder is not None:
             extra["recording"] = self.recorder.status()
         extra.update(self.teleop.status_fields())  # head_reach
-        self.link.publish_status({**status, **extra})
+        self.last_status = {**status, **extra}  # what the terminal's status panel shows (teleop_rt/panel.py)
+        self.link.publish_status(self.last_status)
 
     def _operator_head(self) -> OperatorHead | None:
         """The operator head mapped into the robot frame, and the sample it came from."""

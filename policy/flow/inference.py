@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -96,6 +97,7 @@ class ChunkPolicy:
         self.fast_sampler: FastSampler | None = None
         self.fast_build_seconds = 0.0
         self.fast_error: str | None = None  # why the fast path is not used (None: it is, or fast=False)
+        self.last_chunk_ms: float | None = None  # the newest chunk's sampling time (serve's status panel shows it)
         if fast:
             if threads:
                 torch.set_num_threads(threads)  # warm up under the thread count the chunks will run with
@@ -144,7 +146,9 @@ class ChunkPolicy:
         with self._lock, torch.inference_mode():
             if self.threads:
                 torch.set_num_threads(self.threads)
+            t0 = time.perf_counter()
             actions = self._sample(torch.tensor([idx]), obs, seed)[0].double().numpy()
+            self.last_chunk_ms = (time.perf_counter() - t0) * 1e3
         if not np.all(np.isfinite(actions)):
             raise PolicyError("the network produced non-finite actions")
         return Chunk(MOODS[idx], actions)

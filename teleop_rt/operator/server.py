@@ -485,6 +485,12 @@ class OperatorLinkServer:
         client = self._active
         return None if client is None else client.protocol
 
+    @property
+    def active_client(self) -> tuple[Protocol, str] | None:
+        """(protocol, address) of the connected operator, or None (the status panel shows it)."""
+        client = self._active
+        return None if client is None else (client.protocol, client.peer)
+
     def rejection_counts(self) -> dict[str, Any]:
         """``{"total": n, "by_reason": {reason: n}}``: what the status message's ``link_rejections`` carries."""
         with self._stats_lock:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from teleop_rt.operator.server import OperatorLinkStats
 
 #: Seconds between two summary lines of ``serve`` (a line is printed only when a count changed).
@@ -19,17 +21,21 @@ def link_summary(stats: OperatorLinkStats) -> str:
 class SummaryPrinter:
     """Calls ``emit(line)`` at most every ``interval_s`` seconds, and only when the line changed."""
 
-    def __init__(self, emit: object, interval_s: float = SUMMARY_INTERVAL_S) -> None:
+    def __init__(self, emit: Callable[[str], None], interval_s: float = SUMMARY_INTERVAL_S) -> None:
         self._emit = emit
         self._interval_s = interval_s
         self._last_line: str | None = None
         self._last_t: float | None = None
 
     def tick(self, stats: OperatorLinkStats, now_s: float) -> None:
+        self.tick_line(lambda: link_summary(stats), now_s)
+
+    def tick_line(self, line: Callable[[], str], now_s: float) -> None:
+        """As :meth:`tick`, for any line (made only when due): ``serve``'s status summary (``teleop_rt/panel.py``)."""
         if self._last_t is not None and now_s - self._last_t < self._interval_s:
             return
         self._last_t = now_s
-        line = link_summary(stats)
-        if line != self._last_line:
-            self._last_line = line
-            self._emit(line)  # type: ignore[operator]
+        text = line()
+        if text != self._last_line:
+            self._last_line = text
+            self._emit(text)
