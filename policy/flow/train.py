@@ -233,6 +233,7 @@ def train(config: TrainConfig, progress: ProgressCallback = no_progress) -> Trai
         train_losses.append(total / max(1, count))
         if epoch % config.val_every == 0 or epoch == config.epochs:
             val_losses.append((epoch, _val_loss(ema, windows, config.batch_size, config.seed)))
+            progress(step, total_steps, epoch=epoch, loss=train_losses[-1], val_loss=val_losses[-1][1])
         if epoch % config.checkpoint_every == 0:
             save_checkpoint(ckpt, payload(epoch))
     save_checkpoint(ckpt, payload(epoch))
