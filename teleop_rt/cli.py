@@ -17,6 +17,7 @@ if TYPE_CHECKING:
     import threading
 
     from drivers.deployment import Deployment
+    from teleop_rt.measure.loop_stage import LoopBenchConfig
     from teleop_rt.mood_zenoh import MoodZenohConfig
     from teleop_rt.operator.server import OperatorLinkConfig
     from teleop_rt.runtime import Runtime, RuntimeConfig
@@ -48,6 +49,8 @@ def _cmd_measure_loop(args: argparse.Namespace) -> int:
     from teleop_rt.measure.loop_stage import LoopBenchConfig, budget_summary, default_png_path, run_loop_stage, write_histogram
 
     config = LoopBenchConfig(duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot, backend=args.backend)
+    if args.panel:
+        return _measure_panel_cost(args, config)
     print(
         f"teleop-rt measure loop: {args.duration:g} s of our loop, then {args.duration:g} s of the naive time.sleep loop "
         f"(backend {args.backend}, render {'on' if args.render else 'off'}, realtime {'on' if args.realtime else 'off'})",
@@ -73,6 +76,23 @@ def _cmd_measure_loop(args: argparse.Namespace) -> int:
 
 
 
+
+
+def _measure_panel_cost(args: argparse.Namespace, config: LoopBenchConfig) -> int:
+    """``measure loop --panel``: the loop with serve's status panel off, on (drawing into a pty), off again."""
+    from teleop_rt.measure.panel_cost import cost_lines, run_panel_cost, write_json
+
+    print(f"teleop-rt measure loop --panel: three runs of {2 * args.duration:g} s (panel off, on, off again)", file=sys.stderr, flush=True)
+    try:
+        rows = run_panel_cost(config)
+    except RuntimeError as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 1
+    print("\n".join(cost_lines(rows)))
+    if args.json:
+        write_json(rows, args.json)
+        print(f"wrote {args.json}")
+    return 0
 
 
 def _runtime_config(args: argparse.Namespace, link: OperatorLinkConfig) -> RuntimeConfig:
@@ -324,6 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="sim: the stand-in steps and renders in this process; zenoh: in its own process (driver sim) over Zenoh (default sim)",
     )
     loop.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    loop.add_argument("--panel", action="store_true", help="the cost of serve's status panel: three runs, panel off / on (drawing into a pseudo-terminal) / off again")
     loop.set_defaults(func=_cmd_measure_loop)
 
     serve = sub.add_parser("serve", help="run the robot backend and wait for a headset on the operator link")

@@ -60,6 +60,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager, ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -289,8 +290,12 @@ class StatusLine:
             self.out.flush()
 
 
-def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | None = sys.stderr) -> LoopBenchResult:
+def run_loop_stage(
+    config: LoopBenchConfig | None = None, progress: TextIO | None = sys.stderr, observer: Callable[[Any], AbstractContextManager[object]] | None = None
+) -> LoopBenchResult:
     """Run both phases against one live runtime and build the report.
+
+    ``observer(runtime)``: a context entered around both phases (``measure loop --panel``: serve's status panel).
 
     Raises:
         RuntimeError: the operator never got through, or the loop died.
@@ -302,9 +307,9 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
         from teleop_rt.measure.standin import standin_process
 
         with standin_process(cfg.seed, cfg.robot, render=cfg.render) as (_, backend):
-            result = _run_phases(cfg, progress, backend)
+            result = _run_phases(cfg, progress, backend, observer)
     else:
-        result = _run_phases(cfg, progress, None)
+        result = _run_phases(cfg, progress, None, observer)
     if floor is not None:
         add_floor(result.report, floor)
     return result
@@ -319,7 +324,7 @@ def add_floor(report: StageReport, floor: MachineFloor) -> None:
         report.notes.append(f"wake-up error p99 / the bare sleep loop's: {ratio:.2f} (goal <= 1.5: {'holds' if ratio <= 1.5 else 'missed'})")
 
 
-def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBackend | None) -> LoopBenchResult:
+def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBackend | None, observer: Callable[[Any], AbstractContextManager[object]] | None = None) -> LoopBenchResult:
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
     from teleop_rt.loop import STAGES, LoopConfig, StageTimes
     from teleop_rt.operator.server import OperatorLinkConfig
@@ -358,6 +363,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
     stop = threading.Event()  # set when the caller is interrupted: both phases end at once
     worker: threading.Thread | None = None
     proxy: Any = None
+    observers = ExitStack()
     try:
         wait_alive(runtime.backend, cfg.connect_timeout_s)  # the operator's first samples engage: the robot must be there
         runtime.link.start()
@@ -430,6 +436,8 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
                 except Exception:  # noqa: BLE001 - braking is best effort here; the disconnect brakes again
                     pass
 
+        if observer is not None:
+            observers.enter_context(observer(runtime))
         worker = threading.Thread(target=phases, name="control-loop", daemon=True)
         worker.start()
         while worker.is_alive():
@@ -459,6 +467,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
         handoffs = handoffs_of() if handoffs_of is not None else np.zeros(0, dtype=np.int64)
     finally:
         bar.done()
+        observers.close()
         stop.set()
         if worker is not None:
             worker.join(5.0)  # normally done already; after an interrupt, the loop brakes and ends within a tick
