@@ -276,7 +276,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         )
     )
     print("\n".join(summary.lines()))
-    print(_outputs_line(args.out, None if summary.video_path is None else f"play {summary.video_path} in any video player or a browser (e.g. ffplay, xdg-open)"))
+    print(_outputs_line(args.out, None if summary.video_path is None else f"ffplay {summary.video_path} (or open it in any video player or a browser)"))
     return 0
 
 
@@ -284,7 +284,7 @@ def _outputs_line(out: Path, view: str | None) -> str:
     """``demo``'s last words: where its outputs are and how to look at them."""
     files = ", ".join(sorted(p.name for p in out.iterdir() if p.is_file())) if out.is_dir() else ""
     how = view or f"python -m json.tool {out / 'summary.json'}"
-    return f"teleop-rt: outputs in {out.resolve()}/ ({files}); to view: {how}"
+    return f"teleop-rt: outputs in {out.resolve()}/: {files}; to view: {how}"
 
 
 def _add_runtime_flags(p: argparse.ArgumentParser) -> None:

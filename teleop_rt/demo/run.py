@@ -19,6 +19,7 @@ import numpy as np
 
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import matrix_to_quaternion, quaternion_angle
+from teleop_rt.demo.layout import COMPOSER_MODULE, OPERATOR_MODULE
 from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
 from teleop_rt.measure.report import Figure
 from teleop_rt.runtime import Runtime, RuntimeConfig
@@ -61,9 +62,7 @@ class DemoSummary:
         if self.video_path is not None:
             out.append(f"video: {self.video_path}")
         out.append(f"summary: {self.summary_path}")
-        if self.video_path is not None:
-            out.append(f"to watch it: open {self.video_path} in any video player (or a browser), e.g. ffplay {self.video_path}")
-        return out
+        return out  # where all of it is and how to watch it: the CLI's last line (teleop_rt.cli._outputs_line)
 
 
 def run_demo(config: DemoConfig) -> DemoSummary:
@@ -218,7 +217,7 @@ class _OperatorChild:
         from drivers.testing import DriverProcess
 
         args = ["--url", url, "--protocol", config.protocol, "--rate", f"{config.operator_rate_hz:g}", "--duration", f"{config.duration_s + 30:g}"]
-        self._proc = DriverProcess(args + (["--record"] if record else []), module="teleop_rt.demo.operator_process", env={"TELEOP_RT_TOKEN": token}, stdin=True)
+        self._proc = DriverProcess(args + (["--record"] if record else []), module=OPERATOR_MODULE, env={"TELEOP_RT_TOKEN": token}, stdin=True)
         self.sent = self.received_binary = self.statuses_received = 0
         self.error: str | None = None
         self._duration_s = config.duration_s
@@ -289,7 +288,7 @@ class _ComposerChild:
         from drivers.testing import DriverProcess
 
         args = ["--connect", endpoint, "--out", str(path), "--fps", f"{config.video_fps:g}", "--duration", f"{config.duration_s + 30:g}"]
-        self._proc = DriverProcess(args, module="teleop_rt.demo.composer", stdin=True)
+        self._proc = DriverProcess(args, module=COMPOSER_MODULE, stdin=True)
         self._mode: str | None = None
         self.error: str | None = None
 
