@@ -258,3 +258,92 @@ def test_serve_without_a_terminal_prints_summary_lines_not_a_panel() -> None:
     waiting = [line for line in lines if "mode WAITING" in line]  # the first may be from before the loop's first status
     assert waiting and "loop " in waiting[0] and "operator none connected" in waiting[0], lines
     assert "╭" not in proc.stdout and ESC not in proc.stdout
+
+
+# -- the renderer's rules, the README's pictures and the commands that draw them ---------------------------------------
+
+
+def test_plain_lines_are_rate_limited_but_the_last_count_always_shows() -> None:
+    import io
+
+    from teleop_rt.progress import ProgressRenderer
+
+    out = io.StringIO()
+    with ProgressRenderer("job", unit="step", stream=out, interval_s=1e9) as progress:
+        for i in range(1, 101):
+            progress(i, None if i < 100 else 100, loss=1.0 / i)
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("job: 1 loss 1;") and lines[1].startswith("job: 100/100 (100%) loss 0.01;"), lines
+    unfinished = io.StringIO()
+    with ProgressRenderer("job", stream=unfinished, interval_s=1e9) as progress:
+        for i in range(1, 6):
+            progress(i, 10)
+    assert unfinished.getvalue().splitlines()[-1].startswith("job: 5/10 (50%)")  # where it stopped, on close
+    quiet = io.StringIO()
+    with ProgressRenderer("job", stream=quiet, quiet=True) as progress:
+        progress(1, 1)
+        progress.note("skipped")
+    assert quiet.getvalue() == ""
+
+
+def test_a_closed_log_does_not_stop_the_job() -> None:
+    import io
+
+    from teleop_rt.progress import ProgressRenderer
+
+    out = io.StringIO()
+    out.close()
+    with ProgressRenderer("job", stream=out, terminal=False) as progress:
+        progress(1, 2)
+        progress.note("still here")
+        progress(2, 2)
+
+
+def test_the_pictured_layout_is_what_the_demo_starts(tmp_path: Path) -> None:
+    from teleop_rt.demo import layout
+    from teleop_rt.demo.run import DemoConfig, _ComposerChild, _OperatorChild
+    from teleop_rt.standin import StandInProcess
+
+    config = DemoConfig()
+    assert _OperatorChild("ws://127.0.0.1:1", config, "t", False)._proc.module == layout.OPERATOR_MODULE
+    assert _ComposerChild("tcp/127.0.0.1:1", tmp_path / "x.mp4", config)._proc.module == layout.COMPOSER_MODULE
+    standin = StandInProcess()
+    assert layout.STANDIN_COMMAND == f"python -m {standin.process.module} {standin.process.args[0]}"
+    processes, links = layout.demo_layout()
+    names = {p.name for p in processes}
+    assert all(link.source in names and link.target in names for link in links)
+    png = layout.draw(tmp_path / "layout.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size < 300_000
+
+
+def test_a_still_of_a_video_and_what_it_refuses(tmp_path: Path) -> None:
+    import cv2
+    import numpy as np
+
+    from teleop_rt.demo.still import write_still
+
+    mp4 = tmp_path / "v.mp4"
+    writer = cv2.VideoWriter(str(mp4), cv2.VideoWriter_fourcc(*"mp4v"), 10, (64, 32))
+    for k in range(10):
+        writer.write(np.full((32, 64, 3), 20 * k, dtype=np.uint8))
+    writer.release()
+    assert write_still(mp4, tmp_path / "s.jpg", at=0.5) == (64, 32)
+    assert cv2.imread(str(tmp_path / "s.jpg")).shape == (32, 64, 3)
+    for bad_at in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="--at"):
+            write_still(mp4, tmp_path / "t.jpg", at=bad_at)
+    (tmp_path / "not.mp4").write_text("not a video")
+    with pytest.raises(ValueError, match="no frames"):
+        write_still(tmp_path / "not.mp4", tmp_path / "u.jpg")
+    assert not (tmp_path / "t.jpg").exists() and not (tmp_path / "u.jpg").exists()
+
+
+def test_the_readme_shows_its_three_small_pictures_and_how_each_is_made() -> None:
+    readme = (REPO / "README.md").read_text()
+    for picture, command in (
+        ("docs/images/demo_frame.jpg", "python -m teleop_rt.demo.still"),
+        ("docs/images/loop_histogram.png", "teleop-rt measure loop --duration 10 --png docs/images/loop_histogram.png"),
+        ("docs/images/process_layout.png", "python -m teleop_rt.demo.layout docs/images/process_layout.png"),
+    ):
+        assert f"]({picture})" in readme and command in readme.replace("\n", " "), picture
+        assert 0 < (REPO / picture).stat().st_size < 300_000, picture
