@@ -150,7 +150,7 @@ class Demonstrations:
     root_is_train_only: bool  # False: root holds the held-out episodes too
 
 
-def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60.0) -> Demonstrations:
+def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60.0, progress: ProgressCallback = no_progress) -> Demonstrations:
     """The demonstrations, split by episode.
 
     Default (``dataset`` None): SYNTHETIC, written under ``workdir`` (reused when a complete copy is there): training =
@@ -163,8 +163,8 @@ def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60
         from policy.flow.synthetic_demo import generate
 
         root, held_root = workdir / "synthetic_train", workdir / "synthetic_held_out"
-        _generate_once(generate, root, episodes_per_mood=3, seconds=seconds, seed=0)
-        _generate_once(generate, held_root, episodes_per_mood=1, seconds=seconds, seed=1)
+        _generate_once(generate, root, episodes_per_mood=3, seconds=seconds, seed=0, progress=progress)
+        _generate_once(generate, held_root, episodes_per_mood=1, seconds=seconds, seed=1, progress=progress)
         eps, held = load_episodes(root), load_episodes(held_root)
         per_episode = len(eps[0].actions) / FPS if eps else 0.0  # a --work folder may hold another length than asked
         source = (
@@ -181,7 +181,7 @@ def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60
     return Demonstrations(str(dataset), [e for i, e in enumerate(eps) if i not in held], [e for i, e in enumerate(eps) if i in held], dataset, False)
 
 
-def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds: float, seed: int) -> None:
+def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds: float, seed: int, progress: ProgressCallback = no_progress) -> None:
     """Write the synthetic demonstrations at ``root`` unless a complete copy is there already.
 
     They are written beside ``root`` and renamed into place when complete, so a run killed mid-way never leaves a
@@ -193,7 +193,7 @@ def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds
         return
     partial = root.with_name(root.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
-    generate(partial, episodes_per_mood=episodes_per_mood, seconds=seconds, seed=seed)
+    generate(partial, episodes_per_mood=episodes_per_mood, seconds=seconds, seed=seed, progress=progress)
     partial.rename(root)
 
 
@@ -461,7 +461,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     desc = load_description()
     with tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp, progress_of(args, "evaluate --study" if args.study else "evaluate", "model" if args.study else "roll-out") as log:
         try:
-            demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp))
+            with progress_of(args, "evaluate: synthetic demonstrations", "episode") as demo_progress:  # drawn only when generated
+                demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp), progress=demo_progress)
             ev = Evaluator(demos, settings)
             if not args.study:
                 from policy.flow.bundle import bundled_checkpoint
