@@ -347,3 +347,9 @@ def test_the_readme_shows_its_three_small_pictures_and_how_each_is_made() -> Non
     ):
         assert f"]({picture})" in readme and command in readme.replace("\n", " "), picture
         assert 0 < (REPO / picture).stat().st_size < 300_000, picture
+
+
+def test_serve_no_panel_on_a_terminal_prints_lines() -> None:
+    rc, text = in_pty(teleop_rt("serve", "--port", "0", "--token", TOKEN, "--no-realtime", "--duration", "7", "--no-panel"))
+    assert rc == 0, plain(text)[-3000:]
+    assert "╭" not in text and re.search(r"teleop-rt: link: .* \| mode (STARTING|WAITING)", plain(text)), plain(text)[-3000:]
