@@ -154,7 +154,7 @@ def test_synthetic_demo_draws_a_bar_in_a_terminal_and_lines_in_a_pipe(dataset: P
 
 
 def test_train_shows_steps_and_losses(dataset: Path, tmp_path: Path) -> None:
-    argv = ["--max-steps", "4", "--batch-size", "16", "--down-dims", "16", "32", "--val-every", "1", "--epochs", "2"]
+    argv = ["--max-steps", "4", "--batch-size", "16", "--down-dims", "16", "32", "--val-every", "1", "--epochs", "2", "--threads", "1"]
     lines = assert_lines(in_pipe(teleop_rt("train", dataset, "--out", tmp_path / "pipe", *argv)), "train", 4)
     assert "loss " in lines[-1] and "val_loss " in lines[-1] and "step/s" in lines[-1], lines
     rc, text = in_pty(teleop_rt("train", dataset, "--out", tmp_path / "pty", *argv))
