@@ -11,10 +11,13 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from kinematics.support.cli_args import float_in, int_in, seed
 from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
+
+if TYPE_CHECKING:
+    from teleop_rt.measure.loop_stage import LoopBenchConfig
 
 
 def _cmd_measure_ik(args: argparse.Namespace) -> int:
@@ -34,6 +37,8 @@ def _cmd_measure_loop(args: argparse.Namespace) -> int:
     from teleop_rt.measure.loop_stage import LoopBenchConfig, budget_summary, default_png_path, run_loop_stage, write_histogram
 
     config = LoopBenchConfig(duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot, backend=args.backend)
+    if args.panel:
+        return _measure_panel_cost(args, config)
     print(
         f"teleop-rt measure loop: {args.duration:g} s of our loop, then {args.duration:g} s of the naive time.sleep loop "
         f"(backend {args.backend}, render {'on' if args.render else 'off'}, realtime {'on' if args.realtime else 'off'})",
@@ -54,6 +59,23 @@ def _cmd_measure_loop(args: argparse.Namespace) -> int:
     write_histogram(result, png)
     print(f"wrote {png}")
     print(budget_summary(report))
+    return 0
+
+
+def _measure_panel_cost(args: argparse.Namespace, config: LoopBenchConfig) -> int:
+    """``measure loop --panel``: the loop with serve's status panel off, on (drawing into a pty), off again."""
+    from teleop_rt.measure.panel_cost import cost_lines, run_panel_cost, write_json
+
+    print(f"teleop-rt measure loop --panel: three runs of {2 * args.duration:g} s (panel off, on, off again)", file=sys.stderr, flush=True)
+    try:
+        rows = run_panel_cost(config)
+    except RuntimeError as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 1
+    print("\n".join(cost_lines(rows)))
+    if args.json:
+        write_json(rows, args.json)
+        print(f"wrote {args.json}")
     return 0
 
 
@@ -91,11 +113,12 @@ def _add_loop(stages: Any) -> None:
         help="sim: the stand-in steps and renders in this process; zenoh: in its own process (driver sim) over Zenoh (default sim)",
     )
     loop.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    loop.add_argument("--panel", action="store_true", help="the cost of serve's status panel: three runs, panel off / on (drawing into a pseudo-terminal) / off again")
     loop.set_defaults(func=_cmd_measure_loop)
 
 
-def register(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``measure`` and all its stages to the ``teleop-rt`` subcommands; returns the ``measure`` parser."""
+def register(subparsers: Any) -> Any:
+    """Add ``measure`` and all its stages to the ``teleop-rt`` subcommands; returns the stages' sub-parsers action."""
     from teleop_rt.measure import chain_stage, check_stage, fuzz, policy_stage, reliability, suite, video_stage, zenoh_stage
     from teleop_rt.webxr import measure as webxr_stage
 
@@ -105,7 +128,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     _add_loop(stages)
     for stage in (video_stage, zenoh_stage, policy_stage, suite, chain_stage, fuzz, reliability, check_stage, webxr_stage):
         stage.register(stages)
-    return measure
+    return stages
 
 
 __all__ = ["register"]
