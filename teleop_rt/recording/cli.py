@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from teleop_rt.cli_args import float_in, int_in, seed
+from kinematics.support.cli_args import float_in, int_in, seed
 from teleop_rt.progress import add_quiet_flag, progress_of
 
 
