@@ -216,6 +216,11 @@ class ZenohBackend:
     def is_connected(self) -> bool:
         return self._connected
 
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The open session (None while not connected): others in this process may declare on it (the video link)."""
+        return self._session
+
     def read_state(self) -> JointState | None:
         """The newest merged state (canonical order, read-only), None until every joint was heard once."""
         return self._state

@@ -32,8 +32,10 @@ from teleop_rt.teleop_source import TeleopSource, TeleopSourceConfig
 from video import BackendFrameSource, OperatorHead, VideoConfig, VideoService, robot_flags_from_mode
 
 if TYPE_CHECKING:
+    from drivers.backend import ZenohBackend
     from drivers.deployment import Deployment
     from teleop_rt.standin import StandInProcess
+    from teleop_rt.video_link import VideoProcess
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +62,9 @@ class RuntimeConfig:
     policy: PolicySourceConfig = field(default_factory=PolicySourceConfig)  # autonomous: stepping and chunking
     mood_zenoh: MoodZenohConfig | None = None  # autonomous: hear the mood on a Zenoh key (teleop/mood); None: not
     deployment: Deployment | None = None  # the --config file: the zenoh backend's session, drivers, keys (docs/deployment.md)
+    # the video pipeline in its own process (teleop_rt/video_process.py; docs/video_stream.md, "The video process");
+    # None: exactly when the stand-in is a child process (backend "standin"); False: in this process (threads)
+    video_process: bool | None = None
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -111,6 +116,12 @@ class Runtime:
             backend = self.standin.backend
         self.backend = backend or build_backend(self.description, config)
         self.link = OperatorLinkServer(config.link)
+        self.video_process: VideoProcess | None = None
+        self._video_session_backend: ZenohBackend | None = None  # whose session reaches the video process
+        if self.standin is not None and config.video.enabled and config.video_process is not False:
+            self._build_video_process(self.standin)
+        elif config.video_process:
+            raise ValueError("video_process needs backend 'standin' (the stand-in as a child process) and video enabled")
         self.teleop = TeleopSource(self.link, Retargeter(self.description, config.retarget), config.teleop)
         self.source: TargetSource = self.teleop
         self.policy: PolicySource | None = None
@@ -129,7 +140,7 @@ class Runtime:
         self.writer: EpisodeWriter | None = None
         self.recorder: Recorder | None = None
         self.video: VideoService | None = None
-        if config.video.enabled:
+        if config.video.enabled and self.video_process is None:
             self.video = VideoService(
                 self.description,
                 BackendFrameSource(self.backend, config.video.camera),
@@ -155,6 +166,24 @@ class Runtime:
         self.loop_error: BaseException | None = None
         self.last_status: dict[str, object] | None = None  # the newest status the headset was sent (set by the loop's thread)
 
+    def _build_video_process(self, standin: StandInProcess) -> None:
+        """The video pipeline as a child (teleop_rt/video_link.py); the backend also connects to it and requires its token."""
+        from teleop_rt.video_link import VideoProcess
+        from teleop_rt.video_wire import LIVELINESS_NAME
+
+        self.video_process = VideoProcess(
+            (standin.endpoint,),
+            send_binary=self.link.send_binary,
+            send_head=self.link.publish_robot_head,
+            operator_head=self._operator_head,
+            robot_flags=lambda: int(robot_flags_from_mode(self.loop.last_decision.mode.value if self.loop.last_decision else None)),
+            consumer_ready=lambda: self.link.active_protocol == "v1",
+            config=self.config.video,
+            robot=self.config.robot,
+        )
+        backend = standin.backend_via(standin.port, (self.video_process.endpoint,), ("sim", LIVELINESS_NAME))
+        self.backend = standin.backend = self._video_session_backend = backend
+
     def _send_robot_frame(self, targets: BodyTargets, mood: str) -> None:
         """A policy step to the authors' app (their autonomous-mode frame; dropped when no legacy app is connected)."""
         if self.link.active_protocol == "legacy" and self.link.send_legacy_robot_frame(legacy_frame_of(targets, mood)):
@@ -165,6 +194,8 @@ class Runtime:
         extra: dict[str, object] = {}
         if self.video is not None:
             extra.update(self.video.status_fields())
+        elif self.video_process is not None:
+            extra.update(self.video_process.status_fields())
         if self.recorder is not None:
             extra["recording"] = self.recorder.status()
         extra.update(self.teleop.status_fields())  # head_reach
@@ -189,16 +220,27 @@ class Runtime:
             self.writer.start()  # what it recovered from an earlier crash it has logged already
         if self.standin is not None:
             self.standin.start()  # the robot first: the backend connects to it
+        if self.video_process is not None:
+            try:
+                self.video_process.start()  # then the video process: it connects to the robot, the backend to it
+            except BaseException:
+                if self.standin is not None:
+                    self.standin.stop()
+                raise
         self.backend.connect()
         try:
             self.link.start()
         except OSError:
             self.backend.disconnect()
+            if self.video_process is not None:
+                self.video_process.stop()
             if self.standin is not None:
                 self.standin.stop()
             raise
         if self.video is not None:
             self.video.start()
+        if self.video_process is not None and self._video_session_backend is not None and self._video_session_backend.session is not None:
+            self.video_process.attach(self._video_session_backend.session)
         self._thread = threading.Thread(target=self._run_loop, name="control-loop", daemon=True)
         self._thread.start()
         log.info("operator link on ws://%s:%d (legacy %s)", self.config.link.host, self.link.port, "on" if self.config.link.allow_legacy else "off")
@@ -230,12 +272,16 @@ class Runtime:
             self._thread = None
         if self.video is not None:
             self.video.stop()
+        if self.video_process is not None:
+            self.video_process.detach()
         if self.mood_zenoh is not None:
             self.mood_zenoh.close()
         if self.policy is not None:
             self.policy.close()
         self.link.stop()
         self.backend.disconnect()
+        if self.video_process is not None:
+            self.video_process.stop()
         if self.standin is not None:
             self.standin.stop()
         if self.writer is not None:

@@ -48,6 +48,7 @@ _EXPORTS = {
     "parse_frame": "video.packet",
     "PushFrameSource": "video.sources",
     "reproject": "video.reproject",
+    "restamp_send": "video.packet",
     "reprojection_homography": "video.reproject",
     "robot_flags_from_mode": "video.streamer",
     "robot_head_message": "video.head",

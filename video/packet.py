@@ -35,7 +35,7 @@ from __future__ import annotations
 import enum
 import math
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -233,3 +233,30 @@ def _parse_header(raw: bytes) -> tuple[FrameHeader, int, int]:
         version=version,
     )
     return header, header_size, payload_size
+
+
+_SEND_NS = struct.Struct("<q")
+_SEND_NS_OFFSET = 32  # the send_ns field (FIELDS)
+
+
+def restamp_send(data: bytes | bytearray | memoryview, send_ns: int) -> tuple[FrameHeader, bytes]:
+    """The same packet with ``send_ns`` replaced, and its header.
+
+    A process that forwards packets another process encoded (the runtime's
+    link forwarding the video process's frames) stamps its own hand-over,
+    so ``send_ns`` keeps meaning "handed to the link". The header is checked
+    as :func:`parse_header` does and the sizes must agree: a forwarder
+    never passes on what a client would refuse.
+
+    Raises:
+        PacketError: as :func:`parse_frame`, or ``send_ns`` out of the i64 range.
+    """
+    raw = bytearray(data)
+    header, header_size, payload_size = _parse_header(bytes(raw[:HEADER_SIZE]))
+    if header_size + payload_size != len(raw):
+        raise PacketError(f"sizes disagree: header {header_size} + payload {payload_size} != {len(raw)} bytes received")
+    try:
+        _SEND_NS.pack_into(raw, _SEND_NS_OFFSET, int(send_ns))
+    except struct.error as exc:
+        raise PacketError(f"send_ns out of range: {exc}") from None
+    return replace(header, send_ns=int(send_ns)), bytes(raw)

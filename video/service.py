@@ -164,9 +164,12 @@ class VideoService:
         robot_flags: RobotFlagsFn | None = None,
         consumer_ready: Callable[[], bool] | None = None,
         config: VideoConfig | None = None,
+        wire_clock: WireClock | None = None,
     ) -> None:
+        """``wire_clock``: monotonic <-> realtime (default: sampled now); a process that converts the capture stamps
+        it receives from the wire passes its own, so each header's ``capture_ns`` is the camera's stamp exactly."""
         self.config = config or VideoConfig()
-        self.wire_clock = WireClock()
+        self.wire_clock = wire_clock or WireClock()
         self.history = JointStateHistory(description, capacity=self.config.history_capacity)
         self._head_sink = send_head
         self.head = RobotHeadPublisher(

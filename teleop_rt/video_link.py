@@ -1,0 +1,291 @@
+"""The runtime's end of its video process: start and stop the child, forward its packets to the operator link.
+
+:class:`VideoProcess` owns ``python -m teleop_rt.video_process`` (a
+:class:`~drivers.testing.DriverProcess`: SIGTERM if the runtime dies, so no
+orphan) and, once :meth:`VideoProcess.attach` is given a Zenoh session that
+reaches it, does the little that must happen in the loop's process:
+
+- each packet on ``<prefix>/<camera>/frame``: check the header
+  (:func:`video.packet.restamp_send`), stamp ``send_ns`` with the hand-over
+  to the link, :meth:`OperatorLinkServer.send_binary` (newest wins); a
+  Zenoh callback thread, a copy and a few dozen microseconds per frame
+  instead of the JPEG decode, look-up and encode;
+- each robot-head message: :meth:`OperatorLinkServer.publish_robot_head`;
+- the newest status fields, merged into the loop's status by the runtime;
+- a small thread (``video-control``, ``control_hz``) that puts a
+  :class:`~teleop_rt.video_wire.VideoControl` whenever the operator sample,
+  the robot's flags or the operator's presence changed, and every
+  ``keepalive_s`` anyway.
+
+A dead child is seen twice: its liveliness token ``<ns>/drivers/video``
+goes (the runtime's backend requires it, so the loop holds with the fault
+``driver.video``), and ``status_fields()["video"]["process"]`` says
+``alive: false`` with its exit code.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from drivers.testing import DriverProcess, free_port
+from kinematics.support.samples import SampleRing, summarise
+from teleop_rt.video_wire import VideoControl, VideoKeys
+from video.clock import WireClock
+from video.errors import PacketError
+from video.packet import restamp_send
+from video.service import VideoConfig
+from video.streamer import OperatorHead
+
+log = logging.getLogger(__name__)
+
+MAX_HEAD_BYTES = 1024
+MAX_STATUS_BYTES = 65536
+
+
+@dataclass(frozen=True)
+class VideoLinkStats:
+    """What the runtime's side counted since it was attached.
+
+    Attributes:
+        forwarded: packets the link accepted.
+        undeliverable: packets the link refused (no v1 operator connected).
+        refused: packets that were not valid frames (never forwarded).
+        stale: packets not newer than one already forwarded.
+        heads, bad_heads: robot-head messages forwarded / refused.
+        controls: control messages put.
+    """
+
+    forwarded: int
+    undeliverable: int
+    refused: int
+    stale: int
+    heads: int
+    bad_heads: int
+    controls: int
+
+
+class VideoProcess:
+    """``python -m teleop_rt.video_process`` on a free loopback port, and the runtime's end of its keys."""
+
+    def __init__(
+        self,
+        connect: Sequence[str],
+        send_binary: Callable[[bytes], bool],
+        send_head: Callable[[dict[str, Any]], bool],
+        operator_head: Callable[[], OperatorHead | None],
+        robot_flags: Callable[[], int],
+        consumer_ready: Callable[[], bool],
+        config: VideoConfig | None = None,
+        robot: Path | None = None,
+        namespace: str = "robot",
+        keys: VideoKeys | None = None,
+        control_hz: float = 250.0,
+        keepalive_s: float = 0.2,
+    ) -> None:
+        """Args:
+        connect: the drivers' Zenoh endpoints (the stand-in's).
+        send_binary, send_head: the operator link's ``send_binary`` and ``publish_robot_head``.
+        operator_head, robot_flags, consumer_ready: as :class:`~video.service.VideoService` takes them.
+        config: the stream (rate, JPEG, size, reprojection, head rate); ``camera`` names the camera.
+        robot: the robot description TOML (None: the bundled robot).
+        control_hz: how often the control thread looks for a change (a put only on change or keep-alive).
+        """
+        if not (0 < control_hz <= 1000) or not (0 < keepalive_s <= 10):
+            raise ValueError(f"control_hz must be in (0, 1000] and keepalive_s in (0, 10], got {control_hz!r}, {keepalive_s!r}")
+        self.config = config or VideoConfig()
+        self.keys = keys or VideoKeys(camera=self.config.camera)
+        self.send_binary = send_binary
+        self.send_head = send_head
+        self.operator_head = operator_head
+        self.robot_flags = robot_flags
+        self.consumer_ready = consumer_ready
+        self.control_period_s = 1.0 / control_hz
+        self.keepalive_ns = int(keepalive_s * 1e9)
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        stream = self.config.stream
+        args = ["--listen", self.endpoint, "--namespace", namespace, "--camera", self.config.camera, "--prefix", self.keys.prefix]
+        for endpoint in connect:
+            args += ["--connect", endpoint]
+        args += ["--rate", f"{stream.rate_hz if stream.rate_hz is not None else 1000.0:g}", "--quality", str(stream.encoder.quality)]
+        args += ["--head-rate", f"{self.config.head_rate_hz:g}"]
+        if stream.encoder.width is not None:
+            args += ["--size", f"{stream.encoder.width}x{stream.encoder.height}"]
+        if stream.reproject:
+            args.append("--reproject")
+        if robot is not None:
+            args += ["--robot", str(robot)]
+        self.process = DriverProcess(args, module="teleop_rt.video_process")
+        self.wire_clock = WireClock()
+        self._entities: list[Any] = []
+        self._control_pub: Any = None
+        self._lock = threading.Lock()  # counters and the newest frame id (Zenoh may call back on several threads)
+        self._last_frame_id = -1
+        self._counts = {"forwarded": 0, "undeliverable": 0, "refused": 0, "stale": 0, "heads": 0, "bad_heads": 0, "controls": 0}
+        self._latency = SampleRing(4096)  # capture -> handed to the link [ns]
+        self._status: dict[str, Any] = {}
+        self._last_error: str | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    # --- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> VideoProcess:
+        """Start the child and wait for its ready line.
+
+        Raises:
+            RuntimeError: it did not get ready (its last output is in the message).
+        """
+        self.process.start()
+        return self
+
+    def attach(self, session: zenoh.Session) -> None:
+        """Subscribe to the child's keys on ``session`` (one that reaches :attr:`endpoint`) and start the control thread."""
+        if self._thread is not None:
+            return
+        k = self.keys
+        self._control_pub = session.declare_publisher(k.control, express=True, congestion_control=zenoh.CongestionControl.DROP)
+        self._entities = [
+            self._control_pub,
+            session.declare_subscriber(k.frame, self._on_frame),
+            session.declare_subscriber(k.robot_head, self._on_head),
+            session.declare_subscriber(k.status, self._on_status),
+        ]
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run_control, name="video-control", daemon=True)
+        self._thread.start()
+
+    def detach(self) -> None:
+        """Stop the control thread and undeclare (idempotent); the child keeps running."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+        for e in reversed(self._entities):
+            try:
+                e.undeclare()
+            except Exception:  # a closed session already dropped it
+                pass
+        self._entities = []
+
+    def stop(self) -> None:
+        """Detach, then SIGTERM the child (SIGKILL if it does not stop)."""
+        self.detach()
+        self.process.terminate()
+
+    @property
+    def alive(self) -> bool:
+        return self.process.alive
+
+    # --- the runtime's side of the keys ------------------------------------------------------
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic_ns()
+        try:
+            header, data = restamp_send(sample.payload.to_bytes(), self.wire_clock.to_wire(now))
+        except PacketError as exc:
+            self._refuse("refused", f"a packet on {self.keys.frame} is not a frame: {exc}")
+            return
+        with self._lock:
+            if header.frame_id <= self._last_frame_id:
+                self._counts["stale"] += 1
+                return
+            self._last_frame_id = header.frame_id
+        ok = bool(self.send_binary(data))
+        with self._lock:
+            self._counts["forwarded" if ok else "undeliverable"] += 1
+            if ok:
+                self._latency.add(header.send_ns - header.capture_ns)
+
+    def _on_head(self, sample: zenoh.Sample) -> None:
+        raw = sample.payload.to_bytes()
+        try:
+            if len(raw) > MAX_HEAD_BYTES:
+                raise ValueError(f"{len(raw)} bytes is over {MAX_HEAD_BYTES}")
+            message = json.loads(raw)
+            if not isinstance(message, dict) or message.get("type") != "robot_head" or not isinstance(message.get("stamp_ns"), int):
+                raise ValueError("not a robot_head message")
+        except ValueError as exc:  # json.JSONDecodeError and UnicodeDecodeError are ValueErrors
+            self._refuse("bad_heads", f"a message on {self.keys.robot_head} refused: {exc}")
+            return
+        message.pop("type")  # the link adds it
+        self.send_head(message)
+        with self._lock:
+            self._counts["heads"] += 1
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        raw = sample.payload.to_bytes()
+        try:
+            if len(raw) > MAX_STATUS_BYTES:
+                raise ValueError(f"{len(raw)} bytes is over {MAX_STATUS_BYTES}")
+            fields = json.loads(raw)
+            if not isinstance(fields, dict) or not isinstance(fields.get("video"), dict):
+                raise ValueError("expected an object with a 'video' object")
+        except ValueError as exc:
+            self._refuse(None, f"a message on {self.keys.status} refused: {exc}")
+            return
+        self._status = fields
+
+    def _refuse(self, counter: str | None, message: str) -> None:
+        with self._lock:
+            if counter is not None:
+                self._counts[counter] += 1
+            first = self._last_error is None
+            self._last_error = message
+        if first:
+            log.warning("video link: %s", message)
+
+    def _run_control(self) -> None:
+        last_key: tuple[Any, ...] | None = None
+        last_put = 0
+        while not self._stop.wait(self.control_period_s):
+            try:
+                op = self.operator_head()
+                flags, ready = int(self.robot_flags()), bool(self.consumer_ready())
+                key = (None if op is None else (op.seq, op.sent_ns, id(op.orientation)), flags, ready)
+                now = time.monotonic_ns()
+                if key == last_key and now - last_put < self.keepalive_ns:
+                    continue
+                control = VideoControl.of(None if op is None else op.orientation, None if op is None else op.seq, None if op is None else op.sent_ns, flags, ready)
+                self._control_pub.put(control.encode())
+                last_key, last_put = key, now
+                with self._lock:
+                    self._counts["controls"] += 1
+            except Exception as exc:  # a failing callable must not end the thread: count it, try again next period
+                self._refuse(None, f"control: {type(exc).__name__}: {exc}")
+
+    # --- what the runtime reports ------------------------------------------------------------
+
+    def stats(self) -> VideoLinkStats:
+        with self._lock:
+            return VideoLinkStats(**self._counts)
+
+    def status_fields(self) -> dict[str, Any]:
+        """The child's newest status fields (robot head, video counters), with this side's view of it."""
+        fields = dict(self._status)
+        video = dict(fields.get("video") or {})
+        reported = video.get("process")
+        child: dict[str, Any] = reported if isinstance(reported, dict) else {}
+        proc = self.process.proc
+        with self._lock:
+            counts = dict(self._counts)
+            latencies_ms = self._latency.values() / 1e6
+            error = self._last_error
+        video["process"] = {**child, "alive": self.alive, "exit_code": None if proc is None else proc.poll(), "link": counts, "last_error": error}
+        if latencies_ms.size:  # capture -> handed to the link in this process (the child's own figure ends at its put)
+            lat = summarise(latencies_ms)
+            video["capture_to_send_ms"] = {"median_ms": round(lat.median, 3), "p99_ms": round(lat.p99, 3), "n": lat.n}
+        video.setdefault("source_alive", False)
+        if not self.alive:
+            video["source_alive"] = False
+        fields["video"] = video
+        return fields

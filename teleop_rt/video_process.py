@@ -1,0 +1,293 @@
+"""The video pipeline in a process of its own: ``python -m teleop_rt.video_process``.
+
+DESIGN.md "Processes": JPEG decoding, the orientation look-up, reprojection
+and JPEG encoding must not share the control loop's interpreter lock. This
+process hears what the hardware publishes (``<ns>/joint_states``,
+``<ns>/<camera>/image_raw/compressed``, ``<ns>/<camera>/camera_info``:
+docs/drivers.md), runs the same :class:`~video.service.VideoService` the
+runtime runs in-process, and publishes every encoded packet on
+``<prefix>/<camera>/frame`` (docs/video_stream.md, "The video process"); the
+runtime's side (:mod:`teleop_rt.video_link`) forwards the bytes to the
+operator link and sends back the operator head, the robot's flags and
+whether a v1 operator listens (``<prefix>/<camera>/control``).
+
+It declares the liveliness token ``<ns>/drivers/video`` (the runtime requires
+it like a driver's: a dead video process makes the loop hold, with the fault
+in its status), prints ``video: ready`` when its session is up, stops on
+SIGTERM / SIGINT and gets SIGTERM when its parent dies
+(:func:`drivers.testing.exit_with_parent`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from drivers.protocol import Keys, ProtocolError, decode_camera_info, decode_compressed_image, decode_joint_state, sample_attachment
+from drivers.session import session_config
+from kinematics.description import RobotDescription, load_description
+from kinematics.errors import DescriptionError
+from kinematics.robot_interface import CameraIntrinsics, JointState
+from teleop_rt.video_wire import LIVELINESS_NAME, VideoControl, VideoControlError, VideoKeys
+from video.clock import WireClock
+from video.encoder import EncoderConfig
+from video.packet import Flags
+from video.service import VideoConfig, VideoService
+from video.sources import CompressedFrameSource
+from video.streamer import OperatorHead, VideoStreamConfig
+
+log = logging.getLogger(__name__)
+
+READY_LINE = "video: ready"
+STATUS_HZ = 5.0
+
+
+class WireInputs:
+    """Joint states (merged by name, complete once every joint was heard) and one camera's JPEGs, from the wire.
+
+    Zenoh callbacks only decode the CDR envelope and swap references; the JPEG
+    is decoded by the stream thread (:class:`~video.sources.CompressedFrameSource`).
+    """
+
+    def __init__(self, description: RobotDescription, camera: str, wire_clock: WireClock, keys: Keys) -> None:
+        self.description = description
+        self.camera = camera
+        self.wire_clock = wire_clock
+        self.keys = keys
+        self.source = CompressedFrameSource(name=f"zenoh:{keys.image(camera)}", camera=camera)
+        n = description.n_joints
+        self._index = {name: i for i, name in enumerate(description.joint_names)}
+        self._lock = threading.Lock()
+        self._pos = np.array(description.rest, dtype=np.float64)
+        self._vel = np.zeros(n)
+        self._heard = np.zeros(n, dtype=bool)
+        self._state: JointState | None = None
+        self._intrinsics: CameraIntrinsics | None = None
+        self.counters = {"states": 0, "bad_states": 0, "frames": 0, "bad_frames": 0, "frames_without_camera_info": 0}
+
+    def declare(self, session: zenoh.Session) -> list[Any]:
+        """The subscribers (the caller undeclares them)."""
+        return [
+            session.declare_subscriber(self.keys.joint_states, self._on_state),
+            session.declare_subscriber(self.keys.image(self.camera), self._on_image),
+            session.declare_subscriber(self.keys.camera_info(self.camera), self._on_camera_info),
+        ]
+
+    def read_state(self) -> JointState | None:
+        """The newest complete joint state (monotonic stamp), None before every joint was heard."""
+        return self._state
+
+    def _on_state(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode_joint_state(sample.payload.to_bytes())
+        except ProtocolError:
+            self.counters["bad_states"] += 1
+            return
+        if not (np.all(np.isfinite(msg.position)) and np.all(np.isfinite(msg.velocity))):
+            self.counters["bad_states"] += 1
+            return
+        index = self._index
+        src = [i for i, name in enumerate(msg.names) if name in index]
+        dst = [index[msg.names[i]] for i in src]
+        with self._lock:
+            pos, vel = self._pos.copy(), self._vel.copy()
+            pos[dst], vel[dst] = msg.position[src], msg.velocity[src]
+            self._pos, self._vel = pos, vel
+            self._heard[dst] = True
+            complete = bool(self._heard.all())
+        self.counters["states"] += 1
+        if complete:
+            pos.setflags(write=False)
+            vel.setflags(write=False)
+            self._state = JointState(stamp_ns=self.wire_clock.to_monotonic(msg.stamp_ns), position=pos, velocity=vel)
+
+    def _on_image(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode_compressed_image(sample.payload.to_bytes())
+        except ProtocolError:
+            self.counters["bad_frames"] += 1
+            return
+        intrinsics = self._intrinsics
+        if intrinsics is None:  # the camera_info follows each image: only the very first frames wait for it
+            self.counters["frames_without_camera_info"] += 1
+            return
+        att = sample_attachment(sample)
+        self.counters["frames"] += 1
+        self.source.push(msg.data, self.wire_clock.to_monotonic(msg.stamp_ns), intrinsics, None if att is None else att.seq)
+
+    def _on_camera_info(self, sample: zenoh.Sample) -> None:
+        try:
+            w, h, fx, fy, cx, cy = decode_camera_info(sample.payload.to_bytes())
+            intrinsics = CameraIntrinsics(w, h, fx, fy, cx, cy)
+        except (ProtocolError, ValueError):
+            return
+        if self._intrinsics != intrinsics:
+            self._intrinsics = intrinsics
+
+
+class ControlInbox:
+    """The newest :class:`~teleop_rt.video_wire.VideoControl` from the runtime, behind the callables VideoService takes."""
+
+    def __init__(self, stale_after_s: float = 1.0) -> None:
+        self.stale_after_ns = int(stale_after_s * 1e9)
+        self._control: VideoControl | None = None
+        self._heard_ns = 0
+        self.received = 0
+        self.rejected = 0
+        self.last_error: str | None = None
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            control = VideoControl.decode(sample.payload.to_bytes())
+        except VideoControlError as exc:
+            self.rejected += 1
+            if self.last_error is None:
+                log.warning("video process: control message refused: %s", exc)
+            self.last_error = str(exc)
+            return
+        self._control, self._heard_ns = control, time.monotonic_ns()
+        self.received += 1
+
+    def operator_head(self) -> OperatorHead | None:
+        c = self._control
+        if c is None or c.head is None:
+            return None
+        return OperatorHead(np.array(c.head), seq=c.seq, sent_ns=c.sent_ns)
+
+    def robot_flags(self) -> Flags:
+        c = self._control
+        if c is None or time.monotonic_ns() - self._heard_ns > self.stale_after_ns:
+            return Flags.BRAKED | Flags.FAULTED  # the runtime has not said: assume the worst
+        return Flags(c.flags)
+
+    def consumer_ready(self) -> bool:
+        c = self._control
+        return c is not None and c.ready
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON: {type(value).__name__}")
+
+
+def run(
+    description: RobotDescription,
+    zconfig: zenoh.Config,
+    namespace: str = "robot",
+    keys: VideoKeys | None = None,
+    video: VideoConfig | None = None,
+    stop: threading.Event | None = None,
+    ready: Any = None,
+) -> None:
+    """Serve until ``stop`` is set (the CLI sets it on SIGTERM / SIGINT)."""
+    keys = keys or VideoKeys()
+    stop = stop or threading.Event()
+    wire_keys = Keys(namespace)
+    wire_clock = WireClock()
+    inputs = WireInputs(description, keys.camera, wire_clock, wire_keys)
+    inbox = ControlInbox()
+    session = zenoh.open(zconfig)
+    entities: list[Any] = []
+    service: VideoService | None = None
+    try:
+        frame_pub = session.declare_publisher(keys.frame, express=True, priority=zenoh.Priority.DATA_HIGH, congestion_control=zenoh.CongestionControl.DROP)
+        head_pub = session.declare_publisher(keys.robot_head, express=True, congestion_control=zenoh.CongestionControl.DROP)
+        status_pub = session.declare_publisher(keys.status, congestion_control=zenoh.CongestionControl.DROP)
+        entities += [frame_pub, head_pub, status_pub]
+
+        def send_binary(data: bytes) -> bool:
+            frame_pub.put(data)
+            return True
+
+        def send_head(message: Mapping[str, Any]) -> bool:
+            head_pub.put(json.dumps(dict(message), separators=(",", ":")))
+            return True
+
+        service = VideoService(
+            description,
+            inputs.source,
+            send_binary=send_binary,
+            read_state=inputs.read_state,
+            send_head=send_head,
+            operator_head=inbox.operator_head,
+            robot_flags=inbox.robot_flags,
+            consumer_ready=inbox.consumer_ready,
+            config=video or VideoConfig(),
+            wire_clock=wire_clock,
+        )
+        entities += inputs.declare(session)
+        entities.append(session.declare_subscriber(keys.control, inbox.on_sample))
+        service.start()
+        entities.append(session.liveliness().declare_token(wire_keys.liveliness(LIVELINESS_NAME)))  # last: present means ready
+        if ready is not None:
+            ready()
+        while not stop.wait(1.0 / STATUS_HZ):
+            fields = service.status_fields()
+            fields["video"]["process"] = {"inputs": dict(inputs.counters), "control": {"received": inbox.received, "rejected": inbox.rejected}}
+            status_pub.put(json.dumps(fields, separators=(",", ":"), default=_json_default))
+    finally:
+        if service is not None:
+            service.stop()
+        for e in reversed(entities):
+            try:
+                e.undeclare()
+            except Exception:  # a closing session may have dropped it already
+                pass
+        session.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from drivers.testing import exit_with_parent
+
+    exit_with_parent()
+    p = argparse.ArgumentParser(prog="python -m teleop_rt.video_process", description="the video pipeline in its own process (a child of the runtime)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint of the drivers (repeatable)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint the runtime connects to (repeatable)")
+    p.add_argument("--namespace", default="robot", help="the drivers' key namespace (default robot)")
+    p.add_argument("--camera", default="head", help="the camera streamed (default head)")
+    p.add_argument("--prefix", default=VideoKeys.prefix, help=f"key prefix of the video keys (default {VideoKeys.prefix})")
+    p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    p.add_argument("--rate", type=float, default=30.0, help="frames per second streamed at most (default 30)")
+    p.add_argument("--quality", type=int, default=80, help="JPEG quality 1-100 (default 80)")
+    p.add_argument("--size", default=None, metavar="WxH", help="output size (default: as captured)")
+    p.add_argument("--reproject", action="store_true", help="warp each frame by its correction (flag REPROJECTED)")
+    p.add_argument("--head-rate", type=float, default=60.0, help="robot-head messages per second (default 60; 0: none)")
+    p.add_argument("--log-level", default="WARNING")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        width = height = None
+        if args.size is not None:
+            w, _, h = args.size.partition("x")
+            width, height = int(w), int(h)
+        stream = VideoStreamConfig(rate_hz=args.rate, encoder=EncoderConfig(quality=args.quality, width=width, height=height), reproject=args.reproject)
+        video = VideoConfig(camera=args.camera, stream=stream, head_rate_hz=args.head_rate)
+        keys = VideoKeys(args.prefix, args.camera)
+        Keys(args.namespace)
+        zconfig = session_config(listen=args.listen, connect=args.connect)
+        description = load_description(args.robot)
+    except (ValueError, FileNotFoundError, DescriptionError) as exc:  # VideoConfigError is a ValueError
+        p.error(str(exc))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    run(description, zconfig, args.namespace, keys, video, stop, ready=lambda: print(READY_LINE, flush=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
