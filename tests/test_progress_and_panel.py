@@ -309,6 +309,10 @@ def test_the_pictured_layout_is_what_the_demo_starts(tmp_path: Path) -> None:
     assert _ComposerChild("tcp/127.0.0.1:1", tmp_path / "x.mp4", config)._proc.module == layout.COMPOSER_MODULE
     standin = StandInProcess()
     assert layout.STANDIN_COMMAND == f"python -m {standin.process.module} {standin.process.args[0]}"
+    from teleop_rt.video_link import VideoProcess
+
+    video = VideoProcess((standin.endpoint,), lambda b: True, lambda m: True, lambda: None, lambda: 0, lambda: False)
+    assert video.process.module == layout.VIDEO_MODULE
     processes, links = layout.demo_layout()
     names = {p.name for p in processes}
     assert all(link.source in names and link.target in names for link in links)

@@ -15,9 +15,9 @@ Implemented:
 * :class:`OpenCVFrameSource`: ``cv2.VideoCapture`` on a device index, a
   file or a URL, read in its own thread, reconnecting when it disappears.
 * :class:`CompressedFrameSource`: pushed compressed (JPEG) images, decoded
-  in the consumer's thread. It is the shape of the Zenoh
-  ``sensor_msgs/CompressedImage`` source (not built: that topic does not
-  exist yet): a Zenoh subscriber callback would call
+  in the consumer's thread. The Zenoh ``sensor_msgs/CompressedImage``
+  source uses it: the video process's subscriber callback
+  (``teleop_rt.video_process.WireInputs``) calls
   :meth:`CompressedFrameSource.push` with the JPEG bytes, the capture time
   (``header.stamp`` converted to monotonic) and the camera's intrinsics.
 * :class:`PushFrameSource`: frames pushed by the owner (tests, benchmarks,

@@ -16,10 +16,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drivers.protocol import Keys
+from teleop_rt.video_wire import LIVELINESS_NAME, VideoKeys
 
 OPERATOR_MODULE = "teleop_rt.demo.operator_process"  # the built-in operator (a headset stand-in)
 COMPOSER_MODULE = "teleop_rt.demo.composer"  # decodes both camera streams, writes the MP4
 STANDIN_COMMAND = "python -m drivers sim"  # the MuJoCo stand-in (teleop_rt.standin.StandInProcess)
+VIDEO_MODULE = "teleop_rt.video_process"  # the video pipeline (teleop_rt.video_link.VideoProcess starts it)
 
 
 @dataclass(frozen=True)
@@ -44,8 +46,10 @@ class Link:
 def demo_layout(keys: Keys | None = None) -> tuple[list[Process], list[Link]]:
     """The processes of ``teleop-rt demo`` and the links between them."""
     k = keys or Keys()
+    v = VideoKeys()
     processes = [
-        Process("loop", "teleop-rt demo", ("control loop thread (SCHED_FIFO)", "operator link (WebSocket server)", "video stream (stamp, JPEG)", "command publisher thread")),
+        Process("loop", "teleop-rt demo", ("control loop thread (SCHED_FIFO)", "operator link (WebSocket server)", "video link (forwards packets)", "command publisher thread")),
+        Process("video", f"python -m {VIDEO_MODULE}", ("JPEG decode", "robot head at capture", "screen correction", "JPEG encode")),
         Process("operator", f"python -m {OPERATOR_MODULE}", ("synthesised head, hands, face", "v1 client, 60 Hz")),
         Process("standin", STANDIN_COMMAND, ("MuJoCo physics", "head + outside cameras", "CommandFollower (limits)", "JPEG encoding")),
         Process("composer", f"python -m {COMPOSER_MODULE}", ("decodes both streams", "composes, encodes", "out/demo/demo.mp4")),
@@ -54,7 +58,10 @@ def demo_layout(keys: Keys | None = None) -> tuple[list[Process], list[Link]]:
         Link("operator", "loop", "WebSocket", "v1 samples"),
         Link("loop", "operator", "WebSocket", "status, compensated frames"),
         Link("loop", "standin", "Zenoh", k.commands("<group>")),
-        Link("standin", "loop", "Zenoh", f"{k.joint_states}, {k.image('head')}, {k.liveliness('sim')} (liveliness)"),
+        Link("standin", "loop", "Zenoh", f"{k.joint_states}, {k.liveliness('sim')} (liveliness)"),
+        Link("standin", "video", "Zenoh", f"{k.joint_states}, {k.image('head')}"),
+        Link("video", "loop", "Zenoh", f"{v.frame}, {v.robot_head}, {k.liveliness(LIVELINESS_NAME)} (liveliness)"),
+        Link("loop", "video", "Zenoh", f"{v.control}"),
         Link("standin", "composer", "Zenoh", f"{k.image('head')}, {k.image('overview')}"),
         Link("loop", "composer", "stdin", "the loop's mode"),
     ]
@@ -62,7 +69,7 @@ def demo_layout(keys: Keys | None = None) -> tuple[list[Process], list[Link]]:
 
 
 # Where each process sits on the picture (axes fraction): the loop in the middle, the robot side right.
-_PLACES = {"operator": (0.14, 0.82), "loop": (0.42, 0.42), "standin": (0.86, 0.82), "composer": (0.86, 0.1)}
+_PLACES = {"operator": (0.14, 0.85), "loop": (0.2, 0.5), "standin": (0.84, 0.85), "video": (0.5, 0.08), "composer": (0.86, 0.4)}
 
 
 def draw(path: Path, keys: Keys | None = None) -> Path:
@@ -100,7 +107,7 @@ def draw(path: Path, keys: Keys | None = None) -> Path:
         label = f"{link.transport}: " + ",\n".join(link.what.split(", "))
         ax.text(mx, my, label, fontsize=7.5, ha="center", va="center", color=colours[link.transport],
                 bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.9, "pad": 1})
-    ax.set_title("teleop-rt demo: four processes (--layout processes)", fontsize=12)
+    ax.set_title("teleop-rt demo: five processes (--layout processes)", fontsize=12)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)

@@ -98,7 +98,10 @@ class ChainBenchConfig:
     """What ``measure chain`` runs."""
 
     duration_s: float = 20.0
-    backend: Literal["sim", "zenoh"] = "sim"  # zenoh: the stand-in as its own process (renders there)
+    # zenoh: the stand-in as its own process (renders there); standin: the same, started by the runtime
+    # (RuntimeConfig(backend="standin")), with the video pipeline in a process of its own unless video_process is False
+    backend: Literal["sim", "zenoh", "standin"] = "sim"
+    video_process: bool | None = None  # RuntimeConfig.video_process (backend "standin" only)
     realtime: bool = True  # SCHED_FIFO + mlockall for the loop where permitted
     seed: int = 0  # the mouse's path, the netem draws
     robot: Path | None = None
@@ -123,8 +126,10 @@ class ChainBenchConfig:
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and MIN_DURATION_S <= self.duration_s <= MAX_DURATION_S):
             raise ValueError(f"duration_s must be in [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}] s, got {self.duration_s!r}")
-        if self.backend not in ("sim", "zenoh"):
-            raise ValueError(f"backend must be 'sim' or 'zenoh', got {self.backend!r}")
+        if self.backend not in ("sim", "zenoh", "standin"):
+            raise ValueError(f"backend must be 'sim', 'zenoh' or 'standin', got {self.backend!r}")
+        if self.video_process and self.backend != "standin":
+            raise ValueError("video_process needs backend 'standin'")
         for name, lo, hi in (("operator_rate_hz", 1.0, 1000.0), ("ping_hz", 0.1, 100.0), ("step_deg", 1.0, 90.0), ("step_period_s", 0.5, 60.0),
                              ("settle_deg", 0.1, 45.0), ("camera_fps", 1.0, 120.0)):
             v = getattr(self, name)
@@ -176,6 +181,7 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
         loop=LoopConfig(rate_hz=RATE_HZ, realtime=cfg.realtime),
         sim_seed=cfg.seed,
         stream_cameras=("head",),
+        video_process=cfg.video_process,
     )
     proxies: list[tuple[Any, str]] = []  # (netem proxy, which link), stopped by _run
     with contextlib.ExitStack() as stack:
@@ -246,11 +252,12 @@ def _run(
         ticks.recording = False
         bar.done()
         video_stats = runtime.video.stats() if runtime.video is not None else None
+        child = runtime.video_process.status_fields()["video"] if runtime.video_process is not None else {}  # the video process's own counts
         counts: dict[str, object] = {
             "samples_sent": client.sent,
             "frames_received": client.received_binary,
-            "frames_dropped_by_stream": None if video_stats is None else video_stats.dropped,
-            "frames_sent_by_stream": None if video_stats is None else video_stats.sent,
+            "frames_dropped_by_stream": child.get("dropped") if video_stats is None else video_stats.dropped,
+            "frames_sent_by_stream": child.get("sent") if video_stats is None else video_stats.sent,
             "stale_input_holds": loop.supervisor.holds - holds0,
             "ik_failures": loop.counters.ik_failures,
             "backend_errors": loop.counters.backend_errors,
@@ -263,6 +270,10 @@ def _run(
         frames = list(client.frames)
         pongs = list(client.pongs)
         driver_offset = None
+        if backend is None and runtime.standin is not None:  # backend "standin": the runtime built the Zenoh backend
+            from drivers.backend import ZenohBackend
+
+            backend = runtime.backend if isinstance(runtime.backend, ZenohBackend) else None
         if backend is not None:  # backend "zenoh": the driver's clock, over the Zenoh backend the runtime drove
             from kinematics.robot_interface import BackendError
 
@@ -359,6 +370,7 @@ def _cmd_measure_chain(args: Any) -> int:
             step_deg=args.step_deg, step_period_s=args.step_period, netem=netem,
             zenoh_netem=netem if args.backend == "zenoh" and not args.connect and deployment is None else None,
             connect=tuple(args.connect) if args.connect else None, drivers=tuple(args.driver or ("sim",)),
+            video_process=args.video_process,
         )
     except ValueError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
@@ -387,8 +399,11 @@ def register(measure_stages: Any) -> Any:
 
     p = measure_stages.add_parser("chain", help="every hop of an operator sample (link, tick, command, state, frame, client) and motion-to-photon")
     p.add_argument("--duration", type=float_in(MIN_DURATION_S, MAX_DURATION_S, "seconds"), default=20.0, help="measured seconds (default 20)")
-    p.add_argument("--backend", choices=["sim", "zenoh"], default="sim",
-                   help="sim: the stand-in in this process; zenoh: the stand-in as its own process (driver sim) over Zenoh (default sim)")
+    p.add_argument("--backend", choices=["sim", "zenoh", "standin"], default="sim",
+                   help="sim: the stand-in in this process; zenoh: the stand-in as its own process (driver sim) over Zenoh; "
+                        "standin: the same, started by the runtime, with the video pipeline in its own process too (default sim)")
+    p.add_argument("--video-process", action=argparse.BooleanOptionalAction, default=None,
+                   help="with --backend standin: the video pipeline in its own process (default) or, --no-video-process, in the runtime's")
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="with --backend zenoh: drivers already running there (e.g. tcp/192.168.1.20:7447; repeatable) instead of spawning the stand-in")
     p.add_argument("--config", type=Path, default=None,
