@@ -110,7 +110,7 @@ def test_head_steps_alternate() -> None:
     assert head_step_yaw(2.1, 20.0, 2.0) == pytest.approx(np.radians(-10.0))
 
 
-@pytest.mark.parametrize("bad", [{"duration_s": 0.5}, {"backend": "ros"}, {"settle_deg": 30.0}, {"zenoh_netem": (None, None)}, {"ping_hz": float("nan")}])
+@pytest.mark.parametrize("bad", [{"duration_s": 0.5}, {"backend": "ros"}, {"video_process": True}, {"settle_deg": 30.0}, {"zenoh_netem": (None, None)}, {"ping_hz": float("nan")}])
 def test_bad_config_is_refused(bad: dict) -> None:
     with pytest.raises(ValueError):
         ChainBenchConfig(**bad)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import secrets
 import threading
+from typing import Any
 
 import numpy as np
 import pytest
@@ -154,9 +155,11 @@ def test_frames_from_the_video_process_carry_their_capture_and_its_death_is_a_fa
         frames = engaged_frames()
 
         # the video process's status reaches the loop's status (and so the headset's)
-        wait_for(lambda: bool(runtime.last_status and runtime.last_status["video"].get("sent", 0) > 0), HANG_S, "the video process's status")
-        status = runtime.last_status
-        assert status is not None and status["video"]["process"]["alive"] and status["video"]["source_alive"]
+        def status() -> dict[str, Any]:
+            return dict(runtime.last_status or {})
+
+        wait_for(lambda: status().get("video", {}).get("sent", 0) > 0, HANG_S, "the video process's status")
+        assert status()["video"]["process"]["alive"] and status()["video"]["source_alive"]
 
         # each frame: a capture the stand-in published, the robot camera at that instant, the operator sample it used
         with recorder.lock:
@@ -182,16 +185,43 @@ def test_frames_from_the_video_process_carry_their_capture_and_its_death_is_a_fa
         assert checked >= 5
         assert all(b.frame_id > a.frame_id for a, b in zip(frames, frames[1:]))
 
+        # hostile messages on every video key: refused and counted, the stream goes on
+        vp = runtime.video_process
+        session = runtime.backend.session  # type: ignore[attr-defined]  # the stand-in's ZenohBackend: it reaches the video process
+        keys = vp.keys
+        for key, payload in (
+            (keys.frame, b"garbage"),
+            (keys.frame, _packet()[:-3]),
+            (keys.frame, _packet(frame_id=1)),  # valid, but older than what was forwarded
+            (keys.robot_head, b"{not json"),
+            (keys.robot_head, b'{"type": "status", "stamp_ns": 1}'),
+            (keys.status, b"[]"),
+            (keys.control, b'{"operator": null, "flags": 9, "ready": true}'),
+            (keys.control, b'{"operator": {"q": [0, 0, 0, NaN]}, "flags": 0, "ready": true}'),
+        ):
+            session.put(key, payload)
+
+        def refused() -> bool:
+            st = vp.stats()
+            control = vp.status_fields()["video"]["process"].get("control", {})
+            return st.refused >= 2 and st.stale >= 1 and st.bad_heads >= 2 and control.get("rejected", 0) >= 2
+
+        wait_for(refused, HANG_S, "the hostile messages refused")
+        forwarded = vp.stats().forwarded
+        wait_for(lambda: vp.stats().forwarded > forwarded + 5, HANG_S, "frames after the hostile messages")
+        for f in list(client.frames):
+            parse_header(f.header)  # the headset got frames only (garbage would raise PacketError)
+
         # the video process dies: the loop holds and says why; the status says the process is gone
         runtime.video_process.process.sigkill()
 
         def reported() -> bool:
-            s = runtime.last_status or {}
+            s = status()
             return "driver.video" in s.get("faults", []) and s.get("mode") != "active" and s["video"]["process"]["alive"] is False
 
         wait_for(reported, HANG_S, "the dead video process in the status")
         assert runtime.loop_error is None and runtime.standin.process.alive
-        wait_for(lambda: any("driver.video" in (m.get("faults") or []) for m in client.statuses()), HANG_S, "the fault at the headset")
+        wait_for(lambda: any("driver.video" in list(m.get("faults") or []) for m in client.statuses()), HANG_S, "the fault at the headset")  # type: ignore[call-overload]  # faults is a JSON list
     finally:
         if client is not None:
             client.stop()
