@@ -39,6 +39,7 @@ from drivers.session import session_config
 from kinematics.description import RobotDescription, load_description
 from kinematics.errors import DescriptionError
 from kinematics.robot_interface import CameraIntrinsics, JointState
+from kinematics.support.samples import SampleRing, summarise
 from teleop_rt.video_wire import LIVELINESS_NAME, VideoControl, VideoControlError, VideoKeys
 from video.clock import WireClock
 from video.encoder import EncoderConfig
@@ -75,6 +76,7 @@ class WireInputs:
         self._state: JointState | None = None
         self._intrinsics: CameraIntrinsics | None = None
         self.counters = {"states": 0, "bad_states": 0, "frames": 0, "bad_frames": 0, "frames_without_camera_info": 0}
+        self.arrival_ns = SampleRing(1024)  # capture -> the image is here [ns]: the camera driver's encoding and the wire
 
     def declare(self, session: zenoh.Session) -> list[Any]:
         """The subscribers (the caller undeclares them)."""
@@ -124,7 +126,9 @@ class WireInputs:
             return
         att = sample_attachment(sample)
         self.counters["frames"] += 1
-        self.source.push(msg.data, self.wire_clock.to_monotonic(msg.stamp_ns), intrinsics, None if att is None else att.seq)
+        stamp = self.wire_clock.to_monotonic(msg.stamp_ns)
+        self.arrival_ns.add(time.monotonic_ns() - stamp)
+        self.source.push(msg.data, stamp, intrinsics, None if att is None else att.seq)
 
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
         try:
@@ -237,7 +241,13 @@ def run(
             ready()
         while not stop.wait(1.0 / STATUS_HZ):
             fields = service.status_fields()
-            fields["video"]["process"] = {"inputs": dict(inputs.counters), "control": {"received": inbox.received, "rejected": inbox.rejected}}
+            process: dict[str, Any] = {"inputs": dict(inputs.counters), "control": {"received": inbox.received, "rejected": inbox.rejected}}
+            # where a frame's time goes before the runtime has it: capture -> here, capture -> put on the frame key
+            for name, values_ms in (("capture_to_arrival_ms", inputs.arrival_ns.values() / 1e6), ("capture_to_put_ms", service.streamer.latencies_ns() / 1e6)):
+                if values_ms.size:
+                    lat = summarise(values_ms)
+                    process[name] = {"median_ms": round(lat.median, 3), "p99_ms": round(lat.p99, 3), "n": lat.n}
+            fields["video"]["process"] = process
             status_pub.put(json.dumps(fields, separators=(",", ":"), default=_json_default))
     finally:
         if service is not None:

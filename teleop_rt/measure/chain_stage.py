@@ -264,6 +264,10 @@ def _run(
             "operator_error": client.error,
             "ticks": int(ticks.n),
         }
+        split = {k: child["process"][k] for k in ("capture_to_arrival_ms", "capture_to_put_ms") if k in child.get("process", {})}
+        if split and "capture_to_send_ms" in child:  # the video process: where a frame's time goes before the link has it
+            split["capture_to_runtime_handover_ms"] = child["capture_to_send_ms"]
+            counts["video_process"] = split
         for proxy, what in proxies:
             counts[f"netem_{what}"] = proxy.summary()
         sends = list(client.sends)
@@ -291,7 +295,15 @@ def _run(
             runtime.stop()
         for proxy, _ in proxies:
             proxy.stop()
-    return analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts, driver_offset)
+    result = analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts, driver_offset)
+    hops = counts.get("video_process")
+    if isinstance(hops, dict):
+        result.report.notes.append(
+            "video process (median / p99 ms over its last frames): "
+            + ", ".join(f"{name.removesuffix('_ms')} {v['median_ms']:g} / {v['p99_ms']:g}" for name, v in hops.items())
+            + " (capture -> the video process has the camera's JPEG -> its packet is put -> the runtime hands it to the link)"
+        )
+    return result
 
 
 def _with_head_yaw(state: Any, yaw: float) -> Any:
