@@ -54,10 +54,10 @@ def test_the_demo_runs_its_stand_in_composer_and_operator_as_children_that_never
     try:
         deadline = time.monotonic() + 120  # a hang guard: the stand-in renders its first frames on a loaded machine too
         children: set[int] = set()
-        while len(children) < 3 and time.monotonic() < deadline and demo.poll() is None:
+        while len(children) < 4 and time.monotonic() < deadline and demo.poll() is None:
             time.sleep(0.2)
             children = _children(demo.pid)
-        assert len(children) == 3, children  # the stand-in, the composer, the operator
+        assert len(children) == 4, children  # the stand-in, the video process, the composer, the operator
         demo.kill()  # no chance to clean up: the children must still go
         demo.wait(10)
         deadline = time.monotonic() + 30
