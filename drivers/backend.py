@@ -104,6 +104,9 @@ class ZenohBackendConfig:
     # silent is reported frozen by name (a SIGSTOPped process keeps its token for the session lease)
     driver_groups: Mapping[str, tuple[str, ...]] | None = None
     cameras: tuple[str, ...] = ("head",)
+    # False: no image / camera_info subscriptions (latest_frame returns None): another process streams the video
+    # (teleop_rt/video_process.py), so this process does not copy and decode every frame for nobody
+    images: bool = True
 
 
 class ZenohBackend:
@@ -178,8 +181,9 @@ class ZenohBackend:
         self._eye_pub = s.declare_publisher(self.keys.eye_display, express=True)
         self._entities += list(self._publishers.values()) + [self._eye_pub]
         self._entities.append(s.declare_subscriber(self.keys.joint_states, self._on_state))
-        self._entities.append(s.declare_subscriber(self.keys.all_images, self._on_image))
-        self._entities.append(s.declare_subscriber(self.keys.all_camera_infos, self._on_camera_info))
+        if cfg.images:
+            self._entities.append(s.declare_subscriber(self.keys.all_images, self._on_image))
+            self._entities.append(s.declare_subscriber(self.keys.all_camera_infos, self._on_camera_info))
         self._entities.append(s.declare_subscriber(self.keys.target_pose, self._on_target))
         self._entities.append(s.liveliness().declare_subscriber(self.keys.all_liveliness, self._on_liveliness, history=True))
         # A driver acknowledges the highest seq it has applied, and outlives runtimes: start the numbering

@@ -181,7 +181,8 @@ class Runtime:
             config=self.config.video,
             robot=self.config.robot,
         )
-        backend = standin.backend_via(standin.port, (self.video_process.endpoint,), ("sim", LIVELINESS_NAME))
+        # the frames go to the video process only: this process neither copies nor decodes them
+        backend = standin.backend_via(standin.port, (self.video_process.endpoint,), ("sim", LIVELINESS_NAME), images=False)
         self.backend = standin.backend = self._video_session_backend = backend
 
     def _send_robot_frame(self, targets: BodyTargets, mood: str) -> None:

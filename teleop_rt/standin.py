@@ -31,13 +31,15 @@ class StandInProcess:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.backend = self.backend_via(self.port)
 
-    def backend_via(self, port: int, also_connect: tuple[str, ...] = (), drivers: tuple[str, ...] = ("sim",)) -> ZenohBackend:
+    def backend_via(self, port: int, also_connect: tuple[str, ...] = (), drivers: tuple[str, ...] = ("sim",), images: bool = True) -> ZenohBackend:
         """A (not connected) backend for this stand-in that connects to ``port`` (its own, or a proxy's in front of it).
 
-        ``also_connect``: more endpoints (the video process's); ``drivers``: the liveliness tokens it requires.
+        ``also_connect``: more endpoints (the video process's); ``drivers``: the liveliness tokens it requires;
+        ``images``: subscribe to the camera frames (False where the video process streams them).
         """
         connect = (f"tcp/127.0.0.1:{port}", *also_connect)
-        return ZenohBackend(load_description(self.robot), ZenohBackendConfig(connect=connect, drivers=drivers, velocity_feedforward=True))
+        config = ZenohBackendConfig(connect=connect, drivers=drivers, velocity_feedforward=True, images=images)
+        return ZenohBackend(load_description(self.robot), config)
 
     def start(self) -> StandInProcess:
         """Start the child and wait for its ready line.
