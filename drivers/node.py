@@ -395,8 +395,10 @@ class DriverNode:
                 publish = attachment is None or attachment.seq > self._ack
                 if attachment is not None:
                     self._ack = max(self._ack, attachment.seq)
-            if publish and self.config.state_on_command:
-                self._ack_pending.set()  # the first new reading after this command carries its ack
+            if publish and self.config.state_on_command and not self._publish_state():
+                # The first new reading after this command carries its ack: most devices have one at once (a bus
+                # read, the stand-in's reading on demand) and it left just now; else the ack thread polls for it.
+                self._ack_pending.set()
 
         return handle
 

@@ -53,6 +53,7 @@ class SimJointDevice:
         self._idx = {g: d.group_indices(g) for g in d.groups}
         self._target = np.array(d.rest, dtype=np.float64)
         self._velocity = np.zeros(d.n_joints)
+        self._commanded = False  # a command came in since the last reading: the next read takes a new one
 
     def start(self) -> None:
         self.sim.connect()
@@ -65,7 +66,14 @@ class SimJointDevice:
         self.sim.disconnect()
 
     def read(self) -> DeviceState | None:
-        state = self.sim.read_state()
+        """The newest reading; after a command, a new one taken now (the physics stepped to the present), as a
+        hardware read after a write would be: the state acknowledging a command shows it applied without waiting
+        for the next physics chunk. A simulation whose physics thread stopped gives no new reading (it looks frozen)."""
+        state = None
+        if self._commanded:
+            self._commanded = False
+            state = self.sim.advance_to_now()
+        state = state or self.sim.read_state()
         return None if state is None else DeviceState(state.stamp_ns, state.position, state.velocity)
 
     def command(self, group: str, position: FloatArray, velocity: FloatArray, effective_ns: int | None = None) -> None:
@@ -76,6 +84,7 @@ class SimJointDevice:
         target[idx], vel[idx] = position, velocity
         self._target, self._velocity = target, vel
         self.sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=target, velocity=vel, effective_ns=effective_ns))
+        self._commanded = True
 
     def hold(self, groups: Sequence[str]) -> None:
         state = self.sim.read_state()

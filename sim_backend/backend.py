@@ -75,6 +75,7 @@ FloatArray = NDArray[np.float64]
 
 PHYSICS_COMPONENT = "sim.physics"
 RENDER_COMPONENT = "sim.renderer"
+MIN_STEP_NS = 1_000  # [ns] the shortest step of a reading on demand (SimBackend.advance_to_now)
 
 
 @dataclass(frozen=True)
@@ -148,7 +149,7 @@ class SimBackend:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._connected = False
-        self._steps = 0  # physics steps taken; sim time = steps * dt exactly
+        self._sim_ns = 0  # simulated time [ns]: whole steps, plus the shorter steps of readings on demand (advance_to_now)
         self._anchor_ns = config.lockstep_start_ns
         self._overruns = 0
 
@@ -181,6 +182,7 @@ class SimBackend:
         self._renderer: _render.HeadlessRenderer | None = None  # lock-step renderer, owned by the thread that first rendered
         self._renderer_thread: int | None = None
         self._physics_error: str | None = None
+        self._physics_thread: threading.Thread | None = None
         self._render_error: str | None = None
 
     # --- the contract --------------------------------------------------------------------------
@@ -198,7 +200,7 @@ class SimBackend:
             raise SimBackendError(f"cannot reconnect: {stuck} from the last connection did not stop")
         self._physics_error = self._render_error = None
         if self.config.realtime:
-            self._anchor_ns = time.monotonic_ns() - self._steps * self._dt_ns
+            self._anchor_ns = time.monotonic_ns() - self._sim_ns
         with self._lock:
             self._publish_state()
         self._connected = True
@@ -214,11 +216,12 @@ class SimBackend:
             self._threads.append(render)
             render.start()
             ready.wait(self.config.join_timeout_s)
-            self._anchor_ns = time.monotonic_ns() - self._steps * self._dt_ns  # sim time starts now
+            self._anchor_ns = time.monotonic_ns() - self._sim_ns  # sim time starts now
             with self._lock:
                 self._publish_state()
         physics = threading.Thread(target=self._physics_loop, name="sim-physics", daemon=True)
         self._threads.append(physics)
+        self._physics_thread = physics
         physics.start()
 
     def disconnect(self) -> None:
@@ -386,7 +389,7 @@ class SimBackend:
     @property
     def sim_time_s(self) -> float:
         """[s] simulated time since construction."""
-        return self._steps * self._dt_ns * 1e-9
+        return self._sim_ns * 1e-9
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -492,18 +495,57 @@ class SimBackend:
     def _advance(self, nsteps: int) -> None:
         """Apply the latest command/expression, move the mouse, step ``nsteps``, publish the state."""
         with self._lock:
-            self._apply_pending(nsteps)
-            self._set_mouse((self._steps + nsteps) * self._dt_ns * 1e-9)
-            mujoco.mj_step(self._model, self._data, nstep=nsteps)
-            self._steps += nsteps
-            self._publish_state()
+            self._step_locked(nsteps * self._dt_ns, nsteps)
 
-    def _apply_pending(self, nsteps: int) -> None:
-        """The servo reference for the next ``nsteps`` physics steps, and the latest expression, to MuJoCo (caller holds ``_lock``)."""
-        end_ns = self._anchor_ns + (self._steps + nsteps) * self._dt_ns
+    def _step_locked(self, duration_ns: int, nsteps: int = 1) -> None:
+        """``nsteps`` equal steps over ``duration_ns`` (caller holds ``_lock``): the model's timestep, or one shorter
+        step of a reading on demand (the timestep is put back after it); then the state is published."""
+        self._apply_pending(duration_ns)
+        self._set_mouse((self._sim_ns + duration_ns) * 1e-9)
+        step_ns = duration_ns // nsteps
+        if step_ns != self._dt_ns:
+            self._model.opt.timestep = step_ns * 1e-9
+        try:
+            mujoco.mj_step(self._model, self._data, nstep=nsteps)
+        finally:
+            if step_ns != self._dt_ns:
+                self._model.opt.timestep = self._dt_ns * 1e-9
+        self._sim_ns += duration_ns
+        self._publish_state()
+
+    def advance_to_now(self) -> JointState | None:
+        """Real time only: a reading on demand. Steps the physics from its last step to the present (at most one
+        chunk; the part shorter than a timestep as one shorter step), publishes and returns that state.
+
+        A driver calls it after applying a command, so the state acknowledging the command is a new reading taken
+        after it, within the step's ~25 us instead of up to one physics chunk (4 ms) later. The physics thread's
+        chunks go on from the new sim time. While the physics thread is not running (stopped, failed) it steps
+        nothing and returns None: a dead simulation must look frozen (no new readings), not be stood in for.
+        """
+        thread = self._physics_thread
+        if not (self.config.realtime and self._connected and thread is not None and thread.is_alive() and self._physics_error is None):
+            return None
+        if not self._lock.acquire(timeout=0.05):  # the physics thread holds it for a chunk (< 0.1 ms); stuck: no reading
+            return None
+        try:
+            gap_ns = time.monotonic_ns() - (self._anchor_ns + self._sim_ns)
+            whole = min(max(gap_ns, 0) // self._dt_ns, self.config.chunk_steps)
+            if whole:
+                self._step_locked(whole * self._dt_ns, whole)
+            if whole < self.config.chunk_steps:
+                # What is left of the gap, and never less than 1 us, so the stamp always moves on (a state is
+                # never repeated): the sim runs ahead of the wall clock by at most that; the chunks wait for it.
+                self._step_locked(max(gap_ns - whole * self._dt_ns, MIN_STEP_NS))
+            return self._state
+        finally:
+            self._lock.release()
+
+    def _apply_pending(self, duration_ns: int) -> None:
+        """The servo reference for the next ``duration_ns`` of physics, and the latest expression, to MuJoCo (caller holds ``_lock``)."""
+        end_ns = self._anchor_ns + self._sim_ns + duration_ns
         with self._swap:
-            q_ref, v_ref = self._follower.step(end_ns, nsteps * self._dt_ns * 1e-9)
-            a_ref = self._follower.acceleration if nsteps else np.zeros_like(v_ref)
+            q_ref, v_ref = self._follower.step(end_ns, duration_ns * 1e-9)
+            a_ref = self._follower.acceleration if duration_ns else np.zeros_like(v_ref)
             expression = self._expression
         # Velocity feed-forward through the position target, and the reference's acceleration as computed torque
         # M(q) a_ref: the servo tracks the reference without lag, and one joint's acceleration does not throw
@@ -540,7 +582,7 @@ class SimBackend:
         v = self._data.qvel[self._dadr]
         q.setflags(write=False)
         v.setflags(write=False)
-        self._state = JointState(stamp_ns=self._anchor_ns + self._steps * self._dt_ns, position=q, velocity=v)
+        self._state = JointState(stamp_ns=self._anchor_ns + self._sim_ns, position=q, velocity=v)
         self._peak_speed = np.maximum(self._peak_speed, np.abs(v))
 
     def _physics_loop(self) -> None:
@@ -548,15 +590,20 @@ class SimBackend:
         max_lag_ns = int(self.config.max_lag_s * 1e9)
         try:
             while not self._stop.is_set():
-                due = self._anchor_ns + (self._steps + chunk) * self._dt_ns
-                delay = due - time.monotonic_ns()
-                if delay > 0 and self._stop.wait(delay * 1e-9):
-                    break
-                late = time.monotonic_ns() - due
-                if late > max_lag_ns:
-                    self._anchor_ns += late  # drop the backlog: sim time jumps nowhere, stamps move on
-                    self._overruns += 1
-                self._advance(chunk)
+                delay = self._anchor_ns + self._sim_ns + chunk * self._dt_ns - time.monotonic_ns()
+                if delay > 0:
+                    if self._stop.wait(delay * 1e-9):
+                        break
+                    continue  # look again: a reading on demand (advance_to_now) may have moved sim time on
+                with self._lock:
+                    due = self._anchor_ns + self._sim_ns + chunk * self._dt_ns
+                    late = time.monotonic_ns() - due
+                    if late < 0:
+                        continue  # a reading on demand came in between
+                    if late > max_lag_ns:
+                        self._anchor_ns += late  # drop the backlog: sim time jumps nowhere, stamps move on
+                        self._overruns += 1
+                    self._step_locked(chunk * self._dt_ns, chunk)
         except Exception as exc:  # a dead physics thread must show in health(), not vanish
             self._physics_error = f"{type(exc).__name__}: {exc}"
             logger.exception("sim physics thread failed")
@@ -594,7 +641,7 @@ class SimBackend:
     def _render_frame(self, renderer: _render.HeadlessRenderer, camera_id: int, camera: str) -> CameraFrame:
         with self._lock:
             self._prepare_render()
-            stamp = self._anchor_ns + self._steps * self._dt_ns
+            stamp = self._anchor_ns + self._sim_ns
             renderer.update_scene(self._data, camera_id)
         t0 = time.perf_counter()
         image = renderer.render(self.config.width, self.config.height)
@@ -643,7 +690,7 @@ class SimBackend:
             raise NotConnectedError(f"{what}: backend is not connected")
 
     def _now_ns(self) -> int:
-        return time.monotonic_ns() if self.config.realtime else self._anchor_ns + self._steps * self._dt_ns
+        return time.monotonic_ns() if self.config.realtime else self._anchor_ns + self._sim_ns
 
     def _joint_vector(self, value: object, name: str) -> FloatArray:
         n = self.description.n_joints

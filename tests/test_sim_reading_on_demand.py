@@ -1,0 +1,92 @@
+"""The stand-in's reading on demand: a command's acknowledging state is a new reading taken after it.
+
+`SimBackend.advance_to_now` steps the real-time physics to the present (what the sim driver's device does after a
+command), never ahead of the wall clock, and only while the physics thread runs: a stopped simulation gives no new
+readings, so a driver on it looks frozen. Real MuJoCo, no timing thresholds.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "1")
+
+import time  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from drivers.sim_driver import SimJointDevice  # noqa: E402
+from drivers.testing import wait_for  # noqa: E402
+from kinematics.description import RobotDescription, load_description  # noqa: E402
+from kinematics.robot_interface import JointCommand  # noqa: E402
+from sim_backend import SimBackend, SimConfig  # noqa: E402
+from sim_backend.backend import MIN_STEP_NS  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def description() -> RobotDescription:
+    return load_description()
+
+
+@pytest.fixture
+def sim(description: RobotDescription) -> Iterator[SimBackend]:
+    backend = SimBackend(description, SimConfig(realtime=True, stream_cameras=()))
+    backend.connect()
+    try:
+        yield backend
+    finally:
+        backend.disconnect()
+
+
+def test_a_reading_on_demand_is_new_and_never_ahead_of_the_wall_clock(sim: SimBackend) -> None:
+    wait_for(lambda: sim.sim_time_s > 0.05, 30.0, "the physics thread to step")
+    for _ in range(20):
+        before = sim.read_state()
+        assert before is not None
+        state = sim.advance_to_now()
+        after_ns = time.monotonic_ns()
+        assert state is not None and state is sim.read_state()
+        assert state.stamp_ns > before.stamp_ns  # a new reading, never the last one again
+        assert state.stamp_ns <= after_ns + MIN_STEP_NS  # the sim steps to the present, not beyond
+        assert np.all(np.isfinite(state.position))
+    assert all(h.alive for h in sim.health()), sim.health()
+
+
+def test_a_command_moves_the_joint_from_the_reading_on_demand_on(description: RobotDescription, sim: SimBackend) -> None:
+    i = description.index("neck_yaw")
+    state = sim.read_state()
+    assert state is not None
+    q = np.array(state.position)
+    q[i] += 0.2
+    sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=q, velocity=np.zeros_like(q)))
+    wait_for(lambda: sim.advance_to_now() is not None and abs(sim.read_state().position[i] - q[i]) < 1e-2, 30.0, "the neck to get there")  # type: ignore[union-attr]  # read_state is set while connected
+
+
+def test_a_stopped_simulation_gives_no_reading_on_demand(description: RobotDescription) -> None:
+    backend = SimBackend(description, SimConfig(realtime=True, stream_cameras=()))
+    assert backend.advance_to_now() is None  # not connected
+    backend.connect()
+    try:
+        device = SimJointDevice(backend)
+        group = next(iter(description.groups))
+        idx = description.group_indices(group)
+        wait_for(lambda: backend.sim_time_s > 0.02, 30.0, "the physics thread to step")
+        before = backend.read_state()
+        device.command(group, np.array(description.rest)[idx], np.zeros(idx.size))
+        fresh = device.read()
+        assert fresh is not None and before is not None and fresh.stamp_ns > before.stamp_ns  # a command: a new reading at once
+        backend._stop.set()  # the physics thread ends as a failed one would: the sim no longer advances
+        wait_for(lambda: not any(t.name == "sim-physics" and t.is_alive() for t in backend._threads), 30.0, "the physics thread to end")
+        last = backend.read_state()
+        assert last is not None
+        assert backend.advance_to_now() is None
+        device.command(group, np.array(description.rest)[idx], np.zeros(idx.size))
+        again = device.read()
+        assert again is not None and again.stamp_ns == last.stamp_ns  # no new reading: the driver publishes nothing new
+        assert not backend.health()[0].alive
+    finally:
+        backend.disconnect()
+    assert backend.advance_to_now() is None
