@@ -514,8 +514,8 @@ class SimBackend:
         self._publish_state()
 
     def advance_to_now(self) -> JointState | None:
-        """Real time only: a reading on demand. Steps the physics from its last step to the present (at most one
-        chunk; the part shorter than a timestep as one shorter step), publishes and returns that state.
+        """Real time only: a reading on demand. Steps the physics toward the present: the whole timesteps that are
+        due (at most one chunk), or, when less than one is, one shorter step to now; publishes and returns that state.
 
         A driver calls it after applying a command, so the state acknowledging the command is a new reading taken
         after it, within the step's ~25 us instead of up to one physics chunk (4 ms) later. The physics thread's
@@ -530,12 +530,12 @@ class SimBackend:
         try:
             gap_ns = time.monotonic_ns() - (self._anchor_ns + self._sim_ns)
             whole = min(max(gap_ns, 0) // self._dt_ns, self.config.chunk_steps)
-            if whole:
+            if whole:  # the whole steps that are due (the rest, < one step, waits for the next chunk, as always)
                 self._step_locked(whole * self._dt_ns, whole)
-            if whole < self.config.chunk_steps:
-                # What is left of the gap, and never less than 1 us, so the stamp always moves on (a state is
-                # never repeated): the sim runs ahead of the wall clock by at most that; the chunks wait for it.
-                self._step_locked(max(gap_ns - whole * self._dt_ns, MIN_STEP_NS))
+            else:
+                # Less than a step since the last: one shorter step, never under 1 us so that the stamp moves on (a
+                # state is never repeated); the sim runs ahead of the wall clock by at most that, the chunks wait.
+                self._step_locked(max(gap_ns, MIN_STEP_NS))
             return self._state
         finally:
             self._lock.release()

@@ -50,7 +50,7 @@ def test_a_reading_on_demand_is_new_and_never_ahead_of_the_wall_clock(sim: SimBa
         after_ns = time.monotonic_ns()
         assert state is not None and state is sim.read_state()
         assert state.stamp_ns > before.stamp_ns  # a new reading, never the last one again
-        assert state.stamp_ns <= after_ns + MIN_STEP_NS  # the sim steps to the present, not beyond
+        assert state.stamp_ns <= after_ns + MIN_STEP_NS  # the sim steps toward the present, never beyond
         assert np.all(np.isfinite(state.position))
     assert all(h.alive for h in sim.health()), sim.health()
 
