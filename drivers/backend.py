@@ -31,6 +31,7 @@ operator to re-engage.
 
 from __future__ import annotations
 
+import json
 import logging
 import threading
 import time
@@ -374,6 +375,20 @@ class ZenohBackend:
 
     def __exit__(self, *exc: object) -> None:
         self.disconnect()
+
+    def driver_status(self, name: str, timeout_s: float = 1.0) -> dict[str, Any] | None:
+        """The driver's status reply (``<ns>/drivers/<name>/status``, JSON; docs/drivers.md), None if none came
+        within ``timeout_s`` or it was not JSON (tools and summaries, never the loop: it blocks)."""
+        if self._session is None:
+            return None
+        for reply in self._session.get(self.keys.status(name), timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    status = json.loads(reply.ok.payload.to_bytes())
+                except ValueError:
+                    return None
+                return status if isinstance(status, dict) else None
+        return None
 
     # --- clock offset -----------------------------------------------------------------------
 

@@ -489,17 +489,20 @@ def add_measure_command(measure_stages: Any) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m drivers <driver> ...``."""
+    from drivers.realtime import add_realtime_argument, apply_process_realtime
     from drivers.testing import exit_with_parent
 
     exit_with_parent()  # started by a runtime or a benchmark: never outlive it
     parser = argparse.ArgumentParser(prog="python -m drivers", description="teleop-rt driver processes (Zenoh).")
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    add_realtime_argument(parser)  # before anything starts a thread: every thread of the driver inherits it
     sub = parser.add_subparsers(dest="driver", required=True)
     add_driver_commands(sub)
     measure = sub.add_parser("measure", help="benchmarks of the drivers' protocol")
     add_measure_command(measure.add_subparsers(dest="stage", required=True))
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    apply_process_realtime(args.realtime)
     from drivers.deployment import DeploymentError
 
     try:

@@ -47,6 +47,7 @@ import zenoh
 from numpy.typing import NDArray
 
 from drivers.clock_sync import serve_clock_query
+from drivers.realtime import process_realtime
 from drivers.protocol import Attachment, Keys, ProtocolError, WallClock, decode_command, encode_joint_state, sample_attachment
 
 log = logging.getLogger(__name__)
@@ -328,6 +329,7 @@ class DriverNode:
                 "states_published": c.states_published,
                 "held_groups": sorted(self._held),
                 "last_reject": c.last_reject,
+                "realtime": process_realtime(),  # the process's scheduling (drivers.realtime; None: not applied)
                 **c.extra,
             }
         health = self.device.health if self.device is not None else self._health

@@ -24,14 +24,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.realtime import apply_realtime, scheduling
 from kinematics.description import RobotDescription
 from kinematics.ik import WholeBodyIK, hand_pose_of
 from kinematics.robot_interface import BackendError, Expression, JointCommand, RobotBackend
 from kinematics.smoothing import JointSmoother
 from teleop_rt.observers import TickObserver, TickRecord
+from teleop_rt.process_realtime import loop_settings
 from teleop_rt.sources import TargetSource
 from teleop_rt.supervisor import Decision, Mode, SafetySupervisor, SupervisorConfig
-from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock, apply_realtime
+from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +93,8 @@ class LoopCounters:
 
 class ControlLoop:
     """Runs the tick at a fixed rate with the IK and smoother it is given; owns supervisor and timer."""
+
+    scheduling: dict[str, object] | None = None  # what the loop's thread runs with, set by run() (drivers.realtime)
 
     def __init__(
         self,
@@ -293,7 +297,8 @@ class ControlLoop:
         if self.config.gil_switch_interval_s is not None:
             sys.setswitchinterval(self.config.gil_switch_interval_s)
         if self.config.realtime:
-            apply_realtime(cpus=set(self.config.realtime_cpus) if self.config.realtime_cpus else None)
+            apply_realtime(loop_settings(self.config.realtime_cpus))
+        self.scheduling = scheduling()
         self.sync_to_robot()
         t_start = self.timer.start()
         end_ns = None if duration_s is None else t_start + int(duration_s * 1e9)

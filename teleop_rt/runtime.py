@@ -24,6 +24,7 @@ from teleop_rt.mood_zenoh import MoodZenoh, MoodZenohConfig
 from teleop_rt.observers import TickObserver
 from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
 from teleop_rt.policy_source import PolicySource, PolicySourceConfig, legacy_frame_of
+from teleop_rt.process_realtime import ChildRealtime
 from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, RecordingSource
 from teleop_rt.retarget import RetargetConfig, Retargeter
 from teleop_rt.sources import TargetSource
@@ -60,6 +61,9 @@ class RuntimeConfig:
     policy: PolicySourceConfig = field(default_factory=PolicySourceConfig)  # autonomous: stepping and chunking
     mood_zenoh: MoodZenohConfig | None = None  # autonomous: hear the mood on a Zenoh key (teleop/mood); None: not
     deployment: Deployment | None = None  # the --config file: the zenoh backend's session, drivers, keys (docs/deployment.md)
+    # the child processes' own scheduling (the stand-in's, the demo's operator and composer), applied by each child;
+    # all "off" without loop.realtime (teleop_rt/process_realtime.py)
+    processes: ChildRealtime = field(default_factory=ChildRealtime)
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -107,7 +111,7 @@ class Runtime:
         if backend is None and config.backend == "standin":
             from teleop_rt.standin import StandInProcess
 
-            self.standin = StandInProcess(config.sim_seed, config.robot, config.stream_cameras)
+            self.standin = StandInProcess(config.sim_seed, config.robot, config.stream_cameras, realtime=config.processes.when(config.loop.realtime).standin)
             backend = self.standin.backend
         self.backend = backend or build_backend(self.description, config)
         self.link = OperatorLinkServer(config.link)

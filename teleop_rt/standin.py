@@ -12,18 +12,25 @@ from __future__ import annotations
 from pathlib import Path
 
 from drivers.backend import ZenohBackend, ZenohBackendConfig
+from drivers.realtime import RealtimeSettings
 from drivers.testing import DriverProcess, free_port
 from kinematics.description import load_description
+from teleop_rt.process_realtime import ChildRealtime
 
 
 class StandInProcess:
     """A ``python -m drivers sim`` child on a free loopback port, and a (not connected) ZenohBackend for it."""
 
-    def __init__(self, seed: int = 0, robot: Path | None = None, cameras: tuple[str, ...] = ("head",), camera_fps: float = 30.0) -> None:
-        """``cameras``: () renders none."""
+    def __init__(
+        self, seed: int = 0, robot: Path | None = None, cameras: tuple[str, ...] = ("head",), camera_fps: float = 30.0,
+        realtime: RealtimeSettings | None = None,
+    ) -> None:
+        """``cameras``: () renders none. ``realtime``: the child's own scheduling, applied by it (None: the
+        stand-in's default of teleop_rt.process_realtime)."""
+        realtime = ChildRealtime().standin if realtime is None else realtime
         self.robot = robot
         self.port = free_port()
-        args = ["sim", "--listen", f"tcp/127.0.0.1:{self.port}", "--seed", str(seed)]
+        args = ["--realtime", realtime.spec(), "sim", "--listen", f"tcp/127.0.0.1:{self.port}", "--seed", str(seed)]
         args += ["--cameras", ",".join(cameras), "--camera-fps", f"{camera_fps:g}"] if cameras else ["--cameras", "none"]
         if robot is not None:
             args += ["--robot", str(robot)]

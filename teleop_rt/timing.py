@@ -13,7 +13,6 @@ The clock is injected: :class:`MonotonicClock` in production,
 from __future__ import annotations
 
 import logging
-import os
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -178,33 +177,3 @@ class LoopTimer:
         elapsed = (self._last_ns - self._t0_ns) if self._t0_ns is not None else 0
         return WakeStats(wake_errors_ns=self._errors[:n].copy(), overruns=self._overruns, skipped=self._skipped, ticks=self._count, elapsed_ns=elapsed)
 
-
-def apply_realtime(priority: int = 50, cpus: set[int] | None = None, lock_memory: bool = True) -> list[str]:
-    """Best-effort real-time niceties for the calling thread; returns warnings for what failed.
-
-    ``SCHED_FIFO`` at ``priority``, CPU affinity to ``cpus``, and ``mlockall``.
-    Each step degrades to a warning where the OS or permissions refuse it.
-    """
-    warnings: list[str] = []
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (AttributeError, PermissionError, OSError) as exc:
-        warnings.append(f"SCHED_FIFO unavailable ({exc}); running with normal scheduling")
-    if cpus:
-        try:
-            os.sched_setaffinity(0, cpus)
-        except (AttributeError, OSError) as exc:
-            warnings.append(f"CPU affinity {sorted(cpus)} refused ({exc})")
-    if lock_memory:
-        try:
-            import ctypes
-
-            libc = ctypes.CDLL("libc.so.6", use_errno=True)
-            MCL_CURRENT, MCL_FUTURE = 1, 2
-            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
-                warnings.append(f"mlockall failed (errno {ctypes.get_errno()}); memory may page")
-        except OSError as exc:
-            warnings.append(f"mlockall unavailable ({exc})")
-    for w in warnings:
-        log.warning(w)
-    return warnings

@@ -8,7 +8,8 @@ shares no interpreter lock with the control loop.
 
 Protocol with its parent: arguments name the Zenoh endpoint, namespace,
 output file, rate and duration; it prints ``composer: ready`` once subscribed
-and, at the end, one JSON line ``{"frames": N, "error": ...}``. Lines on its
+and, at the end, one JSON line ``{"frames": N, "error": ..., "images": {...}, "realtime": {...}}`` (``realtime``:
+the scheduling it runs with, ``--realtime``, drivers.realtime). Lines on its
 stdin ``mode <name>`` set the mode shown (the parent forwards the loop's).
 """
 
@@ -120,6 +121,7 @@ def run(connect: str, namespace: str, out: Path, fps: float, duration_s: float) 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from drivers.realtime import add_realtime_argument, apply_process_realtime
     from drivers.testing import exit_with_parent
 
     exit_with_parent()
@@ -129,10 +131,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--fps", type=float, default=30.0)
     p.add_argument("--duration", type=float, required=True)
+    add_realtime_argument(p)
     args = p.parse_args(argv)
     if not (0 < args.fps <= 240 and 0 < args.duration <= 86400):
         p.error("--fps must be in (0, 240] and --duration in (0, 86400]")
+    realtime = apply_process_realtime(args.realtime)  # before the Zenoh session's threads: they inherit it
     summary = run(args.connect, args.namespace, args.out, args.fps, args.duration)
+    summary["realtime"] = realtime
     print(json.dumps(summary), flush=True)
     return 0
 

@@ -5,7 +5,7 @@ statuses and the compensated video stream coming back) should not share the
 control loop's interpreter lock either. The token comes in the environment
 (``TELEOP_RT_TOKEN``), never on the command line. It prints
 ``operator: ready`` once started and, at the end, one JSON line with what it
-sent and received; it stops after ``--duration`` or when its stdin closes.
+sent and received and the scheduling it runs with (``--realtime``, drivers.realtime); it stops after ``--duration`` or when its stdin closes.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ class HoldTrigger:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from drivers.realtime import add_realtime_argument, apply_process_realtime
     from drivers.testing import exit_with_parent
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
 
@@ -45,9 +46,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=60.0)
     p.add_argument("--duration", type=float, required=True)
     p.add_argument("--record", action="store_true", help="hold the right trigger from 1 s to 1 s before the end (one episode)")
+    add_realtime_argument(p)
     args = p.parse_args(argv)
     if not (0 < args.duration <= 86400):
         p.error("--duration must be in (0, 86400]")
+    realtime = apply_process_realtime(args.realtime)  # before the client's threads: they inherit it
     try:
         config = OperatorClientConfig(url=args.url, protocol=args.protocol, token=os.environ.get("TELEOP_RT_TOKEN", ""), rate_hz=args.rate)
     except ValueError as exc:
@@ -65,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(READY_LINE, flush=True)
     done.wait(args.duration)
     client.stop()
-    print(json.dumps({"sent": client.sent, "statuses": len(client.statuses()), "received_binary": client.received_binary, "error": client.error}), flush=True)
+    print(json.dumps({"sent": client.sent, "statuses": len(client.statuses()), "received_binary": client.received_binary, "error": client.error, "realtime": realtime}), flush=True)
     return 0
 
 

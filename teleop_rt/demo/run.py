@@ -156,6 +156,7 @@ def _run(config: DemoConfig) -> DemoSummary:
         }
         if composer is not None and composer.error:
             counts["composer_error"] = composer.error
+        counts["scheduling"] = _scheduling(runtime, client, composer)
         if runtime.recorder is not None:
             counts["recording"] = runtime.recorder.status()
         if runtime.policy is not None:
@@ -218,9 +219,11 @@ class _OperatorChild:
         from drivers.testing import DriverProcess
 
         args = ["--url", url, "--protocol", config.protocol, "--rate", f"{config.operator_rate_hz:g}", "--duration", f"{config.duration_s + 30:g}"]
+        args += ["--realtime", config.runtime.processes.when(config.runtime.loop.realtime).operator.spec()]
         self._proc = DriverProcess(args + (["--record"] if record else []), module="teleop_rt.demo.operator_process", env={"TELEOP_RT_TOKEN": token}, stdin=True)
         self.sent = self.received_binary = self.statuses_received = 0
         self.error: str | None = None
+        self.realtime: object = None  # the scheduling the child reported (drivers.realtime)
         self._duration_s = config.duration_s
 
     def start(self) -> None:
@@ -232,6 +235,7 @@ class _OperatorChild:
             self.error = "the operator process ended without a summary: " + "".join(self._proc.output[-5:]).strip()
             return
         self.sent, self.received_binary, self.statuses_received = int(result["sent"]), int(result["received_binary"]), int(result["statuses"])
+        self.realtime = result.get("realtime")
         self.error = result.get("error")  # type: ignore[assignment]
 
 
@@ -289,9 +293,11 @@ class _ComposerChild:
         from drivers.testing import DriverProcess
 
         args = ["--connect", endpoint, "--out", str(path), "--fps", f"{config.video_fps:g}", "--duration", f"{config.duration_s + 30:g}"]
+        args += ["--realtime", config.runtime.processes.when(config.runtime.loop.realtime).composer.spec()]
         self._proc = DriverProcess(args, module="teleop_rt.demo.composer", stdin=True)
         self._mode: str | None = None
         self.error: str | None = None
+        self.realtime: object = None  # the scheduling the child reported (drivers.realtime)
 
     def start(self) -> None:
         self._proc.start()
@@ -306,6 +312,7 @@ class _ComposerChild:
             self.error = "the composer ended without a summary: " + "".join(self._proc.output[-5:]).strip()
             return 0
         self.error = result.get("error")  # type: ignore[assignment]
+        self.realtime = result.get("realtime")
         return int(result["frames"])  # type: ignore[call-overload]
 
 
@@ -316,6 +323,20 @@ def _camera_endpoint(runtime: Runtime) -> str | None:
         return runtime.standin.endpoint
     connect = getattr(runtime.backend, "config", None) and runtime.backend.config.connect  # type: ignore[attr-defined]
     return connect[0] if connect else None
+
+
+def _scheduling(runtime: Runtime, client: object, composer: object) -> dict[str, object]:
+    """What each process runs with, as each reported it: the loop's thread, the stand-in (its status), the operator
+    and the composer (their summaries); None for a part in this process or one that did not say."""
+    out: dict[str, object] = {"loop": runtime.loop.scheduling}
+    if runtime.standin is not None:
+        from drivers.backend import ZenohBackend
+
+        status = runtime.backend.driver_status("sim") if isinstance(runtime.backend, ZenohBackend) else None
+        out["standin"] = None if status is None else status.get("realtime")
+    out["operator"] = getattr(client, "realtime", None)
+    out["composer"] = getattr(composer, "realtime", None)
+    return out
 
 
 def _stop_child(proc: Any, timeout_s: float = 20.0) -> dict[str, object] | None:

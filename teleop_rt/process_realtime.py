@@ -1,0 +1,54 @@
+"""Which realtime settings each process of the runtime gets: the loop's thread highest, its children lower.
+
+The settings themselves (spec form, applying, reporting) are :mod:`drivers.realtime`, one implementation every
+part uses. This is the runtime's choice, applied only with ``LoopConfig.realtime`` (``--realtime``, the default);
+with ``--no-realtime`` every child is started with ``off`` (left as the OS gives it).
+
+- **the control loop's thread**: ``SCHED_FIFO`` 50, locked memory, ``LoopConfig.realtime_cpus`` if given. It
+  pre-empts everything else on its core the moment its deadline comes.
+- **the stand-in** (``python -m drivers sim``): normal scheduling at nice 0. Not ``SCHED_FIFO``: its rendering and
+  JPEG encoding are bulk work (tens of ms a frame) that would pre-empt the loop process's own normal threads (the
+  command publisher, the operator link, Zenoh's), and on two cores nothing would be left for them. Not a positive
+  nice either: it is the robot, and beside two busy processes its physics must keep real time. ``nice:0`` also
+  puts it back to normal scheduling should its parent thread be a realtime one.
+- **the built-in operator** (``teleop_rt.demo.operator_process``): nice 5. A headset is another machine; here it is
+  light (60 JSON samples a second) and must not outrank the robot or the loop's process.
+- **the demo's composer** (``teleop_rt.demo.composer``): nice 10. The heaviest work of the demo (two JPEG decodes
+  and an MP4 encode a frame) and the only one whose lateness costs nothing but video frames.
+
+On a robot computer with cores to spare, a deployment may give hardware drivers ``SCHED_FIFO`` below the loop on
+their own core (``python -m drivers --realtime fifo:40@2 servo ...``, docs/drivers.md "Realtime settings").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from drivers.realtime import RealtimeSettings
+
+LOOP_PRIORITY = 50  # SCHED_FIFO priority of the control loop's thread: above every child
+
+
+def loop_settings(cpus: frozenset[int] | None = None) -> RealtimeSettings:
+    """The control loop thread's settings: ``fifo:50+mlock`` (on ``cpus`` if given)."""
+    return RealtimeSettings("fifo", priority=LOOP_PRIORITY, cpus=cpus, lock_memory=True)
+
+
+@dataclass(frozen=True)
+class ChildRealtime:
+    """The settings of each child process the runtime (and the demo) starts; each child applies its own."""
+
+    standin: RealtimeSettings = RealtimeSettings("nice", nice=0)
+    operator: RealtimeSettings = RealtimeSettings("nice", nice=5)
+    composer: RealtimeSettings = RealtimeSettings("nice", nice=10)
+
+    def __post_init__(self) -> None:
+        for name in ("standin", "operator", "composer"):
+            s = getattr(self, name)
+            if s.policy == "fifo" and s.priority >= LOOP_PRIORITY:
+                raise ValueError(f"{name}: SCHED_FIFO {s.priority} would not be below the control loop's {LOOP_PRIORITY}")
+
+    def when(self, realtime: bool) -> ChildRealtime:
+        """These settings, or all ``off`` when the runtime runs without realtime settings."""
+        off = RealtimeSettings()
+        return self if realtime else ChildRealtime(off, off, off)
