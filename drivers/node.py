@@ -7,7 +7,8 @@ A :class:`DriverNode` owns one Zenoh session's driver side:
 - for a :class:`JointDevice`: a subscriber per joint group on
   ``<ns>/<group>_controller/commands``, the joint states on
   ``<ns>/joint_states`` at the driver's rate and right after every applied
-  command (so command -> state costs one hop each way, not a period), one
+  command (the first new reading after it, published from the command's
+  callback when the device has one at once: one hop each way), one
   message per new device reading (stamps strictly increase, nothing
   repeats), and a watchdog per group: no fresh command within
   ``watchdog_s`` (default 50 ms) -> the device holds that group and brakes
@@ -47,8 +48,8 @@ import zenoh
 from numpy.typing import NDArray
 
 from drivers.clock_sync import serve_clock_query
-from drivers.realtime import process_realtime
 from drivers.protocol import Attachment, Keys, ProtocolError, WallClock, decode_command, encode_joint_state, sample_attachment
+from drivers.realtime import process_realtime
 
 log = logging.getLogger(__name__)
 

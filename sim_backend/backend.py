@@ -14,7 +14,9 @@ Two modes (``SimConfig.realtime``):
   bindings release the GIL inside ``mj_step`` and the GL calls (a thread
   calling them back to back still left a pure-Python thread 70-80 % of its
   time here), and the threads sleep between wake-ups, so the 120 Hz loop in
-  another thread of the process keeps running.
+  another thread of the process keeps running. :meth:`SimBackend.advance_to_now` takes a
+  reading on demand (what the sim driver does after a command): the physics steps to the
+  present (the due whole steps, or one shorter step), and the chunks go on from there.
 - **lock-step** (tests): no threads; the caller advances time with
   :meth:`SimBackend.step` and renders with :meth:`SimBackend.render`.
 
