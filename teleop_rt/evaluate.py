@@ -49,7 +49,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
+from kinematics.support.cli_args import positive_float
+from kinematics.support.progress import ProgressCallback, no_progress
 from kinematics.targets import BodyTargets
+from teleop_rt.progress import progress_of
 
 FPS = 10
 DT = 1.0 / FPS
@@ -149,7 +152,7 @@ class Demonstrations:
     root_is_train_only: bool  # False: root holds the held-out episodes too
 
 
-def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60.0) -> Demonstrations:
+def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60.0, progress: ProgressCallback = no_progress) -> Demonstrations:
     """The demonstrations, split by episode.
 
     Default (``dataset`` None): SYNTHETIC, written under ``workdir`` (reused when a complete copy is there): training =
@@ -162,8 +165,8 @@ def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60
         from policy.flow.synthetic_demo import generate
 
         root, held_root = workdir / "synthetic_train", workdir / "synthetic_held_out"
-        _generate_once(generate, root, episodes_per_mood=3, seconds=seconds, seed=0)
-        _generate_once(generate, held_root, episodes_per_mood=1, seconds=seconds, seed=1)
+        _generate_once(generate, root, episodes_per_mood=3, seconds=seconds, seed=0, progress=progress)
+        _generate_once(generate, held_root, episodes_per_mood=1, seconds=seconds, seed=1, progress=progress)
         eps, held = load_episodes(root), load_episodes(held_root)
         per_episode = len(eps[0].actions) / FPS if eps else 0.0  # a --work folder may hold another length than asked
         source = (
@@ -180,7 +183,7 @@ def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60
     return Demonstrations(str(dataset), [e for i, e in enumerate(eps) if i not in held], [e for i, e in enumerate(eps) if i in held], dataset, False)
 
 
-def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds: float, seed: int) -> None:
+def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds: float, seed: int, progress: ProgressCallback = no_progress) -> None:
     """Write the synthetic demonstrations at ``root`` unless a complete copy is there already.
 
     They are written beside ``root`` and renamed into place when complete, so a run killed mid-way never leaves a
@@ -192,7 +195,7 @@ def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds
         return
     partial = root.with_name(root.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
-    generate(partial, episodes_per_mood=episodes_per_mood, seconds=seconds, seed=seed)
+    generate(partial, episodes_per_mood=episodes_per_mood, seconds=seconds, seed=seed, progress=progress)
     partial.rename(root)
 
 
@@ -261,8 +264,8 @@ class Evaluator:
             return np.empty((0, self.settings.window, 38)), np.empty(0, dtype=np.int64)
         return np.concatenate(ws), np.concatenate(ys)
 
-    def run(self, description: RobotDescription, policy: Any, progress: Any = None) -> tuple[dict[str, Any], list[Rollout]]:
-        """Roll out every mood ``rollouts`` times and compute the metrics."""
+    def run(self, description: RobotDescription, policy: Any, progress: ProgressCallback = no_progress) -> tuple[dict[str, Any], list[Rollout]]:
+        """Roll out every mood ``rollouts`` times and compute the metrics; ``progress(i, n, mood=...)`` after each roll-out."""
         from policy.dataset.features import MOODS
         from policy.flow.evaluate import boundary_jump, confusion_matrix, coverage, diversity, mean_jerk, per_class_accuracy, windows
 
@@ -271,8 +274,7 @@ class Evaluator:
         for mood in s.moods:
             for i in range(s.rollouts):
                 rolls.append(rollout(description, policy, mood, s.seconds, s.seed + 1000 * i, mouse_seed=s.mouse_seed, rate_hz=s.rate_hz, blend=s.blend, lead=s.lead))
-                if progress:
-                    progress(f"roll-out {mood} #{i}")
+                progress(len(rolls), len(s.moods) * s.rollouts, mood=mood)
         true, pred, pred_p = [], [], []
         per_mood: dict[str, Any] = {}
         jerks, bj_b, bj_w = [], [], []
@@ -434,13 +436,6 @@ def _positive_int(s: str) -> int:
     return v
 
 
-def _positive_float(s: str) -> float:
-    v = float(s)
-    if not v > 0 or not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"must be a positive number (got {s})")
-    return v
-
-
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
@@ -458,11 +453,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         window=args.window, stride=args.stride, rate_hz=args.rate,
     )
     t0 = time.monotonic()
-    log = (lambda msg: print(msg, file=sys.stderr)) if args.verbose else None
     desc = load_description()
-    with tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp, progress_of(args, "evaluate --study" if args.study else "evaluate", "model" if args.study else "roll-out") as log:
         try:
-            demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp))
+            with progress_of(args, "evaluate: synthetic demonstrations", "episode") as demo_progress:  # drawn only when generated
+                demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp), progress=demo_progress)
             ev = Evaluator(demos, settings)
             if not args.study:
                 from policy.flow.bundle import bundled_checkpoint
@@ -495,8 +490,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_study(ev: Evaluator, description: RobotDescription, histories: list[int], horizons: list[int], steps: int, workdir: Path, threads: int | None, progress: Any = None) -> list[dict[str, Any]]:
-    """Train and evaluate one small model per (history, horizon)."""
+def run_study(
+    ev: Evaluator, description: RobotDescription, histories: list[int], horizons: list[int], steps: int, workdir: Path, threads: int | None,
+    progress: ProgressCallback = no_progress,
+) -> list[dict[str, Any]]:
+    """Train and evaluate one small model per (history, horizon); ``progress(k, n, model=..., accuracy=...)`` after each."""
     from policy.flow.inference import ChunkPolicy
     from policy.flow.matching import PolicyConfig
     from policy.flow.train import TrainConfig, train
@@ -512,10 +510,9 @@ def run_study(ev: Evaluator, description: RobotDescription, histories: list[int]
                 checkpoint_every=10_000, threads=threads,
             )
             r = train(cfg)
-            metrics, _ = ev.run(description, ChunkPolicy.load(r.checkpoint, threads=threads), progress)
+            metrics, _ = ev.run(description, ChunkPolicy.load(r.checkpoint, threads=threads))
             rows.append({"history": h, "horizon": tp, "steps": r.steps, "final_loss": r.train_losses[-1], "train_s": round(r.seconds, 1), "metrics": metrics})
-            if progress:
-                progress(f"study H={h} Tp={tp}: accuracy {metrics['accuracy']:.3f}")
+            progress(len(rows), len(histories) * len(horizons), model=f"H={h} Tp={tp}", accuracy=float(metrics["accuracy"]))
     return rows
 
 
@@ -532,19 +529,20 @@ def register(sub: Any) -> None:
         help="keep the synthetic demonstrations in this folder and reuse them on later runs (default: a temporary folder, regenerated, ~2 min)",
     )
     e.add_argument("--rollouts", type=_positive_int, default=3, help="roll-outs per mood (default 3)")
-    e.add_argument("--seconds", type=_positive_float, default=10.0, help="length of each roll-out (default 10)")
+    e.add_argument("--seconds", type=positive_float, default=10.0, help="length of each roll-out (default 10)")
     e.add_argument("--moods", nargs="+", default=list(MOODS), help="moods to roll out (default all seven)")
     e.add_argument("--seed", type=int, default=0, help="noise seed of the first roll-out (the i-th: seed + 1000 i)")
     e.add_argument("--mouse-seed", type=int, default=0, help="the stand-in mouse's path (the shared condition)")
     e.add_argument("--window", type=int, default=20, help="classifier / coverage window in 10 Hz steps (default 20 = 2 s)")
     e.add_argument("--stride", type=_positive_int, default=5, help="window stride in steps (default 5)")
-    e.add_argument("--rate", type=_positive_float, default=120.0, help="control loop rate of the roll-outs (default 120 Hz)")
+    e.add_argument("--rate", type=positive_float, default=120.0, help="control loop rate of the roll-outs (default 120 Hz)")
     e.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads (default 1)")
+    # Before the progress bar, -v turned progress on; it is always on now (--quiet turns it off). Kept so scripts still run.
+    e.add_argument("-v", "--verbose", action="store_true", help="accepted for compatibility: progress is always shown unless --quiet")
     e.add_argument("--study", action="store_true", help="train and evaluate the history x horizon grid instead of one checkpoint")
     e.add_argument("--steps", type=_positive_int, default=None, help="with --study: training steps per model (default 300)")
     e.add_argument("--histories", type=int, nargs="+", default=list(STUDY_HISTORIES), help="with --study: histories (default 1 2 4 16)")
     e.add_argument("--horizons", type=int, nargs="+", default=list(STUDY_HORIZONS), help="with --study: horizons Tp (default 16 32)")
-    e.add_argument("-v", "--verbose", action="store_true", help="progress on stderr")
     e.set_defaults(func=_run, _evaluate_parser=e)
 
 

@@ -22,13 +22,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
 
 from drivers.realtime import apply_realtime, scheduling
 from kinematics.description import RobotDescription
 from kinematics.ik import WholeBodyIK, hand_pose_of
 from kinematics.robot_interface import BackendError, Expression, JointCommand, RobotBackend
 from kinematics.smoothing import JointSmoother
+from kinematics.support.samples import SampleRings, percentile
 from teleop_rt.observers import TickObserver, TickRecord
 from teleop_rt.process_realtime import loop_settings
 from teleop_rt.sources import TargetSource
@@ -57,25 +57,6 @@ class LoopConfig:
     gil_switch_interval_s: float | None = 0.0002
     history: int = 1 << 16  # per-stage timing samples kept (~9 min at 120 Hz)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
-
-
-class StageTimes:
-    """Ring buffers of per-stage durations [ns]."""
-
-    def __init__(self, history: int) -> None:
-        self._buf = {stage: np.zeros(history, dtype=np.int64) for stage in STAGES}
-        self._n = {stage: 0 for stage in STAGES}
-        self._history = history
-
-    def add(self, stage: str, duration_ns: int) -> None:
-        """Record one duration."""
-        n = self._n[stage]
-        self._buf[stage][n % self._history] = duration_ns
-        self._n[stage] = n + 1
-
-    def samples(self, stage: str) -> NDArray[np.int64]:
-        """The kept durations of ``stage`` [ns] (oldest first is not guaranteed)."""
-        return self._buf[stage][: min(self._n[stage], self._history)].copy()
 
 
 @dataclass
@@ -139,7 +120,7 @@ class ControlLoop:
         self._tick_record = TickRecord()  # rewritten every tick, handed to the observers
         self.supervisor = SafetySupervisor(self.config.supervisor)
         self.timer = LoopTimer(LoopTimerConfig(rate_hz=self.config.rate_hz, spin_ns=self.config.spin_ns), self.clock)
-        self.times = StageTimes(self.config.history)
+        self.times = SampleRings(self.config.history)  # per-stage durations [ns]
         self.counters = LoopCounters()
         self.status_sink = status_sink
         self.last_command: JointCommand | None = None
@@ -277,7 +258,7 @@ class ControlLoop:
             "rate_hz": round(wake.achieved_rate_hz, 2),
             "ticks": self.counters.ticks,
             "overruns": wake.overruns,
-            "tick_p99_us": float(np.percentile(tick_ns, 99) / 1e3) if tick_ns.size else None,
+            "tick_p99_us": percentile(tick_ns, 99) / 1e3 if tick_ns.size else None,
             "ik_failures": self.counters.ik_failures,
             "backend_errors": self.counters.backend_errors,
             "holds": self.supervisor.holds,

@@ -64,6 +64,8 @@ import secrets
 import sys
 import threading
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager, ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -72,6 +74,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics.robot_interface import RobotBackend
+from kinematics.support.samples import percentile
 from teleop_rt.measure.floor import measure_floor
 from teleop_rt.measure.loop_phases import RATE_HZ, LoopBenchResult, PhaseProbe, PhaseResult
 from teleop_rt.measure.loop_report import STAGE_NAMES, TICK_P99_BUDGET_US, WAKE_P99_BUDGET_US, add_floor, add_peak_speeds, build_report, us
@@ -97,7 +100,7 @@ class LoopBenchConfig:
     # phase-lock samples to ticks and measure arrival -> command at one phase only.
     operator_rate_hz: float = 72.0
     connect_timeout_s: float = 10.0  # for the operator's first sample to arrive
-    # (upstream, downstream) teleop_rt.netem.LinkImpairment: the operator's WebSocket goes through
+    # (upstream, downstream) teleop_rt.measure.netem.LinkImpairment: the operator's WebSocket goes through
     # a loopback netem proxy (a degraded Wi-Fi); None: straight to the link
     netem: tuple[Any, Any] | None = None
     # [s] each machine-floor probe (teleop_rt.measure.floor) before the phases; None: min(2 s, duration_s); 0: none
@@ -143,8 +146,12 @@ class StatusLine:
             self.out.flush()
 
 
-def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | None = sys.stderr) -> LoopBenchResult:
+def run_loop_stage(
+    config: LoopBenchConfig | None = None, progress: TextIO | None = sys.stderr, observer: Callable[[Any], AbstractContextManager[object]] | None = None
+) -> LoopBenchResult:
     """Run both phases against one live runtime and build the report.
+
+    ``observer(runtime)``: a context entered around both phases (``measure loop --panel``: serve's status panel).
 
     Raises:
         RuntimeError: the operator never got through, or the loop died.
@@ -156,17 +163,20 @@ def run_loop_stage(config: LoopBenchConfig | None = None, progress: TextIO | Non
         from teleop_rt.measure.standin import standin_process
 
         with standin_process(cfg.seed, cfg.robot, render=cfg.render) as (_, backend):
-            result = _run_phases(cfg, progress, backend)
+            result = _run_phases(cfg, progress, backend, observer)
     else:
-        result = _run_phases(cfg, progress, None)
+        result = _run_phases(cfg, progress, None, observer)
     if floor is not None:
         add_floor(result.report, floor)
     return result
 
 
-def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBackend | None) -> LoopBenchResult:
+def _run_phases(
+    cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBackend | None, observer: Callable[[Any], AbstractContextManager[object]] | None = None
+) -> LoopBenchResult:
+    from kinematics.support.samples import SampleRings
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
-    from teleop_rt.loop import STAGES, LoopConfig, StageTimes
+    from teleop_rt.loop import STAGES, LoopConfig
     from teleop_rt.measure.standin import wait_alive
     from teleop_rt.operator.server import OperatorLinkConfig
     from teleop_rt.runtime import Runtime, RuntimeConfig
@@ -199,12 +209,13 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
     stop = threading.Event()  # set when the caller is interrupted: both phases end at once
     worker: threading.Thread | None = None
     proxy: Any = None
+    observers = ExitStack()
     try:
         wait_alive(runtime.backend, cfg.connect_timeout_s)  # the operator's first samples engage: the robot must be there
         runtime.link.start()
         operator_port = runtime.link.port
         if cfg.netem is not None:
-            from teleop_rt.netem import NetemConfig, NetemProxy
+            from teleop_rt.measure.netem import NetemConfig, NetemProxy
 
             up, down = cfg.netem
             proxy = NetemProxy(
@@ -242,7 +253,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
                 )
                 scheduling.append(_scheduling_of_this_thread())
                 phase_name[0] = "naive"
-                loop.times = StageTimes(history)  # the naive phase's stage times, apart from ours
+                loop.times = SampleRings(history)  # the naive phase's stage times, apart from ours
                 recorder.begin()
                 _reset_peak_speed(runtime.backend)
                 period_s = period_ns / 1e9
@@ -271,6 +282,8 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
                 except Exception:  # noqa: BLE001 - braking is best effort here; the disconnect brakes again
                     pass
 
+        if observer is not None:
+            observers.enter_context(observer(runtime))
         worker = threading.Thread(target=phases, name="control-loop", daemon=True)
         worker.start()
         while worker.is_alive():
@@ -300,6 +313,7 @@ def _run_phases(cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBac
         handoffs = handoffs_of() if handoffs_of is not None else np.zeros(0, dtype=np.int64)
     finally:
         bar.done()
+        observers.close()
         stop.set()
         if worker is not None:
             worker.join(5.0)  # normally done already; after an interrupt, the loop brakes and ends within a tick
@@ -379,7 +393,7 @@ def write_histogram(result: LoopBenchResult, path: str | Path) -> Path:
     bins = np.logspace(math.log10(floor_us), math.log10(max(top, 10 * floor_us)) + 0.05, 80)
     ax = axes[0]
     for label, s, color in series:
-        label = f"{label} (p99 {np.percentile(s, 99):.0f} us)"
+        label = f"{label} (p99 {percentile(s, 99):.0f} us)"
         ax.hist(np.clip(np.abs(s), floor_us, None), bins=bins, histtype="step", linewidth=1.6, label=label, color=color)
     ax.axvline(WAKE_P99_BUDGET_US, color="k", linestyle="--", linewidth=1, label=f"budget p99 < {WAKE_P99_BUDGET_US:g} us")
     ax.set_xscale("log")

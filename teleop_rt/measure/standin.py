@@ -8,9 +8,10 @@ runtime's process holds only the loop, the link and the video stream.
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, ContextManager, Iterator
+from typing import TYPE_CHECKING
 
 from kinematics.robot_interface import RobotBackend
 
@@ -19,7 +20,7 @@ if TYPE_CHECKING:
     from drivers.testing import DriverProcess
 
 #: (driver port) -> a context giving the port the runtime connects to (e.g. a netem proxy in front)
-PortProxy = Callable[[int], ContextManager[int]]
+PortProxy = Callable[[int], AbstractContextManager[int]]
 
 
 @contextmanager

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from kinematics.support.samples import summarise
 from teleop_rt.runtime import Runtime, RuntimeConfig
 
 BUDGET_ADDED_MTP_MS = 2.0
@@ -55,7 +56,8 @@ class Figure:
         a = np.asarray(values, dtype=np.float64)
         if a.size == 0:
             return Figure(math.nan, math.nan, 0, unit)
-        return Figure(float(np.median(a)), float(np.percentile(a, 99)), int(a.size), unit)
+        s = summarise(a)
+        return Figure(s.median, s.p99, s.n, unit)
 
 
 class _SamplePoller:
@@ -281,7 +283,7 @@ def _cmd(args: argparse.Namespace) -> int:
 
 def register(stages: Any) -> None:
     """``teleop-rt measure webxr``."""
-    from teleop_rt.cli_args import float_in
+    from kinematics.support.cli_args import float_in
 
     p = stages.add_parser("webxr", help="the WebXR page on an emulated Quest: sample rate, frame -> texture, motion-to-photon beside the Python client")
     p.add_argument("--duration", type=float_in(3.0, 600.0, "a number of seconds"), default=15.0, help="seconds per phase (default 15)")

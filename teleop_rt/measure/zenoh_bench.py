@@ -1,4 +1,6 @@
-"""`teleop-rt measure zenoh`: command -> state round trip over Zenoh on loopback, beside a raw zenoh ping-pong.
+"""The engine of ``teleop-rt measure zenoh``: command -> state round trip over Zenoh on loopback, beside a raw zenoh ping-pong.
+
+(:mod:`teleop_rt.measure.zenoh_stage` turns its result into the stage's report and holds the CLI.)
 
 Ours: the runtime's :class:`~drivers.backend.ZenohBackend` sends one tick's
 command (one ``Float64MultiArray`` per joint group, velocity feed-forward
@@ -20,11 +22,11 @@ driver's clock offset against the runtime's (NTP-style exchanges on its
 machine it must contain 0.
 
 Impaired link: with ``proxy`` (a callable ``driver port -> context manager
-yielding the port to connect to``, e.g. teleop_rt's netem proxy in
-``teleop_rt/measure/zenoh_netem.py``: this module stays free of teleop_rt),
-the same driver process is measured a second time by a second backend that
-connects through that port only; the clean and the impaired round trips
-come from the same run.
+yielding the port to connect to``, e.g. the netem proxy of
+:func:`teleop_rt.measure.zenoh_stage.netem_port_proxy`), the same driver
+process is measured a second time by a second backend that connects
+through that port only; the clean and the impaired round trips come from
+the same run.
 """
 
 from __future__ import annotations
@@ -33,9 +35,10 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -172,12 +175,11 @@ def _routed_round_trips(d: Any, config: ZenohBenchConfig, secure: bool) -> tuple
             rt_extra, rt_config = {}, str(CONFIG_DIR / "client.json5")
         (t / "driver.json5").write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}}, "transport": drv_transport}))
         router = subprocess.Popen(
-            [sys.executable, "-c", f"from drivers.measure import _router_main; _router_main({str(router_cfg)!r}, {endpoint!r}, {json.dumps(extra)!r})"],
+            [sys.executable, "-c", f"from teleop_rt.measure.zenoh_bench import _router_main; _router_main({str(router_cfg)!r}, {endpoint!r}, {json.dumps(extra)!r})"],
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
         )
         try:
-            assert router.stdout is not None
-            if "ready" not in router.stdout.readline():
+            if router.stdout is None or "ready" not in router.stdout.readline():
                 raise RuntimeError("the router did not start")
             with DriverProcess(["sim", "--zenoh-config", str(t / "driver.json5"), "--cameras", "none"]):
                 b = ZenohBackend(d, ZenohBackendConfig(config_path=rt_config, connect=(endpoint,), session_extra=rt_extra, velocity_feedforward=True))
@@ -289,7 +291,10 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
             # Idle state rate: the driver publishes at its rate when not commanded.
             arrivals: list[int] = []
             time.sleep(0.2)  # the watchdog has braked: idle
-            sub = b._session.declare_subscriber(b.keys.joint_states, lambda s: arrivals.append(time.monotonic_ns()))
+            session = b._session  # the backend's own session: the same transport the states arrive on
+            if session is None:
+                raise RuntimeError("the Zenoh backend has no session after connect()")
+            sub = session.declare_subscriber(b.keys.joint_states, lambda s: arrivals.append(time.monotonic_ns()))
             time.sleep(config.idle_s)
             sub.undeclare()
             intervals = list(np.diff(arrivals) / 1e3)
@@ -351,14 +356,13 @@ def _raw_pingpong(n: int, config: ZenohBenchConfig, ping_size: int, pong_size: i
 
     port = free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-c", f"from drivers.measure import _echo_main; _echo_main({port}, {pong_size})"],
+        [sys.executable, "-c", f"from teleop_rt.measure.zenoh_bench import _echo_main; _echo_main({port}, {pong_size})"],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
     )
     try:
-        assert proc.stdout is not None
-        line = proc.stdout.readline()
+        line = proc.stdout.readline() if proc.stdout is not None else ""
         if "ready" not in line:
             raise RuntimeError(f"echo peer did not start: {line!r}")
         conf = zenoh.Config()
