@@ -7,7 +7,8 @@ A :class:`DriverNode` owns one Zenoh session's driver side:
 - for a :class:`JointDevice`: a subscriber per joint group on
   ``<ns>/<group>_controller/commands``, the joint states on
   ``<ns>/joint_states`` at the driver's rate and right after every applied
-  command (so command -> state costs one hop each way, not a period), one
+  command (the first new reading after it, published from the command's
+  callback when the device has one at once: one hop each way), one
   message per new device reading (stamps strictly increase, nothing
   repeats), and a watchdog per group: no fresh command within
   ``watchdog_s`` (default 50 ms) -> the device holds that group and brakes
@@ -49,6 +50,7 @@ from numpy.typing import NDArray
 
 from drivers.clock_sync import serve_clock_query
 from drivers.protocol import Attachment, Keys, ProtocolError, WallClock, decode_command, encode_joint_state, sample_attachment
+from drivers.realtime import process_realtime
 
 log = logging.getLogger(__name__)
 
@@ -329,6 +331,7 @@ class DriverNode:
                 "states_published": c.states_published,
                 "held_groups": sorted(self._held),
                 "last_reject": c.last_reject,
+                "realtime": process_realtime(),  # the process's scheduling (drivers.realtime; None: not applied)
                 **c.extra,
             }
         health = self.device.health if self.device is not None else self._health
@@ -401,8 +404,10 @@ class DriverNode:
                 publish = attachment is None or attachment.seq > self._ack
                 if attachment is not None:
                     self._ack = max(self._ack, attachment.seq)
-            if publish and self.config.state_on_command:
-                self._ack_pending.set()  # the first new reading after this command carries its ack
+            if publish and self.config.state_on_command and not self._publish_state():
+                # The first new reading after this command carries its ack: most devices have one at once (a bus
+                # read, the stand-in's reading on demand) and it left just now; else the ack thread polls for it.
+                self._ack_pending.set()
 
         return handle
 

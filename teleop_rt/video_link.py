@@ -36,8 +36,10 @@ from typing import Any
 
 import zenoh
 
+from drivers.realtime import RealtimeSettings
 from drivers.testing import DriverProcess, free_port
 from kinematics.support.samples import SampleRing, summarise
+from teleop_rt.process_realtime import ChildRealtime
 from teleop_rt.video_wire import VideoControl, VideoKeys
 from video.clock import WireClock
 from video.errors import PacketError
@@ -90,6 +92,7 @@ class VideoProcess:
         keys: VideoKeys | None = None,
         control_hz: float = 250.0,
         keepalive_s: float = 0.2,
+        realtime: RealtimeSettings | None = None,
     ) -> None:
         """Args:
         connect: the drivers' Zenoh endpoints (the stand-in's).
@@ -98,6 +101,7 @@ class VideoProcess:
         config: the stream (rate, JPEG, size, reprojection, head rate); ``camera`` names the camera.
         robot: the robot description TOML (None: the bundled robot).
         control_hz: how often the control thread looks for a change (a put only on change or keep-alive).
+        realtime: the child's own scheduling, applied by it (None: teleop_rt.process_realtime's default for it).
         """
         if not (0 < control_hz <= 1000) or not (0 < keepalive_s <= 10):
             raise ValueError(f"control_hz must be in (0, 1000] and keepalive_s in (0, 10], got {control_hz!r}, {keepalive_s!r}")
@@ -113,7 +117,8 @@ class VideoProcess:
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         stream = self.config.stream
-        args = ["--listen", self.endpoint, "--namespace", namespace, "--camera", self.config.camera, "--prefix", self.keys.prefix]
+        realtime = ChildRealtime().video if realtime is None else realtime
+        args = ["--realtime", realtime.spec(), "--listen", self.endpoint, "--namespace", namespace, "--camera", self.config.camera, "--prefix", self.keys.prefix]
         for endpoint in connect:
             args += ["--connect", endpoint]
         args += ["--rate", f"{stream.rate_hz if stream.rate_hz is not None else 1000.0:g}", "--quality", str(stream.encoder.quality)]

@@ -35,6 +35,7 @@ import numpy as np
 import zenoh
 
 from drivers.protocol import Keys, ProtocolError, decode_camera_info, decode_compressed_image, decode_joint_state, sample_attachment
+from drivers.realtime import process_realtime
 from drivers.session import session_config
 from kinematics.description import RobotDescription, load_description
 from kinematics.errors import DescriptionError
@@ -241,7 +242,11 @@ def run(
             ready()
         while not stop.wait(1.0 / STATUS_HZ):
             fields = service.status_fields()
-            process: dict[str, Any] = {"inputs": dict(inputs.counters), "control": {"received": inbox.received, "rejected": inbox.rejected}}
+            process: dict[str, Any] = {
+                "inputs": dict(inputs.counters),
+                "control": {"received": inbox.received, "rejected": inbox.rejected},
+                "realtime": process_realtime(),  # what --realtime asked for and got
+            }
             # where a frame's time goes before the runtime has it: capture -> here, capture -> put on the frame key
             for name, values_ms in (("capture_to_arrival_ms", inputs.arrival_ns.values() / 1e6), ("capture_to_put_ms", service.streamer.latencies_ns() / 1e6)):
                 if values_ms.size:
@@ -261,6 +266,7 @@ def run(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from drivers.realtime import add_realtime_argument, apply_process_realtime
     from drivers.testing import exit_with_parent
 
     exit_with_parent()
@@ -277,6 +283,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--reproject", action="store_true", help="warp each frame by its correction (flag REPROJECTED)")
     p.add_argument("--head-rate", type=float, default=60.0, help="robot-head messages per second (default 60; 0: none)")
     p.add_argument("--log-level", default="WARNING")
+    add_realtime_argument(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
@@ -292,6 +299,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         description = load_description(args.robot)
     except (ValueError, FileNotFoundError, DescriptionError) as exc:  # VideoConfigError is a ValueError
         p.error(str(exc))
+    apply_process_realtime(args.realtime)  # before any thread starts: they inherit it
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

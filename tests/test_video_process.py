@@ -160,6 +160,7 @@ def test_frames_from_the_video_process_carry_their_capture_and_its_death_is_a_fa
 
         wait_for(lambda: status().get("video", {}).get("sent", 0) > 0, HANG_S, "the video process's status")
         assert status()["video"]["process"]["alive"] and status()["video"]["source_alive"]
+        assert status()["video"]["process"]["realtime"]["requested"] == "off"  # LoopConfig(realtime=False): every child "off"
 
         # each frame: a capture the stand-in published, the robot camera at that instant, the operator sample it used
         with recorder.lock:
