@@ -308,7 +308,8 @@ def test_the_pictured_layout_is_what_the_demo_starts(tmp_path: Path) -> None:
     assert _OperatorChild("ws://127.0.0.1:1", config, "t", False)._proc.module == layout.OPERATOR_MODULE
     assert _ComposerChild("tcp/127.0.0.1:1", tmp_path / "x.mp4", config)._proc.module == layout.COMPOSER_MODULE
     standin = StandInProcess()
-    assert layout.STANDIN_COMMAND == f"python -m {standin.process.module} {standin.process.args[0]}"
+    command = [a for a in standin.process.args if not a.startswith("-")][1]  # after --realtime SPEC: the driver's name
+    assert layout.STANDIN_COMMAND == f"python -m {standin.process.module} {command}", standin.process.args
     from teleop_rt.video_link import VideoProcess
 
     video = VideoProcess((standin.endpoint,), lambda b: True, lambda m: True, lambda: None, lambda: 0, lambda: False)
