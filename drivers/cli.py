@@ -129,17 +129,15 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 def _cmd_router(args: argparse.Namespace) -> int:
     """A Zenoh router as a Python session: no zenohd binary needed."""
-    import signal
-
     from drivers.session import CONFIG_DIR, open_session
+    from drivers.signals import stop_on_signals
 
     _deployment(args)
     config = args.zenoh_config or CONFIG_DIR / "router.json5"
     listen = args.listen if args.listen is not None else None
     session = open_session(path=config, mode="router", listen=listen, connect=args.connect)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     try:
         print("driver router: ready", flush=True)
         stop.wait(args.duration)

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -51,6 +50,7 @@ from numpy.typing import NDArray
 from drivers.clock_sync import serve_clock_query
 from drivers.protocol import Attachment, Keys, ProtocolError, WallClock, decode_command, encode_joint_state, sample_attachment
 from drivers.realtime import process_realtime
+from drivers.signals import stop_on_signals
 
 log = logging.getLogger(__name__)
 
@@ -477,7 +477,7 @@ class DriverNode:
 def run_until_signal(node: DriverNode, duration_s: float | None = None, ready: Callable[[], None] | None = None) -> None:
     """Start ``node``, serve until SIGINT/SIGTERM (or ``duration_s``), then stop it cleanly."""
     stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    restore = stop_on_signals(stop)
     try:
         node.start()
         if ready is not None:
@@ -485,5 +485,4 @@ def run_until_signal(node: DriverNode, duration_s: float | None = None, ready: C
         stop.wait(duration_s)
     finally:
         node.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore()

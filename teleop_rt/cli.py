@@ -135,7 +135,6 @@ def _mood_zenoh_config(args: argparse.Namespace) -> MoodZenohConfig | None:
 
 
 def _cmd_autonomous(args: argparse.Namespace) -> int:
-    import signal
     import threading
     from dataclasses import replace
 
@@ -143,6 +142,7 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
     from teleop_rt.mood_zenoh import MoodZenohError
     from teleop_rt.operator.server import OperatorLinkConfig
     from teleop_rt.runtime import Runtime
+    from teleop_rt.shutdown import install_stop_signals
 
     if args.record is not None:  # refused, not ignored: the policy's motion is no demonstration
         print("teleop-rt: error: --record is not supported in autonomous mode (record demonstrations with teleoperation: teleop-rt serve --record)", file=sys.stderr)
@@ -150,8 +150,7 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
     args.autonomous = True
     link = OperatorLinkConfig(host=args.host, port=args.port, token=args.token or None, allow_legacy=True)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    install_stop_signals(stop)
     try:
         runtime = Runtime(replace(_runtime_config(args, link), mood_zenoh=_mood_zenoh_config(args)))
     except PolicyError as exc:

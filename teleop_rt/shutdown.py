@@ -16,6 +16,8 @@ import signal
 import sys
 import threading
 
+from drivers.signals import set_later
+
 #: Seconds an orderly stop may take after the first Ctrl-C.
 SHUTDOWN_BOUND_S = 15.0
 
@@ -35,9 +37,9 @@ def install_stop_signals(stop: threading.Event, bound_s: float = SHUTDOWN_BOUND_
     armed: list[threading.Timer] = []
 
     def on_signal(signum: int, _frame: object) -> None:
-        if stop.is_set():
+        if armed or stop.is_set():
             _force_exit(f"second {signal.Signals(signum).name}", 130)
-        stop.set()
+        set_later(stop)  # not stop.set(): the handler may run while this thread holds the event's lock
         if not armed:
             timer = threading.Timer(bound_s, _force_exit, args=(f"shutdown did not finish within {bound_s:g} s", 1))
             timer.daemon = True
