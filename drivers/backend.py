@@ -47,7 +47,6 @@ from drivers.protocol import (
     Attachment,
     Keys,
     ProtocolError,
-    WallClock,
     decode_camera_info,
     decode_compressed_image,
     decode_joint_state,
@@ -59,6 +58,7 @@ from drivers.protocol import (
 from drivers.session import default_driver_endpoints, session_config
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import BackendError, CameraFrame, CameraIntrinsics, ComponentHealth, Expression, JointCommand, JointState
+from kinematics.support.clock import WireClock
 from kinematics.targets import Pose
 
 log = logging.getLogger(__name__)
@@ -108,7 +108,7 @@ class ZenohBackend:
         self.description = description
         self.config = config
         self.keys = Keys(config.namespace)
-        self.clock = WallClock()
+        self.clock = WireClock()
         self._given_session = session
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []

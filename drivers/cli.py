@@ -425,8 +425,9 @@ def _cmd_clock(args: argparse.Namespace) -> int:
     import time
 
     from drivers.clock_sync import ClockQueryError, measure_clock_offset
-    from drivers.protocol import Keys, WallClock
+    from drivers.protocol import Keys
     from drivers.session import open_session
+    from kinematics.support.clock import WireClock
 
     dep = _deployment(args)
     keys = Keys(args.namespace)
@@ -437,7 +438,7 @@ def _cmd_clock(args: argparse.Namespace) -> int:
         connect = connect if connect is not None else (None if dep.session.connect is None else list(dep.session.connect))
     if connect is None and zenoh_config is None:  # the default config: the driver's own loopback port, else all of them
         connect = [loopback_endpoint(DRIVER_PORTS[args.name])] if args.name in DRIVER_PORTS else [loopback_endpoint(p) for p in DRIVER_PORTS.values()]
-    clock = WallClock()  # the runtime's wire clock: the offset is the one to apply to this driver's stamps
+    clock = WireClock()  # the runtime's wire clock: the offset is the one to apply to this driver's stamps
     deadline = time.monotonic() + args.timeout
     with open_session(path=zenoh_config, mode=mode, listen=args.listen, connect=connect) as session:
         # Wait (bounded) for the driver's liveliness token: its queryables are declared before it.

@@ -31,7 +31,7 @@ The wire layout of the drivers' clock queryable ``<ns>/drivers/<name>/clock``
   text) and changes nothing but the driver's ``clock_rejected`` counter.
 
 The wire clock is what the stamps are on: realtime nanoseconds, as
-:class:`drivers.protocol.WallClock` gives them (realtime read at start-up,
+:class:`kinematics.support.clock.WireClock` gives them (realtime read at start-up,
 advanced by the monotonic clock). :func:`measure_clock_offset` is the
 client side over Zenoh (it imports ``zenoh`` only when called).
 """

@@ -47,7 +47,8 @@ import zenoh
 from numpy.typing import NDArray
 
 from drivers.clock_sync import serve_clock_query
-from drivers.protocol import Attachment, Keys, ProtocolError, WallClock, decode_command, encode_joint_state, sample_attachment
+from drivers.protocol import Attachment, Keys, ProtocolError, decode_command, encode_joint_state, sample_attachment
+from kinematics.support.clock import WireClock
 
 log = logging.getLogger(__name__)
 
@@ -164,7 +165,7 @@ class DriverNode:
         self.device = device
         self.own_session = own_session
         self.counters = NodeCounters()
-        self.clock = WallClock()
+        self.clock = WireClock()
         self._lock = threading.Lock()  # device calls, counters, watchdog bookkeeping
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -341,7 +342,7 @@ class DriverNode:
         query.reply(self.keys.status(self.config.name), json.dumps(self.status()))
 
     def _on_clock_query(self, query: zenoh.Query) -> None:
-        # t2/t3 on the clock this node stamps with (WallClock), so the offset is the one its stamps carry.
+        # t2/t3 on the clock this node stamps with (WireClock), so the offset is the one its stamps carry.
         if not serve_clock_query(query, self.keys.clock(self.config.name), lambda: self.clock.to_wire(time.monotonic_ns())):
             self.count("clock_rejected")
 

@@ -42,15 +42,14 @@ effective_time_ns`` (realtime clock): when the joints should be at the
 commanded positions. 16 or 24 bytes on commands, 24 on states.
 
 Time on the wire is the realtime clock (``header.stamp`` as ROS has it);
-inside a process the monotonic clock. :class:`WallClock` converts with one
-offset measured at start-up (machines on one robot are expected to be time
-synchronised, e.g. chrony/PTP, when drivers run on several).
+inside a process the monotonic clock. :class:`kinematics.support.clock.WireClock`
+converts with one offset measured at start-up (machines on one robot are
+expected to be time synchronised, e.g. chrony/PTP, when drivers run on several).
 """
 
 from __future__ import annotations
 
 import struct
-import time
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Sequence
@@ -199,34 +198,6 @@ def sample_attachment(sample: Any, command: bool = False) -> Attachment | None:
     """The :class:`Attachment` of a zenoh sample, if it has one of the documented shape (``command``: on a command key)."""
     att = sample.attachment
     return None if att is None else Attachment.decode(att.to_bytes(), command)
-
-
-# --- clock --------------------------------------------------------------------------------
-
-
-class WallClock:
-    """Converts between this process's monotonic clock and the realtime clock of the wire."""
-
-    def __init__(self) -> None:
-        # The offset is measured once, as the tightest of a few reads, so stamps do not jump when NTP slews.
-        best = None
-        for _ in range(5):
-            m0 = time.monotonic_ns()
-            r = time.time_ns()
-            m1 = time.monotonic_ns()
-            if best is None or m1 - m0 < best[0]:
-                best = (m1 - m0, r - (m0 + m1) // 2)
-        assert best is not None
-        self.offset_ns = best[1]
-
-    def to_wire(self, monotonic_ns: int) -> int:
-        return monotonic_ns + self.offset_ns
-
-    def from_wire(self, realtime_ns: int) -> int:
-        return realtime_ns - self.offset_ns
-
-    def now_wire(self) -> int:
-        return time.time_ns()
 
 
 # --- CDR ----------------------------------------------------------------------------------

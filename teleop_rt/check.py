@@ -129,9 +129,10 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
     import zenoh
 
     from drivers.clock_sync import ClockQueryError, measure_clock_offset
-    from drivers.protocol import Keys, WallClock, encode_float64_array
+    from drivers.protocol import Keys, encode_float64_array
     from drivers.session import session_config
     from kinematics.description import load_description
+    from kinematics.support.clock import WireClock
 
     t0 = time.monotonic()
     rep = CheckReport()
@@ -199,7 +200,7 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
             states = {k: list(v) for k, v in listener.states.items()}
             frames = {k: list(v) for k, v in listener.frames.items()}
             infos = dict(listener.infos)
-        clock = WallClock()
+        clock = WireClock()
         statuses: dict[str, dict[str, Any]] = {}
         rep.detail["drivers"] = {}
         for dr in deployment.drivers.values():

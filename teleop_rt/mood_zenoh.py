@@ -35,9 +35,10 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
+
+from kinematics.support.throttle import LogThrottle, suppressed_note
 
 if TYPE_CHECKING:
     import zenoh
@@ -113,7 +114,7 @@ class MoodZenoh:
         self._lock = threading.Lock()
         self.counters: dict[str, int] = {name: 0 for name in self.COUNTERS}
         self.last_rejection: str | None = None  # reason of the newest rejected sample
-        self._last_log = float("-inf")
+        self._log_throttle = LogThrottle(1.0)  # a flood of bad samples is counted, not logged line by line
 
     def start(self) -> MoodZenoh:
         """Open the session (unless given) and declare the subscriber; idempotent.
@@ -174,15 +175,12 @@ class MoodZenoh:
             self.counters[name] += 1
 
     def _reject(self, counter: str, reason: str) -> None:
-        now = time.monotonic()
         with self._lock:
             self.counters[counter] += 1
             self.last_rejection = f"{counter}: {reason}"
-            quiet = now - self._last_log < 1.0  # a flood of bad samples is counted, not logged line by line
-            if not quiet:
-                self._last_log = now
-        if not quiet:
-            log.warning("mood on %r refused (%s): %s; mood stays %s", self.config.key, counter, reason, self.sink.mood)
+        verdict = self._log_throttle.admit()
+        if verdict.log:
+            log.warning("mood on %r refused (%s): %s; mood stays %s%s", self.config.key, counter, reason, self.sink.mood, suppressed_note(verdict.suppressed))
         return None
 
     def status(self) -> dict[str, Any]:

@@ -33,7 +33,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from video.clock import WireClock
+from kinematics.support.clock import WireClock
 from video.streamer import SampleRing
 
 HOPS = ("link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state")

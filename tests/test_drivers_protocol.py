@@ -94,14 +94,6 @@ def test_attachment_layout() -> None:
     assert p.Attachment.decode(None) is None and p.Attachment.decode(b"\x01\x02") is None
 
 
-def test_wall_clock_round_trips() -> None:
-    c = p.WallClock()
-    assert c.from_wire(c.to_wire(123_456)) == 123_456
-    import time
-
-    assert abs(c.to_wire(time.monotonic_ns()) - time.time_ns()) < 50_000_000
-
-
 def test_decode_command_takes_the_layout_from_the_message_not_the_length() -> None:
     import math
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from teleop_rt.telemetry import HOPS, LatencyTelemetry
-from video.clock import WireClock
+from kinematics.support.clock import WireClock
 
 MS = 1_000_000
 

@@ -12,7 +12,7 @@ import pytest
 from kinematics.fk import ForwardKinematics
 from kinematics.robot_interface import CameraFrame, JointState
 from kinematics.rotations import axis_angle_to_quaternion, matrix_to_quaternion, quaternion_angle
-from video.clock import WireClock
+from kinematics.support.clock import WireClock
 from video.encoder import EncoderConfig, decode_jpeg
 from video.head import RobotHeadPublisher
 from video.history import JointStateHistory
@@ -325,7 +325,7 @@ def test_service_streams_frames_and_robot_head_messages(description) -> None:
     fk = ForwardKinematics(description)
     for data in packets[1:]:
         h = parse_frame(data).header
-        capture = service.wire_clock.to_monotonic(h.capture_ns)
+        capture = service.wire_clock.from_wire(h.capture_ns)
         truth = matrix_to_quaternion(fk.frame_transform(backend._q(capture), description.frames.head_camera)[:3, :3])
         assert quaternion_angle(h.q_robot, truth) < 1e-5  # the orientation at capture, not at send
     assert heads[-1]["type"] == "robot_head" and not heads[-1]["braked"]

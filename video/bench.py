@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import CameraFrame
-from video.clock import WireClock
+from kinematics.support.clock import WireClock
 from video.compensation import ComfortConfig, angle_deg, rms, rotation_difference, screen_orientation
 from video.encoder import EncoderConfig, JpegEncoder
 from video.history import JointStateHistory
@@ -305,7 +305,7 @@ def _score(rig: _Rig, received: list[tuple[int, bytes]], wire: WireClock) -> tup
     newest = -1
     for t_recv, data in received:
         h = parse_frame(data).header
-        capture_mono = wire.to_monotonic(h.capture_ns)
+        capture_mono = wire.from_wire(h.capture_ns)
         if h.capture_ns < newest:
             out_of_order += 1
         newest = max(newest, h.capture_ns)

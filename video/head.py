@@ -25,7 +25,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 from numpy.typing import ArrayLike
 
-from video.clock import WireClock
+from kinematics.support.clock import WireClock
 from video.errors import VideoConfigError
 from video.history import JointStateHistory
 from video.packet import Flags

@@ -28,7 +28,7 @@ import numpy as np
 
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointState
-from video.clock import WireClock
+from kinematics.support.clock import WireClock
 from video.errors import VideoConfigError
 from video.head import RobotHeadPublisher
 from video.history import JointStateHistory

@@ -37,7 +37,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from kinematics.robot_interface import CameraFrame
 from kinematics.rotations import normalize_quaternion
-from video.clock import WireClock
+from kinematics.support.clock import WireClock
+from kinematics.support.throttle import LogThrottle
 from video.compensation import ComfortConfig, Correction, ScreenCompensator
 from video.encoder import EncoderConfig, JpegEncoder, validate_frame
 from video.errors import HistoryError, VideoConfigError, VideoError
@@ -245,7 +246,7 @@ class VideoStreamer:
         self._counts: Counter[str] = Counter()
         self._errors: Counter[str] = Counter()
         self._last_error: str | None = None
-        self._last_log: dict[str, float] = {}
+        self._log_throttle = LogThrottle(self.config.log_interval_s)  # one line per error kind per interval
         self._latency = SampleRing(self.config.samples)  # capture -> send_binary returned [ns]
         self._cpu = SampleRing(self.config.samples)  # thread CPU per sent frame [ns]
         self._stages = {k: SampleRing(self.config.samples) for k in ("lookup", "reproject", "encode", "send")}
@@ -493,9 +494,7 @@ class VideoStreamer:
     def _error(self, kind: str, message: str, exc_info: bool = False) -> None:
         self._errors[kind] += 1
         self._last_error = f"{kind}: {message}"
-        now = time.monotonic()
-        if now - self._last_log.get(kind, -math.inf) >= self.config.log_interval_s:
-            self._last_log[kind] = now
+        if self._log_throttle.admit(kind).log:  # the count says how many there were; no suppressed note needed
             log.warning("video stream: %s: %s (%d so far)", kind, message, self._errors[kind], exc_info=exc_info)
 
     def stats(self) -> VideoStats:

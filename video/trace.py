@@ -25,7 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import CameraFrame, CameraIntrinsics
 from kinematics.rotations import quaternion_to_matrix
-from video.clock import WireClock
+from kinematics.support.clock import WireClock
 from video.compensation import angle_deg, rms, screen_orientation
 from video.history import JointStateHistory
 from video.packet import parse_frame

@@ -297,7 +297,7 @@ def _run(cfg: ChainBenchConfig, runtime_cfg: Any, backend: Any, proxies: list[tu
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
     from teleop_rt.runtime import Runtime
     from teleop_rt.supervisor import Mode
-    from video.clock import WireClock
+    from kinematics.support.clock import WireClock
 
     ticks = _TickLog(int(cfg.duration_s * RATE_HZ * 1.2) + 1024)
     runtime: Runtime | None = None

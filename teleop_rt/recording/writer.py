@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from kinematics.support.throttle import LogThrottle, suppressed_note
 from policy.dataset.features import MOODS, RowError, check_row
 from policy.dataset.journal import JournalWriter, recover, staging_dir
 from policy.dataset.lerobot import CommittedButStale, EpisodeMeta, LeRobotWriter
@@ -137,7 +138,7 @@ class EpisodeWriter:
         self._journal_error: str | None = None  # a journal problem of a take not yet committed
         self._journal_error_rid: str | None = None  # ... of this take (cleared once it is committed)
         self._error_since: float | None = None
-        self._last_log: dict[str, float] = {}
+        self._log_throttle = LogThrottle(self.config.log_interval_s)
         self.error: BaseException | None = None
 
     # -- lifecycle ---------------------------------------------------------------
@@ -289,10 +290,9 @@ class EpisodeWriter:
         }
 
     def _rate_limited(self, kind: str, fmt: str, *args: object) -> None:
-        now = time.monotonic()
-        if now - self._last_log.get(kind, -1e9) >= self.config.log_interval_s:
-            self._last_log[kind] = now
-            log.warning(fmt, *args)
+        verdict = self._log_throttle.admit(kind)
+        if verdict.log:
+            log.warning(fmt + "%s", *args, suppressed_note(verdict.suppressed))
 
     def _problem(self, kind: str, msg: str) -> None:
         """A disk problem: remembered for the status, logged at most once per interval and kind (no traceback)."""
