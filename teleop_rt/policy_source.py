@@ -17,7 +17,8 @@ is due. A step:
    due time on the loop clock (the time it became current).
 
 Threading: with ``threaded=True`` (the runtime) the steps run on the
-source's own worker thread; :meth:`poll` only hands the due time over and
+source's own worker thread, started by :meth:`start` (and stopped by
+:meth:`close`); :meth:`poll` only hands the due time over and
 reads the newest published step, so the control tick never waits on FK,
 the chunker, or a chunk in flight. If the policy falls behind (a chunk not
 ready when the old one is used up: the chunker blocks its caller, here the
@@ -25,7 +26,8 @@ worker), no new step is published, the step's age passes
 ``stale_after_s`` and the loop holds and brakes -- the intended safety
 behaviour. Once steps arrive on time again for ``reengage_after_s`` the
 source asks to re-engage. With ``threaded=False`` (lock-step tests,
-offline roll-outs) the step runs inside :meth:`poll`.
+offline roll-outs) the step runs inside :meth:`poll` and :meth:`start` has
+nothing to start.
 
 Between steps the targets are interpolated at the loop rate (``interpolate``:
 positions, ears and eyes linearly, orientations by slerp) from the previous
@@ -36,11 +38,16 @@ Mood: :meth:`set_mood` (refuses an unknown mood with
 :class:`~policy.flow.errors.UnknownMoodError`; thread-safe: it only swaps
 the chunker's mood string), called by the CLI's ``--mood``, by
 :class:`teleop_rt.mood_zenoh.MoodZenoh` for the Zenoh key ``teleop/mood``,
-and, if an operator link is given, for its episode events' moods and for a
+and, if a ``moods`` feed is given (the operator link's), for its episode events' moods and for a
 *change* of its samples' mood (the authors' app's ``ActionName``: their app
 repeats it in every frame, so only a new value counts, and a mood set over
 Zenoh is not undone by the next frame). The latest change wins. It takes
 effect from the next requested chunk.
+
+The source does not know the operator link: it is given ``moods``, a
+callable that returns the labels that arrived since its previous call
+(:class:`teleop_rt.operator.moods.LinkMoods` turns a link's episode events
+and sample moods into that), polled once per :meth:`poll`.
 
 ``on_step(targets, mood)`` is called after each published step (on the
 worker thread): the runtime uses it to send the authors' app its
@@ -53,10 +60,10 @@ import logging
 import math
 import threading
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -66,7 +73,6 @@ from kinematics.fk import ForwardKinematics
 from kinematics.robot_interface import RobotBackend
 from kinematics.rotations import matrix_to_quaternion, quaternion_slerp
 from kinematics.targets import BodyTargets, EyeParams, Pose
-from policy.dataset.features import BLEND_SHAPES
 from policy.dataset.targets import pose_vector, task_vector
 from teleop_rt.sources import SourceUpdate
 
@@ -74,6 +80,8 @@ log = logging.getLogger(__name__)
 
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
 StepCallback = Callable[[BodyTargets, str], None]
+#: The moods that arrived since the previous call, oldest first (the last one wins).
+MoodFeed = Callable[[], Sequence[str]]
 
 
 class Chunker(Protocol):
@@ -101,29 +109,6 @@ class PolicySourceConfig:
     blend: int = 3  # AsyncChunker: steps blended at the switch
     seed: int | None = 0  # AsyncChunker's noise seed (None: random)
     threaded: bool = True  # steps on a worker thread (False: inside poll; lock-step tests)
-
-
-def blend_shapes_of(targets: BodyTargets) -> dict[str, float]:
-    """Approximate inverse of :func:`teleop_rt.face.map_face`: the seven blend-shapes for the authors' app's virtual face."""
-    le, re = targets.left_eye, targets.right_eye
-    ear_l, ear_r = targets.ears
-    # upper_lid = -(H_c + H_b) / 2, ear_L = pi/2 (H_b - H_c), ear_R = -pi/2 (H_b - H_c)
-    diff_l, diff_r = 2.0 * ear_l / math.pi, -2.0 * ear_r / math.pi
-    sum_l, sum_r = -2.0 * le.upper_lid, -2.0 * re.upper_lid
-    chin = ((sum_l - diff_l) + (sum_r - diff_r)) / 4.0
-
-    def c(v: float) -> float:
-        return float(min(1.0, max(0.0, v)))
-
-    return {
-        "EyesClosedL": c((1.0 - le.scale) / 0.9),
-        "EyesClosedR": c((1.0 - re.scale) / 0.9),
-        "DimplerL": c(le.lower_lid),
-        "DimplerR": c(re.lower_lid),
-        "ChinRaiserB": c(chin),
-        "BrowLowererL": c((sum_l + diff_l) / 2.0),
-        "BrowLowererR": c((sum_r + diff_r) / 2.0),
-    }
 
 
 def _lerp_eye(a: EyeParams, b: EyeParams, w: float) -> EyeParams:
@@ -195,7 +180,7 @@ class PolicySource:
         backend: RobotBackend,
         chunker: Chunker,
         config: PolicySourceConfig | None = None,
-        link: Any | None = None,
+        moods: MoodFeed | None = None,
         on_step: StepCallback | None = None,
     ) -> None:
         """Args:
@@ -203,8 +188,10 @@ class PolicySource:
         backend: where the measured state and the mouse pose come from.
         chunker: an :class:`~policy.flow.inference.AsyncChunker` (or a stand-in); its mood is the initial mood.
         config: timing and chunking settings.
-        link: an :class:`~teleop_rt.operator.server.OperatorLinkServer` whose samples' mood switch the mood (optional).
+        moods: polled on each :meth:`poll` for the moods that arrived since (the last one wins; optional).
         on_step: called with each published step's targets and the mood (worker thread; must not block).
+
+        No thread is started here: :meth:`start` does (``threaded=True``).
         """
         self.description = description
         self.backend = backend
@@ -212,7 +199,7 @@ class PolicySource:
         self.config = config or PolicySourceConfig()
         if not self.config.step_s > 0 or not self.config.stale_after_s > 0:
             raise ValueError("step_s and stale_after_s must be > 0")
-        self.link = link
+        self.moods = moods
         self.on_step = on_step
         self._obs = ObservationBuilder(description)
         self._state_hist: deque[NDArray[np.float64]] = deque(maxlen=self.config.history)
@@ -225,8 +212,6 @@ class PolicySource:
         self._engage = True  # the first steps ask to engage, until the loop has (anchor)
         self._stale = False
         self._fresh_since_ns: int | None = None
-        self._last_link_sample: object = None
-        self._last_link_mood: str | None = None  # the link samples' mood last seen (a change of it switches the mood)
         self.steps = 0  # steps published
         self.skipped = 0  # due steps not run because the previous one was still running
         self.error: BaseException | None = None  # what stopped the worker (a refused history, a network failure)
@@ -237,9 +222,21 @@ class PolicySource:
         self._busy = False
         self._closed = False
         self._thread: threading.Thread | None = None
-        if self.config.threaded:
+
+    def start(self) -> PolicySource:
+        """Start the worker thread (``threaded=True``; nothing to start otherwise). Idempotent.
+
+        Raises:
+            RuntimeError: the source was closed (make a new one).
+        """
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("a closed PolicySource cannot be started again")
+            if not self.config.threaded or self._thread is not None:
+                return self
             self._thread = threading.Thread(target=self._work, name="policy-source", daemon=True)
-            self._thread.start()
+        self._thread.start()
+        return self
 
     @classmethod
     def from_checkpoint(
@@ -250,11 +247,11 @@ class PolicySource:
         mood: str = "calm",
         config: PolicySourceConfig | None = None,
         *,
-        link: Any | None = None,
+        moods: MoodFeed | None = None,
         on_step: StepCallback | None = None,
         threads: int | None = 1,
     ) -> PolicySource:
-        """A source around :class:`~policy.flow.inference.AsyncChunker` of a checkpoint (None: the bundled one).
+        """A source around :class:`~policy.flow.inference.AsyncChunker` of a checkpoint (None: the bundled one); not started.
 
         Raises:
             UnknownMoodError: ``mood`` is not one of the seven.
@@ -273,7 +270,7 @@ class PolicySource:
                 raise CheckpointError(str(exc)) from None
         policy = ChunkPolicy.load(checkpoint, threads=threads)
         chunker = AsyncChunker(policy, mood, lead=cfg.lead, blend=cfg.blend, seed=cfg.seed, threaded=cfg.threaded)
-        return cls(description, backend, chunker, cfg, link=link, on_step=on_step)
+        return cls(description, backend, chunker, cfg, moods=moods, on_step=on_step)
 
     # -- mood ----------------------------------------------------------------------------------
 
@@ -289,19 +286,16 @@ class PolicySource:
         check_mood(label)
         if label != self.chunker.mood:
             log.info("policy mood: %s -> %s", self.chunker.mood, label)
-        self.chunker.set_mood(label)  # type: ignore[arg-type]
+        self.chunker.set_mood(label)
 
-    def _follow_link(self) -> None:
-        link = self.link
-        if link is None:
+    def _follow_moods(self) -> None:
+        if self.moods is None:
             return
-        moods = [e.mood for e in link.poll_events() if getattr(e, "mood", None)]  # drained: nobody else reads them here
-        sample = link.latest()
-        if sample is not None and sample is not self._last_link_sample:
-            self._last_link_sample = sample
-            if sample.mood and sample.mood != self._last_link_mood:  # a change only: the app repeats ActionName in every frame
-                self._last_link_mood = sample.mood
-                moods.append(sample.mood)
+        try:
+            moods = self.moods()
+        except Exception as exc:  # noqa: BLE001 - a failing feed never stops the source
+            log.warning("mood feed failed: %s", exc)
+            return
         if moods and moods[-1] != self.chunker.mood:
             try:
                 self.set_mood(moods[-1])
@@ -335,8 +329,10 @@ class PolicySource:
                     self._wake.wait()
                 if self._closed:
                     return
-                assert self._due is not None
-                index, due_ns = self._due
+                due = self._due
+                if due is None:  # the wait above ends on a due step or on close; never trust that blindly
+                    continue
+                index, due_ns = due
                 self._due, self._busy = None, True
             try:
                 self._run_step(index, due_ns)
@@ -350,19 +346,21 @@ class PolicySource:
 
     def poll(self, now_ns: int) -> SourceUpdate:
         """The current step's targets (interpolated); hands a due step to the worker without waiting."""
-        self._follow_link()
+        self._follow_moods()
         if self._start_ns is None:
             self._start_ns = now_ns
         index = (now_ns - self._start_ns) // self._step_ns
         if index > self._requested and self.error is None:
             due_ns = self._start_ns + index * self._step_ns
-            if self._thread is None:
+            if not self.config.threaded:
                 self._requested = index
                 try:
                     self._run_step(index, due_ns)
                 except Exception as exc:  # noqa: BLE001 - the source goes stale; the loop holds
                     self.error = exc
                     log.error("policy step failed, autonomous mode stops: %s", exc)
+            elif self._thread is None:
+                raise RuntimeError("PolicySource.poll before start(): the worker thread is not running (threaded=True)")
             else:
                 with self._wake:
                     if self._busy or self._due is not None:
@@ -437,14 +435,3 @@ class PolicySource:
             if time.monotonic() >= deadline or self.error is not None:
                 return False
             time.sleep(0.0005)
-
-
-def legacy_frame_of(targets: BodyTargets, mood: str | None = None) -> dict[str, Any]:
-    """The authors' app's autonomous-mode frame of one policy step."""
-    from teleop_rt.operator.legacy import legacy_robot_frame
-
-    left = targets.left_hand if targets.left_hand is not None else (np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
-    right = targets.right_hand if targets.right_hand is not None else (np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
-    face = blend_shapes_of(targets)
-    assert set(face) == set(BLEND_SHAPES)
-    return legacy_robot_frame(head_orientation=targets.head_orientation, left_hand=left, right_hand=right, face=face, mood=mood)

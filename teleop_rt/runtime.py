@@ -19,10 +19,12 @@ from kinematics.targets import BodyTargets
 from policy.dataset import build_features
 from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.mood_zenoh import MoodZenoh, MoodZenohConfig
+from teleop_rt.operator.legacy import legacy_frame_of
+from teleop_rt.operator.moods import LinkMoods
 from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
 from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, RecordingSource
 from teleop_rt.retarget import RetargetConfig, Retargeter
-from teleop_rt.policy_source import PolicySource, PolicySourceConfig, legacy_frame_of
+from teleop_rt.policy_source import PolicySource, PolicySourceConfig
 from teleop_rt.sources import TargetSource
 from teleop_rt.teleop_source import TeleopSource, TeleopSourceConfig
 from video import BackendFrameSource, OperatorHead, VideoConfig, VideoService, robot_flags_from_mode
@@ -107,7 +109,7 @@ class Runtime:
             if config.dataset is not None:
                 raise ValueError("recording is not supported in autonomous mode (record demonstrations with teleoperation)")
             self.policy = PolicySource.from_checkpoint(
-                self.description, self.backend, config.checkpoint, config.mood or "calm", config.policy, link=self.link, on_step=self._send_robot_frame
+                self.description, self.backend, config.checkpoint, config.mood or "calm", config.policy, moods=LinkMoods(self.link), on_step=self._send_robot_frame
             )
             self.source = self.policy
         # Mood over Zenoh (teleop_rt/mood_zenoh.py): no I/O here; start() opens its session last, stop() closes it.
@@ -181,6 +183,8 @@ class Runtime:
             raise
         if self.video is not None:
             self.video.start()
+        if self.policy is not None:
+            self.policy.start()  # its worker before the loop that polls it
         self._thread = threading.Thread(target=self._run_loop, name="control-loop", daemon=True)
         self._thread.start()
         log.info("operator link on ws://%s:%d (legacy %s)", self.config.link.host, self.link.port, "on" if self.config.link.allow_legacy else "off")

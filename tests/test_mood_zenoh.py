@@ -22,6 +22,7 @@ from kinematics.description import RobotDescription  # noqa: E402
 from kinematics.targets import BodyTargets  # noqa: E402
 from sim_backend import SimBackend, SimConfig  # noqa: E402
 from teleop_rt.mood_zenoh import MoodZenoh, MoodZenohConfig, MoodZenohError  # noqa: E402
+from teleop_rt.operator.moods import LinkMoods  # noqa: E402
 from teleop_rt.policy_source import PolicySource, PolicySourceConfig  # noqa: E402
 
 GOOD = encode_string("happy")
@@ -193,7 +194,7 @@ class Sample:
 def test_a_zenoh_mood_is_not_undone_by_the_apps_repeated_action_name(description: RobotDescription) -> None:
     link = FakeLink()
     with SimBackend(description, SimConfig(realtime=False)) as sim:
-        src = PolicySource(description, sim, StubChunker(), PolicySourceConfig(threaded=False), link=link)
+        src = PolicySource(description, sim, StubChunker(), PolicySourceConfig(threaded=False), moods=LinkMoods(link))
         link.sample = Sample("curious")
         src.poll(0)
         assert src.mood == "curious"  # the app's ActionName switched it

@@ -23,7 +23,8 @@ from policy.flow.errors import UnknownMoodError  # noqa: E402
 from policy.flow.inference import ChunkPolicy  # noqa: E402
 from sim_backend import SimBackend, SimConfig  # noqa: E402
 from teleop_rt.loop import ControlLoop, LoopConfig  # noqa: E402
-from teleop_rt.policy_source import PolicySource, PolicySourceConfig, legacy_frame_of  # noqa: E402
+from teleop_rt.operator.legacy import legacy_frame_of  # noqa: E402
+from teleop_rt.policy_source import PolicySource, PolicySourceConfig  # noqa: E402
 from teleop_rt.supervisor import Mode  # noqa: E402
 from teleop_rt.timing import SyntheticClock  # noqa: E402
 
@@ -172,7 +173,7 @@ def test_a_stalled_policy_makes_the_loop_hold(description: RobotDescription, bac
     ik = WholeBodyIK(description)
     rest = BodyTargets(head_orientation=np.array([0.0, 0.0, 0.0, 1.0]), left_hand=hand_pose_of(ik, "left"), right_hand=hand_pose_of(ik, "right"))
     chunker = StallingChunker(rest, good=5)
-    source = PolicySource(description, backend, chunker, PolicySourceConfig(threaded=True))  # steps on the worker thread
+    source = PolicySource(description, backend, chunker, PolicySourceConfig(threaded=True)).start()  # steps on the worker thread
     clock = SyntheticClock(start_ns=START_NS, read_ns=1)
     loop = ControlLoop(description, backend, source, LoopConfig(rate_hz=RATE), clock=clock)
     try:

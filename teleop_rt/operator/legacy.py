@@ -22,11 +22,12 @@ app may send more than we use); the keys it knows are checked by
 
 In autonomous mode the app animates its virtual robot from frames of the same
 shape sent back by the runtime: :func:`legacy_robot_frame` builds one from
-robot-axes values.
+robot-axes values, :func:`legacy_frame_of` from one policy step's targets.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
@@ -34,6 +35,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
+from kinematics.targets import BodyTargets
 from teleop_rt.operator import errors as R
 from teleop_rt.operator.errors import RejectedMessage
 from teleop_rt.operator.sample import BLEND_SHAPES, ControllerInput, OperatorSample
@@ -52,7 +54,8 @@ from teleop_rt.operator.wire import (
 HELLO_TEXT = "Hello from Unity!"
 START_TEXT = "start_transmit"
 STOP_TEXT = "stop_transmit"
-CONTROL_TEXTS = {HELLO_TEXT: "hello", START_TEXT: "start_transmit", STOP_TEXT: "stop_transmit"}
+ControlKind = Literal["hello", "start_transmit", "stop_transmit"]
+CONTROL_TEXTS: dict[str, ControlKind] = {HELLO_TEXT: "hello", START_TEXT: "start_transmit", STOP_TEXT: "stop_transmit"}
 
 _FRAME_SCHEMA = CompiledSchema(LEGACY_SCHEMA_FILE)
 
@@ -61,7 +64,7 @@ _FRAME_SCHEMA = CompiledSchema(LEGACY_SCHEMA_FILE)
 class LegacyControl:
     """One of the app's plain-text control messages."""
 
-    kind: Literal["hello", "start_transmit", "stop_transmit"]
+    kind: ControlKind
     receive_ns: int
 
 
@@ -93,7 +96,7 @@ def parse_legacy(text: str | bytes, receive_ns: int, seq: int) -> OperatorSample
             raise RejectedMessage(R.MALFORMED_JSON, f"not UTF-8 ({exc})") from None
     kind = CONTROL_TEXTS.get(text.strip())
     if kind is not None:
-        return LegacyControl(kind, receive_ns)  # type: ignore[arg-type]
+        return LegacyControl(kind, receive_ns)
     return parse_legacy_frame(decode_json(text), receive_ns, seq)
 
 
@@ -208,3 +211,34 @@ def legacy_robot_frame(
     if mood is not None:
         frame["ActionName"] = mood
     return frame
+
+
+def blend_shapes_of(targets: BodyTargets) -> dict[str, float]:
+    """Approximate inverse of :func:`teleop_rt.face.map_face`: the seven blend-shapes for the authors' app's virtual face."""
+    le, re = targets.left_eye, targets.right_eye
+    ear_l, ear_r = targets.ears
+    # upper_lid = -(H_c + H_b) / 2, ear_L = pi/2 (H_b - H_c), ear_R = -pi/2 (H_b - H_c)
+    diff_l, diff_r = 2.0 * ear_l / math.pi, -2.0 * ear_r / math.pi
+    sum_l, sum_r = -2.0 * le.upper_lid, -2.0 * re.upper_lid
+    chin = ((sum_l - diff_l) + (sum_r - diff_r)) / 4.0
+
+    def c(v: float) -> float:
+        return float(min(1.0, max(0.0, v)))
+
+    return {
+        "EyesClosedL": c((1.0 - le.scale) / 0.9),
+        "EyesClosedR": c((1.0 - re.scale) / 0.9),
+        "DimplerL": c(le.lower_lid),
+        "DimplerR": c(re.lower_lid),
+        "ChinRaiserB": c(chin),
+        "BrowLowererL": c((sum_l + diff_l) / 2.0),
+        "BrowLowererR": c((sum_r + diff_r) / 2.0),
+    }
+
+
+def legacy_frame_of(targets: BodyTargets, mood: str | None = None) -> dict[str, Any]:
+    """The authors' app's autonomous-mode frame of one policy step (a missing hand: at the origin, unrotated)."""
+    origin = (np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+    left = targets.left_hand if targets.left_hand is not None else origin
+    right = targets.right_hand if targets.right_hand is not None else origin
+    return legacy_robot_frame(head_orientation=targets.head_orientation, left_hand=left, right_hand=right, face=blend_shapes_of(targets), mood=mood)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from teleop_rt.operator.server import OperatorLinkStats
 
 #: Seconds between two summary lines of ``serve`` (a line is printed only when a count changed).
@@ -19,7 +21,7 @@ def link_summary(stats: OperatorLinkStats) -> str:
 class SummaryPrinter:
     """Calls ``emit(line)`` at most every ``interval_s`` seconds, and only when the line changed."""
 
-    def __init__(self, emit: object, interval_s: float = SUMMARY_INTERVAL_S) -> None:
+    def __init__(self, emit: Callable[[str], None], interval_s: float = SUMMARY_INTERVAL_S) -> None:
         self._emit = emit
         self._interval_s = interval_s
         self._last_line: str | None = None
@@ -32,4 +34,4 @@ class SummaryPrinter:
         line = link_summary(stats)
         if line != self._last_line:
             self._last_line = line
-            self._emit(line)  # type: ignore[operator]
+            self._emit(line)

@@ -103,7 +103,8 @@ def decode_json(data: str | bytes) -> Any:
         raise RejectedMessage(R.MALFORMED_JSON, str(exc)) from None
     except TypeError as exc:
         raise RejectedMessage(R.MALFORMED_JSON, str(exc)) from None
-    if (b"\\u" if isinstance(data, bytes) else "\\u") in data:  # only a \u escape can smuggle in a lone surrogate
+    escaped = b"\\u" in data if isinstance(data, bytes) else "\\u" in data
+    if escaped:  # only a \u escape can smuggle in a lone surrogate
         _no_lone_surrogates(obj)
     return obj
 
@@ -273,8 +274,7 @@ class CompiledSchema:
         first = next(errors, None)
         if first is None:
             return
-        error = best_match([first, *errors])
-        assert error is not None
+        error = best_match([first, *errors]) or first  # best_match of a non-empty list is never None
         raise RejectedMessage(_reason_of(error), _describe(error))
 
     def check_without_shortcut(self, instance: Any) -> None:
