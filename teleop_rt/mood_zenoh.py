@@ -158,15 +158,18 @@ class MoodZenoh:
 
         self._count("received")
         if len(payload) > self.config.max_bytes:
-            return self._reject("rejected_oversized", f"{len(payload)} bytes > {self.config.max_bytes}")
+            self._reject("rejected_oversized", f"{len(payload)} bytes > {self.config.max_bytes}")
+            return None
         try:
             label = decode_string(payload)
         except ProtocolError as exc:
-            return self._reject("rejected_malformed", str(exc))
+            self._reject("rejected_malformed", str(exc))
+            return None
         try:
             self.sink.set_mood(label)
         except UnknownMoodError as exc:
-            return self._reject("rejected_unknown", str(exc))
+            self._reject("rejected_unknown", str(exc))
+            return None
         self._count("applied")
         return self.sink.mood
 
@@ -181,7 +184,6 @@ class MoodZenoh:
         verdict = self._log_throttle.admit()
         if verdict.log:
             log.warning("mood on %r refused (%s): %s; mood stays %s%s", self.config.key, counter, reason, self.sink.mood, suppressed_note(verdict.suppressed))
-        return None
 
     def status(self) -> dict[str, Any]:
         """Key, counters and the last rejection (a copy)."""

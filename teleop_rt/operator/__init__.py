@@ -14,11 +14,11 @@
 Specification with examples: ``docs/operator_link.md``.
 """
 
+from teleop_rt.operator.config import OperatorLinkConfig
 from teleop_rt.operator.errors import RejectedMessage
+from teleop_rt.operator.events import OperatorEvent
 from teleop_rt.operator.legacy import LegacyControl, legacy_robot_frame, parse_legacy
 from teleop_rt.operator.sample import BLEND_SHAPES, MOODS, ControllerInput, OperatorSample, TrackedPose
-from teleop_rt.operator.config import OperatorLinkConfig
-from teleop_rt.operator.events import OperatorEvent
 from teleop_rt.operator.server import OperatorLinkServer
 from teleop_rt.operator.stats import OperatorLinkStats
 from teleop_rt.operator.v1 import Episode, Hello, Ping, parse_v1
