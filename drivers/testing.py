@@ -11,17 +11,26 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Sequence, TypeVar
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
+T = TypeVar("T")
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 15.0, what: str = "condition") -> None:
-    """Poll ``cond`` until it holds; raise ``AssertionError`` after ``timeout_s`` (a deadline, not a measurement)."""
+
+def wait_for(cond: Callable[[], T], timeout_s: float = 15.0, what: str = "condition") -> T:
+    """Poll ``cond`` until it returns something truthy, and return that (``assert wait_for(...)`` reads well too).
+
+    Raises ``AssertionError`` naming ``what`` and the last value after ``timeout_s`` (a deadline that guards
+    against hanging, not a measurement). The one wait of the tests: use it rather than writing another.
+    """
     deadline = time.monotonic() + timeout_s
-    while not cond():
+    while True:
+        value = cond()
+        if value:
+            return value
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what} (last: {repr(value)[:200]})")
         time.sleep(0.005)
 
 

@@ -4,19 +4,13 @@ from __future__ import annotations
 
 import json
 import time
-from typing import Callable
 
 import numpy as np
 import zenoh
 
 from drivers.node import DeviceState, DriverNode, NodeConfig
 from drivers.protocol import Attachment, decode_joint_state, encode_command, encode_float64_array, sample_attachment
-from drivers.testing import DriverProcess, free_port
-from drivers.testing import wait_for as _wait_for
-
-
-def wait_for(cond: Callable[[], bool]) -> None:
-    _wait_for(cond, timeout_s=10.0)
+from drivers.testing import DriverProcess, free_port, wait_for
 
 
 class FakeDevice:

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
+from drivers.testing import wait_for
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import axis_angle_to_quaternion
 from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
@@ -72,15 +73,6 @@ def runtime_and_token() -> Iterator[tuple[Runtime, str]]:
     config = RuntimeConfig(link=OperatorLinkConfig(port=0, token=token, allow_legacy=True), loop=LoopConfig(realtime=False))
     with Runtime(config) as runtime:
         yield runtime, token
-
-
-def wait_for(condition: Callable[[], bool], timeout_s: float = 8.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.02)
-    return condition()
 
 
 def measured(runtime: Runtime, joint: str) -> float:

@@ -13,64 +13,20 @@ import json
 import os
 import socket
 import struct
-import time
 from collections.abc import Callable
 from typing import Any
 
-import pytest
 from websockets.exceptions import ConnectionClosed
-from websockets.sync.client import ClientConnection, connect
+from websockets.sync.client import connect
 
 from teleop_rt.operator import OperatorLinkServer
+from tests.helpers import DEADLINE_S, Q_ID, client, expect_closed, recv_json, send_and_wait_v1, v1_hello, v1_sample, wait_for
 
 TOKEN = "hostile-test-token-0123"
-DEADLINE_S = 60.0
-Q_ID = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-
-
-def wait_until(predicate: Callable[[], Any], what: str, deadline_s: float = DEADLINE_S) -> Any:
-    deadline = time.monotonic() + deadline_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.005)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-def client(server: OperatorLinkServer) -> ClientConnection:
-    return connect(f"ws://127.0.0.1:{server.port}", open_timeout=DEADLINE_S, close_timeout=1)
-
-
-def recv_json(ws: ClientConnection) -> dict[str, Any]:
-    message = ws.recv(timeout=DEADLINE_S)
-    assert isinstance(message, str)
-    return json.loads(message)
-
-
-def hello(ws: ClientConnection, token: str = TOKEN) -> dict[str, Any]:
-    ws.send(json.dumps({"type": "hello", "version": 1, "token": token, "client": "hostile-test"}))
-    welcome = recv_json(ws)
-    assert welcome["type"] == "welcome", welcome
-    return welcome
 
 
 def sample(seq: int, **overrides: Any) -> str:
-    msg = {"type": "sample", "seq": seq, "sent_ns": 1_718_000_000_000_000_000 + seq, "head": {"position": {"x": 0.0, "y": 1.6, "z": 0.0}, "orientation": dict(Q_ID), "tracked": True}}
-    msg.update(overrides)
-    return json.dumps(msg)
-
-
-def send_and_wait(server: OperatorLinkServer, ws: ClientConnection, seq: int) -> None:
-    ws.send(sample(seq))
-    wait_until(lambda: (s := server.latest()) is not None and s.protocol == "v1" and s.seq == seq, f"sample {seq}")
-
-
-def closed_with(ws: ClientConnection) -> ConnectionClosed:
-    with pytest.raises(ConnectionClosed) as info:
-        while True:
-            ws.recv(timeout=DEADLINE_S)
-    return info.value
+    return json.dumps(v1_sample(seq, **overrides))
 
 
 def test_a_lone_surrogate_is_rejected_with_a_reason_and_counted(make_server: Callable[..., OperatorLinkServer]) -> None:
@@ -79,17 +35,17 @@ def test_a_lone_surrogate_is_rejected_with_a_reason_and_counted(make_server: Cal
         ws.send(json.dumps({"type": "hello", "version": 1, "token": "\ud800", "client": "x"}))  # json.dumps escapes it: "\ud800"
         error = recv_json(ws)
         assert error["type"] == "error" and "lone surrogate" in error["detail"], error
-        closed = closed_with(ws)
+        closed = expect_closed(ws)
     assert closed.rcvd is not None and closed.rcvd.code == 1008
     assert server.stats().rejected[error["reason"]] == 1
     with client(server) as ws:  # in a sample of an authenticated operator: rejected, the connection stays
-        hello(ws)
+        v1_hello(ws, TOKEN)
         ws.send(sample(1, mood="\udfff"))
         error = recv_json(ws)
         assert (error["type"], error["reason"]) == ("error", "malformed json") and "lone surrogate" in error["detail"]
         ws.send(json.dumps({"type": "episode", "action": "start", "mood": "happy", "\ud800": 1}))  # in a key
         assert recv_json(ws)["reason"] == "malformed json"
-        send_and_wait(server, ws, 2)
+        send_and_wait_v1(server, ws, 2)
         ws.send(sample(3, client="\ud83d\ude00"))
         assert recv_json(ws)["reason"] == "unknown field"  # a surrogate *pair* is Unicode: it parses, the schema judges
     assert server.stats().rejected["malformed json"] == 2
@@ -98,26 +54,26 @@ def test_a_lone_surrogate_is_rejected_with_a_reason_and_counted(make_server: Cal
 def test_a_token_less_peer_never_replaces_the_authenticated_operator(make_server: Callable[..., OperatorLinkServer]) -> None:
     server = make_server(allow_legacy=True)
     with client(server) as operator:
-        number = hello(operator)["connection"]
-        send_and_wait(server, operator, 1)
+        number = v1_hello(operator, TOKEN)["connection"]
+        send_and_wait_v1(server, operator, 1)
         for first in ("{}", json.dumps({"Head": {"rotation": dict(Q_ID)}, "ActionName": "angry"}), "Hello from Unity!"):
             with client(server) as intruder:
                 intruder.send(first)
                 text = intruder.recv(timeout=DEADLINE_S)
                 assert isinstance(text, str) and text.startswith("error: authenticated operator active"), text
-                closed = closed_with(intruder)
+                closed = expect_closed(intruder)
                 assert closed.rcvd is not None and closed.rcvd.code == 1008
             assert server.latest().protocol == "v1" and server.latest().seq == 1  # the intruder's frame never reached the loop
-        send_and_wait(server, operator, 2)  # the operator was never kicked
+        send_and_wait_v1(server, operator, 2)  # the operator was never kicked
         assert server.active_protocol == "v1"
         events = server.poll_events()
         assert [(e.kind, e.connection) for e in events] == [("connected", number)]
     assert server.stats().rejected["authenticated operator active"] == 3
     # Once the operator has gone, the authors' app may connect.
-    wait_until(lambda: server.active_protocol is None, "the operator's disconnect")
+    wait_for(lambda: server.active_protocol is None, DEADLINE_S, "the operator's disconnect")
     with client(server) as app:
         app.send(json.dumps({"Head": {"rotation": dict(Q_ID)}, "ActionName": "calm"}))
-        wait_until(lambda: server.latest().protocol == "legacy", "the legacy frame")
+        wait_for(lambda: server.latest().protocol == "legacy", DEADLINE_S, "the legacy frame")
 
 
 def _raw_ws_that_never_reads(port: int) -> socket.socket:
@@ -147,7 +103,7 @@ def test_a_peer_that_stops_reading_is_dropped(make_server: Callable[..., Operato
     server = make_server(write_timeout_s=1.0, ping_interval_s=0.5, ping_timeout_s=0.5)
     sock = _raw_ws_that_never_reads(server.port)
     try:
-        wait_until(lambda: server.active_protocol == "v1", "the stalled peer's session")
+        wait_for(lambda: server.active_protocol == "v1", DEADLINE_S, "the stalled peer's session")
         events: list[Any] = []
 
         def flood_until_dropped() -> bool:
@@ -155,26 +111,26 @@ def test_a_peer_that_stops_reading_is_dropped(make_server: Callable[..., Operato
             events.extend(server.poll_events())
             return any(e.kind == "disconnected" for e in events)
 
-        wait_until(flood_until_dropped, "the stalled peer to be dropped")
+        wait_for(flood_until_dropped, DEADLINE_S, "the stalled peer to be dropped")
     finally:
         sock.close()
     assert [e.detail for e in events if e.kind == "disconnected"] == ["stalled peer"]
     assert server.stats().rejected["stalled peer"] == 1 and server.active_protocol is None
     with client(server) as ws:  # the link serves the next operator
-        hello(ws)
-        send_and_wait(server, ws, 1)
+        v1_hello(ws, TOKEN)
+        send_and_wait_v1(server, ws, 1)
 
 
 def test_the_status_message_carries_the_rejection_counts(make_server: Callable[..., OperatorLinkServer]) -> None:
     server = make_server()
     with client(server) as bad:
         bad.send(json.dumps({"type": "hello", "version": 1, "token": "wrong"}))
-        closed_with(bad)
+        expect_closed(bad)
     with client(server) as ws:
-        hello(ws)
+        v1_hello(ws, TOKEN)
         ws.send("{")
         assert recv_json(ws)["reason"] == "malformed json"
-        wait_until(lambda: server.publish_status({"mode": "test"}), "a v1 operator to publish to")
+        wait_for(lambda: server.publish_status({"mode": "test"}), DEADLINE_S, "a v1 operator to publish to")
         status = recv_json(ws)
     assert status["type"] == "status" and status["mode"] == "test"
     assert status["link_rejections"] == {"total": 2, "by_reason": {"bad token": 1, "malformed json": 1}}
@@ -200,13 +156,13 @@ def test_serve_prints_rejection_summaries_and_stops_on_sigint_under_load(tmp_pat
     reader.start()
     stalled = None
     try:
-        serving = wait_until(lambda: next((l for l in lines if "serving on ws://" in l), None), "serve to listen", 300)
+        serving = wait_for(lambda: next((l for l in lines if "serving on ws://" in l), None), 300, "serve to listen")
         port = int(re.search(r":(\d+) with the", serving).group(1))  # type: ignore[union-attr]
         for _ in range(2):
             with connect(f"ws://127.0.0.1:{port}", open_timeout=DEADLINE_S) as bad:
                 bad.send(json.dumps({"type": "hello", "version": 1, "token": "wrong"}))
-                closed_with(bad)
-        wait_until(lambda: any(l.startswith("teleop-rt: link:") and "rejected 2 (bad token 2)" in l for l in lines), "the summary line", 120)
+                expect_closed(bad)
+        wait_for(lambda: any(l.startswith("teleop-rt: link:") and "rejected 2 (bad token 2)" in l for l in lines), 120, "the summary line")
         stalled = _raw_ws_that_never_reads(port)  # the active operator now: status and video pile up towards it
         with connect(f"ws://127.0.0.1:{port}", open_timeout=DEADLINE_S) as flood:  # a legacy flood, refused while v1 is active
             for k in range(200):

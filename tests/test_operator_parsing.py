@@ -6,6 +6,7 @@ import copy
 import json
 import math
 import re
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -19,41 +20,24 @@ from teleop_rt.operator import BLEND_SHAPES, MOODS, OperatorSample, RejectedMess
 from teleop_rt.operator.legacy import LegacyControl
 from teleop_rt.operator.v1 import Episode, Hello, Ping
 from teleop_rt.operator.wire import LEGACY_SCHEMA_FILE, V1_SCHEMA_FILE, CompiledSchema, load_schema
+from tests import helpers
+from tests.helpers import P_HEAD, Q_ID
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "operator_link.md"
 rng = np.random.default_rng(11)
 
-Q_ID = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-P_HEAD = {"x": 0.0, "y": 1.6, "z": 0.0}
-FACE = {name: 0.25 for name in BLEND_SHAPES}
+FACE = helpers.face(0.25)
 
 
-def v1_sample(**overrides: Any) -> dict[str, Any]:
-    msg: dict[str, Any] = {
-        "type": "sample",
-        "seq": 1,
-        "sent_ns": 1_718_000_000_000_000_000,
-        "head": {"position": dict(P_HEAD), "orientation": dict(Q_ID), "tracked": True},
-        "left": {"position": {"x": -0.2, "y": 1.0, "z": 0.3}, "orientation": dict(Q_ID), "tracked": True, "trigger": 0.5, "grip": 1.0},
-        "face": dict(FACE),
-        "mood": "calm",
-    }
-    msg.update(overrides)
-    return msg
-
-
-def legacy_frame(**overrides: Any) -> dict[str, Any]:
-    frame: dict[str, Any] = {
-        "TargetObject": {"position": {"x": 0.0, "y": 0.8, "z": 0.5}, "rotation": dict(Q_ID)},
-        "LeftHand": {"position": {"x": -0.2, "y": 1.0, "z": 0.3}, "rotation": dict(Q_ID)},
-        "RightHand": {"position": {"x": 0.2, "y": 1.0, "z": 0.3}, "rotation": dict(Q_ID)},
-        "Head": {"rotation": dict(Q_ID)},
-        "Eye": {"rotation": dict(Q_ID)},
-        "ActionName": "happy",
-        "FacialExpression": dict(FACE),
-    }
-    frame.update(overrides)
-    return frame
+# The shared builders (tests/helpers.py) with this module's defaults: a fuller sample, a happy legacy frame.
+v1_sample = partial(
+    helpers.v1_sample,
+    sent_ns=1_718_000_000_000_000_000,
+    left={"position": {"x": -0.2, "y": 1.0, "z": 0.3}, "orientation": dict(Q_ID), "tracked": True, "trigger": 0.5, "grip": 1.0},
+    face=dict(FACE),
+    mood="calm",
+)
+legacy_frame = partial(helpers.legacy_frame, mood="happy", face_value=0.25)
 
 
 def doc_examples(tag: str) -> list[Any]:

@@ -16,85 +16,28 @@ from typing import Any
 
 import numpy as np
 import pytest
-from websockets.exceptions import ConnectionClosed, InvalidStatus
-from websockets.sync.client import ClientConnection, connect
+from websockets.exceptions import InvalidStatus
 
 from kinematics.rotations import quaternion_to_matrix
-from teleop_rt.operator import BLEND_SHAPES, OperatorLinkConfig, OperatorLinkServer, legacy_robot_frame
+from teleop_rt.operator import OperatorLinkConfig, OperatorLinkServer, legacy_robot_frame
 from teleop_rt.operator.wire import LEGACY_SCHEMA_FILE, V1_SCHEMA_FILE, CompiledSchema
+from tests.helpers import (
+    DEADLINE_S,
+    Q_ID,
+    client,
+    expect_closed,
+    face,
+    legacy_frame,
+    recv_json,
+    send_and_wait_v1,
+    v1_hello,
+    v1_sample,
+    wait_for,
+)
 
 TOKEN = "test-token-0123456789"
-DEADLINE_S = 10.0
-Q_ID = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-FACE = {name: 0.5 for name in BLEND_SHAPES}
+FACE = face(0.5)
 SERVER_MESSAGE = CompiledSchema(V1_SCHEMA_FILE, "server_message")
-
-
-def wait_until(predicate: Callable[[], Any], what: str) -> Any:
-    deadline = time.monotonic() + DEADLINE_S
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.002)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-def client(server: OperatorLinkServer, **kwargs: Any) -> ClientConnection:
-    return connect(f"ws://127.0.0.1:{server.port}", open_timeout=DEADLINE_S, close_timeout=1, **kwargs)
-
-
-def recv_json(ws: ClientConnection) -> dict[str, Any]:
-    message = ws.recv(timeout=DEADLINE_S)
-    assert isinstance(message, str)
-    obj = json.loads(message)
-    SERVER_MESSAGE.check(obj)
-    return obj
-
-
-def expect_closed(ws: ClientConnection) -> ConnectionClosed:
-    with pytest.raises(ConnectionClosed) as info:
-        while True:
-            ws.recv(timeout=DEADLINE_S)
-    return info.value
-
-
-def v1_hello(ws: ClientConnection, token: str = TOKEN) -> dict[str, Any]:
-    ws.send(json.dumps({"type": "hello", "version": 1, "token": token, "client": "pytest"}))
-    welcome = recv_json(ws)
-    assert welcome["type"] == "welcome" and welcome["version"] == 1
-    return welcome
-
-
-def v1_sample(seq: int, **overrides: Any) -> dict[str, Any]:
-    msg: dict[str, Any] = {
-        "type": "sample",
-        "seq": seq,
-        "sent_ns": 1_718_000_000_000_000_000 + seq,
-        "head": {"position": {"x": 0.0, "y": 1.6, "z": 0.0}, "orientation": dict(Q_ID), "tracked": True},
-    }
-    msg.update(overrides)
-    return msg
-
-
-def send_and_wait_v1(server: OperatorLinkServer, ws: ClientConnection, seq: int, **overrides: Any) -> None:
-    previous = server.latest()
-    ws.send(json.dumps(v1_sample(seq, **overrides)))
-    wait_until(lambda: (s := server.latest()) is not previous and s is not None and s.protocol == "v1" and s.seq == seq, f"sample {seq}")
-
-
-def legacy_frame(**overrides: Any) -> dict[str, Any]:
-    frame: dict[str, Any] = {
-        "TargetObject": {"position": {"x": 0.0, "y": 0.8, "z": 0.5}, "rotation": dict(Q_ID)},
-        "LeftHand": {"position": {"x": -0.2, "y": 1.0, "z": 0.3}, "rotation": dict(Q_ID)},
-        "RightHand": {"position": {"x": 0.2, "y": 1.0, "z": 0.3}, "rotation": dict(Q_ID)},
-        "Head": {"rotation": dict(Q_ID)},
-        "Eye": {"rotation": dict(Q_ID)},
-        "ActionName": "calm",
-        "FacialExpression": dict(FACE),
-    }
-    frame.update(overrides)
-    return frame
 
 
 # ---------------------------------------------------------------- legacy
@@ -109,12 +52,12 @@ def test_legacy_app_session(make_server: Callable[..., OperatorLinkServer]) -> N
         ws.send("start_transmit")
         ws.send(json.dumps(legacy_frame(Head={"rotation": head}, LeftHand={"position": {"x": 0.0, "y": 0.0, "z": 1.0}, "rotation": dict(Q_ID)},
                                         ActionName="Happy", FacialExpression={**FACE, "DimplerL": 0.9})))
-        sample = wait_until(server.latest, "the first legacy sample")
+        sample = wait_for(server.latest, DEADLINE_S, "the first legacy sample")
         ws.send(json.dumps(legacy_frame()))
-        wait_until(lambda: server.latest() is not sample, "the second legacy sample")
+        wait_for(lambda: server.latest() is not sample, DEADLINE_S, "the second legacy sample")
         ws.send("stop_transmit")
         events: list[Any] = []
-        wait_until(lambda: events.extend(server.poll_events()) or any(e.kind == "episode_stop" for e in events), "episode_stop")
+        wait_for(lambda: events.extend(server.poll_events()) or any(e.kind == "episode_stop" for e in events), DEADLINE_S, "episode_stop")
     assert [e.kind for e in events] == ["connected", "episode_start", "episode_stop"]
     assert all(e.protocol == "legacy" for e in events)
     assert (events[1].mood, events[2].mood) == (None, "calm")  # the app's last ActionName before each
@@ -147,7 +90,7 @@ def test_legacy_autonomous_frames_reach_the_app(make_server: Callable[..., Opera
     server = make_server(allow_legacy=True)
     with client(server) as ws:
         ws.send("Hello from Unity!")
-        wait_until(lambda: server.active_protocol == "legacy", "the legacy session")
+        wait_for(lambda: server.active_protocol == "legacy", DEADLINE_S, "the legacy session")
         frame = legacy_robot_frame(head_orientation=[0, 0, math.sin(0.2), math.cos(0.2)], left_hand=([0.4, 0.3, 0.9], [0, 0, 0, 1]),
                                    right_hand=([0.4, -0.3, 0.9], [0, 0, 0, 1]), face={"DimplerL": 0.4})
         sent_from = threading.Thread(target=server.send_legacy_robot_frame, args=(frame,))
@@ -197,7 +140,7 @@ def test_v1_hello_timeout(make_server: Callable[..., OperatorLinkServer]) -> Non
 def test_v1_session(make_server: Callable[..., OperatorLinkServer]) -> None:
     server = make_server()
     with client(server) as ws:
-        welcome = v1_hello(ws)
+        welcome = v1_hello(ws, TOKEN)
         assert welcome["max_message_bytes"] == 65536
         ws.send(json.dumps({"type": "episode", "action": "start", "mood": "fear"}))
         controller = {"position": {"x": 0.3, "y": 1.0, "z": 0.4}, "orientation": dict(Q_ID), "tracked": False, "trigger": 0.75, "grip": 0.25}
@@ -226,7 +169,7 @@ def test_v1_session(make_server: Callable[..., OperatorLinkServer]) -> None:
 def test_status_and_binary_reach_the_v1_client(make_server: Callable[..., OperatorLinkServer]) -> None:
     server = make_server()
     with client(server) as ws:
-        v1_hello(ws)
+        v1_hello(ws, TOKEN)
         results: list[bool] = []
         publisher = threading.Thread(target=lambda: results.append(server.publish_status({"mode": "teleop", "latency_ms": 11.5})))
         publisher.start()
@@ -239,7 +182,7 @@ def test_status_and_binary_reach_the_v1_client(make_server: Callable[..., Operat
     assert results == [True]
     assert status == {"mode": "teleop", "latency_ms": 11.5, "link_rejections": {"total": 0, "by_reason": {}}, "type": "status"}
     assert binary == b"\x89PNG..."
-    stats = wait_until(lambda: (st := server.stats()).sent["binary"] == 1 and st, "the send counters")
+    stats = wait_for(lambda: (st := server.stats()).sent["binary"] == 1 and st, DEADLINE_S, "the send counters")
     assert stats.unserialisable == 1 and stats.sent["status"] == 1
 
 
@@ -249,7 +192,7 @@ def test_a_client_that_does_not_read_gets_only_the_newest_status(make_server: Ca
     published = 0
     max_pending = max_buffer = 0
     with client(server, max_queue=2) as ws:  # reads nothing: websockets stops reading the socket too
-        v1_hello(ws)
+        v1_hello(ws, TOKEN)
 
         def publish() -> None:
             nonlocal published, max_pending, max_buffer
@@ -278,7 +221,7 @@ def test_a_client_that_does_not_read_gets_only_the_newest_status(make_server: Ca
             received += 1
             if status["i"] == published - 1:
                 break
-    stats = wait_until(lambda: (st := server.stats()).sent["status"] == received and st, "the send counter")
+    stats = wait_for(lambda: (st := server.stats()).sent["status"] == received and st, DEADLINE_S, "the send counter")
     assert max_pending <= 1
     assert 0 < max_buffer <= 2**15 + 2 * (len(padding) + 100)  # websockets' write limit + about one message
     assert stats.superseded["status"] >= 1000 - 1
@@ -289,7 +232,7 @@ def test_a_client_that_does_not_read_gets_only_the_newest_status(make_server: Ca
 def test_events_deque_is_bounded(make_server: Callable[..., OperatorLinkServer]) -> None:
     server = make_server(event_capacity=4)
     with client(server) as ws:
-        v1_hello(ws)
+        v1_hello(ws, TOKEN)
         for _ in range(5):
             ws.send(json.dumps({"type": "episode", "action": "start"}))
             ws.send(json.dumps({"type": "episode", "action": "stop"}))
@@ -298,19 +241,19 @@ def test_events_deque_is_bounded(make_server: Callable[..., OperatorLinkServer])
         events = server.poll_events()
     assert [e.kind for e in events] == ["episode_start", "episode_stop"] * 2
     assert server.stats().events_dropped == 1 + 10 - 4
-    assert [e.kind for e in wait_until(server.poll_events, "the disconnect")] == ["disconnected"]
+    assert [e.kind for e in wait_for(server.poll_events, DEADLINE_S, "the disconnect")] == ["disconnected"]
 
 
 def test_the_newest_operator_wins(make_server: Callable[..., OperatorLinkServer]) -> None:
     server = make_server(allow_legacy=True)
     events: list[Any] = []
     with client(server) as first, client(server) as second:
-        one = v1_hello(first)["connection"]
+        one = v1_hello(first, TOKEN)["connection"]
         send_and_wait_v1(server, first, 1)
-        two = v1_hello(second)["connection"]
+        two = v1_hello(second, TOKEN)["connection"]
         closed = expect_closed(first)
         send_and_wait_v1(server, second, 1)  # seq restarts: it is per connection
-        wait_until(lambda: events.extend(server.poll_events()) or any(e.kind == "disconnected" for e in events), "the replaced session's end")
+        wait_for(lambda: events.extend(server.poll_events()) or any(e.kind == "disconnected" for e in events), DEADLINE_S, "the replaced session's end")
     assert closed.rcvd is not None and closed.rcvd.code == 4001
     assert [(e.kind, e.connection) for e in events] == [("connected", one), ("connected", two), ("disconnected", one)]
     assert events[-1].detail == "replaced"
@@ -356,7 +299,7 @@ def test_v1_bad_input_is_rejected_and_the_connection_keeps_working(make_server: 
     server = make_server()
     bad = _bad_messages()
     with client(server) as ws:
-        v1_hello(ws)
+        v1_hello(ws, TOKEN)
         send_and_wait_v1(server, ws, 1)
         good = server.latest()
         for i, (reason, message) in enumerate(bad):
@@ -388,13 +331,13 @@ def test_legacy_bad_input_is_rejected_and_the_connection_keeps_working(make_serv
     with client(server) as ws:
         ws.send("Hello from Unity!")
         ws.send(json.dumps(legacy_frame()))
-        good = wait_until(server.latest, "a good legacy frame")
+        good = wait_for(server.latest, DEADLINE_S, "a good legacy frame")
         for i, (reason, message) in enumerate(bad):
             ws.send(message)
-            wait_until(lambda: server.stats().rejected[reason] == sum(1 for r, _ in bad[: i + 1] if r == reason), reason)  # noqa: B023
+            wait_for(lambda: server.stats().rejected[reason] == sum(1 for r, _ in bad[: i + 1] if r == reason), DEADLINE_S, reason)  # noqa: B023
             assert server.latest() is good
         ws.send(json.dumps(legacy_frame(ActionName="sad")))
-        wait_until(lambda: server.latest() is not good, "a good frame after the bad ones")
+        wait_for(lambda: server.latest() is not good, DEADLINE_S, "a good frame after the bad ones")
     sample = server.latest()
     assert sample is not None and sample.mood == "sad" and sample.seq == good.seq + 1
     assert sum(server.stats().rejected.values()) == len(bad)
@@ -405,19 +348,19 @@ def test_oversized_message_closes_that_connection_only(make_server: Callable[...
     server = make_server(allow_legacy=True)
     with client(server) as ws:
         if protocol == "v1":
-            v1_hello(ws)
+            v1_hello(ws, TOKEN)
             send_and_wait_v1(server, ws, 1)
         else:
             ws.send(json.dumps(legacy_frame()))
-            wait_until(server.latest, "a legacy sample")
+            wait_for(server.latest, DEADLINE_S, "a legacy sample")
         good = server.latest()
         ws.send(json.dumps({"type": "sample", "padding": "x" * 70_000}))
         closed = expect_closed(ws)
     assert closed.rcvd is not None and closed.rcvd.code == 1009
-    wait_until(lambda: server.stats().rejected["oversized"] == 1, "the oversize count")
+    wait_for(lambda: server.stats().rejected["oversized"] == 1, DEADLINE_S, "the oversize count")
     assert server.latest() is good
     with client(server) as ws:  # the server keeps working
-        v1_hello(ws)
+        v1_hello(ws, TOKEN)
         send_and_wait_v1(server, ws, 7)
 
 
@@ -432,7 +375,7 @@ def test_clean_shutdown_frees_the_port() -> None:
         assert server.running
         (thread,) = [t for t in threading.enumerate() if t.name == "operator-link" and t not in before]
         with client(server) as ws:
-            v1_hello(ws)
+            v1_hello(ws, TOKEN)
             assert server.stop() is True  # joined
             closed = expect_closed(ws)
     assert closed.rcvd is not None and closed.rcvd.code == 1001
@@ -446,7 +389,7 @@ def test_clean_shutdown_frees_the_port() -> None:
     with OperatorLinkServer(OperatorLinkConfig(port=port, token=TOKEN)) as again:
         assert again.port == port
         with client(again) as ws2:
-            v1_hello(ws2)
+            v1_hello(ws2, TOKEN)
 
 
 def test_start_reports_a_port_in_use() -> None:

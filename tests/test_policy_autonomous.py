@@ -35,11 +35,8 @@ LOCKSTEP = PolicySourceConfig(threaded=False, seed=0)
 
 
 @pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_torch_thread: None) -> None:
+    """Every test here on one torch thread (the project's CPU setting)."""
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ import json
 import subprocess
 import sys
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
@@ -33,11 +32,8 @@ from teleop_rt.evaluate import EvalSettings, Evaluator, load_demonstrations, rol
 
 
 @pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread(one_torch_thread: None) -> None:
+    """Every test here on one torch thread (the project's CPU setting)."""
 
 
 @pytest.fixture(scope="module")

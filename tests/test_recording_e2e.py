@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
+from drivers.testing import wait_for
 from kinematics.description import RobotDescription
 from kinematics.rotations import axis_angle_to_quaternion, quaternion_angle
 from kinematics.targets import BodyTargets
@@ -40,15 +41,6 @@ def operator_state(t: float) -> OperatorState:
     yaw = 0.3 * np.sin(2 * np.pi * t / 2.0)
     q = axis_angle_to_quaternion([0, 0, 1], yaw)
     return OperatorState(HEAD, q, HEAD + [0.30, 0.22, -0.33], IDENTITY, HEAD + [0.32, -0.22, -0.33], IDENTITY, FACE, q, "calm")
-
-
-def wait_for(cond, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 def test_an_episode_recorded_through_the_operator_link(tmp_path: Path) -> None:

@@ -9,20 +9,19 @@ import cv2
 import numpy as np
 import pytest
 
+from drivers.testing import wait_for
 from kinematics.robot_interface import CameraFrame
 from video.encoder import EncoderConfig, JpegEncoder, decode_jpeg
 from video.errors import DecodeError
-from video.sources import BackendFrameSource, CompressedFrameSource, FrameSource, OpenCVFrameSource, OpenCVSourceConfig, PushFrameSource, guess_intrinsics
-
-
-def wait_for(predicate, timeout_s: float = 10.0) -> bool:
-    """Poll a condition; generous timeouts, no timing assertions."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
+from video.sources import (
+    BackendFrameSource,
+    CompressedFrameSource,
+    FrameSource,
+    OpenCVFrameSource,
+    OpenCVSourceConfig,
+    PushFrameSource,
+    guess_intrinsics,
+)
 
 
 class FakeCamera:

@@ -9,6 +9,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from drivers.testing import wait_for
 from kinematics.fk import ForwardKinematics
 from kinematics.robot_interface import CameraFrame, JointState
 from kinematics.rotations import axis_angle_to_quaternion, matrix_to_quaternion, quaternion_angle
@@ -27,15 +28,6 @@ K = guess_intrinsics(32, 24, 60.0)
 def frame(stamp_ns: int, fid: int, image: np.ndarray | None = None) -> CameraFrame:
     img = np.full((24, 32, 3), fid % 256, np.uint8) if image is None else image
     return CameraFrame(stamp_ns=stamp_ns, image=img, camera="head", intrinsics=K, frame_id=fid)
-
-
-def wait_for(predicate, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 @pytest.fixture
