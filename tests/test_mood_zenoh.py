@@ -296,3 +296,16 @@ def test_interpolating_two_ears_at_pi_stays_within_pi() -> None:
     for w in np.linspace(0.0, 0.99, 100):
         t = interpolate_targets(a, a, float(w), 0)
         assert abs(t.ears[0]) <= math.pi and abs(t.ears[1]) <= math.pi
+
+
+def test_a_threaded_source_steps_only_once_started_and_cannot_restart(description: RobotDescription) -> None:
+    with SimBackend(description, SimConfig(realtime=False)) as sim:
+        src = PolicySource(description, sim, StubChunker(), PolicySourceConfig(threaded=True))  # no thread yet
+        with pytest.raises(RuntimeError, match="start"):
+            src.poll(0)
+        assert src.start() is src and src.start() is src  # idempotent
+        src.poll(0)
+        assert src.wait_idle(60.0) and src.steps == 1 and src.error is None
+        src.close()
+        with pytest.raises(RuntimeError, match="closed"):
+            src.start()
