@@ -5,7 +5,8 @@ Its parts: :mod:`~teleop_rt.operator.config` (what it is configured with),
 :mod:`~teleop_rt.operator.outbox` (any thread -> the event loop, newest wins),
 :mod:`~teleop_rt.operator.writer` (a client's slots, the status throttle),
 :mod:`~teleop_rt.operator.events` and :mod:`~teleop_rt.operator.stats` (what the loop reads),
-:mod:`~teleop_rt.operator.connection` (one identified connection).
+:mod:`~teleop_rt.operator.connection` (one identified connection),
+:mod:`~teleop_rt.operator.loop_thread` (the thread that owns the event loop).
 
 Threading model
 ---------------
