@@ -1,4 +1,5 @@
-"""Shared fixtures: the bundled robot description, built once per session."""
+"""Shared fixtures: the bundled robot description (once per session), Zenoh pairs, a lock-step sim backend, the
+bundled policy, an eye-display driver process, operator link servers. Shared plain helpers: ``tests/helpers.py``."""
 
 from __future__ import annotations
 
@@ -30,6 +31,35 @@ def pair() -> Iterator[tuple[Any, Any]]:
     finally:
         b.close()
         a.close()
+
+
+@pytest.fixture()
+def backend(description: RobotDescription) -> Iterator[Any]:
+    """The MuJoCo stand-in in lock-step (``realtime=False``): the test steps it."""
+    from sim_backend import SimBackend, SimConfig
+
+    with SimBackend(description, SimConfig(realtime=False)) as sim:
+        yield sim
+
+
+@pytest.fixture(scope="module")
+def policy() -> Any:
+    """The bundled checkpoint as a ``ChunkPolicy`` (once per module; skipped without torch)."""
+    pytest.importorskip("torch")
+    from policy.flow.bundle import bundled_checkpoint
+    from policy.flow.inference import ChunkPolicy
+
+    return ChunkPolicy.load(bundled_checkpoint())
+
+
+@pytest.fixture(scope="module")
+def eyes_port() -> Iterator[int]:
+    """An eye-display driver process (64x24 at 2 fps) listening on a free loopback port; the port."""
+    from drivers.testing import DriverProcess, free_port
+
+    port = free_port()
+    with DriverProcess(["eyes", "--listen", f"tcp/127.0.0.1:{port}", "--size", "64x24", "--fps", "2"]):
+        yield port
 
 
 @pytest.fixture()

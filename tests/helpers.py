@@ -1,4 +1,7 @@
-"""What several test files share: operator-link messages and clients. Waiting is ``drivers.testing.wait_for``.
+"""What several test files share: operator-link messages and clients, the CLI as a subprocess.
+
+Waiting is ``drivers.testing.wait_for``; shared fixtures (the robot, a lock-step sim backend, the bundled
+policy, an eye-display driver process) are in ``conftest.py``.
 
 Builders return fresh dicts (deep copies of their defaults and overrides), so a test may mutate what it got.
 A module that wants other defaults binds them with ``functools.partial`` instead of writing its own builder.
@@ -8,13 +11,15 @@ from __future__ import annotations
 
 import copy
 import json
+import subprocess
+import sys
 from typing import Any
 
 import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
-from drivers.testing import wait_for
+from drivers.testing import REPO_ROOT, wait_for
 from teleop_rt.operator import BLEND_SHAPES, OperatorLinkServer
 from teleop_rt.operator.wire import V1_SCHEMA_FILE, CompiledSchema
 
@@ -95,3 +100,8 @@ def expect_closed(ws: ClientConnection) -> ConnectionClosed:
         while True:
             ws.recv(timeout=DEADLINE_S)
     return info.value
+
+
+def run_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
+    """``python -m teleop_rt ARGS`` from the repository root (this worktree's code), output captured."""
+    return subprocess.run([sys.executable, "-m", "teleop_rt", *args], capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT)

@@ -14,9 +14,7 @@ import cv2
 import pytest
 from websockets.sync.client import connect
 
-
-def cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "teleop_rt", *args], capture_output=True, text=True, timeout=timeout)
+from tests.helpers import run_cli as cli
 
 
 def test_demo_writes_a_video_and_a_summary(tmp_path: Path) -> None:

@@ -31,7 +31,7 @@ from drivers.clock_sync import (
     theil_sen_slope,
 )
 from drivers.session import session_config
-from drivers.testing import DriverProcess, free_port, wait_for
+from drivers.testing import wait_for
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import BackendError
 
@@ -215,13 +215,6 @@ def test_wire_layout_round_trips_and_rejects_wrong_sizes() -> None:
 
 
 # --- the clock queryable over Zenoh, the driver in its own process ---------------------------------
-
-
-@pytest.fixture(scope="module")
-def eyes_port() -> Iterator[int]:
-    port = free_port()
-    with DriverProcess(["eyes", "--listen", f"tcp/127.0.0.1:{port}", "--size", "64x24", "--fps", "2"]):
-        yield port
 
 
 @pytest.fixture()

@@ -21,18 +21,13 @@ import pytest
 import zenoh
 
 from drivers.backend import ZenohBackend, ZenohBackendConfig
+from drivers.protocol import typestore as ts
 from drivers.testing import DriverProcess, free_port, wait_for
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointCommand
 from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.sources import SourceUpdate
 from teleop_rt.supervisor import Mode
-
-
-def ts() -> Any:
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_HUMBLE)
 
 
 def f64(data: list[float], dims: list[tuple[str, int, int]]) -> bytes:

@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterator
 
 import numpy as np
-import pytest
 
 from kinematics.description import RobotDescription
 from kinematics.ik import WholeBodyIK, hand_pose_of
 from kinematics.rotations import axis_angle_to_quaternion
 from kinematics.targets import BodyTargets
-from sim_backend import SimBackend, SimConfig
+from sim_backend import SimBackend
 from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.sources import ReplaySource
 from teleop_rt.supervisor import Decision, Mode
@@ -29,12 +27,6 @@ class Tick:
     decision: Decision
     command_velocity: np.ndarray
     measured_position: np.ndarray
-
-
-@pytest.fixture()
-def backend(description: RobotDescription) -> Iterator[SimBackend]:
-    with SimBackend(description, SimConfig(realtime=False)) as sim:
-        yield sim
 
 
 def run_ticks(loop: ControlLoop, backend: SimBackend, clock: SyntheticClock, ticks: int) -> list[Tick]:

@@ -9,20 +9,16 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from teleop_rt.measure.loop_stage import LoopBenchConfig, default_png_path, percentile_999, schedule_errors
+from tests.helpers import run_cli
 
 FIGURE_KEYS = {"unit", "median", "p99", "max", "n"}
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def run_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "teleop_rt", *args], capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture(scope="module")

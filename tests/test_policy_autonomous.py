@@ -7,7 +7,6 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
@@ -21,7 +20,7 @@ from kinematics.targets import BodyTargets  # noqa: E402
 from policy.flow.bundle import bundled_checkpoint  # noqa: E402
 from policy.flow.errors import UnknownMoodError  # noqa: E402
 from policy.flow.inference import ChunkPolicy  # noqa: E402
-from sim_backend import SimBackend, SimConfig  # noqa: E402
+from sim_backend import SimBackend  # noqa: E402
 from teleop_rt.loop import ControlLoop, LoopConfig  # noqa: E402
 from teleop_rt.operator.legacy import legacy_frame_of  # noqa: E402
 from teleop_rt.policy_source import PolicySource, PolicySourceConfig  # noqa: E402
@@ -34,20 +33,7 @@ START_NS = 5_000_000_000
 LOCKSTEP = PolicySourceConfig(threaded=False, seed=0)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread(one_torch_thread: None) -> None:
-    """Every test here on one torch thread (the project's CPU setting)."""
-
-
-@pytest.fixture(scope="module")
-def policy() -> ChunkPolicy:
-    return ChunkPolicy.load(bundled_checkpoint())
-
-
-@pytest.fixture()
-def backend(description: RobotDescription) -> Iterator[SimBackend]:
-    with SimBackend(description, SimConfig(realtime=False)) as sim:
-        yield sim
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # every test here on one torch thread (the project's CPU setting)
 
 
 def source_of(description: RobotDescription, backend: SimBackend, policy: ChunkPolicy, mood: str, config: PolicySourceConfig = LOCKSTEP) -> PolicySource:

@@ -14,7 +14,6 @@ torch = pytest.importorskip("torch")
 
 from kinematics.description import RobotDescription  # noqa: E402
 from policy.dataset.features import MOODS  # noqa: E402
-from policy.flow.bundle import bundled_checkpoint  # noqa: E402
 from policy.flow.evaluate import (  # noqa: E402
     ActionScale,
     MoodClassifier,
@@ -30,21 +29,13 @@ from policy.flow.evaluate import (  # noqa: E402
 from policy.flow.inference import ChunkPolicy  # noqa: E402
 from teleop_rt.evaluate import EvalSettings, Evaluator, load_demonstrations, rollout, run_study, study_plot, study_table  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_thread(one_torch_thread: None) -> None:
-    """Every test here on one torch thread (the project's CPU setting)."""
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # every test here on one torch thread (the project's CPU setting)
 
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
     # 20 s per episode instead of the default 60 s: a third of the generation (through the real IK), the same moods.
     return load_demonstrations(None, tmp_path_factory.mktemp("demos"), seconds=20.0)
-
-
-@pytest.fixture(scope="module")
-def policy() -> ChunkPolicy:
-    return ChunkPolicy.load(bundled_checkpoint())
 
 
 # -- metrics with known answers ---------------------------------------------------------------------

@@ -30,9 +30,7 @@ TINY_UNET = UNetConfig(down_dims=(16, 32), kernel_size=3, n_groups=8, time_embed
 TINY_TF = TransformerConfig(d_model=32, n_layers=2, n_heads=2)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread(one_torch_thread: None) -> None:
-    """Every test here on one torch thread (the project's CPU setting)."""
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # every test here on one torch thread (the project's CPU setting)
 
 
 def _policy(backbone: str, horizon: int, net: UNetConfig | TransformerConfig | None = None, history: int = 2) -> FlowPolicy:

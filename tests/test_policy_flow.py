@@ -20,9 +20,7 @@ from policy.flow.train import TrainConfig, load_policy, train
 TINY = UNetConfig(down_dims=(16, 32), kernel_size=5, n_groups=8, time_embed_dim=16)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread(one_torch_thread: None) -> None:
-    """Every test here on one torch thread (the project's CPU setting)."""
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # every test here on one torch thread (the project's CPU setting)
 
 
 @pytest.fixture(scope="module")

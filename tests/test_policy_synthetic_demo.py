@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kinematics.description import RobotDescription, load_description
+from kinematics.description import RobotDescription
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import matrix_to_quaternion
 from kinematics.targets import EyeParams
@@ -24,11 +24,6 @@ from policy.flow.data import load_episodes, observation_vectors
 
 REST_Z_BOUND = 3.0  # per-dimension |z| of the rest observation against the demonstrations' mean / std
 REST_NN_BOUND = 1.0  # RMS distance (std units) from the rest observation to its nearest demonstration frame
-
-
-@pytest.fixture(scope="module")
-def description() -> RobotDescription:
-    return load_description()
 
 
 def standin_rest_observation(description: RobotDescription, mouse_seed: int = 0) -> np.ndarray:

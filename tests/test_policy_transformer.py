@@ -22,9 +22,7 @@ STATE = np.tile(np.r_[0, 0, 0, 1, 0.45, 0.25, 1.0, 0, 0, 0, 1, 0.45, -0.25, 1.0,
 TARGET = np.tile([0.7, 0.1, 0.77, 0, 0, 0, 1.0], (3, 1))
 
 
-@pytest.fixture(autouse=True)
-def _one_thread(one_torch_thread: None) -> None:
-    """Every test here on one torch thread (the project's CPU setting)."""
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # every test here on one torch thread (the project's CPU setting)
 
 
 @pytest.fixture(scope="module")

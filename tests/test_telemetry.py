@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from teleop_rt.telemetry import HOPS, LatencyTelemetry
 from kinematics.support.clock import WireClock
+from teleop_rt.telemetry import HOPS, LatencyTelemetry
 
 MS = 1_000_000
 

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from drivers.protocol import typestore
 from drivers.session import CONFIG_DIR, session_config
 from drivers.testing import DriverProcess, free_port, make_test_certs, wait_for
 
@@ -82,12 +83,6 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Setup]:
             s.close()
         proc.kill()
         router.close()
-
-
-def typestore() -> Any:
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_HUMBLE)
 
 
 def fake_state(names: list[str]) -> bytes:

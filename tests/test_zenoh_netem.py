@@ -9,24 +9,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 
 from drivers.backend import ZenohBackend, ZenohBackendConfig
-from drivers.testing import DriverProcess, free_port, wait_for
+from drivers.testing import wait_for
 from kinematics.description import RobotDescription
 from teleop_rt.netem import LinkImpairment, NetemConfig, NetemProxy
 
 DELAY_MS = 30.0
 MS = 1_000_000
-
-
-@pytest.fixture(scope="module")
-def eyes_port() -> Iterator[int]:
-    port = free_port()
-    with DriverProcess(["eyes", "--listen", f"tcp/127.0.0.1:{port}", "--size", "64x24", "--fps", "2"]):
-        yield port
 
 
 def connected(description: RobotDescription, port: int) -> ZenohBackend:
