@@ -20,6 +20,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from teleop_rt.operator import errors as R
+from teleop_rt.operator.errors import RejectedMessage
 from teleop_rt.operator.sample import ControllerInput, OperatorSample, TrackedPose
 from teleop_rt.operator.wire import (
     V1_SCHEMA_FILE,
@@ -88,7 +90,7 @@ def parse_v1(obj: Any, receive_ns: int) -> V1Message:
         return Episode(action=obj["action"], mood=mood_label(obj.get("mood"), case_insensitive=False), receive_ns=receive_ns)
     if kind == "ping":
         return Ping(t=obj["t"], receive_ns=receive_ns)
-    raise AssertionError(f"schema admitted type {kind!r}")  # pragma: no cover
+    raise RejectedMessage(R.UNKNOWN_TYPE, f"no parser for type {kind!r}")  # the schema and this function disagree: refuse, never crash
 
 
 def _pose(obj: dict[str, Any], field: str) -> TrackedPose:
