@@ -274,6 +274,7 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(runtime_and_token:
         assert runtime.loop.last_decision.mode is Mode.ACTIVE
         command_before = runtime.loop.last_command
         assert command_before is not None
+        wait_for(lambda: (s := runtime.link.latest()) is not None and s.seq == seq - 1, 30.0, "the last good sample")  # none still in flight
         sample_before = runtime.link.latest()
         bad_messages = [
             "{not json",
