@@ -49,7 +49,6 @@ from drivers.protocol import (
     Attachment,
     Keys,
     ProtocolError,
-    WallClock,
     decode_camera_info,
     decode_compressed_image,
     decode_joint_state,
@@ -70,6 +69,7 @@ from kinematics.robot_interface import (
     JointCommand,
     JointState,
 )
+from kinematics.support.clock import WireClock
 from kinematics.targets import Pose
 
 log = logging.getLogger(__name__)
@@ -119,7 +119,7 @@ class ZenohBackend:
         self.description = description
         self.config = config
         self.keys = Keys(config.namespace)
-        self.clock = WallClock()
+        self.clock = WireClock()
         self._given_session = session
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []

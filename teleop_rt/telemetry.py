@@ -31,9 +31,9 @@ import collections
 import threading
 from dataclasses import dataclass
 
+from kinematics.support.clock import WireClock
 from kinematics.support.samples import SampleRing, percentile
 from teleop_rt.observers import TickRecord
-from video.clock import WireClock
 
 HOPS = ("link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state")
 DEFAULT_WINDOW = 1024  # per hop: about 8.5 s of ticks at 120 Hz

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
+from drivers.testing import wait_for
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import axis_angle_to_quaternion
 from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
@@ -72,15 +73,6 @@ def runtime_and_token() -> Iterator[tuple[Runtime, str]]:
     config = RuntimeConfig(link=OperatorLinkConfig(port=0, token=token, allow_legacy=True), loop=LoopConfig(realtime=False))
     with Runtime(config) as runtime:
         yield runtime, token
-
-
-def wait_for(condition: Callable[[], bool], timeout_s: float = 8.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.02)
-    return condition()
 
 
 def measured(runtime: Runtime, joint: str) -> float:
@@ -282,6 +274,7 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(runtime_and_token:
         assert runtime.loop.last_decision.mode is Mode.ACTIVE
         command_before = runtime.loop.last_command
         assert command_before is not None
+        wait_for(lambda: (s := runtime.link.latest()) is not None and s.seq == seq - 1, 30.0, "the last good sample")  # none still in flight
         sample_before = runtime.link.latest()
         bad_messages = [
             "{not json",

@@ -7,7 +7,6 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
@@ -21,10 +20,11 @@ from kinematics.targets import BodyTargets  # noqa: E402
 from policy.flow.bundle import bundled_checkpoint  # noqa: E402
 from policy.flow.errors import UnknownMoodError  # noqa: E402
 from policy.flow.inference import ChunkPolicy  # noqa: E402
-from sim_backend import SimBackend, SimConfig  # noqa: E402
+from sim_backend import SimBackend  # noqa: E402
 from teleop_rt.loop import ControlLoop, LoopConfig  # noqa: E402
 from teleop_rt.loop_factory import build_loop  # noqa: E402
-from teleop_rt.policy_source import PolicySource, PolicySourceConfig, legacy_frame_of  # noqa: E402
+from teleop_rt.policy_source import PolicySource, PolicySourceConfig  # noqa: E402
+from teleop_rt.operator.legacy import legacy_frame_of  # noqa: E402
 from teleop_rt.supervisor import Mode  # noqa: E402
 from teleop_rt.timing import SyntheticClock  # noqa: E402
 
@@ -34,23 +34,7 @@ START_NS = 5_000_000_000
 LOCKSTEP = PolicySourceConfig(threaded=False, seed=0)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def policy() -> ChunkPolicy:
-    return ChunkPolicy.load(bundled_checkpoint())
-
-
-@pytest.fixture()
-def backend(description: RobotDescription) -> Iterator[SimBackend]:
-    with SimBackend(description, SimConfig(realtime=False)) as sim:
-        yield sim
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # every test here on one torch thread (the project's CPU setting)
 
 
 def source_of(description: RobotDescription, backend: SimBackend, policy: ChunkPolicy, mood: str, config: PolicySourceConfig = LOCKSTEP) -> PolicySource:
@@ -173,7 +157,7 @@ def test_a_stalled_policy_makes_the_loop_hold(description: RobotDescription, bac
     ik = WholeBodyIK(description)
     rest = BodyTargets(head_orientation=np.array([0.0, 0.0, 0.0, 1.0]), left_hand=hand_pose_of(ik, "left"), right_hand=hand_pose_of(ik, "right"))
     chunker = StallingChunker(rest, good=5)
-    source = PolicySource(description, backend, chunker, PolicySourceConfig(threaded=True))  # steps on the worker thread
+    source = PolicySource(description, backend, chunker, PolicySourceConfig(threaded=True)).start()  # steps on the worker thread
     clock = SyntheticClock(start_ns=START_NS, read_ns=1)
     loop = build_loop(description, backend, source, LoopConfig(rate_hz=RATE), clock=clock)
     try:

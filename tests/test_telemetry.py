@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
+from kinematics.support.clock import WireClock
 from teleop_rt.telemetry import HOPS, LatencyTelemetry
-from video.clock import WireClock
 
 MS = 1_000_000
 

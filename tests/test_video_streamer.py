@@ -9,10 +9,11 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from drivers.testing import wait_for
 from kinematics.fk import ForwardKinematics
 from kinematics.robot_interface import CameraFrame, JointState
 from kinematics.rotations import axis_angle_to_quaternion, matrix_to_quaternion, quaternion_angle
-from video.clock import WireClock
+from kinematics.support.clock import WireClock
 from video.encoder import EncoderConfig, decode_jpeg
 from video.head import RobotHeadPublisher
 from video.history import JointStateHistory
@@ -27,15 +28,6 @@ K = guess_intrinsics(32, 24, 60.0)
 def frame(stamp_ns: int, fid: int, image: np.ndarray | None = None) -> CameraFrame:
     img = np.full((24, 32, 3), fid % 256, np.uint8) if image is None else image
     return CameraFrame(stamp_ns=stamp_ns, image=img, camera="head", intrinsics=K, frame_id=fid)
-
-
-def wait_for(predicate, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 @pytest.fixture
@@ -325,7 +317,7 @@ def test_service_streams_frames_and_robot_head_messages(description) -> None:
     fk = ForwardKinematics(description)
     for data in packets[1:]:
         h = parse_frame(data).header
-        capture = service.wire_clock.to_monotonic(h.capture_ns)
+        capture = service.wire_clock.from_wire(h.capture_ns)
         truth = matrix_to_quaternion(fk.frame_transform(backend._q(capture), description.frames.head_camera)[:3, :3])
         assert quaternion_angle(h.q_robot, truth) < 1e-5  # the orientation at capture, not at send
     assert heads[-1]["type"] == "robot_head" and not heads[-1]["braked"]
