@@ -151,7 +151,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     """Add ``dataset`` and its subcommands to the ``teleop-rt`` parser."""
     dataset = subparsers.add_parser("dataset", help="demonstration datasets (LeRobot v3.0): info, validate, repair, import-unity, replay, synthetic")
     sub = dataset.add_subparsers(dest="dataset_command", required=True)
