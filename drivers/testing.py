@@ -17,12 +17,16 @@ from typing import IO
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 15.0, what: str = "condition") -> None:
-    """Poll ``cond`` until it holds; raise ``AssertionError`` after ``timeout_s`` (a deadline, not a measurement)."""
+def wait_for(cond: Callable[[], bool], timeout_s: float = 60.0, what: str = "condition", detail: Callable[[], object] | None = None) -> None:
+    """Poll ``cond`` until it holds; raise ``AssertionError`` after ``timeout_s``.
+
+    The deadline is a hang guard, not a measurement: generous, because on a loaded 2-core machine a condition
+    that takes milliseconds alone can take seconds. ``detail`` is called on time-out and its value joins the message.
+    """
     deadline = time.monotonic() + timeout_s
     while not cond():
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
+            raise AssertionError(f"timed out waiting for {what}" + (f": {detail()}" if detail is not None else ""))
         time.sleep(0.005)
 
 

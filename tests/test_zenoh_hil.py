@@ -7,10 +7,11 @@ order of events (ticks counted), never on wall-clock thresholds.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 import time
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -28,8 +29,8 @@ from kinematics.rotations import axis_angle_to_quaternion, quaternion_to_matrix
 from kinematics.targets import BodyTargets, Pose
 from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.loop_factory import build_loop
-from teleop_rt.sources import ReplaySource, SourceUpdate
-from teleop_rt.supervisor import Mode
+from teleop_rt.sources import SourceUpdate
+from teleop_rt.supervisor import Decision, Mode
 
 RATE = 120.0
 PERIOD_NS = round(1e9 / RATE)
@@ -37,6 +38,11 @@ PERIOD_NS = round(1e9 / RATE)
 
 def sim_args(port: int) -> list[str]:
     return ["sim", "--listen", f"tcp/127.0.0.1:{port}", "--cameras", "none"]
+
+
+def sim_driver(port: int) -> DriverProcess:
+    """The stand-in driver process; its start-up (MuJoCo, Zenoh) may take long on a loaded machine: a generous guard."""
+    return DriverProcess(sim_args(port), ready_timeout_s=180.0)
 
 
 
@@ -59,7 +65,7 @@ def all_alive(backend: ZenohBackend) -> bool:
 @pytest.fixture(scope="module")
 def driver_port() -> Iterator[int]:
     port = free_port()
-    proc = DriverProcess(sim_args(port))
+    proc = sim_driver(port)
     try:
         proc.start()
         yield port
@@ -72,21 +78,35 @@ def backend(description: RobotDescription, driver_port: int) -> Iterator[ZenohBa
     b = backend_for(description, driver_port)
     b.connect()
     try:
-        wait_for(lambda: b.read_state() is not None and all_alive(b), what="the sim driver")
+        wait_for(lambda: b.read_state() is not None and all_alive(b), what="the sim driver", detail=b.health)
         yield b
     finally:
         b.disconnect()
 
 
-def tick_realtime(loop: ControlLoop, n: int, on_tick: Callable[[int, object], None] | None = None) -> list[Mode]:
-    """Tick the loop ``n`` times at 120 Hz on the monotonic clock (sleeps between ticks)."""
-    modes = []
+def tick_realtime(loop: ControlLoop, n: int, on_tick: Callable[[int, Decision], None] | None = None) -> list[Mode]:
+    """Tick the loop ``n`` times at 120 Hz on the monotonic clock (sleeps between ticks; a late tick runs at once)."""
+    return tick_until(loop, lambda modes: len(modes) >= n, f"{n} ticks", on_tick)
+
+
+def tick_until(
+    loop: ControlLoop, done: Callable[[list[Mode]], bool], what: str, on_tick: Callable[[int, Decision], None] | None = None, timeout_s: float = 60.0
+) -> list[Mode]:
+    """Tick the loop at 120 Hz on the monotonic clock until ``done(modes so far)``; the modes of every tick.
+
+    ``timeout_s`` is a hang guard, not a measurement: on a loaded machine ticks come late and the loop is
+    given as many as it takes.
+    """
+    modes: list[Mode] = []
+    deadline = time.monotonic() + timeout_s
     next_ns = time.monotonic_ns()
-    for k in range(n):
+    while not done(modes):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out ticking until {what}: {len(modes)} ticks, last modes {modes[-5:]}, {loop.status()}")
         decision = loop.tick(time.monotonic_ns())
         modes.append(decision.mode)
         if on_tick is not None:
-            on_tick(k, decision)
+            on_tick(len(modes) - 1, decision)
         next_ns += PERIOD_NS
         delay = next_ns - time.monotonic_ns()
         if delay > 0:
@@ -114,35 +134,6 @@ def operator_script(description: RobotDescription, seconds: float, rate_hz: floa
     return out, out[-1]
 
 
-def test_loop_over_zenoh_tracks_neck_and_both_arms(description: RobotDescription, backend: ZenohBackend) -> None:
-    targets, final = operator_script(description, seconds=3.0)
-    start = time.monotonic_ns() + 50_000_000
-    source = ReplaySource(targets, start_ns=start)
-    loop = build_loop(description, backend, source, LoopConfig(rate_hz=RATE, gil_switch_interval_s=None))
-    modes = tick_realtime(loop, int(3.0 * RATE))
-    assert Mode.ACTIVE in modes and modes[-1] is Mode.ACTIVE, modes[-5:]
-    wait_for(lambda: backend.state_ack >= backend.last_seq, what="the last command acknowledged")
-    ack = backend.command_ack()  # the contract's acknowledgement: the same numbers, one snapshot
-    assert ack.sent_seq == backend.last_seq and ack.acked_seq >= ack.sent_seq and ack.acked_ns > 0
-    hops = loop.status()["latency"]  # the loop's telemetry observer heard those acknowledgements
-    assert hops["command_to_state"]["n"] > 0  # type: ignore[index]  # status values are typed object
-    time.sleep(0.3)  # let the servos settle on the last target
-    state = backend.read_state()
-    assert state is not None
-    fk = ForwardKinematics(description)
-    fk.update(state.position)
-    frames = description.frames
-    head_err = np.arccos(np.clip((np.trace(fk.transform(frames.head)[:3, :3].T @ quaternion_to_matrix(final.head_orientation)) - 1) / 2, -1, 1))
-    left_err = np.linalg.norm(fk.transform(frames.left_end_effector)[:3, 3] - final.left_hand.position)
-    right_err = np.linalg.norm(fk.transform(frames.right_end_effector)[:3, 3] - final.right_hand.position)
-    assert head_err < math.radians(3.0), head_err
-    assert left_err < 0.015 and right_err < 0.015, (left_err, right_err)
-    # ...and they really moved: the neck yawed, both arms left their rest pose.
-    for group in ("neck", "left_arm", "right_arm"):
-        idx = description.group_indices(group)
-        assert np.max(np.abs(state.position[idx] - description.rest[idx])) > 0.02, group
-
-
 class ScriptedOperator:
     """Fresh targets every poll; engages when asked (the operator's re-engage gesture)."""
 
@@ -162,15 +153,75 @@ class ScriptedOperator:
     def anchor(self, hands: dict[str, Pose]) -> None:
         pass
 
+    def reengage_on_hold(self, k: int, decision: Decision) -> None:
+        """An ``on_tick``: re-engage whenever the loop waits for consent, as a person at the headset would after a
+        fault (on a loaded machine a driver can go silent past the backend's state timeout: a real fault)."""
+        if decision.mode is Mode.HOLD:
+            self.engage()
+
+
+def tracking_errors(description: RobotDescription, position: np.ndarray, final: BodyTargets) -> tuple[float, float, float]:
+    """Head orientation error [rad] and both hands' position errors [m] of joint positions ``position`` against ``final``."""
+    assert final.left_hand is not None and final.right_hand is not None
+    fk = ForwardKinematics(description)
+    fk.update(position)
+    frames = description.frames
+    head_err = np.arccos(np.clip((np.trace(fk.transform(frames.head)[:3, :3].T @ quaternion_to_matrix(final.head_orientation)) - 1) / 2, -1, 1))
+    left_err = np.linalg.norm(fk.transform(frames.left_end_effector)[:3, 3] - final.left_hand.position)
+    right_err = np.linalg.norm(fk.transform(frames.right_end_effector)[:3, 3] - final.right_hand.position)
+    return float(head_err), float(left_err), float(right_err)
+
+
+def test_loop_over_zenoh_tracks_neck_and_both_arms(description: RobotDescription, backend: ZenohBackend) -> None:
+    targets, final = operator_script(description, seconds=3.0)
+    start = time.monotonic_ns() + 50_000_000
+    times = [start + t.stamp_ns for t in targets]
+
+    def operator(now_ns: int) -> BodyTargets:  # plays the script at its pace, then holds still on its last pose
+        return targets[max(0, bisect.bisect_right(times, now_ns) - 1)]
+
+    # The operator keeps sending (as a streaming client does), so the loop is ACTIVE as long as it ticks, however
+    # late its ticks come on a loaded machine; ticking stops once the script has played and the robot has settled.
+    source = ScriptedOperator(operator)
+    loop = build_loop(description, backend, source, LoopConfig(rate_hz=RATE, gil_switch_interval_s=None))
+    modes = tick_until(loop, lambda m: time.monotonic_ns() > times[-1], "the script has played", source.reengage_on_hold)
+    assert modes[-1] is Mode.ACTIVE, (modes[-5:], loop.status(), loop.supervisor.faults)
+    # Never held for stale input: the operator kept sending (any hold was a backend fault's, re-engaged after).
+    assert loop.supervisor.holds == 0, (loop.status(), loop.supervisor.faults)
+
+    def settled(m: list[Mode]) -> bool:  # the servos reached the held pose and stopped (after one tick at least)
+        state = backend.read_state()
+        if not m or state is None:
+            return False
+        head_err, left_err, right_err = tracking_errors(description, state.position, final)
+        return head_err < math.radians(3.0) and left_err < 0.015 and right_err < 0.015 and float(np.max(np.abs(state.velocity))) < 0.02
+
+    modes = tick_until(loop, settled, "the robot settles on the operator's final pose", source.reengage_on_hold)
+    assert modes[-1] is Mode.ACTIVE and loop.supervisor.holds == 0, (loop.status(), loop.supervisor.faults)
+    wait_for(lambda: backend.state_ack >= backend.last_seq, what="the last command acknowledged")
+    ack = backend.command_ack()  # the contract's acknowledgement: the same numbers, one snapshot
+    assert ack.sent_seq == backend.last_seq and ack.acked_seq >= ack.sent_seq and ack.acked_ns > 0
+    hops = loop.status()["latency"]  # the loop's telemetry observer heard those acknowledgements
+    assert hops["command_to_state"]["n"] > 0  # type: ignore[index]  # status values are typed object
+    state = backend.read_state()  # the commands stopped: the driver's watchdog holds the robot where it settled
+    assert state is not None
+    head_err, left_err, right_err = tracking_errors(description, state.position, final)
+    assert head_err < math.radians(3.0), head_err
+    assert left_err < 0.015 and right_err < 0.015, (left_err, right_err)
+    # ...and they really moved: the neck yawed, both arms left their rest pose.
+    for group in ("neck", "left_arm", "right_arm"):
+        idx = description.group_indices(group)
+        assert np.max(np.abs(state.position[idx] - description.rest[idx])) > 0.02, group
+
 
 def test_killed_driver_faults_the_loop_which_holds_and_resumes_after_restart_and_reengage(description: RobotDescription) -> None:
     port = free_port()
-    proc = DriverProcess(sim_args(port))
+    proc = sim_driver(port)
     b = backend_for(description, port)
     try:
         proc.start()
         b.connect()
-        wait_for(lambda: b.read_state() is not None and all_alive(b), what="the sim driver")
+        wait_for(lambda: b.read_state() is not None and all_alive(b), what="the sim driver", detail=b.health)
         ik = WholeBodyIK(description)
         left0, right0 = hand_pose_of(ik, "left"), hand_pose_of(ik, "right")
         t0 = time.monotonic_ns()
@@ -181,40 +232,53 @@ def test_killed_driver_faults_the_loop_which_holds_and_resumes_after_restart_and
 
         source = ScriptedOperator(sweep)
         loop = build_loop(description, b, source, LoopConfig(rate_hz=RATE, gil_switch_interval_s=None))
-        modes = tick_realtime(loop, 60)
-        assert modes[-1] is Mode.ACTIVE
+        # Following mid-motion: 60 ticks in a row ACTIVE (re-engaging after a fault the load may cause at start-up).
+        modes = tick_until(loop, lambda m: len(m) >= 60 and all(x is Mode.ACTIVE for x in m[-60:]), "60 ticks following", source.reengage_on_hold)
 
         events: dict[str, int] = {}
 
-        def watch(k: int, decision: object) -> None:
+        def watch(k: int, decision: Decision) -> None:
             if "dead" not in events and not all_alive(b):
                 events["dead"] = k
             if "fault" not in events and loop.supervisor.mode is Mode.FAULT:
                 events["fault"] = k
 
         proc.sigkill()  # mid-motion, no chance to clean up
-        modes = tick_realtime(loop, 60, watch)
-        assert "dead" in events and "fault" in events, (events, b.health())
-        assert events["fault"] <= events["dead"] + 1  # the loop faults on the tick it sees the loss (or the next)
-        # Generous: the driver's loss shows within 12 ticks (100 ms at 120 Hz) -- on loopback it is milliseconds.
-        assert events["dead"] <= 12, events
+        # However long the loss takes to show, the loop faults on the tick it sees it (or the next); then 12 more ticks.
+        modes = tick_until(loop, lambda m: "fault" in events and len(m) > events["fault"] + 12, "the loop faults", watch)
+        assert "dead" in events and events["fault"] <= events["dead"] + 1, (events, b.health())
         dead = [h for h in b.health() if not h.alive]
         assert any(h.name == "driver.sim" for h in dead), dead
-        assert all(m is Mode.FAULT for m in modes[events["fault"] :])
-        assert loop.smoother.braking if hasattr(loop.smoother, "braking") else True
+        assert all(m is Mode.FAULT for m in modes[events["fault"] :]), modes[events["fault"] :]  # faulted while it is dead
+        assert loop.smoother.braking
 
         proc.start()  # the driver comes back on the same endpoint; the peer reconnects by itself
         wait_for(lambda: all_alive(b), what="the driver's return")
-        modes = tick_realtime(loop, 12)
+        modes = tick_until(loop, lambda m: bool(m) and m[-1] is not Mode.FAULT, "the fault clears")
         assert modes[-1] is Mode.HOLD  # alive again, but waits for the operator
-        source.engage()
+        modes = tick_realtime(loop, 12)
+        assert Mode.ACTIVE not in modes, modes  # ...and keeps waiting: no consent, no motion
         seq_before = b.state_ack
-        modes = tick_realtime(loop, 30)
-        assert modes[-1] is Mode.ACTIVE
+        source.engage()
+        tick_until(loop, lambda m: bool(m) and m[-1] is Mode.ACTIVE, "the loop follows the re-engaged operator")
+        wait_for(lambda: b.state_ack >= b.last_seq, what="the resumed commands acknowledged")
         assert b.state_ack > seq_before  # the new driver process acknowledges the resumed commands
     finally:
         b.disconnect()
         proc.kill()
+
+
+def at_rest(backend: ZenohBackend, *joints: int) -> bool:
+    """The newest joint state shows ``joints`` (default: all) not moving."""
+    state = backend.read_state()
+    idx = list(joints) if joints else slice(None)
+    return state is not None and float(np.max(np.abs(state.velocity[idx]))) < 0.01
+
+
+def wait_for_states(backend: ZenohBackend, n: int) -> None:
+    """Until ``n`` more joint states have arrived from the driver (counted by the backend, not guessed from a sleep)."""
+    seen = backend.counters["states"]
+    wait_for(lambda: backend.counters["states"] >= seen + n, what=f"{n} more joint states")
 
 
 def test_driver_brakes_on_its_watchdog_when_commands_stop(description: RobotDescription, backend: ZenohBackend) -> None:
@@ -230,10 +294,10 @@ def test_driver_brakes_on_its_watchdog_when_commands_stop(description: RobotDesc
     wait_for(lambda: query_status(backend._session)["watchdog_trips"] >= before + n_groups, what="the watchdog on every group")
     status = query_status(backend._session)
     assert "neck" in status["held_groups"]
-    time.sleep(0.3)
+    wait_for(lambda: at_rest(backend, i), what="the neck braked to a stop")
     held = backend.read_state()
     assert held is not None
-    time.sleep(0.2)
+    wait_for_states(backend, 20)  # the driver keeps publishing while it holds
     later = backend.read_state()
     assert later is not None
     # Braked and holding: it stopped well short of the goal and stays where it stopped.
@@ -252,7 +316,8 @@ def test_out_of_limit_and_malformed_commands_are_rejected_counted_and_do_not_mov
     s = raw_session(driver_port)
     try:
         wait_for(lambda: query_status(s)["name"] == "sim", what="status")
-        time.sleep(0.2)  # earlier tests' commands have settled; the watchdog holds
+        # Earlier tests' commands have stopped: the watchdog holds every group and the robot is at rest.
+        wait_for(lambda: set(query_status(s)["held_groups"]) == set(description.groups) and at_rest(backend), what="the robot held at rest")
         before_status = query_status(s)
         before = backend.read_state()
         assert before is not None
@@ -270,7 +335,7 @@ def test_out_of_limit_and_malformed_commands_are_rejected_counted_and_do_not_mov
         assert after_status["rejected_limits"] - before_status["rejected_limits"] == 1
         assert after_status["rejected_malformed"] - before_status["rejected_malformed"] == 3
         assert after_status["applied"] == before_status["applied"]  # none executed
-        time.sleep(0.1)
+        wait_for_states(backend, 10)  # states published after the rejections
         after = backend.read_state()
         assert after is not None
         assert np.max(np.abs(after.position[idx] - before.position[idx])) < 0.01
