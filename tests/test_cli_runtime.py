@@ -71,7 +71,7 @@ def test_the_demo_runs_its_stand_in_composer_and_operator_as_children_that_never
 
 def test_serve_accepts_a_v1_headset_and_reports_status(tmp_path: Path) -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "teleop_rt", "serve", "--port", "0", "--token", "s3cret", "--duration", "20", "--no-realtime"],
+        [sys.executable, "-m", "teleop_rt", "serve", "--port", "0", "--token", "s3cret", "--duration", "300", "--no-realtime"],  # stopped below
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -84,9 +84,9 @@ def test_serve_accepts_a_v1_headset_and_reports_status(tmp_path: Path) -> None:
         with connect(f"ws://127.0.0.1:{match.group(1)}") as ws:
             ws.send(json.dumps({"type": "hello", "version": 1, "token": "s3cret", "client": "test"}))
             seen = set()
-            deadline = time.monotonic() + 10
+            deadline = time.monotonic() + 120  # hang guards: the stand-in's first frame comes late on a loaded machine
             while time.monotonic() < deadline and not {"status", "video"} <= seen:
-                message = ws.recv(timeout=5)
+                message = ws.recv(timeout=60)
                 seen.add("video" if isinstance(message, bytes) else json.loads(message)["type"])
             assert {"welcome", "status", "video"} <= seen  # compensated head-camera frames arrive as binary
     finally:

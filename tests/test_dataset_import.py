@@ -12,7 +12,7 @@ import pytest
 
 from kinematics.description import RobotDescription
 from kinematics.rotations import axis_angle_to_quaternion, quaternion_to_matrix, unity_quaternion_to_robot
-from policy.dataset import MOODS, LeRobotReader, validate
+from policy.dataset import MOODS, DatasetError, LeRobotReader, validate
 from teleop_rt.recording import cli as dataset_cli
 from teleop_rt.recording.unity_import import UnityImportError, import_unity
 
@@ -168,9 +168,9 @@ def test_replay_follows_the_recorded_head(tmp_path: Path, description: RobotDesc
     assert result.head_error_rad[-1] < math.radians(2.0)  # settled on the last recorded head orientation
 
 
-@pytest.mark.parametrize("fps", [None, 0, -10, "fast", True])
-def test_replay_of_a_dataset_without_a_usable_fps_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str], fps: object) -> None:
-    # A foreign (or hand-edited) dataset: the replay says what is wrong instead of failing inside float().
+@pytest.mark.parametrize("fps", [None, 0, -10, "fast", True, math.inf, math.nan])
+def test_a_dataset_without_a_usable_fps_is_refused_when_opened_and_replay_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str], fps: object) -> None:
+    # A foreign (or hand-edited) dataset: opening it says what is wrong instead of a later failure inside float().
     root = tmp_path / "ds"
     assert run_cli(["dataset", "import-unity", str(write_lines(tmp_path / "rec.jsonl", [frame(k, "calm") for k in range(4)])), "--out", str(root)]) == 0
     info_path = root / "meta" / "info.json"
@@ -179,11 +179,13 @@ def test_replay_of_a_dataset_without_a_usable_fps_is_a_clear_error(tmp_path: Pat
         del info["fps"]
     else:
         info["fps"] = fps
-    info_path.write_text(json.dumps(info))
+    info_path.write_text(json.dumps(info))  # inf and nan as JSON's Infinity / NaN, which Python's json reads back
+    with pytest.raises(DatasetError, match=r"meta/info.json: 'fps' must be a positive finite number, got"):
+        LeRobotReader(root)
     capsys.readouterr()
     assert run_cli(["dataset", "replay", str(root), "--episode", "0"]) == 2
     err = capsys.readouterr().err
-    assert "meta/info.json: 'fps' must be a positive number to replay in time" in err and "Traceback" not in err
+    assert "meta/info.json: 'fps' must be a positive finite number" in err and "Traceback" not in err
 
 
 def test_cli_replay_over_zenoh_drives_the_driver_process(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

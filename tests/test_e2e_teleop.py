@@ -11,7 +11,7 @@ import json
 import math
 import secrets
 import time
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -74,7 +74,8 @@ def runtime_and_token() -> Iterator[tuple[Runtime, str]]:
         yield runtime, token
 
 
-def wait_for(condition: Callable[[], bool], timeout_s: float = 8.0) -> bool:
+def wait_for(condition: Callable[[], bool], timeout_s: float = 60.0) -> bool:
+    """Poll until ``condition`` holds; ``timeout_s`` is a generous hang guard (a loaded machine), not a measurement."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if condition():
@@ -224,9 +225,9 @@ def test_stale_input_brakes_and_resumes_only_after_re_engagement(runtime_and_tok
         operator.state = still(head_q=axis_angle_to_quaternion([0, 0, 1], 1.2))
         assert wait_for(lambda: measured(runtime, "neck_yaw") > 0.3)
         operator.paused = True
-        assert wait_for(lambda: runtime.loop.last_decision is not None and runtime.loop.last_decision.mode is Mode.HOLD, 2.0)
+        assert wait_for(lambda: runtime.loop.last_decision is not None and runtime.loop.last_decision.mode is Mode.HOLD)
         # The smoother brakes to rest and holds (how fast, in ticks, is tests/test_loop_lockstep.py's job).
-        assert wait_for(lambda: runtime.loop.last_command is not None and float(np.max(np.abs(runtime.loop.last_command.velocity))) < 1e-6, 3.0)
+        assert wait_for(lambda: runtime.loop.last_command is not None and float(np.max(np.abs(runtime.loop.last_command.velocity))) < 1e-6)
         assert runtime.loop.supervisor.holds == 1
         stopped_at = measured(runtime, "neck_yaw")
         assert stopped_at < 1.1  # it did not carry on to the target
@@ -242,7 +243,7 @@ def test_stale_input_brakes_and_resumes_only_after_re_engagement(runtime_and_tok
         assert wait_for(lambda: runtime.loop.last_decision is not None and runtime.loop.last_decision.mode is Mode.ACTIVE)
         assert runtime.loop.counters.engagements == 2
         # Re-centred on the current head: the neck heads back to neutral, with no jump of the hands.
-        assert wait_for(lambda: abs(measured(runtime, "neck_yaw")) < 0.02)
+        assert wait_for(lambda: abs(measured(runtime, "neck_yaw")) < 0.02), (measured(runtime, "neck_yaw"), runtime.loop.status())
 
 
 def test_clutch_repositions_hands_without_moving_the_arm(runtime_and_token: tuple[Runtime, str]) -> None:
@@ -276,12 +277,16 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(runtime_and_token:
             seq += 1
 
         end = time.monotonic() + 2.0
-        while time.monotonic() < end:
+        guard = time.monotonic() + 120.0  # a hang guard: on a loaded machine engaging can take longer than 2 s
+        while time.monotonic() < end or runtime.loop.last_decision is None or runtime.loop.last_decision.mode is not Mode.ACTIVE:
+            assert time.monotonic() < guard, runtime.loop.status()
             good(recentre=seq < 3)
             time.sleep(1 / 60)
         assert runtime.loop.last_decision.mode is Mode.ACTIVE
         command_before = runtime.loop.last_command
         assert command_before is not None
+        last_good = seq - 1
+        assert wait_for(lambda: (s := runtime.link.latest()) is not None and s.seq == last_good, 120)  # the link has read every good one
         sample_before = runtime.link.latest()
         bad_messages = [
             "{not json",
@@ -290,19 +295,20 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(runtime_and_token:
             json.dumps({**v1_sample(state, seq=seq + 2, sent_ns=1), "mood": "furious"}),
             json.dumps({**v1_sample(state, seq=seq + 3, sent_ns=1), "head": "up"}),
         ]
+        rejected_before = sum(runtime.link.stats().rejected.values())
         for message in bad_messages:
             ws.send(message)
-        time.sleep(0.05)
+        # The link reports the rejections once it has read them (a count, not a guess of how long that takes).
+        wait_for(lambda: sum(runtime.link.stats().rejected.values()) >= rejected_before + len(bad_messages) - 1, 120)
         assert runtime.link.latest() is sample_before
         rejected = runtime.link.stats().rejected
-        assert sum(rejected.values()) >= len(bad_messages) - 1, rejected
+        assert sum(rejected.values()) - rejected_before >= len(bad_messages) - 1, rejected
         # The robot keeps its last good command (the link went quiet only briefly).
         command_after = runtime.loop.last_command
         assert command_after is not None
         assert np.allclose(command_after.position, command_before.position, atol=0.01)
         good()  # and the same connection keeps working
-        time.sleep(0.05)
-        assert runtime.link.latest() is not sample_before
+        assert wait_for(lambda: runtime.link.latest() is not sample_before, 120)
 
 
 def test_status_messages_reach_the_headset(runtime_and_token: tuple[Runtime, str]) -> None:

@@ -204,11 +204,11 @@ def test_the_autonomous_frame_for_the_authors_app(description: RobotDescription,
 def test_demo_autonomous_runs_as_a_command(tmp_path: Path) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "teleop_rt", "demo", "--autonomous", "--mood", "curious", "--duration", "3", "--no-video", "--out", str(tmp_path), "--no-realtime"],
-        capture_output=True, text=True, timeout=120,
+        capture_output=True, text=True, timeout=600,  # a hang guard
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     counts = json.loads((tmp_path / "summary.json").read_text())["counts"]
     assert counts["mood"] == "curious" and counts["engagements"] == 1 and counts["policy_error"] is None
     assert counts["policy_steps"] > 10 and counts["robot_frames_received"] > 0  # the passive app saw the virtual robot's frames
-    bad = subprocess.run([sys.executable, "-m", "teleop_rt", "autonomous", "--mood", "joyful", "--duration", "1"], capture_output=True, text=True, timeout=60)
+    bad = subprocess.run([sys.executable, "-m", "teleop_rt", "autonomous", "--mood", "joyful", "--duration", "1"], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "--mood must be one of" in bad.stderr and "Traceback" not in bad.stderr

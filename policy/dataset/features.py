@@ -120,7 +120,8 @@ def row_keys(features: dict[str, dict[str, Any]]) -> list[str]:
     return [k for k in features if k not in DEFAULT_FEATURES]
 
 
-_NP: dict[str, type[np.generic]] = {"float32": np.float32, "float64": np.float64, "int64": np.int64, "bool": np.bool_}
+#: numpy dtype of each feature ``dtype`` the datasets use (the one table: the writer, the reader and row checks).
+NUMPY_DTYPES: dict[str, type[np.generic]] = {"float32": np.float32, "float64": np.float64, "int64": np.int64, "bool": np.bool_}
 
 
 class RowError(ValueError):
@@ -143,7 +144,7 @@ def check_row(row: dict[str, Any], features: dict[str, dict[str, Any]]) -> dict[
     out: dict[str, Any] = {}
     for k in keys:
         spec = features[k]
-        dtype = _NP[spec["dtype"]]
+        dtype = NUMPY_DTYPES[spec["dtype"]]
         try:
             arr = np.asarray(row[k], dtype=dtype).reshape(-1)
         except (TypeError, ValueError) as exc:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +42,7 @@ import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
 from policy.dataset import stats as S
-from policy.dataset.features import CODEBASE_VERSION, DEFAULT_FEATURES, FPS, MOODS, ROBOT_TYPE, RowError, check_row, row_keys
+from policy.dataset.features import CODEBASE_VERSION, DEFAULT_FEATURES, FPS, MOODS, NUMPY_DTYPES, ROBOT_TYPE, RowError, check_row, row_keys
 from policy.dataset.io import TMP_PREFIX, atomic_write_json, atomic_write_parquet
 
 CHUNKS_SIZE = 1000
@@ -94,7 +95,6 @@ TELEOP_COLUMNS = {
 TELEOP_DEFAULTS: dict[str, Any] = {"teleop/rows_repeated": 0}
 
 _ARROW = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
-_NP: dict[str, type[np.generic]] = {"float32": np.float32, "float64": np.float64, "int64": np.int64, "bool": np.bool_}
 
 
 class DatasetError(Exception):
@@ -152,7 +152,7 @@ def frames_table(features: dict[str, dict[str, Any]], columns: dict[str, NDArray
     arrays = []
     for field in schema:
         spec = features[field.name]
-        values = np.ascontiguousarray(columns[field.name], dtype=_NP[spec["dtype"]])
+        values = np.ascontiguousarray(columns[field.name], dtype=NUMPY_DTYPES[spec["dtype"]])
         if spec["shape"] == [1]:
             arrays.append(pa.array(values.reshape(-1), type=field.type))
         else:
@@ -166,7 +166,7 @@ def rows_to_columns(rows: Sequence[dict[str, Any]], features: dict[str, dict[str
     out: dict[str, NDArray[Any]] = {}
     for key in row_keys(features):
         spec = features[key]
-        out[key] = np.array([r[key] for r in rows], dtype=_NP[spec["dtype"]])
+        out[key] = np.array([r[key] for r in rows], dtype=NUMPY_DTYPES[spec["dtype"]])
     return out
 
 
@@ -385,7 +385,7 @@ class LeRobotReader:
 
     def __init__(self, root: str | Path) -> None:
         """Raises:
-        DatasetError: no ``meta/info.json`` or ``meta/episodes``.
+        DatasetError: no ``meta/info.json`` or ``meta/episodes``, or no positive finite ``fps`` in it.
         """
         self.root = Path(root)
         info_file = self.root / INFO_PATH
@@ -401,7 +401,11 @@ class LeRobotReader:
         if not isinstance(features, dict) or not all(isinstance(v, dict) for v in features.values()):
             raise DatasetError(f"{info_file}: 'features' is not an object of feature objects")
         self.features: dict[str, dict[str, Any]] = features
-        self.fps = self.info.get("fps")
+        fps = self.info.get("fps")
+        if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
+            # Every frame time is index / fps: without a usable one nothing can be read, replayed or trained in time.
+            raise DatasetError(f"{info_file}: 'fps' must be a positive finite number, got {fps!r}")
+        self.fps: float = fps
         ep_dir = self.root / "meta" / "episodes"
         files = sorted(ep_dir.glob("chunk-*/file-*.parquet")) if ep_dir.exists() else []
         rows: list[dict[str, Any]] = []

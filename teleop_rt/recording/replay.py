@@ -21,7 +21,7 @@ from kinematics.fk import ForwardKinematics
 from kinematics.robot_interface import BackendError, RobotBackend
 from kinematics.rotations import matrix_to_quaternion, quaternion_angle
 from kinematics.targets import BodyTargets
-from policy.dataset.lerobot import DatasetError, LeRobotReader
+from policy.dataset.lerobot import LeRobotReader
 from policy.dataset.targets import targets_from_action
 from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.loop_factory import build_loop
@@ -30,23 +30,12 @@ from teleop_rt.timing import SyntheticClock
 
 
 def dataset_fps(reader: LeRobotReader) -> float:
-    """The dataset's frame rate [Hz] (``fps`` of meta/info.json).
-
-    Raises:
-        DatasetError: it has none, or not a positive finite number (a foreign dataset cannot be replayed in time).
-    """
-    fps = reader.fps
-    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
-        raise DatasetError(f"{reader.root}: meta/info.json: 'fps' must be a positive number to replay in time, got {fps!r}")
-    return float(fps)
+    """The dataset's frame rate [Hz] (``fps`` of meta/info.json; the reader refused a dataset without a usable one)."""
+    return float(reader.fps)
 
 
 def episode_targets(reader: LeRobotReader, episode_index: int) -> list[BodyTargets]:
-    """The episode's actions as targets, ``stamp_ns`` = frame time since the episode start.
-
-    Raises:
-        DatasetError: the dataset has no usable ``fps`` (:func:`dataset_fps`).
-    """
+    """The episode's actions as targets, ``stamp_ns`` = frame time since the episode start."""
     period = 1e9 / dataset_fps(reader)
     arr = reader.episode_arrays(episode_index)
     active = arr.get("action.hand_active", np.ones((len(arr["action"]), 2), dtype=bool))
@@ -82,7 +71,7 @@ def replay_lockstep(root: Path, episode_index: int, description: RobotDescriptio
     """Replay an episode on the in-process MuJoCo stand-in, stepped tick by tick.
 
     Raises:
-        DatasetError: the dataset has no usable ``fps`` (:func:`dataset_fps`).
+        DatasetError: the dataset cannot be opened (:class:`LeRobotReader`: e.g. no usable ``fps``).
     """
     from sim_backend import SimBackend, SimConfig
 
@@ -115,8 +104,8 @@ def replay_realtime(root: Path, episode_index: int, description: RobotDescriptio
     """Replay on a connected backend in real time (the loop thread is the caller's); returns the loop after it finished.
 
     Raises:
+        DatasetError: the dataset cannot be opened (:class:`LeRobotReader`: e.g. no usable ``fps``).
         BackendError: the backend has no state or a dead component after 10 s.
-        DatasetError: the dataset has no usable ``fps`` (:func:`dataset_fps`).
     """
     import time
 

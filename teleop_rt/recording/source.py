@@ -10,14 +10,17 @@ loop needs no change.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 from kinematics.robot_interface import Expression, RobotBackend
 from kinematics.targets import Pose
 from teleop_rt.recording.recorder import Recorder, TickSnapshot
 from teleop_rt.sources import SourceUpdate, TargetSource
 from teleop_rt.telemetry import LatestHops
+
+if TYPE_CHECKING:
+    from teleop_rt.operator.sample import OperatorSample
 
 
 class RecordingSource:
@@ -46,14 +49,24 @@ class RecordingSource:
         self.name = inner.name
         self._last_event: Any = None
 
+    @property
+    def events(self) -> Sequence[Any]:
+        """The wrapped source's operator events, oldest first (a teleop source keeps them; others have none)."""
+        return getattr(self.inner, "events", None) or ()
+
+    @property
+    def last_sample(self) -> OperatorSample | None:
+        """The operator sample the wrapped source's newest targets came from (None: none yet, or not a teleop source)."""
+        return getattr(self.inner, "last_sample", None)
+
     def _new_events(self) -> list[Any]:
-        events = getattr(self.inner, "events", None)
+        events = self.events
         if not events:
             return []
         if self._last_event is not None:
             for i in range(len(events) - 1, -1, -1):
                 if events[i] is self._last_event:
-                    new = events[i + 1 :]
+                    new = list(events[i + 1 :])
                     break
             else:
                 new = list(events)
@@ -66,7 +79,7 @@ class RecordingSource:
     def poll(self, now_ns: int) -> SourceUpdate:
         update = self.inner.poll(now_ns)
         # The sample the targets were retargeted from (not the link's newest, which may be one later).
-        sample = getattr(self.inner, "last_sample", None)
+        sample = self.last_sample
         targets = update.targets
 
         def snapshot() -> TickSnapshot:
@@ -85,6 +98,3 @@ class RecordingSource:
 
     def anchor(self, hands: dict[str, Pose]) -> None:
         self.inner.anchor(hands)
-
-    def __getattr__(self, name: str) -> Any:  # the wrapped source's other attributes (events, counters)
-        return getattr(self.inner, name)
