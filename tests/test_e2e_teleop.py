@@ -125,7 +125,7 @@ def test_v1_head_arms_and_face_drive_the_robot(runtime_and_token: tuple[Runtime,
 
         # Head turns left by 0.4 rad -> the robot head yaws +0.4 (REP-103: positive yaw looks left), by the neck.
         operator.state = still(head_q=axis_angle_to_quaternion([0, 0, 1], 0.4))
-        assert wait_for(lambda: abs(head_yaw(runtime) - 0.4) < 0.005), head_yaw(runtime)
+        assert wait_for(lambda: abs(head_yaw(runtime) - 0.4) < 0.005), (head_yaw(runtime), runtime.loop.status())
         # The torso may help in the transient; at rest the neck carries the turn.
         assert wait_for(lambda: measured(runtime, "neck_yaw") > 0.95 * 0.4), measured(runtime, "neck_yaw")
         # Hands are head-relative in the room's heading: turning the head did not move the right hand.
