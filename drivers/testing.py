@@ -19,11 +19,12 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 T = TypeVar("T")
 
 
-def wait_for(cond: Callable[[], T], timeout_s: float = 15.0, what: str = "condition") -> T:
+def wait_for(cond: Callable[[], T], timeout_s: float = 60.0, what: str = "condition", detail: Callable[[], object] | None = None) -> T:
     """Poll ``cond`` until it returns something truthy, and return that (``assert wait_for(...)`` reads well too).
 
-    Raises ``AssertionError`` naming ``what`` and the last value after ``timeout_s`` (a deadline that guards
-    against hanging, not a measurement). The one wait of the tests: use it rather than writing another.
+    Raises ``AssertionError`` naming ``what``, the last value and ``detail()`` after ``timeout_s``. The deadline is
+    a hang guard, not a measurement: generous, because on a loaded 2-core machine a condition that takes
+    milliseconds alone can take seconds. The one wait of the tests: use it rather than writing another.
     """
     deadline = time.monotonic() + timeout_s
     while True:
@@ -31,7 +32,8 @@ def wait_for(cond: Callable[[], T], timeout_s: float = 15.0, what: str = "condit
         if value:
             return value
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what} (last: {repr(value)[:200]})")
+            extra = f"; {detail()}" if detail is not None else ""
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what} (last: {repr(value)[:200]}){extra}")
         time.sleep(0.005)
 
 
