@@ -21,12 +21,12 @@ from kinematics.support.cli_args import int_in, positive_float
 log = logging.getLogger("drivers")
 
 
-
-
 def _session_flags(p: argparse.ArgumentParser, driver: str | None) -> None:
     default_listen = [loopback_endpoint(DRIVER_PORTS[driver])] if driver in DRIVER_PORTS else None
     p.add_argument(
-        "--config", type=Path, default=None,
+        "--config",
+        type=Path,
+        default=None,
         help="deployment TOML (docs/deployment.md): session and settings from its [drivers.<name>] table; a .json5/.json file here is read as --zenoh-config",
     )
     p.add_argument("--zenoh-config", type=Path, default=None, help="Zenoh JSON5 session config (default: config/zenoh/peer-loopback.json5)")
@@ -43,12 +43,24 @@ def _node_flags(p: argparse.ArgumentParser, name: str, rate: float) -> None:
     p.add_argument("--name", default=name, help=f"driver name: its liveliness token is <ns>/drivers/<name> (default {name})")
     p.add_argument("--rate", type=positive_float, default=rate, help=f"joint states per second at least (default {rate:g})")
     p.add_argument("--watchdog-ms", type=positive_float, default=50.0, help="hold and brake after this long without a command (default 50)")
-    p.add_argument("--out-of-limits", choices=["reject", "clamp"], default="reject", help="what to do with commands outside the limits (default reject)")
     p.add_argument(
-        "--watchdog", choices=["brake", "hold-last"], default="brake",
+        "--out-of-limits",
+        choices=["reject", "clamp"],
+        default="reject",
+        help="what to do with commands outside the limits (default reject)",
+    )
+    p.add_argument(
+        "--watchdog",
+        choices=["brake", "hold-last"],
+        default="brake",
         help="commands without the teleop-rt attachment (plain ros2_control): brake after --watchdog-ms (default), or hold-last: latched, brake after --hold-last-ms",
     )
-    p.add_argument("--hold-last-ms", type=positive_float, default=1000.0, help="with --watchdog hold-last: brake after this long without a plain command (default 1000)")
+    p.add_argument(
+        "--hold-last-ms",
+        type=positive_float,
+        default=1000.0,
+        help="with --watchdog hold-last: brake after this long without a plain command (default 1000)",
+    )
     p.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
 
 
@@ -97,8 +109,13 @@ def _node_config(args: argparse.Namespace) -> Any:
         d = dep.driver(args.name)
         args.rate, args.watchdog, args.watchdog_ms, args.hold_last_ms = d.rate_hz, d.watchdog, d.watchdog_ms, d.hold_last_ms
     return NodeConfig(
-        name=args.name, namespace=args.namespace, rate_hz=args.rate, watchdog_s=args.watchdog_ms * 1e-3, out_of_limits=args.out_of_limits,
-        watchdog=args.watchdog, hold_last_s=args.hold_last_ms * 1e-3,
+        name=args.name,
+        namespace=args.namespace,
+        rate_hz=args.rate,
+        watchdog_s=args.watchdog_ms * 1e-3,
+        out_of_limits=args.out_of_limits,
+        watchdog=args.watchdog,
+        hold_last_s=args.hold_last_ms * 1e-3,
     )
 
 
@@ -273,7 +290,9 @@ def add_driver_commands(sub: Any) -> None:
     cam = sub.add_parser("camera", help="an OpenCV camera (device index, video file or URL) as JPEG CompressedImage (+ CameraInfo)")
     _session_flags(cam, "camera")
     cam.add_argument("--name", type=_key_chunk, default="camera", help="driver name (liveliness <ns>/drivers/<name>; default camera)")
-    cam.add_argument("--camera", type=_key_chunk, default="head", help="camera name in the keys <ns>/<camera>/image_raw/compressed (default head)")
+    cam.add_argument(
+        "--camera", type=_key_chunk, default="head", help="camera name in the keys <ns>/<camera>/image_raw/compressed (default head)"
+    )
     cam.add_argument("--source", default="0", help="device index (e.g. 0), video file or URL (default 0)")
     cam.add_argument("--size", type=_size, default=None, help="published WIDTHxHEIGHT (default: as captured)")
     cam.add_argument("--fps", type=positive_float, default=30.0, help="frames per second at most (files are paced at it; default 30)")
@@ -294,16 +313,27 @@ def add_driver_commands(sub: Any) -> None:
     eyes.add_argument("--no-publish", action="store_true", help="do not publish <ns>/eye_display/image_raw/compressed")
     eyes.add_argument("--snapshot-dir", type=Path, default=None, help="write <dir>/eye_display.png (replaced atomically)")
     eyes.add_argument("--snapshot-every", type=positive_float, default=1.0, help="at most one snapshot per this many seconds (default 1)")
-    eyes.add_argument("--window", action="store_true", help="show an OpenCV window (needs GUI OpenCV and a display; not the headless build)")
-    eyes.add_argument("--on-timeout", choices=["neutral", "hold"], default="hold", help="no command for --watchdog-ms: hold the last expression (default; the runtime sends on change only) or neutral eyes")
+    eyes.add_argument(
+        "--window", action="store_true", help="show an OpenCV window (needs GUI OpenCV and a display; not the headless build)"
+    )
+    eyes.add_argument(
+        "--on-timeout",
+        choices=["neutral", "hold"],
+        default="hold",
+        help="no command for --watchdog-ms: hold the last expression (default; the runtime sends on change only) or neutral eyes",
+    )
     eyes.add_argument("--watchdog-ms", type=positive_float, default=1000.0, help="command timeout (default 1000)")
     eyes.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until SIGINT/SIGTERM)")
     eyes.set_defaults(func=_cmd_eyes, parser=eyes)
 
-    servo = sub.add_parser("servo", help="Dynamixel protocol 2.0 servos (neck, ears) in position mode (needs the 'servo' extra: dynamixel-sdk)")
+    servo = sub.add_parser(
+        "servo", help="Dynamixel protocol 2.0 servos (neck, ears) in position mode (needs the 'servo' extra: dynamixel-sdk)"
+    )
     _session_flags(servo, "servos")
     _node_flags(servo, "servos", 100.0)
-    servo.add_argument("--config-file", type=Path, required=True, help="servo TOML: port, baud, [joints.<name>] id/zero/direction (docs/drivers.md)")
+    servo.add_argument(
+        "--config-file", type=Path, required=True, help="servo TOML: port, baud, [joints.<name>] id/zero/direction (docs/drivers.md)"
+    )
     servo.add_argument("--port", default=None, help="serial port, e.g. /dev/ttyUSB0 (overrides the file's)")
     servo.add_argument("--baud", type=int, default=None, help="baud rate, e.g. 1000000 (overrides the file's)")
     servo.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
@@ -314,14 +344,18 @@ def add_driver_commands(sub: Any) -> None:
     router.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds")
     router.set_defaults(func=_cmd_router)
 
-    clock = sub.add_parser("clock", help="not a driver: measure a running driver's clock offset against this machine (NTP-style, its <ns>/drivers/<name>/clock)")
+    clock = sub.add_parser(
+        "clock",
+        help="not a driver: measure a running driver's clock offset against this machine (NTP-style, its <ns>/drivers/<name>/clock)",
+    )
     _session_flags(clock, None)
     clock.add_argument("--name", type=_key_chunk, default="sim", help="driver name (default sim; default endpoint: its loopback port)")
-    clock.add_argument("--exchanges", type=int_in(1, 1024, "a number of exchanges"), default=16, help="clock exchanges, back to back (1..1024; default 16)")
+    clock.add_argument(
+        "--exchanges", type=int_in(1, 1024, "a number of exchanges"), default=16, help="clock exchanges, back to back (1..1024; default 16)"
+    )
     clock.add_argument("--timeout", type=positive_float, default=5.0, help="for finding the driver and all exchanges [s] (default 5)")
     clock.add_argument("--json", type=Path, default=None, help="also write the estimate to this JSON file")
     clock.set_defaults(func=_cmd_clock)
-
 
 
 def _cmd_clock(args: argparse.Namespace) -> int:
@@ -342,7 +376,11 @@ def _cmd_clock(args: argparse.Namespace) -> int:
         zenoh_config, mode = zenoh_config or dep.session.config, mode or dep.session.mode
         connect = connect if connect is not None else (None if dep.session.connect is None else list(dep.session.connect))
     if connect is None and zenoh_config is None:  # the default config: the driver's own loopback port, else all of them
-        connect = [loopback_endpoint(DRIVER_PORTS[args.name])] if args.name in DRIVER_PORTS else [loopback_endpoint(p) for p in DRIVER_PORTS.values()]
+        connect = (
+            [loopback_endpoint(DRIVER_PORTS[args.name])]
+            if args.name in DRIVER_PORTS
+            else [loopback_endpoint(p) for p in DRIVER_PORTS.values()]
+        )
     clock = WireClock()  # the runtime's wire clock: the offset is the one to apply to this driver's stamps
     deadline = time.monotonic() + args.timeout
     with open_session(path=zenoh_config, mode=mode, listen=args.listen, connect=connect) as session:
@@ -350,7 +388,10 @@ def _cmd_clock(args: argparse.Namespace) -> int:
         token = keys.liveliness(args.name)
         while not [r for r in session.liveliness().get(token, timeout=0.5) if r.ok is not None]:
             if time.monotonic() > deadline:
-                print(f"teleop-rt: error: driver {args.name!r} not present (no liveliness token {token} within {args.timeout:g} s)", file=sys.stderr)
+                print(
+                    f"teleop-rt: error: driver {args.name!r} not present (no liveliness token {token} within {args.timeout:g} s)",
+                    file=sys.stderr,
+                )
                 return 1
             time.sleep(0.05)
         try:

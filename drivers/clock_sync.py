@@ -220,7 +220,9 @@ class ClockSyncEstimator:
         ValueError: a parameter out of range.
     """
 
-    def __init__(self, window: int = 64, filter_size: int | None = 8, drift_min_span_ns: int = 10_000_000_000, drift_min_samples: int = 8) -> None:
+    def __init__(
+        self, window: int = 64, filter_size: int | None = 8, drift_min_span_ns: int = 10_000_000_000, drift_min_samples: int = 8
+    ) -> None:
         if not (isinstance(window, int) and window >= 1):
             raise ValueError(f"window must be an int >= 1, got {window!r}")
         if filter_size is not None and not (isinstance(filter_size, int) and filter_size >= 1):
@@ -461,7 +463,9 @@ def measure_clock_offset(
 
 def clock_line(who: str, offset: ClockOffset) -> str:
     """``clock offset <who> (driver - runtime): ...; 0 within the uncertainty: yes`` (on one machine it must be)."""
-    return f"clock offset {who} (driver - runtime): {offset.describe()}; 0 within the uncertainty: {'yes' if offset.contains(0.0) else 'NO'}"
+    return (
+        f"clock offset {who} (driver - runtime): {offset.describe()}; 0 within the uncertainty: {'yes' if offset.contains(0.0) else 'NO'}"
+    )
 
 
 __all__ = [

@@ -115,4 +115,3 @@ class CommandPublisher:
                 return
             if command.handed_ns:
                 self.handoff_ns.append(time.monotonic_ns() - command.handed_ns)
-

@@ -193,7 +193,7 @@ class _Fields:
         if v is None:
             return None
         if not isinstance(v, list) or not all(isinstance(x, str) and "/" in x and len(x) < 300 for x in v):
-            raise self.error(key, f"expected a list of endpoints such as \"tcp/127.0.0.1:7447\", got {v!r}")
+            raise self.error(key, f'expected a list of endpoints such as "tcp/127.0.0.1:7447", got {v!r}')
         return tuple(v)
 
     def file(self, key: str) -> Path | None:
@@ -208,7 +208,9 @@ class _Fields:
 
 
 def _session(f: _Fields) -> ZenohSession:
-    return ZenohSession(config=f.file("config"), mode=f.text("mode", choices=MODES), connect=f.endpoints("connect"), listen=f.endpoints("listen"))
+    return ZenohSession(
+        config=f.file("config"), mode=f.text("mode", choices=MODES), connect=f.endpoints("connect"), listen=f.endpoints("listen")
+    )
 
 
 _SESSION_FIELDS = ("config", "mode", "connect", "listen")
@@ -247,7 +249,12 @@ def load_deployment(path: str | Path) -> Deployment:
     for name, table in dtab.items():
         if not name or any(c in name for c in "/*$?#@ "):
             raise top.error(f"drivers.{name}", "a driver name is one key chunk")
-        f = _Fields(p, f"drivers.{name}", table, ("token", "required", "groups", "cameras", "eye_display", "rate_hz", "watchdog", "watchdog_ms", "hold_last_ms", "zenoh"))
+        f = _Fields(
+            p,
+            f"drivers.{name}",
+            table,
+            ("token", "required", "groups", "cameras", "eye_display", "rate_hz", "watchdog", "watchdog_ms", "hold_last_ms", "zenoh"),
+        )
         drivers[name] = DriverSpec(
             name=name,
             token=f.flag("token", True),
@@ -273,7 +280,9 @@ def load_deployment(path: str | Path) -> Deployment:
     for d in drivers.values():
         for g in d.groups:
             if g not in description.groups:
-                raise top.error(f"drivers.{d.name}.groups", f"the description has no joint group {g!r} (groups: {', '.join(description.groups)})")
+                raise top.error(
+                    f"drivers.{d.name}.groups", f"the description has no joint group {g!r} (groups: {', '.join(description.groups)})"
+                )
             if g in served:
                 raise top.error(f"drivers.{d.name}.groups", f"group {g!r} is already served by driver {served[g]!r}")
             served[g] = d.name
@@ -296,7 +305,9 @@ def load_deployment(path: str | Path) -> Deployment:
             raise f.error("key", f"expected a plain key expression (no wildcards), got {key!r}")
         message = f.text("message", FLOAT64_MULTI_ARRAY)
         if message != FLOAT64_MULTI_ARRAY:
-            raise f.error("message", f"only {FLOAT64_MULTI_ARRAY} (a ros2_control forward command controller) is supported, got {message!r}")
+            raise f.error(
+                "message", f"only {FLOAT64_MULTI_ARRAY} (a ros2_control forward command controller) is supported, got {message!r}"
+            )
         groups[name] = GroupSpec(name, key, message, f.text("layout", "positions", LAYOUTS), served.get(name, ""))
 
     cameras: dict[str, CameraSpec] = {}
@@ -308,6 +319,8 @@ def load_deployment(path: str | Path) -> Deployment:
         drv = f.text("driver", "") if "driver" in table else ""
         if drv and drv not in drivers:
             raise f.error("driver", f"no [drivers.{drv}] table")
-        cameras[name] = CameraSpec(name, drv or "", f.integer("width", 1, 16384), f.integer("height", 1, 16384), f.number("fps", None, 0.0, 1000.0))
+        cameras[name] = CameraSpec(
+            name, drv or "", f.integer("width", 1, 16384), f.integer("height", 1, 16384), f.number("fps", None, 0.0, 1000.0)
+        )
 
     return Deployment(p, robot, backend, namespace, session, drivers, groups, cameras, (state_timeout or 250.0) * 1e-3)

@@ -73,7 +73,9 @@ class EyeLook:
     background_bgr: tuple[int, int, int] = (0, 0, 0)
 
 
-def _eye_polygons(p: EyeParams, cx: float, cy: float, w: float, h0: float) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.int32]]:
+def _eye_polygons(
+    p: EyeParams, cx: float, cy: float, w: float, h0: float
+) -> tuple[NDArray[np.int32], NDArray[np.int32], NDArray[np.int32]]:
     """(ellipse, upper lid, lower lid) polygons in image pixels (y down) of one eye."""
     h = h0 * p.scale
     c, s = math.cos(p.rotation), math.sin(p.rotation)

@@ -190,7 +190,9 @@ class DriverNode:
         self._started = False
         if device is not None:
             self._names = device.joint_names
-            self._group_idx = {g: np.array([device.joint_names.index(j) for j in joints], dtype=np.intp) for g, joints in device.groups.items()}
+            self._group_idx = {
+                g: np.array([device.joint_names.index(j) for j in joints], dtype=np.intp) for g, joints in device.groups.items()
+            }
             self._held = set(device.groups)  # nothing commanded yet: holding
 
     # --- building ---------------------------------------------------------------------------
@@ -392,7 +394,9 @@ class DriverNode:
                 raise CommandRejected("limits", f"{group}: outside the limits: {names}")
             q = np.clip(q, lo, hi)
             v = np.clip(v, -vmax, vmax)
-            effective = None if attachment is None or attachment.effective_time_ns is None else self.clock.from_wire(attachment.effective_time_ns)
+            effective = (
+                None if attachment is None or attachment.effective_time_ns is None else self.clock.from_wire(attachment.effective_time_ns)
+            )
             with self._lock:
                 device.command(group, q, v, effective)
                 # The runtime's commands (attachment) brake after watchdog_s; a plain ros2_control one per `watchdog`.

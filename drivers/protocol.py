@@ -352,7 +352,9 @@ def decode_command(raw: bytes, n: int, group: str = "group") -> tuple[FloatArray
                 f"{group}: layout dim 'interface' must be size 2 with {2 * n} values (positions then velocities), got size {int(dims[0].size)} and {data.size} values"
             )
     elif data.size != n:
-        raise ProtocolError(f"{group}: expected {n} positions, got {data.size} values (velocities need layout.dim[0] = ('interface', 2, {2 * n}))")
+        raise ProtocolError(
+            f"{group}: expected {n} positions, got {data.size} values (velocities need layout.dim[0] = ('interface', 2, {2 * n}))"
+        )
     if not np.all(np.isfinite(data)):
         raise ProtocolError(f"{group}: non-finite values")
     return (data[:n], data[n:]) if with_velocity else (data, None)
@@ -425,7 +427,9 @@ def encode_pose_stamped(stamp_ns: int, frame_id: str, position: FloatArray, quat
     T = _types()
     pose = T["geometry_msgs/msg/Pose"](
         position=T["geometry_msgs/msg/Point"](x=float(position[0]), y=float(position[1]), z=float(position[2])),
-        orientation=T["geometry_msgs/msg/Quaternion"](x=float(quat_xyzw[0]), y=float(quat_xyzw[1]), z=float(quat_xyzw[2]), w=float(quat_xyzw[3])),
+        orientation=T["geometry_msgs/msg/Quaternion"](
+            x=float(quat_xyzw[0]), y=float(quat_xyzw[1]), z=float(quat_xyzw[2]), w=float(quat_xyzw[3])
+        ),
     )
     return _serialize(T[POSE_STAMPED](header=_header(stamp_ns, frame_id), pose=pose), POSE_STAMPED)
 

@@ -64,7 +64,9 @@ class RealtimeSettings:
         """
         m = _SPEC.match(text.strip()) if isinstance(text, str) and len(text) <= 64 else None
         if m is None:
-            raise ValueError(f"realtime settings must be off, fifo:PRIORITY or nice:N, optionally @CPUS and +mlock (e.g. fifo:40@1+mlock), got {text!r}")
+            raise ValueError(
+                f"realtime settings must be off, fifo:PRIORITY or nice:N, optionally @CPUS and +mlock (e.g. fifo:40@1+mlock), got {text!r}"
+            )
         kind = m.group(1).split(":")[0]
         cpus = _parse_cpus(m.group(4)) if m.group(4) else None
         policy: Literal["off", "fifo", "nice"] = "fifo" if kind == "fifo" else "nice" if kind == "nice" else "off"
@@ -194,6 +196,9 @@ def realtime_arg(text: str) -> RealtimeSettings:
 def add_realtime_argument(parser: argparse.ArgumentParser, default: str = "off") -> None:
     """``--realtime SPEC`` for a process's main (drivers, the demo's children)."""
     parser.add_argument(
-        "--realtime", type=realtime_arg, default=RealtimeSettings.parse(default), metavar="SPEC",
+        "--realtime",
+        type=realtime_arg,
+        default=RealtimeSettings.parse(default),
+        metavar="SPEC",
         help=f"this process's scheduling: off, fifo:PRIORITY or nice:N, optionally @CPUS and +mlock (docs/drivers.md, Realtime settings; default {default})",
     )

@@ -186,7 +186,9 @@ class ServoDevice:
         # The goal positions written to the bus come from a follower stepped at the node's rate (step()), so the
         # servos never get a goal that moves faster than the description's velocity and acceleration limits,
         # whatever the arrival pattern of the commands.
-        self._follower = CommandFollower(self.lower, self.upper, self.velocity_limit, np.array(description.acceleration[idx], dtype=np.float64))
+        self._follower = CommandFollower(
+            self.lower, self.upper, self.velocity_limit, np.array(description.acceleration[idx], dtype=np.float64)
+        )
         self._last_step_ns: int | None = None
         for s, lo, hi in zip(self.servos, self.lower, self.upper):
             t = sorted((config.to_ticks(s, lo), config.to_ticks(s, hi)))

@@ -132,7 +132,9 @@ def build_sim_driver(session: zenoh.Session, description: RobotDescription, conf
 
     if not isinstance(session, zenoh.Session):
         raise TypeError(f"build_sim_driver needs an open zenoh.Session, got {type(session).__name__}")
-    sim_cfg = SimConfig(realtime=True, stream_cameras=tuple(config.cameras), camera_fps=config.camera_fps, width=config.width, height=config.height)
+    sim_cfg = SimConfig(
+        realtime=True, stream_cameras=tuple(config.cameras), camera_fps=config.camera_fps, width=config.width, height=config.height
+    )
     sim_cfg = replace(sim_cfg, mouse=replace(sim_cfg.mouse, seed=config.seed))
     sim = SimBackend(description, sim_cfg)
     device = SimJointDevice(sim)
@@ -159,7 +161,13 @@ def build_sim_driver(session: zenoh.Session, description: RobotDescription, conf
         last_id = [0]
         frame_id = description.frames.head_camera_optical if camera == "head" else camera
 
-        def publish_frame(camera: str = camera, image_pub: zenoh.Publisher = image_pub, info_pub: zenoh.Publisher = info_pub, last_id: list[int] = last_id, frame_id: str = frame_id) -> None:
+        def publish_frame(
+            camera: str = camera,
+            image_pub: zenoh.Publisher = image_pub,
+            info_pub: zenoh.Publisher = info_pub,
+            last_id: list[int] = last_id,
+            frame_id: str = frame_id,
+        ) -> None:
             frame = sim.latest_frame(camera)
             if frame is None or frame.frame_id == last_id[0]:
                 return

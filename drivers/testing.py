@@ -72,7 +72,12 @@ class DriverProcess:
     """
 
     def __init__(
-        self, args: Sequence[str], ready_timeout_s: float = 30.0, module: str = "drivers", env: dict[str, str] | None = None, stdin: bool = False
+        self,
+        args: Sequence[str],
+        ready_timeout_s: float = 30.0,
+        module: str = "drivers",
+        env: dict[str, str] | None = None,
+        stdin: bool = False,
     ) -> None:
         self.args = list(args)
         self.ready_timeout_s = ready_timeout_s
@@ -171,7 +176,37 @@ def make_test_certs(d: Path) -> None:
     def run(*args: str) -> None:
         subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
 
-    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1", "-subj", "/CN=teleop-rt test CA")
+    run(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "1",
+        "-subj",
+        "/CN=teleop-rt test CA",
+    )
     run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=localhost")
     (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "router.pem", "-days", "1", "-extfile", "ext.cnf")
+    run(
+        "x509",
+        "-req",
+        "-in",
+        "router.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        "router.pem",
+        "-days",
+        "1",
+        "-extfile",
+        "ext.cnf",
+    )

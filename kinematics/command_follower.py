@@ -119,7 +119,9 @@ class JointLimiter:
         # lock onto it, landing on it exactly and leaving at its velocity. Without this the discrete approach
         # chatters around a reached target by +-a dt^2.
         lock = (np.abs(e - v_ref * dt) <= a_dt * dt) & (np.abs(v_ref - self.velocity) <= a_dt) & (np.abs(e) <= self.vmax * dt)
-        limited = bool(np.any(~lock & ((np.abs(wanted) > self.vmax * (1.0 + tolerance)) | (np.abs(v_des - self.velocity) > a_dt * (1.0 + tolerance)))))
+        limited = bool(
+            np.any(~lock & ((np.abs(wanted) > self.vmax * (1.0 + tolerance)) | (np.abs(v_des - self.velocity) > a_dt * (1.0 + tolerance))))
+        )
         self._integrate(np.where(lock, e / dt, v_new), dt, np.where(lock, v_ref, v_new))
         return limited
 
@@ -176,7 +178,9 @@ class CommandFollower:
         self._ref_velocity = np.zeros(n)  # the motion the extrapolation uses (see _motion)
         self._ref_acceleration = np.zeros(n)
         self._ref_local_ns: int | None = None  # driver clock; None: hold the reference (no command yet, or braking)
-        self._prev: tuple[FloatArray, FloatArray | None, int] | None = None  # the command before the newest: position, its _v_mid, local time
+        self._prev: tuple[FloatArray, FloatArray | None, int] | None = (
+            None  # the command before the newest: position, its _v_mid, local time
+        )
         self._v_mid: FloatArray | None = None  # mean velocity between the newest two commands (None: not known)
         self._braking = True
 

@@ -112,7 +112,6 @@ class EyeParams:
         return np.array([getattr(self, name) for name in self.RANGES], dtype=np.float64)
 
 
-
 @dataclass(frozen=True)
 class BodyTargets:
     """Targets for one tick, all in the robot base frame.

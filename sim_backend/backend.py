@@ -287,7 +287,9 @@ class SimBackend:
         position.setflags(write=False)
         velocity.setflags(write=False)
         arrival = self._now_ns()
-        applied = JointCommand(stamp_ns=int(command.stamp_ns), position=position, velocity=velocity, effective_ns=None if effective is None else int(effective))
+        applied = JointCommand(
+            stamp_ns=int(command.stamp_ns), position=position, velocity=velocity, effective_ns=None if effective is None else int(effective)
+        )
         with self._swap:
             if self._follower.submit(position, velocity, arrival if effective is None else int(effective), arrival):
                 self._braking = False

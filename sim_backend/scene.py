@@ -86,8 +86,18 @@ class SceneConfig:
     eyes: EyeLayout = field(default_factory=EyeLayout)  # where the eyes sit on the face screen
 
     def __post_init__(self) -> None:
-        for name in ("timestep", "servo_frequency", "servo_damping_ratio", "armature_ratio", "min_armature",
-                     "head_camera_fovy", "face_camera_distance", "face_camera_fovy", "overview_fovy", "table_height"):
+        for name in (
+            "timestep",
+            "servo_frequency",
+            "servo_damping_ratio",
+            "armature_ratio",
+            "min_armature",
+            "head_camera_fovy",
+            "face_camera_distance",
+            "face_camera_fovy",
+            "overview_fovy",
+            "table_height",
+        ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
                 raise SimConfigError(f"scene.{name}", f"must be a finite number > 0, got {value!r}")
@@ -251,6 +261,7 @@ def build_scene(description: RobotDescription, config: SceneConfig = SceneConfig
 
 # --- loading and robot -------------------------------------------------------------------------
 
+
 def _load_urdf(description: RobotDescription) -> mujoco.MjSpec:
     try:
         text = description.urdf_path.read_text()
@@ -358,14 +369,29 @@ def _add_servos(spec: mujoco.MjSpec, model: mujoco.MjModel, description: RobotDe
 
 # --- environment, props, face, cameras -------------------------------------------------------------
 
+
 def _add_environment(spec: mujoco.MjSpec, config: SceneConfig) -> None:
-    spec.add_texture(name="floor_checker", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
-                     rgb1=[0.42, 0.44, 0.47], rgb2=[0.34, 0.36, 0.39], width=64, height=64)
+    spec.add_texture(
+        name="floor_checker",
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+        rgb1=[0.42, 0.44, 0.47],
+        rgb2=[0.34, 0.36, 0.39],
+        width=64,
+        height=64,
+    )
     floor_mat = spec.add_material(name="floor", texrepeat=[8.0, 8.0], reflectance=0.0)
     floor_mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor_checker"
     spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[4.0, 4.0, 0.05], material="floor", group=_SCENE_GROUP)
-    spec.worldbody.add_light(name="sun", pos=[1.0, -0.5, 3.0], dir=[-0.2, 0.1, -1.0], castshadow=False,
-                             diffuse=[0.55, 0.55, 0.55], specular=[0.1, 0.1, 0.1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+    spec.worldbody.add_light(
+        name="sun",
+        pos=[1.0, -0.5, 3.0],
+        dir=[-0.2, 0.1, -1.0],
+        castshadow=False,
+        diffuse=[0.55, 0.55, 0.55],
+        specular=[0.1, 0.1, 0.1],
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+    )
 
 
 def _add_table(spec: mujoco.MjSpec, config: SceneConfig) -> None:
@@ -374,22 +400,38 @@ def _add_table(spec: mujoco.MjSpec, config: SceneConfig) -> None:
     top_half = 0.02
     wood = [0.55, 0.40, 0.26, 1.0]
     body = spec.worldbody.add_body(name=TABLE_BODY, pos=[cx, cy, 0.0])
-    body.add_geom(name="table_top", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, top_half],
-                  pos=[0.0, 0.0, config.table_height - top_half], rgba=wood, group=_SCENE_GROUP)
+    body.add_geom(
+        name="table_top",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[hx, hy, top_half],
+        pos=[0.0, 0.0, config.table_height - top_half],
+        rgba=wood,
+        group=_SCENE_GROUP,
+    )
     leg_half = 0.5 * (config.table_height - 2 * top_half)
     for sx in (-1, 1):
         for sy in (-1, 1):
-            body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.025, 0.025, leg_half],
-                          pos=[sx * (hx - 0.04), sy * (hy - 0.04), leg_half], rgba=[0.4, 0.3, 0.2, 1.0],
-                          contype=0, conaffinity=0, group=_SCENE_GROUP)
+            body.add_geom(
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[0.025, 0.025, leg_half],
+                pos=[sx * (hx - 0.04), sy * (hy - 0.04), leg_half],
+                rgba=[0.4, 0.3, 0.2, 1.0],
+                contype=0,
+                conaffinity=0,
+                group=_SCENE_GROUP,
+            )
 
 
 def _add_mouse(spec: mujoco.MjSpec) -> None:
     """A grey mouse, about 8 cm nose to rump (plus tail), origin at its belly centre, +x forward."""
     body = spec.worldbody.add_body(name=MOUSE_BODY, mocap=True)
     fur, pink = [0.52, 0.50, 0.48, 1.0], [0.93, 0.62, 0.66, 1.0]
-    sphere, ellipsoid, capsule, cylinder = (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_ELLIPSOID,
-                                            mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER)
+    sphere, ellipsoid, capsule, cylinder = (
+        mujoco.mjtGeom.mjGEOM_SPHERE,
+        mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+        mujoco.mjtGeom.mjGEOM_CAPSULE,
+        mujoco.mjtGeom.mjGEOM_CYLINDER,
+    )
     along_x = [math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0]  # turns a cylinder/capsule axis from z to x
     parts = [
         ("mouse_body", ellipsoid, [0.036, 0.02, 0.017], [0.0, 0.0, 0.017], [1, 0, 0, 0], fur),
@@ -409,15 +451,42 @@ def _add_face(spec: mujoco.MjSpec, description: RobotDescription, layout: EyeLay
     body = spec.body(description.frames.face_screen)
     screen = screen_placement(layout)
     dark = [0.03, 0.03, 0.05, 1.0]
-    body.add_geom(name="face_screen", type=mujoco.mjtGeom.mjGEOM_BOX, pos=screen.pos, quat=screen.quat, size=screen.size,
-                  rgba=dark, contype=0, conaffinity=0, group=_SCENE_GROUP)
+    body.add_geom(
+        name="face_screen",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        pos=screen.pos,
+        quat=screen.quat,
+        size=screen.size,
+        rgba=dark,
+        contype=0,
+        conaffinity=0,
+        group=_SCENE_GROUP,
+    )
     for side in SIDES:
         geoms = eye_geoms(EyeParams(), side, layout)
-        body.add_geom(name=f"{side}_eye", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, pos=geoms.eye.pos, quat=geoms.eye.quat, size=geoms.eye.size,
-                      rgba=[0.55, 0.9, 1.0, 1.0], contype=0, conaffinity=0, group=_SCENE_GROUP)
+        body.add_geom(
+            name=f"{side}_eye",
+            type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+            pos=geoms.eye.pos,
+            quat=geoms.eye.quat,
+            size=geoms.eye.size,
+            rgba=[0.55, 0.9, 1.0, 1.0],
+            contype=0,
+            conaffinity=0,
+            group=_SCENE_GROUP,
+        )
         for lid, placement in (("upper_lid", geoms.upper_lid), ("lower_lid", geoms.lower_lid)):
-            body.add_geom(name=f"{side}_eye_{lid}", type=mujoco.mjtGeom.mjGEOM_BOX, pos=placement.pos, quat=placement.quat,
-                          size=placement.size, rgba=dark, contype=0, conaffinity=0, group=_SCENE_GROUP)
+            body.add_geom(
+                name=f"{side}_eye_{lid}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                pos=placement.pos,
+                quat=placement.quat,
+                size=placement.size,
+                rgba=dark,
+                contype=0,
+                conaffinity=0,
+                group=_SCENE_GROUP,
+            )
 
 
 def _add_cameras(spec: mujoco.MjSpec, description: RobotDescription, config: SceneConfig) -> None:
@@ -429,8 +498,12 @@ def _add_cameras(spec: mujoco.MjSpec, description: RobotDescription, config: Sce
     )
     # Face camera: in front of the face screen looking back along -x of its frame.
     face = spec.body(description.frames.face_screen)
-    face.add_camera(name=FACE_CAMERA, pos=[config.face_camera_distance, 0.0, 0.0], quat=_frame_quat([0, 1, 0], [0, 0, 1], [1, 0, 0]),
-                    fovy=config.face_camera_fovy)
+    face.add_camera(
+        name=FACE_CAMERA,
+        pos=[config.face_camera_distance, 0.0, 0.0],
+        quat=_frame_quat([0, 1, 0], [0, 0, 1], [1, 0, 0]),
+        fovy=config.face_camera_fovy,
+    )
     eye = np.asarray(config.overview_position, dtype=np.float64)
     forward = np.asarray(config.overview_target, dtype=np.float64) - eye
     if np.linalg.norm(forward) < 1e-6 or np.linalg.norm(np.cross(forward, [0, 0, 1])) < 1e-6 * np.linalg.norm(forward):

@@ -116,7 +116,9 @@ def _rate(times: list[int], t_start: int, t_end: int) -> float:
     return len(times) / max(1e-9, (t_end - t_start) * 1e-9)
 
 
-def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 0.5, probe: bool = True, clock_exchanges: int = 8) -> CheckReport:
+def run_check(
+    deployment: Deployment, timeout_s: float = 5.0, window_s: float = 0.5, probe: bool = True, clock_exchanges: int = 8
+) -> CheckReport:
     """Check ``deployment`` on its own session; see the module docstring.
 
     Args:
@@ -139,13 +141,17 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
     rep = CheckReport()
     d = load_description(deployment.robot)
     keys = Keys(deployment.namespace)
-    rep.lines.append(f"deployment {deployment.path}: robot {d.name} ({d.n_joints} joints), backend {deployment.backend}, namespace {deployment.namespace}")
+    rep.lines.append(
+        f"deployment {deployment.path}: robot {d.name} ({d.n_joints} joints), backend {deployment.backend}, namespace {deployment.namespace}"
+    )
     if deployment.backend == "sim":
         rep.lines.append("  the in-process stand-in: nothing runs over Zenoh, nothing to check")
         rep.elapsed_s = time.monotonic() - t0
         return rep
     s = deployment.session
-    rep.lines.append(f"zenoh: mode {s.mode or '(the file)'}, connect {', '.join(s.connect or ()) or '(the file)'}, config {s.config or 'config/zenoh/peer-loopback.json5'}")
+    rep.lines.append(
+        f"zenoh: mode {s.mode or '(the file)'}, connect {', '.join(s.connect or ()) or '(the file)'}, config {s.config or 'config/zenoh/peer-loopback.json5'}"
+    )
     try:
         session = zenoh.open(session_config(s.config, mode=s.mode, listen=s.listen, connect=s.connect))
     except zenoh.ZError as exc:
@@ -209,7 +215,11 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
             rep.detail["drivers"][dr.name] = info
             alive = dr.name in present if dr.token else None
             info["alive"] = alive
-            head = f"driver {dr.name}: " + ("no liveliness token expected (bridge)" if alive is None else ("alive (liveliness token)" if alive else "NOT PRESENT (no liveliness token)"))
+            head = f"driver {dr.name}: " + (
+                "no liveliness token expected (bridge)"
+                if alive is None
+                else ("alive (liveliness token)" if alive else "NOT PRESENT (no liveliness token)")
+            )
             rep.lines.append(head + ("" if dr.required else " [optional]"))
             if alive is False:
                 (rep.fail if dr.required else rep.warn)(f"{dr.name}: no liveliness token {keys.liveliness(dr.name)} within {timeout_s:g} s")
@@ -229,11 +239,17 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
                 else:
                     rep.warn(f"{dr.name}: no status reply on {keys.status(dr.name)}")
                 try:
-                    off = measure_clock_offset(session, keys.clock(dr.name), clock_exchanges, 1.0, lambda: clock.to_wire(time.monotonic_ns()))
+                    off = measure_clock_offset(
+                        session, keys.clock(dr.name), clock_exchanges, 1.0, lambda: clock.to_wire(time.monotonic_ns())
+                    )
                     info["clock"] = off.as_dict()
-                    rep.lines.append(f"  clock (driver - runtime): {off.describe()}; 0 within the uncertainty: {'yes' if off.contains(0.0) else 'no'}")
+                    rep.lines.append(
+                        f"  clock (driver - runtime): {off.describe()}; 0 within the uncertainty: {'yes' if off.contains(0.0) else 'no'}"
+                    )
                     if not off.contains(0.0) and abs(off.offset_ns) > 1e6:
-                        rep.warn(f"{dr.name}: clock {off.offset_ns / 1e6:+.2f} ms +- {off.uncertainty_ns / 1e6:.2f} ms off this machine's (fix chrony/PTP: capture times would be wrong)")
+                        rep.warn(
+                            f"{dr.name}: clock {off.offset_ns / 1e6:+.2f} ms +- {off.uncertainty_ns / 1e6:.2f} ms off this machine's (fix chrony/PTP: capture times would be wrong)"
+                        )
                 except ClockQueryError as exc:
                     rep.warn(f"{dr.name}: clock: {exc}")
             _check_joints(rep, d, dr, states, listen_start, listen_end, info)
@@ -241,7 +257,9 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
             _check_camera(rep, cam, spec, frames.get(cam, []), infos.get(cam), listen_start, listen_end)
         missing = [j for j in d.joint_names if not any(j in names for names in states)]
         if missing:
-            rep.fail(f"no joint state names {', '.join(missing[:6])}{' ...' if len(missing) > 6 else ''}: the loop never gets a complete state")
+            rep.fail(
+                f"no joint state names {', '.join(missing[:6])}{' ...' if len(missing) > 6 else ''}: the loop never gets a complete state"
+            )
         phases["status_clock_joints_s"] = time.monotonic() - t0
         if probe:
             _probe_commands(rep, session, deployment, keys, statuses, encode_float64_array)
@@ -257,7 +275,15 @@ def run_check(deployment: Deployment, timeout_s: float = 5.0, window_s: float = 
     return rep
 
 
-def _check_joints(rep: CheckReport, d: Any, dr: Any, states: dict[tuple[str, ...], list[tuple[int, np.ndarray]]], t_start: int, t_end: int, info: dict[str, Any]) -> None:
+def _check_joints(
+    rep: CheckReport,
+    d: Any,
+    dr: Any,
+    states: dict[tuple[str, ...], list[tuple[int, np.ndarray]]],
+    t_start: int,
+    t_end: int,
+    info: dict[str, Any],
+) -> None:
     """Names and order of the driver's joints in its states, positions against the limits, state rate."""
     if not dr.groups:
         return
@@ -271,7 +297,9 @@ def _check_joints(rep: CheckReport, d: Any, dr: Any, states: dict[tuple[str, ...
     missing = [j for j in expect if j not in names]
     unknown = [n for n in names if n not in d._index]
     order = "as the description" if got == [j for j in expect if j in names] else "differs from the description (mapped by name)"
-    rep.lines.append(f"  joints: {len(got)} of {len(expect)} ({', '.join(dr.groups)}), order {order}" + (f"; unknown names {unknown}" if unknown else ""))
+    rep.lines.append(
+        f"  joints: {len(got)} of {len(expect)} ({', '.join(dr.groups)}), order {order}" + (f"; unknown names {unknown}" if unknown else "")
+    )
     info.update(joint_names=list(names), missing=missing, unknown=unknown)
     if missing:
         rep.fail(f"{dr.name}: its joint states lack {', '.join(missing)}")
@@ -293,13 +321,17 @@ def _check_joints(rep: CheckReport, d: Any, dr: Any, states: dict[tuple[str, ...
             if not (d.lower[i] - 1e-6 <= q[k] <= d.upper[i] + 1e-6):
                 outside.append(f"{n} {q[k]:+.3f} rad not in [{d.lower[i]:+.3f}, {d.upper[i]:+.3f}]")
     worst = min((min(q[k] - d.lower[d._index[n]], d.upper[d._index[n]] - q[k]) for k, n in enumerate(names) if n in d._index), default=0.0)
-    rep.lines.append(f"  positions: {'all within the limits' if not outside else f'{len(outside)} OUTSIDE the limits'} (closest to a limit: {worst:+.3f} rad)")
+    rep.lines.append(
+        f"  positions: {'all within the limits' if not outside else f'{len(outside)} OUTSIDE the limits'} (closest to a limit: {worst:+.3f} rad)"
+    )
     info["positions"] = {n: float(q[k]) for k, n in enumerate(names)}
     for o in outside:
         rep.fail(f"{dr.name}: {o}: the first command would jump it to the limit")
 
 
-def _check_camera(rep: CheckReport, cam: str, spec: Any, frames: list[tuple[int, bytes]], info: tuple[int, int] | None, t_start: int, t_end: int) -> None:
+def _check_camera(
+    rep: CheckReport, cam: str, spec: Any, frames: list[tuple[int, bytes]], info: tuple[int, int] | None, t_start: int, t_end: int
+) -> None:
     from drivers.imaging import decode_jpeg
 
     times = [t for t, _ in frames if t_start <= t <= t_end]
@@ -314,14 +346,18 @@ def _check_camera(rep: CheckReport, cam: str, spec: Any, frames: list[tuple[int,
     except ValueError:
         w = h = 0
         size = "undecodable"
-    rep.lines.append(f"camera {cam}: {fps:.1f} fps, {size} (JPEG {len(frames[-1][1])} B){'' if info is None else f', CameraInfo {info[0]}x{info[1]}'}")
+    rep.lines.append(
+        f"camera {cam}: {fps:.1f} fps, {size} (JPEG {len(frames[-1][1])} B){'' if info is None else f', CameraInfo {info[0]}x{info[1]}'}"
+    )
     if spec.width is not None and spec.height is not None and (w, h) != (spec.width, spec.height):
         rep.warn(f"camera {cam}: {size}, the deployment says {spec.width}x{spec.height}")
     if spec.fps is not None and fps < 0.5 * spec.fps:
         rep.warn(f"camera {cam}: {fps:.1f} fps, the deployment says {spec.fps:g}")
 
 
-def _probe_commands(rep: CheckReport, session: Any, deployment: Deployment, keys: Any, statuses: dict[str, dict[str, Any]], encode: Any) -> None:
+def _probe_commands(
+    rep: CheckReport, session: Any, deployment: Deployment, keys: Any, statuses: dict[str, dict[str, Any]], encode: Any
+) -> None:
     """One empty (malformed: never executed) command per group of each teleop-rt driver; did it arrive?"""
     empty = encode(np.zeros(0), PROBE_PAYLOAD_DIMS)
     rep.detail["commands"] = {}
@@ -343,9 +379,13 @@ def _probe_commands(rep: CheckReport, session: Any, deployment: Deployment, keys
         applied = after.get("applied", 0) - before.get("applied", 0)
         permitted = got >= len(groups)
         rep.detail["commands"][name] = {"probes": len(groups), "received": got, "permitted": permitted}
-        rep.lines.append(f"commands to {name}: {'permitted' if permitted else 'REFUSED'} for this session ({got} of {len(groups)} empty probes arrived, rejected as malformed; applied {applied})")
+        rep.lines.append(
+            f"commands to {name}: {'permitted' if permitted else 'REFUSED'} for this session ({got} of {len(groups)} empty probes arrived, rejected as malformed; applied {applied})"
+        )
         if not permitted:
-            rep.fail(f"commands to {name} do not arrive: this session's user may not publish {', '.join(deployment.groups[g].key for g in groups)} (ACL), or they are not routed")
+            rep.fail(
+                f"commands to {name} do not arrive: this session's user may not publish {', '.join(deployment.groups[g].key for g in groups)} (ACL), or they are not routed"
+            )
     for dr in deployment.drivers.values():
         if not dr.token and dr.groups:
             rep.lines.append(f"commands to {dr.name}: not probed (no status queryable behind the bridge)")
@@ -375,10 +415,24 @@ def register(sub: Any) -> None:
 
     from kinematics.support.cli_args import float_in
 
-    p = sub.add_parser("check", help="pre-flight of a deployment file: drivers, joints, limits, clocks, rates, cameras, command ACL; moves nothing")
+    p = sub.add_parser(
+        "check", help="pre-flight of a deployment file: drivers, joints, limits, clocks, rates, cameras, command ACL; moves nothing"
+    )
     p.add_argument("--config", type=Path, required=True, help="deployment TOML (docs/deployment.md)")
-    p.add_argument("--timeout", type=float_in(0.1, 600.0, "seconds"), default=5.0, help="wait this long for the required drivers and a complete state (default 5)")
-    p.add_argument("--window", type=float_in(0.05, 60.0, "seconds"), default=0.5, help="listen this long for the state and camera rates (default 0.5)")
-    p.add_argument("--probe", action=argparse.BooleanOptionalAction, default=True, help="send one empty (malformed, never executed) command per group to see whether the ACL passes ours (default on)")
+    p.add_argument(
+        "--timeout",
+        type=float_in(0.1, 600.0, "seconds"),
+        default=5.0,
+        help="wait this long for the required drivers and a complete state (default 5)",
+    )
+    p.add_argument(
+        "--window", type=float_in(0.05, 60.0, "seconds"), default=0.5, help="listen this long for the state and camera rates (default 0.5)"
+    )
+    p.add_argument(
+        "--probe",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="send one empty (malformed, never executed) command per group to see whether the ACL passes ours (default on)",
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the findings to this JSON file")
     p.set_defaults(func=_cmd_check)

@@ -41,8 +41,15 @@ def _runtime_config(args: argparse.Namespace, link: OperatorLinkConfig) -> Runti
         raise argparse.ArgumentTypeError(f"--checkpoint {checkpoint}: no such file")
     deployment = _load_deployment(args)
     return RuntimeConfig(
-        robot=args.robot, backend=args.backend, link=link, loop=loop, dataset=args.record, mood=args.mood,
-        autonomous=autonomous, checkpoint=checkpoint, deployment=deployment,
+        robot=args.robot,
+        backend=args.backend,
+        link=link,
+        loop=loop,
+        dataset=args.record,
+        mood=args.mood,
+        autonomous=autonomous,
+        checkpoint=checkpoint,
+        deployment=deployment,
     )
 
 
@@ -68,7 +75,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     token = args.token or os.environ.get("TELEOP_RT_TOKEN")
     if not token and not args.allow_legacy:
-        print("teleop-rt: error: v1 clients need a token (--token or TELEOP_RT_TOKEN); or pass --allow-legacy for the authors' app", file=sys.stderr)
+        print(
+            "teleop-rt: error: v1 clients need a token (--token or TELEOP_RT_TOKEN); or pass --allow-legacy for the authors' app",
+            file=sys.stderr,
+        )
         return 2
     link = OperatorLinkConfig(host=args.host, port=args.port, token=token or None, allow_legacy=args.allow_legacy)
     webxr = _webxr_link(args, link)  # None without --webxr
@@ -127,7 +137,9 @@ def _mood_zenoh_config(args: argparse.Namespace) -> MoodZenohConfig | None:
     listen = tuple(args.mood_listen) if args.mood_listen else (None if args.mood_zenoh_config else DEFAULT_MOOD_LISTEN)
     try:
         return MoodZenohConfig(
-            key=args.mood_key, listen=listen, connect=tuple(args.mood_connect) if args.mood_connect else None,
+            key=args.mood_key,
+            listen=listen,
+            connect=tuple(args.mood_connect) if args.mood_connect else None,
             config_path=None if args.mood_zenoh_config is None else str(args.mood_zenoh_config),
         )
     except ValueError as exc:
@@ -145,7 +157,10 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
     from teleop_rt.shutdown import install_stop_signals
 
     if args.record is not None:  # refused, not ignored: the policy's motion is no demonstration
-        print("teleop-rt: error: --record is not supported in autonomous mode (record demonstrations with teleoperation: teleop-rt serve --record)", file=sys.stderr)
+        print(
+            "teleop-rt: error: --record is not supported in autonomous mode (record demonstrations with teleoperation: teleop-rt serve --record)",
+            file=sys.stderr,
+        )
         return 2
     args.autonomous = True
     link = OperatorLinkConfig(host=args.host, port=args.port, token=args.token or None, allow_legacy=True)
@@ -163,13 +178,23 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
         return 2
     try:  # started above (not `with runtime`, whose __enter__ would start it again)
         mood_key = "" if runtime.mood_zenoh is None else f"; mood on Zenoh key {runtime.mood_zenoh.config.key!r}"
-        print(f"teleop-rt: autonomous ({args.mood}) with the {args.backend} backend; the authors' app on ws://{args.host}:{runtime.link.port}{mood_key}; Ctrl-C stops", flush=True)
-        _wait_until_stopped(runtime, stop, args, f"teleop-rt autonomous ({args.mood}): ws://{args.host}:{runtime.link.port}, {args.backend} backend")
+        print(
+            f"teleop-rt: autonomous ({args.mood}) with the {args.backend} backend; the authors' app on ws://{args.host}:{runtime.link.port}{mood_key}; Ctrl-C stops",
+            flush=True,
+        )
+        _wait_until_stopped(
+            runtime, stop, args, f"teleop-rt autonomous ({args.mood}): ws://{args.host}:{runtime.link.port}, {args.backend} backend"
+        )
         status = runtime.loop.status()
         policy = runtime.policy
         if policy is None:  # autonomous=True always builds the policy source
             raise RuntimeError("autonomous runtime without a policy")
-        status.update(policy_steps=policy.steps, policy_skipped=policy.skipped, policy_error=str(policy.error) if policy.error else None, robot_frames_sent=runtime.robot_frames_sent)
+        status.update(
+            policy_steps=policy.steps,
+            policy_skipped=policy.skipped,
+            policy_error=str(policy.error) if policy.error else None,
+            robot_frames_sent=runtime.robot_frames_sent,
+        )
         if runtime.mood_zenoh is not None:
             status.update(mood=policy.mood, mood_zenoh=runtime.mood_zenoh.status())
     finally:
@@ -204,7 +229,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         )
     )
     print("\n".join(summary.lines()))
-    print(_outputs_line(args.out, None if summary.video_path is None else f"ffplay {summary.video_path} (or open it in any video player or a browser)"))
+    print(
+        _outputs_line(
+            args.out, None if summary.video_path is None else f"ffplay {summary.video_path} (or open it in any video player or a browser)"
+        )
+    )
     return 0
 
 
@@ -218,19 +247,37 @@ def _outputs_line(out: Path, view: str | None) -> str:
 def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     p.add_argument(
-        "--backend", choices=["sim", "standin", "zenoh"], default=None,
+        "--backend",
+        choices=["sim", "standin", "zenoh"],
+        default=None,
         help="robot backend: the in-process stand-in, the stand-in as a child process over Zenoh, or drivers over Zenoh (default: the deployment's, else sim)",
     )
-    p.add_argument("--config", type=Path, default=None, help="deployment TOML: robot, Zenoh session, drivers, command keys, cameras (docs/deployment.md; examples in config/deploy/)")
-    p.add_argument("--stale-ms", type=positive_float, default=100.0, help="hold the robot after this long without fresh input (default 100)")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="deployment TOML: robot, Zenoh session, drivers, command keys, cameras (docs/deployment.md; examples in config/deploy/)",
+    )
+    p.add_argument(
+        "--stale-ms", type=positive_float, default=100.0, help="hold the robot after this long without fresh input (default 100)"
+    )
     p.add_argument(
         "--realtime",
         action=argparse.BooleanOptionalAction,
         default=True,
         help="SCHED_FIFO, CPU affinity and locked memory for the loop where permitted (warns where not; default on)",
     )
-    p.add_argument("--record", type=Path, default=None, help="record demonstrations (operator-bracketed episodes) into this LeRobot v3.0 dataset folder")
-    p.add_argument("--mood", default=None, help="emotion label for episodes whose start carries none; with --autonomous / autonomous: the policy's mood (default calm)")
+    p.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        help="record demonstrations (operator-bracketed episodes) into this LeRobot v3.0 dataset folder",
+    )
+    p.add_argument(
+        "--mood",
+        default=None,
+        help="emotion label for episodes whose start carries none; with --autonomous / autonomous: the policy's mood (default calm)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -250,7 +297,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--token", default=None, help="shared secret v1 clients must present (or TELEOP_RT_TOKEN)")
     serve.add_argument("--allow-legacy", action="store_true", help="accept the authors' token-less Quest app protocol")
     serve.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
-    serve.add_argument("--no-panel", action="store_true", help="no live status panel on the terminal: a summary line every 5 s instead (the default when stdout is not a terminal)")
+    serve.add_argument(
+        "--no-panel",
+        action="store_true",
+        help="no live status panel on the terminal: a summary line every 5 s instead (the default when stdout is not a terminal)",
+    )
     from teleop_rt.webxr.cli import add_serve_flags as add_webxr_flags
 
     add_webxr_flags(serve)
@@ -264,33 +315,64 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--operator-rate", type=positive_float, default=60.0, help="samples per second the operator sends (default 60)")
     demo.add_argument("--no-video", action="store_true", help="skip rendering the MP4")
     demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
-    demo.add_argument("--autonomous", action="store_true", help="the policy drives the robot (use --mood; the built-in operator becomes a passive app)")
+    demo.add_argument(
+        "--autonomous", action="store_true", help="the policy drives the robot (use --mood; the built-in operator becomes a passive app)"
+    )
     demo.add_argument("--checkpoint", type=Path, default=None, help="with --autonomous: policy checkpoint (default: the bundled one)")
     demo.add_argument(
-        "--layout", choices=["processes", "threads"], default="processes",
+        "--layout",
+        choices=["processes", "threads"],
+        default="processes",
         help="processes (default): the stand-in, the MP4 composer and the built-in operator each in a process of their own; "
         "threads: everything in this process (the in-process stand-in)",
     )
-    demo.add_argument("--webxr", action="store_true", help="drive it with the WebXR page on an emulated Quest in headless Chromium (docs/webxr.md)")
+    demo.add_argument(
+        "--webxr", action="store_true", help="drive it with the WebXR page on an emulated Quest in headless Chromium (docs/webxr.md)"
+    )
     demo.set_defaults(func=_cmd_demo)
 
     auto = sub.add_parser("autonomous", help="the flow-matching policy drives the robot; the authors' app shows it (legacy link)")
     _add_runtime_flags(auto)
     auto.set_defaults(mood="calm")
-    auto.add_argument("--checkpoint", type=Path, default=None, help="policy checkpoint (default: the bundled policy/checkpoints/expression_small.pt)")
+    auto.add_argument(
+        "--checkpoint", type=Path, default=None, help="policy checkpoint (default: the bundled policy/checkpoints/expression_small.pt)"
+    )
     auto.add_argument("--host", default="127.0.0.1", help="interface the operator link binds (default loopback)")
     auto.add_argument("--port", type=port, default=20000, help="operator link port (default 20000)")
     auto.add_argument("--token", default=None, help="shared secret for v1 clients (the legacy app needs none)")
     auto.add_argument("--duration", type=positive_float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
-    auto.add_argument("--no-panel", action="store_true", help="no live status panel on the terminal: a summary line every 5 s instead (the default when stdout is not a terminal)")
     auto.add_argument(
-        "--mood-zenoh", action=argparse.BooleanOptionalAction, default=True,
+        "--no-panel",
+        action="store_true",
+        help="no live status panel on the terminal: a summary line every 5 s instead (the default when stdout is not a terminal)",
+    )
+    auto.add_argument(
+        "--mood-zenoh",
+        action=argparse.BooleanOptionalAction,
+        default=True,
         help="switch the mood from a std_msgs/String on a Zenoh key (default on; own session, see docs/policy.md)",
     )
     auto.add_argument("--mood-key", default="teleop/mood", help="Zenoh key of the mood (default teleop/mood, the ROS topic /teleop/mood)")
-    auto.add_argument("--mood-listen", action="append", default=None, metavar="ENDPOINT", help="endpoint the mood session listens on (repeatable; default tcp/127.0.0.1:7451)")
-    auto.add_argument("--mood-connect", action="append", default=None, metavar="ENDPOINT", help="endpoint the mood session connects to, e.g. a router (repeatable)")
-    auto.add_argument("--mood-zenoh-config", type=Path, default=None, help="JSON5 Zenoh config of the mood session (client mode, TLS; its endpoints unless given above)")
+    auto.add_argument(
+        "--mood-listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint the mood session listens on (repeatable; default tcp/127.0.0.1:7451)",
+    )
+    auto.add_argument(
+        "--mood-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint the mood session connects to, e.g. a router (repeatable)",
+    )
+    auto.add_argument(
+        "--mood-zenoh-config",
+        type=Path,
+        default=None,
+        help="JSON5 Zenoh config of the mood session (client mode, TLS; its endpoints unless given above)",
+    )
     auto.set_defaults(func=_cmd_autonomous)
 
     from teleop_rt.recording.cli import register as register_dataset

@@ -136,7 +136,9 @@ class MoodZenoh:
                 zcfg = session_config(cfg.config_path, listen=cfg.listen, connect=cfg.connect)
                 self._session = zenoh.open(zcfg)
             except (ValueError, FileNotFoundError, zenoh.ZError) as exc:
-                raise MoodZenohError(f"mood key {cfg.key!r}: cannot open the Zenoh session (listen {cfg.listen}, connect {cfg.connect}): {exc}") from None
+                raise MoodZenohError(
+                    f"mood key {cfg.key!r}: cannot open the Zenoh session (listen {cfg.listen}, connect {cfg.connect}): {exc}"
+                ) from None
         try:
             self._subscriber = self._session.declare_subscriber(cfg.key, self._on_sample)
         except Exception as exc:  # noqa: BLE001 - whatever zenoh raises, the session must not stay open
@@ -183,7 +185,14 @@ class MoodZenoh:
             self.last_rejection = f"{counter}: {reason}"
         verdict = self._log_throttle.admit()
         if verdict.log:
-            log.warning("mood on %r refused (%s): %s; mood stays %s%s", self.config.key, counter, reason, self.sink.mood, suppressed_note(verdict.suppressed))
+            log.warning(
+                "mood on %r refused (%s): %s; mood stays %s%s",
+                self.config.key,
+                counter,
+                reason,
+                self.sink.mood,
+                suppressed_note(verdict.suppressed),
+            )
 
     def status(self) -> dict[str, Any]:
         """Key, counters and the last rejection (a copy)."""

@@ -82,8 +82,11 @@ class ViewReader:
         if rt.policy is not None:
             chunk_policy = getattr(rt.policy.chunker, "policy", None)
             policy = {
-                "mood": rt.policy.mood, "steps": rt.policy.steps, "skipped": rt.policy.skipped,
-                "chunk_ms": getattr(chunk_policy, "last_chunk_ms", None), "error": None if rt.policy.error is None else str(rt.policy.error),
+                "mood": rt.policy.mood,
+                "steps": rt.policy.steps,
+                "skipped": rt.policy.skipped,
+                "chunk_ms": getattr(chunk_policy, "last_chunk_ms", None),
+                "error": None if rt.policy.error is None else str(rt.policy.error),
             }
         return PanelView(status, stats, rt.link.active_client, rate, age, drivers, fps, last_commit, policy)
 
@@ -103,9 +106,21 @@ def panel_rows(view: PanelView) -> list[tuple[str, str]]:
     mode = str(s.get("mode", "starting"))
     reason = s.get("reason") or ""
     rows.append(("mode", f"{mode.upper()}" + (f" ({reason})" if reason else "") + (f", source {s['source']}" if s.get("source") else "")))
-    rows.append(("loop", f"{s.get('rate_hz', 0.0):.1f} Hz, {s.get('ticks', 0)} ticks, overruns {s.get('overruns', 0)}, tick p99 {_ms(None if s.get('tick_p99_us') is None else s['tick_p99_us'] / 1e3)}"))
+    rows.append(
+        (
+            "loop",
+            f"{s.get('rate_hz', 0.0):.1f} Hz, {s.get('ticks', 0)} ticks, overruns {s.get('overruns', 0)}, tick p99 {_ms(None if s.get('tick_p99_us') is None else s['tick_p99_us'] / 1e3)}",
+        )
+    )
     causes = _counts(s.get("hold_causes") or {})
-    rows.append(("holds", f"{s.get('holds', 0)}" + (f" ({causes})" if causes else "") + (f", auto-resumed {s['auto_resumes']}" if s.get("auto_resumes") else "")))
+    rows.append(
+        (
+            "holds",
+            f"{s.get('holds', 0)}"
+            + (f" ({causes})" if causes else "")
+            + (f", auto-resumed {s['auto_resumes']}" if s.get("auto_resumes") else ""),
+        )
+    )
     if view.client is None:
         rows.append(("operator", "none connected"))
     else:
@@ -122,9 +137,15 @@ def panel_rows(view: PanelView) -> list[tuple[str, str]]:
         rows.append(("video", f"{fps}, sent {video.get('sent', 0)}, dropped {video.get('dropped', 0)}, errors {video.get('errors', 0)}"))
     rec = s.get("recording")
     if isinstance(rec, dict):
-        now = f"recording {rec.get('mood')}: {rec.get('rows', 0)} rows ({rec.get('elapsed_s', 0.0):.1f} s)" if rec.get("active") else "not recording"
+        now = (
+            f"recording {rec.get('mood')}: {rec.get('rows', 0)} rows ({rec.get('elapsed_s', 0.0):.1f} s)"
+            if rec.get("active")
+            else "not recording"
+        )
         last = view.last_commit
-        committed = "none committed yet" if not last else f"last commit episode {last.get('index')} ({last.get('mood')}, {last.get('rows')} rows)"
+        committed = (
+            "none committed yet" if not last else f"last commit episode {last.get('index')} ({last.get('mood')}, {last.get('rows')} rows)"
+        )
         err = f", ERROR {rec['error']}" if rec.get("error") else ""
         rows.append(("recording", f"{now}; {rec.get('episodes', 0)} episode(s), {committed}, pending {rec.get('pending_commits', 0)}{err}"))
     if view.policy is not None:
@@ -165,8 +186,15 @@ class StatusPanel:
     """
 
     def __init__(
-        self, runtime: Runtime, title: str, *, terminal: bool, stream: TextIO | None = None, emit: Callable[[str], None] | None = None,
-        interval_s: float = SUMMARY_INTERVAL_S, refresh_hz: float = REFRESH_HZ,
+        self,
+        runtime: Runtime,
+        title: str,
+        *,
+        terminal: bool,
+        stream: TextIO | None = None,
+        emit: Callable[[str], None] | None = None,
+        interval_s: float = SUMMARY_INTERVAL_S,
+        refresh_hz: float = REFRESH_HZ,
     ) -> None:
         self.title = title
         self.terminal = terminal
@@ -184,7 +212,9 @@ class StatusPanel:
             from rich.live import Live
 
             console = Console(file=self.stream, force_terminal=True) if self.stream is not None else Console(force_terminal=True)
-            self._live = Live(get_renderable=lambda: render(self.reader.read(), self.title), console=console, refresh_per_second=self.refresh_hz)
+            self._live = Live(
+                get_renderable=lambda: render(self.reader.read(), self.title), console=console, refresh_per_second=self.refresh_hz
+            )
             self._live.start()
             self._route_logs(console)
         return self

@@ -379,7 +379,10 @@ class PolicySource:
             targets = interpolate_targets(prev.targets, cur.targets, w, cur.due_ns)
         engage = self._engagement(now_ns, cur.due_ns)
         return SourceUpdate(
-            targets=targets, sample_ns=cur.due_ns, engage_requested=engage, stale_after_s=self.config.stale_after_s,
+            targets=targets,
+            sample_ns=cur.due_ns,
+            engage_requested=engage,
+            stale_after_s=self.config.stale_after_s,
             info=f"policy {self.chunker.mood} step {cur.index}",
         )
 

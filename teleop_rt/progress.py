@@ -51,7 +51,14 @@ class ProgressRenderer:
     """
 
     def __init__(
-        self, label: str, *, unit: str = "", stream: TextIO | None = None, interval_s: float = PLAIN_INTERVAL_S, terminal: bool | None = None, quiet: bool = False
+        self,
+        label: str,
+        *,
+        unit: str = "",
+        stream: TextIO | None = None,
+        interval_s: float = PLAIN_INTERVAL_S,
+        terminal: bool | None = None,
+        quiet: bool = False,
     ) -> None:
         """``stream``: default stderr; ``terminal``: draw the bar (default: whether ``stream`` is a terminal); ``quiet``: draw nothing."""
         self.label = label

@@ -229,7 +229,9 @@ class Retargeter:
             right_eye=face.right_eye,
             stamp_ns=sample.receive_ns,
         )
-        return RetargetResult(targets=targets, clutched=(clutched[0], clutched[1]), clamped_blend_shapes=face.clamped, head_beyond=self.reach.beyond)
+        return RetargetResult(
+            targets=targets, clutched=(clutched[0], clutched[1]), clamped_blend_shapes=face.clamped, head_beyond=self.reach.beyond
+        )
 
     def _within_reach(self, R_head: FloatArray) -> FloatArray:
         """R_head (relative to neutral) with its heading unwrapped and clamped to the neck's yaw range."""
@@ -249,7 +251,9 @@ class Retargeter:
         # Same pitch and roll, the heading held at the limit: R = Rz(held) Ry(pitch) Rx(roll) = Rz(held - yaw) R_head.
         return _rot_z(held - yaw) @ R_head
 
-    def _map_hand(self, side: str, controller: ControllerInput, head_position: FloatArray, with_offset: bool = True) -> tuple[FloatArray, FloatArray]:
+    def _map_hand(
+        self, side: str, controller: ControllerInput, head_position: FloatArray, with_offset: bool = True
+    ) -> tuple[FloatArray, FloatArray]:
         """Hand position [m] and rotation in the robot base frame."""
         p_rel = self._R_neutral_yaw.T @ (controller.pose.position - head_position)
         p = self._anchor + self.config.hand_scale * p_rel

@@ -24,7 +24,11 @@ SHUTDOWN_BOUND_S = 15.0
 
 def _force_exit(why: str, code: int) -> None:
     try:
-        print(f"teleop-rt: {why}; exiting now (a take whose commit was cut is recovered from its journal at the next start)", file=sys.stderr, flush=True)
+        print(
+            f"teleop-rt: {why}; exiting now (a take whose commit was cut is recovered from its journal at the next start)",
+            file=sys.stderr,
+            flush=True,
+        )
     finally:
         os._exit(code)
 

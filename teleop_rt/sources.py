@@ -80,7 +80,9 @@ class ReplaySource:
         engage = self._engage
         self._engage = False
         i = self._next - 1
-        return SourceUpdate(targets=self._targets[i], sample_ns=self._times[i], engage_requested=engage, info=f"{i + 1}/{len(self._targets)}")
+        return SourceUpdate(
+            targets=self._targets[i], sample_ns=self._times[i], engage_requested=engage, info=f"{i + 1}/{len(self._targets)}"
+        )
 
     def anchor(self, hands: dict[str, Pose]) -> None:
         """Replayed targets are absolute: nothing to re-anchor (recorded for inspection)."""

@@ -140,7 +140,11 @@ class SafetySupervisor:
             self.holds += 1
             late_ns = tick_gap_ns if tick_gap_ns is not None and tick_gap_ns > stale_ns // 2 else None
             self._begin_hold(now_ns, LOOP_LATE if late_ns is not None else NO_INPUT)
-            why = f"this loop's tick came {late_ns / 1e6:.0f} ms after the previous one" if late_ns is not None else f"no fresh input for {stale_s * 1e3:.0f} ms"
+            why = (
+                f"this loop's tick came {late_ns / 1e6:.0f} ms after the previous one"
+                if late_ns is not None
+                else f"no fresh input for {stale_s * 1e3:.0f} ms"
+            )
             return self._set(Mode.HOLD, False, f"{why}: holding")
         if self.mode is Mode.HOLD and not self._counted and fresh and sample_ns != self._last_sample_ns:
             cause = self._cause_at_resume(stale_ns)

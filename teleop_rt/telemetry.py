@@ -51,7 +51,13 @@ class HopSummary:
     total: int  # samples since start
 
     def as_dict(self) -> dict[str, float | int]:
-        return {"median_ms": round(self.median_ms, 3), "p99_ms": round(self.p99_ms, 3), "max_ms": round(self.max_ms, 3), "n": self.n, "total": self.total}
+        return {
+            "median_ms": round(self.median_ms, 3),
+            "p99_ms": round(self.p99_ms, 3),
+            "max_ms": round(self.max_ms, 3),
+            "n": self.n,
+            "total": self.total,
+        }
 
 
 @dataclass(frozen=True)

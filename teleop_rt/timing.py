@@ -175,5 +175,6 @@ class LoopTimer:
         """Statistics since :meth:`start`."""
         n = min(self._count, self.config.history)
         elapsed = (self._last_ns - self._t0_ns) if self._t0_ns is not None else 0
-        return WakeStats(wake_errors_ns=self._errors[:n].copy(), overruns=self._overruns, skipped=self._skipped, ticks=self._count, elapsed_ns=elapsed)
-
+        return WakeStats(
+            wake_errors_ns=self._errors[:n].copy(), overruns=self._overruns, skipped=self._skipped, ticks=self._count, elapsed_ns=elapsed
+        )

@@ -3,7 +3,8 @@ bundled policy, an eye-display driver process, operator link servers. Shared pla
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import pytest
 

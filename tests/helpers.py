@@ -91,7 +91,11 @@ def send_and_wait_v1(server: OperatorLinkServer, ws: ClientConnection, seq: int,
     """Send v1 sample ``seq`` and wait until the server's ``latest()`` is it."""
     previous = server.latest()
     ws.send(json.dumps(v1_sample(seq, **overrides)))
-    wait_for(lambda: (s := server.latest()) is not previous and s is not None and s.protocol == "v1" and s.seq == seq, DEADLINE_S, f"sample {seq}")
+    wait_for(
+        lambda: (s := server.latest()) is not previous and s is not None and s.protocol == "v1" and s.seq == seq,
+        DEADLINE_S,
+        f"sample {seq}",
+    )
 
 
 def expect_closed(ws: ClientConnection) -> ConnectionClosed:

@@ -12,8 +12,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
@@ -32,7 +32,7 @@ ALL_GROUPS = '["torso", "left_arm", "right_arm", "neck", "ears"]'
 def deployment_text(port: int, robot: Path | None = None, extra: str = "") -> str:
     return f"""
 backend = "zenoh"
-{'' if robot is None else f'robot = "{robot}"'}
+{"" if robot is None else f'robot = "{robot}"'}
 [zenoh]
 connect = ["tcp/127.0.0.1:{port}"]
 [drivers.sim]
@@ -63,11 +63,35 @@ def standin(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, Dr
 
 def test_check_passes_against_the_standin_and_moves_nothing(standin: tuple[Path, DriverProcess, int]) -> None:
     path, _, _ = standin
-    out = subprocess.run([sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "check", "--config", str(path), "--json", str(path.parent / "c.json")],
-                         cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "teleop_rt",
+            "--log-level",
+            "WARNING",
+            "check",
+            "--config",
+            str(path),
+            "--json",
+            str(path.parent / "c.json"),
+        ],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     text = out.stdout
-    for expected in ("driver sim: alive", "order as the description", "all within the limits", "clock (driver - runtime)", "camera head:", "640x480", "commands to sim: permitted"):
+    for expected in (
+        "driver sim: alive",
+        "order as the description",
+        "all within the limits",
+        "clock (driver - runtime)",
+        "camera head:",
+        "640x480",
+        "commands to sim: permitted",
+    ):
         assert expected in text, text
     report = json.loads((path.parent / "c.json").read_text())
     sim = report["drivers"]["sim"]
@@ -82,8 +106,10 @@ def test_check_passes_against_the_standin_and_moves_nothing(standin: tuple[Path,
 def test_a_required_driver_that_is_not_running_fails_with_its_name(standin: tuple[Path, DriverProcess, int], tmp_path: Path) -> None:
     _, _, port = standin
     p = tmp_path / "d.toml"
-    p.write_text(deployment_text(port).replace(f"groups = {ALL_GROUPS}", 'groups = ["torso", "left_arm", "right_arm", "neck"]')
-                 + '[drivers.servos]\ngroups = ["ears"]\n')
+    p.write_text(
+        deployment_text(port).replace(f"groups = {ALL_GROUPS}", 'groups = ["torso", "left_arm", "right_arm", "neck"]')
+        + '[drivers.servos]\ngroups = ["ears"]\n'
+    )
     report = run_check(load_deployment(p), timeout_s=1.0)
     assert not report.ok
     assert any("servos: no liveliness token" in f for f in report.failures), report.failures
@@ -93,7 +119,9 @@ def test_a_required_driver_that_is_not_running_fails_with_its_name(standin: tupl
 def test_a_joint_outside_the_descriptions_limits_fails(standin: tuple[Path, DriverProcess, int], tmp_path: Path) -> None:
     _, _, port = standin
     # The runtime's description limits neck_yaw to 0.3 rad; the stand-in's neck is moved to beyond that.
-    base = DEFAULT_DESCRIPTION_PATH.read_text().replace('urdf = "teleop_robot.urdf"', f'urdf = "{DEFAULT_DESCRIPTION_PATH.parent / "teleop_robot.urdf"}"')
+    base = DEFAULT_DESCRIPTION_PATH.read_text().replace(
+        'urdf = "teleop_robot.urdf"', f'urdf = "{DEFAULT_DESCRIPTION_PATH.parent / "teleop_robot.urdf"}"'
+    )
     base = base.replace('collision_pairs = "collisions.json"', f'collision_pairs = "{DEFAULT_DESCRIPTION_PATH.parent / "collisions.json"}"')
     robot = tmp_path / "tight.toml"
     robot.write_text(base + "\n[limits.joints.neck_yaw]\nupper = 0.3\n")

@@ -11,8 +11,8 @@ from __future__ import annotations
 import json
 import math
 import random
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 import zenoh
@@ -277,7 +277,21 @@ def test_driver_clock_cli_prints_the_offset_and_writes_json(eyes_port: int, tmp_
     from drivers.cli import main
 
     out = tmp_path / "clock.json"
-    rc = main(["--log-level", "WARNING", "clock", "--name", "eyes", "--connect", f"tcp/127.0.0.1:{eyes_port}", "--exchanges", "8", "--json", str(out)])
+    rc = main(
+        [
+            "--log-level",
+            "WARNING",
+            "clock",
+            "--name",
+            "eyes",
+            "--connect",
+            f"tcp/127.0.0.1:{eyes_port}",
+            "--exchanges",
+            "8",
+            "--json",
+            str(out),
+        ]
+    )
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "clock offset eyes (driver - runtime)" in text and "0 within the uncertainty: yes" in text

@@ -40,7 +40,9 @@ def assert_within_limits(ps: np.ndarray, vs: np.ndarray) -> None:
     assert np.all(ps >= LOWER - 1e-12) and np.all(ps <= UPPER + 1e-12)
 
 
-def simulate(f: CommandFollower, commands: list[tuple[int, np.ndarray, np.ndarray, int]], seconds: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def simulate(
+    f: CommandFollower, commands: list[tuple[int, np.ndarray, np.ndarray, int]], seconds: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Step the follower every DT (the driver's clock from 0); each (arrival, position, velocity, effective) is
     submitted at the first step at or after its arrival. Returns step times [s], positions, velocities."""
     pending = sorted(commands, key=lambda c: c[0])
@@ -64,7 +66,9 @@ def test_a_smooth_stream_inside_the_limits_passes_through_unlimited() -> None:
     for k in range(int(3.0e9 / PERIOD_NS)):
         eff = k * PERIOD_NS
         te = eff * 1e-9
-        commands.append((eff + 300_000, 0.3 * (1 - np.cos(w * te)) * np.ones(2), 0.3 * w * np.sin(w * te) * np.ones(2), eff))  # 0.3 ms in transit
+        commands.append(
+            (eff + 300_000, 0.3 * (1 - np.cos(w * te)) * np.ones(2), 0.3 * w * np.sin(w * te) * np.ones(2), eff)
+        )  # 0.3 ms in transit
     ts, ps, vs = simulate(f, commands, 3.0)
     assert_within_limits(ps, vs)
     expected = 0.3 * (1 - np.cos(w * (ts - 0.0003)))  # the least-delayed command takes effect on arrival

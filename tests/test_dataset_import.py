@@ -16,7 +16,15 @@ from policy.dataset import MOODS, DatasetError, LeRobotReader, validate
 from teleop_rt.recording import cli as dataset_cli
 from teleop_rt.recording.unity_import import UnityImportError, import_unity
 
-FACE = {"EyesClosedL": 0.05, "EyesClosedR": 0.04, "DimplerL": 0.3, "DimplerR": 0.28, "ChinRaiserB": 0.0, "BrowLowererL": 0.1, "BrowLowererR": 0.12}
+FACE = {
+    "EyesClosedL": 0.05,
+    "EyesClosedR": 0.04,
+    "DimplerL": 0.3,
+    "DimplerR": 0.28,
+    "ChinRaiserB": 0.0,
+    "BrowLowererL": 0.1,
+    "BrowLowererR": 0.12,
+}
 
 
 def unity_yaw(angle: float) -> dict[str, float]:
@@ -148,7 +156,9 @@ def test_cli_import_info_validate_replay(tmp_path: Path, capsys: pytest.CaptureF
     f.write_bytes(bytes(data))
     assert run_cli(["dataset", "validate", str(root)]) == 1
     assert "data/chunk-000/file-000.parquet: checksum differs from meta/episodes" in capsys.readouterr().out
-    bad = write_lines(tmp_path / "bad.jsonl", [frame(0, "angry"), '{"Head": {"rotation": {"x": 0, "y": 0, "z": 0, "w": 1}}, "ActionName": "meh"}'])
+    bad = write_lines(
+        tmp_path / "bad.jsonl", [frame(0, "angry"), '{"Head": {"rotation": {"x": 0, "y": 0, "z": 0, "w": 1}}, "ActionName": "meh"}']
+    )
     assert run_cli(["dataset", "import-unity", str(bad), "--out", str(tmp_path / "ds2")]) == 2
     assert "bad.jsonl:2: unknown mood" in capsys.readouterr().err
 
@@ -169,10 +179,17 @@ def test_replay_follows_the_recorded_head(tmp_path: Path, description: RobotDesc
 
 
 @pytest.mark.parametrize("fps", [None, 0, -10, "fast", True, math.inf, math.nan])
-def test_a_dataset_without_a_usable_fps_is_refused_when_opened_and_replay_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str], fps: object) -> None:
+def test_a_dataset_without_a_usable_fps_is_refused_when_opened_and_replay_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], fps: object
+) -> None:
     # A foreign (or hand-edited) dataset: opening it says what is wrong instead of a later failure inside float().
     root = tmp_path / "ds"
-    assert run_cli(["dataset", "import-unity", str(write_lines(tmp_path / "rec.jsonl", [frame(k, "calm") for k in range(4)])), "--out", str(root)]) == 0
+    assert (
+        run_cli(
+            ["dataset", "import-unity", str(write_lines(tmp_path / "rec.jsonl", [frame(k, "calm") for k in range(4)])), "--out", str(root)]
+        )
+        == 0
+    )
     info_path = root / "meta" / "info.json"
     info = json.loads(info_path.read_text())
     if fps is None:

@@ -56,13 +56,25 @@ BAD = [
     ("[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck']", "drivers"),  # ears served by nobody
     ("[drivers.a]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[drivers.b]\ngroups = ['ears']", "drivers.b.groups"),
     ("[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\ntoken = 'yes'", "drivers.sim.token"),
-    ("[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[groups.neck]\nlayout = 'velocities'", "groups.neck.layout"),
+    (
+        "[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[groups.neck]\nlayout = 'velocities'",
+        "groups.neck.layout",
+    ),
     ("[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[groups.neck]\nkey = 'robot/**'", "groups.neck.key"),
-    ("[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[groups.neck]\nmessage = 'trajectory_msgs/msg/JointTrajectory'", "groups.neck.message"),
+    (
+        "[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[groups.neck]\nmessage = 'trajectory_msgs/msg/JointTrajectory'",
+        "groups.neck.message",
+    ),
     ("[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[groups.tail]\nlayout = 'positions'", "groups.tail"),
     ("[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[cameras.head]\nwidth = 0", "cameras.head.width"),
-    ("[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[cameras.head]\ndriver = 'nobody'", "cameras.head.driver"),
-    ("[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[drivers.sim.zenoh]\nlisten = [7447]", "drivers.sim.zenoh.listen"),
+    (
+        "[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[cameras.head]\ndriver = 'nobody'",
+        "cameras.head.driver",
+    ),
+    (
+        "[drivers.sim]\ngroups = ['torso', 'left_arm', 'right_arm', 'neck', 'ears']\n[drivers.sim.zenoh]\nlisten = [7447]",
+        "drivers.sim.zenoh.listen",
+    ),
     ("robot = 'missing.toml'", "robot"),
     ("[[zenoh]]\nmode = 'peer'", "zenoh"),
 ]
@@ -95,7 +107,10 @@ def test_serve_with_a_bad_file_says_which_field_and_exits_2(tmp_path: Path) -> N
     p = write(tmp_path, GOOD.replace('connect = ["tcp/127.0.0.1:7447"]', 'connect = "tcp/127.0.0.1:7447"'))
     out = subprocess.run(
         [sys.executable, "-m", "teleop_rt", "serve", "--config", str(p), "--token", "x", "--duration", "1"],
-        cwd=REPO_ROOT, capture_output=True, text=True, timeout=300,
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert out.returncode == 2, out.stderr
     assert "zenoh.connect" in out.stderr and str(p) in out.stderr
@@ -108,7 +123,9 @@ def test_driver_and_runtime_meet_through_one_file(tmp_path: Path) -> None:
     from teleop_rt.runtime import RuntimeConfig, build_backend
 
     port = free_port()
-    p = write(tmp_path, f"""
+    p = write(
+        tmp_path,
+        f"""
 backend = "zenoh"
 [zenoh]
 connect = ["tcp/127.0.0.1:{port}"]
@@ -120,7 +137,8 @@ hold_last_ms = 2000
 listen = ["tcp/127.0.0.1:{port}"]
 [groups.neck]
 layout = "positions+velocities"
-""")
+""",
+    )
     d = load_deployment(p)
     with DriverProcess(["sim", "--config", str(p), "--cameras", "none"]):
         backend = build_backend(load_description(), RuntimeConfig(backend="zenoh", deployment=d))
@@ -130,7 +148,9 @@ layout = "positions+velocities"
             assert [h.name for h in backend.health()] == ["driver.sim", "zenoh.joint_states"]
             import json
 
-            st = json.loads([r.ok for r in backend._session.get("robot/drivers/sim/status", timeout=5.0) if r.ok is not None][0].payload.to_bytes())  # type: ignore[union-attr]
+            st = json.loads(
+                [r.ok for r in backend._session.get("robot/drivers/sim/status", timeout=5.0) if r.ok is not None][0].payload.to_bytes()
+            )  # type: ignore[union-attr]
             assert st["watchdog"] == "hold-last"  # the driver took its settings from the file
         finally:
             backend.disconnect()
@@ -140,7 +160,9 @@ def test_measure_chain_takes_the_deployment(tmp_path: Path) -> None:
     from drivers.testing import DriverProcess, free_port
 
     port = free_port()
-    p = write(tmp_path, f"""
+    p = write(
+        tmp_path,
+        f"""
 backend = "zenoh"
 [zenoh]
 connect = ["tcp/127.0.0.1:{port}"]
@@ -149,11 +171,28 @@ groups = ["torso", "left_arm", "right_arm", "neck", "ears"]
 cameras = ["head"]
 [drivers.sim.zenoh]
 listen = ["tcp/127.0.0.1:{port}"]
-""")
+""",
+    )
     with DriverProcess(["sim", "--config", str(p)]):
         out = subprocess.run(
-            [sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "measure", "chain", "--config", str(p), "--duration", "2", "--no-realtime"],
-            cwd=REPO_ROOT, capture_output=True, text=True, timeout=600,
+            [
+                sys.executable,
+                "-m",
+                "teleop_rt",
+                "--log-level",
+                "WARNING",
+                "measure",
+                "chain",
+                "--config",
+                str(p),
+                "--duration",
+                "2",
+                "--no-realtime",
+            ],
+            cwd=REPO_ROOT,
+            capture_output=True,
+            text=True,
+            timeout=600,
         )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "command_to_state" in out.stdout and str(p) in out.stdout

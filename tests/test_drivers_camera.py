@@ -19,8 +19,6 @@ from drivers.session import session_config
 from drivers.testing import DriverProcess, free_port, wait_for
 
 
-
-
 def write_video(path: Path, frames: int = 8, size: tuple[int, int] = (160, 120)) -> None:
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, size)
     assert writer.isOpened()
@@ -39,7 +37,9 @@ def status(session: zenoh.Session, name: str) -> dict:
     return json.loads(oks[0].payload.to_bytes())
 
 
-def test_video_file_streams_decodable_jpegs_with_increasing_stamps_and_loops(tmp_path: Path, pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+def test_video_file_streams_decodable_jpegs_with_increasing_stamps_and_loops(
+    tmp_path: Path, pair: tuple[zenoh.Session, zenoh.Session]
+) -> None:
     drv, client = pair
     video = tmp_path / "clip.avi"
     write_video(video, frames=8)
@@ -78,7 +78,9 @@ def test_video_file_streams_decodable_jpegs_with_increasing_stamps_and_loops(tmp
     assert len(set(cols)) > 1
 
 
-def test_missing_file_is_an_error_retried_until_it_appears(tmp_path: Path, pair: tuple[zenoh.Session, zenoh.Session], caplog: pytest.LogCaptureFixture) -> None:
+def test_missing_file_is_an_error_retried_until_it_appears(
+    tmp_path: Path, pair: tuple[zenoh.Session, zenoh.Session], caplog: pytest.LogCaptureFixture
+) -> None:
     drv, client = pair
     video = tmp_path / "late.avi"
     images: list[bytes] = []
@@ -115,11 +117,15 @@ def test_camera_cli_process(tmp_path: Path) -> None:
     video = tmp_path / "clip.avi"
     write_video(video)
     port = free_port()
-    proc = DriverProcess(["camera", "--listen", f"tcp/127.0.0.1:{port}", "--namespace", "t", "--source", str(video), "--size", "64x48", "--fps", "60"])
+    proc = DriverProcess(
+        ["camera", "--listen", f"tcp/127.0.0.1:{port}", "--namespace", "t", "--source", str(video), "--size", "64x48", "--fps", "60"]
+    )
     client = zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{port}"]))
     try:
         images: list[np.ndarray] = []
-        client.declare_subscriber("t/head/image_raw/compressed", lambda s: images.append(decode_jpeg(decode_compressed_image(s.payload.to_bytes()).data)))
+        client.declare_subscriber(
+            "t/head/image_raw/compressed", lambda s: images.append(decode_jpeg(decode_compressed_image(s.payload.to_bytes()).data))
+        )
         proc.start()
         wait_for(lambda: len(images) >= 3, what="frames from the process")
         assert images[0].shape == (48, 64, 3)

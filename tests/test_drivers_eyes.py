@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -22,8 +22,6 @@ from kinematics.targets import EyeParams
 
 CLOSED = EyeParams(upper_lid=-1.0, lower_lid=1.0)
 OPEN = EyeParams()
-
-
 
 
 def test_render_follows_the_eye_params() -> None:
@@ -51,8 +49,12 @@ def test_render_follows_the_eye_params() -> None:
 def test_commands_change_the_published_image_bad_ones_are_rejected(pair: tuple[zenoh.Session, zenoh.Session], tmp_path: Path) -> None:
     drv, client = pair
     images: list[np.ndarray] = []
-    client.declare_subscriber("t/eye_display/image_raw/compressed", lambda s: images.append(decode_jpeg(decode_compressed_image(s.payload.to_bytes()).data)))
-    cfg = EyeDisplayConfig(node=NodeConfig(name="eyes", namespace="t", watchdog_s=30.0), fps=100.0, snapshot_dir=tmp_path / "snap", snapshot_every_s=0.01)
+    client.declare_subscriber(
+        "t/eye_display/image_raw/compressed", lambda s: images.append(decode_jpeg(decode_compressed_image(s.payload.to_bytes()).data))
+    )
+    cfg = EyeDisplayConfig(
+        node=NodeConfig(name="eyes", namespace="t", watchdog_s=30.0), fps=100.0, snapshot_dir=tmp_path / "snap", snapshot_every_s=0.01
+    )
     node = build_eye_display_driver(drv, cfg).start()
     try:
         pub = client.declare_publisher("t/eye_display/commands")
@@ -66,7 +68,9 @@ def test_commands_change_the_published_image_bad_ones_are_rejected(pair: tuple[z
 
             return check
 
-        wait_for(sent_and_seen(CLOSED, OPEN, lambda im: lit_fraction(im, "left") < 0.01 < lit_fraction(im, "right")), what="left eye closed")
+        wait_for(
+            sent_and_seen(CLOSED, OPEN, lambda im: lit_fraction(im, "left") < 0.01 < lit_fraction(im, "right")), what="left eye closed"
+        )
         renders = node.counters.extra["renders"]
         bad = [
             encode_float64_array(np.zeros(11)),  # wrong size
@@ -91,11 +95,17 @@ def test_commands_change_the_published_image_bad_ones_are_rejected(pair: tuple[z
 def test_watchdog_returns_to_neutral_eyes(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     drv, client = pair
     images: list[np.ndarray] = []
-    client.declare_subscriber("t/eye_display/image_raw/compressed", lambda s: images.append(decode_jpeg(decode_compressed_image(s.payload.to_bytes()).data)))
-    node = build_eye_display_driver(drv, EyeDisplayConfig(node=NodeConfig(name="eyes", namespace="t", watchdog_s=0.1), fps=100.0, on_timeout="neutral")).start()
+    client.declare_subscriber(
+        "t/eye_display/image_raw/compressed", lambda s: images.append(decode_jpeg(decode_compressed_image(s.payload.to_bytes()).data))
+    )
+    node = build_eye_display_driver(
+        drv, EyeDisplayConfig(node=NodeConfig(name="eyes", namespace="t", watchdog_s=0.1), fps=100.0, on_timeout="neutral")
+    ).start()
     try:
         pub = client.declare_publisher("t/eye_display/commands")
-        wait_for(lambda: (pub.put(encode_eye_params(OPEN.as_array(), CLOSED.as_array())), node.counters.applied > 0)[1], what="a command applied")
+        wait_for(
+            lambda: (pub.put(encode_eye_params(OPEN.as_array(), CLOSED.as_array())), node.counters.applied > 0)[1], what="a command applied"
+        )
         # No more commands: the watchdog trips and the eyes return to neutral (both open).
         wait_for(lambda: node.counters.watchdog_trips >= 1, what="the watchdog")
         wait_for(lambda: bool(images) and lit_fraction(images[-1], "right") > 0.2, what="neutral eyes")
@@ -106,11 +116,15 @@ def test_watchdog_returns_to_neutral_eyes(pair: tuple[zenoh.Session, zenoh.Sessi
 
 def test_eyes_cli_process(tmp_path: Path) -> None:
     port = free_port()
-    proc = DriverProcess(["eyes", "--listen", f"tcp/127.0.0.1:{port}", "--namespace", "t", "--size", "128x64", "--snapshot-dir", str(tmp_path)])
+    proc = DriverProcess(
+        ["eyes", "--listen", f"tcp/127.0.0.1:{port}", "--namespace", "t", "--size", "128x64", "--snapshot-dir", str(tmp_path)]
+    )
     client = zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{port}"]))
     try:
         images: list[np.ndarray] = []
-        client.declare_subscriber("t/eye_display/image_raw/compressed", lambda s: images.append(decode_jpeg(decode_compressed_image(s.payload.to_bytes()).data)))
+        client.declare_subscriber(
+            "t/eye_display/image_raw/compressed", lambda s: images.append(decode_jpeg(decode_compressed_image(s.payload.to_bytes()).data))
+        )
         proc.start()
         wait_for(lambda: bool(images) and (tmp_path / "eye_display.png").is_file(), what="image and snapshot from the process")
         assert images[0].shape == (64, 128, 3)
@@ -122,11 +136,15 @@ def test_eyes_cli_process(tmp_path: Path) -> None:
 
 def test_watchdog_hold_keeps_the_last_expression(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     drv, client = pair
-    node = build_eye_display_driver(drv, EyeDisplayConfig(node=NodeConfig(name="eyes", namespace="t", watchdog_s=0.1), fps=100.0, on_timeout="hold")).start()
+    node = build_eye_display_driver(
+        drv, EyeDisplayConfig(node=NodeConfig(name="eyes", namespace="t", watchdog_s=0.1), fps=100.0, on_timeout="hold")
+    ).start()
     try:
         wait_for(lambda: node.counters.extra["renders"] >= 1, what="the neutral drawing")
         pub = client.declare_publisher("t/eye_display/commands")
-        wait_for(lambda: (pub.put(encode_eye_params(OPEN.as_array(), CLOSED.as_array())), node.counters.applied > 0)[1], what="a command applied")
+        wait_for(
+            lambda: (pub.put(encode_eye_params(OPEN.as_array(), CLOSED.as_array())), node.counters.applied > 0)[1], what="a command applied"
+        )
         wait_for(lambda: node.counters.watchdog_trips >= 1, what="the watchdog")
         wait_for(lambda: node.counters.extra["renders"] >= 2, what="the commanded drawing")
         renders = node.counters.extra["renders"]

@@ -49,8 +49,6 @@ class FakeDevice:
         return True, "fake"
 
 
-
-
 def start_node(session: zenoh.Session, **cfg: object) -> tuple[DriverNode, FakeDevice]:
     device = FakeDevice()
     node = DriverNode(session, NodeConfig(name="fake", namespace="t", **cfg), device, own_session=False)  # type: ignore[arg-type]
@@ -68,7 +66,12 @@ def test_commands_in_state_out_with_ack_liveliness_and_status(pair: tuple[zenoh.
         wait_for(lambda: bool(alive) and bool(states))
         assert device.started and "PUT" in alive[0]
         pub = client.declare_publisher("t/a_controller/commands")
-        wait_for(lambda: (pub.put(encode_command("a", np.array([0.5, -0.5])), attachment=Attachment(7, time.time_ns()).encode()), len(device.commands) > 0)[1])
+        wait_for(
+            lambda: (
+                pub.put(encode_command("a", np.array([0.5, -0.5])), attachment=Attachment(7, time.time_ns()).encode()),
+                len(device.commands) > 0,
+            )[1]
+        )
         wait_for(lambda: any(att is not None and att.ack == 7 for _, att in states))
         msg = next(m for m, att in states if att is not None and att.ack == 7)
         assert msg.names == ("a1", "a2", "b1") and msg.position[:2].tolist() == [0.5, -0.5]  # type: ignore[attr-defined]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 import math
 import struct
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
@@ -33,8 +33,6 @@ from drivers.servo_driver import (  # noqa: E402
 TICK = 2 * math.pi / 4096
 
 
-
-
 def joints(description: RobotDescription) -> tuple[ServoJoint, ...]:
     names = [j for g in ("neck", "ears") for j in description.groups[g]]  # from the description, not hard-coded
     # right_ear mounted mirrored: direction -1; zeros around mid-range.
@@ -50,13 +48,17 @@ def bus() -> Iterator[SimulatedServoBus]:
 
 def test_crc_and_packet_match_the_spec() -> None:
     # The protocol 2.0 manual's PING example for ID 1: FF FF FD 00 01 03 00 01 19 4E.
-    assert packet(1, 0x01) == bytes.fromhex("FFFFFD00010300" "01" "194E")
+    assert packet(1, 0x01) == bytes.fromhex("FFFFFD0001030001194E")
     assert crc16(bytes.fromhex("FFFFFD0001030001")) == 0x4E19
 
 
-def test_commands_move_the_servos_limits_watchdog_and_torque(description: RobotDescription, bus: SimulatedServoBus, pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+def test_commands_move_the_servos_limits_watchdog_and_torque(
+    description: RobotDescription, bus: SimulatedServoBus, pair: tuple[zenoh.Session, zenoh.Session]
+) -> None:
     drv, client = pair
-    cfg = ServoDriverConfig(NodeConfig(name="servos", namespace="t", rate_hz=50.0, watchdog_s=0.2), ServoBusConfig(port=bus.port, joints=joints(description)))
+    cfg = ServoDriverConfig(
+        NodeConfig(name="servos", namespace="t", rate_hz=50.0, watchdog_s=0.2), ServoBusConfig(port=bus.port, joints=joints(description))
+    )
     states: list = []
     client.declare_subscriber("t/joint_states", lambda s: states.append(decode_joint_state(s.payload.to_bytes())))
     node = build_servo_driver(drv, description, cfg)
@@ -98,7 +100,10 @@ def test_commands_move_the_servos_limits_watchdog_and_torque(description: RobotD
         # Out of limits: rejected, the servo's goal unchanged.
         yaw_id = sj[neck[0]].id
         goal_before = bus.servo(yaw_id).goal
-        wait_for(lambda: (pub_neck.put(encode_command("neck", np.array([2.5, 0.0, 0.0]))), node.counters.rejected_limits >= 1)[1], what="rejection")
+        wait_for(
+            lambda: (pub_neck.put(encode_command("neck", np.array([2.5, 0.0, 0.0]))), node.counters.rejected_limits >= 1)[1],
+            what="rejection",
+        )
         assert bus.servo(yaw_id).goal == goal_before
 
         # Watchdog: freeze the motion, command a move, go silent: the goal falls back to the present position.
@@ -106,7 +111,10 @@ def test_commands_move_the_servos_limits_watchdog_and_torque(description: RobotD
             bus.frozen = True
         present = bus.servo(yaw_id).present
         trips = node.counters.watchdog_trips
-        wait_for(lambda: (pub_neck.put(encode_command("neck", np.array([-0.4, 0.0, 0.0]))), bus.servo(yaw_id).goal == expect(neck[0], -0.4))[1], what="goal")
+        wait_for(
+            lambda: (pub_neck.put(encode_command("neck", np.array([-0.4, 0.0, 0.0]))), bus.servo(yaw_id).goal == expect(neck[0], -0.4))[1],
+            what="goal",
+        )
         wait_for(lambda: node.counters.watchdog_trips > trips and bus.servo(yaw_id).goal == present, what="the watchdog hold")
         st = json.loads(next(iter(client.get("t/drivers/servos/status"))).ok.payload.to_bytes())
         assert st["device_ok"] is True and "neck" in st["held_groups"]
@@ -132,7 +140,10 @@ def test_missing_servo_and_bad_config_are_clear_errors(description: RobotDescrip
 
 def test_servo_cli_process_with_a_toml_config(description: RobotDescription, bus: SimulatedServoBus, tmp_path: Path) -> None:
     toml = tmp_path / "servos.toml"
-    toml.write_text("baud = 1000000\n" + "".join(f"[joints.{j.name}]\nid = {j.id}\nzero = {j.zero}\ndirection = {j.direction}\n" for j in joints(description)))
+    toml.write_text(
+        "baud = 1000000\n"
+        + "".join(f"[joints.{j.name}]\nid = {j.id}\nzero = {j.zero}\ndirection = {j.direction}\n" for j in joints(description))
+    )
     port = free_port()
     proc = DriverProcess(["servo", "--listen", f"tcp/127.0.0.1:{port}", "--namespace", "t", "--config-file", str(toml), "--port", bus.port])
     try:

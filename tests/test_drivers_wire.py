@@ -14,7 +14,8 @@ from __future__ import annotations
 import json
 import signal
 import time
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -35,8 +36,12 @@ def f64(data: list[float], dims: list[tuple[str, int, int]]) -> bytes:
     t = ts()
     T = t.types
     Dim = T["std_msgs/msg/MultiArrayDimension"]
-    layout = T["std_msgs/msg/MultiArrayLayout"](dim=[Dim(label=l, size=s, stride=st) for l, s, st in dims], data_offset=0)
-    return bytes(t.serialize_cdr(T["std_msgs/msg/Float64MultiArray"](layout=layout, data=np.array(data, dtype=np.float64)), "std_msgs/msg/Float64MultiArray"))
+    layout = T["std_msgs/msg/MultiArrayLayout"](dim=[Dim(label=label, size=s, stride=st) for label, s, st in dims], data_offset=0)
+    return bytes(
+        t.serialize_cdr(
+            T["std_msgs/msg/Float64MultiArray"](layout=layout, data=np.array(data, dtype=np.float64)), "std_msgs/msg/Float64MultiArray"
+        )
+    )
 
 
 class Foreign:
@@ -182,7 +187,9 @@ def test_hold_last_latches_plain_commands_and_the_runtime_still_brakes(descripti
         before = f.sim_status()["watchdog_trips"]
         state = backend.read_state()
         assert state is not None
-        backend.send_command(JointCommand(time.monotonic_ns(), np.array(state.position), np.zeros(description.n_joints)))  # once, then silence
+        backend.send_command(
+            JointCommand(time.monotonic_ns(), np.array(state.position), np.zeros(description.n_joints))
+        )  # once, then silence
         wait_for(lambda: f.sim_status()["watchdog_trips"] >= before + len(description.groups), what="the brake on every group")
     finally:
         backend.disconnect()
@@ -202,7 +209,9 @@ class Still:
 
         ik = WholeBodyIK(description)
         left, right = hand_pose_of(ik, "left"), hand_pose_of(ik, "right")
-        self.targets = lambda now: BodyTargets(head_orientation=axis_angle_to_quaternion([0, 0, 1], 0.0), left_hand=left, right_hand=right, stamp_ns=now)
+        self.targets = lambda now: BodyTargets(
+            head_orientation=axis_angle_to_quaternion([0, 0, 1], 0.0), left_hand=left, right_hand=right, stamp_ns=now
+        )
 
     def poll(self, now_ns: int) -> SourceUpdate:
         return SourceUpdate(targets=self.targets(now_ns), sample_ns=now_ns, engage_requested=True)
@@ -214,7 +223,9 @@ class Still:
 def test_a_frozen_driver_faults_the_loop_from_its_state_stream(description: RobotDescription) -> None:
     proc, port = start_driver()
     served = {"sim": tuple(description.groups)}  # as a deployment file says
-    backend = ZenohBackend(description, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True, driver_groups=served))
+    backend = ZenohBackend(
+        description, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True, driver_groups=served)
+    )
     assert proc.proc is not None
     try:
         backend.connect()

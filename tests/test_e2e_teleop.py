@@ -196,9 +196,9 @@ def test_legacy_unity_frames_land_in_robot_directions() -> None:
             pose["yaw"] = 30.0  # the operator looks 30 deg to the left
             assert wait_for(lambda: settled_on(lambda: abs(head_yaw(runtime) - math.radians(30)) < 0.005), 120), head_yaw(runtime)
             pose["forward"] = 0.10  # right controller 10 cm further forward (Unity +z): 15 cm for the robot, along its x
-            assert wait_for(lambda: settled_on(lambda: np.allclose(hand_position(runtime, "right") - before, [0.15, 0.0, 0.0], atol=0.01)), 120), (
-                hand_position(runtime, "right") - before
-            )
+            assert wait_for(
+                lambda: settled_on(lambda: np.allclose(hand_position(runtime, "right") - before, [0.15, 0.0, 0.0], atol=0.01)), 120
+            ), hand_position(runtime, "right") - before
             assert runtime.loop.supervisor.holds == 0 and runtime.loop.counters.engagements == 1  # one engagement: no re-anchoring
         finally:
             done.set()
@@ -277,12 +277,19 @@ def test_bad_messages_are_rejected_counted_and_change_nothing(runtime_and_token:
         command_before = runtime.loop.last_command
         assert command_before is not None
         last_good = seq - 1
-        wait_for(lambda: (s := runtime.link.latest()) is not None and s.seq == last_good, 120.0, "the last good sample")  # none still in flight
+        wait_for(
+            lambda: (s := runtime.link.latest()) is not None and s.seq == last_good, 120.0, "the last good sample"
+        )  # none still in flight
         sample_before = runtime.link.latest()
         bad_messages = [
             "{not json",
             json.dumps(v1_sample(state, seq=seq, sent_ns=1)).replace('"w": 1.0', '"w": NaN', 1),
-            json.dumps({**v1_sample(state, seq=seq + 1, sent_ns=1), "head": {"position": {"x": 1e9, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}, "tracked": True}}),
+            json.dumps(
+                {
+                    **v1_sample(state, seq=seq + 1, sent_ns=1),
+                    "head": {"position": {"x": 1e9, "y": 0, "z": 0}, "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}, "tracked": True},
+                }
+            ),
             json.dumps({**v1_sample(state, seq=seq + 2, sent_ns=1), "mood": "furious"}),
             json.dumps({**v1_sample(state, seq=seq + 3, sent_ns=1), "head": "up"}),
         ]

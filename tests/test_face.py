@@ -11,7 +11,15 @@ from teleop_rt.face import FaceMappingConfig, gaze_angles, map_face
 
 
 def test_formulas() -> None:
-    face = {"EyesClosedL": 0.5, "EyesClosedR": 0.0, "DimplerL": 0.3, "DimplerR": 0.9, "ChinRaiserB": 0.2, "BrowLowererL": 0.4, "BrowLowererR": 0.0}
+    face = {
+        "EyesClosedL": 0.5,
+        "EyesClosedR": 0.0,
+        "DimplerL": 0.3,
+        "DimplerR": 0.9,
+        "ChinRaiserB": 0.2,
+        "BrowLowererL": 0.4,
+        "BrowLowererR": 0.0,
+    }
     out = map_face(face, None)
     L, R = out.left_eye, out.right_eye
     assert L.lower_lid == pytest.approx(0.3)  # min(D, 0.6)

@@ -50,7 +50,23 @@ any_char = st.characters(codec=None, categories=None) | st.sampled_from(["\ud800
 any_text = st.text(alphabet=any_char, max_size=60)
 json_leaf = st.none() | st.booleans() | st.integers() | st.floats(allow_nan=True, allow_infinity=True) | any_text
 json_value = st.recursive(json_leaf, lambda c: st.lists(c, max_size=5) | st.dictionaries(any_text, c, max_size=5), max_leaves=25)
-V1_KEYS = ["type", "seq", "sent_ns", "head", "position", "orientation", "tracked", "left", "right", "face", "gaze", "mood", "buttons", "x", "w"]
+V1_KEYS = [
+    "type",
+    "seq",
+    "sent_ns",
+    "head",
+    "position",
+    "orientation",
+    "tracked",
+    "left",
+    "right",
+    "face",
+    "gaze",
+    "mood",
+    "buttons",
+    "x",
+    "w",
+]
 LEGACY_KEYS = ["Head", "rotation", "position", "LeftHand", "RightHand", "Eye", "ActionName", "FacialExpression", "TargetObject", "x", "w"]
 
 
@@ -139,14 +155,18 @@ def features(description: RobotDescription) -> dict:
 
 def _journal_text(features: dict, rows: int) -> bytes:
     row = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in synthetic_row(features, 0).items()}
-    lines = [json.dumps({"journal": "teleop-rt/1", "recording_id": "fz", "mood": "sad", "start_unix_ns": 1, "source": "operator", "fps": 10})]
+    lines = [
+        json.dumps({"journal": "teleop-rt/1", "recording_id": "fz", "mood": "sad", "start_unix_ns": 1, "source": "operator", "fps": 10})
+    ]
     lines += [json.dumps({"r": row})] * rows + [json.dumps({"end": {"rows": rows, "dropped": 0}})]
     return ("\n".join(lines) + "\n").encode()
 
 
 @SLOW
 @given(data=st.data())
-def test_journal_reader_and_recovery_on_damaged_journals(tmp_path_factory: pytest.TempPathFactory, features: dict, data: st.DataObject) -> None:
+def test_journal_reader_and_recovery_on_damaged_journals(
+    tmp_path_factory: pytest.TempPathFactory, features: dict, data: st.DataObject
+) -> None:
     raw = bytearray(_journal_text(features, 3))
     for _ in range(data.draw(st.integers(0, 6))):  # flips, cuts, insertions anywhere
         i = data.draw(st.integers(0, len(raw) - 1))
@@ -174,7 +194,17 @@ def test_journal_reader_and_recovery_on_damaged_journals(tmp_path_factory: pytes
 
 
 @SLOW
-@given(lines=st.lists(st.one_of(st.just(json.dumps(valid_legacy_frame())), mutated(valid_legacy_frame(), LEGACY_KEYS), any_text.map(lambda t: t.replace("\n", " "))), min_size=1, max_size=6))
+@given(
+    lines=st.lists(
+        st.one_of(
+            st.just(json.dumps(valid_legacy_frame())),
+            mutated(valid_legacy_frame(), LEGACY_KEYS),
+            any_text.map(lambda t: t.replace("\n", " ")),
+        ),
+        min_size=1,
+        max_size=6,
+    )
+)
 def test_unity_reader_on_arbitrary_lines(tmp_path_factory: pytest.TempPathFactory, lines: list[str]) -> None:
     path = tmp_path_factory.mktemp("unity") / "rec.jsonl"
     path.write_bytes("\n".join(lines).encode("utf-8", "surrogatepass"))
@@ -197,7 +227,9 @@ def good_dataset(tmp_path_factory: pytest.TempPathFactory, features: dict) -> Pa
 
 @SLOW
 @given(data=st.data())
-def test_validate_reports_any_damage_without_raising(tmp_path_factory: pytest.TempPathFactory, good_dataset: Path, data: st.DataObject) -> None:
+def test_validate_reports_any_damage_without_raising(
+    tmp_path_factory: pytest.TempPathFactory, good_dataset: Path, data: st.DataObject
+) -> None:
     root = tmp_path_factory.mktemp("bad") / "ds"
     shutil.copytree(good_dataset, root)
     files = sorted(p for p in root.rglob("*") if p.is_file() and ".recording" not in p.parts)

@@ -63,14 +63,22 @@ class ScriptedOperator:
         if newest is None:
             return SourceUpdate(targets=None, sample_ns=None, engage_requested=engage)
         seq, sent, got = newest
-        return SourceUpdate(targets=self._targets(sent), sample_ns=got, engage_requested=engage, sample_seq=seq, sample_sent_ns=sent,
-                            send_gap_ns=max(gaps) if gaps else None)
+        return SourceUpdate(
+            targets=self._targets(sent),
+            sample_ns=got,
+            engage_requested=engage,
+            sample_seq=seq,
+            sample_sent_ns=sent,
+            send_gap_ns=max(gaps) if gaps else None,
+        )
 
     def anchor(self, hands: dict[str, Pose]) -> None:
         self.anchors += 1
 
 
-def run(description: RobotDescription, source: ScriptedOperator, seconds: float, skip: tuple[int, int] | None = None) -> tuple[ControlLoop, list[tuple[int, Mode]]]:
+def run(
+    description: RobotDescription, source: ScriptedOperator, seconds: float, skip: tuple[int, int] | None = None
+) -> tuple[ControlLoop, list[tuple[int, Mode]]]:
     """Tick for ``seconds``; ``skip`` = (from, to) loop times [ns] with no tick at all (the loop thread was late)."""
     modes = []
     with SimBackend(description, SimConfig(realtime=False, stream_cameras=())) as backend:

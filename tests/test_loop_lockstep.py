@@ -46,7 +46,9 @@ def head_sweep(description: RobotDescription, yaws: np.ndarray, spacing_ns: int)
     ik = WholeBodyIK(description)
     left, right = hand_pose_of(ik, "left"), hand_pose_of(ik, "right")
     return [
-        BodyTargets(head_orientation=axis_angle_to_quaternion([0, 0, 1], float(y)), left_hand=left, right_hand=right, stamp_ns=k * spacing_ns)
+        BodyTargets(
+            head_orientation=axis_angle_to_quaternion([0, 0, 1], float(y)), left_hand=left, right_hand=right, stamp_ns=k * spacing_ns
+        )
         for k, y in enumerate(yaws)
     ]
 
@@ -102,11 +104,17 @@ def test_irregular_ticks_never_command_faster_than_the_limits(description: Robot
     the time since the one before stays within the velocity limits, and so does the stand-in."""
     clock = SyntheticClock(start_ns=START_NS, read_ns=1)
     yaws = np.clip(np.cumsum(np.full(360, 0.05)), -1.3, 1.3) * np.where(np.arange(360) < 180, 1, -1)  # 6 rad/s asked
-    loop = build_loop(description, backend, ReplaySource(head_sweep(description, yaws, PERIOD_NS), start_ns=START_NS), LoopConfig(rate_hz=RATE), clock=clock)
+    loop = build_loop(
+        description,
+        backend,
+        ReplaySource(head_sweep(description, yaws, PERIOD_NS), start_ns=START_NS),
+        LoopConfig(rate_hz=RATE),
+        clock=clock,
+    )
     rng = np.random.default_rng(7)
     last: tuple[int, np.ndarray] | None = None
     worst_ratio, worst_measured = 0.0, 0.0
-    for k in range(300):
+    for _ in range(300):
         gap_ns = int(PERIOD_NS * rng.choice([1.0, 3.0, 0.1], p=[0.8, 0.1, 0.1]))
         now = clock.t_ns
         loop.tick(now)

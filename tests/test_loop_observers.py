@@ -50,10 +50,17 @@ def sweep(description: RobotDescription, n: int) -> list[BodyTargets]:
     ik = WholeBodyIK(description)
     left, right = hand_pose_of(ik, "left"), hand_pose_of(ik, "right")
     yaws = np.linspace(0.0, 0.5, n)
-    return [BodyTargets(head_orientation=axis_angle_to_quaternion([0, 0, 1], float(y)), left_hand=left, right_hand=right, stamp_ns=k * 2 * PERIOD_NS) for k, y in enumerate(yaws)]
+    return [
+        BodyTargets(
+            head_orientation=axis_angle_to_quaternion([0, 0, 1], float(y)), left_hand=left, right_hand=right, stamp_ns=k * 2 * PERIOD_NS
+        )
+        for k, y in enumerate(yaws)
+    ]
 
 
-def test_every_tick_reaches_every_observer_in_order_and_their_status_fields_join(description: RobotDescription, backend: SimBackend) -> None:
+def test_every_tick_reaches_every_observer_in_order_and_their_status_fields_join(
+    description: RobotDescription, backend: SimBackend
+) -> None:
     clock = SyntheticClock(start_ns=START_NS, read_ns=1)
     notes, telemetry = Notes(), LatencyTelemetry()
     order: list[str] = []
@@ -95,7 +102,14 @@ def test_a_failed_command_reaches_the_observers_as_none(description: RobotDescri
     clock = SyntheticClock(start_ns=START_NS, read_ns=1)
     notes = Notes()
     backend = SimBackend(description, SimConfig(realtime=False))  # never connected: send_command raises BackendError
-    loop = build_loop(description, backend, ReplaySource(sweep(description, 5), start_ns=START_NS), LoopConfig(rate_hz=RATE), clock=clock, observers=(notes,))
+    loop = build_loop(
+        description,
+        backend,
+        ReplaySource(sweep(description, 5), start_ns=START_NS),
+        LoopConfig(rate_hz=RATE),
+        clock=clock,
+        observers=(notes,),
+    )
     loop.tick(clock.t_ns)
     assert loop.counters.backend_errors == 1
     assert notes.rows and notes.rows[0][1] is None and notes.rows[0][4] is None
@@ -108,9 +122,13 @@ def test_parts_for_another_period_are_refused(description: RobotDescription, bac
     good_smoother = JointSmoother(description, SmootherConfig(dt=1.0 / RATE))
     ControlLoop(description, backend, source, good_ik, good_smoother, LoopConfig(rate_hz=RATE))  # the right parts: accepted
     with pytest.raises(ValueError, match="ik steps"):
-        ControlLoop(description, backend, source, WholeBodyIK(description, IKConfig(dt=1.0 / 60.0)), good_smoother, LoopConfig(rate_hz=RATE))
+        ControlLoop(
+            description, backend, source, WholeBodyIK(description, IKConfig(dt=1.0 / 60.0)), good_smoother, LoopConfig(rate_hz=RATE)
+        )
     with pytest.raises(ValueError, match="smoother steps"):
-        ControlLoop(description, backend, source, good_ik, JointSmoother(description, SmootherConfig(dt=1.0 / 60.0)), LoopConfig(rate_hz=RATE))
+        ControlLoop(
+            description, backend, source, good_ik, JointSmoother(description, SmootherConfig(dt=1.0 / 60.0)), LoopConfig(rate_hz=RATE)
+        )
 
 
 def test_the_in_process_stand_in_says_it_has_nothing_to_acknowledge(backend: SimBackend) -> None:

@@ -77,7 +77,9 @@ def test_report_has_every_section() -> None:
     # The figure row has the raw-sample p90 and p99.9, its baseline and the ratio beside it.
     row = next(line for line in md.splitlines() if line.startswith("| ik_self_collision |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[7] == "500" and cells[8] == "dls_two_arms" and cells[-1] == f"{runs[0].report.ratios['ik_self_collision/dls_two_arms']:.3g}"
+    assert (
+        cells[7] == "500" and cells[8] == "dls_two_arms" and cells[-1] == f"{runs[0].report.ratios['ik_self_collision/dls_two_arms']:.3g}"
+    )
     assert float(cells[3]) == pytest.approx(percentile(runs[0].samples["ik_self_collision"], 90), rel=1e-3)
     # Without raw samples: median / p99 / max only.
     row = next(line for line in md.splitlines() if line.startswith("| wake_error |"))
@@ -121,14 +123,32 @@ def test_write_outputs_writes_json_samples_plots_and_summary(tmp_path: Path) -> 
 def test_measure_all_quick_on_the_ik_stage_idle_and_busy(tmp_path: Path) -> None:
     out = tmp_path / "report"
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "measure", "all", "--quick", "--stages", "ik", "--conditions", "busy", "--busy", "1", "--out", str(out)],
-        capture_output=True, text=True, check=False, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "teleop_rt",
+            "measure",
+            "all",
+            "--quick",
+            "--stages",
+            "ik",
+            "--conditions",
+            "busy",
+            "--busy",
+            "1",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
     assert "2/2" in proc.stderr  # the progress bar: ik, then ik_busy
     md = (out / "report.md").read_text()
     assert "## Stage `ik_busy`" in md and "CPU contention, 1 busy-spinning processes" in md
-    compared = md[md.index("## Conditions compared"):]
+    compared = md[md.index("## Conditions compared") :]
     row = next(line for line in compared.splitlines() if line.startswith("| ik_self_collision |"))
     assert row.count(" / ") == 2  # median / p99, idle and busy side by side
     assert json.loads((out / "ik_busy.json").read_text())["stage"] == "ik_busy"
@@ -144,14 +164,22 @@ def test_measure_all_quick_on_the_ik_stage_idle_and_busy(tmp_path: Path) -> None
 
 def test_measure_all_refuses_unknown_stages(tmp_path: Path) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "measure", "all", "--stages", "ik,warp", "--out", str(tmp_path)], capture_output=True, text=True, check=False, timeout=60
+        [sys.executable, "-m", "teleop_rt", "measure", "all", "--stages", "ik,warp", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=60,
     )
     assert proc.returncode == 2 and "stages" in proc.stderr and "Traceback" not in proc.stderr
 
 
 def test_measure_all_refuses_unknown_conditions(tmp_path: Path) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "measure", "all", "--conditions", "busy,storm", "--out", str(tmp_path)], capture_output=True, text=True, check=False, timeout=60
+        [sys.executable, "-m", "teleop_rt", "measure", "all", "--conditions", "busy,storm", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=60,
     )
     assert proc.returncode == 2 and "conditions" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -159,7 +187,19 @@ def test_measure_all_refuses_unknown_conditions(tmp_path: Path) -> None:
 def test_plan_runs_idle_stages_then_each_condition_variant() -> None:
     cfg = SuiteConfig(out_dir=Path("unused"), stages=("ik", "loop", "chain"), netem=(LinkImpairment(), LinkImpairment()))
     names = [variant_name(s, c) for s, c in plan(cfg)]
-    assert names == ["ik", "loop", "chain", "ik_busy", "loop_busy", "chain_busy", "loop_netem", "chain_netem", "loop_policy", "loop_separate", "chain_separate"]
+    assert names == [
+        "ik",
+        "loop",
+        "chain",
+        "ik_busy",
+        "loop_busy",
+        "chain_busy",
+        "loop_netem",
+        "chain_netem",
+        "loop_policy",
+        "loop_separate",
+        "chain_separate",
+    ]
     cfg = SuiteConfig(out_dir=Path("unused"), stages=("zenoh",), conditions=("netem",), netem=(LinkImpairment(), LinkImpairment()))
     assert plan(cfg) == [("zenoh", None), ("zenoh", "netem")]
     assert plan(SuiteConfig(out_dir=Path("unused"), stages=("ik",), conditions=())) == [("ik", None)]

@@ -6,7 +6,8 @@ import ast
 import subprocess
 import sys
 import time
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -124,7 +125,12 @@ def test_string_cdr_round_trip_and_malformed() -> None:
 def test_handle_applies_known_moods_and_rejects_the_rest(source: PolicySource, caplog: pytest.LogCaptureFixture) -> None:
     mood = MoodZenoh(source)  # handle() needs no session
     assert mood.handle(encode_string(" Sad ")) == "sad" and source.mood == "sad"
-    for payload, counter in ((OVERSIZED, "rejected_oversized"), (MALFORMED, "rejected_malformed"), (UNKNOWN, "rejected_unknown"), (encode_string(""), "rejected_unknown")):
+    for payload, counter in (
+        (OVERSIZED, "rejected_oversized"),
+        (MALFORMED, "rejected_malformed"),
+        (UNKNOWN, "rejected_unknown"),
+        (encode_string(""), "rejected_unknown"),
+    ):
         assert mood.handle(payload) is None
         assert source.mood == "sad"  # unchanged
         assert mood.last_rejection is not None and mood.last_rejection.startswith(counter)
@@ -163,7 +169,7 @@ def test_a_publisher_process_switches_the_mood_and_bad_samples_are_counted(sourc
             applied = mood.counters["applied"]
             for payload, counter in ((MALFORMED, "rejected_malformed"), (UNKNOWN, "rejected_unknown"), (OVERSIZED, "rejected_oversized")):
                 pub.put(payload)
-                wait_for(lambda: mood.counters[counter] == 1, 10.0, counter)  # the route is up: each put arrives once
+                wait_for(lambda counter=counter: mood.counters[counter] == 1, 10.0, counter)  # the route is up: each put arrives once
                 assert source.mood == "happy"
             pub.put(encode_string("fear"))
             wait_for(lambda: source.mood == "fear", 10.0, "the mood to switch to fear")
@@ -216,8 +222,23 @@ def _status_of(stdout: str) -> dict[str, Any]:
 
 def test_the_autonomous_command_hears_the_mood_key() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cmd = [sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "autonomous", "--mood", "calm", "--duration", "6", "--port", str(free_port()),
-           "--no-realtime", "--mood-listen", endpoint]
+    cmd = [
+        sys.executable,
+        "-m",
+        "teleop_rt",
+        "--log-level",
+        "WARNING",
+        "autonomous",
+        "--mood",
+        "calm",
+        "--duration",
+        "6",
+        "--port",
+        str(free_port()),
+        "--no-realtime",
+        "--mood-listen",
+        endpoint,
+    ]
     proc = subprocess.Popen(cmd, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     s = zenoh.open(session_config(connect=[endpoint]))  # a second session in this process publishes
     try:
@@ -245,13 +266,34 @@ def test_the_autonomous_command_refuses_a_busy_mood_endpoint_and_a_bad_key() -> 
     other = zenoh.open(session_config(listen=[f"tcp/127.0.0.1:{port}"]))
     try:
         busy = subprocess.run(
-            [sys.executable, "-m", "teleop_rt", "autonomous", "--duration", "1", "--port", str(free_port()), "--no-realtime", "--mood-listen", f"tcp/127.0.0.1:{port}"],
-            cwd=REPO_ROOT, capture_output=True, text=True, timeout=120,
+            [
+                sys.executable,
+                "-m",
+                "teleop_rt",
+                "autonomous",
+                "--duration",
+                "1",
+                "--port",
+                str(free_port()),
+                "--no-realtime",
+                "--mood-listen",
+                f"tcp/127.0.0.1:{port}",
+            ],
+            cwd=REPO_ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
         )
     finally:
         other.close()
     assert busy.returncode == 2 and "cannot open the Zenoh session" in busy.stderr and "Traceback" not in busy.stderr
-    bad = subprocess.run([sys.executable, "-m", "teleop_rt", "autonomous", "--mood-key", "a//b", "--duration", "1"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [sys.executable, "-m", "teleop_rt", "autonomous", "--mood-key", "a//b", "--duration", "1"],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert bad.returncode == 2 and "--mood-key" in bad.stderr and "Traceback" not in bad.stderr
 
 
@@ -264,8 +306,13 @@ def test_the_runtime_with_the_zenoh_backend_hears_the_mood_key(description: Robo
 
     sim_ep, mood_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
     config = RuntimeConfig(
-        backend="zenoh", autonomous=True, mood="calm", link=OperatorLinkConfig(port=0), loop=LoopConfig(realtime=False),
-        video=VideoConfig(enabled=False), mood_zenoh=MoodZenohConfig(listen=(mood_ep,)),
+        backend="zenoh",
+        autonomous=True,
+        mood="calm",
+        link=OperatorLinkConfig(port=0),
+        loop=LoopConfig(realtime=False),
+        video=VideoConfig(enabled=False),
+        mood_zenoh=MoodZenohConfig(listen=(mood_ep,)),
     )
     with DriverProcess(["sim", "--listen", sim_ep, "--cameras", "none"]):
         backend = ZenohBackend(description, ZenohBackendConfig(connect=(sim_ep,)))
@@ -274,9 +321,18 @@ def test_the_runtime_with_the_zenoh_backend_hears_the_mood_key(description: Robo
             assert runtime.mood_zenoh is not None and runtime.policy is not None
             pub = Publisher(mood_ep)
             try:
-                put_until(pub, encode_string("bored"), lambda: runtime.policy is not None and runtime.policy.mood == "bored", "the mood to switch to bored")
+                put_until(
+                    pub,
+                    encode_string("bored"),
+                    lambda: runtime.policy is not None and runtime.policy.mood == "bored",
+                    "the mood to switch to bored",
+                )
                 pub.put(UNKNOWN)
-                wait_for(lambda: runtime.mood_zenoh is not None and runtime.mood_zenoh.counters["rejected_unknown"] == 1, 10.0, "the unknown mood's rejection")
+                wait_for(
+                    lambda: runtime.mood_zenoh is not None and runtime.mood_zenoh.counters["rejected_unknown"] == 1,
+                    10.0,
+                    "the unknown mood's rejection",
+                )
                 assert runtime.policy.mood == "bored"
             finally:
                 pub.close()

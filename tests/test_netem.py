@@ -93,7 +93,10 @@ def test_non_loopback_addresses_are_refused() -> None:
 def test_cli_refuses_non_loopback_without_a_traceback() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "teleop_rt", "netem", "--listen", "20001", "--target", "20000", "--host", "0.0.0.0", "--duration", "1"],
-        capture_output=True, text=True, check=False, timeout=60,
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=60,
     )
     assert proc.returncode == 2
     assert "loopback" in proc.stderr and "Traceback" not in proc.stderr
@@ -163,7 +166,9 @@ def _round_trips_ms(port: int, n: int, size: int = 64) -> np.ndarray:
 
 
 def _proxy(echo: EchoServer, up: LinkImpairment, down: LinkImpairment | None = None, duration_s: float = 60.0) -> NetemProxy:
-    return NetemProxy(NetemConfig(listen_port=0, target_port=echo.port, upstream=up, downstream=down or LinkImpairment(), duration_s=duration_s, seed=7))
+    return NetemProxy(
+        NetemConfig(listen_port=0, target_port=echo.port, upstream=up, downstream=down or LinkImpairment(), duration_s=duration_s, seed=7)
+    )
 
 
 def test_proxy_adds_the_configured_delay(echo: EchoServer) -> None:

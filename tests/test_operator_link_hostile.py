@@ -148,21 +148,40 @@ def test_serve_prints_rejection_summaries_and_stops_on_sigint_under_load(tmp_pat
     repo = Path(__file__).resolve().parents[1]
     env = dict(os.environ, PYTHONPATH=str(repo), LP_NUM_THREADS="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "teleop_rt", "serve", "--port", "0", "--token", TOKEN, "--allow-legacy", "--no-realtime", "--record", str(tmp_path / "ds"), "--mood", "calm"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=repo,
+        [
+            sys.executable,
+            "-m",
+            "teleop_rt",
+            "serve",
+            "--port",
+            "0",
+            "--token",
+            TOKEN,
+            "--allow-legacy",
+            "--no-realtime",
+            "--record",
+            str(tmp_path / "ds"),
+            "--mood",
+            "calm",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+        cwd=repo,
     )
     lines: list[str] = []
     reader = threading.Thread(target=lambda: [lines.append(line.rstrip()) for line in proc.stdout], daemon=True)  # type: ignore[union-attr]
     reader.start()
     stalled = None
     try:
-        serving = wait_for(lambda: next((l for l in lines if "serving on ws://" in l), None), 300, "serve to listen")
+        serving = wait_for(lambda: next((ln for ln in lines if "serving on ws://" in ln), None), 300, "serve to listen")
         port = int(re.search(r":(\d+) with the", serving).group(1))  # type: ignore[union-attr]
         for _ in range(2):
             with connect(f"ws://127.0.0.1:{port}", open_timeout=DEADLINE_S) as bad:
                 bad.send(json.dumps({"type": "hello", "version": 1, "token": "wrong"}))
                 expect_closed(bad)
-        wait_for(lambda: any(l.startswith("teleop-rt: link:") and "rejected 2 (bad token 2)" in l for l in lines), 120, "the summary line")
+        wait_for(lambda: any(ln.startswith("teleop-rt: link:") and "rejected 2 (bad token 2)" in ln for ln in lines), 120, "the summary line")
         stalled = _raw_ws_that_never_reads(port)  # the active operator now: status and video pile up towards it
         with connect(f"ws://127.0.0.1:{port}", open_timeout=DEADLINE_S) as flood:  # a legacy flood, refused while v1 is active
             for k in range(200):
@@ -182,5 +201,5 @@ def test_serve_prints_rejection_summaries_and_stops_on_sigint_under_load(tmp_pat
     text = "\n".join(lines)
     assert rc == 0, text[-3000:]
     assert "teleop-rt: stopped;" in text and "Traceback" not in text, text[-3000:]
-    final = [l for l in lines if l.startswith("teleop-rt: link:")][-1]
+    final = [ln for ln in lines if ln.startswith("teleop-rt: link:")][-1]
     assert "bad token 2" in final and "authenticated operator active 1" in final, final

@@ -95,7 +95,10 @@ def bad_v1_messages() -> list[tuple[Any, str]]:
     quat_norm = v1_sample(head={"position": dict(P_HEAD), "orientation": {"x": 1.0, "y": 1.0, "z": 1.0, "w": 0.0}, "tracked": True})
     return [
         (v1_sample(head={"position": {"x": 1e9, "y": 0.0, "z": 0.0}, "orientation": dict(Q_ID), "tracked": True}), "out of range"),
-        (v1_sample(head={"position": dict(P_HEAD), "orientation": {"x": 1.5, "y": 1.5, "z": 1.5, "w": 1.5}, "tracked": True}), "out of range"),
+        (
+            v1_sample(head={"position": dict(P_HEAD), "orientation": {"x": 1.5, "y": 1.5, "z": 1.5, "w": 1.5}, "tracked": True}),
+            "out of range",
+        ),
         (quat_norm, "quaternion norm"),
         (v1_sample(mood="joyful"), "unknown mood"),
         (v1_sample(seq="7"), "wrong type"),
@@ -103,7 +106,10 @@ def bad_v1_messages() -> list[tuple[Any, str]]:
         (v1_sample(seq=-1), "out of range"),
         (v1_sample(face={**FACE, "DimplerL": 1e6}), "out of range"),
         (v1_sample(face={k: v for k, v in FACE.items() if k != "DimplerL"}), "missing field"),
-        (v1_sample(left={"position": dict(P_HEAD), "orientation": dict(Q_ID), "tracked": True, "trigger": 1.5, "grip": 0.0}), "out of range"),
+        (
+            v1_sample(left={"position": dict(P_HEAD), "orientation": dict(Q_ID), "tracked": True, "trigger": 1.5, "grip": 0.0}),
+            "out of range",
+        ),
         (v1_sample(extra=1), "unknown field"),
         ({k: v for k, v in v1_sample().items() if k != "head"}, "missing field"),
         ({"type": "teleport"}, "unknown message type"),
@@ -290,7 +296,9 @@ def test_legacy_robot_frame_round_trips_through_the_parser() -> None:
 
 def test_legacy_robot_frame_refuses_bad_input() -> None:
     with pytest.raises(ValueError):
-        legacy_robot_frame(head_orientation=[0, 0, 0, 1], left_hand=([0, 0, 0], [0, 0, 0, 1]), right_hand=([0, 0, 0], [0, 0, 0, 1]), face={"Smile": 1.0})
+        legacy_robot_frame(
+            head_orientation=[0, 0, 0, 1], left_hand=([0, 0, 0], [0, 0, 0, 1]), right_hand=([0, 0, 0], [0, 0, 0, 1]), face={"Smile": 1.0}
+        )
     with pytest.raises(ValueError):
         legacy_robot_frame(head_orientation=[0, 0, 0, 2], left_hand=([0, 0, 0], [0, 0, 0, 1]), right_hand=([0, 0, 0], [0, 0, 0, 1]))
     with pytest.raises(ValueError):

@@ -50,8 +50,16 @@ def test_legacy_app_session(make_server: Callable[..., OperatorLinkServer]) -> N
     with client(server) as ws:
         ws.send("Hello from Unity!")
         ws.send("start_transmit")
-        ws.send(json.dumps(legacy_frame(Head={"rotation": head}, LeftHand={"position": {"x": 0.0, "y": 0.0, "z": 1.0}, "rotation": dict(Q_ID)},
-                                        ActionName="Happy", FacialExpression={**FACE, "DimplerL": 0.9})))
+        ws.send(
+            json.dumps(
+                legacy_frame(
+                    Head={"rotation": head},
+                    LeftHand={"position": {"x": 0.0, "y": 0.0, "z": 1.0}, "rotation": dict(Q_ID)},
+                    ActionName="Happy",
+                    FacialExpression={**FACE, "DimplerL": 0.9},
+                )
+            )
+        )
         sample = wait_for(server.latest, DEADLINE_S, "the first legacy sample")
         ws.send(json.dumps(legacy_frame()))
         wait_for(lambda: server.latest() is not sample, DEADLINE_S, "the second legacy sample")
@@ -91,8 +99,12 @@ def test_legacy_autonomous_frames_reach_the_app(make_server: Callable[..., Opera
     with client(server) as ws:
         ws.send("Hello from Unity!")
         wait_for(lambda: server.active_protocol == "legacy", DEADLINE_S, "the legacy session")
-        frame = legacy_robot_frame(head_orientation=[0, 0, math.sin(0.2), math.cos(0.2)], left_hand=([0.4, 0.3, 0.9], [0, 0, 0, 1]),
-                                   right_hand=([0.4, -0.3, 0.9], [0, 0, 0, 1]), face={"DimplerL": 0.4})
+        frame = legacy_robot_frame(
+            head_orientation=[0, 0, math.sin(0.2), math.cos(0.2)],
+            left_hand=([0.4, 0.3, 0.9], [0, 0, 0, 1]),
+            right_hand=([0.4, -0.3, 0.9], [0, 0, 0, 1]),
+            face={"DimplerL": 0.4},
+        )
         sent_from = threading.Thread(target=server.send_legacy_robot_frame, args=(frame,))
         sent_from.start()
         sent_from.join()
@@ -118,7 +130,9 @@ def test_legacy_autonomous_frames_reach_the_app(make_server: Callable[..., Opera
         ({}, "not json at all", "no hello"),
     ],
 )
-def test_v1_without_a_valid_hello_is_refused(make_server: Callable[..., OperatorLinkServer], server_kwargs: dict[str, Any], first: Any, reason: str) -> None:
+def test_v1_without_a_valid_hello_is_refused(
+    make_server: Callable[..., OperatorLinkServer], server_kwargs: dict[str, Any], first: Any, reason: str
+) -> None:
     server = make_server(**server_kwargs)
     with client(server) as ws:
         ws.send(first if isinstance(first, str) else json.dumps(first))
@@ -143,11 +157,25 @@ def test_v1_session(make_server: Callable[..., OperatorLinkServer]) -> None:
         welcome = v1_hello(ws, TOKEN)
         assert welcome["max_message_bytes"] == 65536
         ws.send(json.dumps({"type": "episode", "action": "start", "mood": "fear"}))
-        controller = {"position": {"x": 0.3, "y": 1.0, "z": 0.4}, "orientation": dict(Q_ID), "tracked": False, "trigger": 0.75, "grip": 0.25}
-        send_and_wait_v1(server, ws, 5, right=controller, buttons={"recentre": True}, mood="fear", face=FACE, gaze={"orientation": dict(Q_ID)})
+        controller = {
+            "position": {"x": 0.3, "y": 1.0, "z": 0.4},
+            "orientation": dict(Q_ID),
+            "tracked": False,
+            "trigger": 0.75,
+            "grip": 0.25,
+        }
+        send_and_wait_v1(
+            server, ws, 5, right=controller, buttons={"recentre": True}, mood="fear", face=FACE, gaze={"orientation": dict(Q_ID)}
+        )
         first = server.latest()
         send_and_wait_v1(server, ws, 6, buttons={"recentre": True})  # still held: no second recentre event
-        send_and_wait_v1(server, ws, 9, buttons={"recentre": False}, head={"position": {"x": 0.0, "y": 1.6, "z": 0.0}, "orientation": dict(Q_ID), "tracked": False})
+        send_and_wait_v1(
+            server,
+            ws,
+            9,
+            buttons={"recentre": False},
+            head={"position": {"x": 0.0, "y": 1.6, "z": 0.0}, "orientation": dict(Q_ID), "tracked": False},
+        )
         ws.send(json.dumps({"type": "episode", "action": "stop"}))
         ws.send(json.dumps({"type": "ping", "t": 123456789}))
         before_ns = time.time_ns()
@@ -161,7 +189,12 @@ def test_v1_session(make_server: Callable[..., OperatorLinkServer]) -> None:
     assert last is not None and last.seq == 9 and not last.head.tracked and not last.recentre
     assert pong["type"] == "pong" and pong["t"] == 123456789
     assert pong["server_receive_ns"] <= pong["server_send_ns"] and pong["server_receive_ns"] >= before_ns - 60_000_000_000
-    assert [(e.kind, e.mood) for e in events] == [("connected", None), ("episode_start", "fear"), ("recentre", None), ("episode_stop", None)]
+    assert [(e.kind, e.mood) for e in events] == [
+        ("connected", None),
+        ("episode_start", "fear"),
+        ("recentre", None),
+        ("episode_stop", None),
+    ]
     assert all(e.protocol == "v1" and e.connection == welcome["connection"] for e in events)
     assert server.stats().accepted == 3
 
@@ -253,7 +286,11 @@ def test_the_newest_operator_wins(make_server: Callable[..., OperatorLinkServer]
         two = v1_hello(second, TOKEN)["connection"]
         closed = expect_closed(first)
         send_and_wait_v1(server, second, 1)  # seq restarts: it is per connection
-        wait_for(lambda: events.extend(server.poll_events()) or any(e.kind == "disconnected" for e in events), DEADLINE_S, "the replaced session's end")
+        wait_for(
+            lambda: events.extend(server.poll_events()) or any(e.kind == "disconnected" for e in events),
+            DEADLINE_S,
+            "the replaced session's end",
+        )
     assert closed.rcvd is not None and closed.rcvd.code == 4001
     assert [(e.kind, e.connection) for e in events] == [("connected", one), ("connected", two), ("disconnected", one)]
     assert events[-1].detail == "replaced"

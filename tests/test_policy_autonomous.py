@@ -23,8 +23,8 @@ from policy.flow.inference import ChunkPolicy  # noqa: E402
 from sim_backend import SimBackend  # noqa: E402
 from teleop_rt.loop import ControlLoop, LoopConfig  # noqa: E402
 from teleop_rt.loop_factory import build_loop  # noqa: E402
-from teleop_rt.policy_source import PolicySource, PolicySourceConfig  # noqa: E402
 from teleop_rt.operator.legacy import legacy_frame_of  # noqa: E402
+from teleop_rt.policy_source import PolicySource, PolicySourceConfig  # noqa: E402
 from teleop_rt.supervisor import Mode  # noqa: E402
 from teleop_rt.timing import SyntheticClock  # noqa: E402
 
@@ -37,7 +37,9 @@ LOCKSTEP = PolicySourceConfig(threaded=False, seed=0)
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # every test here on one torch thread (the project's CPU setting)
 
 
-def source_of(description: RobotDescription, backend: SimBackend, policy: ChunkPolicy, mood: str, config: PolicySourceConfig = LOCKSTEP) -> PolicySource:
+def source_of(
+    description: RobotDescription, backend: SimBackend, policy: ChunkPolicy, mood: str, config: PolicySourceConfig = LOCKSTEP
+) -> PolicySource:
     from policy.flow.inference import AsyncChunker
 
     chunker = AsyncChunker(policy, mood, lead=config.lead, blend=config.blend, seed=config.seed, threaded=config.threaded)
@@ -84,7 +86,9 @@ def test_policy_drives_the_lockstep_stand_in_within_limits(description: RobotDes
     assert np.max(np.abs(backend.read_state().position[neck] - q0[neck])) > np.radians(1)  # and the neck follows
 
 
-def targets_of(description: RobotDescription, backend: SimBackend, policy: ChunkPolicy, mood: str, steps: int, switch: tuple[int, str] | None = None) -> list[BodyTargets]:
+def targets_of(
+    description: RobotDescription, backend: SimBackend, policy: ChunkPolicy, mood: str, steps: int, switch: tuple[int, str] | None = None
+) -> list[BodyTargets]:
     source = source_of(description, backend, policy, mood, PolicySourceConfig(threaded=False, seed=0, interpolate=False))
     out = []
     for k in range(steps):
@@ -155,7 +159,9 @@ class StallingChunker:
 
 def test_a_stalled_policy_makes_the_loop_hold(description: RobotDescription, backend: SimBackend) -> None:
     ik = WholeBodyIK(description)
-    rest = BodyTargets(head_orientation=np.array([0.0, 0.0, 0.0, 1.0]), left_hand=hand_pose_of(ik, "left"), right_hand=hand_pose_of(ik, "right"))
+    rest = BodyTargets(
+        head_orientation=np.array([0.0, 0.0, 0.0, 1.0]), left_hand=hand_pose_of(ik, "left"), right_hand=hand_pose_of(ik, "right")
+    )
     chunker = StallingChunker(rest, good=5)
     source = PolicySource(description, backend, chunker, PolicySourceConfig(threaded=True)).start()  # steps on the worker thread
     clock = SyntheticClock(start_ns=START_NS, read_ns=1)
@@ -187,12 +193,33 @@ def test_the_autonomous_frame_for_the_authors_app(description: RobotDescription,
 
 def test_demo_autonomous_runs_as_a_command(tmp_path: Path) -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "demo", "--autonomous", "--mood", "curious", "--duration", "3", "--no-video", "--out", str(tmp_path), "--no-realtime"],
-        capture_output=True, text=True, timeout=600,  # a hang guard
+        [
+            sys.executable,
+            "-m",
+            "teleop_rt",
+            "demo",
+            "--autonomous",
+            "--mood",
+            "curious",
+            "--duration",
+            "3",
+            "--no-video",
+            "--out",
+            str(tmp_path),
+            "--no-realtime",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,  # a hang guard
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     counts = json.loads((tmp_path / "summary.json").read_text())["counts"]
     assert counts["mood"] == "curious" and counts["engagements"] == 1 and counts["policy_error"] is None
     assert counts["policy_steps"] > 10 and counts["robot_frames_received"] > 0  # the passive app saw the virtual robot's frames
-    bad = subprocess.run([sys.executable, "-m", "teleop_rt", "autonomous", "--mood", "joyful", "--duration", "1"], capture_output=True, text=True, timeout=300)
+    bad = subprocess.run(
+        [sys.executable, "-m", "teleop_rt", "autonomous", "--mood", "joyful", "--duration", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert bad.returncode == 2 and "--mood must be one of" in bad.stderr and "Traceback" not in bad.stderr

@@ -33,7 +33,24 @@ def test_specs_read_and_write_back(spec: str, settings: RealtimeSettings) -> Non
     assert RealtimeSettings.parse(settings.spec()) == settings
 
 
-@pytest.mark.parametrize("spec", ["", "fifo", "fifo:0", "fifo:100", "nice:20", "nice:-21", "rr:10", "fifo:40@", "fifo:40@3-1", "nice:1@x", "nice:1+mlock@0", "fifo:4" + "0" * 80, "off@99999"])
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "",
+        "fifo",
+        "fifo:0",
+        "fifo:100",
+        "nice:20",
+        "nice:-21",
+        "rr:10",
+        "fifo:40@",
+        "fifo:40@3-1",
+        "nice:1@x",
+        "nice:1+mlock@0",
+        "fifo:4" + "0" * 80,
+        "off@99999",
+    ],
+)
 def test_bad_specs_are_refused(spec: str) -> None:
     with pytest.raises(ValueError):
         RealtimeSettings.parse(spec)

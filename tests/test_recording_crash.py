@@ -63,11 +63,11 @@ def _run_trial(root: Path, kill_after_s: float, out: dict) -> None:
 
 def _check_after_kill(root: Path, features: dict, res: dict, where: str, lengths_put: dict[int, int], moods: list[str]) -> EpisodeWriter:
     """What a restart after kill -9 must give: finished episodes intact, the running one cut by <= 1 s, no take mixed."""
-    committed = {int(l.split()[1]) for l in res["lines"] if l.startswith("committed")}
+    committed = {int(ln.split()[1]) for ln in res["lines"] if ln.startswith("committed")}
     rows_put: dict[int, int] = {}
-    for l in res["lines"]:
-        if l.startswith("row"):
-            _, ep, k = l.split()
+    for ln in res["lines"]:
+        if ln.startswith("row"):
+            _, ep, k = ln.split()
             rows_put[int(ep)] = int(k) + 1
     writer = EpisodeWriter(root, features)  # the next start recovers (or discards) what the kill left, and says so
     messages = writer.startup_messages
@@ -164,7 +164,7 @@ def test_sigkill_during_the_commit_of_a_long_take_keeps_the_next_take(tmp_path: 
         for line in proc.stdout:  # kill -9 a moment after the second take started, while the first commits
             res["lines"].append(line.strip())
             if line.startswith("row 1 0"):
-                threading.Timer(float(extra), lambda: proc.send_signal(signal.SIGKILL)).start()
+                threading.Timer(float(extra), lambda p=proc: p.send_signal(signal.SIGKILL)).start()
         proc.wait()
         where = f"trial {trial} (kill -9 {extra:.2f} s into the second take): {res['lines'][-3:]}"
         assert proc.returncode == -signal.SIGKILL, where

@@ -147,7 +147,9 @@ class _Inner(ReplaySource):
 
 def _sample(seq: int, receive_ns: int, trigger: float) -> OperatorSample:
     pose = TrackedPose(np.array([0.3, -0.2, 1.2]), IDENTITY)
-    return OperatorSample(receive_ns, "v1", seq, 1, TrackedPose(HEAD, IDENTITY), None, ControllerInput(pose, trigger=trigger), {}, mood="sad")
+    return OperatorSample(
+        receive_ns, "v1", seq, 1, TrackedPose(HEAD, IDENTITY), None, ControllerInput(pose, trigger=trigger), {}, mood="sad"
+    )
 
 
 def test_lockstep_rows_are_resampled_at_10_hz_on_the_loop_clock(tmp_path: Path, description: RobotDescription) -> None:

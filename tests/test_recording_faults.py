@@ -158,7 +158,9 @@ def test_closing_on_a_full_disk_leaves_the_take_for_the_next_start(small_disk: P
     assert any("journal(s) not yet in the dataset" in p for p in validate(root))
     filler.unlink()
     again = EpisodeWriter(root, features)
-    assert any(m.startswith("recovered episode 0 (curious, 20 rows") and "(finished)" in m for m in again.startup_messages), again.startup_messages
+    assert any(m.startswith("recovered episode 0 (curious, 20 rows") and "(finished)" in m for m in again.startup_messages), (
+        again.startup_messages
+    )
     again.close()
     _episodes_hold_only_their_own_rows(root, features, {"curious": 20})
     assert validate(root) == []
@@ -210,13 +212,25 @@ def test_a_stale_lock_of_a_dead_recorder_is_taken_over(tmp_path: Path, descripti
     root = tmp_path / "ds"
     env = dict(os.environ, PYTHONPATH=str(REPO))
     dead = subprocess.run(
-        [sys.executable, "-c", "import os, sys\n" + RIVAL.split("try:")[0] + "w = EpisodeWriter(sys.argv[1], build_features(load_description().joint_names))\nos._exit(0)", str(root)],
-        capture_output=True, text=True, env=env, timeout=300,
+        [
+            sys.executable,
+            "-c",
+            "import os, sys\n"
+            + RIVAL.split("try:")[0]
+            + "w = EpisodeWriter(sys.argv[1], build_features(load_description().joint_names))\nos._exit(0)",
+            str(root),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert dead.returncode == 0, dead.stderr
     owner = json.loads((root / ".recording" / "lock").read_text())  # it died holding it (no release)
     writer = EpisodeWriter(root, features)
-    assert any(m.startswith(f"took over a stale lock of pid {owner['pid']} on host") for m in writer.startup_messages), writer.startup_messages
+    assert any(m.startswith(f"took over a stale lock of pid {owner['pid']} on host") for m in writer.startup_messages), (
+        writer.startup_messages
+    )
     writer.close()
 
 
@@ -235,14 +249,19 @@ def test_validate_reports_leftovers_and_repair_recovers_them(tmp_path: Path, des
         for k in range(3):
             w.put(synthetic_row(features, k))
     # What a kill -9 leaves: a journal without its end line, a temp file of an interrupted metadata write.
-    j = JournalWriter(root / ".recording" / "20990101T000000-crashed.jsonl", {"recording_id": "20990101T000000-crashed", "mood": "fear", "start_unix_ns": 5, "source": "operator", "fps": 10})
+    j = JournalWriter(
+        root / ".recording" / "20990101T000000-crashed.jsonl",
+        {"recording_id": "20990101T000000-crashed", "mood": "fear", "start_unix_ns": 5, "source": "operator", "fps": 10},
+    )
     for k in range(4):
         j.append(synthetic_row(features, k), repeated=k == 2)
     j.abandon()
     (root / "meta" / ".tmp-999-info.json").write_text("{")
     problems = validate(root)
     assert any("meta/.tmp-999-info.json: temp file of an interrupted write" in p for p in problems), problems
-    assert any(".recording/: 1 journal(s) not yet in the dataset (20990101T000000-crashed.jsonl)" in p and "dataset repair" in p for p in problems), problems
+    assert any(
+        ".recording/: 1 journal(s) not yet in the dataset (20990101T000000-crashed.jsonl)" in p and "dataset repair" in p for p in problems
+    ), problems
     out = _cli(["dataset", "validate", str(root)])
     assert out.returncode == 1 and "journal(s) not yet in the dataset" in out.stdout
     from policy.dataset.lock import DatasetLock

@@ -70,6 +70,7 @@ def random_configurations(description, n: int, seed: int = 0) -> list[np.ndarray
 
 # --- the scene -----------------------------------------------------------------------------------
 
+
 def test_model_has_every_joint_with_the_description_limits(description, scene) -> None:
     m, ids = scene.model, scene.ids
     assert m.nu == description.n_joints
@@ -97,8 +98,13 @@ def test_world_poses_match_the_ik_forward_kinematics(description, scene) -> None
     data = mujoco.MjData(m)
     fk = ForwardKinematics(description)
     T_base_world = np.linalg.inv(scene.T_world_base)
-    frames = (description.frames.head_camera, description.frames.head_camera_optical, description.frames.face_screen,
-              description.frames.left_end_effector, description.frames.right_end_effector)
+    frames = (
+        description.frames.head_camera,
+        description.frames.head_camera_optical,
+        description.frames.face_screen,
+        description.frames.left_end_effector,
+        description.frames.right_end_effector,
+    )
     for q in [description.rest, *random_configurations(description, 6)]:
         data.qpos[ids.qpos_adr] = q
         mujoco.mj_kinematics(m, data)
@@ -131,6 +137,7 @@ def test_servo_gains_are_stable_at_the_timestep(scene) -> None:
 
 
 # --- servos --------------------------------------------------------------------------------------
+
 
 def time_to_reach(distance: np.ndarray, description, margin: float = FollowerConfig().margin) -> np.ndarray:
     """The time-optimal duration of a rest-to-rest move of ``distance`` under the velocity and acceleration limits."""
@@ -171,7 +178,7 @@ def test_the_stand_in_never_moves_faster_than_its_limits(description, sim) -> No
     speeds = [np.abs(sim.step(0.002).velocity) for _ in range(1000)]
     target = np.array(q)
     zeros = np.zeros(description.n_joints)
-    for burst in range(4):
+    for _ in range(4):
         sim.step(0.1)
         now = sim.read_state().stamp_ns
         for k in range(12):  # the backlog: each meant for its own tick, all in the past
@@ -216,6 +223,7 @@ def test_servos_hold_the_arms_even_without_gravity_compensation(description) -> 
 def test_a_ramp_is_tracked_without_lag_with_or_without_velocity_in_the_command(description) -> None:
     """The servo's velocity feed-forward is the followed trajectory's own velocity, so a position-only stream (a
     plain ros2_control user) is tracked as closely as one that carries its velocity."""
+
     def worst_error(feed_forward: bool) -> float:
         with SimBackend(description, LOCKSTEP) as backend:
             i = description.index("neck_yaw")
@@ -265,6 +273,7 @@ def test_state_stamps_follow_sim_time(sim) -> None:
 
 
 # --- commands ------------------------------------------------------------------------------------
+
 
 def _bad_commands(n: int) -> list:
     good = np.zeros(n)
@@ -371,6 +380,7 @@ def test_target_pose_is_the_mouse_in_the_base_frame(description, sim) -> None:
 
 # --- eyes ----------------------------------------------------------------------------------------
 
+
 def test_eye_parameters_move_the_eye_geoms(description, sim) -> None:
     m = sim.model
     eye, upper, lower = sim.scene.ids.eye_geom_ids["left"]
@@ -384,7 +394,9 @@ def test_eye_parameters_move_the_eye_geoms(description, sim) -> None:
     face = sim.data.xmat[sim.scene.ids.body_ids[description.frames.face_screen]].reshape(3, 3)
     for g in (eye, upper, lower):
         R_face_geom = face.T @ sim.data.geom_xmat[g].reshape(3, 3)
-        np.testing.assert_allclose(R_face_geom, [[1, 0, 0], [0, math.cos(0.4), -math.sin(0.4)], [0, math.sin(0.4), math.cos(0.4)]], atol=1e-9)
+        np.testing.assert_allclose(
+            R_face_geom, [[1, 0, 0], [0, math.cos(0.4), -math.sin(0.4)], [0, math.sin(0.4), math.cos(0.4)]], atol=1e-9
+        )
     assert m.geom_size[upper][2] > open_eye[upper][1][2] and m.geom_size[lower][2] > open_eye[lower][1][2]  # lids cover more
     right_eye = sim.scene.ids.eye_geom_ids["right"][0]
     np.testing.assert_allclose(m.geom_size[right_eye], open_eye[eye][1])  # the other eye stays open
@@ -432,6 +444,7 @@ def test_expression_must_be_an_expression(sim) -> None:
 
 
 # --- rendering -----------------------------------------------------------------------------------
+
 
 def test_head_camera_frame(render_sim) -> None:
     frame = render_sim.render(HEAD_CAMERA)
@@ -496,6 +509,7 @@ def test_rendering_is_lockstep_only_and_knows_its_cameras(description, render_si
 
 # --- real time -----------------------------------------------------------------------------------
 
+
 def _wait_for(condition, deadline_s: float = 30.0) -> bool:
     end = time.monotonic() + deadline_s
     while time.monotonic() < end:
@@ -536,4 +550,3 @@ def test_realtime_threads_step_render_and_stop(description) -> None:
     with pytest.raises(NotConnectedError):
         backend.send_command(command(description.rest))
     assert backend.sim_time_s == stopped_at
-

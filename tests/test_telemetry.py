@@ -22,7 +22,13 @@ def test_each_sample_counts_once_at_the_first_tick_that_used_it() -> None:
     assert tel.summary("link_to_tick").median_ms == pytest.approx(3.0)  # type: ignore[union-attr]
     assert tel.summary("tick_to_command").median_ms == pytest.approx(0.5)  # type: ignore[union-attr]
     fields = tel.status_fields()
-    assert fields["last_sample"] == {"seq": 7, "sent_ns": 1_099 * MS, "received_ns": 1_100 * MS, "used_ns": 1_103 * MS, "commanded_ns": 1_103 * MS + MS // 2}
+    assert fields["last_sample"] == {
+        "seq": 7,
+        "sent_ns": 1_099 * MS,
+        "received_ns": 1_100 * MS,
+        "used_ns": 1_103 * MS,
+        "commanded_ns": 1_103 * MS + MS // 2,
+    }
     assert set(fields["latency"]) == {"link_to_tick", "tick_to_command", "arrival_to_command"}  # type: ignore[arg-type]
 
 

@@ -36,13 +36,22 @@ def test_bad_flags_exit_2_with_a_clear_error(flags, capsys) -> None:
 def test_one_short_run_writes_figures_baselines_ratios_and_budgets(tmp_path: Path) -> None:
     out = tmp_path / "video.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "measure", "video", "--duration", "1", "--json", str(out)], capture_output=True, text=True, timeout=240
+        [sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "measure", "video", "--duration", "1", "--json", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
     assert proc.returncode == 0, proc.stderr
     data = json.loads(out.read_text())
     assert set(data) == {"stage", "machine", "figures", "baselines", "ratios", "budgets"}
     assert data["stage"] == "video"
-    for name in ("capture_to_socket_640x480", "capture_to_socket_1280x720", "achieved_fps_640x480", "cpu_per_frame_640x480", "screen_residual"):
+    for name in (
+        "capture_to_socket_640x480",
+        "capture_to_socket_1280x720",
+        "achieved_fps_640x480",
+        "cpu_per_frame_640x480",
+        "screen_residual",
+    ):
         assert set(data["figures"][name]) == FIGURE_KEYS, name
         assert data["figures"][name]["n"] > 0
     assert set(data["baselines"]) >= {"head_locked_error", "naive_capture_to_socket_640x480"}

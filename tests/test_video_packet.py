@@ -43,7 +43,13 @@ def test_round_trip() -> None:
     p = parse_frame(data)
     g = p.header
     assert p.payload == b"\xff\xd8jpeg\xff\xd9"
-    assert (g.frame_id, g.capture_ns, g.send_ns, g.operator_sent_ns, g.operator_seq) == (42, h.capture_ns, h.send_ns, h.operator_sent_ns, 1842)
+    assert (g.frame_id, g.capture_ns, g.send_ns, g.operator_sent_ns, g.operator_seq) == (
+        42,
+        h.capture_ns,
+        h.send_ns,
+        h.operator_sent_ns,
+        1842,
+    )
     assert g.flags == Flags.BRAKED | Flags.EXTRAPOLATED and not g.flags & Flags.FAULTED
     assert (g.intrinsics.width, g.intrinsics.height) == (640, 480)
     assert g.intrinsics.fx == pytest.approx(457.1, rel=1e-6)

@@ -102,7 +102,9 @@ def test_a_camera_that_never_opens_is_reported_not_raised() -> None:
 def test_empty_frames_are_counted_and_the_camera_reopened() -> None:
     world = {"plugged": True, "empty": True}
     opens = []
-    src = OpenCVFrameSource(OpenCVSourceConfig(uri=5, reconnect_s=0.02, max_bad_frames=3), capture_factory=lambda u, a: opens.append(1) or FakeCamera(world))
+    src = OpenCVFrameSource(
+        OpenCVSourceConfig(uri=5, reconnect_s=0.02, max_bad_frames=3), capture_factory=lambda u, a: opens.append(1) or FakeCamera(world)
+    )
     with src:
         assert wait_for(lambda: len(opens) >= 2)
         assert "empty frame" in (src.stats().last_error or "") or "reopening" in (src.stats().last_error or "")
@@ -137,7 +139,12 @@ def test_corrupt_jpeg_gives_a_clear_error_and_the_next_good_one_streams() -> Non
     src.push(good, 1_000, k)
     f1 = src.wait_newer(None, 1.0)
     assert f1 is not None and f1.image.shape == (24, 32, 3)
-    for bad, reason in ((good[: len(good) // 2], "truncated"), (b"not a jpeg at all", "not a JPEG"), (b"", "empty"), (good[:2] + b"\x00" * 50 + good[-2:], "corrupt")):
+    for bad, reason in (
+        (good[: len(good) // 2], "truncated"),
+        (b"not a jpeg at all", "not a JPEG"),
+        (b"", "empty"),
+        (good[:2] + b"\x00" * 50 + good[-2:], "corrupt"),
+    ):
         src.push(bad, 2_000, k)
         assert src.wait_newer(f1.stamp_ns, 0.05) is None
         stats = src.stats()

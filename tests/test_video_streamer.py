@@ -126,7 +126,12 @@ def test_failing_callables_are_counted_and_flagged(history) -> None:
 
 def test_history_gap_holds_the_screen_and_says_so(history, description) -> None:
     sent: list[bytes] = []
-    s, _, now = lockstep(history, sent, operator_head=lambda: OperatorHead(axis_angle_to_quaternion([0, 0, 1], 0.2), seq=7, sent_ns=99), config=VideoStreamConfig(rate_hz=None))
+    s, _, now = lockstep(
+        history,
+        sent,
+        operator_head=lambda: OperatorHead(axis_angle_to_quaternion([0, 0, 1], 0.2), seq=7, sent_ns=99),
+        config=VideoStreamConfig(rate_hz=None),
+    )
     now[0] = 1_000_000_000
     s.offer(frame(1_000_000_000, 1))
     now[0] = 5_000_000_000
@@ -148,8 +153,15 @@ def test_header_carries_the_orientation_at_capture_and_the_robot_flags(descripti
         h.append(k * 10_000_000, q)
     sent: list[bytes] = []
     now = [0]
-    s = VideoStreamer(PushFrameSource(), h, lambda b: sent.append(b) or True, robot_flags=lambda: robot_flags_from_mode("hold"),
-                      config=VideoStreamConfig(rate_hz=None), clock=lambda: now[0], wire_clock=WireClock(1000))
+    s = VideoStreamer(
+        PushFrameSource(),
+        h,
+        lambda b: sent.append(b) or True,
+        robot_flags=lambda: robot_flags_from_mode("hold"),
+        config=VideoStreamConfig(rate_hz=None),
+        clock=lambda: now[0],
+        wire_clock=WireClock(1000),
+    )
     now[0] = 100_000_000
     s.offer(frame(35_000_000, 1))
     hdr = parse_frame(sent[0]).header
@@ -329,7 +341,9 @@ def test_service_streams_frames_and_robot_head_messages(description) -> None:
 def test_head_publisher_decimates_and_rate_limits(history) -> None:
     out: list[dict] = []
     now = [0]
-    pub = RobotHeadPublisher(history, lambda m: out.append(m) or True, rate_hz=50.0, decimation=3, clock=lambda: now[0], wire_clock=WireClock(0))
+    pub = RobotHeadPublisher(
+        history, lambda m: out.append(m) or True, rate_hz=50.0, decimation=3, clock=lambda: now[0], wire_clock=WireClock(0)
+    )
     for _ in range(9):
         pub.tick()
     assert len(out) == 3

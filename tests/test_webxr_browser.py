@@ -108,11 +108,18 @@ def test_js_conversions_match_python(rig) -> None:
     rng = np.random.default_rng(7)
     cases = []
     for _ in range(40):
-        cases.append({
-            "head": {"p": rng.uniform(-2, 2, 3).tolist(), "q": _unit(rng)},
-            "left": {"p": rng.uniform(-2, 2, 3).tolist(), "q": _unit(rng), "trigger": float(rng.uniform()), "grip": float(rng.uniform())},
-            "qdiff": _unit(rng),
-        })
+        cases.append(
+            {
+                "head": {"p": rng.uniform(-2, 2, 3).tolist(), "q": _unit(rng)},
+                "left": {
+                    "p": rng.uniform(-2, 2, 3).tolist(),
+                    "q": _unit(rng),
+                    "trigger": float(rng.uniform()),
+                    "grip": float(rng.uniform()),
+                },
+                "qdiff": _unit(rng),
+            }
+        )
     out = headset.page.evaluate(
         """async (cases) => {
           const c = await import('/js/convert.js');
@@ -149,9 +156,17 @@ def test_js_conversions_match_python(rig) -> None:
     from kinematics.robot_interface import CameraIntrinsics
 
     header = FrameHeader(
-        frame_id=2**40 + 3, capture_ns=1_765_700_000_123_456_789, send_ns=1_765_700_000_130_000_000,
-        intrinsics=CameraIntrinsics(640, 480, 415.5, 416.25, 319.5, 239.5), q_robot=np.array(_unit(rng)), q_operator=np.array(_unit(rng)),
-        q_diff=np.array(_unit(rng)), flags=5, raw_angle_deg=12.5, operator_sent_ns=1_765_699_999_990_000_000, operator_seq=1234,
+        frame_id=2**40 + 3,
+        capture_ns=1_765_700_000_123_456_789,
+        send_ns=1_765_700_000_130_000_000,
+        intrinsics=CameraIntrinsics(640, 480, 415.5, 416.25, 319.5, 239.5),
+        q_robot=np.array(_unit(rng)),
+        q_operator=np.array(_unit(rng)),
+        q_diff=np.array(_unit(rng)),
+        flags=5,
+        raw_angle_deg=12.5,
+        operator_sent_ns=1_765_699_999_990_000_000,
+        operator_seq=1234,
     )
     packet = pack_frame(header, b"\xff\xd8not-a-real-jpeg\xff\xd9")
     js = headset.page.evaluate(
@@ -200,9 +215,14 @@ def test_js_conversions_match_python(rig) -> None:
         [head, qdiff],
     )
     step2 = robot_quaternion_to_unity(screen_orientation(unity_quaternion_to_robot(webxr_quaternion_to_unity(head)), qdiff))
-    assert placed["known"]["mode"] == "compensated" and angle_deg(webxr_quaternion_to_unity(_q(placed["known"]["quaternion"])), step2) < 1e-6
+    assert (
+        placed["known"]["mode"] == "compensated" and angle_deg(webxr_quaternion_to_unity(_q(placed["known"]["quaternion"])), step2) < 1e-6
+    )
     step3 = robot_quaternion_to_unity(screen_orientation([0.0, 0.0, 0.0, 1.0], qdiff))  # the current head is the identity
-    assert placed["unknown"]["mode"] == "compensated (current head)" and angle_deg(webxr_quaternion_to_unity(_q(placed["unknown"]["quaternion"])), step3) < 1e-6
+    assert (
+        placed["unknown"]["mode"] == "compensated (current head)"
+        and angle_deg(webxr_quaternion_to_unity(_q(placed["unknown"]["quaternion"])), step3) < 1e-6
+    )
     for case in ("reprojected", "locked"):  # step 4 / the operator's toggle: head-locked, q_diff ignored
         assert angle_deg(_q(placed[case]["quaternion"]), [0.0, 0.0, 0.0, 1.0]) < 1e-9
     assert placed["reprojected"]["mode"] == "reprojected" and placed["locked"]["mode"] == "head-locked"
@@ -261,7 +281,9 @@ def test_screen_placed_as_prescribed_and_neck_limits_hold(rig) -> None:
     def pitch_down_deg() -> float:
         return math.degrees(math.asin(-_forward(_robot_head(runtime, fk))[2]))
 
-    assert wait_until(lambda: pitch_down_deg() > 30.0, GUARD_S), f"the robot looks {pitch_down_deg():.1f} deg down, mode {runtime.loop.last_decision}"
+    assert wait_until(lambda: pitch_down_deg() > 30.0, GUARD_S), (
+        f"the robot looks {pitch_down_deg():.1f} deg down, mode {runtime.loop.last_decision}"
+    )
     headset.frames(3)
     s = headset.state()
     header = parse_header(bytes.fromhex(s["screen"]["headerHex"]))  # the Python reader on the bytes of the frame on the screen

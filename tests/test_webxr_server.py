@@ -135,7 +135,7 @@ def test_wss_same_origin_and_native_accepted_cross_origin_refused(served, caplog
         with pytest.raises(InvalidStatus) as exc:
             asyncio.run(session(foreign))
         assert exc.value.response.status_code == 403
-    with pytest.raises(Exception):  # plain ws:// on a TLS port
+    with pytest.raises(Exception):  # noqa: B017 - plain ws:// on a TLS port: which error depends on where the handshake breaks
         asyncio.run(asyncio.wait_for(connect(f"ws://127.0.0.1:{link.port}/", open_timeout=10).__aenter__(), 20))
     assert link.stats().connections >= 2
     assert TOKEN not in caplog.text  # the token is never logged

@@ -13,8 +13,9 @@ from __future__ import annotations
 import json
 import shutil
 import time
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -70,7 +71,10 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Setup]:
         "mode": "client",
         "connect": {"endpoints": [endpoint]},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tls": {"root_ca_certificate": str(d / "ca.pem")}}, "auth": {"usrpwd": {"user": "driver", "password": USERS["driver"]}}},
+        "transport": {
+            "link": {"tls": {"root_ca_certificate": str(d / "ca.pem")}},
+            "auth": {"usrpwd": {"user": "driver", "password": USERS["driver"]}},
+        },
     }
     (d / "driver.json5").write_text(json.dumps(driver_cfg))
     proc = DriverProcess(["sim", "--zenoh-config", str(d / "driver.json5"), "--cameras", "none"])
@@ -89,7 +93,9 @@ def fake_state(names: list[str]) -> bytes:
     ts = typestore()
     T = ts.types
     header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=MARK_SEC, nanosec=0), frame_id="")
-    msg = T["sensor_msgs/msg/JointState"](header=header, name=names, position=np.full(len(names), 0.5), velocity=np.zeros(len(names)), effort=np.zeros(0))
+    msg = T["sensor_msgs/msg/JointState"](
+        header=header, name=names, position=np.full(len(names), 0.5), velocity=np.zeros(len(names)), effort=np.zeros(0)
+    )
     return bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
 
 
@@ -97,7 +103,11 @@ def neck_command(yaw: float) -> bytes:
     ts = typestore()
     T = ts.types
     layout = T["std_msgs/msg/MultiArrayLayout"](dim=[T["std_msgs/msg/MultiArrayDimension"](label="neck", size=3, stride=3)], data_offset=0)
-    return bytes(ts.serialize_cdr(T["std_msgs/msg/Float64MultiArray"](layout=layout, data=np.array([yaw, 0.0, 0.0])), "std_msgs/msg/Float64MultiArray"))
+    return bytes(
+        ts.serialize_cdr(
+            T["std_msgs/msg/Float64MultiArray"](layout=layout, data=np.array([yaw, 0.0, 0.0])), "std_msgs/msg/Float64MultiArray"
+        )
+    )
 
 
 class Observer:
@@ -198,7 +208,10 @@ def test_check_says_whether_this_sessions_commands_are_permitted(setup: Setup, u
         "mode": "client",
         "connect": {"endpoints": [setup.endpoint]},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tls": {"root_ca_certificate": str(setup.d / "ca.pem")}}, "auth": {"usrpwd": {"user": user, "password": USERS[user]}}},
+        "transport": {
+            "link": {"tls": {"root_ca_certificate": str(setup.d / "ca.pem")}},
+            "auth": {"usrpwd": {"user": user, "password": USERS[user]}},
+        },
     }
     (setup.d / f"{user}.json5").write_text(json.dumps(cfg))
     path = setup.d / f"deploy-{user}.toml"

@@ -45,8 +45,6 @@ def sim_driver(port: int) -> DriverProcess:
     return DriverProcess(sim_args(port), ready_timeout_s=180.0)
 
 
-
-
 def backend_for(description: RobotDescription, port: int) -> ZenohBackend:
     return ZenohBackend(description, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True))
 
@@ -90,7 +88,11 @@ def tick_realtime(loop: ControlLoop, n: int, on_tick: Callable[[int, Decision], 
 
 
 def tick_until(
-    loop: ControlLoop, done: Callable[[list[Mode]], bool], what: str, on_tick: Callable[[int, Decision], None] | None = None, timeout_s: float = 60.0
+    loop: ControlLoop,
+    done: Callable[[list[Mode]], bool],
+    what: str,
+    on_tick: Callable[[int, Decision], None] | None = None,
+    timeout_s: float = 60.0,
 ) -> list[Mode]:
     """Tick the loop at 120 Hz on the monotonic clock until ``done(modes so far)``; the modes of every tick.
 
@@ -166,7 +168,9 @@ def tracking_errors(description: RobotDescription, position: np.ndarray, final: 
     fk = ForwardKinematics(description)
     fk.update(position)
     frames = description.frames
-    head_err = np.arccos(np.clip((np.trace(fk.transform(frames.head)[:3, :3].T @ quaternion_to_matrix(final.head_orientation)) - 1) / 2, -1, 1))
+    head_err = np.arccos(
+        np.clip((np.trace(fk.transform(frames.head)[:3, :3].T @ quaternion_to_matrix(final.head_orientation)) - 1) / 2, -1, 1)
+    )
     left_err = np.linalg.norm(fk.transform(frames.left_end_effector)[:3, 3] - final.left_hand.position)
     right_err = np.linalg.norm(fk.transform(frames.right_end_effector)[:3, 3] - final.right_hand.position)
     return float(head_err), float(left_err), float(right_err)
@@ -228,12 +232,16 @@ def test_killed_driver_faults_the_loop_which_holds_and_resumes_after_restart_and
 
         def sweep(now_ns: int) -> BodyTargets:  # the head sweeps back and forth: always mid-motion
             yaw = 0.6 * math.sin(2 * math.pi * 0.5 * (now_ns - t0) * 1e-9)
-            return BodyTargets(head_orientation=axis_angle_to_quaternion([0, 0, 1], yaw), left_hand=left0, right_hand=right0, stamp_ns=now_ns)
+            return BodyTargets(
+                head_orientation=axis_angle_to_quaternion([0, 0, 1], yaw), left_hand=left0, right_hand=right0, stamp_ns=now_ns
+            )
 
         source = ScriptedOperator(sweep)
         loop = build_loop(description, b, source, LoopConfig(rate_hz=RATE, gil_switch_interval_s=None))
         # Following mid-motion: 60 ticks in a row ACTIVE (re-engaging after a fault the load may cause at start-up).
-        modes = tick_until(loop, lambda m: len(m) >= 60 and all(x is Mode.ACTIVE for x in m[-60:]), "60 ticks following", source.reengage_on_hold)
+        modes = tick_until(
+            loop, lambda m: len(m) >= 60 and all(x is Mode.ACTIVE for x in m[-60:]), "60 ticks following", source.reengage_on_hold
+        )
 
         events: dict[str, int] = {}
 
@@ -310,7 +318,9 @@ def raw_session(port: int) -> zenoh.Session:
     return zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{port}"]))
 
 
-def test_out_of_limit_and_malformed_commands_are_rejected_counted_and_do_not_move(description: RobotDescription, backend: ZenohBackend, driver_port: int) -> None:
+def test_out_of_limit_and_malformed_commands_are_rejected_counted_and_do_not_move(
+    description: RobotDescription, backend: ZenohBackend, driver_port: int
+) -> None:
     idx = description.group_indices("neck")
     upper = description.upper[idx]
     s = raw_session(driver_port)
@@ -357,7 +367,10 @@ def test_foreign_client_with_plain_zenoh_reads_joint_states_and_commands_the_nec
     s = zenoh.open(conf)
     latest: dict[str, object] = {}
     try:
-        sub = s.declare_subscriber("robot/joint_states", lambda sample: latest.__setitem__("msg", ts.deserialize_cdr(sample.payload.to_bytes(), "sensor_msgs/msg/JointState")))
+        sub = s.declare_subscriber(
+            "robot/joint_states",
+            lambda sample: latest.__setitem__("msg", ts.deserialize_cdr(sample.payload.to_bytes(), "sensor_msgs/msg/JointState")),
+        )
         wait_for(lambda: "msg" in latest, what="a joint state")
         msg = latest["msg"]
         names = list(msg.name)  # type: ignore[attr-defined]
@@ -365,7 +378,10 @@ def test_foreign_client_with_plain_zenoh_reads_joint_states_and_commands_the_nec
         yaw0 = float(msg.position[names.index("neck_yaw")])  # type: ignore[attr-defined]
         goal = 0.4 if yaw0 < 0.2 else 0.0
         pub = s.declare_publisher("robot/neck_controller/commands")
-        cmd = ts.serialize_cdr(F(layout=Layout(dim=[Dim(label="neck", size=3, stride=3)], data_offset=0), data=np.array([goal, 0.0, 0.0])), "std_msgs/msg/Float64MultiArray")
+        cmd = ts.serialize_cdr(
+            F(layout=Layout(dim=[Dim(label="neck", size=3, stride=3)], data_offset=0), data=np.array([goal, 0.0, 0.0])),
+            "std_msgs/msg/Float64MultiArray",
+        )
 
         def moved() -> bool:
             pub.put(bytes(cmd))  # keep the watchdog fed, as a controller would at its rate

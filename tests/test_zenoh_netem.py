@@ -8,7 +8,6 @@ bounds on time.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -33,7 +32,9 @@ def connected(description: RobotDescription, port: int) -> ZenohBackend:
     return b
 
 
-def test_zenoh_through_netem_shows_the_added_delay_and_the_offset_still_contains_zero(description: RobotDescription, eyes_port: int) -> None:
+def test_zenoh_through_netem_shows_the_added_delay_and_the_offset_still_contains_zero(
+    description: RobotDescription, eyes_port: int
+) -> None:
     link = LinkImpairment(delay_ms=DELAY_MS)
     with NetemProxy(NetemConfig(listen_port=0, target_port=eyes_port, upstream=link, downstream=link, duration_s=60)) as proxy:
         direct = connected(description, eyes_port)
@@ -56,7 +57,9 @@ def test_zenoh_through_netem_shows_the_added_delay_and_the_offset_still_contains
 
 def test_one_way_delay_shows_up_as_an_offset_inside_the_uncertainty(description: RobotDescription, eyes_port: int) -> None:
     # Only the request leg (runtime -> driver) is delayed: the offset reads about +delay/2, and the bound still holds.
-    config = NetemConfig(listen_port=0, target_port=eyes_port, upstream=LinkImpairment(delay_ms=2 * DELAY_MS), downstream=LinkImpairment(), duration_s=60)
+    config = NetemConfig(
+        listen_port=0, target_port=eyes_port, upstream=LinkImpairment(delay_ms=2 * DELAY_MS), downstream=LinkImpairment(), duration_s=60
+    )
     with NetemProxy(config) as proxy:
         through = connected(description, proxy.port)
         try:
@@ -71,7 +74,23 @@ def test_measure_zenoh_takes_the_netem_flags() -> None:
     from teleop_rt.cli import build_parser
     from teleop_rt.measure.netem import impairments_from_args
 
-    args = build_parser().parse_args(["measure", "zenoh", "--netem", "--delay-ms", "30", "--jitter-ms", "0", "--loss", "0", "--direction", "upstream", "--netem-samples", "8"])
+    args = build_parser().parse_args(
+        [
+            "measure",
+            "zenoh",
+            "--netem",
+            "--delay-ms",
+            "30",
+            "--jitter-ms",
+            "0",
+            "--loss",
+            "0",
+            "--direction",
+            "upstream",
+            "--netem-samples",
+            "8",
+        ]
+    )
     up, down = impairments_from_args(args)
     assert args.netem and args.netem_samples == 8
     assert (up.delay_ms, up.jitter_ms, up.loss) == (30.0, 0.0, 0.0) and down.is_clean

@@ -70,7 +70,11 @@ def test_only_the_runtime_can_move_the_robot(tmp_path: Path, description: RobotD
     proc = DriverProcess(["sim", "--zenoh-config", str(tmp_path / "driver.json5"), "--cameras", "none"])
     backend = ZenohBackend(
         description,
-        ZenohBackendConfig(config_path=str(CONFIG_DIR / "secure-client.json5"), connect=(endpoint,), session_extra=client_settings(tmp_path, "runtime", "rt-secret")),
+        ZenohBackendConfig(
+            config_path=str(CONFIG_DIR / "secure-client.json5"),
+            connect=(endpoint,),
+            session_extra=client_settings(tmp_path, "runtime", "rt-secret"),
+        ),
     )
     camera = None
     try:
@@ -80,9 +84,13 @@ def test_only_the_runtime_can_move_the_robot(tmp_path: Path, description: RobotD
         # No credentials, or wrong ones: the session cannot even be opened.
         for user, pw in ((None, None), ("runtime", "guess")):
             with pytest.raises(zenoh.ZError):
-                zenoh.open(session_config(CONFIG_DIR / "secure-client.json5", connect=[endpoint], extra=client_settings(tmp_path, user, pw)))
+                zenoh.open(
+                    session_config(CONFIG_DIR / "secure-client.json5", connect=[endpoint], extra=client_settings(tmp_path, user, pw))
+                )
         # An authenticated non-runtime user: sees the robot, cannot command it.
-        camera = zenoh.open(session_config(CONFIG_DIR / "secure-client.json5", connect=[endpoint], extra=client_settings(tmp_path, "camera", "cam-secret")))
+        camera = zenoh.open(
+            session_config(CONFIG_DIR / "secure-client.json5", connect=[endpoint], extra=client_settings(tmp_path, "camera", "cam-secret"))
+        )
         before = status(camera)
         i = description.index("neck_yaw")
         q0 = float(backend.read_state().position[i])  # type: ignore[union-attr]
@@ -97,9 +105,11 @@ def test_only_the_runtime_can_move_the_robot(tmp_path: Path, description: RobotD
         # The runtime can.
         goal = np.array(backend.read_state().position)  # type: ignore[union-attr]
         goal[i] = q0 + 0.3
+
         def moved() -> bool:
             backend.send_command(JointCommand(time.monotonic_ns(), goal, np.zeros(description.n_joints)))
             return abs(float(backend.read_state().position[i]) - goal[i]) < 0.02  # type: ignore[union-attr]
+
         wait_for(moved)
         assert status(camera)["applied"] > after["applied"]
     finally:

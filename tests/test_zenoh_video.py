@@ -8,7 +8,7 @@ unchanged on the Zenoh backend.
 from __future__ import annotations
 
 import time
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -33,7 +33,9 @@ def zenoh_backend(description: RobotDescription) -> Iterator[ZenohBackend]:
         proc.kill()
 
 
-def test_head_camera_frames_arrive_with_capture_times_on_the_state_clock(description: RobotDescription, zenoh_backend: ZenohBackend) -> None:
+def test_head_camera_frames_arrive_with_capture_times_on_the_state_clock(
+    description: RobotDescription, zenoh_backend: ZenohBackend
+) -> None:
     history = JointStateHistory(description)
     source = BackendFrameSource(zenoh_backend, "head")
     deadline = time.monotonic() + 20

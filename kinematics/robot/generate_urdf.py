@@ -81,7 +81,7 @@ def _link(name: str, collisions: list[str] | None = None, mass: float = 0.5) -> 
     inertia = 0.4 * mass * 0.05**2
     return (
         f'  <link name="{name}">\n'
-        f"    <inertial><origin xyz=\"0 0 0\"/><mass value=\"{mass:.4g}\"/>"
+        f'    <inertial><origin xyz="0 0 0"/><mass value="{mass:.4g}"/>'
         f'<inertia ixx="{inertia:.4g}" iyy="{inertia:.4g}" izz="{inertia:.4g}" ixy="0" ixz="0" iyz="0"/></inertial>\n'
         f"{body}"
         f"  </link>\n"
@@ -99,10 +99,7 @@ def _box(size: tuple[float, ...], xyz: tuple[float, ...]) -> str:
 
 def _geometry(geo: str, xyz: tuple[float, ...], rpy: tuple[float, ...]) -> str:
     origin = f'<origin xyz="{_fmt(xyz)}" rpy="{_fmt(rpy)}"/>'
-    return (
-        f"    <visual>{origin}<geometry>{geo}</geometry></visual>\n"
-        f"    <collision>{origin}<geometry>{geo}</geometry></collision>\n"
-    )
+    return f"    <visual>{origin}<geometry>{geo}</geometry></visual>\n    <collision>{origin}<geometry>{geo}</geometry></collision>\n"
 
 
 def _joint(

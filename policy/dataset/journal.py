@@ -55,7 +55,9 @@ def _plain(value: Any) -> Any:
 class JournalWriter:
     """Appends rows of one episode; durable per line against kill -9, per ``fsync_interval_s`` against power loss."""
 
-    def __init__(self, path: Path, header: dict[str, Any], fsync_interval_s: float = 0.5, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, path: Path, header: dict[str, Any], fsync_interval_s: float = 0.5, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._clock = clock

@@ -179,7 +179,9 @@ def tasks_table() -> pa.Table:
     table = pa.table({"task_index": pa.array(range(len(MOODS)), pa.int64()), "task": pa.array(MOODS, pa.string())})
     pandas_meta = {
         "index_columns": ["task"],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "column_indexes": [
+            {"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}
+        ],
         "columns": [
             {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
             {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
@@ -350,7 +352,9 @@ class LeRobotWriter:
         self._write_episodes(self._episodes + [record], self._stats + [ep_stats])  # the commit point
         self._episodes.append(record)
         self._stats.append(ep_stats)
-        meta = EpisodeMeta(ep, mood, n, start, start + n, self.root / rel, recording_id, source, recovered, rows_dropped, int(rows_repeated))
+        meta = EpisodeMeta(
+            ep, mood, n, start, start + n, self.root / rel, recording_id, source, recovered, rows_dropped, int(rows_repeated)
+        )
         try:
             self._write_derived()
         except OSError as exc:  # committed all the same: the derived files are rewritten by rewrite_derived() or the next open
@@ -616,7 +620,11 @@ def leftovers(root: str | Path) -> list[str]:
     journals = pending(root)
     if journals:
         owner = is_locked(root)
-        who = f"; a recorder (pid {owner.get('pid')} on {owner.get('host')!r}) is writing this dataset now" if owner else "; run `teleop-rt dataset repair` to recover them"
+        who = (
+            f"; a recorder (pid {owner.get('pid')} on {owner.get('host')!r}) is writing this dataset now"
+            if owner
+            else "; run `teleop-rt dataset repair` to recover them"
+        )
         names = ", ".join(p.name for p in journals[:5]) + (" ..." if len(journals) > 5 else "")
         out.append(f".recording/: {len(journals)} journal(s) not yet in the dataset ({names}){who}")
     return out

@@ -19,7 +19,9 @@ from policy.dataset.lerobot import INFO_PATH, DatasetError, LeRobotWriter
 from policy.dataset.lock import DatasetLock
 
 
-def repair(root: str | Path, features: dict[str, dict[str, Any]] | None = None, min_rows: int = 1, min_recovered_rows: int = 2) -> list[str]:
+def repair(
+    root: str | Path, features: dict[str, dict[str, Any]] | None = None, min_rows: int = 1, min_recovered_rows: int = 2
+) -> list[str]:
     """Repair ``root`` in place; returns what was done (empty: nothing to do).
 
     ``features``: used only when the folder has no ``meta/info.json`` yet (journals of a first take).

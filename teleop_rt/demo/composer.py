@@ -50,7 +50,9 @@ def compose(head: NDArray[np.uint8], outside: NDArray[np.uint8], t_s: float, mod
     frame = cast(NDArray[np.uint8], np.hstack([left, right]))  # OpenCV keeps the uint8 it is given; its stubs do not say so
     cv2.putText(frame, f"t={t_s:5.1f}s  {mode}", (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
     cv2.putText(frame, "head camera", (10, left.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
-    cv2.putText(frame, "outside view", (left.shape[1] + 10, left.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        frame, "outside view", (left.shape[1] + 10, left.shape[0] - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA
+    )
     return frame
 
 

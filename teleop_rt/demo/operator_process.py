@@ -40,7 +40,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
 
     exit_with_parent()
-    p = argparse.ArgumentParser(prog="python -m teleop_rt.demo.operator_process", description="the built-in operator (a child of teleop-rt demo)")
+    p = argparse.ArgumentParser(
+        prog="python -m teleop_rt.demo.operator_process", description="the built-in operator (a child of teleop-rt demo)"
+    )
     p.add_argument("--url", required=True)
     p.add_argument("--protocol", choices=["v1", "legacy"], default="v1")
     p.add_argument("--rate", type=float, default=60.0)
@@ -68,7 +70,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(READY_LINE, flush=True)
     done.wait(args.duration)
     client.stop()
-    print(json.dumps({"sent": client.sent, "statuses": len(client.statuses()), "received_binary": client.received_binary, "error": client.error, "realtime": realtime}), flush=True)
+    print(
+        json.dumps(
+            {
+                "sent": client.sent,
+                "statuses": len(client.statuses()),
+                "received_binary": client.received_binary,
+                "error": client.error,
+                "realtime": realtime,
+            }
+        ),
+        flush=True,
+    )
     return 0
 
 

@@ -57,7 +57,9 @@ class DemoSummary:
 
     def lines(self) -> list[str]:
         """Human-readable summary."""
-        out = [f"{name:28} median {f.median:9.3f} {f.unit:4} p99 {f.p99:9.3f} max {f.max:9.3f} (n={f.n})" for name, f in self.figures.items()]
+        out = [
+            f"{name:28} median {f.median:9.3f} {f.unit:4} p99 {f.p99:9.3f} max {f.max:9.3f} (n={f.n})" for name, f in self.figures.items()
+        ]
         out += [f"{k:28} {v}" for k, v in self.counts.items()]
         if self.video_path is not None:
             out.append(f"video: {self.video_path}")
@@ -80,7 +82,9 @@ def _run(config: DemoConfig) -> DemoSummary:
     token = secrets.token_urlsafe(16)
     cameras = ("head", "overview") if config.video else ("head",)
     link = replace(config.runtime.link, port=0, token=token, allow_legacy=config.protocol == "legacy" or config.autonomous)
-    runtime_cfg = replace(config.runtime, link=link, stream_cameras=cameras, sim_seed=config.seed, autonomous=config.autonomous or config.runtime.autonomous)
+    runtime_cfg = replace(
+        config.runtime, link=link, stream_cameras=cameras, sim_seed=config.seed, autonomous=config.autonomous or config.runtime.autonomous
+    )
     video_path = out_dir / "demo.mp4" if config.video else None
     head_errors: list[float] = []
     with Runtime(runtime_cfg) as runtime:
@@ -131,7 +135,10 @@ def _run(config: DemoConfig) -> DemoSummary:
         link_stats = runtime.link.stats()
         figures = {
             "wake_error_us": Figure.of(wake.wake_errors_ns / 1e3, "us"),
-            **{f"{stage}_us": Figure.of(loop.times.samples(stage) / 1e3, "us") for stage in ("retarget", "ik", "smoothing", "backend_io", "tick")},
+            **{
+                f"{stage}_us": Figure.of(loop.times.samples(stage) / 1e3, "us")
+                for stage in ("retarget", "ik", "smoothing", "backend_io", "tick")
+            },
         }
         if head_errors:
             figures["head_tracking_error_deg"] = Figure.of(np.degrees(head_errors), "deg")
@@ -162,12 +169,19 @@ def _run(config: DemoConfig) -> DemoSummary:
         if runtime.policy is not None:
             p = runtime.policy
             counts.update(
-                mood=p.mood, policy_steps=p.steps, policy_skipped=p.skipped, policy_error=str(p.error) if p.error else None,
-                robot_frames_sent=runtime.robot_frames_sent, robot_frames_received=passive.received_frames if passive is not None else None,
+                mood=p.mood,
+                policy_steps=p.steps,
+                policy_skipped=p.skipped,
+                policy_error=str(p.error) if p.error else None,
+                robot_frames_sent=runtime.robot_frames_sent,
+                robot_frames_received=passive.received_frames if passive is not None else None,
             )
     summary_path = out_dir / "summary.json"
     summary_path.write_text(
-        json.dumps({"figures": {k: vars(v) for k, v in figures.items()}, "counts": counts, "video": str(video_path) if video_path else None}, indent=2)
+        json.dumps(
+            {"figures": {k: vars(v) for k, v in figures.items()}, "counts": counts, "video": str(video_path) if video_path else None},
+            indent=2,
+        )
         + "\n"
     )
     return DemoSummary(figures=figures, counts=counts, video_path=video_path if frames_written else None, summary_path=summary_path)
@@ -218,9 +232,20 @@ class _OperatorChild:
     def __init__(self, url: str, config: DemoConfig, token: str, record: bool) -> None:
         from drivers.testing import DriverProcess
 
-        args = ["--url", url, "--protocol", config.protocol, "--rate", f"{config.operator_rate_hz:g}", "--duration", f"{config.duration_s + 30:g}"]
+        args = [
+            "--url",
+            url,
+            "--protocol",
+            config.protocol,
+            "--rate",
+            f"{config.operator_rate_hz:g}",
+            "--duration",
+            f"{config.duration_s + 30:g}",
+        ]
         args += ["--realtime", config.runtime.processes.when(config.runtime.loop.realtime).operator.spec()]
-        self._proc = DriverProcess(args + (["--record"] if record else []), module=OPERATOR_MODULE, env={"TELEOP_RT_TOKEN": token}, stdin=True)
+        self._proc = DriverProcess(
+            args + (["--record"] if record else []), module=OPERATOR_MODULE, env={"TELEOP_RT_TOKEN": token}, stdin=True
+        )
         self.sent = self.received_binary = self.statuses_received = 0
         self.error: str | None = None
         self.realtime: object = None  # the scheduling the child reported (drivers.realtime)
@@ -234,7 +259,11 @@ class _OperatorChild:
         if result is None:
             self.error = "the operator process ended without a summary: " + "".join(self._proc.output[-5:]).strip()
             return
-        self.sent, self.received_binary, self.statuses_received = int(result["sent"]), int(result["received_binary"]), int(result["statuses"])
+        self.sent, self.received_binary, self.statuses_received = (
+            int(result["sent"]),
+            int(result["received_binary"]),
+            int(result["statuses"]),
+        )
         self.realtime = result.get("realtime")
         self.error = _error_of(result)
 

@@ -40,7 +40,9 @@ def write_still(mp4: Path, out: Path, at: float = 0.6, quality: int = 85) -> tup
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m teleop_rt.demo.still", description="one frame of the demo's MP4 as a JPEG")
     p.add_argument("mp4", type=Path, nargs="?", default=Path("out/demo/demo.mp4"), help="the demo's video (default out/demo/demo.mp4)")
-    p.add_argument("jpeg", type=Path, nargs="?", default=Path("docs/images/demo_frame.jpg"), help="output (default docs/images/demo_frame.jpg)")
+    p.add_argument(
+        "jpeg", type=Path, nargs="?", default=Path("docs/images/demo_frame.jpg"), help="output (default docs/images/demo_frame.jpg)"
+    )
     p.add_argument("--at", type=float, default=0.6, help="where, as a fraction of the video's length (default 0.6)")
     args = p.parse_args(argv)
     try:

@@ -169,7 +169,11 @@ def analyse(
         first[0] = seq[0] >= 0
         first[1:] = (seq[1:] != seq[:-1]) & (seq[1:] >= 0)
     first &= active
-    tick_ns, receive_ns, command_ns = ticks.trimmed("tick_ns")[first], ticks.trimmed("receive_ns")[first], ticks.trimmed("command_ns")[first]
+    tick_ns, receive_ns, command_ns = (
+        ticks.trimmed("tick_ns")[first],
+        ticks.trimmed("receive_ns")[first],
+        ticks.trimmed("command_ns")[first],
+    )
     samples["link_to_tick"] = ms(tick_ns - receive_ns)
     samples["tick_to_command"] = ms(command_ns - tick_ns)
     samples["arrival_to_command"] = ms(command_ns - receive_ns)
@@ -181,7 +185,12 @@ def analyse(
         samples["operator_to_link"] = ms((receive_ns[known] + wire_offset_ns) - (sent[known] + off_ns))
 
     # command -> state, for backends that acknowledge
-    cmd_seq, ack_seq, ack_ns, all_cmd_ns = ticks.trimmed("command_seq"), ticks.trimmed("ack_seq"), ticks.trimmed("ack_ns"), ticks.trimmed("command_ns")
+    cmd_seq, ack_seq, ack_ns, all_cmd_ns = (
+        ticks.trimmed("command_seq"),
+        ticks.trimmed("ack_seq"),
+        ticks.trimmed("ack_ns"),
+        ticks.trimmed("command_ns"),
+    )
     if cmd_seq.size and (cmd_seq >= 0).any():
         running_ack = np.maximum.accumulate(ack_seq)
         j = np.searchsorted(running_ack, cmd_seq, side="left")
@@ -252,7 +261,9 @@ def analyse(
     )
 
 
-def _step_answers(cfg: ChainBenchConfig, sends: list[tuple[int, int]], rx: NDArray[np.int64], fseq: NDArray[np.int64], angle: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+def _step_answers(
+    cfg: ChainBenchConfig, sends: list[tuple[int, int]], rx: NDArray[np.int64], fseq: NDArray[np.int64], angle: NDArray[np.float64]
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Per head step: (client send -> first frame settled within ``settle_deg``, client send -> first frame whose correction knows it) [ns]."""
     period = 1.0 / cfg.operator_rate_hz
     seq_to_sent = dict(sends)
@@ -273,9 +284,20 @@ def _step_answers(cfg: ChainBenchConfig, sends: list[tuple[int, int]], rx: NDArr
 
 
 FIGURE_ORDER = (
-    "operator_to_link", "link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state", "command_to_driver", "driver_to_runtime",
-    "capture_to_socket", "socket_to_client", "capture_to_client", "correction_sample_age", "motion_to_photon",
-    "step_motion_to_photon", "current_head_screen_error",
+    "operator_to_link",
+    "link_to_tick",
+    "tick_to_command",
+    "arrival_to_command",
+    "command_to_state",
+    "command_to_driver",
+    "driver_to_runtime",
+    "capture_to_socket",
+    "socket_to_client",
+    "capture_to_client",
+    "correction_sample_age",
+    "motion_to_photon",
+    "step_motion_to_photon",
+    "current_head_screen_error",
 )
 UNITS = {"current_head_screen_error": "deg"}
 
@@ -306,7 +328,9 @@ def _build_report(
         where = "the stand-in in this process (renders here)"
     else:
         where = "the stand-in as its own process over Zenoh (renders there)"
-    report.notes.append(f"robot: {where}; operator v1 at {cfg.operator_rate_hz:g} Hz, head yaw steps of {cfg.step_deg:g} deg every {cfg.step_period_s:g} s")
+    report.notes.append(
+        f"robot: {where}; operator v1 at {cfg.operator_rate_hz:g} Hz, head yaw steps of {cfg.step_deg:g} deg every {cfg.step_period_s:g} s"
+    )
     if offset is None:
         report.notes.append("clock offset: no pong came back, cross-clock figures left out")
     else:
@@ -315,7 +339,9 @@ def _build_report(
             "operator_to_link, socket_to_client and capture_to_client carry that uncertainty (one machine here: the true offset is 0)"
         )
     if "driver_clock_error" in counts:
-        report.notes.append(f"driver clock offset unavailable ({counts['driver_clock_error']}): command_to_state is not split at the driver")
+        report.notes.append(
+            f"driver clock offset unavailable ({counts['driver_clock_error']}): command_to_state is not split at the driver"
+        )
     if driver_offset is not None:
         report.notes.append(
             f"clock offset driver - runtime (Zenoh clock exchange): {driver_offset[0] / 1e6:+.3f} ms +/- {driver_offset[1] / 1e6:.3f} ms; "
@@ -329,7 +355,11 @@ def _build_report(
         report.notes.append(f"Zenoh link through teleop-rt netem: runtime->driver {up.describe()}, driver->runtime {down.describe()}")
     report.notes.append(
         "what the operator experiences: "
-        + ", ".join(f"{k} {v}" for k, v in counts.items() if k in ("stale_input_holds", "frames_dropped_by_stream", "frames_missed_by_client", "frames_received"))
+        + ", ".join(
+            f"{k} {v}"
+            for k, v in counts.items()
+            if k in ("stale_input_holds", "frames_dropped_by_stream", "frames_missed_by_client", "frames_received")
+        )
     )
     report.notes.append(
         "baseline: a head-locked screen answers a head step only when the robot camera has turned (view_motion_to_photon); "

@@ -79,8 +79,13 @@ def run_check_stage(runs: int = 10, command_runs: int = 5) -> Any:
                     verdicts.append(rep.ok)
                 if k < command_runs:
                     t0 = time.perf_counter()
-                    out = subprocess.run([sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "check", "--config", str(path)],
-                                         cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+                    out = subprocess.run(
+                        [sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "check", "--config", str(path)],
+                        cwd=REPO_ROOT,
+                        capture_output=True,
+                        text=True,
+                        timeout=300,
+                    )
                     command.append(time.perf_counter() - t0)
                     verdicts.append(out.returncode == 0)
     report.figures[IN_PROCESS] = Figure.of(inproc, "s")
@@ -89,7 +94,9 @@ def run_check_stage(runs: int = 10, command_runs: int = 5) -> Any:
     report.add_ratio(IN_PROCESS, FLOOR)
     report.add_budget(COMMAND, "p99", CHECK_BUDGET_S)
     report.notes.append(f"{sum(verdicts)} of {len(verdicts)} checks said ready (the stand-in was there each time)")
-    report.notes.append("the in-process figure includes the 0.5 s listening window (--window) for the rates; the command adds Python start-up and imports")
+    report.notes.append(
+        "the in-process figure includes the 0.5 s listening window (--window) for the rates; the command adds Python start-up and imports"
+    )
     return report
 
 
@@ -105,7 +112,9 @@ def _cmd(args: Any) -> int:
 def register(measure_stages: Any) -> None:
     from kinematics.support.cli_args import int_in
 
-    p = measure_stages.add_parser("check", help="teleop-rt check against the stand-in process, in process and as a command, beside a bare session's floor")
+    p = measure_stages.add_parser(
+        "check", help="teleop-rt check against the stand-in process, in process and as a command, beside a bare session's floor"
+    )
     p.add_argument("--runs", type=int_in(1, 1000, "a number of runs"), default=10, help="in-process checks (default 10)")
     p.add_argument("--command-runs", type=int_in(1, 100, "a number of runs"), default=5, help="teleop-rt check commands (default 5)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")

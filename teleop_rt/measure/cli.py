@@ -36,7 +36,9 @@ def _cmd_measure_ik(args: argparse.Namespace) -> int:
 def _cmd_measure_loop(args: argparse.Namespace) -> int:
     from teleop_rt.measure.loop_stage import LoopBenchConfig, budget_summary, default_png_path, run_loop_stage, write_histogram
 
-    config = LoopBenchConfig(duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot, backend=args.backend)
+    config = LoopBenchConfig(
+        duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot, backend=args.backend
+    )
     if args.panel:
         return _measure_panel_cost(args, config)
     print(
@@ -81,7 +83,12 @@ def _measure_panel_cost(args: argparse.Namespace, config: LoopBenchConfig) -> in
 
 def _add_ik(stages: Any) -> None:
     ik = stages.add_parser("ik", help="whole-body IK and smoothing cost vs. a two-arm DLS baseline")
-    ik.add_argument("--ticks", type=int_in(1, 10_000_000, "a number of ticks"), default=3000, help="length of the target stream (default 3000 = 25 s at 120 Hz)")
+    ik.add_argument(
+        "--ticks",
+        type=int_in(1, 10_000_000, "a number of ticks"),
+        default=3000,
+        help="length of the target stream (default 3000 = 25 s at 120 Hz)",
+    )
     ik.add_argument("--seed", type=int, default=0, help="seed of the synthetic target stream")
     ik.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     ik.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
@@ -109,11 +116,17 @@ def _add_loop(stages: Any) -> None:
     )
     loop.add_argument("--seed", type=seed, default=0, help="seed of the mouse's path")
     loop.add_argument(
-        "--backend", choices=["sim", "zenoh"], default="sim",
+        "--backend",
+        choices=["sim", "zenoh"],
+        default="sim",
         help="sim: the stand-in steps and renders in this process; zenoh: in its own process (driver sim) over Zenoh (default sim)",
     )
     loop.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
-    loop.add_argument("--panel", action="store_true", help="the cost of serve's status panel: three runs, panel off / on (drawing into a pseudo-terminal) / off again")
+    loop.add_argument(
+        "--panel",
+        action="store_true",
+        help="the cost of serve's status panel: three runs, panel off / on (drawing into a pseudo-terminal) / off again",
+    )
     loop.set_defaults(func=_cmd_measure_loop)
 
 

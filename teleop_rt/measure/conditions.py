@@ -137,6 +137,5 @@ class PolicyLoad:
         s = summarise(self.chunk_ms)
         return (
             f"policy inferring beside the loop at {self.rate_hz:g} Hz in this process: {s.n} chunks, "
-            f"{s.median:.1f} ms median, {s.p99:.1f} ms p99, {self.late} periods missed"
-            + (f", stopped: {self.error}" if self.error else "")
+            f"{s.median:.1f} ms median, {s.p99:.1f} ms p99, {self.late} periods missed" + (f", stopped: {self.error}" if self.error else "")
         )

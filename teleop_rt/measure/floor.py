@@ -112,7 +112,16 @@ def measure_floor(seconds: float = 2.0, gap_threshold_us: float = 50.0, rate_hz:
     """
 
     def probe(mode: str) -> dict[str, object]:
-        args = [sys.executable, "-c", _PROBE, mode, str(seconds), str(int(gap_threshold_us * 1e3)), str(int(round(1e9 / rate_hz))), str(int(spin_us * 1e3))]
+        args = [
+            sys.executable,
+            "-c",
+            _PROBE,
+            mode,
+            str(seconds),
+            str(int(gap_threshold_us * 1e3)),
+            str(int(round(1e9 / rate_hz))),
+            str(int(spin_us * 1e3)),
+        ]
         proc = subprocess.run(args, capture_output=True, text=True, timeout=seconds + 60)
         if proc.returncode != 0:
             raise RuntimeError(f"machine floor probe ({mode}) failed: {proc.stderr.strip()[-500:]}")

@@ -47,8 +47,31 @@ REASONS = frozenset(v for k, v in vars(R).items() if k.isupper() and isinstance(
 
 Q_ID = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
 _WEIRD: list[Any] = [
-    None, True, False, 0, -1, 2**63, 10**30, -(10**30), 1e308, -1e308, 1e-320, 0.5, "", "x", "NaN", "\ud800", "\udfff",
-    "\u00e9\u6f22\U0001f600", "a" * 2000, [], {}, [[[[[[[[[[[]]]]]]]]]]], {"x": {"y": {"z": {}}}}, [1, 2, 3], {"x": 1.0, "y": 2.0},
+    None,
+    True,
+    False,
+    0,
+    -1,
+    2**63,
+    10**30,
+    -(10**30),
+    1e308,
+    -1e308,
+    1e-320,
+    0.5,
+    "",
+    "x",
+    "NaN",
+    "\ud800",
+    "\udfff",
+    "\u00e9\u6f22\U0001f600",
+    "a" * 2000,
+    [],
+    {},
+    [[[[[[[[[[[]]]]]]]]]]],
+    {"x": {"y": {"z": {}}}},
+    [1, 2, 3],
+    {"x": 1.0, "y": 2.0},
 ]
 _TEXT_INJECTIONS = ["NaN", "Infinity", "-Infinity", "1e999", '"\\ud800"', '"\\udc00x"', "[" * 200 + "]" * 200, "tru", '"\\u0000"']
 
@@ -58,18 +81,30 @@ def valid_v1_sample(seq: int) -> dict[str, Any]:
     pose = {"position": {"x": 0.1, "y": 1.6, "z": 0.2}, "orientation": dict(Q_ID), "tracked": True}
     hand = {**copy.deepcopy(pose), "trigger": 0.2, "grip": 0.0}
     return {
-        "type": "sample", "seq": seq, "sent_ns": 1_718_000_000_000_000_000 + seq, "head": pose, "left": hand, "right": copy.deepcopy(hand),
-        "face": {name: 0.3 for name in BLEND_SHAPES}, "gaze": {"orientation": dict(Q_ID)}, "mood": "calm",
-        "target_object": copy.deepcopy(pose), "buttons": {"recentre": False},
+        "type": "sample",
+        "seq": seq,
+        "sent_ns": 1_718_000_000_000_000_000 + seq,
+        "head": pose,
+        "left": hand,
+        "right": copy.deepcopy(hand),
+        "face": {name: 0.3 for name in BLEND_SHAPES},
+        "gaze": {"orientation": dict(Q_ID)},
+        "mood": "calm",
+        "target_object": copy.deepcopy(pose),
+        "buttons": {"recentre": False},
     }
 
 
 def valid_legacy_frame() -> dict[str, Any]:
     pose = {"position": {"x": 0.1, "y": 1.0, "z": 0.3}, "rotation": dict(Q_ID)}
     return {
-        "TargetObject": copy.deepcopy(pose), "LeftHand": copy.deepcopy(pose), "RightHand": copy.deepcopy(pose),
-        "Head": {"position": {"x": 0.0, "y": 1.6, "z": 0.0}, "rotation": dict(Q_ID)}, "Eye": {"rotation": dict(Q_ID)},
-        "ActionName": "Happy", "FacialExpression": {name: 0.1 for name in BLEND_SHAPES},
+        "TargetObject": copy.deepcopy(pose),
+        "LeftHand": copy.deepcopy(pose),
+        "RightHand": copy.deepcopy(pose),
+        "Head": {"position": {"x": 0.0, "y": 1.6, "z": 0.0}, "rotation": dict(Q_ID)},
+        "Eye": {"rotation": dict(Q_ID)},
+        "ActionName": "Happy",
+        "FacialExpression": {name: 0.1 for name in BLEND_SHAPES},
     }
 
 
@@ -151,7 +186,10 @@ def check_accepted(sample: OperatorSample) -> None:
     if sample.target_object is not None:
         poses.append(sample.target_object)
     for pose in poses:
-        _require(bool(np.all(np.isfinite(pose.position)) and np.all(np.abs(pose.position) <= 100.0)), f"accepted a position that is not finite or beyond 100 m: {pose.position}")
+        _require(
+            bool(np.all(np.isfinite(pose.position)) and np.all(np.abs(pose.position) <= 100.0)),
+            f"accepted a position that is not finite or beyond 100 m: {pose.position}",
+        )
         _require(
             bool(np.all(np.isfinite(pose.orientation))) and abs(float(np.linalg.norm(pose.orientation)) - 1.0) < 1e-6,
             f"accepted an orientation that is not a unit quaternion: {pose.orientation}",
@@ -228,7 +266,10 @@ class FuzzReport:
             f"  handler crashes: {self.handler_crashes}; reconnects: {self.reconnects}",
             f"  accepted {self.accepted} (oracle: {self.expected_accepted}); rejected {sum(self.rejected.values())} (oracle: {sum(self.expected_rejected.values())})",
         ]
-        out += [f"    {reason}: {n} (oracle {self.expected_rejected.get(reason, 0)})" for reason, n in sorted((self.rejected | self.expected_rejected).items())]
+        out += [
+            f"    {reason}: {n} (oracle {self.expected_rejected.get(reason, 0)})"
+            for reason, n in sorted((self.rejected | self.expected_rejected).items())
+        ]
         out.append("PASS: 0 crashes, every rejection counted, only oracle-accepted samples reached the loop" if self.ok else "FAIL")
         return out
 
@@ -281,7 +322,11 @@ def run_campaign(messages: int, seed: int = 0, batch: int = 500) -> FuzzReport:
             k = min(batch, n_v1 - sent)
             for _ in range(k):
                 seq += 1
-                base = valid_v1_sample(seq) if rng.random() < 0.8 else {"type": str(rng.choice(["episode", "ping", "hello"])), "action": "start", "t": 1, "version": 1, "token": token}
+                base = (
+                    valid_v1_sample(seq)
+                    if rng.random() < 0.8
+                    else {"type": str(rng.choice(["episode", "ping", "hello"])), "action": "start", "t": 1, "version": 1, "token": token}
+                )
                 message: str | bytes = json.dumps(base) if rng.random() < 0.2 else mutate(base, rng)
                 verdict, parsed = oracle_v1(message)
                 if verdict == "accepted":
@@ -309,7 +354,10 @@ def run_campaign(messages: int, seed: int = 0, batch: int = 500) -> FuzzReport:
                 last_seq = -1  # seq is per connection
             latest = server.latest()
             if latest is not None and latest.protocol == "v1":  # nothing rejected moved it
-                _require(latest.seq == last_seq, f"the newest sample has seq {latest.seq}, the newest accepted one {last_seq}: a rejected message moved it")
+                _require(
+                    latest.seq == last_seq,
+                    f"the newest sample has seq {latest.seq}, the newest accepted one {last_seq}: a rejected message moved it",
+                )
         ws.close()
         # Legacy: the v1 operator is gone, the app may connect; no replies, so wait on the counters.
         deadline = time.monotonic() + 30
@@ -364,8 +412,12 @@ def register(measure_stages: Any) -> Any:
     """Add ``fuzz`` to the ``measure`` stage sub-parsers."""
     from kinematics.support.cli_args import int_in, seed
 
-    p = measure_stages.add_parser("fuzz", help="mutated operator-link messages through a real server: 0 handler crashes, every rejection counted")
-    p.add_argument("--messages", type=int_in(100, 10_000_000, "a number of messages"), default=100_000, help="messages to send (default 100000)")
+    p = measure_stages.add_parser(
+        "fuzz", help="mutated operator-link messages through a real server: 0 handler crashes, every rejection counted"
+    )
+    p.add_argument(
+        "--messages", type=int_in(100, 10_000_000, "a number of messages"), default=100_000, help="messages to send (default 100000)"
+    )
     p.add_argument("--seed", type=seed, default=0, help="seed of the mutations")
     p.set_defaults(func=_cmd)
     return p

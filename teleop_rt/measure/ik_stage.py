@@ -96,7 +96,9 @@ def _hand_errors(fk: ForwardKinematics, q: NDArray[np.float64], target: BodyTarg
     return float(max(e_l, e_r))
 
 
-def run_ik_stage(description: RobotDescription, config: IKBenchConfig | None = None, samples: dict[str, list[float]] | None = None) -> StageReport:
+def run_ik_stage(
+    description: RobotDescription, config: IKBenchConfig | None = None, samples: dict[str, list[float]] | None = None
+) -> StageReport:
     """Measure IK (with/without self-collision), the smoother and the DLS baseline on one stream.
 
     ``samples``, when given, receives the raw samples of every figure and baseline (by name, in the figure's unit).

@@ -33,10 +33,14 @@ def add_floor(report: StageReport, floor: MachineFloor) -> None:
     f, b = report.figures, report.baselines
     if "wake_error" in f and b["floor_sleep_wake_error"].p99 > 0:
         ratio = report.add_ratio("wake_error", "floor_sleep_wake_error", "p99")
-        report.notes.append(f"wake-up error p99 / the bare sleep loop's: {ratio:.2f} (goal <= 1.5: {'holds' if ratio <= 1.5 else 'missed'})")
+        report.notes.append(
+            f"wake-up error p99 / the bare sleep loop's: {ratio:.2f} (goal <= 1.5: {'holds' if ratio <= 1.5 else 'missed'})"
+        )
 
 
-def add_peak_speeds(report: StageReport, description: RobotDescription, ours: NDArray[np.float64] | None, naive: NDArray[np.float64] | None) -> None:
+def add_peak_speeds(
+    report: StageReport, description: RobotDescription, ours: NDArray[np.float64] | None, naive: NDArray[np.float64] | None
+) -> None:
     """The highest joint speed measured at the robot, as a multiple of that joint's limit (budget: <= 1)."""
     if ours is None:
         return
@@ -44,7 +48,9 @@ def add_peak_speeds(report: StageReport, description: RobotDescription, ours: ND
     report.figures["peak_joint_speed"] = Figure.of([float(ratio.max())], "x limit")
     report.add_budget("peak_joint_speed", "max", 1.0)
     worst = int(np.argmax(ratio))
-    text = f"peak joint speed measured at the robot: {description.joint_names[worst]} {ours[worst]:.3f} rad/s = {ratio[worst]:.3f} x its limit"
+    text = (
+        f"peak joint speed measured at the robot: {description.joint_names[worst]} {ours[worst]:.3f} rad/s = {ratio[worst]:.3f} x its limit"
+    )
     if naive is not None:
         n_ratio = naive / description.velocity
         report.baselines["naive_peak_joint_speed"] = Figure.of([float(n_ratio.max())], "x limit")

@@ -147,7 +147,9 @@ class StatusLine:
 
 
 def run_loop_stage(
-    config: LoopBenchConfig | None = None, progress: TextIO | None = sys.stderr, observer: Callable[[Any], AbstractContextManager[object]] | None = None
+    config: LoopBenchConfig | None = None,
+    progress: TextIO | None = sys.stderr,
+    observer: Callable[[Any], AbstractContextManager[object]] | None = None,
 ) -> LoopBenchResult:
     """Run both phases against one live runtime and build the report.
 
@@ -172,7 +174,10 @@ def run_loop_stage(
 
 
 def _run_phases(
-    cfg: LoopBenchConfig, progress: TextIO | None, backend: RobotBackend | None, observer: Callable[[Any], AbstractContextManager[object]] | None = None
+    cfg: LoopBenchConfig,
+    progress: TextIO | None,
+    backend: RobotBackend | None,
+    observer: Callable[[Any], AbstractContextManager[object]] | None = None,
 ) -> LoopBenchResult:
     from kinematics.support.samples import SampleRings
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
@@ -219,7 +224,14 @@ def _run_phases(
 
             up, down = cfg.netem
             proxy = NetemProxy(
-                NetemConfig(listen_port=0, target_port=runtime.link.port, upstream=up, downstream=down, duration_s=2 * cfg.duration_s + 120, seed=cfg.seed)
+                NetemConfig(
+                    listen_port=0,
+                    target_port=runtime.link.port,
+                    upstream=up,
+                    downstream=down,
+                    duration_s=2 * cfg.duration_s + 120,
+                    seed=cfg.seed,
+                )
             )
             operator_port = proxy.start()
         client = OperatorClient(

@@ -121,7 +121,12 @@ class LinkImpairment:
     @property
     def is_clean(self) -> bool:
         """No impairment at all: chunks pass straight through."""
-        return self.delay_ms == 0 and self.jitter_ms == 0 and self.loss == 0 and (self.burst_enter == 0 or (self.burst_loss == 0 and self.burst_delay_ms == 0))
+        return (
+            self.delay_ms == 0
+            and self.jitter_ms == 0
+            and self.loss == 0
+            and (self.burst_enter == 0 or (self.burst_loss == 0 and self.burst_delay_ms == 0))
+        )
 
 
 @dataclass(frozen=True)
@@ -417,24 +422,42 @@ def _nodelay(writer: asyncio.StreamWriter) -> None:
 # -- CLI -------------------------------------------------------------------------------------------
 
 
-
-
-
-
 def add_impairment_flags(p: argparse.ArgumentParser) -> None:
     """The impairment flags (shared by ``netem`` and ``measure all --netem``)."""
     ms = float_in(0.0, 60_000.0, "milliseconds")
     prob = float_in(0.0, 1.0, "a probability")
     p.add_argument("--delay-ms", type=ms, default=0.0, help="added one-way delay per direction [ms] (default 0)")
-    p.add_argument("--jitter-ms", type=ms, default=0.0, help="jitter of that delay [ms]: sigma (normal) or half-width (uniform) (default 0)")
+    p.add_argument(
+        "--jitter-ms", type=ms, default=0.0, help="jitter of that delay [ms]: sigma (normal) or half-width (uniform) (default 0)"
+    )
     p.add_argument("--jitter-dist", choices=["normal", "uniform"], default="normal", help="jitter distribution (default normal)")
-    p.add_argument("--loss", type=prob, default=0.0, help="per-chunk stall probability: TCP retransmits, so a 'loss' holds the chunk --rto-ms (default 0)")
-    p.add_argument("--rto-ms", type=ms, default=200.0, help="stall of a 'lost' chunk, the retransmission timeout [ms] (default 200, Linux's minimum RTO)")
-    p.add_argument("--burst-enter", type=prob, default=0.0, help="Gilbert-Elliott: per-chunk probability of entering a bad period (default 0: no bursts)")
+    p.add_argument(
+        "--loss",
+        type=prob,
+        default=0.0,
+        help="per-chunk stall probability: TCP retransmits, so a 'loss' holds the chunk --rto-ms (default 0)",
+    )
+    p.add_argument(
+        "--rto-ms",
+        type=ms,
+        default=200.0,
+        help="stall of a 'lost' chunk, the retransmission timeout [ms] (default 200, Linux's minimum RTO)",
+    )
+    p.add_argument(
+        "--burst-enter",
+        type=prob,
+        default=0.0,
+        help="Gilbert-Elliott: per-chunk probability of entering a bad period (default 0: no bursts)",
+    )
     p.add_argument("--burst-exit", type=prob, default=0.5, help="per-chunk probability of leaving it (default 0.5)")
     p.add_argument("--burst-loss", type=prob, default=0.3, help="stall probability in a bad period (default 0.3)")
     p.add_argument("--burst-delay-ms", type=ms, default=0.0, help="extra delay in a bad period [ms] (default 0)")
-    p.add_argument("--direction", choices=["both", "upstream", "downstream"], default="both", help="which way is impaired: upstream = client -> target (default both)")
+    p.add_argument(
+        "--direction",
+        choices=["both", "upstream", "downstream"],
+        default="both",
+        help="which way is impaired: upstream = client -> target (default both)",
+    )
 
 
 def impairments_from_args(args: argparse.Namespace) -> tuple[LinkImpairment, LinkImpairment]:
@@ -458,8 +481,14 @@ def _cmd_netem(args: argparse.Namespace) -> int:
     try:
         up, down = impairments_from_args(args)
         config = NetemConfig(
-            listen_port=args.listen, target_port=args.target, upstream=up, downstream=down, duration_s=args.duration,
-            listen_host=args.host, target_host=args.target_host, seed=args.seed,
+            listen_port=args.listen,
+            target_port=args.target,
+            upstream=up,
+            downstream=down,
+            duration_s=args.duration,
+            listen_host=args.host,
+            target_host=args.target_host,
+            seed=args.seed,
         )
     except NetemError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
@@ -490,7 +519,9 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--target", type=int_in(1, 65535, "a port number"), required=True, help="port to forward to (127.0.0.1)")
     p.add_argument("--host", default="127.0.0.1", help="listen address: loopback only (default 127.0.0.1)")
     p.add_argument("--target-host", default="127.0.0.1", help="target address: loopback only (default 127.0.0.1)")
-    p.add_argument("--duration", type=float_in(0.001, MAX_DURATION_S, "seconds"), default=60.0, help="close after this many seconds (default 60)")
+    p.add_argument(
+        "--duration", type=float_in(0.001, MAX_DURATION_S, "seconds"), default=60.0, help="close after this many seconds (default 60)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the random draws")
     add_impairment_flags(p)
     p.set_defaults(func=_cmd_netem)

@@ -69,7 +69,13 @@ class PanelCostRow:
     def of(cls, run: str, result: LoopBenchResult) -> PanelCostRow:
         f = result.report.figures
         return cls(
-            run, f["tick_compute"].p99, f["tick_compute"].median, result.ours.overruns, f["overrun_percent"].max, f["wake_error"].p99, result.ours.achieved_rate_hz
+            run,
+            f["tick_compute"].p99,
+            f["tick_compute"].median,
+            result.ours.overruns,
+            f["overrun_percent"].max,
+            f["wake_error"].p99,
+            result.ours.achieved_rate_hz,
         )
 
 

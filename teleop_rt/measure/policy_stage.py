@@ -40,7 +40,9 @@ def _timing_policy(net: UNetConfig | TransformerConfig, horizon: int, steps: int
     return FlowPolicy(_policy_config(net, history=history, horizon=horizon, n_action_steps=min(8, horizon), steps=steps)).eval()
 
 
-def time_chunks(unet: UNetConfig | TransformerConfig, horizon: int, steps: int, repeats: int, history: int = 2, threads: int = 1) -> list[float]:
+def time_chunks(
+    unet: UNetConfig | TransformerConfig, horizon: int, steps: int, repeats: int, history: int = 2, threads: int = 1
+) -> list[float]:
     """Milliseconds per chunk (B=1) of the eager sampler of a freshly initialised policy of this size (weights do not change the cost).
 
     ``unet``: the network's sizes; a :class:`TransformerConfig` times the transformer backbone.
@@ -104,7 +106,11 @@ def time_chunk_paths(
 
 
 def measure_policy(
-    repeats: int = 50, reference_repeats: int = 5, threads: int = 1, unet: UNetConfig | None = None, transformer: TransformerConfig | None = None
+    repeats: int = 50,
+    reference_repeats: int = 5,
+    threads: int = 1,
+    unet: UNetConfig | None = None,
+    transformer: TransformerConfig | None = None,
 ) -> StageReport:
     """The ``measure policy`` report.
 
@@ -135,7 +141,11 @@ def measure_policy(
 
     for horizon in (16, 32):
         for steps in (1, 2, 5, 10):
-            add(f"chunk_tp{horizon}_steps{steps}", f"eager_chunk_tp{horizon}_steps{steps}", time_chunk_paths(ours, horizon, steps, repeats, threads=threads))
+            add(
+                f"chunk_tp{horizon}_steps{steps}",
+                f"eager_chunk_tp{horizon}_steps{steps}",
+                time_chunk_paths(ours, horizon, steps, repeats, threads=threads),
+            )
     tf = transformer or TransformerConfig()
     add("transformer_chunk_tp32_steps10", "transformer_eager_chunk_tp32_steps10", time_chunk_paths(tf, 32, 10, repeats, threads=threads))
     report.baselines["reference_chunk_tp32_steps10"] = Figure.of(time_chunks(ref, 32, 10, reference_repeats, threads=threads), "ms")
@@ -143,7 +153,9 @@ def measure_policy(
     report.add_budget("chunk_tp32_steps10", "median", BUDGET_MS)
     report.add_budget("chunk_tp32_steps10", "p99", BUDGET_MS)
     n_ours, n_tf, n_ref = _n_params(ours), _n_params(tf), _n_params(ref)
-    report.notes.append(f"ours: down_dims {ours.down_dims}, kernel {ours.kernel_size}, {n_ours / 1e6:.2f} M params; reference: down_dims {ref.down_dims}, {n_ref / 1e6:.1f} M params (eager sampler)")
+    report.notes.append(
+        f"ours: down_dims {ours.down_dims}, kernel {ours.kernel_size}, {n_ours / 1e6:.2f} M params; reference: down_dims {ref.down_dims}, {n_ref / 1e6:.1f} M params (eager sampler)"
+    )
     report.notes.append(
         f"transformer: d_model {tf.d_model}, {tf.n_layers} layers, {tf.n_heads} heads, {n_tf / 1e6:.2f} M params (adaLN modulation of all steps precomputed); "
         f"median transformer / U-Net at Tp 32, 10 steps: {report.figures['transformer_chunk_tp32_steps10'].median / report.figures['chunk_tp32_steps10'].median:.2f}"
@@ -174,7 +186,8 @@ def register(measure_stages: Any) -> argparse.ArgumentParser:
     d = UNetConfig()
     dt = TransformerConfig()
     m = measure_stages.add_parser(
-        "policy", help="time per action chunk on CPU (Tp 16/32 x 1/2/5/10 Euler steps; real-time sampler beside eager), the transformer backbone and the reference-size U-Net"
+        "policy",
+        help="time per action chunk on CPU (Tp 16/32 x 1/2/5/10 Euler steps; real-time sampler beside eager), the transformer backbone and the reference-size U-Net",
     )
     m.add_argument("--repeats", type=int, default=50)
     m.add_argument("--reference-repeats", type=int, default=5)

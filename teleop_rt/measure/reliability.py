@@ -150,10 +150,14 @@ class ReliabilityReport:
             during = sum(t.during_long_commit for t in k)
             lost = [t.rows_lost for t in k]
             out.append(f"kill -9: {len(k)} trials ({during} during the commit of a long take)")
-            out.append(f"  finished episodes damaged: {sum(t.finished_damaged for t in k)}; takes mixed: {sum(t.mixed for t in k)}; invalid datasets: {sum(t.invalid for t in k)}")
+            out.append(
+                f"  finished episodes damaged: {sum(t.finished_damaged for t in k)}; takes mixed: {sum(t.mixed for t in k)}; invalid datasets: {sum(t.invalid for t in k)}"
+            )
             out.append(f"  rows lost of the running take: max {max(lost)} ({max(lost) / 10:.1f} s), median {float(np.median(lost)):.0f}")
             burst = [t for t in k if t.note.startswith("killed during the long take")]
-            out.append(f"  {len(burst)} trial(s) killed while the long take's rows were queued all at once (a test artefact; not counted as loss)")
+            out.append(
+                f"  {len(burst)} trial(s) killed while the long take's rows were queued all at once (a test artefact; not counted as loss)"
+            )
             out += [f"  ! {t.note}" for t in k if t.note and t not in burst]
         for kind in ("EFBIG", "ENOSPC"):
             runs = [f for f in self.faults if f.kind == kind]
@@ -161,8 +165,10 @@ class ReliabilityReport:
                 continue
             delays = [f.notice_delay_s for f in runs if f.notice_delay_s is not None]
             told = f"median {np.median(delays):.2f} s, max {max(delays):.2f} s" if delays else "never"
-            out.append(f"{kind}: {len(runs)} run(s): operator told (status error) {told} after the first refused write; "
-                       f"takes mixed: {sum(f.mixed for f in runs)}; takes lost: {sum(f.lost_takes for f in runs)}")
+            out.append(
+                f"{kind}: {len(runs)} run(s): operator told (status error) {told} after the first refused write; "
+                f"takes mixed: {sum(f.mixed for f in runs)}; takes lost: {sum(f.lost_takes for f in runs)}"
+            )
             out += [f"  ! {f.note}" for f in runs if f.note]
         out += [f"skipped: {s}" for s in self.skipped]
         if self.fuzz is not None:
@@ -172,7 +178,9 @@ class ReliabilityReport:
     @property
     def ok(self) -> bool:
         kills_ok = all(t.finished_damaged == 0 and t.mixed == 0 and t.invalid == 0 and t.rows_lost <= 10 for t in self.kills)
-        faults_ok = all(f.mixed == 0 and f.lost_takes == 0 and f.notice_delay_s is not None and f.notice_delay_s <= 1.0 for f in self.faults)
+        faults_ok = all(
+            f.mixed == 0 and f.lost_takes == 0 and f.notice_delay_s is not None and f.notice_delay_s <= 1.0 for f in self.faults
+        )
         return kills_ok and faults_ok and (self.fuzz is None or self.fuzz.ok)
 
 
@@ -249,7 +257,11 @@ def _kill_trial(root: Path, trial: KillTrial, long_rows: int, features: dict) ->
 
 def _fault_run(kind: str, root: Path, limit: int, filler: Path | None, features: dict) -> FaultRun:
     proc = subprocess.run(
-        [sys.executable, "-c", _FAULT_CHILD, str(root), str(limit), str(filler or "")], capture_output=True, text=True, env=_env(), timeout=600
+        [sys.executable, "-c", _FAULT_CHILD, str(root), str(limit), str(filler or "")],
+        capture_output=True,
+        text=True,
+        env=_env(),
+        timeout=600,
     )
     run = FaultRun(kind, None)
     if proc.returncode != 0:
@@ -267,7 +279,9 @@ def _fault_run(kind: str, root: Path, limit: int, filler: Path | None, features:
     return run
 
 
-def run_reliability(kills: int, fsize_runs: int, enospc_runs: int, fuzz: int, long_rows: int = 3000, seed: int = 0, workers: int = 2) -> ReliabilityReport:
+def run_reliability(
+    kills: int, fsize_runs: int, enospc_runs: int, fuzz: int, long_rows: int = 3000, seed: int = 0, workers: int = 2
+) -> ReliabilityReport:
     from kinematics.description import load_description
     from policy.dataset import build_features
 
@@ -287,7 +301,10 @@ def run_reliability(kills: int, fsize_runs: int, enospc_runs: int, fuzz: int, lo
         for i in range(enospc_runs):
             mnt = base / f"mnt{i}"
             mnt.mkdir()
-            if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True).returncode != 0:
+            if (
+                os.geteuid() != 0
+                or subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True).returncode != 0
+            ):
                 report.skipped.append("ENOSPC runs: need root and tmpfs")
                 break
             try:
@@ -306,8 +323,15 @@ def register(measure_stages: Any) -> Any:
     """Add ``reliability`` to the ``measure`` stage sub-parsers."""
     from kinematics.support.cli_args import int_in, seed
 
-    p = measure_stages.add_parser("reliability", help="the recorder under kill -9, file-size limits and a full disk; the link under fuzz (bounded campaign)")
-    p.add_argument("--kills", type=int_in(0, 10_000, "a number of trials"), default=50, help="kill -9 trials (default 50; a third during a long commit)")
+    p = measure_stages.add_parser(
+        "reliability", help="the recorder under kill -9, file-size limits and a full disk; the link under fuzz (bounded campaign)"
+    )
+    p.add_argument(
+        "--kills",
+        type=int_in(0, 10_000, "a number of trials"),
+        default=50,
+        help="kill -9 trials (default 50; a third during a long commit)",
+    )
     p.add_argument("--long-rows", type=int_in(100, 100_000, "rows"), default=3000, help="rows of the long take (default 3000)")
     p.add_argument("--fsize-runs", type=int_in(0, 1000, "runs"), default=3, help="runs under RLIMIT_FSIZE (default 3)")
     p.add_argument("--enospc-runs", type=int_in(0, 1000, "runs"), default=3, help="runs on a full tmpfs (root only; default 3)")

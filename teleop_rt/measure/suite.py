@@ -90,7 +90,10 @@ def _loop_run(name: str, cfg: SuiteConfig, out: Path, netem: tuple[Any, Any] | N
 
     duration = 2.0 if cfg.quick else 20.0
     backend = "zenoh" if cfg.condition == "separate" else "sim"
-    result = run_loop_stage(LoopBenchConfig(duration_s=duration, render=not cfg.quick, realtime=cfg.realtime, seed=cfg.seed, netem=netem, backend=backend), progress=None)  # the suite's bar shows the stage
+    result = run_loop_stage(
+        LoopBenchConfig(duration_s=duration, render=not cfg.quick, realtime=cfg.realtime, seed=cfg.seed, netem=netem, backend=backend),
+        progress=None,
+    )  # the suite's bar shows the stage
     report = result.report
     report.stage = name
     ours, naive = result.ours, result.naive
@@ -128,7 +131,6 @@ def _run_loop(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageR
     return _loop_run(variant_name("loop", cfg.condition), cfg, out, cfg.netem if cfg.condition == "netem" else None)
 
 
-
 def _run_chain(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun:
     from teleop_rt.measure.chain_stage import ChainBenchConfig, run_chain_stage
 
@@ -158,7 +160,9 @@ def _run_video(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> Stage
     )
     token = secrets.token_urlsafe(16)
     with OperatorLinkServer(OperatorLinkConfig(host="127.0.0.1", port=0, token=token)) as link:
-        result = run_video_bench(load_description(), config, send_binary=link.send_binary, url=f"ws://127.0.0.1:{link.port}", token=token, progress=say)
+        result = run_video_bench(
+            load_description(), config, send_binary=link.send_binary, url=f"ws://127.0.0.1:{link.port}", token=token, progress=say
+        )
     report = build_report(result)
     samples: dict[str, np.ndarray] = {}
     ours = [p for p in result.phases if p.name == "ours"]
@@ -167,7 +171,13 @@ def _run_video(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> Stage
         prefix = "" if p.name == "ours" else "naive_"
         pairs = {"capture_to_socket": p.latency_ms}
         if p.name == "ours":
-            pairs |= {"capture_to_link": p.handoff_ms, "achieved_fps": p.fps_windows, "cpu_per_frame": p.cpu_ms, "jpeg_encode": p.encode_ms, "reproject_in_stream": p.reproject_ms}
+            pairs |= {
+                "capture_to_link": p.handoff_ms,
+                "achieved_fps": p.fps_windows,
+                "cpu_per_frame": p.cpu_ms,
+                "jpeg_encode": p.encode_ms,
+                "reproject_in_stream": p.reproject_ms,
+            }
         else:
             pairs |= {"screen_residual": p.residual_deg}
         for key, values in pairs.items():
@@ -341,7 +351,14 @@ def _cmd_measure_all(args: argparse.Namespace) -> int:
             print(f"teleop-rt: error: {exc}", file=sys.stderr)
             return 2
     cfg = SuiteConfig(
-        out_dir=args.out, stages=args.stages, quick=args.quick, seed=args.seed, busy=args.busy, netem=netem, realtime=args.realtime, conditions=args.conditions
+        out_dir=args.out,
+        stages=args.stages,
+        quick=args.quick,
+        seed=args.seed,
+        busy=args.busy,
+        netem=netem,
+        realtime=args.realtime,
+        conditions=args.conditions,
     )
     runs = run_suite(cfg, None if args.quiet else sys.stderr)
     text = summary_text(runs, describe_conditions(cfg))
@@ -354,7 +371,9 @@ def register(measure_stages: Any) -> argparse.ArgumentParser:
     """Add ``all`` to the ``measure`` stage sub-parsers."""
     from teleop_rt.measure.netem import add_impairment_flags
 
-    p = measure_stages.add_parser("all", help="every stage in one run: report.md, per-stage JSON, raw samples, PNGs and a budget summary in --out")
+    p = measure_stages.add_parser(
+        "all", help="every stage in one run: report.md, per-stage JSON, raw samples, PNGs and a budget summary in --out"
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--stages", type=_stage_list, default=STAGES, help=f"comma-separated subset (default {','.join(STAGES)})")
     p.add_argument(
@@ -365,9 +384,17 @@ def register(measure_stages: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--quick", action="store_true", help="each stage briefly (a smoke run; figures are noisy)")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic streams")
-    p.add_argument("--busy", type=_busy, default=max(1, os.cpu_count() or 1), help="busy-spinning processes of the busy condition (default: one per CPU)")
     p.add_argument(
-        "--realtime", action=argparse.BooleanOptionalAction, default=True, help="SCHED_FIFO and locked memory for the loop where permitted (default on)"
+        "--busy",
+        type=_busy,
+        default=max(1, os.cpu_count() or 1),
+        help="busy-spinning processes of the busy condition (default: one per CPU)",
+    )
+    p.add_argument(
+        "--realtime",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="SCHED_FIFO and locked memory for the loop where permitted (default on)",
     )
     add_impairment_flags(p)  # the netem condition's impairments
     p.set_defaults(func=_cmd_measure_all, delay_ms=40.0, jitter_ms=10.0, loss=0.01)

@@ -32,7 +32,11 @@ DESIGN_BUDGETS: tuple[tuple[str, str, str], ...] = (
     ("camera capture -> encoded frame on the socket, 640x480: p99 < 12 ms", "video", "capture_to_socket_640x480.p99"),
     ("screen compensation residual, neck lagging 300 ms: < 0.5 deg RMS", "video", "screen_residual.rms"),
     ("policy: one action chunk (Tp=32, 10 Euler steps) on CPU: < 10 ms", "policy", "chunk_tp32_steps10.p99"),
-    ("Zenoh command -> state round trip on loopback: p99 < 1 ms", "zenoh", "command->state round trip (tick: 5 groups -> JointState ack).p99"),
+    (
+        "Zenoh command -> state round trip on loopback: p99 < 1 ms",
+        "zenoh",
+        "command->state round trip (tick: 5 groups -> JointState ack).p99",
+    ),
 )
 
 
@@ -126,7 +130,9 @@ def write_plots(run: StageRun, out: Path) -> list[str]:
                 ax.set_ylabel(unit)
             ax.set_title(name[:48], fontsize=9)
             ax.legend(fontsize=7)
-        fig.suptitle(f"teleop-rt measure {run.name}: {'histograms' if kind == 'hist' else 'samples over time'} (ours blue, baseline orange)")
+        fig.suptitle(
+            f"teleop-rt measure {run.name}: {'histograms' if kind == 'hist' else 'samples over time'} (ours blue, baseline orange)"
+        )
         fig.tight_layout()
         name = f"{run.name}_{kind}.png"
         fig.savefig(out / name, dpi=90)
@@ -166,7 +172,10 @@ def summary_text(runs: Sequence[StageRun], conditions: str = "") -> str:
     rows = budget_rows(runs)
     held = sum(v == "holds" for _, v, _ in rows)
     missed = sum(v == "MISSED" for _, v, _ in rows)
-    lines = [f"teleop-rt measure all: {held} budgets hold, {missed} missed, {len(rows) - held - missed} not measured" + (f" ({conditions})" if conditions else "")]
+    lines = [
+        f"teleop-rt measure all: {held} budgets hold, {missed} missed, {len(rows) - held - missed} not measured"
+        + (f" ({conditions})" if conditions else "")
+    ]
     lines += [f"  {verdict:>12}  {text}: {value}" for text, verdict, value in rows]
     for run in runs:
         if run.skipped or run.failed:
@@ -189,7 +198,9 @@ def render_report(runs: Sequence[StageRun], conditions: str = "", machine: Mappi
             md.append(f"Not run: {run.skipped or 'FAILED: ' + str(run.failed)}")
             continue
         r = run.report
-        md.append(f"{run.seconds:.1f} s. Statistics from the raw samples where the stage hands them out; `-`: the stage gives only median, p99 and max.")
+        md.append(
+            f"{run.seconds:.1f} s. Statistics from the raw samples where the stage hands them out; `-`: the stage gives only median, p99 and max."
+        )
         md += ["", "### Figures", ""]
         head = "| figure | unit | " + " | ".join(STAT_COLUMNS) + " | n | baseline | baseline median | baseline p99 | ratio |"
         md += [head, "|" + "---|" * (len(STAT_COLUMNS) + 7)]
@@ -211,7 +222,9 @@ def render_report(runs: Sequence[StageRun], conditions: str = "", machine: Mappi
         md += ["", "### Ratios", "", "| figure / baseline | ratio |", "|---|---|"]
         md += [f"| {k} | {v:.3g} |" for k, v in r.ratios.items()] or ["| (none) | |"]
         md += ["", "### Budgets", "", "| budget | limit | measured | verdict |", "|---|---|---|---|"]
-        md += [f"| {k} | {b.limit:g} | {b.value:.4g} | {'holds' if b.holds else 'MISSED'} |" for k, b in r.budgets.items()] or ["| (none for this stage) | | | |"]
+        md += [f"| {k} | {b.limit:g} | {b.value:.4g} | {'holds' if b.holds else 'MISSED'} |" for k, b in r.budgets.items()] or [
+            "| (none for this stage) | | | |"
+        ]
         md += ["", "### Notes", ""]
         md += [f"- {n}" for n in r.notes] or ["- (none)"]
         if run.pngs:
@@ -260,7 +273,12 @@ def _comparison_markdown(runs: Sequence[StageRun]) -> list[str]:
     tables = comparison_rows(runs)
     if not tables:
         return []
-    md = ["", "## Conditions compared", "", "Median / p99 of each figure, idle (the stage's own name) beside each condition, same invocation."]
+    md = [
+        "",
+        "## Conditions compared",
+        "",
+        "Median / p99 of each figure, idle (the stage's own name) beside each condition, same invocation.",
+    ]
     for stage, (columns, rows) in tables.items():
         md += ["", f"### `{stage}`", "", "| figure | unit | " + " | ".join(columns) + " |", "|" + "---|" * (len(columns) + 2)]
         md += ["| " + " | ".join(r) + " |" for r in rows]

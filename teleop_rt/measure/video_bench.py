@@ -180,7 +180,9 @@ class _Client:
 class _Rig:
     """Camera thread + state thread on one trace, on the real monotonic clock."""
 
-    def __init__(self, trace: NeckTrace, orient: TraceOrientations, history: JointStateHistory, image: NDArray[np.uint8], config: VideoBenchConfig) -> None:
+    def __init__(
+        self, trace: NeckTrace, orient: TraceOrientations, history: JointStateHistory, image: NDArray[np.uint8], config: VideoBenchConfig
+    ) -> None:
         self.trace, self.orient, self.history, self.config = trace, orient, history, config
         h, w = image.shape[:2]
         self.intrinsics = guess_intrinsics(w, h, 70.0)
@@ -300,7 +302,9 @@ def _ms(ns: object) -> FloatArray:
     return np.asarray(ns, dtype=np.float64) * 1e-6
 
 
-def _score(rig: _Rig, received: list[tuple[int, bytes]], wire: WireClock) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, int]:
+def _score(
+    rig: _Rig, received: list[tuple[int, bytes]], wire: WireClock
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, int]:
     latency: list[float] = []
     residual: list[float] = []
     locked: list[float] = []
@@ -326,7 +330,11 @@ def _score(rig: _Rig, received: list[tuple[int, bytes]], wire: WireClock) -> tup
     fps = np.array([])
     if arr.size > 1:
         edges = np.arange(arr[0], arr[-1], 1_000_000_000)
-        fps = np.array([np.count_nonzero((arr >= e) & (arr < e + 1_000_000_000)) for e in edges[:-1]] or [arr.size / max(1e-9, (arr[-1] - arr[0]) * 1e-9)], dtype=np.float64)
+        fps = np.array(
+            [np.count_nonzero((arr >= e) & (arr < e + 1_000_000_000)) for e in edges[:-1]]
+            or [arr.size / max(1e-9, (arr[-1] - arr[0]) * 1e-9)],
+            dtype=np.float64,
+        )
     return np.array(latency), np.array(residual), np.array(locked), np.array(current), fps, out_of_order
 
 
@@ -382,7 +390,12 @@ def run_video_bench(
                     history,
                     send_binary,
                     operator_head=rig.operator_head,
-                    config=VideoStreamConfig(rate_hz=config.rate_hz, encoder=EncoderConfig(quality=config.quality), reproject=config.reproject, comfort=ComfortConfig()),
+                    config=VideoStreamConfig(
+                        rate_hz=config.rate_hz,
+                        encoder=EncoderConfig(quality=config.quality),
+                        reproject=config.reproject,
+                        comfort=ComfortConfig(),
+                    ),
                     wire_clock=wire,
                 )
                 streamer.start()

@@ -24,26 +24,27 @@ LATENCY_BUDGET_MS = 12.0  # DESIGN.md: camera capture -> encoded frame on the so
 RESIDUAL_BUDGET_DEG = 0.5  # DESIGN.md: screen compensation residual, neck lagging 300 ms, RMS
 
 
-
-
-
-
-
-
-
-
 def register(stages: Any) -> argparse.ArgumentParser:
     """Add ``video`` to the ``measure`` stage sub-parsers; returns its parser."""
     p = stages.add_parser(
         "video",
         help="camera capture -> bytes on the socket (640x480, 1280x720), fps, CPU per frame, and the screen compensation residual vs a head-locked screen",
     )
-    p.add_argument("--duration", type=float_in(1.0, 600.0, "a number of seconds"), default=8.0, help="seconds per phase: ours at each resolution, then the naive baseline (default 8; 1-600)")
+    p.add_argument(
+        "--duration",
+        type=float_in(1.0, 600.0, "a number of seconds"),
+        default=8.0,
+        help="seconds per phase: ours at each resolution, then the naive baseline (default 8; 1-600)",
+    )
     p.add_argument("--rate", type=float_in(1.0, 240.0, "a rate in Hz"), default=30.0, help="stream rate [Hz] (default 30)")
     p.add_argument("--camera-fps", type=float_in(1.0, 240.0, "a rate in Hz"), default=30.0, help="synthetic camera rate [Hz] (default 30)")
     p.add_argument("--quality", type=int_in(1, 100, "a JPEG quality"), default=80, help="JPEG quality (default 80)")
-    p.add_argument("--reproject", action=argparse.BooleanOptionalAction, default=False, help="stream server-side reprojected frames (default off)")
-    p.add_argument("--baseline", action=argparse.BooleanOptionalAction, default=True, help="also run the naive timer-polled streamer (default on)")
+    p.add_argument(
+        "--reproject", action=argparse.BooleanOptionalAction, default=False, help="stream server-side reprojected frames (default off)"
+    )
+    p.add_argument(
+        "--baseline", action=argparse.BooleanOptionalAction, default=True, help="also run the naive timer-polled streamer (default on)"
+    )
     p.add_argument("--seed", type=seed, default=0, help="seed of the neck trace and the texture")
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")

@@ -168,25 +168,48 @@ def _routed_round_trips(d: Any, config: ZenohBenchConfig, secure: bool) -> tuple
             }
             tls = {"link": {"tls": {"root_ca_certificate": str(t / "ca.pem")}}}
             drv_transport = {**tls, "auth": {"usrpwd": {"user": "driver", "password": "drv-bench"}}}
-            rt_extra: dict[str, Any] = {"transport/link/tls/root_ca_certificate": str(t / "ca.pem"), "transport/auth/usrpwd/user": "runtime", "transport/auth/usrpwd/password": "rt-bench"}
+            rt_extra: dict[str, Any] = {
+                "transport/link/tls/root_ca_certificate": str(t / "ca.pem"),
+                "transport/auth/usrpwd/user": "runtime",
+                "transport/auth/usrpwd/password": "rt-bench",
+            }
             rt_config = str(CONFIG_DIR / "secure-client.json5")
         else:
             endpoint, router_cfg, extra, drv_transport = f"tcp/127.0.0.1:{port}", CONFIG_DIR / "router.json5", {}, {}
             rt_extra, rt_config = {}, str(CONFIG_DIR / "client.json5")
-        (t / "driver.json5").write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]}, "scouting": {"multicast": {"enabled": False}}, "transport": drv_transport}))
+        (t / "driver.json5").write_text(
+            json.dumps(
+                {
+                    "mode": "client",
+                    "connect": {"endpoints": [endpoint]},
+                    "scouting": {"multicast": {"enabled": False}},
+                    "transport": drv_transport,
+                }
+            )
+        )
         router = subprocess.Popen(
-            [sys.executable, "-c", f"from teleop_rt.measure.zenoh_bench import _router_main; _router_main({str(router_cfg)!r}, {endpoint!r}, {json.dumps(extra)!r})"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            [
+                sys.executable,
+                "-c",
+                f"from teleop_rt.measure.zenoh_bench import _router_main; _router_main({str(router_cfg)!r}, {endpoint!r}, {json.dumps(extra)!r})",
+            ],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
         )
         try:
             if router.stdout is None or "ready" not in router.stdout.readline():
                 raise RuntimeError("the router did not start")
             with DriverProcess(["sim", "--zenoh-config", str(t / "driver.json5"), "--cameras", "none"]):
-                b = ZenohBackend(d, ZenohBackendConfig(config_path=rt_config, connect=(endpoint,), session_extra=rt_extra, velocity_feedforward=True))
+                b = ZenohBackend(
+                    d, ZenohBackendConfig(config_path=rt_config, connect=(endpoint,), session_extra=rt_extra, velocity_feedforward=True)
+                )
                 b.connect()
                 try:
                     state = _wait_state(b, 30.0)
-                    rtt, _, lost = _round_trips(b, np.array(state.position), config.secured_samples + config.warmup, config.warmup, config.spacing_s, 0.5)
+                    rtt, _, lost = _round_trips(
+                        b, np.array(state.position), config.secured_samples + config.warmup, config.warmup, config.spacing_s, 0.5
+                    )
                 finally:
                     b.disconnect()
         finally:
@@ -313,7 +336,9 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
                     imp_clock, imp_clock_rtt, imp_clock_lost = _clock(bi, "sim", config.clock_exchanges, 30.0)
                     n_imp = config.impaired_samples + config.impaired_warmup
                     hold = np.array(state.position)
-                    imp_rtt, _, imp_lost = _round_trips(bi, hold, n_imp, config.impaired_warmup, config.spacing_s, config.impaired_ack_timeout_s)
+                    imp_rtt, _, imp_lost = _round_trips(
+                        bi, hold, n_imp, config.impaired_warmup, config.spacing_s, config.impaired_ack_timeout_s
+                    )
                 finally:
                     bi.disconnect()
 

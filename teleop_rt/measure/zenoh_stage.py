@@ -94,7 +94,9 @@ def zenoh_report(result: ZenohBenchResult, samples: dict[str, Any] | None = None
             f"(lost: routed {result.routed_lost}, secured {result.secured_lost}); router, driver and runtime in three processes"
         )
     n_rt = result.rtt_us.size
-    r.notes.append(f"message rates in the round-trip run: {n_rt} ticks -> {5 * n_rt} commands and {n_rt} on-command states (one per tick seq) plus the 250 Hz periodic ones")
+    r.notes.append(
+        f"message rates in the round-trip run: {n_rt} ticks -> {5 * n_rt} commands and {n_rt} on-command states (one per tick seq) plus the 250 Hz periodic ones"
+    )
     return r
 
 
@@ -182,10 +184,14 @@ def zenoh_netem_report(run: ZenohNetemRun, samples: dict[str, Any] | None = None
     if res.impaired_clock_rtt_us is not None and res.impaired_clock_rtt_us.size:
         report.figures[IMPAIRED_CLOCK_ROUND_TRIP] = Figure.of(res.impaired_clock_rtt_us, "us")
         raw[IMPAIRED_CLOCK_ROUND_TRIP] = np.asarray(res.impaired_clock_rtt_us, dtype=np.float64)
-    report.notes.append(f"condition of '{IMPAIRED_ROUND_TRIP}': the runtime connects to the driver through teleop-rt netem on loopback, {link}")
+    report.notes.append(
+        f"condition of '{IMPAIRED_ROUND_TRIP}': the runtime connects to the driver through teleop-rt netem on loopback, {link}"
+    )
     report.notes.append(f"through netem / clean: median x{ratio:.3g}, p99 x{p99_ratio:.3g}; lost through netem {res.impaired_lost}")
     if res.impaired_clock is not None:
-        report.notes.append(clock_line("sim, through netem", res.impaired_clock) + f" ({res.impaired_clock_lost} of the exchanges unanswered)")
+        report.notes.append(
+            clock_line("sim, through netem", res.impaired_clock) + f" ({res.impaired_clock_lost} of the exchanges unanswered)"
+        )
     report.notes += run.proxy_summaries
     return report
 
@@ -194,7 +200,13 @@ def _cmd_measure_zenoh(args: argparse.Namespace) -> int:
     from teleop_rt.measure.netem import NetemError, impairments_from_args
     from teleop_rt.measure.zenoh_bench import ZenohBenchConfig, run_zenoh_bench
 
-    config = ZenohBenchConfig(samples=args.samples, port=args.port, impaired_samples=args.netem_samples, secured=args.secured, secured_samples=args.secured_samples)
+    config = ZenohBenchConfig(
+        samples=args.samples,
+        port=args.port,
+        impaired_samples=args.netem_samples,
+        secured=args.secured,
+        secured_samples=args.secured_samples,
+    )
     if args.netem:
         try:
             up, down = impairments_from_args(args)
@@ -209,7 +221,11 @@ def _cmd_measure_zenoh(args: argparse.Namespace) -> int:
         )
         report = zenoh_netem_report(run_zenoh_netem(config, up, down, seed=args.seed))
     else:
-        print(f"teleop-rt measure zenoh: {args.samples} round trips through the sim driver, then {args.samples} raw ping-pongs", file=sys.stderr, flush=True)
+        print(
+            f"teleop-rt measure zenoh: {args.samples} round trips through the sim driver, then {args.samples} raw ping-pongs",
+            file=sys.stderr,
+            flush=True,
+        )
         report = zenoh_report(run_zenoh_bench(config))
     report.print()
     if args.json:
@@ -222,15 +238,37 @@ def register(measure_stages: Any) -> argparse.ArgumentParser:
     """Add ``zenoh`` to the ``measure`` stage sub-parsers; returns its parser."""
     from teleop_rt.measure.netem import add_impairment_flags  # the same flags as netem and measure all
 
-    z = measure_stages.add_parser("zenoh", help="command -> state round trip over Zenoh on loopback vs. a raw zenoh ping-pong (--netem: also through a degraded link)")
-    z.add_argument("--samples", type=int_in(1, 1_000_000, "a number of round trips"), default=2000, help="round trips per figure (default 2000)")
+    z = measure_stages.add_parser(
+        "zenoh", help="command -> state round trip over Zenoh on loopback vs. a raw zenoh ping-pong (--netem: also through a degraded link)"
+    )
+    z.add_argument(
+        "--samples", type=int_in(1, 1_000_000, "a number of round trips"), default=2000, help="round trips per figure (default 2000)"
+    )
     z.add_argument("--port", type=int_in(0, 65535, "a port number"), default=0, help="loopback port of the driver (default: a free one)")
     z.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
-    z.add_argument("--netem", action="store_true", help="also measure with the runtime connected through a netem proxy on loopback (the flags below), beside the clean run")
-    z.add_argument("--netem-samples", type=int_in(1, 100_000, "a number of round trips"), default=200, help="round trips through netem (default 200; each takes at least twice --delay-ms)")
+    z.add_argument(
+        "--netem",
+        action="store_true",
+        help="also measure with the runtime connected through a netem proxy on loopback (the flags below), beside the clean run",
+    )
+    z.add_argument(
+        "--netem-samples",
+        type=int_in(1, 100_000, "a number of round trips"),
+        default=200,
+        help="round trips through netem (default 200; each takes at least twice --delay-ms)",
+    )
     z.add_argument("--seed", type=int, default=0, help="seed of the netem draws")
-    z.add_argument("--secured", action="store_true", help="also through a router process: plain tcp, then TLS + user/password + ACL (config/zenoh/secure-*.json5, throwaway certificates; needs openssl)")
-    z.add_argument("--secured-samples", type=int_in(1, 1_000_000, "a number of round trips"), default=1000, help="round trips per router run (default 1000)")
+    z.add_argument(
+        "--secured",
+        action="store_true",
+        help="also through a router process: plain tcp, then TLS + user/password + ACL (config/zenoh/secure-*.json5, throwaway certificates; needs openssl)",
+    )
+    z.add_argument(
+        "--secured-samples",
+        type=int_in(1, 1_000_000, "a number of round trips"),
+        default=1000,
+        help="round trips per router run (default 1000)",
+    )
     add_impairment_flags(z)
     z.set_defaults(func=_cmd_measure_zenoh, delay_ms=40.0, jitter_ms=10.0, loss=0.01)  # as measure all --netem
     return z

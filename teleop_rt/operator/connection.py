@@ -16,7 +16,11 @@ from teleop_rt.operator.events import LinkProtocol
 Payload = str | bytes | Callable[[], str]
 
 # Close codes websockets sends for what the peer did wrong, as rejection reasons.
-_CLOSE_REASONS: dict[int, str] = {CloseCode.MESSAGE_TOO_BIG: R.OVERSIZED, CloseCode.INVALID_DATA: R.INVALID_UTF8, CloseCode.PROTOCOL_ERROR: R.PROTOCOL_ERROR}
+_CLOSE_REASONS: dict[int, str] = {
+    CloseCode.MESSAGE_TOO_BIG: R.OVERSIZED,
+    CloseCode.INVALID_DATA: R.INVALID_UTF8,
+    CloseCode.PROTOCOL_ERROR: R.PROTOCOL_ERROR,
+}
 
 
 class Client:

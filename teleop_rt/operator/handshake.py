@@ -84,8 +84,15 @@ def to_json(obj: Any) -> str:
 
 def welcome(connection: int, max_message_bytes: int) -> str:
     """The v1 ``welcome``: the first thing an identified v1 client receives."""
-    return to_json({"type": "welcome", "version": PROTOCOL_VERSION, "server": f"teleop-rt {teleop_rt.__version__}",
-                    "connection": connection, "max_message_bytes": max_message_bytes})
+    return to_json(
+        {
+            "type": "welcome",
+            "version": PROTOCOL_VERSION,
+            "server": f"teleop-rt {teleop_rt.__version__}",
+            "connection": connection,
+            "max_message_bytes": max_message_bytes,
+        }
+    )
 
 
 def error_message(reason: str, detail: str) -> str:

@@ -241,4 +241,6 @@ def legacy_frame_of(targets: BodyTargets, mood: str | None = None) -> dict[str, 
     origin = (np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
     left = targets.left_hand if targets.left_hand is not None else origin
     right = targets.right_hand if targets.right_hand is not None else origin
-    return legacy_robot_frame(head_orientation=targets.head_orientation, left_hand=left, right_hand=right, face=blend_shapes_of(targets), mood=mood)
+    return legacy_robot_frame(
+        head_orientation=targets.head_orientation, left_hand=left, right_hand=right, face=blend_shapes_of(targets), mood=mood
+    )

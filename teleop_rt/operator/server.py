@@ -299,7 +299,12 @@ class OperatorLinkServer:
         await write_loop(client, self.config.status_hz, self.config.write_timeout_s, self._counters.sent)
         if client.stalled:
             self._counters.rejected(R.STALLED)
-            self._warn(R.STALLED, "operator link %s: dropped, a send waited over %g s (peer not reading)", client.describe(), self.config.write_timeout_s)
+            self._warn(
+                R.STALLED,
+                "operator link %s: dropped, a send waited over %g s (peer not reading)",
+                client.describe(),
+                self.config.write_timeout_s,
+            )
 
     # ------------------------------------------------------------ connections (event loop thread)
 
@@ -435,7 +440,9 @@ class OperatorLinkServer:
                 self._reject(client, RejectedMessage(R.SEQ_NOT_INCREASING, f"seq {parsed.seq} after {client.last_seq}"))
                 return
             client.last_seq = parsed.seq
-            if client.last_sent_ns is not None and parsed.sent_ns is not None:  # the sender's own spacing: did it keep sending? (hold causes)
+            if (
+                client.last_sent_ns is not None and parsed.sent_ns is not None
+            ):  # the sender's own spacing: did it keep sending? (hold causes)
                 self._counters.send_gap(parsed.sent_ns - client.last_sent_ns)
             client.last_sent_ns = parsed.sent_ns
             if parsed.recentre and not client.recentre_held:
@@ -447,6 +454,10 @@ class OperatorLinkServer:
         elif isinstance(parsed, Ping):
             t = parsed.t
             server_receive_ns = time.time_ns()
-            self._put(client, "reply", lambda: to_json({"type": "pong", "t": t, "server_receive_ns": server_receive_ns, "server_send_ns": time.time_ns()}))
+            self._put(
+                client,
+                "reply",
+                lambda: to_json({"type": "pong", "t": t, "server_receive_ns": server_receive_ns, "server_send_ns": time.time_ns()}),
+            )
         elif isinstance(parsed, Hello):
             self._reject(client, RejectedMessage(R.UNEXPECTED_HELLO, "this connection already said hello"))

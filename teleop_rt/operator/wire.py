@@ -185,9 +185,9 @@ def _inline_refs(node: Any, defs: Mapping[str, Any], depth: int = 0) -> Any:
         ref = node.get("$ref")
         if ref is not None:
             prefix = "#/$defs/"
-            if not isinstance(ref, str) or not ref.startswith(prefix) or ref[len(prefix):] not in defs:
+            if not isinstance(ref, str) or not ref.startswith(prefix) or ref[len(prefix) :] not in defs:
                 raise ValueError(f"only local #/$defs/ references can be inlined, got {ref!r}")
-            target = _inline_refs(defs[ref[len(prefix):]], defs, depth + 1)
+            target = _inline_refs(defs[ref[len(prefix) :]], defs, depth + 1)
             siblings = {k: _inline_refs(v, defs, depth) for k, v in node.items() if k != "$ref"}
             return {**target, **siblings}
         return {k: _inline_refs(v, defs, depth) for k, v in node.items() if k not in ("$defs", "$id")}
@@ -206,7 +206,7 @@ def _branches(schema: Mapping[str, Any]) -> dict[str, str]:
         except (KeyError, TypeError):
             continue
         if isinstance(value, str) and isinstance(ref, str) and ref.startswith("#/$defs/"):
-            out[value] = ref[len("#/$defs/"):]
+            out[value] = ref[len("#/$defs/") :]
     return out
 
 
@@ -319,9 +319,7 @@ def unity_orientation_to_robot(rotation: Mapping[str, Any], field: str) -> Float
         raise RejectedMessage(R.QUATERNION_NORM, f"{field}: {exc}") from None
 
 
-def tracked_pose_from_unity(
-    position: Mapping[str, Any] | None, rotation: Mapping[str, Any], tracked: bool, field: str
-) -> TrackedPose:
+def tracked_pose_from_unity(position: Mapping[str, Any] | None, rotation: Mapping[str, Any], tracked: bool, field: str) -> TrackedPose:
     """A Unity position/rotation pair as a :class:`TrackedPose` in robot axes.
 
     ``position`` None (the legacy head, which may come without one) gives the origin.

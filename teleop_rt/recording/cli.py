@@ -35,7 +35,9 @@ def _cmd_info(args: argparse.Namespace) -> int:
         flags = " recovered" if e.get("teleop/recovered") else ""
         dropped = f", {e['teleop/rows_dropped']} dropped" if e.get("teleop/rows_dropped") else ""
         dropped += f", {e['teleop/rows_repeated']} repeated" if e.get("teleop/rows_repeated") else ""
-        print(f"  episode {e['episode_index']:4d}: {', '.join(e['tasks'])}, {e['length']} rows ({e['length'] / info['fps']:.1f} s), {e.get('teleop/source', '?')}{flags}{dropped}")
+        print(
+            f"  episode {e['episode_index']:4d}: {', '.join(e['tasks'])}, {e['length']} rows ({e['length'] / info['fps']:.1f} s), {e.get('teleop/source', '?')}{flags}{dropped}"
+        )
     return 0
 
 
@@ -84,7 +86,13 @@ def _cmd_import_unity(args: argparse.Namespace) -> int:
     try:
         with progress_of(args, "import-unity", "frame") as progress:
             report = import_unity(
-                args.files, args.out, load_description(args.robot), mood=args.mood, split_on_label=not args.no_split, skip_bad=args.skip_bad, progress=progress
+                args.files,
+                args.out,
+                load_description(args.robot),
+                mood=args.mood,
+                split_on_label=not args.no_split,
+                skip_bad=args.skip_bad,
+                progress=progress,
             )
     except (UnityImportError, ValueError, DatasetError) as exc:  # DatasetLockedError: a recorder writes it now
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
@@ -135,7 +143,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
             from sim_backend import SimBackend, SimConfig
 
-            with SimBackend(description, replace(SimConfig(realtime=True), stream_cameras=())) as backend, progress_of(args, "replay", "tick") as progress:
+            with (
+                SimBackend(description, replace(SimConfig(realtime=True), stream_cameras=())) as backend,
+                progress_of(args, "replay", "tick") as progress,
+            ):
                 loop = replay_realtime(args.root, args.episode, description, backend, progress=progress)
             print(f"replayed episode {args.episode} in real time: {loop.counters.ticks} ticks, {loop.counters.ik_failures} IK holds")
             return 0
@@ -153,7 +164,9 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> argparse.ArgumentParser:
     """Add ``dataset`` and its subcommands to the ``teleop-rt`` parser."""
-    dataset = subparsers.add_parser("dataset", help="demonstration datasets (LeRobot v3.0): info, validate, repair, import-unity, replay, synthetic")
+    dataset = subparsers.add_parser(
+        "dataset", help="demonstration datasets (LeRobot v3.0): info, validate, repair, import-unity, replay, synthetic"
+    )
     sub = dataset.add_subparsers(dest="dataset_command", required=True)
 
     info = sub.add_parser("info", help="totals and episodes of a dataset")
@@ -167,7 +180,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
     rep_ = sub.add_parser("repair", help="do what the recorder's next start would: recover journals, remove temp and orphan files")
     rep_.add_argument("root", type=Path)
-    rep_.add_argument("--robot", type=Path, default=None, help="robot description TOML, for a folder without meta/info.json yet (default: the bundled robot)")
+    rep_.add_argument(
+        "--robot",
+        type=Path,
+        default=None,
+        help="robot description TOML, for a folder without meta/info.json yet (default: the bundled robot)",
+    )
     rep_.set_defaults(func=_cmd_repair)
 
     imp = sub.add_parser("import-unity", help="import the authors' JSON-lines recordings (Unity frames) as episodes")
@@ -184,15 +202,26 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     rep.add_argument("root", type=Path)
     rep.add_argument("--episode", type=int, default=0)
     rep.add_argument("--realtime", action="store_true", help="run the stand-in in real time instead of lock-step")
-    rep.add_argument("--backend", choices=["sim", "zenoh"], default="sim", help="sim: the in-process stand-in; zenoh: whatever drivers are up (real time)")
+    rep.add_argument(
+        "--backend",
+        choices=["sim", "zenoh"],
+        default="sim",
+        help="sim: the in-process stand-in; zenoh: whatever drivers are up (real time)",
+    )
     rep.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     add_quiet_flag(rep)
     rep.set_defaults(func=_cmd_replay)
 
-    syn = sub.add_parser("synthetic", help="write SYNTHETIC demonstrations of the seven moods (policy.flow.synthetic_demo) with a progress bar")
+    syn = sub.add_parser(
+        "synthetic", help="write SYNTHETIC demonstrations of the seven moods (policy.flow.synthetic_demo) with a progress bar"
+    )
     syn.add_argument("root", type=Path, help="dataset folder (created or appended to)")
-    syn.add_argument("--episodes-per-mood", type=int_in(1, 1000, "a number of episodes"), default=1, help="episodes of each mood (default 1)")
-    syn.add_argument("--seconds", type=float_in(0.1, 3600.0, "a number of seconds"), default=60.0, help="length of each episode (default 60)")
+    syn.add_argument(
+        "--episodes-per-mood", type=int_in(1, 1000, "a number of episodes"), default=1, help="episodes of each mood (default 1)"
+    )
+    syn.add_argument(
+        "--seconds", type=float_in(0.1, 3600.0, "a number of seconds"), default=60.0, help="length of each episode (default 60)"
+    )
     syn.add_argument("--seed", type=seed, default=0, help="seed of the mouse's paths and the demonstrator's noise")
     add_quiet_flag(syn)
     syn.set_defaults(func=_cmd_synthetic)

@@ -187,7 +187,13 @@ StatusCallback = Callable[[dict[str, Any]], None]
 class Recorder:
     """Brackets episodes and samples the loop at 10 Hz into an :class:`EpisodeWriter`."""
 
-    def __init__(self, writer: EpisodeWriter, description: RobotDescription, config: RecorderConfig | None = None, on_change: StatusCallback | None = None) -> None:
+    def __init__(
+        self,
+        writer: EpisodeWriter,
+        description: RobotDescription,
+        config: RecorderConfig | None = None,
+        on_change: StatusCallback | None = None,
+    ) -> None:
         self.writer = writer
         self.config = config or RecorderConfig()
         if self.config.default_mood is not None:
@@ -233,7 +239,9 @@ class Recorder:
 
     # -- the loop thread --------------------------------------------------------------
 
-    def observe(self, now_ns: int, snapshot: Callable[[], TickSnapshot], sample: OperatorSample | None = None, events: Sequence[Any] = ()) -> None:
+    def observe(
+        self, now_ns: int, snapshot: Callable[[], TickSnapshot], sample: OperatorSample | None = None, events: Sequence[Any] = ()
+    ) -> None:
         """Once per tick. ``snapshot`` is called only when a row is due. Never blocks."""
         with self._lock:
             request, self._request = self._request, None

@@ -70,7 +70,12 @@ class ReplayResult:
 
 
 def replay_lockstep(
-    root: Path, episode_index: int, description: RobotDescription, rate_hz: float = 120.0, settle_s: float = 0.5, progress: ProgressCallback = no_progress
+    root: Path,
+    episode_index: int,
+    description: RobotDescription,
+    rate_hz: float = 120.0,
+    settle_s: float = 0.5,
+    progress: ProgressCallback = no_progress,
 ) -> ReplayResult:
     """Replay an episode on the in-process MuJoCo stand-in, stepped tick by tick; ``progress(tick, ticks)`` every 60 ticks.
 
@@ -108,7 +113,11 @@ def replay_lockstep(
 
 
 def replay_realtime(
-    root: Path, episode_index: int, description: RobotDescription, backend: RobotBackend, config: LoopConfig | None = None,
+    root: Path,
+    episode_index: int,
+    description: RobotDescription,
+    backend: RobotBackend,
+    config: LoopConfig | None = None,
     progress: ProgressCallback = no_progress,
 ) -> ControlLoop:
     """Replay on a connected backend in real time (the loop thread is the caller's); returns the loop after it finished.

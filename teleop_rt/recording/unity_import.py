@@ -123,7 +123,9 @@ def read_unity_frames(
     return frames
 
 
-def _episodes_of(frames: list[tuple[int, OperatorSample, str]], split_on_label: bool, gaps: AbstractSet[int] = frozenset()) -> list[list[tuple[int, OperatorSample, str]]]:
+def _episodes_of(
+    frames: list[tuple[int, OperatorSample, str]], split_on_label: bool, gaps: AbstractSet[int] = frozenset()
+) -> list[list[tuple[int, OperatorSample, str]]]:
     runs: list[list[tuple[int, OperatorSample, str]]] = []
     for k, f in enumerate(frames):
         if runs and k not in gaps and (not split_on_label or runs[-1][-1][2] == f[2]):

@@ -95,7 +95,9 @@ class _Take:
 class EpisodeWriter:
     """Owns the dataset folder while the runtime records: lock, recovery at start, the two threads, commits."""
 
-    def __init__(self, root: str | Path, features: dict[str, dict[str, Any]], config: WriterConfig | None = None, robot_type: str | None = None) -> None:
+    def __init__(
+        self, root: str | Path, features: dict[str, dict[str, Any]], config: WriterConfig | None = None, robot_type: str | None = None
+    ) -> None:
         """Lock the dataset, open (or create) it and recover what an earlier run left behind.
 
         ``startup_messages`` says what was repaired, recovered or discarded (also logged).
@@ -195,7 +197,13 @@ class EpisodeWriter:
         if self.recording_id is not None:
             self.end()
         rid = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}"
-        header = {"recording_id": rid, "mood": label, "start_unix_ns": start_unix_ns or time.time_ns(), "source": source, "fps": self.dataset.fps}
+        header = {
+            "recording_id": rid,
+            "mood": label,
+            "start_unix_ns": start_unix_ns or time.time_ns(),
+            "source": source,
+            "fps": self.dataset.fps,
+        }
         self._control(("begin", header))
         with self._lock:
             self.recording_id = rid
@@ -384,7 +392,9 @@ class EpisodeWriter:
             take.journal = None
         take.journal_error = f"{type(exc).__name__}: {exc}"
         self._journal_error_rid = take.rid
-        self._problem("journal", f"journal of take {take.rid} refused by the disk ({exc}); the take goes on in memory only (not crash-safe)")
+        self._problem(
+            "journal", f"journal of take {take.rid} refused by the disk ({exc}); the take goes on in memory only (not crash-safe)"
+        )
 
     def _finish(self, take: _Take) -> None:
         """End line, then the take goes to the commit thread."""
@@ -431,7 +441,10 @@ class EpisodeWriter:
                             self.commit_failures += 1
                         self.error = exc
                         if not last_chance:
-                            self._problem("commit", f"commit of take {take.rid} ({take.header['mood']}, {len(take.rows)} rows) failed: {exc}; retrying in {delay:g} s")
+                            self._problem(
+                                "commit",
+                                f"commit of take {take.rid} ({take.header['mood']}, {len(take.rows)} rows) failed: {exc}; retrying in {delay:g} s",
+                            )
                             continue
                         self._leave_for_recovery(take, exc)
                     waiting.remove(take)
@@ -475,7 +488,15 @@ class EpisodeWriter:
                 self.committed.append(exc.meta)
                 raise
             self.committed.append(meta)
-            log.info("recorded episode %d (%s, %d rows, %d dropped, %d repeated) -> %s", meta.episode_index, meta.mood, meta.length, dropped, take.repeated, meta.path)
+            log.info(
+                "recorded episode %d (%s, %d rows, %d dropped, %d repeated) -> %s",
+                meta.episode_index,
+                meta.mood,
+                meta.length,
+                dropped,
+                take.repeated,
+                meta.path,
+            )
         path.unlink(missing_ok=True)
         with self._lock:
             if take.rid == self._journal_error_rid:

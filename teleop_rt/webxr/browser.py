@@ -68,8 +68,13 @@ class EmulatedHeadset:
     """
 
     def __init__(
-        self, base_url: str, token: str, emulate: bool = True, viewport: tuple[int, int] = (960, 720),
-        chromium: str | None = None, share: EmulatedHeadset | None = None,
+        self,
+        base_url: str,
+        token: str,
+        emulate: bool = True,
+        viewport: tuple[int, int] = (960, 720),
+        chromium: str | None = None,
+        share: EmulatedHeadset | None = None,
     ) -> None:
         self._owner = share is None
         self._pw: Playwright

@@ -162,7 +162,9 @@ def generate_certificate(cert_path: Path, key_path: Path, names: tuple[str, ...]
     cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
 
 
-def ensure_certificate(cert: Path | None = None, key: Path | None = None, config_dir: Path | None = None, host: str = "127.0.0.1") -> Certificate:
+def ensure_certificate(
+    cert: Path | None = None, key: Path | None = None, config_dir: Path | None = None, host: str = "127.0.0.1"
+) -> Certificate:
     """The user's certificate (both paths given), else the generated one (made or renewed when needed).
 
     Raises:

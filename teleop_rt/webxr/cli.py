@@ -13,10 +13,13 @@ from teleop_rt.webxr.link import WebXRConfig, WebXRLink, page_url, webxr_link_co
 def add_serve_flags(p: argparse.ArgumentParser) -> None:
     """``--webxr``, ``--cert``, ``--key`` on ``teleop-rt serve``."""
     p.add_argument(
-        "--webxr", action="store_true",
+        "--webxr",
+        action="store_true",
         help="serve the WebXR operator page over HTTPS on the link's port (the link becomes wss://; see docs/webxr.md)",
     )
-    p.add_argument("--cert", type=Path, default=None, help="with --webxr: PEM certificate (default: one generated under ~/.config/teleop-rt)")
+    p.add_argument(
+        "--cert", type=Path, default=None, help="with --webxr: PEM certificate (default: one generated under ~/.config/teleop-rt)"
+    )
     p.add_argument("--key", type=Path, default=None, help="with --webxr: PEM private key of --cert")
 
 
@@ -40,5 +43,8 @@ def announce(webxr: WebXRLink, host: str, port: int) -> None:
     """Print where the page is and the certificate to expect (never the token)."""
     cert = webxr.certificate
     kind = "generated, self-signed" if cert.generated else "yours"
-    print(f"teleop-rt: WebXR page at {page_url(host, port)} (open it in the headset's browser; enter the token there, or add #token=... to the URL)", flush=True)
+    print(
+        f"teleop-rt: WebXR page at {page_url(host, port)} (open it in the headset's browser; enter the token there, or add #token=... to the URL)",
+        flush=True,
+    )
     print(f"teleop-rt: certificate {cert.cert_path} ({kind}) SHA-256 {cert.fingerprint}", flush=True)

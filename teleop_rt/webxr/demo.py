@@ -97,7 +97,17 @@ def run_webxr_demo(config: WebXRDemoConfig) -> list[str]:
         f"robot head vs operator head: median {np.median(head_errors) if head_errors else float('nan'):.1f} deg (the neck lags by design; the screen compensates)",
         *[f"screenshot: {p}" for p in shots],
     ]
-    (out / "summary.json").write_text(json.dumps({"page": {k: page[k] for k in ("samplesSent", "frames", "renderFps", "videoFps", "mode")}, "accepted": stats.accepted,
-                                                   "rejected": dict(stats.rejected), "screenshots": [str(p) for p in shots]}, indent=2) + "\n")
+    (out / "summary.json").write_text(
+        json.dumps(
+            {
+                "page": {k: page[k] for k in ("samplesSent", "frames", "renderFps", "videoFps", "mode")},
+                "accepted": stats.accepted,
+                "rejected": dict(stats.rejected),
+                "screenshots": [str(p) for p in shots],
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     lines.append(f"summary: {out / 'summary.json'}")
     return lines

@@ -126,7 +126,9 @@ def _step_yaw(t_s: float) -> float:
     return math.radians(12.0) * (1 if int(t_s / 1.5) % 2 else -1)
 
 
-def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = None, out_dir: Path = Path("out/measure-webxr")) -> dict[str, Any]:
+def run_webxr_measure(
+    duration_s: float = 15.0, runtime: RuntimeConfig | None = None, out_dir: Path = Path("out/measure-webxr")
+) -> dict[str, Any]:
     """Both phases; returns the figures (also written to ``out_dir/measure_webxr.json``)."""
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
     from teleop_rt.demo.trace import OperatorTrace
@@ -145,7 +147,11 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
     with rt, _SamplePoller(rt.link) as poller:
         port = rt.link.port
         # ---- phase 1: the page on an emulated Quest
-        print(f"teleop-rt measure webxr: {duration_s:g} s each of the WebXR page on an emulated Quest, the page in desktop mode, the Python client", file=sys.stderr, flush=True)
+        print(
+            f"teleop-rt measure webxr: {duration_s:g} s each of the WebXR page on an emulated Quest, the page in desktop mode, the Python client",
+            file=sys.stderr,
+            flush=True,
+        )
         with EmulatedHeadset(f"https://127.0.0.1:{port}/", token, viewport=(640, 480)) as headset:
             headset.wait_for("s.link === 'open' && s.frames > 0")
             headset.enter_vr()
@@ -177,12 +183,17 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
         previous = os.environ.get("SSL_CERT_FILE")
         os.environ["SSL_CERT_FILE"] = str(webxr.certificate.cert_path)  # the client verifies the generated certificate
         try:
+
             def hook(t: float, state: Any) -> Any:
                 from teleop_rt.measure.chain_stage import _with_head_yaw
 
                 return _with_head_yaw(state, _step_yaw(t))
 
-            client = OperatorClient(OperatorClientConfig(url=f"wss://127.0.0.1:{port}", token=token, rate_hz=72.0, log_limit=200_000), OperatorTrace(), hook=hook)
+            client = OperatorClient(
+                OperatorClientConfig(url=f"wss://127.0.0.1:{port}", token=token, rate_hz=72.0, log_limit=200_000),
+                OperatorTrace(),
+                hook=hook,
+            )
             with client:
                 time.sleep(1.0)  # engaged by its first samples (re-centre); let the stream settle
                 poller.take()
@@ -231,7 +242,8 @@ def run_webxr_measure(duration_s: float = 15.0, runtime: RuntimeConfig | None = 
         "page_xr_fps": page_state["renderFps"],
         "desktop_page_fps": desk_state["renderFps"],
         "desktop_page_sample_jitter_ms_std": float(np.std(desk_iv)) if desk_iv.size else math.nan,
-        "desktop_added_motion_to_photon_median_ms": figures["desktop_page_motion_to_photon"].median - figures["python_motion_to_photon"].median,
+        "desktop_added_motion_to_photon_median_ms": figures["desktop_page_motion_to_photon"].median
+        - figures["python_motion_to_photon"].median,
         "page_added_motion_to_photon_median_ms": added,
         "budget_added_motion_to_photon_ms": BUDGET_ADDED_MTP_MS,
         "duration_s": duration_s,
@@ -260,8 +272,12 @@ def print_report(result: dict[str, Any]) -> None:
     print(f"{'figure':40} {'median':>11} {'p99':>11} {'n':>6}")
     for name, f in result["figures"].items():
         print(f"{name:40} {f['median']:8.2f} {f['unit']} {f['p99']:8.2f} {f['unit']} {f['n']:6d}")
-    print(f"page samples: {result['page_sample_rate_hz']:.1f} Hz (std of the interval {result['page_sample_jitter_ms_std']:.2f} ms; the emulated headset renders {result['page_xr_fps']} fps in software)")
-    print(f"desktop page: {result['desktop_page_fps']} fps, std of the sample interval {result['desktop_page_sample_jitter_ms_std']:.2f} ms; adds {result['desktop_added_motion_to_photon_median_ms']:+.2f} ms median motion-to-photon over the Python client")
+    print(
+        f"page samples: {result['page_sample_rate_hz']:.1f} Hz (std of the interval {result['page_sample_jitter_ms_std']:.2f} ms; the emulated headset renders {result['page_xr_fps']} fps in software)"
+    )
+    print(
+        f"desktop page: {result['desktop_page_fps']} fps, std of the sample interval {result['desktop_page_sample_jitter_ms_std']:.2f} ms; adds {result['desktop_added_motion_to_photon_median_ms']:+.2f} ms median motion-to-photon over the Python client"
+    )
     print(f"python client samples: {result['python_sample_rate_hz']:.1f} Hz (std {result['python_sample_jitter_ms_std']:.2f} ms)")
     added, budget = result["page_added_motion_to_photon_median_ms"], result["budget_added_motion_to_photon_ms"]
     verdict = "holds" if added < budget else "MISSED"
@@ -285,8 +301,12 @@ def register(stages: Any) -> None:
     """``teleop-rt measure webxr``."""
     from kinematics.support.cli_args import float_in
 
-    p = stages.add_parser("webxr", help="the WebXR page on an emulated Quest: sample rate, frame -> texture, motion-to-photon beside the Python client")
+    p = stages.add_parser(
+        "webxr", help="the WebXR page on an emulated Quest: sample rate, frame -> texture, motion-to-photon beside the Python client"
+    )
     p.add_argument("--duration", type=float_in(3.0, 600.0, "a number of seconds"), default=15.0, help="seconds per phase (default 15)")
     p.add_argument("--out", type=Path, default=Path("out/measure-webxr"), help="folder of the JSON (default out/measure-webxr)")
-    p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=False, help="SCHED_FIFO for the loop where permitted (default off)")
+    p.add_argument(
+        "--realtime", action=argparse.BooleanOptionalAction, default=False, help="SCHED_FIFO for the loop where permitted (default off)"
+    )
     p.set_defaults(func=_cmd)
