@@ -62,9 +62,9 @@ ACTION_DIM = len(ACTION_NAMES)  # 38
 
 def quat_to_6d(q: ArrayLike) -> NDArray[np.float64]:
     """(..., 4) quaternions (x, y, z, w), normalised here -> (..., 6) first two rotation-matrix columns."""
-    q = np.asarray(q, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    arr = np.asarray(q, dtype=np.float64)
+    arr = arr / np.linalg.norm(arr, axis=-1, keepdims=True)
+    x, y, z, w = arr[..., 0], arr[..., 1], arr[..., 2], arr[..., 3]
     c0 = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 2 * (x * z - y * w)], axis=-1)
     c1 = np.stack([2 * (x * y - z * w), 1 - 2 * (x * x + z * z), 2 * (y * z + x * w)], axis=-1)
     return np.concatenate([c0, c1], axis=-1)
@@ -79,7 +79,8 @@ def observation_vectors(state: ArrayLike, target_pose: ArrayLike) -> NDArray[np.
     s = np.atleast_2d(np.asarray(state, dtype=np.float64))
     tp = np.atleast_2d(np.asarray(target_pose, dtype=np.float64))
     return np.concatenate(
-        [quat_to_6d(s[:, TASK_SLICES["head"]]), _pose9(s[:, TASK_SLICES["left_ee"]]), _pose9(s[:, TASK_SLICES["right_ee"]]), _pose9(tp)], axis=1
+        [quat_to_6d(s[:, TASK_SLICES["head"]]), _pose9(s[:, TASK_SLICES["left_ee"]]), _pose9(s[:, TASK_SLICES["right_ee"]]), _pose9(tp)],
+        axis=1,
     )
 
 
@@ -200,7 +201,11 @@ class WindowSet:
         self.obs = torch.from_numpy(np.concatenate(obs_parts))
         self.actions = torch.from_numpy(np.concatenate(act_parts))
         self._idx = {
-            s: (torch.from_numpy(np.concatenate(hist_idx[s])), torch.from_numpy(np.concatenate(act_idx[s])), torch.from_numpy(np.concatenate(moods[s])))
+            s: (
+                torch.from_numpy(np.concatenate(hist_idx[s])),
+                torch.from_numpy(np.concatenate(act_idx[s])),
+                torch.from_numpy(np.concatenate(moods[s])),
+            )
             for s in ("train", "val")
         }
 
