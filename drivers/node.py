@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -49,8 +48,10 @@ import zenoh
 from numpy.typing import NDArray
 
 from drivers.clock_sync import serve_clock_query
-from drivers.protocol import Attachment, Keys, ProtocolError, WallClock, decode_command, encode_joint_state, sample_attachment
+from drivers.protocol import Attachment, Keys, ProtocolError, decode_command, encode_joint_state, sample_attachment
 from drivers.realtime import process_realtime
+from drivers.signals import stop_on_signals
+from kinematics.support.clock import WireClock
 
 log = logging.getLogger(__name__)
 
@@ -167,7 +168,7 @@ class DriverNode:
         self.device = device
         self.own_session = own_session
         self.counters = NodeCounters()
-        self.clock = WallClock()
+        self.clock = WireClock()
         self._lock = threading.Lock()  # device calls, counters, watchdog bookkeeping
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -189,7 +190,9 @@ class DriverNode:
         self._started = False
         if device is not None:
             self._names = device.joint_names
-            self._group_idx = {g: np.array([device.joint_names.index(j) for j in joints], dtype=np.intp) for g, joints in device.groups.items()}
+            self._group_idx = {
+                g: np.array([device.joint_names.index(j) for j in joints], dtype=np.intp) for g, joints in device.groups.items()
+            }
             self._held = set(device.groups)  # nothing commanded yet: holding
 
     # --- building ---------------------------------------------------------------------------
@@ -345,7 +348,7 @@ class DriverNode:
         query.reply(self.keys.status(self.config.name), json.dumps(self.status()))
 
     def _on_clock_query(self, query: zenoh.Query) -> None:
-        # t2/t3 on the clock this node stamps with (WallClock), so the offset is the one its stamps carry.
+        # t2/t3 on the clock this node stamps with (WireClock), so the offset is the one its stamps carry.
         if not serve_clock_query(query, self.keys.clock(self.config.name), lambda: self.clock.to_wire(time.monotonic_ns())):
             self.count("clock_rejected")
 
@@ -391,7 +394,9 @@ class DriverNode:
                 raise CommandRejected("limits", f"{group}: outside the limits: {names}")
             q = np.clip(q, lo, hi)
             v = np.clip(v, -vmax, vmax)
-            effective = None if attachment is None or attachment.effective_time_ns is None else self.clock.from_wire(attachment.effective_time_ns)
+            effective = (
+                None if attachment is None or attachment.effective_time_ns is None else self.clock.from_wire(attachment.effective_time_ns)
+            )
             with self._lock:
                 device.command(group, q, v, effective)
                 # The runtime's commands (attachment) brake after watchdog_s; a plain ros2_control one per `watchdog`.
@@ -477,7 +482,7 @@ class DriverNode:
 def run_until_signal(node: DriverNode, duration_s: float | None = None, ready: Callable[[], None] | None = None) -> None:
     """Start ``node``, serve until SIGINT/SIGTERM (or ``duration_s``), then stop it cleanly."""
     stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    restore = stop_on_signals(stop)
     try:
         node.start()
         if ready is not None:
@@ -485,5 +490,4 @@ def run_until_signal(node: DriverNode, duration_s: float | None = None, ready: C
         stop.wait(duration_s)
     finally:
         node.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore()

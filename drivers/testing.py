@@ -12,17 +12,28 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import IO
+from typing import IO, TypeVar
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
+T = TypeVar("T")
 
-def wait_for(cond: Callable[[], bool], timeout_s: float = 15.0, what: str = "condition") -> None:
-    """Poll ``cond`` until it holds; raise ``AssertionError`` after ``timeout_s`` (a deadline, not a measurement)."""
+
+def wait_for(cond: Callable[[], T], timeout_s: float = 60.0, what: str = "condition", detail: Callable[[], object] | None = None) -> T:
+    """Poll ``cond`` until it returns something truthy, and return that (``assert wait_for(...)`` reads well too).
+
+    Raises ``AssertionError`` naming ``what``, the last value and ``detail()`` after ``timeout_s``. The deadline is
+    a hang guard, not a measurement: generous, because on a loaded 2-core machine a condition that takes
+    milliseconds alone can take seconds. The one wait of the tests: use it rather than writing another.
+    """
     deadline = time.monotonic() + timeout_s
-    while not cond():
+    while True:
+        value = cond()
+        if value:
+            return value
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
+            extra = f"; {detail()}" if detail is not None else ""
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what} (last: {repr(value)[:200]}){extra}")
         time.sleep(0.005)
 
 
@@ -61,7 +72,12 @@ class DriverProcess:
     """
 
     def __init__(
-        self, args: Sequence[str], ready_timeout_s: float = 30.0, module: str = "drivers", env: dict[str, str] | None = None, stdin: bool = False
+        self,
+        args: Sequence[str],
+        ready_timeout_s: float = 30.0,
+        module: str = "drivers",
+        env: dict[str, str] | None = None,
+        stdin: bool = False,
     ) -> None:
         self.args = list(args)
         self.ready_timeout_s = ready_timeout_s
@@ -160,7 +176,37 @@ def make_test_certs(d: Path) -> None:
     def run(*args: str) -> None:
         subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
 
-    run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "1", "-subj", "/CN=teleop-rt test CA")
+    run(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "1",
+        "-subj",
+        "/CN=teleop-rt test CA",
+    )
     run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=localhost")
     (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out", "router.pem", "-days", "1", "-extfile", "ext.cnf")
+    run(
+        "x509",
+        "-req",
+        "-in",
+        "router.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        "router.pem",
+        "-days",
+        "1",
+        "-extfile",
+        "ext.cnf",
+    )

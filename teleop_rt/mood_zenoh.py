@@ -35,9 +35,10 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
+
+from kinematics.support.throttle import LogThrottle, suppressed_note
 
 if TYPE_CHECKING:
     import zenoh
@@ -113,7 +114,7 @@ class MoodZenoh:
         self._lock = threading.Lock()
         self.counters: dict[str, int] = {name: 0 for name in self.COUNTERS}
         self.last_rejection: str | None = None  # reason of the newest rejected sample
-        self._last_log = float("-inf")
+        self._log_throttle = LogThrottle(1.0)  # a flood of bad samples is counted, not logged line by line
 
     def start(self) -> MoodZenoh:
         """Open the session (unless given) and declare the subscriber; idempotent.
@@ -135,7 +136,9 @@ class MoodZenoh:
                 zcfg = session_config(cfg.config_path, listen=cfg.listen, connect=cfg.connect)
                 self._session = zenoh.open(zcfg)
             except (ValueError, FileNotFoundError, zenoh.ZError) as exc:
-                raise MoodZenohError(f"mood key {cfg.key!r}: cannot open the Zenoh session (listen {cfg.listen}, connect {cfg.connect}): {exc}") from None
+                raise MoodZenohError(
+                    f"mood key {cfg.key!r}: cannot open the Zenoh session (listen {cfg.listen}, connect {cfg.connect}): {exc}"
+                ) from None
         try:
             self._subscriber = self._session.declare_subscriber(cfg.key, self._on_sample)
         except Exception as exc:  # noqa: BLE001 - whatever zenoh raises, the session must not stay open
@@ -157,15 +160,18 @@ class MoodZenoh:
 
         self._count("received")
         if len(payload) > self.config.max_bytes:
-            return self._reject("rejected_oversized", f"{len(payload)} bytes > {self.config.max_bytes}")
+            self._reject("rejected_oversized", f"{len(payload)} bytes > {self.config.max_bytes}")
+            return None
         try:
             label = decode_string(payload)
         except ProtocolError as exc:
-            return self._reject("rejected_malformed", str(exc))
+            self._reject("rejected_malformed", str(exc))
+            return None
         try:
             self.sink.set_mood(label)
         except UnknownMoodError as exc:
-            return self._reject("rejected_unknown", str(exc))
+            self._reject("rejected_unknown", str(exc))
+            return None
         self._count("applied")
         return self.sink.mood
 
@@ -174,16 +180,19 @@ class MoodZenoh:
             self.counters[name] += 1
 
     def _reject(self, counter: str, reason: str) -> None:
-        now = time.monotonic()
         with self._lock:
             self.counters[counter] += 1
             self.last_rejection = f"{counter}: {reason}"
-            quiet = now - self._last_log < 1.0  # a flood of bad samples is counted, not logged line by line
-            if not quiet:
-                self._last_log = now
-        if not quiet:
-            log.warning("mood on %r refused (%s): %s; mood stays %s", self.config.key, counter, reason, self.sink.mood)
-        return None
+        verdict = self._log_throttle.admit()
+        if verdict.log:
+            log.warning(
+                "mood on %r refused (%s): %s; mood stays %s%s",
+                self.config.key,
+                counter,
+                reason,
+                self.sink.mood,
+                suppressed_note(verdict.suppressed),
+            )
 
     def status(self) -> dict[str, Any]:
         """Key, counters and the last rejection (a copy)."""

@@ -31,9 +31,9 @@ import collections
 import threading
 from dataclasses import dataclass
 
+from kinematics.support.clock import WireClock
 from kinematics.support.samples import SampleRing, percentile
 from teleop_rt.observers import TickRecord
-from video.clock import WireClock
 
 HOPS = ("link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state")
 DEFAULT_WINDOW = 1024  # per hop: about 8.5 s of ticks at 120 Hz
@@ -51,7 +51,13 @@ class HopSummary:
     total: int  # samples since start
 
     def as_dict(self) -> dict[str, float | int]:
-        return {"median_ms": round(self.median_ms, 3), "p99_ms": round(self.p99_ms, 3), "max_ms": round(self.max_ms, 3), "n": self.n, "total": self.total}
+        return {
+            "median_ms": round(self.median_ms, 3),
+            "p99_ms": round(self.p99_ms, 3),
+            "max_ms": round(self.max_ms, 3),
+            "n": self.n,
+            "total": self.total,
+        }
 
 
 @dataclass(frozen=True)

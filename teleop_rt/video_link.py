@@ -38,10 +38,10 @@ import zenoh
 
 from drivers.realtime import RealtimeSettings
 from drivers.testing import DriverProcess, free_port
+from kinematics.support.clock import WireClock
 from kinematics.support.samples import SampleRing, summarise
 from teleop_rt.process_realtime import ChildRealtime
 from teleop_rt.video_wire import VideoControl, VideoKeys
-from video.clock import WireClock
 from video.errors import PacketError
 from video.packet import restamp_send
 from video.service import VideoConfig

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 import time
@@ -40,9 +39,9 @@ from drivers.session import session_config
 from kinematics.description import RobotDescription, load_description
 from kinematics.errors import DescriptionError
 from kinematics.robot_interface import CameraIntrinsics, JointState
+from kinematics.support.clock import WireClock
 from kinematics.support.samples import SampleRing, summarise
 from teleop_rt.video_wire import LIVELINESS_NAME, VideoControl, VideoControlError, VideoKeys
-from video.clock import WireClock
 from video.encoder import EncoderConfig
 from video.packet import Flags
 from video.service import VideoConfig, VideoService
@@ -113,7 +112,7 @@ class WireInputs:
         if complete:
             pos.setflags(write=False)
             vel.setflags(write=False)
-            self._state = JointState(stamp_ns=self.wire_clock.to_monotonic(msg.stamp_ns), position=pos, velocity=vel)
+            self._state = JointState(stamp_ns=self.wire_clock.from_wire(msg.stamp_ns), position=pos, velocity=vel)
 
     def _on_image(self, sample: zenoh.Sample) -> None:
         try:
@@ -127,7 +126,7 @@ class WireInputs:
             return
         att = sample_attachment(sample)
         self.counters["frames"] += 1
-        stamp = self.wire_clock.to_monotonic(msg.stamp_ns)
+        stamp = self.wire_clock.from_wire(msg.stamp_ns)
         self.arrival_ns.add(time.monotonic_ns() - stamp)
         self.source.push(msg.data, stamp, intrinsics, None if att is None else att.seq)
 
@@ -267,6 +266,7 @@ def run(
 
 def main(argv: Sequence[str] | None = None) -> int:
     from drivers.realtime import add_realtime_argument, apply_process_realtime
+    from drivers.signals import stop_on_signals
     from drivers.testing import exit_with_parent
 
     exit_with_parent()
@@ -301,8 +301,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(str(exc))
     apply_process_realtime(args.realtime)  # before any thread starts: they inherit it
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)  # not stop.set in the handler: it can deadlock on the event's own lock (drivers/signals.py)
     run(description, zconfig, args.namespace, keys, video, stop, ready=lambda: print(READY_LINE, flush=True))
     return 0
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import json
 import math
 import random
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import pytest
 import zenoh
@@ -31,7 +31,7 @@ from drivers.clock_sync import (
     theil_sen_slope,
 )
 from drivers.session import session_config
-from drivers.testing import DriverProcess, free_port, wait_for
+from drivers.testing import wait_for
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import BackendError
 
@@ -217,13 +217,6 @@ def test_wire_layout_round_trips_and_rejects_wrong_sizes() -> None:
 # --- the clock queryable over Zenoh, the driver in its own process ---------------------------------
 
 
-@pytest.fixture(scope="module")
-def eyes_port() -> Iterator[int]:
-    port = free_port()
-    with DriverProcess(["eyes", "--listen", f"tcp/127.0.0.1:{port}", "--size", "64x24", "--fps", "2"]):
-        yield port
-
-
 @pytest.fixture()
 def backend(description: RobotDescription, eyes_port: int) -> Iterator[ZenohBackend]:
     b = ZenohBackend(description, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{eyes_port}",), drivers=("eyes",)))
@@ -284,7 +277,21 @@ def test_driver_clock_cli_prints_the_offset_and_writes_json(eyes_port: int, tmp_
     from drivers.cli import main
 
     out = tmp_path / "clock.json"
-    rc = main(["--log-level", "WARNING", "clock", "--name", "eyes", "--connect", f"tcp/127.0.0.1:{eyes_port}", "--exchanges", "8", "--json", str(out)])
+    rc = main(
+        [
+            "--log-level",
+            "WARNING",
+            "clock",
+            "--name",
+            "eyes",
+            "--connect",
+            f"tcp/127.0.0.1:{eyes_port}",
+            "--exchanges",
+            "8",
+            "--json",
+            str(out),
+        ]
+    )
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "clock offset eyes (driver - runtime)" in text and "0 within the uncertainty: yes" in text

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,13 +16,10 @@ import pytest
 
 from teleop_rt.measure.loop_phases import schedule_errors
 from teleop_rt.measure.loop_stage import LoopBenchConfig, default_png_path
+from tests.helpers import run_cli
 
 FIGURE_KEYS = {"unit", "median", "p99", "max", "n"}
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def run_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "teleop_rt", *args], capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,7 @@ import copy
 import json
 import math
 import re
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -19,41 +20,24 @@ from teleop_rt.operator import BLEND_SHAPES, MOODS, OperatorSample, RejectedMess
 from teleop_rt.operator.legacy import LegacyControl
 from teleop_rt.operator.v1 import Episode, Hello, Ping
 from teleop_rt.operator.wire import LEGACY_SCHEMA_FILE, V1_SCHEMA_FILE, CompiledSchema, load_schema
+from tests import helpers
+from tests.helpers import P_HEAD, Q_ID
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "operator_link.md"
 rng = np.random.default_rng(11)
 
-Q_ID = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-P_HEAD = {"x": 0.0, "y": 1.6, "z": 0.0}
-FACE = {name: 0.25 for name in BLEND_SHAPES}
+FACE = helpers.face(0.25)
 
 
-def v1_sample(**overrides: Any) -> dict[str, Any]:
-    msg: dict[str, Any] = {
-        "type": "sample",
-        "seq": 1,
-        "sent_ns": 1_718_000_000_000_000_000,
-        "head": {"position": dict(P_HEAD), "orientation": dict(Q_ID), "tracked": True},
-        "left": {"position": {"x": -0.2, "y": 1.0, "z": 0.3}, "orientation": dict(Q_ID), "tracked": True, "trigger": 0.5, "grip": 1.0},
-        "face": dict(FACE),
-        "mood": "calm",
-    }
-    msg.update(overrides)
-    return msg
-
-
-def legacy_frame(**overrides: Any) -> dict[str, Any]:
-    frame: dict[str, Any] = {
-        "TargetObject": {"position": {"x": 0.0, "y": 0.8, "z": 0.5}, "rotation": dict(Q_ID)},
-        "LeftHand": {"position": {"x": -0.2, "y": 1.0, "z": 0.3}, "rotation": dict(Q_ID)},
-        "RightHand": {"position": {"x": 0.2, "y": 1.0, "z": 0.3}, "rotation": dict(Q_ID)},
-        "Head": {"rotation": dict(Q_ID)},
-        "Eye": {"rotation": dict(Q_ID)},
-        "ActionName": "happy",
-        "FacialExpression": dict(FACE),
-    }
-    frame.update(overrides)
-    return frame
+# The shared builders (tests/helpers.py) with this module's defaults: a fuller sample, a happy legacy frame.
+v1_sample = partial(
+    helpers.v1_sample,
+    sent_ns=1_718_000_000_000_000_000,
+    left={"position": {"x": -0.2, "y": 1.0, "z": 0.3}, "orientation": dict(Q_ID), "tracked": True, "trigger": 0.5, "grip": 1.0},
+    face=dict(FACE),
+    mood="calm",
+)
+legacy_frame = partial(helpers.legacy_frame, mood="happy", face_value=0.25)
 
 
 def doc_examples(tag: str) -> list[Any]:
@@ -111,7 +95,10 @@ def bad_v1_messages() -> list[tuple[Any, str]]:
     quat_norm = v1_sample(head={"position": dict(P_HEAD), "orientation": {"x": 1.0, "y": 1.0, "z": 1.0, "w": 0.0}, "tracked": True})
     return [
         (v1_sample(head={"position": {"x": 1e9, "y": 0.0, "z": 0.0}, "orientation": dict(Q_ID), "tracked": True}), "out of range"),
-        (v1_sample(head={"position": dict(P_HEAD), "orientation": {"x": 1.5, "y": 1.5, "z": 1.5, "w": 1.5}, "tracked": True}), "out of range"),
+        (
+            v1_sample(head={"position": dict(P_HEAD), "orientation": {"x": 1.5, "y": 1.5, "z": 1.5, "w": 1.5}, "tracked": True}),
+            "out of range",
+        ),
         (quat_norm, "quaternion norm"),
         (v1_sample(mood="joyful"), "unknown mood"),
         (v1_sample(seq="7"), "wrong type"),
@@ -119,7 +106,10 @@ def bad_v1_messages() -> list[tuple[Any, str]]:
         (v1_sample(seq=-1), "out of range"),
         (v1_sample(face={**FACE, "DimplerL": 1e6}), "out of range"),
         (v1_sample(face={k: v for k, v in FACE.items() if k != "DimplerL"}), "missing field"),
-        (v1_sample(left={"position": dict(P_HEAD), "orientation": dict(Q_ID), "tracked": True, "trigger": 1.5, "grip": 0.0}), "out of range"),
+        (
+            v1_sample(left={"position": dict(P_HEAD), "orientation": dict(Q_ID), "tracked": True, "trigger": 1.5, "grip": 0.0}),
+            "out of range",
+        ),
         (v1_sample(extra=1), "unknown field"),
         ({k: v for k, v in v1_sample().items() if k != "head"}, "missing field"),
         ({"type": "teleport"}, "unknown message type"),
@@ -306,7 +296,9 @@ def test_legacy_robot_frame_round_trips_through_the_parser() -> None:
 
 def test_legacy_robot_frame_refuses_bad_input() -> None:
     with pytest.raises(ValueError):
-        legacy_robot_frame(head_orientation=[0, 0, 0, 1], left_hand=([0, 0, 0], [0, 0, 0, 1]), right_hand=([0, 0, 0], [0, 0, 0, 1]), face={"Smile": 1.0})
+        legacy_robot_frame(
+            head_orientation=[0, 0, 0, 1], left_hand=([0, 0, 0], [0, 0, 0, 1]), right_hand=([0, 0, 0], [0, 0, 0, 1]), face={"Smile": 1.0}
+        )
     with pytest.raises(ValueError):
         legacy_robot_frame(head_orientation=[0, 0, 0, 2], left_hand=([0, 0, 0], [0, 0, 0, 1]), right_hand=([0, 0, 0], [0, 0, 0, 1]))
     with pytest.raises(ValueError):

@@ -9,20 +9,19 @@ import cv2
 import numpy as np
 import pytest
 
+from drivers.testing import wait_for
 from kinematics.robot_interface import CameraFrame
 from video.encoder import EncoderConfig, JpegEncoder, decode_jpeg
 from video.errors import DecodeError
-from video.sources import BackendFrameSource, CompressedFrameSource, FrameSource, OpenCVFrameSource, OpenCVSourceConfig, PushFrameSource, guess_intrinsics
-
-
-def wait_for(predicate, timeout_s: float = 10.0) -> bool:
-    """Poll a condition; generous timeouts, no timing assertions."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
+from video.sources import (
+    BackendFrameSource,
+    CompressedFrameSource,
+    FrameSource,
+    OpenCVFrameSource,
+    OpenCVSourceConfig,
+    PushFrameSource,
+    guess_intrinsics,
+)
 
 
 class FakeCamera:
@@ -103,7 +102,9 @@ def test_a_camera_that_never_opens_is_reported_not_raised() -> None:
 def test_empty_frames_are_counted_and_the_camera_reopened() -> None:
     world = {"plugged": True, "empty": True}
     opens = []
-    src = OpenCVFrameSource(OpenCVSourceConfig(uri=5, reconnect_s=0.02, max_bad_frames=3), capture_factory=lambda u, a: opens.append(1) or FakeCamera(world))
+    src = OpenCVFrameSource(
+        OpenCVSourceConfig(uri=5, reconnect_s=0.02, max_bad_frames=3), capture_factory=lambda u, a: opens.append(1) or FakeCamera(world)
+    )
     with src:
         assert wait_for(lambda: len(opens) >= 2)
         assert "empty frame" in (src.stats().last_error or "") or "reopening" in (src.stats().last_error or "")
@@ -138,7 +139,12 @@ def test_corrupt_jpeg_gives_a_clear_error_and_the_next_good_one_streams() -> Non
     src.push(good, 1_000, k)
     f1 = src.wait_newer(None, 1.0)
     assert f1 is not None and f1.image.shape == (24, 32, 3)
-    for bad, reason in ((good[: len(good) // 2], "truncated"), (b"not a jpeg at all", "not a JPEG"), (b"", "empty"), (good[:2] + b"\x00" * 50 + good[-2:], "corrupt")):
+    for bad, reason in (
+        (good[: len(good) // 2], "truncated"),
+        (b"not a jpeg at all", "not a JPEG"),
+        (b"", "empty"),
+        (good[:2] + b"\x00" * 50 + good[-2:], "corrupt"),
+    ):
         src.push(bad, 2_000, k)
         assert src.wait_newer(f1.stamp_ns, 0.05) is None
         stats = src.stats()

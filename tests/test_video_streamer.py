@@ -9,10 +9,11 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from drivers.testing import wait_for
 from kinematics.fk import ForwardKinematics
 from kinematics.robot_interface import CameraFrame, JointState
 from kinematics.rotations import axis_angle_to_quaternion, matrix_to_quaternion, quaternion_angle
-from video.clock import WireClock
+from kinematics.support.clock import WireClock
 from video.encoder import EncoderConfig, decode_jpeg
 from video.head import RobotHeadPublisher
 from video.history import JointStateHistory
@@ -27,15 +28,6 @@ K = guess_intrinsics(32, 24, 60.0)
 def frame(stamp_ns: int, fid: int, image: np.ndarray | None = None) -> CameraFrame:
     img = np.full((24, 32, 3), fid % 256, np.uint8) if image is None else image
     return CameraFrame(stamp_ns=stamp_ns, image=img, camera="head", intrinsics=K, frame_id=fid)
-
-
-def wait_for(predicate, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return predicate()
 
 
 @pytest.fixture
@@ -134,7 +126,12 @@ def test_failing_callables_are_counted_and_flagged(history) -> None:
 
 def test_history_gap_holds_the_screen_and_says_so(history, description) -> None:
     sent: list[bytes] = []
-    s, _, now = lockstep(history, sent, operator_head=lambda: OperatorHead(axis_angle_to_quaternion([0, 0, 1], 0.2), seq=7, sent_ns=99), config=VideoStreamConfig(rate_hz=None))
+    s, _, now = lockstep(
+        history,
+        sent,
+        operator_head=lambda: OperatorHead(axis_angle_to_quaternion([0, 0, 1], 0.2), seq=7, sent_ns=99),
+        config=VideoStreamConfig(rate_hz=None),
+    )
     now[0] = 1_000_000_000
     s.offer(frame(1_000_000_000, 1))
     now[0] = 5_000_000_000
@@ -156,8 +153,15 @@ def test_header_carries_the_orientation_at_capture_and_the_robot_flags(descripti
         h.append(k * 10_000_000, q)
     sent: list[bytes] = []
     now = [0]
-    s = VideoStreamer(PushFrameSource(), h, lambda b: sent.append(b) or True, robot_flags=lambda: robot_flags_from_mode("hold"),
-                      config=VideoStreamConfig(rate_hz=None), clock=lambda: now[0], wire_clock=WireClock(1000))
+    s = VideoStreamer(
+        PushFrameSource(),
+        h,
+        lambda b: sent.append(b) or True,
+        robot_flags=lambda: robot_flags_from_mode("hold"),
+        config=VideoStreamConfig(rate_hz=None),
+        clock=lambda: now[0],
+        wire_clock=WireClock(1000),
+    )
     now[0] = 100_000_000
     s.offer(frame(35_000_000, 1))
     hdr = parse_frame(sent[0]).header
@@ -325,7 +329,7 @@ def test_service_streams_frames_and_robot_head_messages(description) -> None:
     fk = ForwardKinematics(description)
     for data in packets[1:]:
         h = parse_frame(data).header
-        capture = service.wire_clock.to_monotonic(h.capture_ns)
+        capture = service.wire_clock.from_wire(h.capture_ns)
         truth = matrix_to_quaternion(fk.frame_transform(backend._q(capture), description.frames.head_camera)[:3, :3])
         assert quaternion_angle(h.q_robot, truth) < 1e-5  # the orientation at capture, not at send
     assert heads[-1]["type"] == "robot_head" and not heads[-1]["braked"]
@@ -337,7 +341,9 @@ def test_service_streams_frames_and_robot_head_messages(description) -> None:
 def test_head_publisher_decimates_and_rate_limits(history) -> None:
     out: list[dict] = []
     now = [0]
-    pub = RobotHeadPublisher(history, lambda m: out.append(m) or True, rate_hz=50.0, decimation=3, clock=lambda: now[0], wire_clock=WireClock(0))
+    pub = RobotHeadPublisher(
+        history, lambda m: out.append(m) or True, rate_hz=50.0, decimation=3, clock=lambda: now[0], wire_clock=WireClock(0)
+    )
     for _ in range(9):
         pub.tick()
     assert len(out) == 3

@@ -27,8 +27,8 @@ from typing import Any
 
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointState
+from kinematics.support.clock import WireClock
 from kinematics.support.samples import summarise
-from video.clock import WireClock
 from video.errors import VideoConfigError
 from video.head import RobotHeadPublisher
 from video.history import JointStateHistory

@@ -207,10 +207,10 @@ def _run(
     cfg: ChainBenchConfig, runtime_cfg: RuntimeConfig, backend: ZenohBackend | None, proxies: list[tuple[Any, str]], bar: StatusLine, token: str
 ) -> ChainResult:
     """The measured run against ``backend`` (None: the runtime builds the in-process stand-in)."""
+    from kinematics.support.clock import WireClock
     from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
     from teleop_rt.runtime import Runtime
     from teleop_rt.supervisor import Mode
-    from video.clock import WireClock
 
     ticks = TickLog(int(cfg.duration_s * RATE_HZ * 1.2) + 1024)
     runtime: Runtime | None = None
