@@ -113,7 +113,9 @@ class ZenohBackendConfig:
 class ZenohBackend:
     """Zenoh-connected drivers behind the robot backend contract."""
 
-    def __init__(self, description: RobotDescription, config: ZenohBackendConfig = ZenohBackendConfig(), session: zenoh.Session | None = None) -> None:
+    def __init__(
+        self, description: RobotDescription, config: ZenohBackendConfig = ZenohBackendConfig(), session: zenoh.Session | None = None
+    ) -> None:
         """Args:
         description: the robot (joint names and groups map the wire onto canonical order).
         config: endpoints, namespace, required drivers.
@@ -132,7 +134,10 @@ class ZenohBackend:
         self._connected = False
         self._groups = {g: description.group_indices(g) for g in description.groups}
         layouts = dict(config.group_layouts or {})
-        self._feedforward = {g: layouts.get(g, "positions+velocities" if config.velocity_feedforward else "positions") == "positions+velocities" for g in self._groups}
+        self._feedforward = {
+            g: layouts.get(g, "positions+velocities" if config.velocity_feedforward else "positions") == "positions+velocities"
+            for g in self._groups
+        }
         self._lock = threading.Lock()  # state merge (callback threads), never taken by the loop for long
         n = description.n_joints
         self._pos = np.array(description.rest, dtype=np.float64)
@@ -365,15 +370,27 @@ class ZenohBackend:
         for name, alive in self._alive.items():
             idx = [i for g in served.get(name, ()) if g in self._groups for i in self._groups[g]]
             if alive and idx and bool(np.all(stale[idx] & ~never[idx])):
-                out.append(ComponentHealth(f"driver.{name}", False, f"frozen: liveliness token present but no joint state within {self.config.state_timeout_s * 1e3:.0f} ms"))
+                out.append(
+                    ComponentHealth(
+                        f"driver.{name}",
+                        False,
+                        f"frozen: liveliness token present but no joint state within {self.config.state_timeout_s * 1e3:.0f} ms",
+                    )
+                )
             else:
-                out.append(ComponentHealth(f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)"))
+                out.append(
+                    ComponentHealth(
+                        f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)"
+                    )
+                )
         if not self._connected:
             out.append(ComponentHealth(STATE_COMPONENT, False, "not connected"))
         elif np.any(never | stale):
             names = [self.description.joint_names[i] for i in np.flatnonzero(never | stale)]
             shown = ", ".join(names[:4]) + (f" (+{len(names) - 4})" if len(names) > 4 else "")
-            out.append(ComponentHealth(STATE_COMPONENT, False, f"no joint state within {self.config.state_timeout_s * 1e3:.0f} ms for {shown}"))
+            out.append(
+                ComponentHealth(STATE_COMPONENT, False, f"no joint state within {self.config.state_timeout_s * 1e3:.0f} ms for {shown}")
+            )
         else:
             out.append(ComponentHealth(STATE_COMPONENT, True, f"{self.counters['states']} states"))
         return out
@@ -428,7 +445,9 @@ class ZenohBackend:
             raise BackendError("estimate_clock_offset: zenoh backend is not connected")
         clock = self.clock
         try:
-            return measure_clock_offset(self._session, self.keys.clock(name), exchanges, timeout_s, lambda: clock.to_wire(time.monotonic_ns()))
+            return measure_clock_offset(
+                self._session, self.keys.clock(name), exchanges, timeout_s, lambda: clock.to_wire(time.monotonic_ns())
+            )
         except ClockQueryError as exc:
             raise BackendError(f"clock of driver {name!r}: {exc}") from None
 

@@ -118,7 +118,9 @@ class Runtime:
         if backend is None and config.backend == "standin":
             from teleop_rt.standin import StandInProcess
 
-            self.standin = StandInProcess(config.sim_seed, config.robot, config.stream_cameras, realtime=config.processes.when(config.loop.realtime).standin)
+            self.standin = StandInProcess(
+                config.sim_seed, config.robot, config.stream_cameras, realtime=config.processes.when(config.loop.realtime).standin
+            )
             backend = self.standin.backend
         self.backend = backend or build_backend(self.description, config)
         self.link = OperatorLinkServer(config.link)
@@ -135,7 +137,13 @@ class Runtime:
             if config.dataset is not None:
                 raise ValueError("recording is not supported in autonomous mode (record demonstrations with teleoperation)")
             self.policy = PolicySource.from_checkpoint(
-                self.description, self.backend, config.checkpoint, config.mood or "calm", config.policy, moods=LinkMoods(self.link), on_step=self._send_robot_frame
+                self.description,
+                self.backend,
+                config.checkpoint,
+                config.mood or "calm",
+                config.policy,
+                moods=LinkMoods(self.link),
+                on_step=self._send_robot_frame,
             )
             self.source = self.policy
         # Mood over Zenoh (teleop_rt/mood_zenoh.py): no I/O here; start() opens its session last, stop() closes it.
@@ -162,11 +170,15 @@ class Runtime:
         self.telemetry = LatencyTelemetry()  # the loop's per-hop latencies, in every status message and recording row
         if config.dataset is not None:
             self.writer = EpisodeWriter(config.dataset, build_features(self.description.joint_names))
-            self.recorder = Recorder(self.writer, self.description, RecorderConfig(default_mood=config.mood), on_change=self._publish_recording_status)
+            self.recorder = Recorder(
+                self.writer, self.description, RecorderConfig(default_mood=config.mood), on_change=self._publish_recording_status
+            )
             self.source = RecordingSource(
                 self.teleop, self.recorder, self.backend, expression=lambda: self.loop.last_expression, latency=self.telemetry.latest
             )
-        self.loop = build_loop(self.description, self.backend, self.source, config.loop, status_sink=status_sink, observers=(self.telemetry, *observers))
+        self.loop = build_loop(
+            self.description, self.backend, self.source, config.loop, status_sink=status_sink, observers=(self.telemetry, *observers)
+        )
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
@@ -253,7 +265,12 @@ class Runtime:
             self.policy.start()  # its worker before the loop that polls it
         self._thread = threading.Thread(target=self._run_loop, name="control-loop", daemon=True)
         self._thread.start()
-        log.info("operator link on ws://%s:%d (legacy %s)", self.config.link.host, self.link.port, "on" if self.config.link.allow_legacy else "off")
+        log.info(
+            "operator link on ws://%s:%d (legacy %s)",
+            self.config.link.host,
+            self.link.port,
+            "on" if self.config.link.allow_legacy else "off",
+        )
         if self.mood_zenoh is not None:
             try:
                 self.mood_zenoh.start()

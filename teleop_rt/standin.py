@@ -22,7 +22,11 @@ class StandInProcess:
     """A ``python -m drivers sim`` child on a free loopback port, and a (not connected) ZenohBackend for it."""
 
     def __init__(
-        self, seed: int = 0, robot: Path | None = None, cameras: tuple[str, ...] = ("head",), camera_fps: float = 30.0,
+        self,
+        seed: int = 0,
+        robot: Path | None = None,
+        cameras: tuple[str, ...] = ("head",),
+        camera_fps: float = 30.0,
         realtime: RealtimeSettings | None = None,
     ) -> None:
         """``cameras``: () renders none. ``realtime``: the child's own scheduling, applied by it (None: the
@@ -38,7 +42,9 @@ class StandInProcess:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.backend = self.backend_via(self.port)
 
-    def backend_via(self, port: int, also_connect: tuple[str, ...] = (), drivers: tuple[str, ...] = ("sim",), images: bool = True) -> ZenohBackend:
+    def backend_via(
+        self, port: int, also_connect: tuple[str, ...] = (), drivers: tuple[str, ...] = ("sim",), images: bool = True
+    ) -> ZenohBackend:
         """A (not connected) backend for this stand-in that connects to ``port`` (its own, or a proxy's in front of it).
 
         ``also_connect``: more endpoints (the video process's); ``drivers``: the liveliness tokens it requires;

@@ -118,7 +118,18 @@ class VideoProcess:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         stream = self.config.stream
         realtime = ChildRealtime().video if realtime is None else realtime
-        args = ["--realtime", realtime.spec(), "--listen", self.endpoint, "--namespace", namespace, "--camera", self.config.camera, "--prefix", self.keys.prefix]
+        args = [
+            "--realtime",
+            realtime.spec(),
+            "--listen",
+            self.endpoint,
+            "--namespace",
+            namespace,
+            "--camera",
+            self.config.camera,
+            "--prefix",
+            self.keys.prefix,
+        ]
         for endpoint in connect:
             args += ["--connect", endpoint]
         args += ["--rate", f"{stream.rate_hz if stream.rate_hz is not None else 1000.0:g}", "--quality", str(stream.encoder.quality)]
@@ -260,7 +271,9 @@ class VideoProcess:
                 now = time.monotonic_ns()
                 if key == last_key and now - last_put < self.keepalive_ns:
                     continue
-                control = VideoControl.of(None if op is None else op.orientation, None if op is None else op.seq, None if op is None else op.sent_ns, flags, ready)
+                control = VideoControl.of(
+                    None if op is None else op.orientation, None if op is None else op.seq, None if op is None else op.sent_ns, flags, ready
+                )
                 self._control_pub.put(control.encode())
                 last_key, last_put = key, now
                 with self._lock:
@@ -285,7 +298,13 @@ class VideoProcess:
             counts = dict(self._counts)
             latencies_ms = self._latency.values() / 1e6
             error = self._last_error
-        video["process"] = {**child, "alive": self.alive, "exit_code": None if proc is None else proc.poll(), "link": counts, "last_error": error}
+        video["process"] = {
+            **child,
+            "alive": self.alive,
+            "exit_code": None if proc is None else proc.poll(),
+            "link": counts,
+            "last_error": error,
+        }
         if latencies_ms.size:  # capture -> handed to the link in this process (the child's own figure ends at its put)
             lat = summarise(latencies_ms)
             video["capture_to_send_ms"] = {"median_ms": round(lat.median, 3), "p99_ms": round(lat.p99, 3), "n": lat.n}

@@ -208,7 +208,9 @@ def run(
     entities: list[Any] = []
     service: VideoService | None = None
     try:
-        frame_pub = session.declare_publisher(keys.frame, express=True, priority=zenoh.Priority.DATA_HIGH, congestion_control=zenoh.CongestionControl.DROP)
+        frame_pub = session.declare_publisher(
+            keys.frame, express=True, priority=zenoh.Priority.DATA_HIGH, congestion_control=zenoh.CongestionControl.DROP
+        )
         head_pub = session.declare_publisher(keys.robot_head, express=True, congestion_control=zenoh.CongestionControl.DROP)
         status_pub = session.declare_publisher(keys.status, congestion_control=zenoh.CongestionControl.DROP)
         entities += [frame_pub, head_pub, status_pub]
@@ -247,7 +249,10 @@ def run(
                 "realtime": process_realtime(),  # what --realtime asked for and got
             }
             # where a frame's time goes before the runtime has it: capture -> here, capture -> put on the frame key
-            for name, values_ms in (("capture_to_arrival_ms", inputs.arrival_ns.values() / 1e6), ("capture_to_put_ms", service.streamer.latencies_ns() / 1e6)):
+            for name, values_ms in (
+                ("capture_to_arrival_ms", inputs.arrival_ns.values() / 1e6),
+                ("capture_to_put_ms", service.streamer.latencies_ns() / 1e6),
+            ):
                 if values_ms.size:
                     lat = summarise(values_ms)
                     process[name] = {"median_ms": round(lat.median, 3), "p99_ms": round(lat.p99, 3), "n": lat.n}
@@ -270,7 +275,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from drivers.testing import exit_with_parent
 
     exit_with_parent()
-    p = argparse.ArgumentParser(prog="python -m teleop_rt.video_process", description="the video pipeline in its own process (a child of the runtime)")
+    p = argparse.ArgumentParser(
+        prog="python -m teleop_rt.video_process", description="the video pipeline in its own process (a child of the runtime)"
+    )
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint of the drivers (repeatable)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint the runtime connects to (repeatable)")
     p.add_argument("--namespace", default="robot", help="the drivers' key namespace (default robot)")
@@ -291,7 +298,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.size is not None:
             w, _, h = args.size.partition("x")
             width, height = int(w), int(h)
-        stream = VideoStreamConfig(rate_hz=args.rate, encoder=EncoderConfig(quality=args.quality, width=width, height=height), reproject=args.reproject)
+        stream = VideoStreamConfig(
+            rate_hz=args.rate, encoder=EncoderConfig(quality=args.quality, width=width, height=height), reproject=args.reproject
+        )
         video = VideoConfig(camera=args.camera, stream=stream, head_rate_hz=args.head_rate)
         keys = VideoKeys(args.prefix, args.camera)
         Keys(args.namespace)

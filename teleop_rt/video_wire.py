@@ -140,7 +140,11 @@ class VideoControl:
         if not isinstance(op, dict) or not set(op) <= {"q", "seq", "sent_ns"} or "q" not in op:
             raise VideoControlError("operator must be null or an object with 'q' and optional 'seq', 'sent_ns'")
         q = op["q"]
-        if not isinstance(q, list) or len(q) != 4 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in q):
+        if (
+            not isinstance(q, list)
+            or len(q) != 4
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in q)
+        ):
             raise VideoControlError("operator.q must be four finite numbers (x, y, z, w)")
         norm = math.sqrt(sum(float(x) ** 2 for x in q))
         if abs(norm - 1.0) > 1e-3:

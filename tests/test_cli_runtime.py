@@ -47,8 +47,11 @@ def _alive(pid: int) -> bool:
 
 
 def test_the_demo_runs_its_stand_in_composer_and_operator_as_children_that_never_outlive_it(tmp_path: Path) -> None:
-    demo = subprocess.Popen([sys.executable, "-m", "teleop_rt", "demo", "--duration", "60", "--out", str(tmp_path), "--no-realtime"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    demo = subprocess.Popen(
+        [sys.executable, "-m", "teleop_rt", "demo", "--duration", "60", "--out", str(tmp_path), "--no-realtime"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 120  # a hang guard: the stand-in renders its first frames on a loaded machine too
         children: set[int] = set()
@@ -69,7 +72,19 @@ def test_the_demo_runs_its_stand_in_composer_and_operator_as_children_that_never
 
 def test_serve_accepts_a_v1_headset_and_reports_status(tmp_path: Path) -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "teleop_rt", "serve", "--port", "0", "--token", "s3cret", "--duration", "300", "--no-realtime"],  # stopped below
+        [
+            sys.executable,
+            "-m",
+            "teleop_rt",
+            "serve",
+            "--port",
+            "0",
+            "--token",
+            "s3cret",
+            "--duration",
+            "300",
+            "--no-realtime",
+        ],  # stopped below
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -47,8 +47,16 @@ def synthetic_run() -> tuple[ChainBenchConfig, TickLog, list[tuple[int, int]], l
         send = capture + 6 * MS
         settled = k < 100 or k >= 130  # the step at sample 100 (t = 1 s): the robot camera catches up 0.3 s later
         header = FrameHeader(
-            frame_id=k // 3, capture_ns=capture, send_ns=send, intrinsics=CameraIntrinsics(640, 480, 500.0, 500.0, 320.0, 240.0),
-            q_robot=IDENTITY, q_operator=IDENTITY, q_diff=IDENTITY, raw_angle_deg=1.0 if settled else 20.0, operator_sent_ns=sends[k][1], operator_seq=k,
+            frame_id=k // 3,
+            capture_ns=capture,
+            send_ns=send,
+            intrinsics=CameraIntrinsics(640, 480, 500.0, 500.0, 320.0, 240.0),
+            q_robot=IDENTITY,
+            q_operator=IDENTITY,
+            q_diff=IDENTITY,
+            raw_angle_deg=1.0 if settled else 20.0,
+            operator_sent_ns=sends[k][1],
+            operator_seq=k,
         )
         frames.append(ReceivedFrame(send - OFFSET + 3 * MS // 2, pack_frame(header, b"jpeg")[:HEADER_SIZE]))
     pongs = []
@@ -67,9 +75,16 @@ def test_known_delays_come_back_on_every_hop() -> None:
     assert result.offset_ms == pytest.approx(5.0) and result.offset_uncertainty_ms == pytest.approx(1.0)
     assert result.driver_offset_ms == pytest.approx(7.0)
     expect = {
-        "operator_to_link": 2.0, "link_to_tick": 3.0, "tick_to_command": 0.5, "arrival_to_command": 3.5, "command_to_state": 4.0,
-        "command_to_driver": 1.5, "driver_to_runtime": 2.5,
-        "capture_to_socket": 6.0, "socket_to_client": 1.5, "capture_to_client": 7.5,
+        "operator_to_link": 2.0,
+        "link_to_tick": 3.0,
+        "tick_to_command": 0.5,
+        "arrival_to_command": 3.5,
+        "command_to_state": 4.0,
+        "command_to_driver": 1.5,
+        "driver_to_runtime": 2.5,
+        "capture_to_socket": 6.0,
+        "socket_to_client": 1.5,
+        "capture_to_client": 7.5,
     }
     for name, value in expect.items():
         assert np.allclose(s[name], value), (name, s[name][:5])
@@ -110,7 +125,17 @@ def test_head_steps_alternate() -> None:
     assert head_step_yaw(2.1, 20.0, 2.0) == pytest.approx(np.radians(-10.0))
 
 
-@pytest.mark.parametrize("bad", [{"duration_s": 0.5}, {"backend": "ros"}, {"video_process": True}, {"settle_deg": 30.0}, {"zenoh_netem": (None, None)}, {"ping_hz": float("nan")}])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"duration_s": 0.5},
+        {"backend": "ros"},
+        {"video_process": True},
+        {"settle_deg": 30.0},
+        {"zenoh_netem": (None, None)},
+        {"ping_hz": float("nan")},
+    ],
+)
 def test_bad_config_is_refused(bad: dict) -> None:
     with pytest.raises(ValueError):
         ChainBenchConfig(**bad)
@@ -121,7 +146,15 @@ def test_bad_config_is_refused(bad: dict) -> None:
 
 def test_real_run_on_the_in_process_stand_in_measures_every_hop() -> None:
     result = run_chain_stage(ChainBenchConfig(duration_s=3.0, realtime=False, step_period_s=1.0), progress=None)
-    for name in ("operator_to_link", "link_to_tick", "tick_to_command", "arrival_to_command", "capture_to_socket", "socket_to_client", "motion_to_photon"):
+    for name in (
+        "operator_to_link",
+        "link_to_tick",
+        "tick_to_command",
+        "arrival_to_command",
+        "capture_to_socket",
+        "socket_to_client",
+        "motion_to_photon",
+    ):
         assert result.samples[name].size > 0, name
     assert "command_to_state" not in result.samples  # the in-process stand-in has no acknowledgements
     assert result.counts["frames_received"] > 0 and result.counts["operator_error"] is None
@@ -134,9 +167,28 @@ def test_real_run_on_the_in_process_stand_in_measures_every_hop() -> None:
 def test_cli_with_the_stand_in_as_its_own_process_over_zenoh(tmp_path: Path) -> None:
     out = tmp_path / "chain.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "--log-level", "WARNING", "measure", "chain", "--backend", "zenoh", "--duration", "3", "--no-realtime",
-         "--step-period", "1", "--json", str(out)],
-        capture_output=True, text=True, check=False, timeout=240,
+        [
+            sys.executable,
+            "-m",
+            "teleop_rt",
+            "--log-level",
+            "WARNING",
+            "measure",
+            "chain",
+            "--backend",
+            "zenoh",
+            "--duration",
+            "3",
+            "--no-realtime",
+            "--step-period",
+            "1",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=240,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     data = json.loads(out.read_text())
@@ -157,7 +209,9 @@ def test_cli_with_the_stand_in_as_its_own_process_over_zenoh(tmp_path: Path) -> 
     ],
 )
 def test_cli_refuses_bad_flags(args: list[str], code: int, message: str) -> None:
-    proc = subprocess.run([sys.executable, "-m", "teleop_rt", "measure", "chain", *args], capture_output=True, text=True, check=False, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "teleop_rt", "measure", "chain", *args], capture_output=True, text=True, check=False, timeout=60
+    )
     assert proc.returncode == code and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
 
 

@@ -181,7 +181,9 @@ def test_serve_prints_rejection_summaries_and_stops_on_sigint_under_load(tmp_pat
             with connect(f"ws://127.0.0.1:{port}", open_timeout=DEADLINE_S) as bad:
                 bad.send(json.dumps({"type": "hello", "version": 1, "token": "wrong"}))
                 expect_closed(bad)
-        wait_for(lambda: any(ln.startswith("teleop-rt: link:") and "rejected 2 (bad token 2)" in ln for ln in lines), 120, "the summary line")
+        wait_for(
+            lambda: any(ln.startswith("teleop-rt: link:") and "rejected 2 (bad token 2)" in ln for ln in lines), 120, "the summary line"
+        )
         stalled = _raw_ws_that_never_reads(port)  # the active operator now: status and video pile up towards it
         with connect(f"ws://127.0.0.1:{port}", open_timeout=DEADLINE_S) as flood:  # a legacy flood, refused while v1 is active
             for k in range(200):

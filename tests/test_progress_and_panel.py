@@ -27,7 +27,9 @@ import pytest
 from websockets.sync.client import connect
 
 REPO = Path(__file__).resolve().parents[1]
-ENV = dict(os.environ, PYTHONPATH=str(REPO), LP_NUM_THREADS="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), TERM="xterm-256color", COLUMNS="160")
+ENV = dict(
+    os.environ, PYTHONPATH=str(REPO), LP_NUM_THREADS="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), TERM="xterm-256color", COLUMNS="160"
+)
 HANG_GUARD_S = 600  # subprocess hang guard only, never a timing assertion
 ESC = "\x1b["
 BAR = "━"  # rich's bar glyph
@@ -216,8 +218,13 @@ def _operator(port: int, stop: threading.Event) -> None:
         seq = 0
         while not stop.is_set():
             seq += 1
-            sample = {"type": "sample", "seq": seq, "sent_ns": time.time_ns(), "head": {"position": {"x": 0.0, "y": 1.6, "z": 0.0}, "orientation": Q_ID, "tracked": True},
-                      "buttons": {"recentre": seq > 10}}
+            sample = {
+                "type": "sample",
+                "seq": seq,
+                "sent_ns": time.time_ns(),
+                "head": {"position": {"x": 0.0, "y": 1.6, "z": 0.0}, "orientation": Q_ID, "tracked": True},
+                "buttons": {"recentre": seq > 10},
+            }
             ws.send(json.dumps(sample))
             stop.wait(1 / 60)
 
@@ -241,7 +248,10 @@ def test_serve_shows_a_live_panel_that_follows_the_operator(serve_in_pty: PtyPro
     operator.start()
     try:
         p.wait_for(lambda t: re.search(r"mode\s+ACTIVE", plain(t)), "ACTIVE panel")
-        p.wait_for(lambda t: re.search(r"operator\s+v1 from 127\.0\.0\.1:\d+, \d+ samples/s, last sample \d+ ms ago", plain(t)), "the operator's line")
+        p.wait_for(
+            lambda t: re.search(r"operator\s+v1 from 127\.0\.0\.1:\d+, \d+ samples/s, last sample \d+ ms ago", plain(t)),
+            "the operator's line",
+        )
     finally:
         stop.set()
         operator.join(30)

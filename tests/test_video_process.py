@@ -143,7 +143,9 @@ def test_frames_from_the_video_process_carry_their_capture_and_its_death_is_a_fa
         assert runtime.standin is not None
         recorder = WireRecorder(runtime.standin.endpoint)
         wait_alive(runtime.backend, HANG_S)  # the operator's first sample engages: the robot (and its video) must be there
-        client = OperatorClient(OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", token=token, rate_hz=30.0, log_limit=100_000))
+        client = OperatorClient(
+            OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", token=token, rate_hz=30.0, log_limit=100_000)
+        )
         client.start()
 
         def engaged_frames() -> list[FrameHeader]:

@@ -39,7 +39,9 @@ def _quat_dict(q: ArrayLike) -> dict[str, float]:
     return {"x": x, "y": y, "z": z, "w": w}
 
 
-def robot_head_message(stamp_ns: int, orientation: ArrayLike, flags: int | Flags = Flags.NONE, frame: str = "head_camera_link") -> dict[str, Any]:
+def robot_head_message(
+    stamp_ns: int, orientation: ArrayLike, flags: int | Flags = Flags.NONE, frame: str = "head_camera_link"
+) -> dict[str, Any]:
     """The robot-head message (see the module doc): ``stamp_ns`` realtime-clock, ``orientation`` robot axes."""
     f = Flags(int(flags))
     return {
@@ -134,7 +136,9 @@ class RobotHeadPublisher:
         with self._lock:
             if self._next_ns is not None and now < self._next_ns:
                 return False
-            self._next_ns = now + self.period_ns if self._next_ns is None or now - self._next_ns > self.period_ns else self._next_ns + self.period_ns
+            self._next_ns = (
+                now + self.period_ns if self._next_ns is None or now - self._next_ns > self.period_ns else self._next_ns + self.period_ns
+            )
         return self.publish()
 
     def tick(self) -> bool:

@@ -159,7 +159,9 @@ class JointStateHistory:
             order = np.concatenate([self._stamps[start:size], self._stamps[:start]]) if start else self._stamps[:size]
             oldest, newest = int(order[0]), int(order[-1])
             if t_ns < oldest:
-                raise HistoryError(f"t={t_ns} ns is {(oldest - t_ns) / 1e6:.1f} ms older than the history's oldest state (window {(newest - oldest) / 1e6:.0f} ms)")
+                raise HistoryError(
+                    f"t={t_ns} ns is {(oldest - t_ns) / 1e6:.1f} ms older than the history's oldest state (window {(newest - oldest) / 1e6:.0f} ms)"
+                )
             if t_ns > newest + self.max_extrapolation_ns:
                 raise HistoryError(
                     f"t={t_ns} ns is {(t_ns - newest) / 1e6:.1f} ms newer than the newest joint state "
@@ -188,7 +190,9 @@ class JointStateHistory:
     def _checked_neighbours(self, t_ns: int) -> tuple[int, FloatArray, int, FloatArray]:
         ta, qa, tb, qb = self._neighbours(int(t_ns))
         if tb - ta > self.max_gap_ns:
-            raise HistoryError(f"a {(tb - ta) / 1e6:.0f} ms gap in the joint states around t={t_ns} ns (at most {self.max_gap_ns / 1e6:.0f} ms is interpolated)")
+            raise HistoryError(
+                f"a {(tb - ta) / 1e6:.0f} ms gap in the joint states around t={t_ns} ns (at most {self.max_gap_ns / 1e6:.0f} ms is interpolated)"
+            )
         if ta == tb and t_ns != tb:
             raise HistoryError(f"one joint state only, at {tb} ns; cannot extrapolate to {t_ns} ns")
         return ta, qa, tb, qb

@@ -199,8 +199,8 @@ def _parse_header(raw: bytes) -> tuple[FrameHeader, int, int]:
     """The header, its declared header size and payload size."""
     if len(raw) < HEADER_SIZE:
         raise PacketError(f"{len(raw)} bytes is shorter than the {HEADER_SIZE}-byte header")
-    (magic, version, header_size, flags, payload_size, frame_id, capture_ns, send_ns, op_sent, op_seq, width, height, fmt, *floats) = _STRUCT.unpack_from(
-        raw
+    (magic, version, header_size, flags, payload_size, frame_id, capture_ns, send_ns, op_sent, op_seq, width, height, fmt, *floats) = (
+        _STRUCT.unpack_from(raw)
     )
     if magic != MAGIC:
         raise PacketError(f"bad magic {magic!r} (expected {MAGIC!r})")

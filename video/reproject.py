@@ -35,7 +35,9 @@ OPTICAL_IN_CAMERA: FloatArray = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.
 OPTICAL_IN_CAMERA.setflags(write=False)
 
 
-def reprojection_homography(intrinsics: CameraIntrinsics, q_diff: ArrayLike, optical_in_camera: ArrayLike = OPTICAL_IN_CAMERA) -> FloatArray:
+def reprojection_homography(
+    intrinsics: CameraIntrinsics, q_diff: ArrayLike, optical_in_camera: ArrayLike = OPTICAL_IN_CAMERA
+) -> FloatArray:
     """``H`` (3, 3) mapping a captured pixel to where a head-locked screen must show it.
 
     Args:

@@ -181,7 +181,13 @@ class VideoService:
             wire_clock=self.wire_clock,
         )
         self.poller = (
-            StatePoller(read_state, self.history, self.config.state_poll_hz, self.head if self.config.head_rate_hz > 0 else None, self.config.join_timeout_s)
+            StatePoller(
+                read_state,
+                self.history,
+                self.config.state_poll_hz,
+                self.head if self.config.head_rate_hz > 0 else None,
+                self.config.join_timeout_s,
+            )
             if read_state is not None and self.config.state_poll_hz > 0
             else None
         )

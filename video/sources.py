@@ -306,7 +306,9 @@ class OpenCVFrameSource(PushFrameSource):
     ``capture_latency_s``. Frames are converted BGR -> RGB.
     """
 
-    def __init__(self, config: OpenCVSourceConfig | None = None, capture_factory: Callable[..., Any] | None = None, join_timeout_s: float = 2.0) -> None:
+    def __init__(
+        self, config: OpenCVSourceConfig | None = None, capture_factory: Callable[..., Any] | None = None, join_timeout_s: float = 2.0
+    ) -> None:
         """Args:
         config: the camera.
         capture_factory: ``(uri, api_preference) -> VideoCapture-like`` (tests pass a fake); default ``cv2.VideoCapture``.

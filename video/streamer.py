@@ -107,7 +107,9 @@ class VideoStreamConfig:
     log_interval_s: float = 5.0
 
     def __post_init__(self) -> None:
-        if self.rate_hz is not None and not (isinstance(self.rate_hz, (int, float)) and math.isfinite(self.rate_hz) and 0 < self.rate_hz <= 1000):
+        if self.rate_hz is not None and not (
+            isinstance(self.rate_hz, (int, float)) and math.isfinite(self.rate_hz) and 0 < self.rate_hz <= 1000
+        ):
             raise VideoConfigError("rate_hz", f"must be in (0, 1000] or None, got {self.rate_hz!r}")
         for name in ("wait_timeout_s", "join_timeout_s", "log_interval_s"):
             v = getattr(self, name)
@@ -245,7 +247,10 @@ class VideoStreamer:
             reproject(dummy, guess_intrinsics(w, h, 70.0), [0.0, 0.0, 0.0, 1.0], self._optical)
         self.history.frame_quaternion(self.history.description.rest)
         pack_frame(
-            FrameHeader(0, 0, 0, guess_intrinsics(w, h, 70.0), np.array([0, 0, 0, 1.0]), np.array([0, 0, 0, 1.0]), np.array([0, 0, 0, 1.0])), b""
+            FrameHeader(
+                0, 0, 0, guess_intrinsics(w, h, 70.0), np.array([0, 0, 0, 1.0]), np.array([0, 0, 0, 1.0]), np.array([0, 0, 0, 1.0])
+            ),
+            b"",
         )
 
     def start(self) -> VideoStreamer:

@@ -86,8 +86,11 @@ class NeckTrace:
             target = float(np.clip(target, -c.turn_amplitude_rad, c.turn_amplitude_rad))
             step = target - level
             yaw += step * _min_jerk((t - t_turn) / c.turn_time_s)
-            pitch += 0.25 * abs(step) * np.sign(rng.standard_normal()) * (
-                _min_jerk((t - t_turn) / c.turn_time_s) - _min_jerk((t - t_turn - 0.6) / c.turn_time_s)
+            pitch += (
+                0.25
+                * abs(step)
+                * np.sign(rng.standard_normal())
+                * (_min_jerk((t - t_turn) / c.turn_time_s) - _min_jerk((t - t_turn - 0.6) / c.turn_time_s))
             )  # a nod with the turn, back after 0.6 s
             level = target
             t_turn += c.turn_every_s * rng.uniform(0.7, 1.3)
@@ -175,7 +178,9 @@ class SkyScene:
             self._phase.append(rng.uniform(0, 2 * np.pi, int(ks.shape[0])))
             self._amp.append(amps)
 
-    def render(self, q_camera: ArrayLike, intrinsics: CameraIntrinsics, optical_in_camera: ArrayLike = OPTICAL_IN_CAMERA) -> NDArray[np.uint8]:
+    def render(
+        self, q_camera: ArrayLike, intrinsics: CameraIntrinsics, optical_in_camera: ArrayLike = OPTICAL_IN_CAMERA
+    ) -> NDArray[np.uint8]:
         """The image of a camera with orientation ``q_camera`` (head-camera frame in the base frame)."""
         k = intrinsics
         R = quaternion_to_matrix(q_camera) @ np.asarray(optical_in_camera, dtype=np.float64)
@@ -283,7 +288,9 @@ def replay_lockstep(trace: NeckTrace, config: ReplayConfig | None = None, scene:
         k = max(0, int(math.floor((t - c.link_delay_s) / head_period)))
         return OperatorHead(orient.operator(k * head_period), seq=k, sent_ns=t0_ns + int(k * head_period * 1e9))
 
-    streamer = VideoStreamer(source, history, send, operator_head=operator_head, config=c.stream, clock=lambda: now[0], wire_clock=WireClock(0))
+    streamer = VideoStreamer(
+        source, history, send, operator_head=operator_head, config=c.stream, clock=lambda: now[0], wire_clock=WireClock(0)
+    )
     events: list[tuple[int, int, int]] = []  # (time ns, order, index): states before captures before processing at equal times
     n_states = int(trace.duration_s * c.state_hz)
     for i in range(n_states):

@@ -48,7 +48,16 @@ def demo_layout(keys: Keys | None = None) -> tuple[list[Process], list[Link]]:
     k = keys or Keys()
     v = VideoKeys()
     processes = [
-        Process("loop", "teleop-rt demo", ("control loop thread (SCHED_FIFO)", "operator link (WebSocket server)", "video link (forwards packets)", "command publisher thread")),
+        Process(
+            "loop",
+            "teleop-rt demo",
+            (
+                "control loop thread (SCHED_FIFO)",
+                "operator link (WebSocket server)",
+                "video link (forwards packets)",
+                "command publisher thread",
+            ),
+        ),
         Process("video", f"python -m {VIDEO_MODULE}", ("JPEG decode", "robot head at capture", "screen correction", "JPEG encode")),
         Process("operator", f"python -m {OPERATOR_MODULE}", ("synthesised head, hands, face", "v1 client, 60 Hz")),
         Process("standin", STANDIN_COMMAND, ("MuJoCo physics", "head + outside cameras", "CommandFollower (limits)", "JPEG encoding")),
@@ -90,7 +99,13 @@ def draw(path: Path, keys: Keys | None = None) -> Path:
         x, y = _PLACES[p.name]
         text = f"{p.command}\n" + "\n".join(f"· {line}" for line in p.inside)
         boxes[p.name] = ax.text(
-            x, y, text, ha="center", va="center", fontsize=9, family="monospace",
+            x,
+            y,
+            text,
+            ha="center",
+            va="center",
+            fontsize=9,
+            family="monospace",
             bbox={"boxstyle": "round,pad=0.6", "facecolor": "#fff7e0" if p.name == "loop" else "#eef3fb", "edgecolor": "#555"},
         )
     fig.canvas.draw()  # the boxes' extents, for the arrows to end at their edges
@@ -98,15 +113,34 @@ def draw(path: Path, keys: Keys | None = None) -> Path:
     for link in links:
         (x0, y0), (x1, y1) = _PLACES[link.source], _PLACES[link.target]
         ax.annotate(
-            "", xy=(x1, y1), xytext=(x0, y0), xycoords="axes fraction",
-            arrowprops={"arrowstyle": "-|>", "color": colours[link.transport], "lw": 1.6, "connectionstyle": f"arc3,rad={rad}",
-                        "patchA": boxes[link.source].get_bbox_patch(), "patchB": boxes[link.target].get_bbox_patch(), "shrinkA": 4, "shrinkB": 4},
+            "",
+            xy=(x1, y1),
+            xytext=(x0, y0),
+            xycoords="axes fraction",
+            arrowprops={
+                "arrowstyle": "-|>",
+                "color": colours[link.transport],
+                "lw": 1.6,
+                "connectionstyle": f"arc3,rad={rad}",
+                "patchA": boxes[link.source].get_bbox_patch(),
+                "patchB": boxes[link.target].get_bbox_patch(),
+                "shrinkA": 4,
+                "shrinkB": 4,
+            },
         )
         # arc3's control point is the chord's middle + rad * (dy, -dx); the curve's peak is half way there
         mx, my = (x0 + x1) / 2 + rad * 0.55 * (y1 - y0), (y0 + y1) / 2 - rad * 0.55 * (x1 - x0)
         label = f"{link.transport}: " + ",\n".join(link.what.split(", "))
-        ax.text(mx, my, label, fontsize=7.5, ha="center", va="center", color=colours[link.transport],
-                bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.9, "pad": 1})
+        ax.text(
+            mx,
+            my,
+            label,
+            fontsize=7.5,
+            ha="center",
+            va="center",
+            color=colours[link.transport],
+            bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.9, "pad": 1},
+        )
     ax.set_title("teleop-rt demo: five processes (--layout processes)", fontsize=12)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")
@@ -116,7 +150,13 @@ def draw(path: Path, keys: Keys | None = None) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m teleop_rt.demo.layout", description="draw the demo's process layout")
-    p.add_argument("png", type=Path, nargs="?", default=Path("docs/images/process_layout.png"), help="output PNG (default docs/images/process_layout.png)")
+    p.add_argument(
+        "png",
+        type=Path,
+        nargs="?",
+        default=Path("docs/images/process_layout.png"),
+        help="output PNG (default docs/images/process_layout.png)",
+    )
     args = p.parse_args(argv)
     print(f"wrote {draw(args.png)}", file=sys.stdout)
     return 0

@@ -130,8 +130,14 @@ class ChainBenchConfig:
             raise ValueError(f"backend must be 'sim', 'zenoh' or 'standin', got {self.backend!r}")
         if self.video_process and self.backend != "standin":
             raise ValueError("video_process needs backend 'standin'")
-        for name, lo, hi in (("operator_rate_hz", 1.0, 1000.0), ("ping_hz", 0.1, 100.0), ("step_deg", 1.0, 90.0), ("step_period_s", 0.5, 60.0),
-                             ("settle_deg", 0.1, 45.0), ("camera_fps", 1.0, 120.0)):
+        for name, lo, hi in (
+            ("operator_rate_hz", 1.0, 1000.0),
+            ("ping_hz", 0.1, 100.0),
+            ("step_deg", 1.0, 90.0),
+            ("step_period_s", 0.5, 60.0),
+            ("settle_deg", 0.1, 45.0),
+            ("camera_fps", 1.0, 120.0),
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
                 raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {v!r}")
@@ -141,7 +147,11 @@ class ChainBenchConfig:
             raise ValueError("zenoh_netem needs backend 'zenoh'")
         if self.deployment is not None and (self.backend != "zenoh" or self.zenoh_netem is not None):
             raise ValueError("a deployment needs backend 'zenoh' and no zenoh_netem")
-        if self.connect is not None and self.deployment is None and (self.backend != "zenoh" or not self.connect or self.zenoh_netem is not None):
+        if (
+            self.connect is not None
+            and self.deployment is None
+            and (self.backend != "zenoh" or not self.connect or self.zenoh_netem is not None)
+        ):
             raise ValueError("connect needs backend 'zenoh', at least one endpoint, and no zenoh_netem (put the proxy in front yourself)")
         if not self.drivers:
             raise ValueError("drivers must name at least one driver")
@@ -190,7 +200,11 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
             from drivers.backend import ZenohBackend, ZenohBackendConfig
             from kinematics.description import load_description
 
-            zcfg = cfg.deployment.backend_config() if cfg.deployment is not None else ZenohBackendConfig(connect=cfg.connect, drivers=cfg.drivers, velocity_feedforward=True)
+            zcfg = (
+                cfg.deployment.backend_config()
+                if cfg.deployment is not None
+                else ZenohBackendConfig(connect=cfg.connect, drivers=cfg.drivers, velocity_feedforward=True)
+            )
             backend = ZenohBackend(load_description(cfg.robot), zcfg)
         elif cfg.backend == "zenoh":
             impairment = cfg.zenoh_netem
@@ -204,7 +218,12 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
 
 
 def _run(
-    cfg: ChainBenchConfig, runtime_cfg: RuntimeConfig, backend: ZenohBackend | None, proxies: list[tuple[Any, str]], bar: StatusLine, token: str
+    cfg: ChainBenchConfig,
+    runtime_cfg: RuntimeConfig,
+    backend: ZenohBackend | None,
+    proxies: list[tuple[Any, str]],
+    bar: StatusLine,
+    token: str,
 ) -> ChainResult:
     """The measured run against ``backend`` (None: the runtime builds the in-process stand-in)."""
     from kinematics.support.clock import WireClock
@@ -229,7 +248,11 @@ def _run(
         n_samples = int(cfg.duration_s * cfg.operator_rate_hz * 1.2) + 1024
         client = OperatorClient(
             OperatorClientConfig(
-                url=f"ws://127.0.0.1:{operator_port}", protocol="v1", token=token, rate_hz=cfg.operator_rate_hz, ping_hz=cfg.ping_hz,
+                url=f"ws://127.0.0.1:{operator_port}",
+                protocol="v1",
+                token=token,
+                rate_hz=cfg.operator_rate_hz,
+                ping_hz=cfg.ping_hz,
                 log_limit=n_samples,
             ),
             hook=step,
@@ -247,12 +270,16 @@ def _run(
             if runtime.loop_error is not None:
                 raise RuntimeError(f"the loop died: {runtime.loop_error!r}")
             time.sleep(0.25)
-            bar.update(f"measure chain ({cfg.backend}): {min(elapsed, cfg.duration_s):5.1f}/{cfg.duration_s:g} s, "
-                       f"{client.sent} samples, {client.received_binary} frames")
+            bar.update(
+                f"measure chain ({cfg.backend}): {min(elapsed, cfg.duration_s):5.1f}/{cfg.duration_s:g} s, "
+                f"{client.sent} samples, {client.received_binary} frames"
+            )
         ticks.recording = False
         bar.done()
         video_stats = runtime.video.stats() if runtime.video is not None else None
-        child = runtime.video_process.status_fields()["video"] if runtime.video_process is not None else {}  # the video process's own counts
+        child = (
+            runtime.video_process.status_fields()["video"] if runtime.video_process is not None else {}
+        )  # the video process's own counts
         counts: dict[str, object] = {
             "samples_sent": client.sent,
             "frames_received": client.received_binary,
@@ -327,7 +354,9 @@ def _start_proxy(cfg: ChainBenchConfig, target_port: int, impairment: tuple[Any,
     from teleop_rt.measure.netem import NetemConfig, NetemProxy
 
     up, down = impairment
-    proxy = NetemProxy(NetemConfig(listen_port=0, target_port=target_port, upstream=up, downstream=down, duration_s=cfg.duration_s + 300, seed=cfg.seed))
+    proxy = NetemProxy(
+        NetemConfig(listen_port=0, target_port=target_port, upstream=up, downstream=down, duration_s=cfg.duration_s + 300, seed=cfg.seed)
+    )
     port = proxy.start()
     proxies.append((proxy, what))
     return port
@@ -377,17 +406,28 @@ def _cmd_measure_chain(args: Any) -> int:
         args.robot = deployment.robot
     try:
         cfg = ChainBenchConfig(
-            deployment=deployment, robot=getattr(args, "robot", None),
-            duration_s=args.duration, backend=args.backend, realtime=args.realtime, seed=args.seed, operator_rate_hz=args.operator_rate,
-            step_deg=args.step_deg, step_period_s=args.step_period, netem=netem,
+            deployment=deployment,
+            robot=getattr(args, "robot", None),
+            duration_s=args.duration,
+            backend=args.backend,
+            realtime=args.realtime,
+            seed=args.seed,
+            operator_rate_hz=args.operator_rate,
+            step_deg=args.step_deg,
+            step_period_s=args.step_period,
+            netem=netem,
             zenoh_netem=netem if args.backend == "zenoh" and not args.connect and deployment is None else None,
-            connect=tuple(args.connect) if args.connect else None, drivers=tuple(args.driver or ("sim",)),
+            connect=tuple(args.connect) if args.connect else None,
+            drivers=tuple(args.driver or ("sim",)),
             video_process=args.video_process,
         )
     except ValueError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
-    print(f"teleop-rt measure chain: {cfg.duration_s:g} s, robot backend {cfg.backend}, head steps of {cfg.step_deg:g} deg every {cfg.step_period_s:g} s", file=sys.stderr)
+    print(
+        f"teleop-rt measure chain: {cfg.duration_s:g} s, robot backend {cfg.backend}, head steps of {cfg.step_deg:g} deg every {cfg.step_period_s:g} s",
+        file=sys.stderr,
+    )
     from kinematics.robot_interface import BackendError
 
     try:
@@ -409,26 +449,66 @@ def register(measure_stages: Any) -> Any:
     from kinematics.support.cli_args import float_in, int_in
     from teleop_rt.measure.netem import add_impairment_flags
 
-    p = measure_stages.add_parser("chain", help="every hop of an operator sample (link, tick, command, state, frame, client) and motion-to-photon")
-    p.add_argument("--duration", type=float_in(MIN_DURATION_S, MAX_DURATION_S, "seconds"), default=20.0, help="measured seconds (default 20)")
-    p.add_argument("--backend", choices=["sim", "zenoh", "standin"], default="sim",
-                   help="sim: the stand-in in this process; zenoh: the stand-in as its own process (driver sim) over Zenoh; "
-                        "standin: the same, started by the runtime, with the video pipeline in its own process too (default sim)")
-    p.add_argument("--video-process", action=argparse.BooleanOptionalAction, default=None,
-                   help="with --backend standin: the video pipeline in its own process (default) or, --no-video-process, in the runtime's")
-    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="with --backend zenoh: drivers already running there (e.g. tcp/192.168.1.20:7447; repeatable) instead of spawning the stand-in")
-    p.add_argument("--config", type=Path, default=None,
-                   help="deployment TOML (docs/deployment.md): the runtime's session, drivers (already running), keys and layouts; implies --backend zenoh")
-    p.add_argument("--driver", action="append", default=None, metavar="NAME",
-                   help="with --connect: the drivers' liveliness names (repeatable; default sim); the first answers the clock query")
-    p.add_argument("--operator-rate", type=float_in(1.0, 1000.0, "Hz"), default=72.0, help="the built-in operator's sample rate (default 72, a Quest's)")
+    p = measure_stages.add_parser(
+        "chain", help="every hop of an operator sample (link, tick, command, state, frame, client) and motion-to-photon"
+    )
+    p.add_argument(
+        "--duration", type=float_in(MIN_DURATION_S, MAX_DURATION_S, "seconds"), default=20.0, help="measured seconds (default 20)"
+    )
+    p.add_argument(
+        "--backend",
+        choices=["sim", "zenoh", "standin"],
+        default="sim",
+        help="sim: the stand-in in this process; zenoh: the stand-in as its own process (driver sim) over Zenoh; "
+        "standin: the same, started by the runtime, with the video pipeline in its own process too (default sim)",
+    )
+    p.add_argument(
+        "--video-process",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --backend standin: the video pipeline in its own process (default) or, --no-video-process, in the runtime's",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="with --backend zenoh: drivers already running there (e.g. tcp/192.168.1.20:7447; repeatable) instead of spawning the stand-in",
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="deployment TOML (docs/deployment.md): the runtime's session, drivers (already running), keys and layouts; implies --backend zenoh",
+    )
+    p.add_argument(
+        "--driver",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="with --connect: the drivers' liveliness names (repeatable; default sim); the first answers the clock query",
+    )
+    p.add_argument(
+        "--operator-rate",
+        type=float_in(1.0, 1000.0, "Hz"),
+        default=72.0,
+        help="the built-in operator's sample rate (default 72, a Quest's)",
+    )
     p.add_argument("--step-deg", type=float_in(1.0, 90.0, "degrees"), default=20.0, help="head yaw step of the operator (default 20)")
     p.add_argument("--step-period", type=float_in(0.5, 60.0, "seconds"), default=2.0, help="seconds between head steps (default 2)")
     p.add_argument("--seed", type=int_in(0, 2**31 - 1, "a seed"), default=0, help="the mouse's path and the netem draws")
-    p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True, help="SCHED_FIFO and locked memory for the loop where permitted (default on)")
+    p.add_argument(
+        "--realtime",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="SCHED_FIFO and locked memory for the loop where permitted (default on)",
+    )
     p.add_argument("--json", type=Path, default=None, help="also write the figures (DESIGN.md's shape) and, beside it, the raw samples")
-    p.add_argument("--netem", action="store_true", help="the operator link (and with --backend zenoh the Zenoh link) through a netem proxy (the flags below)")
+    p.add_argument(
+        "--netem",
+        action="store_true",
+        help="the operator link (and with --backend zenoh the Zenoh link) through a netem proxy (the flags below)",
+    )
     add_impairment_flags(p)
     p.set_defaults(func=_cmd_measure_chain, delay_ms=40.0, jitter_ms=10.0, loss=0.01)
     return p
