@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from policy.flow import integrators
 from policy.flow.config import BACKBONES, TransformerConfig
 from policy.flow.model import ConditionalUnet1D, UNetConfig
 
@@ -174,23 +175,39 @@ def euler_sample(
     generator: torch.Generator | None = None,
     x0: Tensor | None = None,
 ) -> Tensor:
+    """:func:`sample_chunk` with the Euler method (``steps`` evaluations)."""
+    return sample_chunk(net, cond, horizon, steps, generator, x0, method="euler")
+
+
+@torch.no_grad()
+def sample_chunk(
+    net: VelocityNet,
+    cond: Tensor,
+    horizon: int,
+    nfe: int = 10,
+    generator: torch.Generator | None = None,
+    x0: Tensor | None = None,
+    *,
+    method: str = "euler",
+) -> Tensor:
     """Integrate from noise (t=0) to an action chunk (t=1): (B, horizon, action_dim), normalised.
 
-    The FiLM parameters (the transformer: its adaLN modulation) of all steps are computed in one batch before the loop.
+    ``method`` / ``nfe``: :mod:`policy.flow.integrators` (network evaluations, not steps). The FiLM parameters (the
+    transformer: its adaLN modulation) of all evaluations are computed in one batch before the loop.
     """
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1 (got {steps})")
+    times_list = integrators.eval_times(method, nfe)
     b = cond.shape[0]
     a = net.config.action_dim
     x = torch.randn((b, horizon, a), generator=generator, dtype=cond.dtype, device=cond.device) if x0 is None else x0.clone()
-    dt = 1.0 / steps
-    times = torch.arange(steps, dtype=cond.dtype, device=cond.device) * dt  # (K,)
-    t_all = times.repeat_interleave(b)  # (K*B,) step-major
-    films = net.film(t_all, cond.repeat(steps, 1))
-    for k in range(steps):
-        film_k = [f[k * b : (k + 1) * b] for f in films]
-        x = x + dt * net(x, times[k], cond, film=film_k)
-    return x
+    times = torch.tensor(times_list, dtype=cond.dtype, device=cond.device)  # (K,)
+    t_all = times.repeat_interleave(b)  # (K*B,) evaluation-major
+    films = net.film(t_all, cond.repeat(nfe, 1))
+
+    def velocity(xk: Tensor, k: int) -> Tensor:
+        out: Tensor = net(xk, times[k], cond, film=[f[k * b : (k + 1) * b] for f in films])
+        return out
+
+    return integrators.integrate(x, velocity, method, nfe)
 
 
 class FlowPolicy(nn.Module):

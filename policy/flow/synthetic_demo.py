@@ -162,6 +162,40 @@ def _pulse(t: FloatArray, period: float, phase: float, rise: float, hold: float,
     return y
 
 
+#: How the lids follow a mood's expression signal (``expr``, 0..1): added (upper_lid, lower_lid, rotation, scale) at full
+#: expression (happy: smiling eyes squint at the top of a bounce; angry: narrowed at a jab; fear: wide as the mouse
+#: comes near; curious: opening at a poke; bored: waking up for a glance; calm / sad: with the breath / the head's sway).
+FACE_GAINS: dict[str, tuple[float, float, float, float]] = {
+    "calm": (0.05, 0.05, 0.0, -0.08),
+    "angry": (-0.25, 0.1, -0.2, -0.2),
+    "sad": (-0.15, 0.05, 0.1, -0.1),
+    "happy": (0.05, 0.15, -0.05, -0.15),
+    "curious": (0.12, -0.05, 0.1, 0.15),
+    "fear": (0.15, 0.0, 0.1, 0.15),
+    "bored": (0.3, 0.0, 0.0, 0.3),
+}
+FACE_DRIFT = (0.04, 0.04, 0.05, 0.03)  # std of the slow wandering of (upper_lid, lower_lid, rotation, scale)
+
+
+def _drift(n: int, rng: np.random.Generator) -> FloatArray:
+    """(n, 4) slow wandering of the lid parameters (low-passed noise, ~0.3 Hz), std :data:`FACE_DRIFT`."""
+    raw = np.stack([_lowpass(rng.normal(0, 1, n), 0.15) for _ in FACE_DRIFT], axis=1)
+    return raw / max(float(raw.std()), 1e-9) * np.asarray(FACE_DRIFT)
+
+
+def _saccades(gx: FloatArray, gy: FloatArray, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
+    """The gaze as a person's: it holds a fixation and jumps to the target when off by > 0.12, plus rare micro-saccades."""
+    out_x, out_y = np.empty_like(gx), np.empty_like(gy)
+    fx, fy = float(gx[0]), float(gy[0])
+    for k in range(len(gx)):
+        if math.hypot(gx[k] - fx, gy[k] - fy) > 0.12:
+            fx, fy = float(gx[k]), float(gy[k])
+        elif rng.random() < 0.08:  # ~0.8 a second at 10 Hz
+            fx, fy = fx + rng.normal(0, 0.03), fy + rng.normal(0, 0.03)
+        out_x[k], out_y[k] = fx, fy
+    return np.clip(out_x, -1, 1), np.clip(out_y, -1, 1)
+
+
 def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int = FPS, rig: Rig | None = None) -> FloatArray:
     """(n, 32) ``action`` rows of one synthetic episode of ``mood`` reacting to ``mouse`` (n, >=3 positions).
 
@@ -199,6 +233,10 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
     eye = np.zeros((n, 6))  # upper_lid, lower_lid, rotation, scale, gaze_x, gaze_y
     blink_rate = 0.25
     noise = rng.normal(0, 1, (n, 3))
+    # The face's own variation draws from its own generator (seeded by a value already drawn), so the body targets and
+    # every later draw of ``rng`` (the next episodes' mouse paths and styles) are those of the issue #7 demonstrator.
+    face_rng = np.random.default_rng(int(phase * 1e9))
+    expr = np.zeros(n)  # 0..1: how strongly the mood's expression shows at each frame (lids follow it, see FACE_GAINS)
 
     if mood == "calm":
         yaw = _lowpass(look_yaw, 0.12 * rate)
@@ -208,6 +246,7 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         right[:, 2] += breath
         ears[:] = 0.1 * amp
         eye[:] = [-0.1, 0.1, 0.0, 0.9, 0, 0]
+        expr = 0.5 + 0.5 * np.sin(2 * np.pi * 0.25 * rate * t + phase)  # with the breath
     elif mood == "happy":
         f = 1.2 * rate
         bob = np.abs(np.sin(np.pi * f * t + phase))
@@ -222,6 +261,7 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         ears[:, 1] = 0.45 - 0.25 * amp * np.sin(2 * np.pi * f * t + phase)
         eye[:] = [-0.05, 0.6, -0.1, 0.7, 0, 0]
         eye[:, 1] += 0.1 * amp * bob
+        expr = bob
     elif mood == "sad":
         yaw = _lowpass(0.3 * look_yaw, 0.04 * rate) + 0.05 * np.sin(2 * np.pi * 0.1 * t + phase)
         pitch = 0.72 + 0.08 * amp + 0.04 * np.sin(2 * np.pi * 0.15 * t + phase)
@@ -233,6 +273,7 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         ears[:] = -0.6 * amp
         eye[:] = [-0.5, 0.05, 0.35, 0.45, 0, -0.4]
         blink_rate = 0.1
+        expr = 0.5 + 0.5 * np.sin(2 * np.pi * 0.15 * t + phase)  # with the head's slow sway
     elif mood == "angry":
         yaw = _lowpass(look_yaw, 0.5)
         pitch = _lowpass(head_pitch, 0.5) + 0.1
@@ -247,6 +288,7 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         ears[:] = -0.8 * amp
         eye[:] = [-0.4, 0.25, -0.45, 0.6, 0, 0]
         blink_rate = 0.05
+        expr = jab
     elif mood == "fear":
         near = np.clip(1.2 - dist / 0.6, 0.3, 1.0)
         yaw = _lowpass(-0.6 * look_yaw - 0.25 * side, 0.35) + 0.02 * noise[:, 0]
@@ -258,8 +300,9 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         right += 0.006 * rng.normal(0, 1, (n, 3))
         hand_pitch[:] = -0.5 * near[:, None]
         ears[:] = -1.0 + 0.05 * noise[:, 2:3]
-        eye[:] = [0.0, 0.0, 0.25, 1.0, 0, 0]
+        eye[:] = [-0.15, 0.0, 0.25, 0.85, 0, 0]
         blink_rate = 0.05
+        expr = _lowpass(near, 0.3)
     elif mood == "curious":
         yaw = _lowpass(look_yaw, 0.25)
         pitch = _lowpass(head_pitch, 0.25) + 0.1
@@ -273,7 +316,8 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
             hand_pitch[:, h] = 0.6 * mine[:, 0]
         ears[:, 0] = 0.6 * amp + 0.3 * np.sin(2 * np.pi * t / tilt_period + phase)
         ears[:, 1] = 0.6 * amp - 0.3 * np.sin(2 * np.pi * t / tilt_period + phase)
-        eye[:] = [0.0, 0.1, 0.1, 1.0, 0, 0]
+        eye[:] = [-0.15, 0.1, 0.1, 0.85, 0, 0]
+        expr = poke
     elif mood == "bored":
         glance = _pulse(t, rng.uniform(7.0, 11.0), phase, 1.0, 0.8, 1.5)
         away = 0.9 * amp * np.where(rng.random() < 0.5, 1.0, -1.0) + 0.2 * np.sin(2 * np.pi * 0.05 * t + phase)
@@ -289,18 +333,22 @@ def demonstrate(mood: str, mouse: FloatArray, rng: np.random.Generator, fps: int
         eye[:] = [-0.6, 0.1, 0.0, 0.35, 0, 0]
         eye[:, 3] -= 0.2 * _pulse(t, 6.0 / rate, phase, 0.8, 0.8, 0.8)  # slow, heavy blinks
         blink_rate = 0.0
+        expr = glance
 
     yaw = np.clip(yaw, -1.2, 1.2)
     pitch = np.clip(pitch, -0.5, 0.85)
     roll = np.clip(roll, -0.45, 0.45)
-    # Gaze: the eyes point at the mouse relative to where the head looks (bored: mostly not).
-    eye[:, 4] = np.clip((look_yaw - yaw) / 0.8, -1, 1) * (0.3 if mood == "bored" else 1.0)
-    eye[:, 5] = np.clip(eye[:, 5] + (pitch - look_pitch) / 0.6, -1, 1)
+    # Gaze: the eyes point at the mouse relative to where the head looks (bored: mostly not), in saccades.
+    gaze_x = np.clip((look_yaw - yaw) / 0.8, -1, 1) * (0.3 if mood == "bored" else 1.0)
+    gaze_y = np.clip(eye[:, 5] + (pitch - look_pitch) / 0.6, -1, 1)
+    eye[:, 4], eye[:, 5] = _saccades(gaze_x, gaze_y, face_rng)
+    eye[:, :4] += expr[:, None] * np.asarray(FACE_GAINS[mood]) + _drift(n, face_rng)
     if blink_rate > 0:
         blink = np.zeros(n)
         for k in np.flatnonzero(rng.random(n) < blink_rate / fps):
             blink[k : k + 2] = 1.0
         eye[:, 3] = np.where(blink > 0, 0.1, eye[:, 3])
+        eye[:, 0] = np.where(blink > 0, np.minimum(eye[:, 0], -0.8), eye[:, 0])  # the upper lid comes down with it
     eye[:, 3] = np.clip(eye[:, 3], 0.1, 1.0)
     eye[:, 0] = np.clip(eye[:, 0], -1, 0)
     eye[:, 1] = np.clip(eye[:, 1], 0, 1)
