@@ -41,7 +41,7 @@ import math
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
+from kinematics.support.progress import ProgressCallback, no_progress
 from kinematics.targets import BodyTargets
 
 FPS = 10
@@ -210,6 +211,10 @@ class EvalSettings:
     rate_hz: float = 120.0
     blend: int = 3
     lead: int = 2
+    cnn_window: int = 30  # the 1D-CNN recogniser's window (another length than the logistic regressions')
+    cnn_epochs: int = 20
+    method: str | None = None  # integrator of the roll-outs (None: the checkpoint's)
+    nfe: int | None = None  # network evaluations per chunk (None: the checkpoint's)
 
 
 @dataclass
@@ -221,14 +226,20 @@ class Evaluator:
     scale: Any = None
     classifier: Any = None  # features "full" (posture + dynamics)
     posture_classifier: Any = None  # features "posture" (window means only; blind to sampling jitter)
+    bank: Any = None  # policy.flow.recognisers.RecogniserBank: every recogniser on body (head + hands) and on all dims
     demo_metrics: dict[str, Any] = field(default_factory=dict)
+    progress: ProgressCallback = no_progress
 
     def __post_init__(self) -> None:
         from policy.dataset.features import MOODS
-        from policy.flow.evaluate import ActionScale, MoodClassifier, confusion_matrix, per_class_accuracy
+        from policy.flow.evaluate import ActionScale, MoodClassifier, confusion_matrix, high_frequency_share, per_class_accuracy
+        from policy.flow.recognisers import RecogniserBank, default_specs
 
         s = self.settings
         self.scale = ActionScale.fit([e.actions for e in self.demos.train])
+        self.bank = RecogniserBank(default_specs(s.window, s.cnn_window), len(MOODS), s.stride, s.cnn_epochs).fit(
+            [(self.scale(e.actions), e.mood) for e in self.demos.train], self.progress
+        )
         w, y = self._windows(self.demos.train)
         self.classifier = MoodClassifier(len(MOODS), "full").fit(w, y)
         self.posture_classifier = MoodClassifier(len(MOODS), "posture").fit(w, y)
@@ -241,10 +252,14 @@ class Evaluator:
                 "held_out_per_mood": {m: _f(a) for m, a in zip(MOODS, per_class_accuracy(c))},
                 "held_out_posture_accuracy": float(np.trace(cp) / cp.sum()),
                 "held_out_windows": int(c.sum()),
+                "held_out_recognisers": {k: asdict(j) for k, j in self.bank.judge([(self.scale(e.actions), e.mood) for e in self.demos.held_out]).items()},
             }
         self.demo_metrics["train_windows"] = int(len(y))
         self.demo_metrics["window_steps"] = s.window
         self.demo_metrics["stride_steps"] = s.stride
+        self.demo_metrics["cnn_window_steps"] = s.cnn_window
+        ref = self.demos.held_out or self.demos.train
+        self.demo_metrics["hf_share"] = _f(np.mean([high_frequency_share(self.scale(e.actions), FPS) for e in ref]))
 
     def _windows(self, episodes: list[Any], moods: set[int] | None = None) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
         from policy.flow.evaluate import windows
@@ -260,21 +275,32 @@ class Evaluator:
             return np.empty((0, self.settings.window, 38)), np.empty(0, dtype=np.int64)
         return np.concatenate(ws), np.concatenate(ys)
 
-    def run(self, description: RobotDescription, policy: Any, progress: Any = None) -> tuple[dict[str, Any], list[Rollout]]:
-        """Roll out every mood ``rollouts`` times and compute the metrics."""
+    def run(self, description: RobotDescription, policy: Any, progress: ProgressCallback = no_progress) -> tuple[dict[str, Any], list[Rollout]]:
+        """Roll out every mood ``rollouts`` times and compute the metrics (``progress(done, total, mood=...)`` per roll-out)."""
         from policy.dataset.features import MOODS
-        from policy.flow.evaluate import boundary_jump, confusion_matrix, coverage, diversity, mean_jerk, per_class_accuracy, windows
+        from policy.flow.evaluate import (
+            boundary_jump,
+            confusion_matrix,
+            coverage,
+            diversity,
+            high_frequency_share,
+            mean_jerk,
+            per_class_accuracy,
+            select,
+            windows,
+        )
 
         s = self.settings
         rolls: list[Rollout] = []
+        total = len(s.moods) * s.rollouts
         for mood in s.moods:
             for i in range(s.rollouts):
+                progress(len(rolls), total, mood=mood)
                 rolls.append(rollout(description, policy, mood, s.seconds, s.seed + 1000 * i, mouse_seed=s.mouse_seed, rate_hz=s.rate_hz, blend=s.blend, lead=s.lead))
-                if progress:
-                    progress(f"roll-out {mood} #{i}")
+        progress(total, total)
         true, pred, pred_p = [], [], []
         per_mood: dict[str, Any] = {}
-        jerks, bj_b, bj_w = [], [], []
+        jerks, bj_b, bj_w, hfs, body_jerks, body_hfs = [], [], [], [], [], []
         for mood in s.moods:
             mine = [r for r in rolls if r.mood == mood]
             normed = [self.scale(r.actions) for r in mine]
@@ -285,6 +311,10 @@ class Evaluator:
             pred += list(p)
             pred_p += list(pp)
             jk = [mean_jerk(a, DT) for a in normed]
+            hf = [high_frequency_share(a, FPS) for a in normed]
+            hfs += hf
+            body_jerks += [mean_jerk(select(a, "body"), DT) for a in normed]
+            body_hfs += [high_frequency_share(select(a, "body"), FPS) for a in normed]
             bjs = [boundary_jump(a, r.boundaries) for a, r in zip(normed, mine)]
             jerks += jk
             bj_b += [b.boundary for b in bjs]
@@ -299,6 +329,7 @@ class Evaluator:
                 "coverage": _f(coverage(held_w, rw)) if len(held_w) else None,
                 "coverage_by_train_demos": _f(coverage(held_w, train_w)) if len(held_w) else None,
                 "jerk": _f(np.mean(jk)),
+                "hf_share": _f(np.mean(hf)),
                 "boundary_step": _f(np.nanmean([b.boundary for b in bjs])),
                 "within_step": _f(np.nanmean([b.within for b in bjs])),
             }
@@ -306,7 +337,11 @@ class Evaluator:
         acc = per_class_accuracy(c)
         cp = confusion_matrix(true, pred_p, len(MOODS))
         acc_p = per_class_accuracy(cp)
-        demo_jerk = [mean_jerk(self.scale(e.actions), DT) for e in self.demos.held_out or self.demos.train]
+        ref = self.demos.held_out or self.demos.train
+        demo_jerk = [mean_jerk(self.scale(e.actions), DT) for e in ref]
+        demo_body_jerk = [mean_jerk(select(self.scale(e.actions), "body"), DT) for e in ref]
+        demo_body_hf = float(np.mean([high_frequency_share(select(self.scale(e.actions), "body"), FPS) for e in ref]))
+        judged = self.bank.judge([(self.scale(r.actions), MOODS.index(r.mood)) for r in rolls])
         metrics = {
             "rollouts_per_mood": s.rollouts,
             "seconds": s.seconds,
@@ -326,6 +361,17 @@ class Evaluator:
             "boundary_step": _f(np.nanmean(bj_b)),
             "within_step": _f(np.nanmean(bj_w)),
             "boundary_ratio": _f(np.nanmean(bj_b) / np.nanmean(bj_w)),
+            "jerk_ratio": _f(np.mean(jerks) / np.mean(demo_jerk)),
+            "hf_share": _f(np.mean(hfs)),
+            "demo_hf_share": self.demo_metrics.get("hf_share"),
+            "hf_ratio": _f(np.mean(hfs) / self.demo_metrics["hf_share"]) if self.demo_metrics.get("hf_share") else None,
+            "body_jerk": _f(np.mean(body_jerks)),
+            "demo_body_jerk": _f(np.mean(demo_body_jerk)),
+            "body_jerk_ratio": _f(np.mean(body_jerks) / np.mean(demo_body_jerk)),
+            "body_hf_share": _f(np.mean(body_hfs)),
+            "demo_body_hf_share": _f(demo_body_hf),
+            "body_hf_ratio": _f(np.mean(body_hfs) / demo_body_hf) if demo_body_hf > 0 else None,
+            "recognisers": {k: asdict(j) for k, j in judged.items()},
             "per_mood": per_mood,
         }
         return metrics, rolls
@@ -376,15 +422,97 @@ def _report_single(m: dict[str, Any], demos: dict[str, Any], checkpoint: str, so
         for lab, row in zip(labels, m[key]["rows_true_cols_predicted"]):
             if sum(row):
                 lines.append(f"| {lab} | " + " | ".join(str(x) for x in row) + " |")
+    lines += ["", *recogniser_table(m, demos), ""]
     lines += [
         "", "## Diversity, coverage, smoothness", "",
         f"* diversity (mean pairwise RMS distance, same mood and condition): {_fmt(m['diversity'])}",
         f"* coverage (held-out demo window -> nearest roll-out window, RMS): {_fmt(m['coverage'])} (nearest training-demo window: {_fmt(m['coverage_by_train_demos'])})",
         f"* mean jerk: {_fmt(m['jerk'], 1)} std/s^3 (held-out demonstrations: {_fmt(m['demo_jerk'], 1)})",
         f"* chunk boundary step {_fmt(m['boundary_step'])} vs within-chunk step {_fmt(m['within_step'])}: ratio **{_fmt(m['boundary_ratio'], 2)}**",
+        f"* jerk ratio (roll-outs / held-out demonstrations): **{_fmt(m.get('jerk_ratio'), 2)}**",
+        f"* share of velocity energy above 2.5 Hz: roll-outs {_fmt(m.get('hf_share'))}, held-out demonstrations {_fmt(m.get('demo_hf_share'))}: ratio **{_fmt(m.get('hf_ratio'), 2)}**",
+        f"* head and hands alone: jerk {_fmt(m.get('body_jerk'), 1)} vs {_fmt(m.get('demo_body_jerk'), 1)} std/s^3 (ratio **{_fmt(m.get('body_jerk_ratio'), 2)}**), "
+        f"energy above 2.5 Hz {_fmt(m.get('body_hf_share'))} vs {_fmt(m.get('demo_body_hf_share'))} (ratio **{_fmt(m.get('body_hf_ratio'), 2)}**)",
         "",
+        "![recognisers](recognisers.png)", "", "![velocity spectrum](spectrum.png)", "",
     ]
     return "\n".join(lines)
+
+
+def recogniser_table(m: dict[str, Any], demos: dict[str, Any]) -> list[str]:
+    """Markdown: every recogniser of the bank, held-out demonstrations and roll-outs, per mood."""
+    rec = m.get("recognisers") or {}
+    if not rec:
+        return []
+    held = demos.get("held_out_recognisers") or {}
+    labels = m["confusion"]["labels"]
+    moods = list(m["per_mood"])
+    out = [
+        "## Every recogniser (trained on demonstration windows only)", "",
+        "*body* = head and hands alone (24 of the 38 action dimensions), *all* = with ears and eyes; *logreg_full*: window "
+        "mean / std / range of actions and velocities; *logreg_posture*: window means; *logreg_dynamics*: velocity spectrum "
+        "bands, autocorrelation and spread (no positions); *cnn*: a small 1D-CNN on the raw window (another model family and "
+        "window length).", "",
+        "| recogniser | window | held-out demos | roll-outs | " + " | ".join(moods) + " |",
+        "|---" * (4 + len(moods)) + "|",
+    ]
+    for name, j in rec.items():
+        per = {lab: a for lab, a in zip(labels, j["per_class"])}
+        h = held.get(name, {}).get("accuracy")
+        win = demos.get("cnn_window_steps") if name.startswith("cnn") else demos.get("window_steps")
+        out.append(f"| {name} | {win} | {_fmt(h)} | **{_fmt(j['accuracy'])}** | " + " | ".join(_fmt(per.get(mo)) for mo in moods) + " |")
+    return out
+
+
+def recogniser_plot(m: dict[str, Any], path: Path) -> None:
+    """Confusion matrices (roll-out windows; rows: conditioned mood, normalised) of every recogniser."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rec = m["recognisers"]
+    labels = m["confusion"]["labels"]
+    cols = 4
+    rows = (len(rec) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows), squeeze=False)
+    for ax, (name, j) in zip(axes.flat, rec.items()):
+        c = np.asarray(j["confusion"], dtype=np.float64)
+        c = c / np.maximum(c.sum(1, keepdims=True), 1)
+        ax.imshow(c, vmin=0, vmax=1, cmap="Blues")
+        ax.set_title(f"{name}: {j['accuracy']:.2f}", fontsize=9)
+        ax.set_xticks(range(len(labels)), [lab[:3] for lab in labels], fontsize=7)
+        ax.set_yticks(range(len(labels)), [lab[:3] for lab in labels], fontsize=7)
+    for ax in list(axes.flat)[len(rec):]:
+        ax.axis("off")
+    fig.suptitle("roll-out windows: conditioned mood (rows) -> recognised as (columns)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def spectrum_plot(demo_seqs: list[NDArray[np.float64]], roll_seqs: list[NDArray[np.float64]], path: Path) -> None:
+    """Mean velocity power per frequency (body dims, std units) of held-out demonstrations vs roll-outs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from policy.flow.evaluate import select, velocity_spectrum
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for label, seqs in (("held-out demonstrations", demo_seqs), ("roll-outs", roll_seqs)):
+        for dims, ls in (("body", "-"), ("all", ":")):
+            f, pw = velocity_spectrum([select(a, dims) for a in seqs], FPS)
+            ax.semilogy(f[1:], pw[1:], ls, label=f"{label} ({dims})")
+    ax.axvline(2.5, color="grey", lw=1, ls="--")
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("velocity power [std^2]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 STUDY_COLUMNS = ("accuracy", "posture_accuracy", "diversity", "coverage", "jerk", "boundary_ratio")
@@ -454,22 +582,24 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     settings = EvalSettings(
         moods=tuple(args.moods), rollouts=args.rollouts, seconds=args.seconds, seed=args.seed, mouse_seed=args.mouse_seed,
-        window=args.window, stride=args.stride, rate_hz=args.rate,
+        window=args.window, stride=args.stride, rate_hz=args.rate, method=args.sampler, nfe=args.nfe,
     )
     t0 = time.monotonic()
-    log = (lambda msg: print(msg, file=sys.stderr)) if args.verbose else None
+    log = _verbose_lines if args.verbose else no_progress
     desc = load_description()
     with tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp:
         try:
             demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp))
-            ev = Evaluator(demos, settings)
+            ev = Evaluator(demos, settings, progress=log)
             if not args.study:
                 from policy.flow.bundle import bundled_checkpoint
 
                 ckpt = args.checkpoint or bundled_checkpoint()
-                policy = ChunkPolicy.load(ckpt, threads=args.threads)
-                metrics, _ = ev.run(desc, policy, log)
-                result = {"checkpoint": str(ckpt), "demonstrations": demos.source, "demo_classifier": ev.demo_metrics, "rollouts": metrics, "seconds_wall": round(time.monotonic() - t0, 1)}
+                policy = ChunkPolicy.load(ckpt, steps=args.nfe, threads=args.threads, method=args.sampler)
+                metrics, rolls = ev.run(desc, policy, log)
+                recogniser_plot(metrics, out / "recognisers.png")
+                spectrum_plot([ev.scale(e.actions) for e in demos.held_out or demos.train], [ev.scale(r.actions) for r in rolls], out / "spectrum.png")
+                result = {"checkpoint": str(ckpt), "sampler": {"method": policy.method, "nfe": policy.steps, "path": policy.path}, "demonstrations": demos.source, "demo_classifier": ev.demo_metrics, "rollouts": metrics, "seconds_wall": round(time.monotonic() - t0, 1)}
                 (out / "report.md").write_text(_report_single(metrics, ev.demo_metrics, str(ckpt), demos.source, settings))
             else:
                 rows = run_study(ev, desc, args.histories, args.horizons, args.steps, out / "study", args.threads, log)
@@ -494,8 +624,17 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def run_study(ev: Evaluator, description: RobotDescription, histories: list[int], horizons: list[int], steps: int, workdir: Path, threads: int | None, progress: Any = None) -> list[dict[str, Any]]:
-    """Train and evaluate one small model per (history, horizon)."""
+def _verbose_lines(done: int, total: int | None, **fields: float | int | str) -> None:
+    """``-v``: one plain line per report on stderr (no bar; the terminal UI is teleop_rt.progress's)."""
+    extra = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in fields.items())
+    print(f"evaluate: {done}/{total if total is not None else '?'} {extra}", file=sys.stderr)
+
+
+def run_study(
+    ev: Evaluator, description: RobotDescription, histories: list[int], horizons: list[int], steps: int, workdir: Path, threads: int | None,
+    progress: ProgressCallback = no_progress,
+) -> list[dict[str, Any]]:
+    """Train and evaluate one small model per (history, horizon) (``progress(cell, cells, history=, horizon=)`` per cell)."""
     from policy.flow.inference import ChunkPolicy
     from policy.flow.matching import PolicyConfig
     from policy.flow.train import TrainConfig, train
@@ -510,11 +649,10 @@ def run_study(ev: Evaluator, description: RobotDescription, histories: list[int]
                 epochs=10_000, max_steps=steps, lr=1e-3, warmup_steps=max(1, min(100, steps // 10)), val_every=10_000,
                 checkpoint_every=10_000, threads=threads,
             )
+            progress(len(rows), len(horizons) * len(histories), history=h, horizon=tp)
             r = train(cfg)
-            metrics, _ = ev.run(description, ChunkPolicy.load(r.checkpoint, threads=threads), progress)
+            metrics, _ = ev.run(description, ChunkPolicy.load(r.checkpoint, threads=threads))
             rows.append({"history": h, "horizon": tp, "steps": r.steps, "final_loss": r.train_losses[-1], "train_s": round(r.seconds, 1), "metrics": metrics})
-            if progress:
-                progress(f"study H={h} Tp={tp}: accuracy {metrics['accuracy']:.3f}")
     return rows
 
 
@@ -539,6 +677,8 @@ def register(sub: Any) -> None:
     e.add_argument("--stride", type=_positive_int, default=5, help="window stride in steps (default 5)")
     e.add_argument("--rate", type=_positive_float, default=120.0, help="control loop rate of the roll-outs (default 120 Hz)")
     e.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads (default 1)")
+    e.add_argument("--sampler", choices=["euler", "midpoint", "heun"], default=None, help="integrator of the roll-outs (default: the checkpoint's)")
+    e.add_argument("--nfe", type=_positive_int, default=None, help="network evaluations per chunk (default: the checkpoint's; midpoint / heun: even)")
     e.add_argument("--study", action="store_true", help="train and evaluate the history x horizon grid instead of one checkpoint")
     e.add_argument("--steps", type=_positive_int, default=None, help="with --study: training steps per model (default 300)")
     e.add_argument("--histories", type=int, nargs="+", default=list(STUDY_HISTORIES), help="with --study: histories (default 1 2 4 16)")
@@ -577,5 +717,9 @@ def validate(args: argparse.Namespace) -> None:
             p.error("--steps, --histories and --horizons need --study")
         if args.checkpoint is not None and not args.checkpoint.exists():
             p.error(f"--checkpoint {args.checkpoint}: no such file")
+    if args.study and (args.sampler is not None or args.nfe is not None):
+        p.error("--sampler and --nfe are for one checkpoint, not --study")
+    if args.sampler in ("midpoint", "heun") and args.nfe is not None and args.nfe % 2:
+        p.error(f"--sampler {args.sampler} takes 2 network evaluations per step: --nfe must be even (got {args.nfe})")
     if args.dataset is not None and not args.dataset.exists():
         p.error(f"--dataset {args.dataset}: no such folder")

@@ -28,7 +28,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     tf = TransformerConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads, dropout=args.dropout)
     pc = PolicyConfig(
         history=args.history, horizon=args.horizon, n_action_steps=args.action_steps, unet=unet, backbone=args.backbone,
-        transformer=tf if args.backbone == "transformer" else None,
+        transformer=tf if args.backbone == "transformer" else None, prediction=args.prediction, sampler=args.sampler,
     )
     cfg = TrainConfig(
         dataset=str(args.dataset), out_dir=str(args.out), policy=pc, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
@@ -218,6 +218,11 @@ def register(subparsers: Any, measure_stages: Any | None = None) -> None:
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--threads", type=int, default=None)
     t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    t.add_argument(
+        "--prediction", default="velocity", choices=["velocity", "sample"],
+        help="what the network outputs: the flow velocity (default, the paper's) or the clean chunk (docs/policy.md, Smoothness)",
+    )
+    t.add_argument("--sampler", default="euler", choices=["euler", "midpoint", "heun"], help="integrator stored as the checkpoint's default (default euler)")
     t.set_defaults(func=_cmd_train)
     if measure_stages is not None:
         m = measure_stages.add_parser(

@@ -61,7 +61,39 @@ def windows(seq: ArrayLike, window: int, stride: int) -> FloatArray:
     return np.stack([a[s : s + window] for s in starts])
 
 
-FEATURES = ("full", "posture")
+FEATURES = ("full", "posture", "dynamics")
+
+#: Action dimensions a recogniser may be shown (policy.flow.data.ACTION_NAMES): ``body`` = head (6D) and both hands
+#: (position + 6D), what the robot's posture and motion are made of; ``all`` adds the ears and the eye parameters.
+DIMS: dict[str, slice] = {"body": slice(0, 24), "all": slice(0, 38)}
+
+
+def select(w: ArrayLike, dims: str) -> FloatArray:
+    """The ``dims`` columns (:data:`DIMS`) of (..., D) windows or sequences."""
+    if dims not in DIMS:
+        raise ValueError(f"unknown dimension set {dims!r}; expected one of {', '.join(DIMS)}")
+    return np.asarray(w, dtype=np.float64)[..., DIMS[dims]]
+
+
+def dynamics_features(w: ArrayLike, lags: Sequence[int] = (1, 2, 3, 5)) -> FloatArray:
+    """(n, D (bands + lags + 1)) features of how (n, W, D) windows move, blind to where they are.
+
+    Per dimension, from the step-to-step velocity (mean removed): the log energy in 4 frequency bands of its spectrum
+    (equal width up to Nyquist), its autocorrelation at ``lags``, and its log std. No window mean, level or range: a
+    recogniser on these cannot use the posture.
+    """
+    x = np.asarray(w, dtype=np.float64)
+    v = np.diff(x, axis=1)
+    v = v - v.mean(1, keepdims=True)
+    power = np.abs(np.fft.rfft(v, axis=1)) ** 2  # (n, F, D)
+    bands = np.array_split(np.arange(1, power.shape[1]), 4)
+    parts = [np.log(power[:, b].sum(1) + 1e-6) for b in bands]
+    var = (v * v).mean(1) + 1e-9
+    for lag in lags:
+        if lag < v.shape[1]:
+            parts.append((v[:, lag:] * v[:, :-lag]).mean(1) / var)
+    parts.append(0.5 * np.log(var))
+    return np.concatenate(parts, axis=1)
 
 
 def window_features(w: ArrayLike, kind: str = "full") -> FloatArray:
@@ -69,10 +101,13 @@ def window_features(w: ArrayLike, kind: str = "full") -> FloatArray:
 
     ``full`` (n, 6 D): mean, std, range of the actions and of their velocities (posture and dynamics).
     ``posture`` (n, D): the mean only (where the body is; blind to step-to-step jitter).
+    ``dynamics``: :func:`dynamics_features` (how it moves; blind to where it is).
     """
     w = np.asarray(w, dtype=np.float64)
     if kind == "posture":
         return w.mean(1)
+    if kind == "dynamics":
+        return dynamics_features(w)
     if kind != "full":
         raise ValueError(f"unknown feature kind {kind!r}; expected one of {FEATURES}")
     v = np.diff(w, axis=1)
@@ -149,6 +184,34 @@ def per_class_accuracy(c: ArrayLike) -> FloatArray:
     tot = c.sum(1)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(tot > 0, np.diag(c) / np.where(tot > 0, tot, 1), np.nan)
+
+
+def high_frequency_share(seq: ArrayLike, fps: float, cutoff_hz: float = 2.5) -> float:
+    """Share of the velocity's energy above ``cutoff_hz`` (all dimensions pooled; velocity mean removed); NaN below 4 steps.
+
+    Jitter that a demonstration does not have shows up here as energy near Nyquist (``fps / 2``).
+    """
+    a = np.asarray(seq, dtype=np.float64)
+    if len(a) < 4:
+        return float("nan")
+    v = np.diff(a, axis=0)
+    v = v - v.mean(0)
+    power = (np.abs(np.fft.rfft(v, axis=0)) ** 2).sum(1)
+    f = np.fft.rfftfreq(len(v), 1.0 / fps)
+    total = float(power[1:].sum())
+    return float(power[f > cutoff_hz].sum() / total) if total > 0 else float("nan")
+
+
+def velocity_spectrum(seqs: Sequence[ArrayLike], fps: float, n: int = 32) -> tuple[FloatArray, FloatArray]:
+    """(frequencies, mean velocity power per frequency) over windows of ``n`` steps of the sequences (for plots)."""
+    ps = []
+    for s in seqs:
+        v = np.diff(np.asarray(s, dtype=np.float64), axis=0)
+        for w in windows(v, n, n // 2) if len(v) >= n else []:
+            w = w - w.mean(0)
+            ps.append((np.abs(np.fft.rfft(w, axis=0)) ** 2).mean(1))
+    f = np.fft.rfftfreq(n, 1.0 / fps)
+    return f, (np.mean(ps, axis=0) if ps else np.full(len(f), np.nan))
 
 
 def mean_jerk(seq: ArrayLike, dt: float) -> float:

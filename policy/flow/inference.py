@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from kinematics.targets import BodyTargets
 from policy.dataset.features import MOODS
+from policy.flow import integrators
 from policy.flow.data import body_targets, observation_vectors
 from policy.flow.errors import InvalidObservationError, PolicyError, UnknownMoodError
 from policy.flow.matching import FastPathError, FastSampler, FlowPolicy
@@ -87,10 +88,12 @@ class ChunkPolicy:
     (logged once per policy). ``fast=False`` always samples eagerly. Both give the same chunk for a seed (within ~1e-6).
     """
 
-    def __init__(self, policy: FlowPolicy, steps: int | None = None, threads: int | None = None, *, fast: bool = True) -> None:
+    def __init__(self, policy: FlowPolicy, steps: int | None = None, threads: int | None = None, *, fast: bool = True, method: str | None = None) -> None:
         self.policy = policy.eval()
         self.config = policy.config
-        self.steps = steps or policy.config.steps
+        self.steps = steps or policy.config.steps  # network evaluations per chunk
+        self.method = method or policy.config.sampler  # the integrator (policy.flow.integrators)
+        integrators.check(self.method, self.steps)
         self.threads = threads
         self._lock = threading.Lock()
         self.fast_sampler: FastSampler | None = None
@@ -100,7 +103,7 @@ class ChunkPolicy:
             if threads:
                 torch.set_num_threads(threads)  # warm up under the thread count the chunks will run with
             try:
-                self.fast_sampler = FastSampler(self.policy, self.steps)
+                self.fast_sampler = FastSampler(self.policy, self.steps, method=self.method)
                 self.fast_build_seconds = self.fast_sampler.build_seconds
             except FastPathError as exc:
                 self._fall_back(str(exc))
@@ -115,10 +118,10 @@ class ChunkPolicy:
         log.warning("policy: real-time sampler unavailable, sampling eagerly (slower): %s", reason)
 
     @classmethod
-    def load(cls, checkpoint: str | Path, steps: int | None = None, threads: int | None = None, *, fast: bool = True) -> ChunkPolicy:
+    def load(cls, checkpoint: str | Path, steps: int | None = None, threads: int | None = None, *, fast: bool = True, method: str | None = None) -> ChunkPolicy:
         from policy.flow.train import load_policy
 
-        return cls(load_policy(checkpoint), steps, threads, fast=fast)
+        return cls(load_policy(checkpoint), steps, threads, fast=fast, method=method)
 
     def observation(self, state: ArrayLike, target_pose: ArrayLike) -> NDArray[np.float64]:
         """(history, 33): the validated, padded policy history."""
@@ -157,7 +160,7 @@ class ChunkPolicy:
             except Exception as exc:  # noqa: BLE001 - never lose the chunk to the fast path: redo it eagerly from the same seed
                 self._fall_back(f"{type(exc).__name__}: {exc}")
                 gen = torch.Generator().manual_seed(seed) if seed is not None else None
-        return self.policy.sample(mood, obs, self.steps, gen)
+        return self.policy.sample(mood, obs, self.steps, gen, method=self.method)
 
 
 class AsyncChunker:

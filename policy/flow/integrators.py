@@ -23,6 +23,12 @@ from collections.abc import Callable
 from torch import Tensor
 
 METHODS = ("euler", "midpoint", "heun")
+#: What the network outputs: the flow's velocity ``x1 - x0`` (the paper's), or the clean chunk ``x1`` itself, from which
+#: the velocity is ``(x1_hat - x_t) / (1 - t)`` (the last Euler step then lands exactly on the network's prediction:
+#: no residue of the noise passes through, see docs/policy.md "Smoothness").
+PREDICTIONS = ("velocity", "sample")
+#: Smallest ``1 - t`` used to turn a sample prediction into a velocity (Heun evaluates at t = 1).
+T_EPS = 0.05
 
 Velocity = Callable[[Tensor, int], Tensor]
 
@@ -35,6 +41,15 @@ def check(method: str, nfe: int) -> None:
         raise ValueError(f"the number of network evaluations must be >= 1 (got {nfe})")
     if method != "euler" and nfe % 2:
         raise ValueError(f"{method} takes 2 network evaluations per step: nfe must be even (got {nfe})")
+
+
+def to_velocity(out: Tensor, x: Tensor, t: float, prediction: str) -> Tensor:
+    """The flow velocity at ``(x, t)`` from the network's output ``out`` of kind ``prediction``."""
+    if prediction == "velocity":
+        return out
+    if prediction != "sample":
+        raise ValueError(f"unknown prediction {prediction!r}; expected one of {', '.join(PREDICTIONS)}")
+    return (out - x) * (1.0 / max(1.0 - t, T_EPS))
 
 
 def eval_times(method: str, nfe: int) -> list[float]:

@@ -46,7 +46,10 @@ class PolicyConfig:
         history: observation frames in the condition (the paper tries 1, 2, 4, 16).
         horizon: Tp, action steps predicted per chunk (paper: 16 or 32).
         n_action_steps: Ta, steps of a chunk executed before re-planning.
-        steps: Euler steps per chunk at inference.
+        steps: network evaluations per chunk at inference (Euler: steps).
+        sampler: the integrator at inference (:data:`policy.flow.integrators.METHODS`; default ``"euler"``).
+        prediction: what the network outputs, ``"velocity"`` (the paper's, default) or ``"sample"`` (the clean chunk;
+            issue #17: no noise residue passes through the last step). Fixed at training.
         obs_dim / action_dim: per-frame sizes (policy.flow.data's layouts).
         unet: U-Net sizes (``action_dim`` / ``cond_dim`` are derived and filled here).
         backbone: the velocity network, ``"unet"`` (:class:`ConditionalUnet1D`, default) or
@@ -66,8 +69,13 @@ class PolicyConfig:
     unet: UNetConfig | None = field(default=None)
     backbone: str = "unet"
     transformer: TransformerConfig | None = field(default=None)
+    sampler: str = "euler"
+    prediction: str = "velocity"
 
     def __post_init__(self) -> None:
+        integrators.check(self.sampler, self.steps)
+        if self.prediction not in integrators.PREDICTIONS:
+            raise ValueError(f"prediction must be one of {', '.join(integrators.PREDICTIONS)} (got {self.prediction!r})")
         if self.backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {', '.join(BACKBONES)} (got {self.backbone!r})")
         if self.history < 1 or self.horizon < 1 or self.steps < 1:
@@ -109,6 +117,11 @@ class PolicyConfig:
             d.update(backbone="transformer", transformer=self.transformer.as_dict())
         else:
             d["unet"] = self.unet.as_dict()
+        # Only when not the default: the dict of an issue #7 config is unchanged (older checkpoints load and resume).
+        if self.sampler != "euler":
+            d["sampler"] = self.sampler
+        if self.prediction != "velocity":
+            d["prediction"] = self.prediction
         return d
 
     @classmethod
@@ -156,14 +169,15 @@ class Normalizer(nn.Module):
 VelocityNet = nn.Module
 
 
-def flow_matching_loss(net: VelocityNet, x1: Tensor, cond: Tensor, generator: torch.Generator | None = None) -> Tensor:
-    """Mean squared error between ``net(x_t, t | cond)`` and ``x1 - x0`` (x1 already normalised)."""
+def flow_matching_loss(net: VelocityNet, x1: Tensor, cond: Tensor, generator: torch.Generator | None = None, prediction: str = "velocity") -> Tensor:
+    """Mean squared error of ``net(x_t, t | cond)`` against ``x1 - x0`` (``prediction="velocity"``) or ``x1`` (``"sample"``); x1 normalised."""
     x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype, device=x1.device)
     t = torch.rand(x1.shape[0], generator=generator, dtype=x1.dtype, device=x1.device)
     tb = t[:, None, None]
     xt = tb * x1 + (1.0 - tb) * x0
-    v = net(xt, t, cond)
-    return torch.mean((v - (x1 - x0)) ** 2)
+    out = net(xt, t, cond)
+    target = x1 - x0 if prediction == "velocity" else x1
+    return torch.mean((out - target) ** 2)
 
 
 @torch.no_grad()
@@ -189,10 +203,12 @@ def sample_chunk(
     x0: Tensor | None = None,
     *,
     method: str = "euler",
+    prediction: str = "velocity",
 ) -> Tensor:
     """Integrate from noise (t=0) to an action chunk (t=1): (B, horizon, action_dim), normalised.
 
-    ``method`` / ``nfe``: :mod:`policy.flow.integrators` (network evaluations, not steps). The FiLM parameters (the
+    ``method`` / ``nfe``: :mod:`policy.flow.integrators` (network evaluations, not steps); ``prediction``: what the
+    network outputs (:data:`policy.flow.integrators.PREDICTIONS`). The FiLM parameters (the
     transformer: its adaLN modulation) of all evaluations are computed in one batch before the loop.
     """
     times_list = integrators.eval_times(method, nfe)
@@ -205,7 +221,7 @@ def sample_chunk(
 
     def velocity(xk: Tensor, k: int) -> Tensor:
         out: Tensor = net(xk, times[k], cond, film=[f[k * b : (k + 1) * b] for f in films])
-        return out
+        return integrators.to_velocity(out, xk, times_list[k], prediction)
 
     return integrators.integrate(x, velocity, method, nfe)
 
@@ -227,21 +243,22 @@ class FlowPolicy(nn.Module):
 
     def loss(self, mood: Tensor, obs: Tensor, actions: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Flow-matching loss of a batch (raw obs (B, H, obs_dim), raw actions (B, Tp, action_dim))."""
-        return flow_matching_loss(self.net, self.action_norm(actions), self.condition(mood, obs), generator)
+        return flow_matching_loss(self.net, self.action_norm(actions), self.condition(mood, obs), generator, self.config.prediction)
 
     @torch.no_grad()
-    def sample(self, mood: Tensor, obs: Tensor, steps: int | None = None, generator: torch.Generator | None = None) -> Tensor:
-        """Raw action chunks (B, Tp, action_dim)."""
-        x = euler_sample(self.net, self.condition(mood, obs), self.config.horizon, steps or self.config.steps, generator)
+    def sample(self, mood: Tensor, obs: Tensor, steps: int | None = None, generator: torch.Generator | None = None, method: str | None = None) -> Tensor:
+        """Raw action chunks (B, Tp, action_dim); ``steps`` network evaluations of ``method`` (default: the config's)."""
+        c = self.config
+        x = sample_chunk(self.net, self.condition(mood, obs), c.horizon, steps or c.steps, generator, method=method or c.sampler, prediction=c.prediction)
         return self.action_norm.inverse(x)
 
-    def compile_for_inference(self, steps: int | None = None, warmup: int = 3) -> FastSampler:
+    def compile_for_inference(self, steps: int | None = None, warmup: int = 3, method: str | None = None) -> FastSampler:
         """The batch-1 real-time sampler of this policy (a weight snapshot): see :class:`FastSampler`.
 
         Raises:
             FastPathError: it cannot be built here, or its result differs from the eager path.
         """
-        return FastSampler(self, steps or self.config.steps, warmup=warmup)
+        return FastSampler(self, steps or self.config.steps, warmup=warmup, method=method)
 
 
 class FastPathError(RuntimeError):
@@ -269,9 +286,9 @@ class FastSampler:
     it is gone, building raises :class:`FastPathError` and callers fall back to eager sampling.
     """
 
-    def __init__(self, policy: FlowPolicy, steps: int, *, warmup: int = 3) -> None:
-        if steps < 1:
-            raise ValueError(f"steps must be >= 1 (got {steps})")
+    def __init__(self, policy: FlowPolicy, steps: int, *, warmup: int = 3, method: str | None = None) -> None:
+        self.method = method or policy.config.sampler
+        integrators.check(self.method, steps)
         t0 = time.perf_counter()
         self.policy, self.steps, self.horizon = policy, steps, policy.config.horizon
         net = policy.net
@@ -282,7 +299,7 @@ class FastSampler:
         policy.eval()
         try:
             with torch.no_grad():
-                loop = build(self.horizon, steps).eval()
+                loop = build(self.horizon, steps, method=self.method, prediction=policy.config.prediction).eval()
                 x0 = torch.zeros(1, self.horizon, net.config.action_dim)
                 cond = torch.zeros(1, policy.config.cond_dim)
                 with warnings.catch_warnings():
@@ -307,7 +324,7 @@ class FastSampler:
         with torch.no_grad():
             for _ in range(2):
                 x0, cond = torch.randn(1, self.horizon, a, generator=g), torch.randn(1, d, generator=g)
-                ref = euler_sample(self.policy.net, cond, self.horizon, self.steps, x0=x0)
+                ref = sample_chunk(self.policy.net, cond, self.horizon, self.steps, x0=x0, method=self.method, prediction=self.policy.config.prediction)
                 out = self._graph(x0, cond)
                 err = float((out - ref).abs().max() / ref.abs().max().clamp_min(1e-12))
                 if not err <= FAST_PATH_TOLERANCE:  # also NaN

@@ -39,6 +39,7 @@ import math
 import torch
 from torch import Tensor, nn
 
+from policy.flow import integrators
 from policy.flow.config import REFERENCE_UNET, UNetConfig  # noqa: F401  (re-exported)
 
 
@@ -168,13 +169,13 @@ class ConditionalUnet1D(nn.Module):
             h = upsample(h)
         return self.final(h).transpose(1, 2)
 
-    def euler_loop(self, horizon: int, steps: int) -> UNetEulerLoop:
+    def euler_loop(self, horizon: int, steps: int, *, method: str = "euler", prediction: str = "velocity") -> UNetEulerLoop:
         """The batch-1 Euler loop of this network for chunks of ``horizon`` steps and ``steps`` Euler steps (a weight snapshot).
 
         Raises:
             ValueError: a horizon that is not a multiple of ``config.length_multiple``, or ``steps < 1``.
         """
-        return UNetEulerLoop(self, horizon, steps)
+        return UNetEulerLoop(self, horizon, steps, method=method, prediction=prediction)
 
 
 # --- batch-1 real-time form (issue #7) ------------------------------------------------------------------------------
@@ -320,10 +321,13 @@ class UNetEulerLoop(nn.Module):
     all steps are computed in one batch first (as eager); the weights are copied at construction (rebuild after changing them).
     """
 
-    def __init__(self, net: ConditionalUnet1D, horizon: int, steps: int) -> None:
+    def __init__(self, net: ConditionalUnet1D, horizon: int, steps: int, *, method: str = "euler", prediction: str = "velocity") -> None:
         super().__init__()
         if steps < 1:
             raise ValueError(f"steps must be >= 1 (got {steps})")
+        integrators.check(method, steps)
+        self.method, self.prediction = method, prediction
+        self.times = integrators.eval_times(method, steps)  # flow time of each network evaluation (``steps`` = evaluations)
         if horizon % net.config.length_multiple:
             raise ValueError(f"chunk length {horizon} must be a multiple of {net.config.length_multiple} for down_dims {net.config.down_dims}")
         self.net = net  # for film() only: the condition path runs as in eager
@@ -385,15 +389,16 @@ class UNetEulerLoop(nn.Module):
 
     def forward(self, x0: Tensor, cond: Tensor) -> Tensor:
         k_steps = self.steps
-        dt = 1.0 / k_steps
-        times = torch.arange(k_steps, dtype=cond.dtype, device=cond.device) * dt
-        films = self.net.film(times, cond.expand(k_steps, -1))  # (K, 2, C, 1) per block, step-major as in euler_sample
+        times = torch.tensor(self.times, dtype=cond.dtype, device=cond.device)
+        films = self.net.film(times, cond.expand(k_steps, -1))  # (K, 2, C, 1) per block, evaluation-major as in sample_chunk
         per_block = []
         for f in films:
             scale, bias = f[..., 0].unbind(1)  # (K, C) each
             per_block.append((scale.unbind(0), bias.unbind(0)))
         bufs, other = self._buffers_for_chunk()
-        x = x0[0]
-        for k in range(k_steps):
-            x = x + dt * self.velocity(x, [(s[k], b[k]) for s, b in per_block], bufs, other)
-        return x[None]
+
+        def velocity(x: Tensor, k: int) -> Tensor:
+            out = self.velocity(x, [(s[k], b[k]) for s, b in per_block], bufs, other)
+            return integrators.to_velocity(out, x, self.times[k], self.prediction)
+
+        return integrators.integrate(x0[0], velocity, self.method, k_steps)[None]

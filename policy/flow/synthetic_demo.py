@@ -58,6 +58,7 @@ from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
 from kinematics.rotations import matrix_to_quaternion, quaternion_slerp, rpy_to_matrix
+from kinematics.support.progress import ProgressCallback, no_progress
 from policy.dataset.features import FPS, MOODS, build_features
 from policy.dataset.lerobot import EpisodeMeta, LeRobotWriter
 
@@ -497,8 +498,11 @@ def generate(
     seed: int = 0,
     moods: Sequence[str] = MOODS,
     mouse: FloatArray | None = None,
+    progress: ProgressCallback = no_progress,
 ) -> list[EpisodeMeta]:
     """Write synthetic episodes (every mood x ``episodes_per_mood``) into the dataset at ``root``.
+
+    ``progress(episodes_done, episodes, mood=...)`` before each episode (each runs the IK at 120 Hz) and at the end.
 
     ``mouse``: (n, 7) or (n, 3) mouse positions used for every episode (default: a fresh seeded path per episode).
 
@@ -512,9 +516,11 @@ def generate(
     features = build_features(desc.joint_names)
     writer = LeRobotWriter(root, features)
     rng = np.random.default_rng(seed)
-    out = []
+    out: list[EpisodeMeta] = []
+    total = episodes_per_mood * len(moods)
     for rep in range(episodes_per_mood):
         for mood in moods:
+            progress(len(out), total, mood=mood)
             if mouse is not None:
                 m = np.asarray(mouse, dtype=np.float64)
                 if m.shape[1] == 3:
@@ -526,6 +532,7 @@ def generate(
             action = demonstrate(mood, m, rng, rig=rig)
             rows = episode_rows(features, mood, action, m, execute(desc, action), rig)
             out.append(writer.append_episode(rows, mood, recording_id=f"synthetic-{seed}-{rep}-{mood}", source="synthetic"))
+    progress(total, total)
     return out
 
 

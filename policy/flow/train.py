@@ -23,6 +23,7 @@ from typing import Any
 
 import torch
 
+from kinematics.support.progress import ProgressCallback, no_progress
 from policy.flow.data import WindowSet, dataset_fingerprint, load_episodes
 from policy.flow.errors import CheckpointError, TrainError
 from policy.flow.matching import FlowPolicy, PolicyConfig
@@ -138,8 +139,10 @@ def _val_loss(policy: FlowPolicy, windows: WindowSet, batch_size: int, seed: int
     return total / n
 
 
-def train(config: TrainConfig) -> TrainResult:
+def train(config: TrainConfig, progress: ProgressCallback = no_progress) -> TrainResult:
     """Train (or resume) a policy on ``config.dataset``; returns the losses and the checkpoint path.
+
+    ``progress(step, total_steps, loss=..., epoch=...)`` after every optimiser step (``val=...`` added after a validation).
 
     Raises:
         TrainError: empty dataset, no training windows, or (resume) a checkpoint for another dataset / policy config.
@@ -226,9 +229,11 @@ def train(config: TrainConfig) -> TrainResult:
             _ema_update(ema, model, min(config.ema_decay, (1 + step) / (10 + step)))
             total += float(loss.detach()) * len(idx)
             count += len(idx)
+            progress(step, total_steps, loss=float(loss.detach()), epoch=epoch)
         train_losses.append(total / max(1, count))
         if epoch % config.val_every == 0 or epoch == config.epochs:
             val_losses.append((epoch, _val_loss(ema, windows, config.batch_size, config.seed)))
+            progress(step, total_steps, loss=train_losses[-1], epoch=epoch, val=val_losses[-1][1])
         if epoch % config.checkpoint_every == 0:
             save_checkpoint(ckpt, payload(epoch))
     save_checkpoint(ckpt, payload(epoch))

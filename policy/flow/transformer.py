@@ -34,6 +34,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from policy.flow import integrators
 from policy.flow.config import TransformerConfig  # re-exported
 from policy.flow.model import SinusoidalPosEmb
 
@@ -124,13 +125,13 @@ class ConditionalTransformer1D(nn.Module):
         last = film[-1]
         return self.output(_modulate(self.final_norm(h), last[:, 0], last[:, 1]))
 
-    def euler_loop(self, horizon: int, steps: int) -> TransformerEulerLoop:
+    def euler_loop(self, horizon: int, steps: int, *, method: str = "euler", prediction: str = "velocity") -> TransformerEulerLoop:
         """The batch-1 Euler loop of this network for chunks of ``horizon`` steps and ``steps`` Euler steps (a weight snapshot).
 
         Raises:
             ValueError: a horizon longer than ``config.max_len``, or ``steps < 1``.
         """
-        return TransformerEulerLoop(self, horizon, steps)
+        return TransformerEulerLoop(self, horizon, steps, method=method, prediction=prediction)
 
 
 # --- batch-1 real-time form (issue #7) ------------------------------------------------------------------------------
@@ -161,10 +162,13 @@ class TransformerEulerLoop(nn.Module):
     normalised, as :func:`policy.flow.matching.euler_sample` with ``x0`` (eval mode: no dropout). Weights are copied at construction.
     """
 
-    def __init__(self, net: ConditionalTransformer1D, horizon: int, steps: int) -> None:
+    def __init__(self, net: ConditionalTransformer1D, horizon: int, steps: int, *, method: str = "euler", prediction: str = "velocity") -> None:
         super().__init__()
         if steps < 1:
             raise ValueError(f"steps must be >= 1 (got {steps})")
+        integrators.check(method, steps)
+        self.method, self.prediction = method, prediction
+        self.times = integrators.eval_times(method, steps)  # flow time of each network evaluation (``steps`` = evaluations)
         if horizon > net.config.max_len:
             raise ValueError(f"chunk length {horizon} exceeds the positional embedding's max_len {net.config.max_len}")
         self.net = net  # for film() only
@@ -192,8 +196,7 @@ class TransformerEulerLoop(nn.Module):
 
     def forward(self, x0: Tensor, cond: Tensor) -> Tensor:
         k_steps, n, d, heads = self.steps, self.horizon, self.d, self.n_heads
-        dt = 1.0 / k_steps
-        times = torch.arange(k_steps, dtype=cond.dtype, device=cond.device) * dt
+        times = torch.tensor(self.times, dtype=cond.dtype, device=cond.device)
         films = self.net.film(times, cond.expand(k_steps, -1))  # (K, 6, d) per block, (K, 2, d) for the output
         mods = []
         for f in films[:-1]:
@@ -201,8 +204,8 @@ class TransformerEulerLoop(nn.Module):
             mods.append([m.unbind(0) for m in (shift1, scale1 + 1.0, gate1, shift2, scale2 + 1.0, gate2)])
         out_shift, out_scale = films[-1].unbind(1)
         out_shift_k, out_scale_k = out_shift.unbind(0), (out_scale + 1.0).unbind(0)
-        x = x0[0]
-        for k in range(k_steps):
+
+        def velocity(x: Tensor, k: int) -> Tensor:
             h = torch.addmm(self.input_bias, x, self.input_weight)
             for i in range(self.n_layers):
                 shift1, scale1, gate1, shift2, scale2, gate2 = (m[k] for m in mods[i])
@@ -219,5 +222,6 @@ class TransformerEulerLoop(nn.Module):
                 bias, weight = self._layer(i, "mlp1")
                 h = torch.addcmul(h, gate2, torch.addmm(bias, u, weight))
             v = torch.addmm(self.output_bias, torch.addcmul(out_shift_k[k], self._norm(h), out_scale_k[k]), self.output_weight)
-            x = x + dt * v
-        return x[None]
+            return integrators.to_velocity(v, x, self.times[k], self.prediction)
+
+        return integrators.integrate(x0[0], velocity, self.method, k_steps)[None]
