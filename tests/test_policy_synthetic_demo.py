@@ -117,3 +117,20 @@ def test_generation_is_deterministic(tmp_path: Path) -> None:
         arrays.append(r.episode_arrays(r.episodes[0]["episode_index"]))
     for key in ("action", "observation.state", "observation.joint_position", "observation.target_pose"):
         np.testing.assert_array_equal(np.asarray(arrays[0][key]), np.asarray(arrays[1][key]))
+
+
+def test_the_face_varies_within_a_mood_and_follows_it() -> None:
+    """Issue #17: the eye parameters were constant per mood (std 0 within a mood), so seeing them told the mood for free."""
+    rig = sd.default_rig()
+    rng = np.random.default_rng(3)
+    mouse = sd.mouse_path(300, rng)
+    means = []
+    for mood in sd.MOODS:
+        eye = sd.demonstrate(mood, mouse, rng, rig=rig)[20:, 20:26]  # past the start ramp; left eye
+        assert np.all(eye[:, :5].std(0) > 0.02), (mood, eye.std(0))  # lids, rotation, openness and horizontal gaze move
+        lo, hi = np.array([EyeParams.RANGES[n] for n in EyeParams.RANGES]).T
+        assert np.all(eye >= lo - 1e-9) and np.all(eye <= hi + 1e-9)
+        means.append(eye[:, :4].mean(0))
+    # ... and the moods still differ in their faces (mean lids / rotation / openness)
+    d = np.linalg.norm(np.array(means)[:, None] - np.array(means)[None], axis=2)
+    assert d[~np.eye(len(means), dtype=bool)].min() > 0.05
