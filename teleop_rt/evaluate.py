@@ -79,6 +79,10 @@ class _RecordingChunker:
     def mood(self) -> str:
         return str(self.inner.mood)
 
+    @mood.setter
+    def mood(self, mood: str) -> None:  # the Chunker protocol's mood is settable
+        self.inner.set_mood(mood)
+
     def set_mood(self, mood: str) -> None:
         self.inner.set_mood(mood)
 
@@ -88,7 +92,7 @@ class _RecordingChunker:
         if self._k > 0 and cur is not self._last:
             self.boundaries.append(self._k)
         self._last, self._k = cur, self._k + 1
-        return out  # type: ignore[no-any-return]
+        return out
 
     def close(self) -> None:
         self.inner.close()
@@ -176,8 +180,8 @@ def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60
     for i, e in enumerate(eps):
         last[e.mood] = i
     counts = {m: sum(e.mood == m for e in eps) for m in last}
-    held = {i for m, i in last.items() if counts[m] > 1}
-    return Demonstrations(str(dataset), [e for i, e in enumerate(eps) if i not in held], [e for i, e in enumerate(eps) if i in held], dataset, False)
+    held_idx = {i for m, i in last.items() if counts[m] > 1}
+    return Demonstrations(str(dataset), [e for i, e in enumerate(eps) if i not in held_idx], [e for i, e in enumerate(eps) if i in held_idx], dataset, False)
 
 
 def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds: float, seed: int) -> None:
@@ -599,7 +603,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 metrics, rolls = ev.run(desc, policy, log)
                 recogniser_plot(metrics, out / "recognisers.png")
                 spectrum_plot([ev.scale(e.actions) for e in demos.held_out or demos.train], [ev.scale(r.actions) for r in rolls], out / "spectrum.png")
-                result = {"checkpoint": str(ckpt), "sampler": {"method": policy.method, "nfe": policy.steps, "path": policy.path}, "demonstrations": demos.source, "demo_classifier": ev.demo_metrics, "rollouts": metrics, "seconds_wall": round(time.monotonic() - t0, 1)}
+                result: dict[str, Any] = {"checkpoint": str(ckpt), "sampler": {"method": policy.method, "nfe": policy.steps, "path": policy.path}, "demonstrations": demos.source, "demo_classifier": ev.demo_metrics, "rollouts": metrics, "seconds_wall": round(time.monotonic() - t0, 1)}
                 (out / "report.md").write_text(_report_single(metrics, ev.demo_metrics, str(ckpt), demos.source, settings))
             else:
                 rows = run_study(ev, desc, args.histories, args.horizons, args.steps, out / "study", args.threads, log)
@@ -619,7 +623,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     (out / "metrics.json").write_text(json.dumps(result, indent=2, allow_nan=False))
     print(f"{out / 'report.md'}: written ({result['seconds_wall']} s)")
     if not args.study:
-        m = result["rollouts"]
+        m: dict[str, Any] = result["rollouts"]
         print(f"roll-out accuracy {m['accuracy']:.3f} full / {m['posture_accuracy']:.3f} posture (chance {m['chance']:.3f}), diversity {_fmt(m['diversity'])}, jerk {_fmt(m['jerk'], 1)}, boundary ratio {_fmt(m['boundary_ratio'], 2)}")
     return 0
 
@@ -641,7 +645,7 @@ def run_study(
 
     # Trains on ev.demos.root: the training episodes only for the synthetic default; a --dataset's held-out episodes
     # are included (reported as such).
-    rows = []
+    rows: list[dict[str, Any]] = []
     for tp in horizons:
         for h in histories:
             cfg = TrainConfig(

@@ -210,8 +210,9 @@ def velocity_spectrum(seqs: Sequence[ArrayLike], fps: float, n: int = 32) -> tup
         for w in windows(v, n, n // 2) if len(v) >= n else []:
             w = w - w.mean(0)
             ps.append((np.abs(np.fft.rfft(w, axis=0)) ** 2).mean(1))
-    f = np.fft.rfftfreq(n, 1.0 / fps)
-    return f, (np.mean(ps, axis=0) if ps else np.full(len(f), np.nan))
+    f: FloatArray = np.fft.rfftfreq(n, 1.0 / fps).astype(np.float64)
+    mean: FloatArray = np.mean(ps, axis=0) if ps else np.full(len(f), np.nan)
+    return f, mean
 
 
 def mean_jerk(seq: ArrayLike, dt: float) -> float:

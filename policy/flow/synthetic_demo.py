@@ -136,8 +136,7 @@ def mouse_path(n: int, rng: np.random.Generator, fps: int = FPS) -> FloatArray:
     for k in range(n):
         last = float(raw[k]) if moving[k] else last
         yaw[k] = last
-    yaw = np.unwrap(yaw)
-    half = yaw / 2
+    half = np.unwrap(yaw) / 2
     quat = np.stack([np.zeros(n), np.zeros(n), np.sin(half), np.cos(half)], axis=1)
     return np.concatenate([out, quat], axis=1)
 

@@ -186,7 +186,7 @@ def train(config: TrainConfig, progress: ProgressCallback = no_progress) -> Trai
         sched.load_state_dict(ck["scheduler"])
         gen.set_state(ck["generator"])
         step, epoch0 = ck["step"], ck["epoch"]
-        train_losses, val_losses = list(ck["train_losses"]), [tuple(v) for v in ck["val_losses"]]  # type: ignore[misc]
+        train_losses, val_losses = list(ck["train_losses"]), [(int(e), float(v)) for e, v in ck["val_losses"]]
 
     def payload(epoch: int) -> dict[str, Any]:
         tc = asdict(config)
