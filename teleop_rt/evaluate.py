@@ -153,7 +153,7 @@ class Demonstrations:
     root_is_train_only: bool  # False: root holds the held-out episodes too
 
 
-def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60.0) -> Demonstrations:
+def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60.0, progress: ProgressCallback = no_progress) -> Demonstrations:
     """The demonstrations, split by episode.
 
     Default (``dataset`` None): SYNTHETIC, written under ``workdir`` (reused when a complete copy is there): training =
@@ -166,8 +166,8 @@ def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60
         from policy.flow.synthetic_demo import generate
 
         root, held_root = workdir / "synthetic_train", workdir / "synthetic_held_out"
-        _generate_once(generate, root, episodes_per_mood=3, seconds=seconds, seed=0)
-        _generate_once(generate, held_root, episodes_per_mood=1, seconds=seconds, seed=1)
+        _generate_once(generate, root, episodes_per_mood=3, seconds=seconds, seed=0, progress=progress)
+        _generate_once(generate, held_root, episodes_per_mood=1, seconds=seconds, seed=1, progress=progress)
         eps, held = load_episodes(root), load_episodes(held_root)
         per_episode = len(eps[0].actions) / FPS if eps else 0.0  # a --work folder may hold another length than asked
         source = (
@@ -184,7 +184,7 @@ def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60
     return Demonstrations(str(dataset), [e for i, e in enumerate(eps) if i not in held_idx], [e for i, e in enumerate(eps) if i in held_idx], dataset, False)
 
 
-def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds: float, seed: int) -> None:
+def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds: float, seed: int, progress: ProgressCallback = no_progress) -> None:
     """Write the synthetic demonstrations at ``root`` unless a complete copy is there already.
 
     They are written beside ``root`` and renamed into place when complete, so a run killed mid-way never leaves a
@@ -196,7 +196,7 @@ def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds
         return
     partial = root.with_name(root.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
-    generate(partial, episodes_per_mood=episodes_per_mood, seconds=seconds, seed=seed)
+    generate(partial, episodes_per_mood=episodes_per_mood, seconds=seconds, seed=seed, progress=progress)
     partial.rename(root)
 
 
@@ -587,13 +587,14 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     settings = EvalSettings(
         moods=tuple(args.moods), rollouts=args.rollouts, seconds=args.seconds, seed=args.seed, mouse_seed=args.mouse_seed,
         window=args.window, stride=args.stride, rate_hz=args.rate, method=args.sampler, nfe=args.nfe,
+        cnn_epochs=args.cnn_epochs,
     )
     t0 = time.monotonic()
     log = _verbose_lines if args.verbose else no_progress
     desc = load_description()
     with tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp:
         try:
-            demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp))
+            demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp), progress=log)
             ev = Evaluator(demos, settings, progress=log)
             if not args.study:
                 from policy.flow.bundle import bundled_checkpoint
@@ -682,6 +683,7 @@ def register(sub: Any) -> None:
     e.add_argument("--rate", type=_positive_float, default=120.0, help="control loop rate of the roll-outs (default 120 Hz)")
     e.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads (default 1)")
     e.add_argument("--sampler", choices=["euler", "midpoint", "heun"], default=None, help="integrator of the roll-outs (default: the checkpoint's)")
+    e.add_argument("--cnn-epochs", type=_positive_int, default=20, help="training epochs of the 1D-CNN recogniser (default 20)")
     e.add_argument("--nfe", type=_positive_int, default=None, help="network evaluations per chunk (default: the checkpoint's; midpoint / heun: even)")
     e.add_argument("--study", action="store_true", help="train and evaluate the history x horizon grid instead of one checkpoint")
     e.add_argument("--steps", type=_positive_int, default=None, help="with --study: training steps per model (default 300)")

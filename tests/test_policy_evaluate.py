@@ -5,8 +5,8 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pytest
@@ -133,7 +133,7 @@ def test_rollout_records_actions_and_chunk_boundaries(description: RobotDescript
 
 
 def test_bundled_checkpoint_rollouts_metrics(description: RobotDescription, policy: ChunkPolicy, demos) -> None:  # type: ignore[no-untyped-def]
-    ev = Evaluator(demos, EvalSettings(moods=MOODS, rollouts=1, seconds=5.0))
+    ev = Evaluator(demos, EvalSettings(moods=MOODS, rollouts=1, seconds=5.0, cnn_epochs=3))
     m, rolls = ev.run(description, policy)
     assert len(rolls) == 7 and m["windows"] == 7 * 7
     for key in ("accuracy", "posture_accuracy", "coverage", "jerk", "boundary_step", "within_step", "boundary_ratio"):
@@ -149,7 +149,7 @@ def test_bundled_checkpoint_rollouts_metrics(description: RobotDescription, poli
 
 
 def test_study_trains_and_tabulates(tmp_path: Path, description: RobotDescription, demos) -> None:  # type: ignore[no-untyped-def]
-    ev = Evaluator(demos, EvalSettings(moods=("happy", "sad"), rollouts=2, seconds=2.0))
+    ev = Evaluator(demos, EvalSettings(moods=("happy", "sad"), rollouts=2, seconds=2.0, cnn_epochs=1))
     rows = run_study(ev, description, [1], [16, 32], 2, tmp_path / "study", 1)
     assert [(r["history"], r["horizon"], r["steps"]) for r in rows] == [(1, 16, 2), (1, 32, 2)]
     table = study_table(rows)
@@ -165,13 +165,16 @@ def test_evaluate_command(tmp_path: Path, demos) -> None:  # type: ignore[no-unt
     # --work: the module's synthetic demonstrations (generated once through the IK, ~2 min) instead of a second copy.
     out = tmp_path / "ev"
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(out), "--rollouts", "1", "--seconds", "3", "--work", str(demos.root.parent)],
+        [sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(out), "--rollouts", "1", "--seconds", "3", "--work", str(demos.root.parent), "--cnn-epochs", "2"],
         capture_output=True, text=True, timeout=1200,  # a hang guard only: a loaded 2-core machine takes minutes
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "Recognisability" in (out / "report.md").read_text()
     m = json.loads((out / "metrics.json").read_text())
     assert m["demo_classifier"]["held_out_accuracy"] > 0.9 and set(m["rollouts"]["per_mood"]) == set(MOODS)
+    assert set(m["rollouts"]["recognisers"]) == {f"{k}_{d}" for k in ("logreg_full", "logreg_posture", "logreg_dynamics", "cnn") for d in ("body", "all")}
+    assert m["sampler"]["nfe"] == 10 and "cnn_body" in (out / "report.md").read_text()
+    assert all((out / f).read_bytes()[:4] == b"\x89PNG" for f in ("recognisers.png", "spectrum.png"))
 
 
 @pytest.mark.parametrize(
@@ -183,6 +186,9 @@ def test_evaluate_command(tmp_path: Path, demos) -> None:  # type: ignore[no-unt
         (["--steps", "5"], "need --study"),
         (["--study", "--checkpoint", "x.pt"], "cannot be used with --study"),
         (["--study", "--horizons", "24"], "--horizons 16 or 32"),
+        (["--sampler", "heun", "--nfe", "5"], "--nfe must be even"),
+        (["--study", "--sampler", "midpoint"], "not --study"),
+        (["--sampler", "rk4"], "invalid choice"),
     ],
 )
 def test_evaluate_flags_are_validated(tmp_path: Path, flags: list[str], message: str) -> None:
