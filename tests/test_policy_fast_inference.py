@@ -161,7 +161,7 @@ def test_checkpoint_round_trip_on_the_fast_path(trained, backbone):
 
 
 def test_fallback_when_the_fast_path_cannot_be_built(monkeypatch, caplog):
-    def broken(self, horizon, steps):
+    def broken(self, horizon, steps, **kw):  # kw: method, prediction (issue #17)
         raise RuntimeError("no TorchScript here")
 
     monkeypatch.setattr(ConditionalUnet1D, "euler_loop", broken)
@@ -204,7 +204,7 @@ def test_self_check_refuses_a_wrong_fast_path(monkeypatch):
         def forward(self, x0, cond):
             return self.loop(x0, cond) * 1.01
 
-    monkeypatch.setattr(ConditionalUnet1D, "euler_loop", lambda self, h, s: Wrong(real(self, h, s)))
+    monkeypatch.setattr(ConditionalUnet1D, "euler_loop", lambda self, h, s, **kw: Wrong(real(self, h, s, **kw)))
     with pytest.raises(FastPathError, match="differs from eager"):
         FastSampler(_policy("unet", 16, TINY_UNET), 10)
     policy = ChunkPolicy(_policy("unet", 16, TINY_UNET))

@@ -18,14 +18,15 @@ The result is a pipeline check that makes ``teleop-rt demo --autonomous``
 work on a fresh install, not a good expression policy: the data are
 hand-written caricatures and the training is short.
 
-The bundled file (issue #7, after the demonstrator was made consistent with
-the stand-in): the transformer backbone, 1500 steps, lr 1e-3, 500 warm-up
-steps, 1 thread, seed 0 -- the defaults below. It was made with the same
-recipe through the CLI, ``nice -n 10 teleop-rt train DATA --backbone
-transformer --lr 1e-3 --epochs 1000 --max-steps 1500 --threads 1 --seed 0``
-on ``python -m policy.flow.synthetic_demo DATA --episodes-per-mood 3
---seconds 60 --seed 0``, then ``--slim``; its provenance is stored under
-``bundle`` in the file (``docs/policy.md``, "Bundled checkpoint").
+The bundled file (issue #17): the transformer backbone predicting the clean
+chunk (``prediction="sample"``), 1500 steps, lr 1e-3, 500 warm-up steps, 1
+thread, seed 0 -- the defaults below -- on the demonstrator with the moving
+face. It was made with the same recipe through the CLI, ``nice -n 10
+python -m teleop_rt train DATA --backbone transformer --lr 1e-3 --epochs 1000
+--max-steps 1500 --threads 1 --seed 0 --prediction sample`` on ``python -m
+policy.flow.synthetic_demo DATA --episodes-per-mood 3 --seconds 60 --seed 0``,
+then ``--slim``; its provenance is stored under ``bundle`` in the file
+(``docs/policy.md``, "Bundled checkpoint").
 """
 
 from __future__ import annotations
@@ -84,6 +85,7 @@ def info_of(checkpoint: Path, data: str, **extra: object) -> dict[str, object]:
     info: dict[str, object] = {
         "data": data,
         "backbone": pc.get("backbone", "unet") if isinstance(pc, dict) else "unet",
+        "prediction": pc.get("prediction", "velocity") if isinstance(pc, dict) else "velocity",
         "steps": ck["step"],
         "epochs": ck["epoch"],
         "lr": tc.get("lr"),
@@ -102,7 +104,7 @@ def info_of(checkpoint: Path, data: str, **extra: object) -> dict[str, object]:
 
 def build(
     out: Path, *, episodes_per_mood: int = 3, seconds: float = 60.0, epochs: int = 1000, max_steps: int = 1500, threads: int = 1, seed: int = 0,
-    backbone: str = "transformer", warmup_steps: int = 500,
+    backbone: str = "transformer", warmup_steps: int = 500, prediction: str = "sample",
 ) -> dict[str, object]:
     """Generate, train, slim; returns what was done (also stored in the checkpoint under ``bundle``)."""
     with tempfile.TemporaryDirectory(prefix="teleop-rt-bundle-") as tmp:
@@ -111,13 +113,14 @@ def build(
         generate(data, episodes_per_mood=episodes_per_mood, seconds=seconds, seed=seed)
         t_gen = time.monotonic() - t0
         cfg = TrainConfig(
-            dataset=str(data), out_dir=str(Path(tmp) / "train"), policy=policy_config(backbone), epochs=epochs, max_steps=max_steps,
+            dataset=str(data), out_dir=str(Path(tmp) / "train"), policy=policy_config(backbone, prediction), epochs=epochs, max_steps=max_steps,
             threads=threads, seed=seed, val_every=10, checkpoint_every=10_000, lr=1e-3, warmup_steps=warmup_steps,
         )
         r = train(cfg)
         info: dict[str, object] = {
             "data": f"SYNTHETIC (policy.flow.synthetic_demo.generate, {episodes_per_mood} episode(s) x 7 moods x {seconds:g} s, seed {seed})",
             "backbone": backbone,
+            "prediction": prediction,
             "warmup_steps": warmup_steps,
             "generate_s": round(t_gen, 1),
             "train_s": round(r.seconds, 1),
@@ -135,13 +138,13 @@ def build(
     return info
 
 
-def policy_config(backbone: str) -> PolicyConfig:
-    """The default network of ``backbone`` (``"unet"`` or ``"transformer"``)."""
+def policy_config(backbone: str, prediction: str = "velocity") -> PolicyConfig:
+    """The default network of ``backbone`` (``"unet"`` or ``"transformer"``) predicting ``prediction``."""
     if backbone == "transformer":
-        return PolicyConfig(backbone="transformer", transformer=TransformerConfig())
+        return PolicyConfig(backbone="transformer", transformer=TransformerConfig(), prediction=prediction)
     if backbone != "unet":
         raise ValueError(f"unknown backbone {backbone!r}")
-    return PolicyConfig()
+    return PolicyConfig(prediction=prediction)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -155,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backbone", choices=("unet", "transformer"), default="transformer")
     p.add_argument("--warmup-steps", type=int, default=500)
+    p.add_argument("--prediction", choices=("velocity", "sample"), default="sample", help="what the network outputs (default sample: issue #17)")
     p.add_argument("--slim", type=Path, default=None, metavar="CHECKPOINT", help="slim this training checkpoint (e.g. `teleop-rt train`'s last.pt) instead of training")
     p.add_argument("--note", action="append", default=[], metavar="KEY=VALUE", help="with --slim: extra provenance recorded under `bundle`")
     a = p.parse_args(argv)
@@ -169,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     info = build(
         a.out, episodes_per_mood=a.episodes_per_mood, seconds=a.seconds, epochs=a.epochs, max_steps=a.max_steps, threads=a.threads, seed=a.seed,
-        backbone=a.backbone, warmup_steps=a.warmup_steps,
+        backbone=a.backbone, warmup_steps=a.warmup_steps, prediction=a.prediction,
     )
     print(json.dumps(info, indent=2))
     print(f"wrote {a.out}")
