@@ -139,12 +139,14 @@ def test_bundled_checkpoint_rollouts_metrics(description: RobotDescription, poli
     for key in ("accuracy", "posture_accuracy", "coverage", "jerk", "boundary_step", "within_step", "boundary_ratio"):
         assert np.isfinite(m[key]), key
     assert sum(map(sum, m["confusion"]["rows_true_cols_predicted"])) == 49
-    # Measured (the transformer bundled since the demonstrator matches the stand-in, 5 x 20 s roll-outs): the posture
-    # classifier (window means) recognises the conditioned mood at 0.82 (chance 0.14); the samples still jitter ~4x more
-    # than the demonstrations (jerk), so the full classifier (which sees velocities) calls every window "curious"
-    # (= chance). (The previous bundled U-Net: posture 0.38 on the old, mismatched demonstrations.)
+    # Measured (issue #17's bundled clean-chunk transformer, 3 x 10 s roll-outs, mouse seed 1): on head and hands alone the
+    # posture and full classifiers recognise the conditioned mood at 0.99 (chance 0.14), but the motion is still rougher
+    # than the demonstrations' (head and hands jerk 3.7x, velocity energy above 2.5 Hz 4.6x), so the dynamics-only
+    # recogniser calls every window "curious" (= chance).
     assert m["posture_accuracy"] > 2 * m["chance"]
-    assert m["jerk"] > m["demo_jerk"]  # honest: the roll-outs are much rougher than the demonstrations
+    assert m["recognisers"]["logreg_posture_body"]["accuracy"] > 2 * m["chance"]
+    assert m["body_jerk"] > m["demo_body_jerk"]  # honest: head and hands are rougher than the demonstrations'
+    assert m["body_hf_share"] > m["demo_body_hf_share"]
     assert m["coverage"] > m["coverage_by_train_demos"]  # ... and cover the held-out demos worse than the training demos do
 
 

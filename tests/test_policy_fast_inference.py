@@ -113,8 +113,8 @@ def test_chunk_policy_uses_the_fast_path_and_keeps_the_bundled_chunk():
     a = fast.predict("happy", STATE, TARGET, seed=1).actions
     b = eager.predict("happy", STATE, TARGET, seed=1).actions
     assert np.allclose(a, b, atol=1e-5, rtol=0)
-    assert np.allclose(a[0, :5], [0.97520936, 0.24396597, 0.02259806, -0.12644389, 0.96488529], atol=1e-3)  # recorded with the eager path
-    assert abs(a.sum() - 94.365122) < 1e-2
+    assert np.allclose(a[0, :5], [0.8288936, 0.26403689, -0.4387573, -0.08200759, 0.97289598], atol=1e-3)  # recorded with the eager path (issue #17's file)
+    assert abs(a.sum() - 118.36337) < 1e-2
     # building the fast path leaves the policy (its state_dict: the checkpoint format) untouched
     reference = load_policy(BUNDLED).state_dict()
     state = fast.policy.state_dict()
