@@ -129,9 +129,10 @@ def test_bundled_checkpoint_is_the_transformer_and_gives_its_recorded_chunk():
     assert isinstance(policy.policy.net, ConditionalTransformer1D)
     a = policy.predict("happy", STATE, TARGET, seed=1).actions
     assert a.shape == (16, ACTION_DIM)
-    # recorded when this checkpoint was bundled (issue #7, same seed / history): a change of sampling shows here
-    assert np.allclose(a[0, :5], [0.97520936, 0.24396597, 0.02259806, -0.12644389, 0.96488529], atol=1e-3)
-    assert abs(a.sum() - 94.365122) < 1e-2
+    # recorded when this checkpoint was bundled (issue #17, same seed / history): a change of sampling shows here
+    assert ck["policy_config"]["prediction"] == "sample"
+    assert np.allclose(a[0, :5], [0.8288936, 0.26403689, -0.4387573, -0.08200759, 0.97289598], atol=1e-3)
+    assert abs(a.sum() - 118.36337) < 1e-2
 
 
 def test_unet_checkpoint_without_backbone_key_still_loads(tmp_path: Path):
