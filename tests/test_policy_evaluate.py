@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -120,23 +121,25 @@ def test_rollout_records_actions_and_chunk_boundaries(description: RobotDescript
 
 
 def test_bundled_checkpoint_rollouts_metrics(description: RobotDescription, policy: ChunkPolicy, demos) -> None:  # type: ignore[no-untyped-def]
-    ev = Evaluator(demos, EvalSettings(moods=MOODS, rollouts=1, seconds=5.0))
+    ev = Evaluator(demos, EvalSettings(moods=MOODS, rollouts=1, seconds=5.0, cnn_epochs=3))
     m, rolls = ev.run(description, policy)
     assert len(rolls) == 7 and m["windows"] == 7 * 7
     for key in ("accuracy", "posture_accuracy", "coverage", "jerk", "boundary_step", "within_step", "boundary_ratio"):
         assert np.isfinite(m[key]), key
     assert sum(map(sum, m["confusion"]["rows_true_cols_predicted"])) == 49
-    # Measured (the transformer bundled since the demonstrator matches the stand-in, 5 x 20 s roll-outs): the posture
-    # classifier (window means) recognises the conditioned mood at 0.82 (chance 0.14); the samples still jitter ~4x more
-    # than the demonstrations (jerk), so the full classifier (which sees velocities) calls every window "curious"
-    # (= chance). (The previous bundled U-Net: posture 0.38 on the old, mismatched demonstrations.)
+    # Measured (issue #17's bundled clean-chunk transformer, 3 x 10 s roll-outs, mouse seed 1): on head and hands alone the
+    # posture and full classifiers recognise the conditioned mood at 0.99 (chance 0.14), but the motion is still rougher
+    # than the demonstrations' (head and hands jerk 3.7x, velocity energy above 2.5 Hz 4.6x), so the dynamics-only
+    # recogniser calls every window "curious" (= chance).
     assert m["posture_accuracy"] > 2 * m["chance"]
-    assert m["jerk"] > m["demo_jerk"]  # honest: the roll-outs are much rougher than the demonstrations
+    assert m["recognisers"]["logreg_posture_body"]["accuracy"] > 2 * m["chance"]
+    assert m["body_jerk"] > m["demo_body_jerk"]  # honest: head and hands are rougher than the demonstrations'
+    assert m["body_hf_share"] > m["demo_body_hf_share"]
     assert m["coverage"] > m["coverage_by_train_demos"]  # ... and cover the held-out demos worse than the training demos do
 
 
 def test_study_trains_and_tabulates(tmp_path: Path, description: RobotDescription, demos) -> None:  # type: ignore[no-untyped-def]
-    ev = Evaluator(demos, EvalSettings(moods=("happy", "sad"), rollouts=2, seconds=2.0))
+    ev = Evaluator(demos, EvalSettings(moods=("happy", "sad"), rollouts=2, seconds=2.0, cnn_epochs=1))
     rows = run_study(ev, description, [1], [16, 32], 2, tmp_path / "study", 1)
     assert [(r["history"], r["horizon"], r["steps"]) for r in rows] == [(1, 16, 2), (1, 32, 2)]
     table = study_table(rows)
@@ -152,13 +155,16 @@ def test_evaluate_command(tmp_path: Path, demos) -> None:  # type: ignore[no-unt
     # --work: the module's synthetic demonstrations (generated once through the IK, ~2 min) instead of a second copy.
     out = tmp_path / "ev"
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(out), "--rollouts", "1", "--seconds", "3", "--work", str(demos.root.parent)],
+        [sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(out), "--rollouts", "1", "--seconds", "3", "--work", str(demos.root.parent), "--cnn-epochs", "2"],
         capture_output=True, text=True, timeout=1200,  # a hang guard only: a loaded 2-core machine takes minutes
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "Recognisability" in (out / "report.md").read_text()
     m = json.loads((out / "metrics.json").read_text())
     assert m["demo_classifier"]["held_out_accuracy"] > 0.9 and set(m["rollouts"]["per_mood"]) == set(MOODS)
+    assert set(m["rollouts"]["recognisers"]) == {f"{k}_{d}" for k in ("logreg_full", "logreg_posture", "logreg_dynamics", "cnn") for d in ("body", "all")}
+    assert m["sampler"]["nfe"] == 10 and "cnn_body" in (out / "report.md").read_text()
+    assert all((out / f).read_bytes()[:4] == b"\x89PNG" for f in ("recognisers.png", "spectrum.png"))
 
 
 @pytest.mark.parametrize(
@@ -170,6 +176,9 @@ def test_evaluate_command(tmp_path: Path, demos) -> None:  # type: ignore[no-unt
         (["--steps", "5"], "need --study"),
         (["--study", "--checkpoint", "x.pt"], "cannot be used with --study"),
         (["--study", "--horizons", "24"], "--horizons 16 or 32"),
+        (["--sampler", "heun", "--nfe", "5"], "--nfe must be even"),
+        (["--study", "--sampler", "midpoint"], "not --study"),
+        (["--sampler", "rk4"], "invalid choice"),
     ],
 )
 def test_evaluate_flags_are_validated(tmp_path: Path, flags: list[str], message: str) -> None:

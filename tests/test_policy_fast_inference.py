@@ -111,8 +111,8 @@ def test_chunk_policy_uses_the_fast_path_and_keeps_the_bundled_chunk():
     a = fast.predict("happy", STATE, TARGET, seed=1).actions
     b = eager.predict("happy", STATE, TARGET, seed=1).actions
     assert np.allclose(a, b, atol=1e-5, rtol=0)
-    assert np.allclose(a[0, :5], [0.97520936, 0.24396597, 0.02259806, -0.12644389, 0.96488529], atol=1e-3)  # recorded with the eager path
-    assert abs(a.sum() - 94.365122) < 1e-2
+    assert np.allclose(a[0, :5], [0.8288936, 0.26403689, -0.4387573, -0.08200759, 0.97289598], atol=1e-3)  # recorded with the eager path (issue #17's file)
+    assert abs(a.sum() - 118.36337) < 1e-2
     # building the fast path leaves the policy (its state_dict: the checkpoint format) untouched
     reference = load_policy(BUNDLED).state_dict()
     state = fast.policy.state_dict()
@@ -159,7 +159,7 @@ def test_checkpoint_round_trip_on_the_fast_path(trained, backbone):
 
 
 def test_fallback_when_the_fast_path_cannot_be_built(monkeypatch, caplog):
-    def broken(self, horizon, steps):
+    def broken(self, horizon, steps, **kw):  # kw: method, prediction (issue #17)
         raise RuntimeError("no TorchScript here")
 
     monkeypatch.setattr(ConditionalUnet1D, "euler_loop", broken)
@@ -202,7 +202,7 @@ def test_self_check_refuses_a_wrong_fast_path(monkeypatch):
         def forward(self, x0, cond):
             return self.loop(x0, cond) * 1.01
 
-    monkeypatch.setattr(ConditionalUnet1D, "euler_loop", lambda self, h, s: Wrong(real(self, h, s)))
+    monkeypatch.setattr(ConditionalUnet1D, "euler_loop", lambda self, h, s, **kw: Wrong(real(self, h, s, **kw)))
     with pytest.raises(FastPathError, match="differs from eager"):
         FastSampler(_policy("unet", 16, TINY_UNET), 10)
     policy = ChunkPolicy(_policy("unet", 16, TINY_UNET))
