@@ -109,7 +109,18 @@ def targets_to_action(t: BodyTargets) -> NDArray[np.float64]:
     return action_vectors(task_vector(t.head_orientation, t.left_hand, t.right_hand, t.ears, t.left_eye, t.right_eye))[0]
 
 
-def rollout(description: RobotDescription, policy: Any, mood: str, seconds: float, seed: int, *, mouse_seed: int = 0, rate_hz: float = 120.0, blend: int = 3, lead: int = 2) -> Rollout:
+def rollout(
+    description: RobotDescription,
+    policy: Any,
+    mood: str,
+    seconds: float,
+    seed: int,
+    *,
+    mouse_seed: int = 0,
+    rate_hz: float = 120.0,
+    blend: int = 3,
+    lead: int = 2,
+) -> Rollout:
     """One lock-step closed-loop roll-out of ``policy`` (a :class:`ChunkPolicy`) conditioned on ``mood``."""
     from policy.flow.inference import AsyncChunker
     from sim_backend import MouseConfig, SimBackend, SimConfig
@@ -156,7 +167,9 @@ class Demonstrations:
     root_is_train_only: bool  # False: root holds the held-out episodes too
 
 
-def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60.0, progress: ProgressCallback = no_progress) -> Demonstrations:
+def load_demonstrations(
+    dataset: Path | None, workdir: Path, seconds: float = 60.0, progress: ProgressCallback = no_progress
+) -> Demonstrations:
     """The demonstrations, split by episode.
 
     Default (``dataset`` None): SYNTHETIC, written under ``workdir`` (reused when a complete copy is there): training =
@@ -184,10 +197,14 @@ def load_demonstrations(dataset: Path | None, workdir: Path, seconds: float = 60
         last[e.mood] = i
     counts = {m: sum(e.mood == m for e in eps) for m in last}
     held_idx = {i for m, i in last.items() if counts[m] > 1}
-    return Demonstrations(str(dataset), [e for i, e in enumerate(eps) if i not in held_idx], [e for i, e in enumerate(eps) if i in held_idx], dataset, False)
+    return Demonstrations(
+        str(dataset), [e for i, e in enumerate(eps) if i not in held_idx], [e for i, e in enumerate(eps) if i in held_idx], dataset, False
+    )
 
 
-def _generate_once(generate: Any, root: Path, *, episodes_per_mood: int, seconds: float, seed: int, progress: ProgressCallback = no_progress) -> None:
+def _generate_once(
+    generate: Any, root: Path, *, episodes_per_mood: int, seconds: float, seed: int, progress: ProgressCallback = no_progress
+) -> None:
     """Write the synthetic demonstrations at ``root`` unless a complete copy is there already.
 
     They are written beside ``root`` and renamed into place when complete, so a run killed mid-way never leaves a
@@ -259,7 +276,9 @@ class Evaluator:
                 "held_out_per_mood": {m: _f(a) for m, a in zip(MOODS, per_class_accuracy(c))},
                 "held_out_posture_accuracy": float(np.trace(cp) / cp.sum()),
                 "held_out_windows": int(c.sum()),
-                "held_out_recognisers": {k: asdict(j) for k, j in self.bank.judge([(self.scale(e.actions), e.mood) for e in self.demos.held_out]).items()},
+                "held_out_recognisers": {
+                    k: asdict(j) for k, j in self.bank.judge([(self.scale(e.actions), e.mood) for e in self.demos.held_out]).items()
+                },
             }
         self.demo_metrics["train_windows"] = int(len(y))
         self.demo_metrics["window_steps"] = s.window
@@ -282,7 +301,9 @@ class Evaluator:
             return np.empty((0, self.settings.window, 38)), np.empty(0, dtype=np.int64)
         return np.concatenate(ws), np.concatenate(ys)
 
-    def run(self, description: RobotDescription, policy: Any, progress: ProgressCallback = no_progress) -> tuple[dict[str, Any], list[Rollout]]:
+    def run(
+        self, description: RobotDescription, policy: Any, progress: ProgressCallback = no_progress
+    ) -> tuple[dict[str, Any], list[Rollout]]:
         """Roll out every mood ``rollouts`` times and compute the metrics; ``progress(i, n, mood=...)`` after each roll-out."""
         from policy.dataset.features import MOODS
         from policy.flow.evaluate import (
@@ -303,7 +324,19 @@ class Evaluator:
         for mood in s.moods:
             for i in range(s.rollouts):
                 progress(len(rolls), total, mood=mood)
-                rolls.append(rollout(description, policy, mood, s.seconds, s.seed + 1000 * i, mouse_seed=s.mouse_seed, rate_hz=s.rate_hz, blend=s.blend, lead=s.lead))
+                rolls.append(
+                    rollout(
+                        description,
+                        policy,
+                        mood,
+                        s.seconds,
+                        s.seed + 1000 * i,
+                        mouse_seed=s.mouse_seed,
+                        rate_hz=s.rate_hz,
+                        blend=s.blend,
+                        lead=s.lead,
+                    )
+                )
         progress(total, total)
         true, pred, pred_p = [], [], []
         per_mood: dict[str, Any] = {}
@@ -360,7 +393,9 @@ class Evaluator:
             "posture_accuracy": float(np.trace(cp) / max(1, cp.sum())),
             "per_mood_posture_accuracy": {m: _f(acc_p[MOODS.index(m)]) for m in s.moods},
             "posture_confusion": {"labels": list(MOODS), "rows_true_cols_predicted": cp.tolist()},
-            "diversity": _f(np.nanmean([v["diversity"] if v["diversity"] is not None else np.nan for v in per_mood.values()])) if s.rollouts > 1 else None,
+            "diversity": _f(np.nanmean([v["diversity"] if v["diversity"] is not None else np.nan for v in per_mood.values()]))
+            if s.rollouts > 1
+            else None,
             "coverage": _nanmean([v["coverage"] for v in per_mood.values()]),
             "coverage_by_train_demos": _nanmean([v["coverage_by_train_demos"] for v in per_mood.values()]),
             "jerk": _f(np.mean(jerks)),
@@ -403,18 +438,22 @@ def _fmt(x: Any, p: int = 3) -> str:
 
 def _report_single(m: dict[str, Any], demos: dict[str, Any], checkpoint: str, source: str, s: EvalSettings) -> str:
     lines = [
-        "# teleop-rt evaluate", "",
+        "# teleop-rt evaluate",
+        "",
         f"* checkpoint: `{checkpoint}`",
         f"* demonstrations: {source}",
         f"* roll-outs: {s.rollouts} per mood x {s.seconds:g} s, lock-step stand-in, loop {s.rate_hz:g} Hz, same mouse path (seed {s.mouse_seed}), noise seeds {s.seed} + 1000 i",
         f"* windows: {s.window} steps ({s.window / FPS:g} s), stride {s.stride}; units: demonstrations' action std",
         "",
-        "## Recognisability (classifier trained on demonstration windows only)", "",
+        "## Recognisability (classifier trained on demonstration windows only)",
+        "",
         "Two classifiers (logistic regression): *full* = per-window mean / std / range of every action dimension and of its "
-        "velocity (posture and dynamics); *posture* = per-window means only (blind to step-to-step jitter).", "",
+        "velocity (posture and dynamics); *posture* = per-window means only (blind to step-to-step jitter).",
+        "",
         f"Held-out demonstrations: full {_fmt(demos.get('held_out_accuracy'))}, posture {_fmt(demos.get('held_out_posture_accuracy'))} "
         f"({demos.get('held_out_windows', 0)} windows). Roll-outs: full **{_fmt(m['accuracy'])}**, posture **{_fmt(m['posture_accuracy'])}** "
-        f"over {m['windows']} windows (chance {m['chance']:.3f}).", "",
+        f"over {m['windows']} windows (chance {m['chance']:.3f}).",
+        "",
         "| mood | accuracy (full) | accuracy (posture) | diversity | coverage (roll-outs) | coverage (train demos) | jerk | boundary step | within step |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
@@ -425,13 +464,21 @@ def _report_single(m: dict[str, Any], demos: dict[str, Any], checkpoint: str, so
         )
     labels = m["confusion"]["labels"]
     for title, key in (("full", "confusion"), ("posture", "posture_confusion")):
-        lines += ["", f"Confusion, {title} classifier (rows: conditioned mood, columns: classified as):", "", "| | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
+        lines += [
+            "",
+            f"Confusion, {title} classifier (rows: conditioned mood, columns: classified as):",
+            "",
+            "| | " + " | ".join(labels) + " |",
+            "|---" * (len(labels) + 1) + "|",
+        ]
         for lab, row in zip(labels, m[key]["rows_true_cols_predicted"]):
             if sum(row):
                 lines.append(f"| {lab} | " + " | ".join(str(x) for x in row) + " |")
     lines += ["", *recogniser_table(m, demos), ""]
     lines += [
-        "", "## Diversity, coverage, smoothness", "",
+        "",
+        "## Diversity, coverage, smoothness",
+        "",
         f"* diversity (mean pairwise RMS distance, same mood and condition): {_fmt(m['diversity'])}",
         f"* coverage (held-out demo window -> nearest roll-out window, RMS): {_fmt(m['coverage'])} (nearest training-demo window: {_fmt(m['coverage_by_train_demos'])})",
         f"* mean jerk: {_fmt(m['jerk'], 1)} std/s^3 (held-out demonstrations: {_fmt(m['demo_jerk'], 1)})",
@@ -441,7 +488,10 @@ def _report_single(m: dict[str, Any], demos: dict[str, Any], checkpoint: str, so
         f"* head and hands alone: jerk {_fmt(m.get('body_jerk'), 1)} vs {_fmt(m.get('demo_body_jerk'), 1)} std/s^3 (ratio **{_fmt(m.get('body_jerk_ratio'), 2)}**), "
         f"energy above 2.5 Hz {_fmt(m.get('body_hf_share'))} vs {_fmt(m.get('demo_body_hf_share'))} (ratio **{_fmt(m.get('body_hf_ratio'), 2)}**)",
         "",
-        "![recognisers](recognisers.png)", "", "![velocity spectrum](spectrum.png)", "",
+        "![recognisers](recognisers.png)",
+        "",
+        "![velocity spectrum](spectrum.png)",
+        "",
     ]
     return "\n".join(lines)
 
@@ -455,11 +505,13 @@ def recogniser_table(m: dict[str, Any], demos: dict[str, Any]) -> list[str]:
     labels = m["confusion"]["labels"]
     moods = list(m["per_mood"])
     out = [
-        "## Every recogniser (trained on demonstration windows only)", "",
+        "## Every recogniser (trained on demonstration windows only)",
+        "",
         "*body* = head and hands alone (24 of the 38 action dimensions), *all* = with ears and eyes; *logreg_full*: window "
         "mean / std / range of actions and velocities; *logreg_posture*: window means; *logreg_dynamics*: velocity spectrum "
         "bands, autocorrelation and spread (no positions); *cnn*: a small 1D-CNN on the raw window (another model family and "
-        "window length).", "",
+        "window length).",
+        "",
         "| recogniser | window | held-out demos | roll-outs | " + " | ".join(moods) + " |",
         "|---" * (4 + len(moods)) + "|",
     ]
@@ -490,7 +542,7 @@ def recogniser_plot(m: dict[str, Any], path: Path) -> None:
         ax.set_title(f"{name}: {j['accuracy']:.2f}", fontsize=9)
         ax.set_xticks(range(len(labels)), [lab[:3] for lab in labels], fontsize=7)
         ax.set_yticks(range(len(labels)), [lab[:3] for lab in labels], fontsize=7)
-    for ax in list(axes.flat)[len(rec):]:
+    for ax in list(axes.flat)[len(rec) :]:
         ax.axis("off")
     fig.suptitle("roll-out windows: conditioned mood (rows) -> recognised as (columns)", fontsize=10)
     fig.tight_layout()
@@ -530,7 +582,11 @@ def study_table(rows: list[dict[str, Any]]) -> str:
     out = [head, "|---" * (4 + len(STUDY_COLUMNS)) + "|"]
     for r in rows:
         m = r["metrics"]
-        out.append(f"| {r['history']} | {r['horizon']} | {r['steps']} | {_fmt(r['final_loss'])} | " + " | ".join(_fmt(m[c], 1 if c == "jerk" else 3) for c in STUDY_COLUMNS) + " |")
+        out.append(
+            f"| {r['history']} | {r['horizon']} | {r['steps']} | {_fmt(r['final_loss'])} | "
+            + " | ".join(_fmt(m[c], 1 if c == "jerk" else 3) for c in STUDY_COLUMNS)
+            + " |"
+        )
     return "\n".join(out)
 
 
@@ -581,13 +637,24 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     settings = EvalSettings(
-        moods=tuple(args.moods), rollouts=args.rollouts, seconds=args.seconds, seed=args.seed, mouse_seed=args.mouse_seed,
-        window=args.window, stride=args.stride, rate_hz=args.rate, method=args.sampler, nfe=args.nfe,
+        moods=tuple(args.moods),
+        rollouts=args.rollouts,
+        seconds=args.seconds,
+        seed=args.seed,
+        mouse_seed=args.mouse_seed,
+        window=args.window,
+        stride=args.stride,
+        rate_hz=args.rate,
+        method=args.sampler,
+        nfe=args.nfe,
         cnn_epochs=args.cnn_epochs,
     )
     t0 = time.monotonic()
     desc = load_description()
-    with tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp, progress_of(args, "evaluate --study" if args.study else "evaluate", "model" if args.study else "roll-out") as log:
+    with (
+        tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp,
+        progress_of(args, "evaluate --study" if args.study else "evaluate", "model" if args.study else "roll-out") as log,
+    ):
         try:
             with progress_of(args, "evaluate: synthetic demonstrations", "episode") as demo_progress:  # drawn only when generated
                 demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp), progress=demo_progress)
@@ -599,14 +666,28 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 policy = ChunkPolicy.load(ckpt, steps=args.nfe, threads=args.threads, method=args.sampler)
                 metrics, rolls = ev.run(desc, policy, log)
                 recogniser_plot(metrics, out / "recognisers.png")
-                spectrum_plot([ev.scale(e.actions) for e in demos.held_out or demos.train], [ev.scale(r.actions) for r in rolls], out / "spectrum.png")
-                result: dict[str, Any] = {"checkpoint": str(ckpt), "sampler": {"method": policy.method, "nfe": policy.steps, "path": policy.path}, "demonstrations": demos.source, "demo_classifier": ev.demo_metrics, "rollouts": metrics, "seconds_wall": round(time.monotonic() - t0, 1)}
+                spectrum_plot(
+                    [ev.scale(e.actions) for e in demos.held_out or demos.train], [ev.scale(r.actions) for r in rolls], out / "spectrum.png"
+                )
+                result: dict[str, Any] = {
+                    "checkpoint": str(ckpt),
+                    "sampler": {"method": policy.method, "nfe": policy.steps, "path": policy.path},
+                    "demonstrations": demos.source,
+                    "demo_classifier": ev.demo_metrics,
+                    "rollouts": metrics,
+                    "seconds_wall": round(time.monotonic() - t0, 1),
+                }
                 (out / "report.md").write_text(_report_single(metrics, ev.demo_metrics, str(ckpt), demos.source, settings))
             else:
                 rows = run_study(ev, desc, args.histories, args.horizons, args.steps, out / "study", args.threads, log)
                 table = study_table(rows)
                 study_plot(rows, out / "study.png")
-                result = {"study": rows, "demonstrations": demos.source, "demo_classifier": ev.demo_metrics, "seconds_wall": round(time.monotonic() - t0, 1)}
+                result = {
+                    "study": rows,
+                    "demonstrations": demos.source,
+                    "demo_classifier": ev.demo_metrics,
+                    "seconds_wall": round(time.monotonic() - t0, 1),
+                }
                 (out / "report.md").write_text(
                     "# teleop-rt evaluate --study\n\n"
                     f"* demonstrations: {demos.source}; models trained on {'the training episodes' if demos.root_is_train_only else 'all episodes (held-out ones included)'}, {args.steps} steps each (lr 1e-3, batch 256)\n"
@@ -621,12 +702,20 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     print(f"{out / 'report.md'}: written ({result['seconds_wall']} s)")
     if not args.study:
         m: dict[str, Any] = result["rollouts"]
-        print(f"roll-out accuracy {m['accuracy']:.3f} full / {m['posture_accuracy']:.3f} posture (chance {m['chance']:.3f}), diversity {_fmt(m['diversity'])}, jerk {_fmt(m['jerk'], 1)}, boundary ratio {_fmt(m['boundary_ratio'], 2)}")
+        print(
+            f"roll-out accuracy {m['accuracy']:.3f} full / {m['posture_accuracy']:.3f} posture (chance {m['chance']:.3f}), diversity {_fmt(m['diversity'])}, jerk {_fmt(m['jerk'], 1)}, boundary ratio {_fmt(m['boundary_ratio'], 2)}"
+        )
     return 0
 
 
 def run_study(
-    ev: Evaluator, description: RobotDescription, histories: list[int], horizons: list[int], steps: int, workdir: Path, threads: int | None,
+    ev: Evaluator,
+    description: RobotDescription,
+    histories: list[int],
+    horizons: list[int],
+    steps: int,
+    workdir: Path,
+    threads: int | None,
     progress: ProgressCallback = no_progress,
 ) -> list[dict[str, Any]]:
     """Train and evaluate one small model per (history, horizon); ``progress(k, n, history=, horizon=)`` before each,
@@ -641,14 +730,30 @@ def run_study(
     for tp in horizons:
         for h in histories:
             cfg = TrainConfig(
-                dataset=str(ev.demos.root), out_dir=str(workdir / f"h{h}_tp{tp}"), policy=PolicyConfig(history=h, horizon=tp),
-                epochs=10_000, max_steps=steps, lr=1e-3, warmup_steps=max(1, min(100, steps // 10)), val_every=10_000,
-                checkpoint_every=10_000, threads=threads,
+                dataset=str(ev.demos.root),
+                out_dir=str(workdir / f"h{h}_tp{tp}"),
+                policy=PolicyConfig(history=h, horizon=tp),
+                epochs=10_000,
+                max_steps=steps,
+                lr=1e-3,
+                warmup_steps=max(1, min(100, steps // 10)),
+                val_every=10_000,
+                checkpoint_every=10_000,
+                threads=threads,
             )
             progress(len(rows), len(horizons) * len(histories), history=h, horizon=tp)
             r = train(cfg)
             metrics, _ = ev.run(description, ChunkPolicy.load(r.checkpoint, threads=threads))
-            rows.append({"history": h, "horizon": tp, "steps": r.steps, "final_loss": r.train_losses[-1], "train_s": round(r.seconds, 1), "metrics": metrics})
+            rows.append(
+                {
+                    "history": h,
+                    "horizon": tp,
+                    "steps": r.steps,
+                    "final_loss": r.train_losses[-1],
+                    "train_s": round(r.seconds, 1),
+                    "metrics": metrics,
+                }
+            )
             progress(len(rows), len(histories) * len(horizons), model=f"H={h} Tp={tp}", accuracy=float(metrics["accuracy"]))
     return rows
 
@@ -657,12 +762,18 @@ def register(sub: Any) -> None:
     """Add ``evaluate`` to the ``teleop-rt`` subcommands."""
     from policy.dataset.features import MOODS
 
-    e = sub.add_parser("evaluate", help="closed-loop roll-outs of the expression policy on the stand-in: recognisability, diversity, coverage, smoothness")
+    e = sub.add_parser(
+        "evaluate", help="closed-loop roll-outs of the expression policy on the stand-in: recognisability, diversity, coverage, smoothness"
+    )
     e.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder: report.md, metrics.json (default out/evaluate)")
     e.add_argument("--checkpoint", type=Path, default=None, help="policy checkpoint (default: the bundled one; not with --study)")
-    e.add_argument("--dataset", type=Path, default=None, help="demonstrations (LeRobot dataset; default: the synthetic demonstrator's, seed 0)")
     e.add_argument(
-        "--work", type=Path, default=None,
+        "--dataset", type=Path, default=None, help="demonstrations (LeRobot dataset; default: the synthetic demonstrator's, seed 0)"
+    )
+    e.add_argument(
+        "--work",
+        type=Path,
+        default=None,
         help="keep the synthetic demonstrations in this folder and reuse them on later runs (default: a temporary folder, regenerated, ~2 min)",
     )
     e.add_argument("--rollouts", type=_positive_int, default=3, help="roll-outs per mood (default 3)")
@@ -676,9 +787,13 @@ def register(sub: Any) -> None:
     e.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads (default 1)")
     # Before the progress bar, -v turned progress on; it is always on now (--quiet turns it off). Kept so scripts still run.
     e.add_argument("-v", "--verbose", action="store_true", help="accepted for compatibility: progress is always shown unless --quiet")
-    e.add_argument("--sampler", choices=["euler", "midpoint", "heun"], default=None, help="integrator of the roll-outs (default: the checkpoint's)")
+    e.add_argument(
+        "--sampler", choices=["euler", "midpoint", "heun"], default=None, help="integrator of the roll-outs (default: the checkpoint's)"
+    )
     e.add_argument("--cnn-epochs", type=_positive_int, default=20, help="training epochs of the 1D-CNN recogniser (default 20)")
-    e.add_argument("--nfe", type=_positive_int, default=None, help="network evaluations per chunk (default: the checkpoint's; midpoint / heun: even)")
+    e.add_argument(
+        "--nfe", type=_positive_int, default=None, help="network evaluations per chunk (default: the checkpoint's; midpoint / heun: even)"
+    )
     e.add_argument("--study", action="store_true", help="train and evaluate the history x horizon grid instead of one checkpoint")
     e.add_argument("--steps", type=_positive_int, default=None, help="with --study: training steps per model (default 300)")
     e.add_argument("--histories", type=int, nargs="+", default=list(STUDY_HISTORIES), help="with --study: histories (default 1 2 4 16)")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -155,14 +154,33 @@ def test_evaluate_command(tmp_path: Path, demos) -> None:  # type: ignore[no-unt
     # --work: the module's synthetic demonstrations (generated once through the IK, ~2 min) instead of a second copy.
     out = tmp_path / "ev"
     proc = subprocess.run(
-        [sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(out), "--rollouts", "1", "--seconds", "3", "--work", str(demos.root.parent), "--cnn-epochs", "2"],
-        capture_output=True, text=True, timeout=1200,  # a hang guard only: a loaded 2-core machine takes minutes
+        [
+            sys.executable,
+            "-m",
+            "teleop_rt",
+            "evaluate",
+            "--out",
+            str(out),
+            "--rollouts",
+            "1",
+            "--seconds",
+            "3",
+            "--work",
+            str(demos.root.parent),
+            "--cnn-epochs",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=1200,  # a hang guard only: a loaded 2-core machine takes minutes
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "Recognisability" in (out / "report.md").read_text()
     m = json.loads((out / "metrics.json").read_text())
     assert m["demo_classifier"]["held_out_accuracy"] > 0.9 and set(m["rollouts"]["per_mood"]) == set(MOODS)
-    assert set(m["rollouts"]["recognisers"]) == {f"{k}_{d}" for k in ("logreg_full", "logreg_posture", "logreg_dynamics", "cnn") for d in ("body", "all")}
+    assert set(m["rollouts"]["recognisers"]) == {
+        f"{k}_{d}" for k in ("logreg_full", "logreg_posture", "logreg_dynamics", "cnn") for d in ("body", "all")
+    }
     assert m["sampler"]["nfe"] == 10 and "cnn_body" in (out / "report.md").read_text()
     assert all((out / f).read_bytes()[:4] == b"\x89PNG" for f in ("recognisers.png", "spectrum.png"))
 
@@ -182,5 +200,7 @@ def test_evaluate_command(tmp_path: Path, demos) -> None:  # type: ignore[no-unt
     ],
 )
 def test_evaluate_flags_are_validated(tmp_path: Path, flags: list[str], message: str) -> None:
-    proc = subprocess.run([sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(tmp_path), *flags], capture_output=True, text=True, timeout=180)
+    proc = subprocess.run(
+        [sys.executable, "-m", "teleop_rt", "evaluate", "--out", str(tmp_path), *flags], capture_output=True, text=True, timeout=180
+    )
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-1500:]

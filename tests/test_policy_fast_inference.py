@@ -84,7 +84,10 @@ def test_fast_path_deterministic_under_seed(backbone):
 
 def test_euler_loops_match_the_plain_per_step_forward():
     """The loops against net.forward (no precomputed FiLM), not only against euler_sample."""
-    for net in (ConditionalUnet1D(UNetConfig(cond_dim=12)), ConditionalTransformer1D(TransformerConfig(cond_dim=12, d_model=32, n_heads=4))):
+    for net in (
+        ConditionalUnet1D(UNetConfig(cond_dim=12)),
+        ConditionalTransformer1D(TransformerConfig(cond_dim=12, d_model=32, n_heads=4)),
+    ):
         policy_net = net.eval()
         with torch.no_grad():
             for p in policy_net.parameters():
@@ -111,7 +114,9 @@ def test_chunk_policy_uses_the_fast_path_and_keeps_the_bundled_chunk():
     a = fast.predict("happy", STATE, TARGET, seed=1).actions
     b = eager.predict("happy", STATE, TARGET, seed=1).actions
     assert np.allclose(a, b, atol=1e-5, rtol=0)
-    assert np.allclose(a[0, :5], [0.8288936, 0.26403689, -0.4387573, -0.08200759, 0.97289598], atol=1e-3)  # recorded with the eager path (issue #17's file)
+    assert np.allclose(
+        a[0, :5], [0.8288936, 0.26403689, -0.4387573, -0.08200759, 0.97289598], atol=1e-3
+    )  # recorded with the eager path (issue #17's file)
     assert abs(a.sum() - 118.36337) < 1e-2
     # building the fast path leaves the policy (its state_dict: the checkpoint format) untouched
     reference = load_policy(BUNDLED).state_dict()
@@ -143,8 +148,24 @@ def trained(tmp_path_factory):
     generate(root, episodes_per_mood=1, seconds=8.0, seed=3)
     out = {}
     for backbone, net in (("unet", TINY_UNET), ("transformer", TINY_TF)):
-        pc = PolicyConfig(history=2, horizon=16, backbone=backbone, unet=net if backbone == "unet" else None, transformer=net if backbone == "transformer" else None)  # type: ignore[arg-type]
-        cfg = TrainConfig(str(root), str(tmp_path_factory.mktemp(backbone)), policy=pc, epochs=2, batch_size=64, lr=2e-3, warmup_steps=2, val_every=100, checkpoint_every=100)
+        pc = PolicyConfig(
+            history=2,
+            horizon=16,
+            backbone=backbone,
+            unet=net if backbone == "unet" else None,
+            transformer=net if backbone == "transformer" else None,
+        )  # type: ignore[arg-type]
+        cfg = TrainConfig(
+            str(root),
+            str(tmp_path_factory.mktemp(backbone)),
+            policy=pc,
+            epochs=2,
+            batch_size=64,
+            lr=2e-3,
+            warmup_steps=2,
+            val_every=100,
+            checkpoint_every=100,
+        )
         out[backbone] = train(cfg).checkpoint
     return out
 

@@ -76,7 +76,11 @@ def test_sample_prediction_lands_on_the_network_output() -> None:
 )
 def test_fast_path_matches_eager_for_every_integrator(backbone: str, method: str, prediction: str) -> None:
     torch.manual_seed(0)
-    small = {"backbone": "transformer", "transformer": TransformerConfig(d_model=32, n_heads=4, n_layers=2)} if backbone == "transformer" else {"unet": UNetConfig(down_dims=(16, 32))}
+    small = (
+        {"backbone": "transformer", "transformer": TransformerConfig(d_model=32, n_heads=4, n_layers=2)}
+        if backbone == "transformer"
+        else {"unet": UNetConfig(down_dims=(16, 32))}
+    )
     kw: dict[str, object] = dict(small)
     policy = FlowPolicy(PolicyConfig(sampler=method, prediction=prediction, **kw)).eval()
     with torch.no_grad():

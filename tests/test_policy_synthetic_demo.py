@@ -60,7 +60,11 @@ def test_standin_constants_match_the_sim_backend(description: RobotDescription) 
     from sim_backend import MouseConfig, SceneConfig, SimBackend, SimConfig
 
     scene, mouse = SceneConfig(), MouseConfig()
-    assert (scene.table_center, scene.table_size, scene.table_height) == (sd.STANDIN_TABLE_CENTER, sd.STANDIN_TABLE_SIZE, sd.STANDIN_TABLE_HEIGHT)
+    assert (scene.table_center, scene.table_size, scene.table_height) == (
+        sd.STANDIN_TABLE_CENTER,
+        sd.STANDIN_TABLE_SIZE,
+        sd.STANDIN_TABLE_HEIGHT,
+    )
     assert (mouse.margin, mouse.max_speed) == (sd.STANDIN_MOUSE_MARGIN, sd.STANDIN_MOUSE_MAX_SPEED)
     with SimBackend(description, SimConfig(realtime=False)) as sim:
         T = np.linalg.inv(sim.scene.T_world_base)  # base <- world
@@ -69,7 +73,9 @@ def test_standin_constants_match_the_sim_backend(description: RobotDescription) 
         p = sim.target_pose()
         assert p is not None
         assert p.position[2] == pytest.approx(sd.TABLE_Z, abs=1e-6)  # the mouse's height in the base frame
-    np.testing.assert_allclose(corners[:, :3], [[sd.TABLE_X[0], sd.TABLE_Y[0], sd.TABLE_Z], [sd.TABLE_X[1], sd.TABLE_Y[1], sd.TABLE_Z]], atol=1e-9)
+    np.testing.assert_allclose(
+        corners[:, :3], [[sd.TABLE_X[0], sd.TABLE_Y[0], sd.TABLE_Z], [sd.TABLE_X[1], sd.TABLE_Y[1], sd.TABLE_Z]], atol=1e-9
+    )
 
 
 def test_observation_state_is_fk_of_the_recorded_joints(description: RobotDescription, tmp_path: Path) -> None:

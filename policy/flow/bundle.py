@@ -103,8 +103,17 @@ def info_of(checkpoint: Path, data: str, **extra: object) -> dict[str, object]:
 
 
 def build(
-    out: Path, *, episodes_per_mood: int = 3, seconds: float = 60.0, epochs: int = 1000, max_steps: int = 1500, threads: int = 1, seed: int = 0,
-    backbone: str = "transformer", warmup_steps: int = 500, prediction: str = "sample",
+    out: Path,
+    *,
+    episodes_per_mood: int = 3,
+    seconds: float = 60.0,
+    epochs: int = 1000,
+    max_steps: int = 1500,
+    threads: int = 1,
+    seed: int = 0,
+    backbone: str = "transformer",
+    warmup_steps: int = 500,
+    prediction: str = "sample",
 ) -> dict[str, object]:
     """Generate, train, slim; returns what was done (also stored in the checkpoint under ``bundle``)."""
     with tempfile.TemporaryDirectory(prefix="teleop-rt-bundle-") as tmp:
@@ -113,8 +122,17 @@ def build(
         generate(data, episodes_per_mood=episodes_per_mood, seconds=seconds, seed=seed)
         t_gen = time.monotonic() - t0
         cfg = TrainConfig(
-            dataset=str(data), out_dir=str(Path(tmp) / "train"), policy=policy_config(backbone, prediction), epochs=epochs, max_steps=max_steps,
-            threads=threads, seed=seed, val_every=10, checkpoint_every=10_000, lr=1e-3, warmup_steps=warmup_steps,
+            dataset=str(data),
+            out_dir=str(Path(tmp) / "train"),
+            policy=policy_config(backbone, prediction),
+            epochs=epochs,
+            max_steps=max_steps,
+            threads=threads,
+            seed=seed,
+            val_every=10,
+            checkpoint_every=10_000,
+            lr=1e-3,
+            warmup_steps=warmup_steps,
         )
         r = train(cfg)
         info: dict[str, object] = {
@@ -158,12 +176,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backbone", choices=("unet", "transformer"), default="transformer")
     p.add_argument("--warmup-steps", type=int, default=500)
-    p.add_argument("--prediction", choices=("velocity", "sample"), default="sample", help="what the network outputs (default sample: issue #17)")
-    p.add_argument("--slim", type=Path, default=None, metavar="CHECKPOINT", help="slim this training checkpoint (e.g. `teleop-rt train`'s last.pt) instead of training")
+    p.add_argument(
+        "--prediction", choices=("velocity", "sample"), default="sample", help="what the network outputs (default sample: issue #17)"
+    )
+    p.add_argument(
+        "--slim",
+        type=Path,
+        default=None,
+        metavar="CHECKPOINT",
+        help="slim this training checkpoint (e.g. `teleop-rt train`'s last.pt) instead of training",
+    )
     p.add_argument("--note", action="append", default=[], metavar="KEY=VALUE", help="with --slim: extra provenance recorded under `bundle`")
     a = p.parse_args(argv)
     if a.slim is not None:
-        data = f"SYNTHETIC (policy.flow.synthetic_demo.generate, {a.episodes_per_mood} episode(s) x 7 moods x {a.seconds:g} s, seed {a.seed})"
+        data = (
+            f"SYNTHETIC (policy.flow.synthetic_demo.generate, {a.episodes_per_mood} episode(s) x 7 moods x {a.seconds:g} s, seed {a.seed})"
+        )
         notes = dict(n.split("=", 1) for n in a.note)
         info = info_of(a.slim, data, **notes)
         slim(a.slim, a.out, info)
@@ -172,8 +200,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {a.out}")
         return 0
     info = build(
-        a.out, episodes_per_mood=a.episodes_per_mood, seconds=a.seconds, epochs=a.epochs, max_steps=a.max_steps, threads=a.threads, seed=a.seed,
-        backbone=a.backbone, warmup_steps=a.warmup_steps, prediction=a.prediction,
+        a.out,
+        episodes_per_mood=a.episodes_per_mood,
+        seconds=a.seconds,
+        epochs=a.epochs,
+        max_steps=a.max_steps,
+        threads=a.threads,
+        seed=a.seed,
+        backbone=a.backbone,
+        warmup_steps=a.warmup_steps,
+        prediction=a.prediction,
     )
     print(json.dumps(info, indent=2))
     print(f"wrote {a.out}")

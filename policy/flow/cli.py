@@ -25,12 +25,27 @@ def _cmd_train(args: argparse.Namespace) -> int:
     unet = UNetConfig(down_dims=tuple(args.down_dims), kernel_size=args.kernel)
     tf = TransformerConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads, dropout=args.dropout)
     pc = PolicyConfig(
-        history=args.history, horizon=args.horizon, n_action_steps=args.action_steps, unet=unet, backbone=args.backbone,
-        transformer=tf if args.backbone == "transformer" else None, prediction=args.prediction, sampler=args.sampler,
+        history=args.history,
+        horizon=args.horizon,
+        n_action_steps=args.action_steps,
+        unet=unet,
+        backbone=args.backbone,
+        transformer=tf if args.backbone == "transformer" else None,
+        prediction=args.prediction,
+        sampler=args.sampler,
     )
     cfg = TrainConfig(
-        dataset=str(args.dataset), out_dir=str(args.out), policy=pc, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-        seed=args.seed, max_steps=args.max_steps, threads=args.threads, resume=args.resume, val_every=args.val_every,
+        dataset=str(args.dataset),
+        out_dir=str(args.out),
+        policy=pc,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        threads=args.threads,
+        resume=args.resume,
+        val_every=args.val_every,
     )
     try:
         with _progress(args, "train", "step") as progress:
@@ -39,7 +54,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
         return 2
     val = f", val {r.val_losses[-1][1]:.4f}" if r.val_losses else ""
-    print(f"{r.checkpoint}: {r.epochs} epoch(s), {r.steps} step(s), loss {r.train_losses[0]:.4f} -> {r.train_losses[-1]:.4f}{val}, {r.seconds:.1f} s")
+    print(
+        f"{r.checkpoint}: {r.epochs} epoch(s), {r.steps} step(s), loss {r.train_losses[0]:.4f} -> {r.train_losses[-1]:.4f}{val}, {r.seconds:.1f} s"
+    )
     return 0
 
 
@@ -77,10 +94,17 @@ def register(subparsers: Any) -> None:
     t.add_argument("--threads", type=int, default=None)
     t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     t.add_argument(
-        "--prediction", default="velocity", choices=["velocity", "sample"],
+        "--prediction",
+        default="velocity",
+        choices=["velocity", "sample"],
         help="what the network outputs: the flow velocity (default, the paper's) or the clean chunk (docs/policy.md, Smoothness)",
     )
-    t.add_argument("--sampler", default="euler", choices=["euler", "midpoint", "heun"], help="integrator stored as the checkpoint's default (default euler)")
+    t.add_argument(
+        "--sampler",
+        default="euler",
+        choices=["euler", "midpoint", "heun"],
+        help="integrator stored as the checkpoint's default (default euler)",
+    )
     t.set_defaults(func=_cmd_train)
 
 

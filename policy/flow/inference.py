@@ -89,7 +89,9 @@ class ChunkPolicy:
     (logged once per policy). ``fast=False`` always samples eagerly. Both give the same chunk for a seed (within ~1e-6).
     """
 
-    def __init__(self, policy: FlowPolicy, steps: int | None = None, threads: int | None = None, *, fast: bool = True, method: str | None = None) -> None:
+    def __init__(
+        self, policy: FlowPolicy, steps: int | None = None, threads: int | None = None, *, fast: bool = True, method: str | None = None
+    ) -> None:
         self.policy = policy.eval()
         self.config = policy.config
         self.steps = steps or policy.config.steps  # network evaluations per chunk
@@ -120,7 +122,9 @@ class ChunkPolicy:
         log.warning("policy: real-time sampler unavailable, sampling eagerly (slower): %s", reason)
 
     @classmethod
-    def load(cls, checkpoint: str | Path, steps: int | None = None, threads: int | None = None, *, fast: bool = True, method: str | None = None) -> ChunkPolicy:
+    def load(
+        cls, checkpoint: str | Path, steps: int | None = None, threads: int | None = None, *, fast: bool = True, method: str | None = None
+    ) -> ChunkPolicy:
         from policy.flow.train import load_policy
 
         return cls(load_policy(checkpoint), steps, threads, fast=fast, method=method)
@@ -182,7 +186,9 @@ class AsyncChunker:
     :meth:`next` waits for the new chunk.
     """
 
-    def __init__(self, policy: ChunkPolicy, mood: str, *, lead: int = 2, blend: int = 3, seed: int | None = None, threaded: bool = True) -> None:
+    def __init__(
+        self, policy: ChunkPolicy, mood: str, *, lead: int = 2, blend: int = 3, seed: int | None = None, threaded: bool = True
+    ) -> None:
         check_mood(mood)
         cfg = policy.config
         self.ta = cfg.n_action_steps

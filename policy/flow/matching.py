@@ -169,7 +169,9 @@ class Normalizer(nn.Module):
 VelocityNet = nn.Module
 
 
-def flow_matching_loss(net: VelocityNet, x1: Tensor, cond: Tensor, generator: torch.Generator | None = None, prediction: str = "velocity") -> Tensor:
+def flow_matching_loss(
+    net: VelocityNet, x1: Tensor, cond: Tensor, generator: torch.Generator | None = None, prediction: str = "velocity"
+) -> Tensor:
     """Mean squared error of ``net(x_t, t | cond)`` against ``x1 - x0`` (``prediction="velocity"``) or ``x1`` (``"sample"``); x1 normalised."""
     x0 = torch.randn(x1.shape, generator=generator, dtype=x1.dtype, device=x1.device)
     t = torch.rand(x1.shape[0], generator=generator, dtype=x1.dtype, device=x1.device)
@@ -246,10 +248,14 @@ class FlowPolicy(nn.Module):
         return flow_matching_loss(self.net, self.action_norm(actions), self.condition(mood, obs), generator, self.config.prediction)
 
     @torch.no_grad()
-    def sample(self, mood: Tensor, obs: Tensor, steps: int | None = None, generator: torch.Generator | None = None, method: str | None = None) -> Tensor:
+    def sample(
+        self, mood: Tensor, obs: Tensor, steps: int | None = None, generator: torch.Generator | None = None, method: str | None = None
+    ) -> Tensor:
         """Raw action chunks (B, Tp, action_dim); ``steps`` network evaluations of ``method`` (default: the config's)."""
         c = self.config
-        x = sample_chunk(self.net, self.condition(mood, obs), c.horizon, steps or c.steps, generator, method=method or c.sampler, prediction=c.prediction)
+        x = sample_chunk(
+            self.net, self.condition(mood, obs), c.horizon, steps or c.steps, generator, method=method or c.sampler, prediction=c.prediction
+        )
         return self.action_norm.inverse(x)
 
     def compile_for_inference(self, steps: int | None = None, warmup: int = 3, method: str | None = None) -> FastSampler:
@@ -324,7 +330,9 @@ class FastSampler:
         with torch.no_grad():
             for _ in range(2):
                 x0, cond = torch.randn(1, self.horizon, a, generator=g), torch.randn(1, d, generator=g)
-                ref = sample_chunk(self.policy.net, cond, self.horizon, self.steps, x0=x0, method=self.method, prediction=self.policy.config.prediction)
+                ref = sample_chunk(
+                    self.policy.net, cond, self.horizon, self.steps, x0=x0, method=self.method, prediction=self.policy.config.prediction
+                )
                 out = self._graph(x0, cond)
                 err = float((out - ref).abs().max() / ref.abs().max().clamp_min(1e-12))
                 if not err <= FAST_PATH_TOLERANCE:  # also NaN

@@ -113,7 +113,9 @@ class ConditionalUnet1D(nn.Module):
                 )
             )
         mid = c.down_dims[-1]
-        self.mid = nn.ModuleList([ConditionalResidualBlock1D(mid, mid, cond_dim, k, g), ConditionalResidualBlock1D(mid, mid, cond_dim, k, g)])
+        self.mid = nn.ModuleList(
+            [ConditionalResidualBlock1D(mid, mid, cond_dim, k, g), ConditionalResidualBlock1D(mid, mid, cond_dim, k, g)]
+        )
         self.up = nn.ModuleList()
         for d_in, d_out in reversed(in_out[1:]):  # as Diffusion Policy: every up level up-samples; the top level's skip is unused
             self.up.append(
@@ -147,7 +149,9 @@ class ConditionalUnet1D(nn.Module):
             ValueError: a chunk length that is not a multiple of ``config.length_multiple``.
         """
         if x.shape[1] % self.config.length_multiple:
-            raise ValueError(f"chunk length {x.shape[1]} must be a multiple of {self.config.length_multiple} for down_dims {self.config.down_dims}")
+            raise ValueError(
+                f"chunk length {x.shape[1]} must be a multiple of {self.config.length_multiple} for down_dims {self.config.down_dims}"
+            )
         if film is None:
             if t.dim() == 0:
                 t = t.expand(x.shape[0])
@@ -287,7 +291,9 @@ class _FastConvBlock(nn.Module):
     def forward(self, x: Tensor, buf: tuple[Tensor, Tensor, Tensor]) -> Tensor:
         y = self.conv(x, buf)  # (L, C)
         n, c = self.length, self.c_out
-        y = nn.functional.group_norm(y.as_strided((1, c, 1, n), (n * c, 1, n * c, c)), self.groups, self.norm_weight, self.norm_bias, self.eps)
+        y = nn.functional.group_norm(
+            y.as_strided((1, c, 1, n), (n * c, 1, n * c, c)), self.groups, self.norm_weight, self.norm_bias, self.eps
+        )
         # channels-last in, channels-last out: back to (L, C) as a view (reshape would copy, correctly, if it were not)
         return nn.functional.mish(y).permute(0, 2, 3, 1).reshape(n, c)
 
@@ -329,7 +335,9 @@ class UNetEulerLoop(nn.Module):
         self.method, self.prediction = method, prediction
         self.times = integrators.eval_times(method, steps)  # flow time of each network evaluation (``steps`` = evaluations)
         if horizon % net.config.length_multiple:
-            raise ValueError(f"chunk length {horizon} must be a multiple of {net.config.length_multiple} for down_dims {net.config.down_dims}")
+            raise ValueError(
+                f"chunk length {horizon} must be a multiple of {net.config.length_multiple} for down_dims {net.config.down_dims}"
+            )
         self.net = net  # for film() only: the condition path runs as in eager
         self.horizon, self.steps = horizon, steps
         lengths = [horizon // 2**i for i in range(len(net.down))]
@@ -362,7 +370,11 @@ class UNetEulerLoop(nn.Module):
         return blocks, other
 
     def velocity(
-        self, x: Tensor, film: list[tuple[Tensor, Tensor, Tensor]], bufs: list[list[tuple[Tensor, Tensor, Tensor]]], other: list[tuple[Tensor, Tensor, Tensor]]
+        self,
+        x: Tensor,
+        film: list[tuple[Tensor, Tensor, Tensor]],
+        bufs: list[list[tuple[Tensor, Tensor, Tensor]]],
+        other: list[tuple[Tensor, Tensor, Tensor]],
     ) -> Tensor:
         """The network at one Euler step: ``x`` (horizon, action_dim) -> velocity (horizon, action_dim), both time-major."""
         i, skips = 0, []

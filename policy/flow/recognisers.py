@@ -112,7 +112,9 @@ class RecogniserSpec:
 
 def default_specs(window: int = 20, cnn_window: int = 30) -> tuple[RecogniserSpec, ...]:
     """Every kind on head and hands alone (``body``) and on everything (``all``)."""
-    return tuple(RecogniserSpec(k, d, cnn_window if k == "cnn" else window) for d in ("body", "all") for k in ("full", "posture", "dynamics", "cnn"))
+    return tuple(
+        RecogniserSpec(k, d, cnn_window if k == "cnn" else window) for d in ("body", "all") for k in ("full", "posture", "dynamics", "cnn")
+    )
 
 
 @dataclass
@@ -152,7 +154,11 @@ class RecogniserBank:
             progress(i, len(self.specs), recogniser=spec.name)
             w, y = self._windows(spec, seqs)
             model: MoodClassifier | CnnMoodClassifier
-            model = CnnMoodClassifier(self.n_classes, epochs=self.cnn_epochs, seed=self.seed) if spec.kind == "cnn" else MoodClassifier(self.n_classes, spec.kind)
+            model = (
+                CnnMoodClassifier(self.n_classes, epochs=self.cnn_epochs, seed=self.seed)
+                if spec.kind == "cnn"
+                else MoodClassifier(self.n_classes, spec.kind)
+            )
             self.models[spec.name] = model.fit(w, y)
         progress(len(self.specs), len(self.specs))
         return self
@@ -167,6 +173,8 @@ class RecogniserBank:
             acc = per_class_accuracy(c)
             out[spec.name] = Judgement(
                 float(np.trace(c) / c.sum()) if c.sum() else float("nan"),
-                [None if np.isnan(a) else float(a) for a in acc], c.tolist(), int(c.sum()),
+                [None if np.isnan(a) else float(a) for a in acc],
+                c.tolist(),
+                int(c.sum()),
             )
         return out

@@ -73,8 +73,14 @@ STANDIN_TABLE_SIZE = (0.6, 1.0)
 STANDIN_TABLE_HEIGHT = 0.75
 STANDIN_MOUSE_MARGIN = 0.06
 STANDIN_MOUSE_MAX_SPEED = 0.25  # [m/s]
-TABLE_X = (STANDIN_TABLE_CENTER[0] - STANDIN_TABLE_SIZE[0] / 2 + STANDIN_MOUSE_MARGIN, STANDIN_TABLE_CENTER[0] + STANDIN_TABLE_SIZE[0] / 2 - STANDIN_MOUSE_MARGIN)
-TABLE_Y = (STANDIN_TABLE_CENTER[1] - STANDIN_TABLE_SIZE[1] / 2 + STANDIN_MOUSE_MARGIN, STANDIN_TABLE_CENTER[1] + STANDIN_TABLE_SIZE[1] / 2 - STANDIN_MOUSE_MARGIN)
+TABLE_X = (
+    STANDIN_TABLE_CENTER[0] - STANDIN_TABLE_SIZE[0] / 2 + STANDIN_MOUSE_MARGIN,
+    STANDIN_TABLE_CENTER[0] + STANDIN_TABLE_SIZE[0] / 2 - STANDIN_MOUSE_MARGIN,
+)
+TABLE_Y = (
+    STANDIN_TABLE_CENTER[1] - STANDIN_TABLE_SIZE[1] / 2 + STANDIN_MOUSE_MARGIN,
+    STANDIN_TABLE_CENTER[1] + STANDIN_TABLE_SIZE[1] / 2 - STANDIN_MOUSE_MARGIN,
+)
 TABLE_Z = STANDIN_TABLE_HEIGHT  # [m] mouse origin height (on the table top, as on the stand-in)
 HAND_BOX = ((0.2, 0.85), (-0.6, 0.6), (0.78, 1.33))
 RAMP_S = 1.0  # [s] every episode starts at the rest pose and eases into the style over this long
@@ -433,13 +439,18 @@ def execute(description: RobotDescription, action: FloatArray, fps: int = FPS, r
         state[k, 20:32] = prev[20:32]  # the eye parameters last commanded
         qs[k], qds[k] = q, qd
         cur = act[k]
-        eyes = [EyeParams(**{name: float(np.clip(v, *EyeParams.RANGES[name])) for name, v in zip(EyeParams.RANGES, cur[sl])}) for sl in (slice(20, 26), slice(26, 32))]
+        eyes = [
+            EyeParams(**{name: float(np.clip(v, *EyeParams.RANGES[name])) for name, v in zip(EyeParams.RANGES, cur[sl])})
+            for sl in (slice(20, 26), slice(26, 32))
+        ]
         for j in range(1, ticks + 1):
             wgt = j / ticks
             tgt = BodyTargets(
                 head_orientation=quaternion_slerp(prev[0:4], cur[0:4], wgt),
                 left_hand=Pose.make((1 - wgt) * prev[4:7] + wgt * cur[4:7], quaternion_slerp(prev[7:11], cur[7:11], wgt), "left_hand"),
-                right_hand=Pose.make((1 - wgt) * prev[11:14] + wgt * cur[11:14], quaternion_slerp(prev[14:18], cur[14:18], wgt), "right_hand"),
+                right_hand=Pose.make(
+                    (1 - wgt) * prev[11:14] + wgt * cur[11:14], quaternion_slerp(prev[14:18], cur[14:18], wgt), "right_hand"
+                ),
                 ears=(float((1 - wgt) * prev[18] + wgt * cur[18]), float((1 - wgt) * prev[19] + wgt * cur[19])),
                 left_eye=eyes[0],
                 right_eye=eyes[1],
@@ -450,7 +461,9 @@ def execute(description: RobotDescription, action: FloatArray, fps: int = FPS, r
     return Execution(state, qs, qds)
 
 
-def episode_rows(features: dict[str, dict[str, Any]], mood: str, action: FloatArray, mouse: FloatArray, executed: Execution, rig: Rig, fps: int = FPS) -> list[dict[str, Any]]:
+def episode_rows(
+    features: dict[str, dict[str, Any]], mood: str, action: FloatArray, mouse: FloatArray, executed: Execution, rig: Rig, fps: int = FPS
+) -> list[dict[str, Any]]:
     """The rows of one episode (see the module docstring for what each field holds)."""
     n = len(action)
     mood_idx = MOODS.index(mood)
@@ -538,7 +551,9 @@ def generate(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m policy.flow.synthetic_demo", description="write SYNTHETIC demonstrations of the seven moods")
+    p = argparse.ArgumentParser(
+        prog="python -m policy.flow.synthetic_demo", description="write SYNTHETIC demonstrations of the seven moods"
+    )
     p.add_argument("root", type=Path)
     p.add_argument("--episodes-per-mood", type=int, default=1)
     p.add_argument("--seconds", type=float, default=60.0)

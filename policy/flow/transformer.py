@@ -162,7 +162,9 @@ class TransformerEulerLoop(nn.Module):
     normalised, as :func:`policy.flow.matching.euler_sample` with ``x0`` (eval mode: no dropout). Weights are copied at construction.
     """
 
-    def __init__(self, net: ConditionalTransformer1D, horizon: int, steps: int, *, method: str = "euler", prediction: str = "velocity") -> None:
+    def __init__(
+        self, net: ConditionalTransformer1D, horizon: int, steps: int, *, method: str = "euler", prediction: str = "velocity"
+    ) -> None:
         super().__init__()
         if steps < 1:
             raise ValueError(f"steps must be >= 1 (got {steps})")
