@@ -37,7 +37,7 @@ class StandInProcess:
         args = ["--realtime", realtime.spec(), "sim", "--listen", f"tcp/127.0.0.1:{self.port}", "--seed", str(seed)]
         args += ["--cameras", ",".join(cameras), "--camera-fps", f"{camera_fps:g}"] if cameras else ["--cameras", "none"]
         if robot is not None:
-            args += ["--robot", str(robot)]
+            args += ["--robot", str(Path(robot).resolve())]  # the child runs in the repository root, not our cwd
         self.process = DriverProcess(args)
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.backend = self.backend_via(self.port)

@@ -139,7 +139,7 @@ class VideoProcess:
         if stream.reproject:
             args.append("--reproject")
         if robot is not None:
-            args += ["--robot", str(robot)]
+            args += ["--robot", str(Path(robot).resolve())]  # the child runs in the repository root, not our cwd
         self.process = DriverProcess(args, module="teleop_rt.video_process")
         self.wire_clock = WireClock()
         self._entities: list[Any] = []

@@ -18,8 +18,14 @@ from tests.helpers import run_cli as cli
 
 
 def test_demo_writes_a_video_and_a_summary(tmp_path: Path) -> None:
-    proc = cli("demo", "--duration", "4", "--out", str(tmp_path), "--no-realtime")
+    # Run from another folder with a relative --out, as a user would: the children (which run in the repository root)
+    # must still write beside the summary. PYTHONPATH: this checkout's code, wherever the package is installed from.
+    repo = Path(__file__).resolve().parent.parent
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(repo), os.environ.get("PYTHONPATH")])))
+    args = [sys.executable, "-m", "teleop_rt", "demo", "--duration", "4", "--out", "out/demo", "--no-realtime"]
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)  # hang guard
     assert proc.returncode == 0, proc.stderr[-2000:]
+    tmp_path = tmp_path / "out" / "demo"
     summary = json.loads((tmp_path / "summary.json").read_text())
     counts = summary["counts"]
     assert counts["engagements"] >= 1 and counts["samples_accepted"] > 0 and counts["operator_error"] is None

@@ -321,7 +321,9 @@ class _ComposerChild:
     def __init__(self, endpoint: str, path: Path, config: DemoConfig) -> None:
         from drivers.testing import DriverProcess
 
-        args = ["--connect", endpoint, "--out", str(path), "--fps", f"{config.video_fps:g}", "--duration", f"{config.duration_s + 30:g}"]
+        # The child runs in the repository root (drivers.testing.DriverProcess), not our cwd: an absolute path.
+        out = str(path.resolve())
+        args = ["--connect", endpoint, "--out", out, "--fps", f"{config.video_fps:g}", "--duration", f"{config.duration_s + 30:g}"]
         args += ["--realtime", config.runtime.processes.when(config.runtime.loop.realtime).composer.spec()]
         self._proc = DriverProcess(args, module=COMPOSER_MODULE, stdin=True)
         self._mode: str | None = None
