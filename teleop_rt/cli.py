@@ -395,7 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     register_check(sub)
 
-    from teleop_rt.evaluate import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
+    from teleop_rt.evaluate_cli import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
 
     register_evaluate(sub)
 

@@ -35,12 +35,7 @@ each mood that has more than one (the study then trains on all episodes).
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
-import tempfile
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,10 +44,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
-from kinematics.support.cli_args import positive_float
 from kinematics.support.progress import ProgressCallback, no_progress
 from kinematics.targets import BodyTargets
-from teleop_rt.progress import progress_of
 
 FPS = 10
 DT = 1.0 / FPS
@@ -98,6 +91,16 @@ class _RecordingChunker:
 
     def close(self) -> None:
         self.inner.close()
+
+
+def _f(x: Any) -> float | None:
+    x = float(x)
+    return None if math.isnan(x) else x
+
+
+def _nanmean(xs: list[Any]) -> float | None:
+    v = [x for x in xs if x is not None]
+    return float(np.mean(v)) if v else None
 
 
 def targets_to_action(t: BodyTargets) -> NDArray[np.float64]:
@@ -419,295 +422,6 @@ class Evaluator:
         return metrics, rolls
 
 
-def _f(x: Any) -> float | None:
-    x = float(x)
-    return None if math.isnan(x) else x
-
-
-def _nanmean(xs: list[Any]) -> float | None:
-    v = [x for x in xs if x is not None]
-    return float(np.mean(v)) if v else None
-
-
-def _fmt(x: Any, p: int = 3) -> str:
-    return "n/a" if x is None else f"{x:.{p}f}"
-
-
-# -- reports ----------------------------------------------------------------------------------------
-
-
-def _report_single(m: dict[str, Any], demos: dict[str, Any], checkpoint: str, source: str, s: EvalSettings) -> str:
-    lines = [
-        "# teleop-rt evaluate",
-        "",
-        f"* checkpoint: `{checkpoint}`",
-        f"* demonstrations: {source}",
-        f"* roll-outs: {s.rollouts} per mood x {s.seconds:g} s, lock-step stand-in, loop {s.rate_hz:g} Hz, same mouse path (seed {s.mouse_seed}), noise seeds {s.seed} + 1000 i",
-        f"* windows: {s.window} steps ({s.window / FPS:g} s), stride {s.stride}; units: demonstrations' action std",
-        "",
-        "## Recognisability (classifier trained on demonstration windows only)",
-        "",
-        "Two classifiers (logistic regression): *full* = per-window mean / std / range of every action dimension and of its "
-        "velocity (posture and dynamics); *posture* = per-window means only (blind to step-to-step jitter).",
-        "",
-        f"Held-out demonstrations: full {_fmt(demos.get('held_out_accuracy'))}, posture {_fmt(demos.get('held_out_posture_accuracy'))} "
-        f"({demos.get('held_out_windows', 0)} windows). Roll-outs: full **{_fmt(m['accuracy'])}**, posture **{_fmt(m['posture_accuracy'])}** "
-        f"over {m['windows']} windows (chance {m['chance']:.3f}).",
-        "",
-        "| mood | accuracy (full) | accuracy (posture) | diversity | coverage (roll-outs) | coverage (train demos) | jerk | boundary step | within step |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for mood, v in m["per_mood"].items():
-        lines.append(
-            f"| {mood} | {_fmt(v['accuracy'])} | {_fmt(v['posture_accuracy'])} | {_fmt(v['diversity'])} | {_fmt(v['coverage'])} | {_fmt(v['coverage_by_train_demos'])} | "
-            f"{_fmt(v['jerk'], 1)} | {_fmt(v['boundary_step'])} | {_fmt(v['within_step'])} |"
-        )
-    labels = m["confusion"]["labels"]
-    for title, key in (("full", "confusion"), ("posture", "posture_confusion")):
-        lines += [
-            "",
-            f"Confusion, {title} classifier (rows: conditioned mood, columns: classified as):",
-            "",
-            "| | " + " | ".join(labels) + " |",
-            "|---" * (len(labels) + 1) + "|",
-        ]
-        for lab, row in zip(labels, m[key]["rows_true_cols_predicted"]):
-            if sum(row):
-                lines.append(f"| {lab} | " + " | ".join(str(x) for x in row) + " |")
-    lines += ["", *recogniser_table(m, demos), ""]
-    lines += [
-        "",
-        "## Diversity, coverage, smoothness",
-        "",
-        f"* diversity (mean pairwise RMS distance, same mood and condition): {_fmt(m['diversity'])}",
-        f"* coverage (held-out demo window -> nearest roll-out window, RMS): {_fmt(m['coverage'])} (nearest training-demo window: {_fmt(m['coverage_by_train_demos'])})",
-        f"* mean jerk: {_fmt(m['jerk'], 1)} std/s^3 (held-out demonstrations: {_fmt(m['demo_jerk'], 1)})",
-        f"* chunk boundary step {_fmt(m['boundary_step'])} vs within-chunk step {_fmt(m['within_step'])}: ratio **{_fmt(m['boundary_ratio'], 2)}**",
-        f"* jerk ratio (roll-outs / held-out demonstrations): **{_fmt(m.get('jerk_ratio'), 2)}**",
-        f"* share of velocity energy above 2.5 Hz: roll-outs {_fmt(m.get('hf_share'))}, held-out demonstrations {_fmt(m.get('demo_hf_share'))}: ratio **{_fmt(m.get('hf_ratio'), 2)}**",
-        f"* head and hands alone: jerk {_fmt(m.get('body_jerk'), 1)} vs {_fmt(m.get('demo_body_jerk'), 1)} std/s^3 (ratio **{_fmt(m.get('body_jerk_ratio'), 2)}**), "
-        f"energy above 2.5 Hz {_fmt(m.get('body_hf_share'))} vs {_fmt(m.get('demo_body_hf_share'))} (ratio **{_fmt(m.get('body_hf_ratio'), 2)}**)",
-        "",
-        "![recognisers](recognisers.png)",
-        "",
-        "![velocity spectrum](spectrum.png)",
-        "",
-    ]
-    return "\n".join(lines)
-
-
-def recogniser_table(m: dict[str, Any], demos: dict[str, Any]) -> list[str]:
-    """Markdown: every recogniser of the bank, held-out demonstrations and roll-outs, per mood."""
-    rec = m.get("recognisers") or {}
-    if not rec:
-        return []
-    held = demos.get("held_out_recognisers") or {}
-    labels = m["confusion"]["labels"]
-    moods = list(m["per_mood"])
-    out = [
-        "## Every recogniser (trained on demonstration windows only)",
-        "",
-        "*body* = head and hands alone (24 of the 38 action dimensions), *all* = with ears and eyes; *logreg_full*: window "
-        "mean / std / range of actions and velocities; *logreg_posture*: window means; *logreg_dynamics*: velocity spectrum "
-        "bands, autocorrelation and spread (no positions); *cnn*: a small 1D-CNN on the raw window (another model family and "
-        "window length).",
-        "",
-        "| recogniser | window | held-out demos | roll-outs | " + " | ".join(moods) + " |",
-        "|---" * (4 + len(moods)) + "|",
-    ]
-    for name, j in rec.items():
-        per = {lab: a for lab, a in zip(labels, j["per_class"])}
-        h = held.get(name, {}).get("accuracy")
-        win = demos.get("cnn_window_steps") if name.startswith("cnn") else demos.get("window_steps")
-        out.append(f"| {name} | {win} | {_fmt(h)} | **{_fmt(j['accuracy'])}** | " + " | ".join(_fmt(per.get(mo)) for mo in moods) + " |")
-    return out
-
-
-def recogniser_plot(m: dict[str, Any], path: Path) -> None:
-    """Confusion matrices (roll-out windows; rows: conditioned mood, normalised) of every recogniser."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rec = m["recognisers"]
-    labels = m["confusion"]["labels"]
-    cols = 4
-    rows = (len(rec) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.2 * rows), squeeze=False)
-    for ax, (name, j) in zip(axes.flat, rec.items()):
-        c = np.asarray(j["confusion"], dtype=np.float64)
-        c = c / np.maximum(c.sum(1, keepdims=True), 1)
-        ax.imshow(c, vmin=0, vmax=1, cmap="Blues")
-        ax.set_title(f"{name}: {j['accuracy']:.2f}", fontsize=9)
-        ax.set_xticks(range(len(labels)), [lab[:3] for lab in labels], fontsize=7)
-        ax.set_yticks(range(len(labels)), [lab[:3] for lab in labels], fontsize=7)
-    for ax in list(axes.flat)[len(rec) :]:
-        ax.axis("off")
-    fig.suptitle("roll-out windows: conditioned mood (rows) -> recognised as (columns)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-
-
-def spectrum_plot(demo_seqs: list[NDArray[np.float64]], roll_seqs: list[NDArray[np.float64]], path: Path) -> None:
-    """Mean velocity power per frequency (body dims, std units) of held-out demonstrations vs roll-outs."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from policy.flow.evaluate import select, velocity_spectrum
-
-    fig, ax = plt.subplots(figsize=(6, 3.6))
-    for label, seqs in (("held-out demonstrations", demo_seqs), ("roll-outs", roll_seqs)):
-        for dims, ls in (("body", "-"), ("all", ":")):
-            f, pw = velocity_spectrum([select(a, dims) for a in seqs], FPS)
-            ax.semilogy(f[1:], pw[1:], ls, label=f"{label} ({dims})")
-    ax.axvline(2.5, color="grey", lw=1, ls="--")
-    ax.set_xlabel("frequency [Hz]")
-    ax.set_ylabel("velocity power [std^2]")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-STUDY_COLUMNS = ("accuracy", "posture_accuracy", "diversity", "coverage", "jerk", "boundary_ratio")
-
-
-def study_table(rows: list[dict[str, Any]]) -> str:
-    head = "| history | horizon | steps | final loss | " + " | ".join(STUDY_COLUMNS) + " |"
-    out = [head, "|---" * (4 + len(STUDY_COLUMNS)) + "|"]
-    for r in rows:
-        m = r["metrics"]
-        out.append(
-            f"| {r['history']} | {r['horizon']} | {r['steps']} | {_fmt(r['final_loss'])} | "
-            + " | ".join(_fmt(m[c], 1 if c == "jerk" else 3) for c in STUDY_COLUMNS)
-            + " |"
-        )
-    return "\n".join(out)
-
-
-def study_plot(rows: list[dict[str, Any]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(STUDY_COLUMNS), figsize=(4 * len(STUDY_COLUMNS), 3.4))
-    for ax, col in zip(axes, STUDY_COLUMNS):
-        for tp in sorted({r["horizon"] for r in rows}):
-            xs = [r["history"] for r in rows if r["horizon"] == tp]
-            ys = [np.nan if r["metrics"][col] is None else r["metrics"][col] for r in rows if r["horizon"] == tp]
-            ax.plot(range(len(xs)), ys, "o-", label=f"Tp={tp}")
-            ax.set_xticks(range(len(xs)), [str(x) for x in xs])
-        if col.endswith("accuracy"):
-            ax.axhline(1 / 7, color="grey", ls="--", lw=1, label="chance")
-        ax.set_xlabel("history H")
-        ax.set_title(col)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-# -- command ----------------------------------------------------------------------------------------
-
-
-def _positive_int(s: str) -> int:
-    v = int(s)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1 (got {s})")
-    return v
-
-
-def _cmd_evaluate(args: argparse.Namespace) -> int:
-    import torch
-
-    from kinematics.description import load_description
-    from policy.dataset.features import MOODS
-    from policy.flow.errors import PolicyError
-    from policy.flow.inference import ChunkPolicy
-
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    settings = EvalSettings(
-        moods=tuple(args.moods),
-        rollouts=args.rollouts,
-        seconds=args.seconds,
-        seed=args.seed,
-        mouse_seed=args.mouse_seed,
-        window=args.window,
-        stride=args.stride,
-        rate_hz=args.rate,
-        method=args.sampler,
-        nfe=args.nfe,
-        cnn_epochs=args.cnn_epochs,
-    )
-    t0 = time.monotonic()
-    desc = load_description()
-    with (
-        tempfile.TemporaryDirectory(prefix="teleop-rt-eval-") as tmp,
-        progress_of(args, "evaluate --study" if args.study else "evaluate", "model" if args.study else "roll-out") as log,
-    ):
-        try:
-            with progress_of(args, "evaluate: synthetic demonstrations", "episode") as demo_progress:  # drawn only when generated
-                demos = load_demonstrations(args.dataset, args.work if args.work is not None else Path(tmp), progress=demo_progress)
-            ev = Evaluator(demos, settings, progress=log)
-            if not args.study:
-                from policy.flow.bundle import bundled_checkpoint
-
-                ckpt = args.checkpoint or bundled_checkpoint()
-                policy = ChunkPolicy.load(ckpt, steps=args.nfe, threads=args.threads, method=args.sampler)
-                metrics, rolls = ev.run(desc, policy, log)
-                recogniser_plot(metrics, out / "recognisers.png")
-                spectrum_plot(
-                    [ev.scale(e.actions) for e in demos.held_out or demos.train], [ev.scale(r.actions) for r in rolls], out / "spectrum.png"
-                )
-                result: dict[str, Any] = {
-                    "checkpoint": str(ckpt),
-                    "sampler": {"method": policy.method, "nfe": policy.steps, "path": policy.path},
-                    "demonstrations": demos.source,
-                    "demo_classifier": ev.demo_metrics,
-                    "rollouts": metrics,
-                    "seconds_wall": round(time.monotonic() - t0, 1),
-                }
-                (out / "report.md").write_text(_report_single(metrics, ev.demo_metrics, str(ckpt), demos.source, settings))
-            else:
-                rows = run_study(ev, desc, args.histories, args.horizons, args.steps, out / "study", args.threads, log)
-                table = study_table(rows)
-                study_plot(rows, out / "study.png")
-                result = {
-                    "study": rows,
-                    "demonstrations": demos.source,
-                    "demo_classifier": ev.demo_metrics,
-                    "seconds_wall": round(time.monotonic() - t0, 1),
-                }
-                (out / "report.md").write_text(
-                    "# teleop-rt evaluate --study\n\n"
-                    f"* demonstrations: {demos.source}; models trained on {'the training episodes' if demos.root_is_train_only else 'all episodes (held-out ones included)'}, {args.steps} steps each (lr 1e-3, batch 256)\n"
-                    f"* roll-outs: {settings.rollouts} per mood x {settings.seconds:g} s; classifier on held-out demos: {_fmt(ev.demo_metrics.get('held_out_accuracy'))}\n"
-                    f"* accuracy: classifier (trained on demonstrations) on roll-out windows, chance {1 / len(MOODS):.3f}; diversity / coverage / jerk in demo std units; boundary_ratio = boundary / within-chunk step\n\n"
-                    f"{table}\n\n![study](study.png)\n"
-                )
-        except (PolicyError, FileNotFoundError) as exc:
-            print(f"teleop-rt: error: {exc}", file=sys.stderr)
-            return 2
-    (out / "metrics.json").write_text(json.dumps(result, indent=2, allow_nan=False))
-    print(f"{out / 'report.md'}: written ({result['seconds_wall']} s)")
-    if not args.study:
-        m: dict[str, Any] = result["rollouts"]
-        print(
-            f"roll-out accuracy {m['accuracy']:.3f} full / {m['posture_accuracy']:.3f} posture (chance {m['chance']:.3f}), diversity {_fmt(m['diversity'])}, jerk {_fmt(m['jerk'], 1)}, boundary ratio {_fmt(m['boundary_ratio'], 2)}"
-        )
-    return 0
-
-
 def run_study(
     ev: Evaluator,
     description: RobotDescription,
@@ -756,84 +470,3 @@ def run_study(
             )
             progress(len(rows), len(histories) * len(horizons), model=f"H={h} Tp={tp}", accuracy=float(metrics["accuracy"]))
     return rows
-
-
-def register(sub: Any) -> None:
-    """Add ``evaluate`` to the ``teleop-rt`` subcommands."""
-    from policy.dataset.features import MOODS
-
-    e = sub.add_parser(
-        "evaluate", help="closed-loop roll-outs of the expression policy on the stand-in: recognisability, diversity, coverage, smoothness"
-    )
-    e.add_argument("--out", type=Path, default=Path("out/evaluate"), help="output folder: report.md, metrics.json (default out/evaluate)")
-    e.add_argument("--checkpoint", type=Path, default=None, help="policy checkpoint (default: the bundled one; not with --study)")
-    e.add_argument(
-        "--dataset", type=Path, default=None, help="demonstrations (LeRobot dataset; default: the synthetic demonstrator's, seed 0)"
-    )
-    e.add_argument(
-        "--work",
-        type=Path,
-        default=None,
-        help="keep the synthetic demonstrations in this folder and reuse them on later runs (default: a temporary folder, regenerated, ~2 min)",
-    )
-    e.add_argument("--rollouts", type=_positive_int, default=3, help="roll-outs per mood (default 3)")
-    e.add_argument("--seconds", type=positive_float, default=10.0, help="length of each roll-out (default 10)")
-    e.add_argument("--moods", nargs="+", default=list(MOODS), help="moods to roll out (default all seven)")
-    e.add_argument("--seed", type=int, default=0, help="noise seed of the first roll-out (the i-th: seed + 1000 i)")
-    e.add_argument("--mouse-seed", type=int, default=0, help="the stand-in mouse's path (the shared condition)")
-    e.add_argument("--window", type=int, default=20, help="classifier / coverage window in 10 Hz steps (default 20 = 2 s)")
-    e.add_argument("--stride", type=_positive_int, default=5, help="window stride in steps (default 5)")
-    e.add_argument("--rate", type=positive_float, default=120.0, help="control loop rate of the roll-outs (default 120 Hz)")
-    e.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads (default 1)")
-    # Before the progress bar, -v turned progress on; it is always on now (--quiet turns it off). Kept so scripts still run.
-    e.add_argument("-v", "--verbose", action="store_true", help="accepted for compatibility: progress is always shown unless --quiet")
-    e.add_argument(
-        "--sampler", choices=["euler", "midpoint", "heun"], default=None, help="integrator of the roll-outs (default: the checkpoint's)"
-    )
-    e.add_argument("--cnn-epochs", type=_positive_int, default=20, help="training epochs of the 1D-CNN recogniser (default 20)")
-    e.add_argument(
-        "--nfe", type=_positive_int, default=None, help="network evaluations per chunk (default: the checkpoint's; midpoint / heun: even)"
-    )
-    e.add_argument("--study", action="store_true", help="train and evaluate the history x horizon grid instead of one checkpoint")
-    e.add_argument("--steps", type=_positive_int, default=None, help="with --study: training steps per model (default 300)")
-    e.add_argument("--histories", type=int, nargs="+", default=list(STUDY_HISTORIES), help="with --study: histories (default 1 2 4 16)")
-    e.add_argument("--horizons", type=int, nargs="+", default=list(STUDY_HORIZONS), help="with --study: horizons Tp (default 16 32)")
-    e.set_defaults(func=_run, _evaluate_parser=e)
-
-
-def _run(args: argparse.Namespace) -> int:
-    validate(args)
-    return _cmd_evaluate(args)
-
-
-def validate(args: argparse.Namespace) -> None:
-    """Cross-flag checks (argparse errors, exit 2)."""
-    from policy.dataset.features import MOODS
-
-    p: argparse.ArgumentParser = args._evaluate_parser
-    bad = [m for m in args.moods if m.strip().lower() not in MOODS]
-    if bad:
-        p.error(f"--moods must be among {', '.join(MOODS)} (got {', '.join(bad)})")
-    args.moods = list(dict.fromkeys(m.strip().lower() for m in args.moods))
-    if args.window < 2:
-        p.error(f"--window must be >= 2 steps (got {args.window})")
-    if round(args.seconds * FPS) < args.window:
-        p.error(f"--seconds {args.seconds:g} gives {round(args.seconds * FPS)} steps, fewer than --window {args.window}")
-    if args.study:
-        if args.checkpoint is not None:
-            p.error("--checkpoint cannot be used with --study (the study trains its own models)")
-        if args.steps is None:
-            args.steps = 300
-        if any(h < 1 for h in args.histories) or any(t not in (16, 32) for t in args.horizons):
-            p.error("--histories must be >= 1 and --horizons 16 or 32")
-    else:
-        if args.steps is not None or args.histories != list(STUDY_HISTORIES) or args.horizons != list(STUDY_HORIZONS):
-            p.error("--steps, --histories and --horizons need --study")
-        if args.checkpoint is not None and not args.checkpoint.exists():
-            p.error(f"--checkpoint {args.checkpoint}: no such file")
-    if args.study and (args.sampler is not None or args.nfe is not None):
-        p.error("--sampler and --nfe are for one checkpoint, not --study")
-    if args.sampler in ("midpoint", "heun") and args.nfe is not None and args.nfe % 2:
-        p.error(f"--sampler {args.sampler} takes 2 network evaluations per step: --nfe must be even (got {args.nfe})")
-    if args.dataset is not None and not args.dataset.exists():
-        p.error(f"--dataset {args.dataset}: no such folder")

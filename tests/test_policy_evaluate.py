@@ -27,7 +27,8 @@ from policy.flow.evaluate import (  # noqa: E402
     windows,
 )
 from policy.flow.inference import ChunkPolicy  # noqa: E402
-from teleop_rt.evaluate import EvalSettings, Evaluator, load_demonstrations, rollout, run_study, study_plot, study_table  # noqa: E402
+from teleop_rt.evaluate import EvalSettings, Evaluator, load_demonstrations, rollout, run_study  # noqa: E402
+from teleop_rt.evaluate_report import study_plot, study_table  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # every test here on one torch thread (the project's CPU setting)
 
