@@ -24,7 +24,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -32,6 +32,9 @@ from torch import Tensor, nn
 from policy.flow import integrators
 from policy.flow.config import BACKBONES, TransformerConfig
 from policy.flow.model import ConditionalUnet1D, UNetConfig
+
+if TYPE_CHECKING:
+    from policy.flow.transformer import ConditionalTransformer1D
 
 #: Smallest std used for standardising (units of the dimension: m, 6D component, eye parameter).
 STD_FLOOR = 1e-2
@@ -147,6 +150,9 @@ class PolicyConfig:
 class Normalizer(nn.Module):
     """Per-dimension standardisation; mean and std are buffers (saved with the model)."""
 
+    mean: Tensor  # buffers
+    std: Tensor
+
     def __init__(self, dim: int) -> None:
         super().__init__()
         self.register_buffer("mean", torch.zeros(dim))
@@ -167,6 +173,11 @@ class Normalizer(nn.Module):
 
 #: Either backbone (``ConditionalUnet1D`` or ``ConditionalTransformer1D``): ``net(x, t, cond, film=None)``, ``net.film(t, cond)``, ``net.config.action_dim``.
 VelocityNet = nn.Module
+
+
+def _backbone(net: VelocityNet) -> ConditionalUnet1D | ConditionalTransformer1D:
+    """``net`` typed as a backbone: typed as plain ``nn.Module``, its ``config`` and ``film`` read as ``Tensor | Module``."""
+    return cast("ConditionalUnet1D | ConditionalTransformer1D", net)
 
 
 def flow_matching_loss(
@@ -215,11 +226,11 @@ def sample_chunk(
     """
     times_list = integrators.eval_times(method, nfe)
     b = cond.shape[0]
-    a = net.config.action_dim
+    a = _backbone(net).config.action_dim
     x = torch.randn((b, horizon, a), generator=generator, dtype=cond.dtype, device=cond.device) if x0 is None else x0.clone()
     times = torch.tensor(times_list, dtype=cond.dtype, device=cond.device)  # (K,)
     t_all = times.repeat_interleave(b)  # (K*B,) evaluation-major
-    films = net.film(t_all, cond.repeat(nfe, 1))
+    films = _backbone(net).film(t_all, cond.repeat(nfe, 1))
 
     def velocity(xk: Tensor, k: int) -> Tensor:
         out: Tensor = net(xk, times[k], cond, film=[f[k * b : (k + 1) * b] for f in films])
@@ -306,7 +317,7 @@ class FastSampler:
         try:
             with torch.no_grad():
                 loop = build(self.horizon, steps, method=self.method, prediction=policy.config.prediction).eval()
-                x0 = torch.zeros(1, self.horizon, net.config.action_dim)
+                x0 = torch.zeros(1, self.horizon, _backbone(net).config.action_dim)
                 cond = torch.zeros(1, policy.config.cond_dim)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")  # TracerWarning (shape checks in film()), torch.jit deprecation
@@ -326,7 +337,7 @@ class FastSampler:
     def _self_check(self) -> float:
         g = torch.Generator().manual_seed(12345)
         worst = 0.0
-        a, d = self.policy.net.config.action_dim, self.policy.config.cond_dim
+        a, d = _backbone(self.policy.net).config.action_dim, self.policy.config.cond_dim
         with torch.no_grad():
             for _ in range(2):
                 x0, cond = torch.randn(1, self.horizon, a, generator=g), torch.randn(1, d, generator=g)
@@ -345,7 +356,9 @@ class FastSampler:
         """(1, horizon, action_dim) normalised chunk for a condition (1, cond_dim): :func:`euler_sample` at batch 1."""
         if cond.shape != (1, self.policy.config.cond_dim):
             raise ValueError(f"the fast sampler takes one condition of {self.policy.config.cond_dim} (got {tuple(cond.shape)})")
-        x0 = torch.randn((1, self.horizon, self.policy.net.config.action_dim), generator=generator, dtype=cond.dtype, device=cond.device)
+        x0 = torch.randn(
+            (1, self.horizon, _backbone(self.policy.net).config.action_dim), generator=generator, dtype=cond.dtype, device=cond.device
+        )
         return self._graph(x0, cond)
 
     @torch.no_grad()

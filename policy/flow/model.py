@@ -35,6 +35,7 @@ float rounding, convolutions as single GEMMs) that
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -45,6 +46,8 @@ from policy.flow.config import REFERENCE_UNET, UNetConfig  # noqa: F401  (re-exp
 
 class SinusoidalPosEmb(nn.Module):
     """Transformer-style sinusoidal embedding of a scalar per batch element."""
+
+    freqs: Tensor  # buffer
 
     def __init__(self, dim: int) -> None:
         super().__init__()
@@ -62,6 +65,14 @@ class Conv1dBlock(nn.Sequential):
 
     def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int) -> None:
         super().__init__(nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2), nn.GroupNorm(n_groups, c_out), nn.Mish())
+
+    @property
+    def conv(self) -> nn.Conv1d:
+        return cast(nn.Conv1d, self[0])  # nn.Sequential items are typed as plain nn.Module
+
+    @property
+    def norm(self) -> nn.GroupNorm:
+        return cast(nn.GroupNorm, self[1])  # as conv
 
 
 class ConditionalResidualBlock1D(nn.Module):
@@ -84,6 +95,17 @@ class ConditionalResidualBlock1D(nn.Module):
         out = film[:, 0] * out + film[:, 1]
         out = self.block1(out)
         return out + self.residual(x)
+
+
+def _fast_pair(level: nn.Module) -> tuple[_FastResidualBlock, _FastResidualBlock]:
+    """The two blocks of a :class:`UNetEulerLoop` level (an ``nn.ModuleList``; its items are typed as plain ``nn.Module``)."""
+    res0, res1 = _items(level)
+    return cast(_FastResidualBlock, res0), cast(_FastResidualBlock, res1)
+
+
+def _items(level: nn.Module) -> list[nn.Module]:
+    """The modules of a U-Net level: an ``nn.ModuleList``, typed as plain ``nn.Module`` as an item of the outer one."""
+    return list(cast(nn.ModuleList, level))
 
 
 class ConditionalUnet1D(nn.Module):
@@ -131,6 +153,24 @@ class ConditionalUnet1D(nn.Module):
         self.final = nn.Sequential(Conv1dBlock(start, start, k, g), nn.Conv1d(start, c.action_dim, 1))
         self._blocks: list[ConditionalResidualBlock1D] = [m for m in self.modules() if isinstance(m, ConditionalResidualBlock1D)]
 
+    # Typed views of the nn.ModuleLists (their items are typed as plain nn.Module): the modules built above, in order.
+    @property
+    def down_levels(self) -> list[tuple[ConditionalResidualBlock1D, ConditionalResidualBlock1D, nn.Module]]:
+        """(res0, res1, downsample) of every down level; downsample: a strided Conv1d, or Identity on the last level."""
+        return [(cast(ConditionalResidualBlock1D, r0), cast(ConditionalResidualBlock1D, r1), d) for r0, r1, d in map(_items, self.down)]
+
+    @property
+    def mid_blocks(self) -> list[ConditionalResidualBlock1D]:
+        return [cast(ConditionalResidualBlock1D, blk) for blk in self.mid]
+
+    @property
+    def up_levels(self) -> list[tuple[ConditionalResidualBlock1D, ConditionalResidualBlock1D, nn.ConvTranspose1d]]:
+        """(res0, res1, upsample) of every up level."""
+        return [
+            (cast(ConditionalResidualBlock1D, r0), cast(ConditionalResidualBlock1D, r1), cast(nn.ConvTranspose1d, u))
+            for r0, r1, u in map(_items, self.up)
+        ]
+
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
@@ -159,14 +199,14 @@ class ConditionalUnet1D(nn.Module):
         films = iter(film)
         h = x.transpose(1, 2)
         skips = []
-        for res0, res1, downsample in self.down:  # type: ignore[misc]
+        for res0, res1, downsample in self.down_levels:
             h = res0(h, next(films))
             h = res1(h, next(films))
             skips.append(h)
             h = downsample(h)
         for blk in self.mid:
             h = blk(h, next(films))
-        for res0, res1, upsample in self.up:  # type: ignore[misc]
+        for res0, res1, upsample in self.up_levels:
             h = torch.cat([h, skips.pop()], dim=1)
             h = res0(h, next(films))
             h = res1(h, next(films))
@@ -206,6 +246,9 @@ class _TapConv(nn.Module):
     ``side``: a 1x1 convolution of the same input (a residual block's shortcut), computed by the same GEMM: its output
     is the third view of :meth:`buffer`, valid after :meth:`forward` until the next call.
     """
+
+    weight: Tensor  # buffers
+    bias: Tensor
 
     def __init__(self, conv: nn.Conv1d, length: int, side: nn.Conv1d | None = None) -> None:
         super().__init__()
@@ -253,6 +296,9 @@ class _TapConvTranspose(nn.Module):
     out[2m] = x[m] W1 + x[m-1] W3 and out[2m+1] = x[m+1] W0 + x[m] W2 (W_j: tap j); bias on taps 1 and 2 (never padding).
     """
 
+    weight: Tensor  # buffers
+    bias: Tensor
+
     def __init__(self, conv: nn.ConvTranspose1d, length: int) -> None:
         super().__init__()
         if conv.kernel_size != (4,) or conv.stride != (2,) or conv.padding != (1,) or conv.output_padding != (0,) or conv.groups != 1:
@@ -280,9 +326,12 @@ class _TapConvTranspose(nn.Module):
 class _FastConvBlock(nn.Module):
     """:class:`Conv1dBlock` on time-major (L, C) matrices."""
 
+    norm_weight: Tensor  # buffers
+    norm_bias: Tensor
+
     def __init__(self, block: Conv1dBlock, length: int, side: nn.Conv1d | None = None) -> None:
         super().__init__()
-        conv, norm, _ = block
+        conv, norm = block.conv, block.norm
         self.conv = _TapConv(conv, length, side)
         self.groups, self.eps, self.length, self.c_out = norm.num_groups, norm.eps, length, conv.out_channels
         self.register_buffer("norm_weight", norm.weight.detach().clone())
@@ -306,8 +355,9 @@ class _FastResidualBlock(nn.Module):
 
     def __init__(self, block: ConditionalResidualBlock1D, length: int) -> None:
         super().__init__()
-        self.has_residual_conv = isinstance(block.residual, nn.Conv1d)
-        self.block0 = _FastConvBlock(block.block0, length, block.residual if self.has_residual_conv else None)  # type: ignore[arg-type]
+        side = block.residual if isinstance(block.residual, nn.Conv1d) else None
+        self.has_residual_conv = side is not None
+        self.block0 = _FastConvBlock(block.block0, length, side)
         self.block1 = _FastConvBlock(block.block1, length)
 
     def buffers_for_chunk(self) -> list[tuple[Tensor, Tensor, Tensor]]:
@@ -327,6 +377,9 @@ class UNetEulerLoop(nn.Module):
     all steps are computed in one batch first (as eager); the weights are copied at construction (rebuild after changing them).
     """
 
+    final_weight: Tensor  # buffers
+    final_bias: Tensor
+
     def __init__(self, net: ConditionalUnet1D, horizon: int, steps: int, *, method: str = "euler", prediction: str = "velocity") -> None:
         super().__init__()
         if steps < 1:
@@ -343,54 +396,79 @@ class UNetEulerLoop(nn.Module):
         lengths = [horizon // 2**i for i in range(len(net.down))]
         self.down = nn.ModuleList()
         self.downsample = nn.ModuleList()
-        for i, (res0, res1, downsample) in enumerate(net.down):  # type: ignore[misc]
+        for i, (res0, res1, downsample) in enumerate(net.down_levels):
             self.down.append(nn.ModuleList([_FastResidualBlock(res0, lengths[i]), _FastResidualBlock(res1, lengths[i])]))
             if isinstance(downsample, nn.Conv1d):
                 self.downsample.append(_TapConv(downsample, lengths[i]))
-        self.mid = nn.ModuleList([_FastResidualBlock(blk, lengths[-1]) for blk in net.mid])
+        self.mid = nn.ModuleList([_FastResidualBlock(blk, lengths[-1]) for blk in net.mid_blocks])
         self.up = nn.ModuleList()
         self.upsample = nn.ModuleList()
-        for i, (res0, res1, upsample) in enumerate(net.up):  # type: ignore[misc]
+        for i, (res0, res1, upsample) in enumerate(net.up_levels):
             length = lengths[len(lengths) - 1 - i]
             self.up.append(nn.ModuleList([_FastResidualBlock(res0, length), _FastResidualBlock(res1, length)]))
             self.upsample.append(_TapConvTranspose(upsample, length))
-        self.final_block = _FastConvBlock(net.final[0], horizon)
-        final_conv = net.final[1]
+        self.final_block = _FastConvBlock(cast(Conv1dBlock, net.final[0]), horizon)  # nn.Sequential items: plain nn.Module
+        final_conv = cast(nn.Conv1d, net.final[1])
         self.register_buffer("final_weight", final_conv.weight.detach()[:, :, 0].t().contiguous())  # (C, action_dim)
-        self.register_buffer("final_bias", final_conv.bias.detach().clone())
+        final_bias = cast(Tensor, final_conv.bias)  # not None: the final Conv1d is built with a bias
+        self.register_buffer("final_bias", final_bias.detach().clone())
+
+    # Typed views of the nn.ModuleLists built above (their items are typed as plain nn.Module).
+    @property
+    def _down_pairs(self) -> list[tuple[_FastResidualBlock, _FastResidualBlock]]:
+        return [_fast_pair(level) for level in self.down]
+
+    @property
+    def _mid_blocks(self) -> list[_FastResidualBlock]:
+        return [cast(_FastResidualBlock, blk) for blk in self.mid]
+
+    @property
+    def _up_pairs(self) -> list[tuple[_FastResidualBlock, _FastResidualBlock]]:
+        return [_fast_pair(level) for level in self.up]
+
+    @property
+    def _downsamples(self) -> list[_TapConv]:
+        return [cast(_TapConv, d) for d in self.downsample]
+
+    @property
+    def _upsamples(self) -> list[_TapConvTranspose]:
+        return [cast(_TapConvTranspose, u) for u in self.upsample]
 
     def _buffers_for_chunk(self) -> tuple[list[list[tuple[Tensor, Tensor, Tensor]]], list[tuple[Tensor, Tensor, Tensor]]]:
         blocks: list[list[tuple[Tensor, Tensor, Tensor]]] = []
-        for res0, res1 in self.down:  # type: ignore[misc]
+        for res0, res1 in self._down_pairs:
             blocks += [res0.buffers_for_chunk(), res1.buffers_for_chunk()]
-        blocks += [blk.buffers_for_chunk() for blk in self.mid]  # type: ignore[union-attr]
-        for res0, res1 in self.up:  # type: ignore[misc]
+        blocks += [blk.buffers_for_chunk() for blk in self._mid_blocks]
+        for res0, res1 in self._up_pairs:
             blocks += [res0.buffers_for_chunk(), res1.buffers_for_chunk()]
-        other = [d.buffer() for d in self.downsample] + [u.buffer() for u in self.upsample] + [self.final_block.conv.buffer()]  # type: ignore[operator]
+        other = [d.buffer() for d in self._downsamples] + [u.buffer() for u in self._upsamples] + [self.final_block.conv.buffer()]
         return blocks, other
 
     def velocity(
         self,
         x: Tensor,
-        film: list[tuple[Tensor, Tensor, Tensor]],
+        film: list[tuple[Tensor, Tensor]],
         bufs: list[list[tuple[Tensor, Tensor, Tensor]]],
         other: list[tuple[Tensor, Tensor, Tensor]],
     ) -> Tensor:
-        """The network at one Euler step: ``x`` (horizon, action_dim) -> velocity (horizon, action_dim), both time-major."""
+        """The network at one Euler step: ``x`` (horizon, action_dim) -> velocity (horizon, action_dim), both time-major.
+
+        ``film``: (scale, bias) of every residual block at this step.
+        """
         i, skips = 0, []
         h = x
         n_down = len(self.downsample)
-        for level, (res0, res1) in enumerate(self.down):  # type: ignore[misc]
+        for level, (res0, res1) in enumerate(self._down_pairs):
             h = res0(h, film[i][0], film[i][1], bufs[i])
             h = res1(h, film[i + 1][0], film[i + 1][1], bufs[i + 1])
             i += 2
             skips.append(h)
             if level < n_down:
                 h = self.downsample[level](h, other[level])
-        for blk in self.mid:
+        for blk in self._mid_blocks:
             h = blk(h, film[i][0], film[i][1], bufs[i])
             i += 1
-        for j, ((res0, res1), upsample) in enumerate(zip(self.up, self.upsample)):  # type: ignore[misc]
+        for j, ((res0, res1), upsample) in enumerate(zip(self._up_pairs, self._upsamples)):
             h = torch.cat([h, skips.pop()], dim=1)  # channels: as eager's cat along dim 1 of (B, C, L)
             h = res0(h, film[i][0], film[i][1], bufs[i])
             h = res1(h, film[i + 1][0], film[i + 1][1], bufs[i + 1])

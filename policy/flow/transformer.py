@@ -29,6 +29,7 @@ float rounding) that :class:`policy.flow.matching.FastSampler` traces.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from torch import Tensor, nn
@@ -93,6 +94,11 @@ class ConditionalTransformer1D(nn.Module):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 
+    @property
+    def adaln_blocks(self) -> list[AdaLNBlock]:
+        """``blocks``, typed (``nn.ModuleList`` items are typed as plain ``nn.Module``)."""
+        return [cast(AdaLNBlock, blk) for blk in self.blocks]
+
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
@@ -102,7 +108,7 @@ class ConditionalTransformer1D(nn.Module):
         if self.cond_encoder is not None:
             emb = emb + self.cond_encoder(cond)
         c = F.silu(emb)
-        return [blk.film(c) for blk in self.blocks] + [self.final_modulation(c).reshape(c.shape[0], 2, self.config.d_model)]
+        return [blk.film(c) for blk in self.adaln_blocks] + [self.final_modulation(c).reshape(c.shape[0], 2, self.config.d_model)]
 
     def forward(self, x: Tensor, t: Tensor, cond: Tensor, film: list[Tensor] | None = None) -> Tensor:
         """Velocity (B, Tp, action_dim) at ``x`` (B, Tp, action_dim), flow time ``t`` (B,) or scalar, condition (B, cond_dim).
@@ -162,6 +168,11 @@ class TransformerEulerLoop(nn.Module):
     normalised, as :func:`policy.flow.matching.euler_sample` with ``x0`` (eval mode: no dropout). Weights are copied at construction.
     """
 
+    input_weight: Tensor  # buffers (the per-block ones are registered by name: see _layer)
+    input_bias: Tensor
+    output_weight: Tensor
+    output_bias: Tensor
+
     def __init__(
         self, net: ConditionalTransformer1D, horizon: int, steps: int, *, method: str = "euler", prediction: str = "velocity"
     ) -> None:
@@ -181,8 +192,9 @@ class TransformerEulerLoop(nn.Module):
         self.register_buffer("input_bias", (net.pos.detach()[0, :horizon] + b_in).contiguous())  # positional embedding folded in
         names = ("qkv", "proj", "mlp0", "mlp1")
         self.n_layers = len(net.blocks)
-        for i, blk in enumerate(net.blocks):
-            for name, layer in zip(names, (blk.qkv, blk.proj, blk.mlp[0], blk.mlp[3])):
+        for i, blk in enumerate(net.adaln_blocks):
+            mlp0, mlp1 = cast(nn.Linear, blk.mlp[0]), cast(nn.Linear, blk.mlp[3])  # nn.Sequential items: plain nn.Module
+            for name, layer in zip(names, (blk.qkv, blk.proj, mlp0, mlp1)):
                 w, b = _linear_weights(layer)
                 self.register_buffer(f"b{i}_{name}_weight", w)
                 self.register_buffer(f"b{i}_{name}_bias", b)
