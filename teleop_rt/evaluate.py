@@ -108,7 +108,8 @@ def targets_to_action(t: BodyTargets) -> NDArray[np.float64]:
     from policy.dataset.targets import task_vector
     from policy.flow.data import action_vectors
 
-    assert t.left_hand is not None and t.right_hand is not None, "policy targets always carry both hands"
+    if t.left_hand is None or t.right_hand is None:
+        raise ValueError("policy targets always carry both hands; these lack one")
     return action_vectors(task_vector(t.head_orientation, t.left_hand, t.right_hand, t.ears, t.left_eye, t.right_eye))[0]
 
 
@@ -149,7 +150,8 @@ def rollout(
                     raise RuntimeError(f"policy step failed: {source.error}") from source.error
                 if source.steps > published:
                     published = source.steps
-                    assert source.latest_targets is not None
+                    if source.latest_targets is None:  # a step counted without its targets: the source is broken
+                        raise RuntimeError("the policy source counted a step but published no targets")
                     actions.append(targets_to_action(source.latest_targets))
                 sim.step(1.0 / rate_hz)
                 clock.t_ns += period_ns

@@ -130,7 +130,8 @@ class MoodClassifier:
         self.b: FloatArray | None = None
 
     def _x(self, w: ArrayLike) -> FloatArray:
-        assert self.mu is not None and self.sd is not None
+        if self.mu is None or self.sd is None:
+            raise RuntimeError("the classifier is used before fit()")
         return (window_features(w, self.features) - self.mu) / self.sd
 
     def fit(self, w: ArrayLike, labels: ArrayLike) -> MoodClassifier:

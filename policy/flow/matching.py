@@ -106,7 +106,8 @@ class PolicyConfig:
         return N_MOODS + self.history * self.obs_dim
 
     def as_dict(self) -> dict[str, Any]:
-        assert self.unet is not None
+        if self.unet is None:
+            raise ValueError("a policy config without its U-Net sizes")
         d: dict[str, Any] = {
             "history": self.history,
             "horizon": self.horizon,
@@ -116,7 +117,8 @@ class PolicyConfig:
             "action_dim": self.action_dim,
         }
         if self.backbone == "transformer":
-            assert self.transformer is not None
+            if self.transformer is None:
+                raise ValueError("a transformer policy config without its transformer sizes")
             d.update(backbone="transformer", transformer=self.transformer.as_dict())
         else:
             d["unet"] = self.unet.as_dict()
@@ -141,9 +143,11 @@ class PolicyConfig:
         if self.backbone == "transformer":
             from policy.flow.transformer import ConditionalTransformer1D
 
-            assert self.transformer is not None
+            if self.transformer is None:
+                raise ValueError("a transformer policy config without its transformer sizes")
             return ConditionalTransformer1D(self.transformer)
-        assert self.unet is not None
+        if self.unet is None:
+            raise ValueError("a policy config without its U-Net sizes")
         return ConditionalUnet1D(self.unet)
 
 
