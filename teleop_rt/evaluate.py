@@ -261,10 +261,18 @@ class Evaluator:
 
     def __post_init__(self) -> None:
         from policy.dataset.features import MOODS
+        from policy.flow.errors import PolicyError
         from policy.flow.evaluate import ActionScale, MoodClassifier, confusion_matrix, high_frequency_share, per_class_accuracy
         from policy.flow.recognisers import RecogniserBank, default_specs
 
         s = self.settings
+        longest = max((len(e.actions) for e in self.demos.train), default=0)
+        need = max(s.window, s.cnn_window)
+        if longest < need:  # no window to train a recogniser on: say so rather than fail inside a model's fit
+            raise PolicyError(
+                f"the demonstrations are too short for the recognisers: the longest has {longest} steps, "
+                f"the windows need {need} ({need / FPS:g} s at {FPS} Hz); record longer episodes or pass a smaller --window"
+            )
         self.scale = ActionScale.fit([e.actions for e in self.demos.train])
         self.bank = RecogniserBank(default_specs(s.window, s.cnn_window), len(MOODS), s.stride, s.cnn_epochs).fit(
             [(self.scale(e.actions), e.mood) for e in self.demos.train], self.progress
@@ -342,7 +350,7 @@ class Evaluator:
                         lead=s.lead,
                     )
                 )
-        progress(total, total)
+        progress(total, total, **({"mood": s.moods[-1]} if s.moods else {}))  # the last line still names a mood
         true, pred, pred_p = [], [], []
         per_mood: dict[str, Any] = {}
         jerks, bj_b, bj_w, hfs, body_jerks, body_hfs = [], [], [], [], [], []

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import tempfile
 import time
@@ -17,6 +18,18 @@ from kinematics.support.cli_args import positive_float
 from teleop_rt.evaluate import FPS, STUDY_HISTORIES, STUDY_HORIZONS, EvalSettings, Evaluator, load_demonstrations, run_study
 from teleop_rt.evaluate_report import fmt_value, recogniser_plot, single_report, spectrum_plot, study_plot, study_table
 from teleop_rt.progress import progress_of
+
+
+def finite_or_null(value: Any) -> Any:
+    """``value`` with every NaN / inf float replaced by None: a metric that could not be computed (one roll-out, a
+    mood with no windows) is ``null`` in metrics.json, which stays strict JSON."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_null(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_null(v) for v in value]
+    return value
 
 
 def _positive_int(s: str) -> int:
@@ -100,7 +113,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         except (PolicyError, FileNotFoundError) as exc:
             print(f"teleop-rt: error: {exc}", file=sys.stderr)
             return 2
-    (out / "metrics.json").write_text(json.dumps(result, indent=2, allow_nan=False))
+    (out / "metrics.json").write_text(json.dumps(finite_or_null(result), indent=2, allow_nan=False))
     print(f"{out / 'report.md'}: written ({result['seconds_wall']} s)")
     if not args.study:
         m: dict[str, Any] = result["rollouts"]

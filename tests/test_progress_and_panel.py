@@ -136,9 +136,9 @@ def assert_lines(proc: subprocess.CompletedProcess[str], label: str, total: int)
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """2 episodes x 7 moods x 2 s, written by ``dataset synthetic`` through a pipe (its own test)."""
+    """2 episodes x 7 moods x 4 s (longer than evaluate's 3 s CNN window), written by ``dataset synthetic`` through a pipe."""
     root = tmp_path_factory.mktemp("ux") / "synthetic"
-    proc = in_pipe(teleop_rt("dataset", "synthetic", root, "--seconds", "2", "--episodes-per-mood", "2"))
+    proc = in_pipe(teleop_rt("dataset", "synthetic", root, "--seconds", "4", "--episodes-per-mood", "2"))
     lines = assert_lines(proc, "synthetic demo", 14)
     assert "mood " in lines[-1] and "ETA" not in lines[-1]  # the mood beside the count; nothing left to wait for
     assert "wrote 14 synthetic episode(s)" in proc.stdout  # results stay on stdout

@@ -546,7 +546,7 @@ def generate(
             action = demonstrate(mood, m, rng, rig=rig)
             rows = episode_rows(features, mood, action, m, execute(desc, action), rig)
             out.append(writer.append_episode(rows, mood, recording_id=f"synthetic-{seed}-{rep}-{mood}", source="synthetic"))
-    progress(total, total)
+    progress(total, total, **({"mood": moods[-1]} if len(moods) else {}))  # the last line still names a mood
     return out
 
 
