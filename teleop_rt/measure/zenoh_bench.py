@@ -32,6 +32,7 @@ the same run.
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 import threading
 import time
@@ -146,7 +147,6 @@ def _router_main(config_path: str, listen: str, extra_json: str) -> None:
 
 def _routed_round_trips(d: Any, config: ZenohBenchConfig, secure: bool) -> tuple[list[float], int]:
     """The round trip with router, driver and runtime in three processes; ``secure``: TLS + user/password + ACL."""
-    import subprocess
     import tempfile
     from pathlib import Path
 
@@ -213,13 +213,7 @@ def _routed_round_trips(d: Any, config: ZenohBenchConfig, secure: bool) -> tuple
                 finally:
                     b.disconnect()
         finally:
-            if router.stdin is not None:
-                router.stdin.close()
-            try:
-                router.wait(5)
-            except subprocess.TimeoutExpired:
-                router.kill()
-                router.wait(5)
+            _stop_child(router)
     return rtt, lost
 
 
@@ -377,7 +371,6 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
 
 
 def _raw_pingpong(n: int, config: ZenohBenchConfig, ping_size: int, pong_size: int) -> tuple[list[float], int]:
-    import subprocess
 
     port = free_port()
     proc = subprocess.Popen(
@@ -427,11 +420,16 @@ def _raw_pingpong(n: int, config: ZenohBenchConfig, ping_size: int, pong_size: i
         finally:
             s.close()
     finally:
-        if proc.stdin is not None:
-            proc.stdin.close()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+        _stop_child(proc)
     return out, lost
+
+
+def _stop_child(proc: subprocess.Popen[Any]) -> None:
+    """End a helper process that exits when its stdin closes; killed if it has not after 5 s."""
+    if proc.stdin is not None:
+        proc.stdin.close()
+    try:
+        proc.wait(5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
