@@ -185,6 +185,7 @@ class DriverNode:
         self._held: set[str] = set()
         self._periodic: list[tuple[float, Callable[[], None], str]] = []
         self._health: Callable[[], tuple[bool, str]] | None = None
+        self._status_fields: list[Callable[[], Mapping[str, Any]]] = []
         self._on_start: list[Callable[[], None]] = []
         self._on_stop: list[Callable[[], None]] = []
         self._started = False
@@ -236,6 +237,10 @@ class DriverNode:
     def set_health(self, fn: Callable[[], tuple[bool, str]]) -> None:
         """``fn() -> (ok, detail)`` reported as ``device_ok``/``device`` in the status (drivers without a JointDevice)."""
         self._health = fn
+
+    def add_status(self, fn: Callable[[], Mapping[str, Any]]) -> None:
+        """``fn()`` returns more JSON fields for the status (e.g. a camera's timings); a failing one is logged and left out."""
+        self._status_fields.append(fn)
 
     def on_start(self, fn: Callable[[], None]) -> None:
         """Call ``fn`` in :meth:`start` after the periodic threads started, before the liveliness token (e.g. a capture thread)."""
@@ -341,6 +346,11 @@ class DriverNode:
         if health is not None:
             ok, detail = health()
             out["device_ok"], out["device"] = ok, detail
+        for fields in self._status_fields:
+            try:
+                out.update(fields())
+            except Exception:
+                log.exception("status fields failed")
         return out
 
     def _on_status_query(self, query: zenoh.Query) -> None:

@@ -13,6 +13,7 @@ mouse prop's pose on ``target_pose``.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -33,7 +34,8 @@ from drivers.protocol import (
 )
 from kinematics.description import RobotDescription
 from kinematics.errors import InvalidTargetError
-from kinematics.robot_interface import Expression, JointCommand
+from kinematics.robot_interface import CameraFrame, Expression, JointCommand
+from kinematics.support.samples import SampleRing, summarise
 from kinematics.targets import EyeParams
 
 if TYPE_CHECKING:
@@ -112,6 +114,67 @@ class SimJointDevice:
         return all(h.alive for h in parts), "; ".join(f"{h.name}: {h.detail}" for h in parts)
 
 
+def _summary_ms(ring: SampleRing) -> dict[str, float | int] | None:
+    values = ring.values()
+    if not values.size:
+        return None
+    s = summarise(values / 1e6)
+    return {"median_ms": round(s.median, 3), "p99_ms": round(s.p99, 3), "n": s.n}
+
+
+class CameraPublisher:
+    """One camera's frames on the wire, published from the render thread the moment each is rendered.
+
+    A :class:`sim_backend.SimBackend` frame listener: the image as JPEG ``CompressedImage`` and its
+    ``CameraInfo``, both stamped with the frame's capture time (the sim time of the state the image
+    shows). Where a frame's time goes here is kept for the status: capture -> rendered (the GL work)
+    and rendered -> put (JPEG, CDR, the puts).
+    """
+
+    def __init__(self, node: DriverNode, camera: str, frame_id: str, jpeg_quality: int) -> None:
+        self.camera = camera
+        self.frame_id = frame_id
+        self.jpeg_quality = int(jpeg_quality)
+        self._node = node
+        self._image_pub = node.publisher(node.keys.image(camera), express=True)
+        self._info_pub = node.publisher(node.keys.camera_info(camera), express=True)
+        self._lock = threading.Lock()  # a publish in progress against close()
+        self._closed = False
+        self._last_id = 0
+        self._rendered = SampleRing(1024)  # capture -> rendered [ns]
+        self._published = SampleRing(1024)  # rendered -> both puts returned [ns]
+
+    def __call__(self, frame: CameraFrame, rendered_ns: int) -> None:
+        if frame.camera != self.camera:
+            return
+        with self._lock:
+            if self._closed:
+                return
+            node = self._node
+            if self._last_id and frame.frame_id > self._last_id + 1:
+                node.count(f"{self.camera}_frames_skipped", frame.frame_id - self._last_id - 1)
+            self._last_id = frame.frame_id
+            stamp = node.clock.to_wire(frame.stamp_ns)
+            jpeg = encode_jpeg(frame.image, self.jpeg_quality, rgb=True)
+            k = frame.intrinsics
+            att = Attachment(frame.frame_id, time.time_ns()).encode()
+            self._image_pub.put(encode_compressed_image(stamp, self.frame_id, jpeg), attachment=att)
+            self._info_pub.put(encode_camera_info(stamp, self.frame_id, k.width, k.height, k.fx, k.fy, k.cx, k.cy))
+            self._published.add(time.monotonic_ns() - rendered_ns)
+            self._rendered.add(rendered_ns - frame.stamp_ns)
+        node.count(f"{self.camera}_frames")
+
+    def close(self) -> None:
+        """Publish nothing more (waits for a publish in progress); idempotent."""
+        with self._lock:
+            self._closed = True
+
+    def timings(self) -> dict[str, object]:
+        """``capture_to_rendered_ms`` and ``rendered_to_put_ms`` (median, p99, n over the last 1024 frames; null before one)."""
+        with self._lock:
+            return {"capture_to_rendered_ms": _summary_ms(self._rendered), "rendered_to_put_ms": _summary_ms(self._published)}
+
+
 @dataclass(frozen=True)
 class SimDriverConfig:
     node: NodeConfig = NodeConfig(name="sim")
@@ -154,35 +217,17 @@ def build_sim_driver(session: zenoh.Session, description: RobotDescription, conf
         node.count("expressions")
 
     node.subscribe(keys.eye_display, on_eyes)
+    publishers: list[CameraPublisher] = []
 
     for camera in config.cameras:
-        image_pub = node.publisher(keys.image(camera), express=False)
-        info_pub = node.publisher(keys.camera_info(camera), express=False)
-        last_id = [0]
-        frame_id = description.frames.head_camera_optical if camera == "head" else camera
-
-        def publish_frame(
-            camera: str = camera,
-            image_pub: zenoh.Publisher = image_pub,
-            info_pub: zenoh.Publisher = info_pub,
-            last_id: list[int] = last_id,
-            frame_id: str = frame_id,
-        ) -> None:
-            frame = sim.latest_frame(camera)
-            if frame is None or frame.frame_id == last_id[0]:
-                return
-            if last_id[0] and frame.frame_id > last_id[0] + 1:
-                node.count(f"{camera}_frames_skipped", frame.frame_id - last_id[0] - 1)
-            last_id[0] = frame.frame_id
-            stamp = node.clock.to_wire(frame.stamp_ns)
-            jpeg = encode_jpeg(frame.image, config.jpeg_quality, rgb=True)
-            k = frame.intrinsics
-            att = Attachment(frame.frame_id, time.time_ns()).encode()
-            image_pub.put(encode_compressed_image(stamp, frame_id, jpeg), attachment=att)
-            info_pub.put(encode_camera_info(stamp, frame_id, k.width, k.height, k.fx, k.fy, k.cx, k.cy))
-            node.count(f"{camera}_frames")
-
-        node.every(0.5 / config.camera_fps, publish_frame, f"camera-{camera}")
+        publisher = CameraPublisher(
+            node, camera, description.frames.head_camera_optical if camera == "head" else camera, config.jpeg_quality
+        )
+        sim.add_frame_listener(publisher)
+        node.on_stop(publisher.close)  # before the publishers are undeclared; the render thread stops after
+        publishers.append(publisher)
+    if publishers:
+        node.add_status(lambda: {"cameras": {p.camera: p.timings() for p in publishers}})
 
     pose_pub = node.publisher(keys.target_pose, express=False)
 

@@ -10,7 +10,9 @@ Two modes (``SimConfig.realtime``):
   deadlines (sim time tracks the wall clock; a backlog beyond ``max_lag_s``
   is dropped and counted, never raced through), and a render thread that
   renders the streamed cameras at ``camera_fps`` into one latest-wins slot
-  per camera (an unread frame that is replaced counts as dropped). MuJoCo's
+  per camera (an unread frame that is replaced counts as dropped), handing
+  each to the frame listeners at once (:meth:`SimBackend.add_frame_listener`:
+  the sim driver publishes from there, no polling). MuJoCo's
   bindings release the GIL inside ``mj_step`` and the GL calls (a thread
   calling them back to back still left a pure-Python thread 70-80 % of its
   time here), and the threads sleep between wake-ups, so the 120 Hz loop in
@@ -53,7 +55,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 
 import mujoco
@@ -64,6 +66,7 @@ from kinematics.command_follower import CommandFollower, FollowerConfig, Followe
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import CameraFrame, CameraIntrinsics, CommandAck, ComponentHealth, Expression, JointCommand, JointState
 from kinematics.rotations import matrix_to_quaternion, quaternion_to_matrix
+from kinematics.support.throttle import LogThrottle
 from kinematics.targets import Pose
 from sim_backend import render as _render  # sets the MUJOCO_GL / LP_NUM_THREADS defaults before any GL context exists
 from sim_backend.errors import InvalidCommandError, NotConnectedError, RenderError, SimBackendError, SimConfigError
@@ -72,6 +75,9 @@ from sim_backend.mouse import MouseConfig, MouseTrajectory
 from sim_backend.scene import CAMERAS, HEAD_CAMERA, SceneConfig, SimScene, build_scene
 
 logger = logging.getLogger(__name__)
+
+#: ``listener(frame, rendered_ns)``: a consumer of every streamed frame, called in the render thread
+FrameListener = Callable[[CameraFrame, int], None]
 
 FloatArray = NDArray[np.float64]
 
@@ -186,6 +192,10 @@ class SimBackend:
         self._physics_error: str | None = None
         self._physics_thread: threading.Thread | None = None
         self._render_error: str | None = None
+        # (camera, frame, rendered_ns) consumers called in the render thread the moment a frame is rendered
+        self._frame_listeners: tuple[FrameListener, ...] = ()
+        self._listener_errors = 0
+        self._listener_log = LogThrottle(5.0)
 
     # --- the contract --------------------------------------------------------------------------
 
@@ -335,6 +345,29 @@ class SimBackend:
         """What the command follower accepted, dropped as stale, saw late and had to limit (a copy)."""
         with self._swap:
             return replace(self._follower.counters)
+
+    def add_frame_listener(self, listener: FrameListener) -> None:
+        """Call ``listener(frame, rendered_ns)`` in the render thread as soon as each streamed frame is rendered.
+
+        ``rendered_ns``: ``time.monotonic_ns()`` when the GL read-back returned (``frame.stamp_ns`` stays the
+        sim time of the state the image shows: the simulated exposure). A driver publishes the frame from
+        here instead of polling :meth:`latest_frame` (which waited up to a poll period). A frame a listener
+        took counts as read. Keep it short (it delays the next render); an exception is logged at most
+        every 5 s, counted (:meth:`listener_errors`) and the rendering goes on.
+        """
+        if not callable(listener):
+            raise TypeError(f"a frame listener must be callable, got {type(listener).__name__}")
+        with self._swap:
+            self._frame_listeners = (*self._frame_listeners, listener)
+
+    def remove_frame_listener(self, listener: FrameListener) -> None:
+        """Stop calling ``listener`` (a call in progress finishes); unknown listeners are ignored."""
+        with self._swap:
+            self._frame_listeners = tuple(f for f in self._frame_listeners if f is not listener)
+
+    def listener_errors(self) -> int:
+        """Exceptions raised by frame listeners since the backend was built."""
+        return self._listener_errors
 
     def latest_frame(self, camera: str = HEAD_CAMERA) -> CameraFrame | None:
         """The newest frame of ``camera`` (read-only image), or None if there is none (or no such camera)."""
@@ -626,7 +659,10 @@ class SimBackend:
             next_ns = time.monotonic_ns()
             while not self._stop.is_set():
                 for cam, cid in cams:
-                    self._publish_frame(self._render_frame(renderer, cid, cam))
+                    frame = self._render_frame(renderer, cid, cam)
+                    rendered_ns = time.monotonic_ns()
+                    self._publish_frame(frame, bool(self._frame_listeners))
+                    self._notify_listeners(frame, rendered_ns)
                 next_ns += period_ns
                 now = time.monotonic_ns()
                 if next_ns < now:  # slower than the rate: skip to the next period boundary, never render back to back
@@ -662,12 +698,22 @@ class SimBackend:
         mujoco.mj_kinematics(self._model, self._data)
         mujoco.mj_camlight(self._model, self._data)
 
-    def _publish_frame(self, frame: CameraFrame) -> None:
+    def _publish_frame(self, frame: CameraFrame, taken: bool = False) -> None:
+        """Into the camera's latest-wins slot; ``taken``: a listener takes it now (it is read, not dropped)."""
         with self._swap:
             if self._unread.get(frame.camera):
                 self._dropped[frame.camera] += 1
             self._frames[frame.camera] = frame
-            self._unread[frame.camera] = True
+            self._unread[frame.camera] = not taken
+
+    def _notify_listeners(self, frame: CameraFrame, rendered_ns: int) -> None:
+        for listener in self._frame_listeners:
+            try:
+                listener(frame, rendered_ns)
+            except Exception as exc:  # a consumer's bug must not stop the camera
+                self._listener_errors += 1
+                if self._listener_log.admit(type(exc).__name__).log:
+                    logger.exception("sim frame listener failed (%d so far)", self._listener_errors)
 
     def _lockstep_renderer(self) -> _render.HeadlessRenderer:
         if self._renderer is None:

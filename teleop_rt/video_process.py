@@ -77,6 +77,7 @@ class WireInputs:
         self._intrinsics: CameraIntrinsics | None = None
         self.counters = {"states": 0, "bad_states": 0, "frames": 0, "bad_frames": 0, "frames_without_camera_info": 0}
         self.arrival_ns = SampleRing(1024)  # capture -> the image is here [ns]: the camera driver's encoding and the wire
+        self.wire_ns = SampleRing(1024)  # the camera driver's send stamp (its attachment) -> here [ns]: the wire alone
 
     def declare(self, session: zenoh.Session) -> list[Any]:
         """The subscribers (the caller undeclares them)."""
@@ -127,7 +128,10 @@ class WireInputs:
         att = sample_attachment(sample)
         self.counters["frames"] += 1
         stamp = self.wire_clock.from_wire(msg.stamp_ns)
-        self.arrival_ns.add(time.monotonic_ns() - stamp)
+        now = time.monotonic_ns()
+        self.arrival_ns.add(now - stamp)
+        if att is not None:
+            self.wire_ns.add(now - self.wire_clock.from_wire(att.send_time_ns))
         self.source.push(msg.data, stamp, intrinsics, None if att is None else att.seq)
 
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
@@ -250,6 +254,7 @@ def run(
             }
             # where a frame's time goes before the runtime has it: capture -> here, capture -> put on the frame key
             for name, values_ms in (
+                ("sent_to_arrival_ms", inputs.wire_ns.values() / 1e6),
                 ("capture_to_arrival_ms", inputs.arrival_ns.values() / 1e6),
                 ("capture_to_put_ms", service.streamer.latencies_ns() / 1e6),
             ):

@@ -291,10 +291,14 @@ def _run(
             "operator_error": client.error,
             "ticks": int(ticks.n),
         }
-        split = {k: child["process"][k] for k in ("capture_to_arrival_ms", "capture_to_put_ms") if k in child.get("process", {})}
+        split = {
+            k: child["process"][k]
+            for k in ("sent_to_arrival_ms", "capture_to_arrival_ms", "capture_to_put_ms")
+            if k in child.get("process", {})
+        }
         if split and "capture_to_send_ms" in child:  # the video process: where a frame's time goes before the link has it
             split["capture_to_runtime_handover_ms"] = child["capture_to_send_ms"]
-            counts["video_process"] = split
+            counts["video_process"] = {**_standin_camera_hops(runtime), **split}
         for proxy, what in proxies:
             counts[f"netem_{what}"] = proxy.summary()
         sends = list(client.sends)
@@ -328,9 +332,23 @@ def _run(
         result.report.notes.append(
             "video process (median / p99 ms over its last frames): "
             + ", ".join(f"{name.removesuffix('_ms')} {v['median_ms']:g} / {v['p99_ms']:g}" for name, v in hops.items())
-            + " (capture -> the video process has the camera's JPEG -> its packet is put -> the runtime hands it to the link)"
+            + " (the stand-in renders the frame, encodes and puts it; the wire; the video process has the camera's JPEG;"
+            " its packet is put; the runtime hands it to the link; capture_* are from the frame's capture stamp,"
+            " the sim time of the state the image shows)"
         )
     return result
+
+
+def _standin_camera_hops(runtime: Any) -> dict[str, Any]:
+    """The stand-in's own split of a head frame's first hops (its status: capture -> rendered -> put), {} without one."""
+    from drivers.backend import ZenohBackend
+
+    backend = runtime.backend
+    if runtime.standin is None or not isinstance(backend, ZenohBackend):
+        return {}
+    status = backend.driver_status("sim", timeout_s=2.0) or {}
+    head = (status.get("cameras") or {}).get("head") or {}
+    return {k: head[k] for k in ("capture_to_rendered_ms", "rendered_to_put_ms") if isinstance(head.get(k), dict)}
 
 
 def _with_head_yaw(state: Any, yaw: float) -> Any:
