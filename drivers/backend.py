@@ -7,7 +7,9 @@ Never blocks the loop:
 
 - Zenoh callbacks (Zenoh's threads) decode each joint state, merge it by
   joint name into a fresh canonical-order :class:`JointState` and swap one
-  reference; :meth:`read_state` returns that reference.
+  reference (:class:`drivers.joint_state.JointStateAssembler`, which refuses
+  and counts malformed, non-finite and out-of-order ones); :meth:`read_state`
+  returns that reference.
 - :meth:`send_command` validates, clips, splits per group and puts on
   publishers declared at :meth:`connect` (a Zenoh put does not wait for
   the network; congestion drops, it never blocks).
@@ -45,13 +47,13 @@ import zenoh
 from drivers.clock_sync import ClockOffset, ClockQueryError, measure_clock_offset
 from drivers.command_publisher import CommandPublisher, OutgoingCommand
 from drivers.imaging import decode_jpeg
+from drivers.joint_state import JointStateAssembler
 from drivers.protocol import (
     Attachment,
     Keys,
     ProtocolError,
     decode_camera_info,
     decode_compressed_image,
-    decode_joint_state,
     decode_pose_stamped,
     encode_command,
     encode_eye_params,
@@ -138,14 +140,10 @@ class ZenohBackend:
             g: layouts.get(g, "positions+velocities" if config.velocity_feedforward else "positions") == "positions+velocities"
             for g in self._groups
         }
-        self._lock = threading.Lock()  # state merge (callback threads), never taken by the loop for long
         n = description.n_joints
-        self._pos = np.array(description.rest, dtype=np.float64)
-        self._vel = np.zeros(n)
-        self._heard_ns = np.zeros(n, dtype=np.int64)  # monotonic receive time per joint, 0: never
+        self._states = JointStateAssembler(description, self.clock)  # the merge (callback threads)
         self._state: JointState | None = None
         self._peak_speed = np.zeros(n)  # highest |velocity| in the states received since reset_peak_speed()
-        self._name_maps: dict[tuple[str, ...], tuple[np.ndarray, np.ndarray]] = {}
         self._alive: dict[str, bool] = {d: False for d in config.drivers}
         self._seq = 0
         # (highest command seq acknowledged by a driver's state, monotonic receive time of the state that raised it,
@@ -156,7 +154,7 @@ class ZenohBackend:
         self._frames: dict[str, CameraFrame] = {}
         self._intrinsics: dict[str, CameraIntrinsics] = {}
         self._target: Pose | None = None
-        self.counters = {"states": 0, "bad_states": 0, "unknown_joints": 0, "frames": 0, "bad_frames": 0, "commands": 0}
+        self._counts = {"frames": 0, "bad_frames": 0, "commands": 0}
 
     # --- the contract -----------------------------------------------------------------------
 
@@ -223,6 +221,11 @@ class ZenohBackend:
             self._alive = {d: False for d in self.config.drivers}
 
     @property
+    def counters(self) -> dict[str, int]:
+        """Joint states merged and refused (:data:`drivers.joint_state.COUNTERS`), frames, bad frames, commands (a copy)."""
+        return {**self._states.counters, **self._counts}
+
+    @property
     def is_connected(self) -> bool:
         return self._connected
 
@@ -262,7 +265,7 @@ class ZenohBackend:
             self._outbox.offer(outgoing)  # the puts happen on the publisher's thread
         else:
             self._put_command(outgoing)
-        self.counters["commands"] += 1
+        self._counts["commands"] += 1
         return JointCommand(stamp_ns=int(command.stamp_ns), position=q, velocity=v, effective_ns=effective)
 
     def _put_command(self, command: OutgoingCommand) -> None:
@@ -333,7 +336,7 @@ class ZenohBackend:
                 self._outbox.publish_now(brake)  # on the wire before brake() returns (disconnect undeclares next)
             else:
                 self._put_command(brake)
-            self.counters["commands"] += 1
+            self._counts["commands"] += 1
         except Exception as exc:
             log.warning("brake failed: %s", exc)
 
@@ -348,7 +351,7 @@ class ZenohBackend:
         try:
             image = decode_jpeg(raw[1])
         except ValueError:
-            self.counters["bad_frames"] += 1
+            self._counts["bad_frames"] += 1
             return cached
         image.setflags(write=False)
         h, w = image.shape[:2]
@@ -362,7 +365,7 @@ class ZenohBackend:
 
     def health(self) -> list[ComponentHealth]:
         now = time.monotonic_ns()
-        heard = self._heard_ns
+        heard = self._states.heard_ns()
         never = heard == 0
         stale = (now - heard) > int(self.config.state_timeout_s * 1e9)
         out = []
@@ -466,41 +469,14 @@ class ZenohBackend:
 
     # --- callbacks (Zenoh threads) ------------------------------------------------------------
 
-    def _name_map(self, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
-        m = self._name_maps.get(names)
-        if m is None:
-            index = self.description._index
-            src = [i for i, n in enumerate(names) if n in index]
-            dst = [index[names[i]] for i in src]
-            if len(src) < len(names):
-                self.counters["unknown_joints"] += 1
-            m = (np.array(src, dtype=np.intp), np.array(dst, dtype=np.intp))
-            self._name_maps[names] = m
-        return m
-
     def _on_state(self, sample: zenoh.Sample) -> None:
         now = time.monotonic_ns()
-        try:
-            msg = decode_joint_state(sample.payload.to_bytes())
-        except ProtocolError:
-            self.counters["bad_states"] += 1
+        merged, state = self._states.add(sample.payload.to_bytes(), now)
+        if not merged:
             return
-        if not (np.all(np.isfinite(msg.position)) and np.all(np.isfinite(msg.velocity))):
-            self.counters["bad_states"] += 1
-            return
-        src, dst = self._name_map(msg.names)
-        with self._lock:
-            pos, vel = self._pos.copy(), self._vel.copy()
-            pos[dst], vel[dst] = msg.position[src], msg.velocity[src]
-            self._pos, self._vel = pos, vel
-            self._heard_ns[dst] = now
-            complete = bool(np.all(self._heard_ns > 0))
-        self.counters["states"] += 1
-        if complete:
-            pos.setflags(write=False)
-            vel.setflags(write=False)
-            self._state = JointState(stamp_ns=self.clock.from_wire(msg.stamp_ns), position=pos, velocity=vel)
-            self._peak_speed = np.maximum(self._peak_speed, np.abs(vel))
+        if state is not None:
+            self._state = state
+            self._peak_speed = np.maximum(self._peak_speed, np.abs(state.velocity))
         att = sample_attachment(sample)
         if att is not None and att.ack is not None and att.ack > self._acked[0]:
             with self._ack_cond:
@@ -523,13 +499,13 @@ class ZenohBackend:
             camera = self.keys.camera_of_image_key(str(sample.key_expr))
             msg = decode_compressed_image(sample.payload.to_bytes())
         except ProtocolError:
-            self.counters["bad_frames"] += 1
+            self._counts["bad_frames"] += 1
             return
         att = sample_attachment(sample)
         prev = self._frames_raw.get(camera)
         seq = att.seq if att is not None else (prev[2] + 1 if prev else 1)
         self._frames_raw[camera] = (self.clock.from_wire(msg.stamp_ns), msg.data, seq)
-        self.counters["frames"] += 1
+        self._counts["frames"] += 1
 
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)

@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from drivers.protocol import Keys, ProtocolError, decode_camera_info, decode_compressed_image, decode_joint_state, sample_attachment
+from drivers.joint_state import JointStateAssembler
+from drivers.protocol import Keys, ProtocolError, decode_camera_info, decode_compressed_image, sample_attachment
 from drivers.realtime import process_realtime
 from drivers.session import session_config
 from kinematics.description import RobotDescription, load_description
@@ -55,7 +56,7 @@ STATUS_HZ = 5.0
 
 
 class WireInputs:
-    """Joint states (merged by name, complete once every joint was heard) and one camera's JPEGs, from the wire.
+    """Joint states (merged by name, complete once every joint was heard: drivers.joint_state) and one camera's JPEGs, from the wire.
 
     Zenoh callbacks only decode the CDR envelope and swap references; the JPEG
     is decoded by the stream thread (:class:`~video.sources.CompressedFrameSource`).
@@ -67,15 +68,9 @@ class WireInputs:
         self.wire_clock = wire_clock
         self.keys = keys
         self.source = CompressedFrameSource(name=f"zenoh:{keys.image(camera)}", camera=camera)
-        n = description.n_joints
-        self._index = {name: i for i, name in enumerate(description.joint_names)}
-        self._lock = threading.Lock()
-        self._pos = np.array(description.rest, dtype=np.float64)
-        self._vel = np.zeros(n)
-        self._heard = np.zeros(n, dtype=bool)
-        self._state: JointState | None = None
+        self.states = JointStateAssembler(description, wire_clock)
         self._intrinsics: CameraIntrinsics | None = None
-        self.counters = {"states": 0, "bad_states": 0, "frames": 0, "bad_frames": 0, "frames_without_camera_info": 0}
+        self._counts = {"frames": 0, "bad_frames": 0, "frames_without_camera_info": 0}
         self.arrival_ns = SampleRing(1024)  # capture -> the image is here [ns]: the camera driver's encoding and the wire
         self.wire_ns = SampleRing(1024)  # the camera driver's send stamp (its attachment) -> here [ns]: the wire alone
 
@@ -87,46 +82,30 @@ class WireInputs:
             session.declare_subscriber(self.keys.camera_info(self.camera), self._on_camera_info),
         ]
 
+    @property
+    def counters(self) -> dict[str, int]:
+        """Joint states merged and refused (:data:`drivers.joint_state.COUNTERS`), frames, bad ones, frames before a camera_info."""
+        return {**self.states.counters, **self._counts}
+
     def read_state(self) -> JointState | None:
         """The newest complete joint state (monotonic stamp), None before every joint was heard."""
-        return self._state
+        return self.states.state
 
     def _on_state(self, sample: zenoh.Sample) -> None:
-        try:
-            msg = decode_joint_state(sample.payload.to_bytes())
-        except ProtocolError:
-            self.counters["bad_states"] += 1
-            return
-        if not (np.all(np.isfinite(msg.position)) and np.all(np.isfinite(msg.velocity))):
-            self.counters["bad_states"] += 1
-            return
-        index = self._index
-        src = [i for i, name in enumerate(msg.names) if name in index]
-        dst = [index[msg.names[i]] for i in src]
-        with self._lock:
-            pos, vel = self._pos.copy(), self._vel.copy()
-            pos[dst], vel[dst] = msg.position[src], msg.velocity[src]
-            self._pos, self._vel = pos, vel
-            self._heard[dst] = True
-            complete = bool(self._heard.all())
-        self.counters["states"] += 1
-        if complete:
-            pos.setflags(write=False)
-            vel.setflags(write=False)
-            self._state = JointState(stamp_ns=self.wire_clock.from_wire(msg.stamp_ns), position=pos, velocity=vel)
+        self.states.add(sample.payload.to_bytes(), time.monotonic_ns())
 
     def _on_image(self, sample: zenoh.Sample) -> None:
         try:
             msg = decode_compressed_image(sample.payload.to_bytes())
         except ProtocolError:
-            self.counters["bad_frames"] += 1
+            self._counts["bad_frames"] += 1
             return
         intrinsics = self._intrinsics
         if intrinsics is None:  # the camera_info follows each image: only the very first frames wait for it
-            self.counters["frames_without_camera_info"] += 1
+            self._counts["frames_without_camera_info"] += 1
             return
         att = sample_attachment(sample)
-        self.counters["frames"] += 1
+        self._counts["frames"] += 1
         stamp = self.wire_clock.from_wire(msg.stamp_ns)
         now = time.monotonic_ns()
         self.arrival_ns.add(now - stamp)
