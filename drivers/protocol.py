@@ -12,6 +12,7 @@ key                                         message                            d
 ``<ns>/joint_states``                       ``sensor_msgs/msg/JointState``     driver -> runtime
 ``<ns>/<group>_controller/commands``        ``std_msgs/msg/Float64MultiArray`` runtime -> driver
 ``<ns>/<camera>/image_raw/compressed``      ``sensor_msgs/msg/CompressedImage`` driver -> runtime
+``<ns>/<camera>/image_raw``                 ``sensor_msgs/msg/Image`` (rgb8)   sim driver -> video process
 ``<ns>/<camera>/camera_info``               ``sensor_msgs/msg/CameraInfo``     driver -> runtime
 ``<ns>/eye_display/commands``               ``std_msgs/msg/Float64MultiArray`` runtime -> driver
 ``<ns>/target_pose``                        ``geometry_msgs/msg/PoseStamped``  sim driver -> runtime
@@ -65,6 +66,7 @@ DEFAULT_NAMESPACE = "robot"
 JOINT_STATE = "sensor_msgs/msg/JointState"
 FLOAT64_MULTI_ARRAY = "std_msgs/msg/Float64MultiArray"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
+IMAGE = "sensor_msgs/msg/Image"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 STRING = "std_msgs/msg/String"
@@ -111,6 +113,10 @@ class Keys:
 
     def image(self, camera: str) -> str:
         return self._k(f"{camera}/image_raw/compressed")
+
+    def raw_image(self, camera: str) -> str:
+        """Uncompressed ``sensor_msgs/Image`` frames (the stand-in's, for a video process on the same machine)."""
+        return self._k(f"{camera}/image_raw")
 
     @property
     def all_images(self) -> str:
@@ -219,6 +225,7 @@ def _types() -> dict[str, Any]:
         JOINT_STATE,
         FLOAT64_MULTI_ARRAY,
         COMPRESSED_IMAGE,
+        IMAGE,
         CAMERA_INFO,
         POSE_STAMPED,
         STRING,
@@ -394,6 +401,57 @@ def encode_compressed_image(stamp_ns: int, frame_id: str, data: bytes, fmt: str 
 def decode_compressed_image(raw: bytes) -> CompressedImageMsg:
     msg = _deserialize(raw, COMPRESSED_IMAGE)
     return CompressedImageMsg(_stamp_of(msg.header), msg.header.frame_id, msg.format, bytes(msg.data))
+
+
+@dataclass(frozen=True)
+class ImageMsg:
+    stamp_ns: int  # realtime capture time
+    frame_id: str
+    image: NDArray[np.uint8]  # (height, width, 3) RGB, read-only (a view of the message's bytes)
+
+
+MAX_IMAGE_SIDE = 8192
+
+
+def encode_image(stamp_ns: int, frame_id: str, rgb: NDArray[np.uint8]) -> bytes:
+    """CDR of an uncompressed ``sensor_msgs/Image``, ``encoding: rgb8``, rows packed (``step = 3 width``).
+
+    Raises:
+        ProtocolError: not an (h, w, 3) uint8 image.
+    """
+    a = np.asarray(rgb)
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3 or not (0 < a.shape[0] <= MAX_IMAGE_SIDE and 0 < a.shape[1] <= MAX_IMAGE_SIDE):
+        raise ProtocolError(f"an rgb8 image must be (h, w, 3) uint8 of at most {MAX_IMAGE_SIDE} px a side, got {a.shape} {a.dtype}")
+    h, w = a.shape[:2]
+    T = _types()
+    msg = T[IMAGE](
+        header=_header(stamp_ns, frame_id),
+        height=h,
+        width=w,
+        encoding="rgb8",
+        is_bigendian=0,
+        step=3 * w,
+        data=np.ascontiguousarray(a).reshape(-1),
+    )
+    return _serialize(msg, IMAGE)
+
+
+def decode_image(raw: bytes) -> ImageMsg:
+    """Decode and check an ``rgb8`` Image (packed or padded rows).
+
+    Raises:
+        ProtocolError: not an Image, another encoding, or sizes that do not match.
+    """
+    msg = _deserialize(raw, IMAGE)
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if msg.encoding != "rgb8":
+        raise ProtocolError(f"Image: encoding {msg.encoding!r}, only 'rgb8' is read")
+    if not (0 < h <= MAX_IMAGE_SIDE and 0 < w <= MAX_IMAGE_SIDE) or step < 3 * w or msg.data.size != h * step:
+        raise ProtocolError(f"Image: {w}x{h}, step {step}, but {msg.data.size} bytes")
+    data = np.asarray(msg.data, dtype=np.uint8)
+    image = data.reshape(h, step)[:, : 3 * w].reshape(h, w, 3)
+    image.setflags(write=False)
+    return ImageMsg(_stamp_of(msg.header), msg.header.frame_id, image)
 
 
 def encode_camera_info(stamp_ns: int, frame_id: str, width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> bytes:

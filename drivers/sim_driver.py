@@ -30,6 +30,7 @@ from drivers.protocol import (
     decode_eye_params,
     encode_camera_info,
     encode_compressed_image,
+    encode_image,
     encode_pose_stamped,
 )
 from kinematics.description import RobotDescription
@@ -114,6 +115,12 @@ class SimJointDevice:
         return all(h.alive for h in parts), "; ".join(f"{h.name}: {h.detail}" for h in parts)
 
 
+def _matching(publisher: zenoh.Publisher) -> bool:
+    """Whether a subscriber hears ``publisher`` now (zenoh-python 1.10 returns a MatchingStatus; its stubs say bool)."""
+    status: object = publisher.matching_status
+    return bool(getattr(status, "matching", status))
+
+
 def _summary_ms(ring: SampleRing) -> dict[str, float | int] | None:
     values = ring.values()
     if not values.size:
@@ -125,10 +132,13 @@ def _summary_ms(ring: SampleRing) -> dict[str, float | int] | None:
 class CameraPublisher:
     """One camera's frames on the wire, published from the render thread the moment each is rendered.
 
-    A :class:`sim_backend.SimBackend` frame listener: the image as JPEG ``CompressedImage`` and its
-    ``CameraInfo``, both stamped with the frame's capture time (the sim time of the state the image
-    shows). Where a frame's time goes here is kept for the status: capture -> rendered (the GL work)
-    and rendered -> put (JPEG, CDR, the puts).
+    A :class:`sim_backend.SimBackend` frame listener: the image as JPEG ``CompressedImage`` (the camera
+    driver's key and message) and as uncompressed ``sensor_msgs/Image`` (``image_raw``, for a video
+    process on this machine: Zenoh carries it through shared memory and nobody encodes and decodes a
+    JPEG on the way), each only while someone subscribes to it, and its ``CameraInfo``, all stamped
+    with the frame's capture time (the sim time of the state the image shows). Where a frame's time
+    goes here is kept for the status: capture -> rendered (the GL work) and rendered -> put (encoding,
+    CDR, the puts).
     """
 
     def __init__(self, node: DriverNode, camera: str, frame_id: str, jpeg_quality: int) -> None:
@@ -137,6 +147,7 @@ class CameraPublisher:
         self.jpeg_quality = int(jpeg_quality)
         self._node = node
         self._image_pub = node.publisher(node.keys.image(camera), express=True)
+        self._raw_pub = node.publisher(node.keys.raw_image(camera), express=True)
         self._info_pub = node.publisher(node.keys.camera_info(camera), express=True)
         self._lock = threading.Lock()  # a publish in progress against close()
         self._closed = False
@@ -155,11 +166,18 @@ class CameraPublisher:
                 node.count(f"{self.camera}_frames_skipped", frame.frame_id - self._last_id - 1)
             self._last_id = frame.frame_id
             stamp = node.clock.to_wire(frame.stamp_ns)
-            jpeg = encode_jpeg(frame.image, self.jpeg_quality, rgb=True)
             k = frame.intrinsics
-            att = Attachment(frame.frame_id, time.time_ns()).encode()
-            self._image_pub.put(encode_compressed_image(stamp, self.frame_id, jpeg), attachment=att)
-            self._info_pub.put(encode_camera_info(stamp, self.frame_id, k.width, k.height, k.fx, k.fy, k.cx, k.cy))
+            self._info_pub.put(
+                encode_camera_info(stamp, self.frame_id, k.width, k.height, k.fx, k.fy, k.cx, k.cy)
+            )  # first: it describes the image
+            if _matching(self._raw_pub):
+                raw = encode_image(stamp, self.frame_id, frame.image)
+                self._raw_pub.put(raw, attachment=Attachment(frame.frame_id, time.time_ns()).encode())
+                node.count(f"{self.camera}_raw_frames")
+            if _matching(self._image_pub):
+                jpeg = encode_compressed_image(stamp, self.frame_id, encode_jpeg(frame.image, self.jpeg_quality, rgb=True))
+                self._image_pub.put(jpeg, attachment=Attachment(frame.frame_id, time.time_ns()).encode())
+                node.count(f"{self.camera}_compressed_frames")
             self._published.add(time.monotonic_ns() - rendered_ns)
             self._rendered.add(rendered_ns - frame.stamp_ns)
         node.count(f"{self.camera}_frames")

@@ -71,6 +71,9 @@ class RuntimeConfig:
     # the video pipeline in its own process (teleop_rt/video_process.py; docs/video_stream.md, "The video process");
     # None: exactly when the stand-in is a child process (backend "standin"); False: in this process (threads)
     video_process: bool | None = None
+    # what the video process hears from the stand-in: "raw" (uncompressed image_raw through Zenoh's shared memory:
+    # no JPEG encoded by the stand-in and decoded again) or "compressed" (the camera driver's JPEG, as hardware sends)
+    video_input: str = "raw"
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -199,6 +202,7 @@ class Runtime:
             config=self.config.video,
             robot=self.config.robot,
             realtime=self.config.processes.when(self.config.loop.realtime).video,
+            image=self.config.video_input,
         )
         # the frames go to the video process only: this process neither copies nor decodes them
         backend = standin.backend_via(standin.port, (self.video_process.endpoint,), ("sim", LIVELINESS_NAME), images=False)

@@ -93,6 +93,7 @@ class VideoProcess:
         control_hz: float = 250.0,
         keepalive_s: float = 0.2,
         realtime: RealtimeSettings | None = None,
+        image: str = "compressed",
     ) -> None:
         """Args:
         connect: the drivers' Zenoh endpoints (the stand-in's).
@@ -102,7 +103,13 @@ class VideoProcess:
         robot: the robot description TOML (None: the bundled robot).
         control_hz: how often the control thread looks for a change (a put only on change or keep-alive).
         realtime: the child's own scheduling, applied by it (None: teleop_rt.process_realtime's default for it).
+        image: the frames it hears: ``"compressed"`` (a camera driver's JPEG) or ``"raw"`` (the stand-in's
+            uncompressed ``image_raw``, through Zenoh's shared memory on this machine).
         """
+        from teleop_rt.video_process import IMAGE_INPUTS
+
+        if image not in IMAGE_INPUTS:
+            raise ValueError(f"image must be one of {IMAGE_INPUTS}, got {image!r}")
         if not (0 < control_hz <= 1000) or not (0 < keepalive_s <= 10):
             raise ValueError(f"control_hz must be in (0, 1000] and keepalive_s in (0, 10], got {control_hz!r}, {keepalive_s!r}")
         self.config = config or VideoConfig()
@@ -129,6 +136,8 @@ class VideoProcess:
             self.config.camera,
             "--prefix",
             self.keys.prefix,
+            "--image",
+            image,
         ]
         for endpoint in connect:
             args += ["--connect", endpoint]

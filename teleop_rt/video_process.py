@@ -34,19 +34,19 @@ import numpy as np
 import zenoh
 
 from drivers.joint_state import JointStateAssembler
-from drivers.protocol import Keys, ProtocolError, decode_camera_info, decode_compressed_image, sample_attachment
+from drivers.protocol import Keys, ProtocolError, decode_camera_info, decode_compressed_image, decode_image, sample_attachment
 from drivers.realtime import process_realtime
 from drivers.session import session_config
 from kinematics.description import RobotDescription, load_description
 from kinematics.errors import DescriptionError
-from kinematics.robot_interface import CameraIntrinsics, JointState
+from kinematics.robot_interface import CameraFrame, CameraIntrinsics, JointState
 from kinematics.support.clock import WireClock
 from kinematics.support.samples import SampleRing, summarise
 from teleop_rt.video_wire import LIVELINESS_NAME, VideoControl, VideoControlError, VideoKeys
-from video.encoder import EncoderConfig
+from video.encoder import EncoderConfig, scale_intrinsics
 from video.packet import Flags
 from video.service import VideoConfig, VideoService
-from video.sources import CompressedFrameSource
+from video.sources import CompressedFrameSource, PushFrameSource
 from video.streamer import OperatorHead, VideoStreamConfig
 
 log = logging.getLogger(__name__)
@@ -55,30 +55,45 @@ READY_LINE = "video: ready"
 STATUS_HZ = 5.0
 
 
-class WireInputs:
-    """Joint states (merged by name, complete once every joint was heard: drivers.joint_state) and one camera's JPEGs, from the wire.
+IMAGE_INPUTS = ("compressed", "raw")
 
-    Zenoh callbacks only decode the CDR envelope and swap references; the JPEG
-    is decoded by the stream thread (:class:`~video.sources.CompressedFrameSource`).
+
+class WireInputs:
+    """Joint states (merged by name, complete once every joint was heard: drivers.joint_state) and one camera's frames, from the wire.
+
+    ``image``: ``"compressed"``, the camera driver's JPEG ``CompressedImage`` (decoded by the stream
+    thread, :class:`~video.sources.CompressedFrameSource`), or ``"raw"``, the stand-in's uncompressed
+    ``sensor_msgs/Image`` on ``<ns>/<camera>/image_raw`` (a view of the received bytes, no decoding).
+    Zenoh callbacks only decode the CDR envelope and swap references.
     """
 
-    def __init__(self, description: RobotDescription, camera: str, wire_clock: WireClock, keys: Keys) -> None:
+    def __init__(self, description: RobotDescription, camera: str, wire_clock: WireClock, keys: Keys, image: str = "compressed") -> None:
+        if image not in IMAGE_INPUTS:
+            raise ValueError(f"image must be one of {IMAGE_INPUTS}, got {image!r}")
         self.description = description
         self.camera = camera
         self.wire_clock = wire_clock
         self.keys = keys
-        self.source = CompressedFrameSource(name=f"zenoh:{keys.image(camera)}", camera=camera)
+        self.image = image
+        self.source: CompressedFrameSource | PushFrameSource = (
+            CompressedFrameSource(name=f"zenoh:{keys.image(camera)}", camera=camera)
+            if image == "compressed"
+            else PushFrameSource(name=f"zenoh:{keys.raw_image(camera)}")
+        )
         self.states = JointStateAssembler(description, wire_clock)
         self._intrinsics: CameraIntrinsics | None = None
-        self._counts = {"frames": 0, "bad_frames": 0, "frames_without_camera_info": 0}
+        self._counts = {"frames": 0, "bad_frames": 0, "frames_without_camera_info": 0, "frames_via_shm": 0}
         self.arrival_ns = SampleRing(1024)  # capture -> the image is here [ns]: the camera driver's encoding and the wire
+        self._frame_id = 0  # raw frames without an attachment
         self.wire_ns = SampleRing(1024)  # the camera driver's send stamp (its attachment) -> here [ns]: the wire alone
 
     def declare(self, session: zenoh.Session) -> list[Any]:
         """The subscribers (the caller undeclares them)."""
         return [
             session.declare_subscriber(self.keys.joint_states, self._on_state),
-            session.declare_subscriber(self.keys.image(self.camera), self._on_image),
+            session.declare_subscriber(self.keys.image(self.camera), self._on_image)
+            if self.image == "compressed"
+            else session.declare_subscriber(self.keys.raw_image(self.camera), self._on_raw_image),
             session.declare_subscriber(self.keys.camera_info(self.camera), self._on_camera_info),
         ]
 
@@ -111,7 +126,37 @@ class WireInputs:
         self.arrival_ns.add(now - stamp)
         if att is not None:
             self.wire_ns.add(now - self.wire_clock.from_wire(att.send_time_ns))
-        self.source.push(msg.data, stamp, intrinsics, None if att is None else att.seq)
+        source = self.source
+        if isinstance(source, CompressedFrameSource):
+            source.push(msg.data, stamp, intrinsics, None if att is None else att.seq)
+
+    def _on_raw_image(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload
+        try:
+            msg = decode_image(payload.to_bytes())
+        except ProtocolError:
+            self._counts["bad_frames"] += 1
+            return
+        intrinsics = self._intrinsics
+        if intrinsics is None:
+            self._counts["frames_without_camera_info"] += 1
+            return
+        h, w = msg.image.shape[:2]
+        if (intrinsics.width, intrinsics.height) != (w, h):
+            intrinsics = scale_intrinsics(intrinsics, w, h)
+        att = sample_attachment(sample)
+        self._counts["frames"] += 1
+        self._counts["frames_via_shm"] += int(payload.as_shm() is not None)  # Zenoh moved it through shared memory
+        stamp = self.wire_clock.from_wire(msg.stamp_ns)
+        now = time.monotonic_ns()
+        self.arrival_ns.add(now - stamp)
+        if att is not None:
+            self.wire_ns.add(now - self.wire_clock.from_wire(att.send_time_ns))
+        self._frame_id += 1
+        frame_id = att.seq if att is not None else self._frame_id
+        source = self.source
+        if isinstance(source, PushFrameSource):
+            source.publish(CameraFrame(stamp_ns=stamp, image=msg.image, camera=self.camera, intrinsics=intrinsics, frame_id=frame_id))
 
     def _on_camera_info(self, sample: zenoh.Sample) -> None:
         try:
@@ -179,13 +224,14 @@ def run(
     video: VideoConfig | None = None,
     stop: threading.Event | None = None,
     ready: Any = None,
+    image: str = "compressed",
 ) -> None:
-    """Serve until ``stop`` is set (the CLI sets it on SIGTERM / SIGINT)."""
+    """Serve until ``stop`` is set (the CLI sets it on SIGTERM / SIGINT); ``image``: which frames to hear (:class:`WireInputs`)."""
     keys = keys or VideoKeys()
     stop = stop or threading.Event()
     wire_keys = Keys(namespace)
     wire_clock = WireClock()
-    inputs = WireInputs(description, keys.camera, wire_clock, wire_keys)
+    inputs = WireInputs(description, keys.camera, wire_clock, wire_keys, image)
     inbox = ControlInbox()
     session = zenoh.open(zconfig)
     entities: list[Any] = []
@@ -268,6 +314,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--camera", default="head", help="the camera streamed (default head)")
     p.add_argument("--prefix", default=VideoKeys.prefix, help=f"key prefix of the video keys (default {VideoKeys.prefix})")
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    p.add_argument(
+        "--image",
+        choices=IMAGE_INPUTS,
+        default="compressed",
+        help="compressed: the camera driver's JPEG (default); raw: the stand-in's uncompressed image_raw (same machine)",
+    )
     p.add_argument("--rate", type=float, default=30.0, help="frames per second streamed at most (default 30)")
     p.add_argument("--quality", type=int, default=80, help="JPEG quality 1-100 (default 80)")
     p.add_argument("--size", default=None, metavar="WxH", help="output size (default: as captured)")
@@ -295,7 +347,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     apply_process_realtime(args.realtime)  # before any thread starts: they inherit it
     stop = threading.Event()
     stop_on_signals(stop)  # not stop.set in the handler: it can deadlock on the event's own lock (drivers/signals.py)
-    run(description, zconfig, args.namespace, keys, video, stop, ready=lambda: print(READY_LINE, flush=True))
+    run(description, zconfig, args.namespace, keys, video, stop, ready=lambda: print(READY_LINE, flush=True), image=args.image)
     return 0
 
 

@@ -7,19 +7,32 @@ Real things only: the real-time SimBackend rendering with llvmpipe/EGL in its th
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
 import pytest
 import zenoh
 
 from drivers.backend import ZenohBackend, ZenohBackendConfig
-from drivers.protocol import Keys, decode_compressed_image, sample_attachment
+from drivers.protocol import (
+    Attachment,
+    Keys,
+    ProtocolError,
+    decode_compressed_image,
+    decode_image,
+    encode_camera_info,
+    encode_image,
+    sample_attachment,
+)
 from drivers.session import session_config
 from drivers.testing import DriverProcess, free_port, wait_for
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import CameraFrame
+from kinematics.support.clock import WireClock
 from sim_backend import SimBackend, SimConfig
+from teleop_rt.video_process import WireInputs
 
 HANG_S = 120.0
 
@@ -128,3 +141,105 @@ def test_the_sim_driver_publishes_each_frame_once_and_reports_where_its_time_wen
             recorder.close()
         backend.disconnect()
         proc.terminate()
+
+
+def test_the_sim_driver_publishes_each_representation_only_to_its_subscribers(description: RobotDescription) -> None:
+    """JPEG for whoever hears the camera driver's key, raw image_raw for a video process; nobody: neither is made."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    proc = DriverProcess(["sim", "--listen", endpoint, "--cameras", "head", "--camera-fps", "30"])
+    backend = ZenohBackend(description, ZenohBackendConfig(connect=(endpoint,), images=False))
+    session: zenoh.Session | None = None
+    try:
+        proc.start()
+        backend.connect()
+
+        def counts() -> tuple[int, int, int]:
+            status = backend.driver_status("sim", timeout_s=5.0) or {}
+            return status.get("head_frames", 0), status.get("head_raw_frames", 0), status.get("head_compressed_frames", 0)
+
+        wait_for(lambda: counts()[0] >= 5, HANG_S, "rendered frames")
+        assert counts()[1:] == (0, 0), "no subscriber: no image encoded"
+        session = zenoh.open(session_config(connect=[endpoint]))
+        raw: list[Any] = []
+        sub = session.declare_subscriber(Keys("robot").raw_image("head"), lambda s: raw.append(decode_image(s.payload.to_bytes())))
+        wait_for(lambda: len(raw) >= 3, HANG_S, "raw frames")
+        assert raw[-1].image.shape == (480, 640, 3) and raw[-1].image.std() > 1.0  # a real picture, full size
+        assert counts()[2] == 0, "raw only: no JPEG"
+        sub.undeclare()
+    finally:
+        if session is not None:
+            session.close()
+        backend.disconnect()
+        proc.terminate()
+
+
+def test_raw_images_round_trip_and_bad_ones_are_refused() -> None:
+    image = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
+    msg = decode_image(encode_image(123_456_789_012, "cam", image))
+    assert msg.stamp_ns == 123_456_789_012 and msg.frame_id == "cam"
+    np.testing.assert_array_equal(msg.image, image)
+    assert not msg.image.flags.writeable
+    for bad in (np.zeros((4, 5), np.uint8), np.zeros((4, 5, 4), np.uint8), np.zeros((4, 5, 3), np.float32), np.zeros((0, 5, 3), np.uint8)):
+        with pytest.raises(ProtocolError):
+            encode_image(1, "cam", bad)
+    for raw in (
+        b"",
+        b"garbage",
+        encode_image(1, "cam", image)[:-7],
+        _image_msg(encoding="mono8"),
+        _image_msg(step=10),
+        _image_msg(height=5),
+    ):
+        with pytest.raises(ProtocolError):
+            decode_image(raw)
+    padded = decode_image(_image_msg(step=16, data=np.arange(4 * 16, dtype=np.uint8)))  # rows padded to 16 bytes
+    np.testing.assert_array_equal(padded.image, np.arange(4 * 16, dtype=np.uint8).reshape(4, 16)[:, :15].reshape(4, 5, 3))
+
+
+def _image_msg(encoding: str = "rgb8", height: int = 4, width: int = 5, step: int = 15, data: Any = None) -> bytes:
+    from drivers.protocol import IMAGE, _header, typestore
+
+    T = typestore().types
+    data = np.zeros(4 * 15, dtype=np.uint8) if data is None else data
+    msg = T[IMAGE](header=_header(1), height=height, width=width, encoding=encoding, is_bigendian=0, step=step, data=data)
+    return bytes(typestore().serialize_cdr(msg, IMAGE))
+
+
+def test_the_video_process_inputs_take_raw_frames_and_refuse_bad_ones(description: RobotDescription, pair: tuple[Any, Any]) -> None:
+    publisher, consumer = pair
+    keys = Keys("robot")
+    clock = WireClock()
+    inputs = WireInputs(description, "head", clock, keys, image="raw")
+    subs = inputs.declare(consumer)
+    try:
+        image_pub = publisher.declare_publisher(keys.raw_image("head"))
+        info_pub = publisher.declare_publisher(keys.camera_info("head"))
+        image = np.random.default_rng(0).integers(0, 255, (60, 80, 3), dtype=np.uint8)
+        stamp = [clock.to_wire(10**12)]
+
+        def put_frame() -> None:
+            stamp[0] += 1000
+            image_pub.put(encode_image(stamp[0], "cam", image), attachment=Attachment(7, time.time_ns()).encode())
+
+        wait_for(lambda: put_frame() or inputs.counters["frames_without_camera_info"] > 0, HANG_S, "a frame before any camera_info")
+        # camera_info at twice the size: the intrinsics are scaled to the image's
+        wait_for(
+            lambda: (
+                info_pub.put(encode_camera_info(1, "cam", 160, 120, 100.0, 100.0, 79.5, 59.5)) or put_frame() or inputs.counters["frames"]
+            ),
+            HANG_S,
+            "a frame after its camera_info",
+        )
+        last = clock.from_wire(stamp[0])
+        frame = wait_for(lambda: (f := inputs.source.read_latest()) is not None and f.stamp_ns == last and f, HANG_S, "the last frame put")
+        assert frame.frame_id == 7  # the attachment's seq
+        np.testing.assert_array_equal(frame.image, image)
+        assert (frame.intrinsics.width, frame.intrinsics.height, frame.intrinsics.fx) == (80, 60, 50.0)
+        for raw in (b"garbage", _image_msg(encoding="bgr8"), _image_msg(height=9)):
+            image_pub.put(raw)
+        wait_for(lambda: inputs.counters["bad_frames"] >= 3, HANG_S, "the bad images refused")
+        assert inputs.source.read_latest() is frame
+    finally:
+        for sub in subs:
+            sub.undeclare()

@@ -102,6 +102,7 @@ class ChainBenchConfig:
     # (RuntimeConfig(backend="standin")), with the video pipeline in a process of its own unless video_process is False
     backend: Literal["sim", "zenoh", "standin"] = "sim"
     video_process: bool | None = None  # RuntimeConfig.video_process (backend "standin" only)
+    video_input: str = "raw"  # RuntimeConfig.video_input: the frames the video process hears (raw image_raw or compressed)
     realtime: bool = True  # SCHED_FIFO + mlockall for the loop where permitted
     seed: int = 0  # the mouse's path, the netem draws
     robot: Path | None = None
@@ -130,6 +131,8 @@ class ChainBenchConfig:
             raise ValueError(f"backend must be 'sim', 'zenoh' or 'standin', got {self.backend!r}")
         if self.video_process and self.backend != "standin":
             raise ValueError("video_process needs backend 'standin'")
+        if self.video_input not in ("raw", "compressed"):
+            raise ValueError(f"video_input must be 'raw' or 'compressed', got {self.video_input!r}")
         for name, lo, hi in (
             ("operator_rate_hz", 1.0, 1000.0),
             ("ping_hz", 0.1, 100.0),
@@ -192,6 +195,7 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
         sim_seed=cfg.seed,
         stream_cameras=("head",),
         video_process=cfg.video_process,
+        video_input=cfg.video_input,
     )
     proxies: list[tuple[Any, str]] = []  # (netem proxy, which link), stopped by _run
     with contextlib.ExitStack() as stack:
@@ -299,6 +303,8 @@ def _run(
         if split and "capture_to_send_ms" in child:  # the video process: where a frame's time goes before the link has it
             split["capture_to_runtime_handover_ms"] = child["capture_to_send_ms"]
             counts["video_process"] = {**_standin_camera_hops(runtime), **split}
+            inputs = child.get("process", {}).get("inputs", {})
+            counts["video_input"] = {"input": cfg.video_input, **{k: inputs.get(k) for k in ("frames", "frames_via_shm", "bad_frames")}}
         for proxy, what in proxies:
             counts[f"netem_{what}"] = proxy.summary()
         sends = list(client.sends)
@@ -332,10 +338,12 @@ def _run(
         result.report.notes.append(
             "video process (median / p99 ms over its last frames): "
             + ", ".join(f"{name.removesuffix('_ms')} {v['median_ms']:g} / {v['p99_ms']:g}" for name, v in hops.items())
-            + " (the stand-in renders the frame, encodes and puts it; the wire; the video process has the camera's JPEG;"
+            + " (the stand-in renders the frame, encodes and puts it; the wire; the video process has the image;"
             " its packet is put; the runtime hands it to the link; capture_* are from the frame's capture stamp,"
             " the sim time of the state the image shows)"
         )
+    if isinstance(counts.get("video_input"), dict):
+        result.report.notes.append(f"video process input: {counts['video_input']}")
     return result
 
 
@@ -438,6 +446,7 @@ def _cmd_measure_chain(args: Any) -> int:
             connect=tuple(args.connect) if args.connect else None,
             drivers=tuple(args.driver or ("sim",)),
             video_process=args.video_process,
+            video_input=args.video_input,
         )
     except ValueError as exc:
         print(f"teleop-rt: error: {exc}", file=sys.stderr)
@@ -485,6 +494,12 @@ def register(measure_stages: Any) -> Any:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="with --backend standin: the video pipeline in its own process (default) or, --no-video-process, in the runtime's",
+    )
+    p.add_argument(
+        "--video-input",
+        choices=["raw", "compressed"],
+        default="raw",
+        help="with the video process: hear the stand-in's uncompressed image_raw (default; shared memory) or its JPEG, as a camera driver sends",
     )
     p.add_argument(
         "--connect",
