@@ -58,9 +58,9 @@ def demo_layout(keys: Keys | None = None) -> tuple[list[Process], list[Link]]:
                 "command publisher thread",
             ),
         ),
-        Process("video", f"python -m {VIDEO_MODULE}", ("JPEG decode", "robot head at capture", "screen correction", "JPEG encode")),
+        Process("video", f"python -m {VIDEO_MODULE}", ("raw frame (shm)", "robot head at capture", "screen correction", "JPEG encode")),
         Process("operator", f"python -m {OPERATOR_MODULE}", ("synthesised head, hands, face", "v1 client, 60 Hz")),
-        Process("standin", STANDIN_COMMAND, ("MuJoCo physics", "head + outside cameras", "CommandFollower (limits)", "JPEG encoding")),
+        Process("standin", STANDIN_COMMAND, ("MuJoCo physics", "head + outside cameras", "CommandFollower (limits)", "raw + JPEG frames")),
         Process("composer", f"python -m {COMPOSER_MODULE}", ("decodes both streams", "composes, encodes", "out/demo/demo.mp4")),
     ]
     links = [
@@ -68,7 +68,7 @@ def demo_layout(keys: Keys | None = None) -> tuple[list[Process], list[Link]]:
         Link("loop", "operator", "WebSocket", "status, compensated frames"),
         Link("loop", "standin", "Zenoh", k.commands("<group>")),
         Link("standin", "loop", "Zenoh", f"{k.joint_states}, {k.liveliness('sim')} (liveliness)"),
-        Link("standin", "video", "Zenoh", f"{k.joint_states}, {k.image('head')}"),
+        Link("standin", "video", "Zenoh", f"{k.joint_states}, {k.raw_image('head')}"),
         Link("video", "loop", "Zenoh", f"{v.frame}, {v.robot_head}, {k.liveliness(LIVELINESS_NAME)} (liveliness)"),
         Link("loop", "video", "Zenoh", f"{v.control}"),
         Link("standin", "composer", "Zenoh", f"{k.image('head')}, {k.image('overview')}"),
