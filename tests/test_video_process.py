@@ -141,8 +141,10 @@ def test_frames_from_the_video_process_carry_their_capture_and_its_death_is_a_fa
     try:
         runtime.start()
         assert runtime.standin is not None
-        recorder = WireRecorder(runtime.standin.endpoint)
+        recorder = rec = WireRecorder(runtime.standin.endpoint)
         wait_alive(runtime.backend, HANG_S)  # the operator's first sample engages: the robot (and its video) must be there
+        # the stand-in encodes its JPEG only while someone subscribes: the recorder's stamps begin when it is heard
+        wait_for(lambda: len(rec.image_stamps) >= 2, HANG_S, "the stand-in's JPEG at the recorder")
         client = OperatorClient(
             OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", token=token, rate_hz=30.0, log_limit=100_000)
         )
@@ -176,6 +178,9 @@ def test_frames_from_the_video_process_carry_their_capture_and_its_death_is_a_fa
             history.append_state(JointState(stamp_ns=stamp, position=pos, velocity=np.zeros_like(pos)))
         sends = dict(client.sends)
         checked = 0
+        heard_from = min(stamps)
+        frames = [h for h in frames if h.capture_ns >= heard_from]  # captured before the recorder was heard: no stamp to check
+        assert len(frames) >= 5
         for h in frames:
             assert h.capture_ns in stamps, "the header's capture time is the camera's own stamp"
             assert h.send_ns >= h.capture_ns
