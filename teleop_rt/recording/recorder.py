@@ -34,7 +34,7 @@ import threading
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,8 +46,11 @@ from kinematics.targets import BodyTargets, EyeParams, Pose
 from policy.dataset.features import MOODS, build_features, mood_index
 from policy.dataset.targets import action_vector, pose_vector, task_vector
 from teleop_rt.operator.sample import BLEND_SHAPES, ControllerInput, OperatorSample, TrackedPose
-from teleop_rt.recording.writer import EpisodeWriter
 from teleop_rt.telemetry import LatestHops
+
+if TYPE_CHECKING:
+    from teleop_rt.recording.writer import EpisodeWriter
+    from teleop_rt.recording.writer_link import WriterProcess
 
 log = logging.getLogger(__name__)
 
@@ -189,7 +192,7 @@ class Recorder:
 
     def __init__(
         self,
-        writer: EpisodeWriter,
+        writer: EpisodeWriter | WriterProcess,
         description: RobotDescription,
         config: RecorderConfig | None = None,
         on_change: StatusCallback | None = None,
@@ -245,6 +248,8 @@ class Recorder:
         """Once per tick. ``snapshot`` is called only when a row is due. Never blocks."""
         with self._lock:
             request, self._request = self._request, None
+        if self._t0 is not None and self.writer.failed is not None:  # the writer process died: the take is over
+            self._lost(self.writer.failed)
         for event in events:
             kind = getattr(event, "kind", None)
             if kind == "episode_start":
@@ -309,6 +314,13 @@ class Recorder:
         log.info("recording stopped: %s (%d rows, by %s)", rid, rows, source)
         self._notify({"event": "stopped", "recording_id": rid, "mood": self._mood, "rows": rows})
 
+    def _lost(self, why: str) -> None:
+        """The writer is gone mid-take: stop without an ``end`` (its journal is recovered at the next start)."""
+        rid, rows = self.writer.recording_id, self._k
+        self._t0, self._by = None, None
+        log.error("recording stopped: %s (%d rows): %s", rid, rows, why)
+        self._notify({"event": "stopped", "recording_id": rid, "mood": self._mood, "rows": rows, "reason": why})
+
     def _notify(self, notice: dict[str, Any]) -> None:
         self.notices.append(notice)
         if self.on_change is not None:
@@ -316,16 +328,20 @@ class Recorder:
 
     def status(self) -> dict[str, Any]:
         """The ``recording`` block of the headset's status message."""
-        w = self.writer
-        return {
+        ws = self.writer.status()
+        block = {
             "active": self.recording,
             "mood": self._mood if self.recording else None,
             "rows": self._k if self.recording else 0,
             "elapsed_s": round(self._k / self.config.fps, 1) if self.recording else 0.0,
-            "episodes": w.dataset.total_episodes,
-            "overflows": w.overflows,
-            "rejected_rows": w.rejected_rows,
+            "episodes": ws["episodes"],
+            "overflows": ws["overflows"],
+            "rejected_rows": ws["rejected_rows"],
             "repeated_rows": self.repeated_rows,
-            "pending_commits": w.status()["pending_commits"],
-            "error": w.disk_error,  # None, or why the disk refuses the journal / the commit (retried; see docs/dataset.md)
+            "pending_commits": ws["pending_commits"],
+            # None, or why the disk refuses the journal / the commit (retried), or why the writer process is gone (docs/dataset.md)
+            "error": ws["error"],
         }
+        if "process" in ws:  # the writer process's own view: alive, exit code, messages refused on its key
+            block["writer_process"] = ws["process"]
+        return block

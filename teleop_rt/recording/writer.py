@@ -58,6 +58,11 @@ log = logging.getLogger(__name__)
 _RESERVE = 8  # queue slots kept for begin/end
 
 
+def new_recording_id() -> str:
+    """A take's id: ``<local time YYYYmmddTHHMMSS>-<8 hex>``."""
+    return f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}"
+
+
 class RowSource(Protocol):
     def to_row(self) -> dict[str, Any]: ...
 
@@ -141,6 +146,9 @@ class EpisodeWriter:
         self._error_since: float | None = None
         self._log_throttle = LogThrottle(self.config.log_interval_s)
         self.error: BaseException | None = None
+        # Why recording cannot go on at all (the writer process's side sets it when the process dies); in this
+        # process never: the writer lives as long as the process does.
+        self.failed: str | None = None
 
     # -- lifecycle ---------------------------------------------------------------
 
@@ -185,8 +193,11 @@ class EpisodeWriter:
     def recording(self) -> bool:
         return self.recording_id is not None
 
-    def begin(self, mood: str, source: str = "cli", start_unix_ns: int | None = None) -> str:
+    def begin(self, mood: str, source: str = "cli", start_unix_ns: int | None = None, recording_id: str | None = None) -> str:
         """Start an episode labelled ``mood``; returns its recording id. Ends a running one first.
+
+        ``recording_id``: the take's id when the caller chose it (the writer process: the runtime's side names
+        the take); None: a new one.
 
         Raises:
             ValueError: ``mood`` is not one of the seven (nothing starts).
@@ -196,7 +207,7 @@ class EpisodeWriter:
             raise ValueError(f"cannot record: unknown mood {mood!r}; expected one of {', '.join(MOODS)}")
         if self.recording_id is not None:
             self.end()
-        rid = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}"
+        rid = recording_id or new_recording_id()
         header = {
             "recording_id": rid,
             "mood": label,
@@ -226,12 +237,16 @@ class EpisodeWriter:
         self._q.put_nowait(("row", (item, repeated)))
         return True
 
-    def end(self) -> None:
-        """Stop the running episode; the commit thread commits it."""
+    def end(self, dropped_elsewhere: int = 0) -> None:
+        """Stop the running episode; the commit thread commits it.
+
+        ``dropped_elsewhere``: rows of the take lost before they reached this writer (the writer process: rows
+        the runtime's side never sent or the wire lost), added to its ``teleop/rows_dropped``.
+        """
         if self.recording_id is None:
             return
         with self._lock:
-            dropped = self._episode_dropped
+            dropped = self._episode_dropped + max(0, int(dropped_elsewhere))
             self.recording_id = None
             self._pending += 1
         self._control(("end", dropped))

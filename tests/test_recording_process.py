@@ -1,0 +1,319 @@
+"""The recorder's writer in its own process (issue #13): real child processes, real files, real Zenoh sessions.
+
+The same snapshots go through the in-process writer and through the writer process: the datasets must hold the
+same rows. Hostile messages on the writer's key are refused and counted; a killed writer process is seen; nothing
+outlives its parent.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import resource
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from drivers.session import session_config
+from drivers.testing import wait_for
+from kinematics.description import RobotDescription
+from kinematics.robot_interface import Expression, JointState
+from kinematics.rotations import axis_angle_to_quaternion
+from kinematics.targets import BodyTargets, EyeParams, Pose
+from policy.dataset import LeRobotReader, build_features, validate
+from policy.dataset.lock import DatasetLock, DatasetLockedError
+from teleop_rt.operator.sample import BLEND_SHAPES, ControllerInput, OperatorSample, TrackedPose
+from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, TickSnapshot
+from teleop_rt.recording.wire import MAX_MESSAGE_BYTES, WireError, decode_message, encode_row, encode_snapshot, snapshot_object
+from teleop_rt.recording.writer_link import WriterProcess
+from teleop_rt.telemetry import LatestHops
+
+HANG_S = 300.0  # hang guards only
+REPO = Path(__file__).resolve().parents[1]
+PERIOD = round(1e9 / 120)
+START = 7_000_000_000
+
+
+def _snapshot(description: RobotDescription, tick: int, now_ns: int) -> TickSnapshot:
+    """A realistic tick: a moving joint state, targets with one hand clutched at times, a v1 sample, the mouse, eyes."""
+    t = tick / 120
+    n = description.n_joints
+    q = np.array(description.rest, dtype=np.float64) + 0.05 * np.sin(t + np.arange(n))
+    state = JointState(now_ns - 2_000_000, q, 0.05 * np.cos(t + np.arange(n)))
+    head = axis_angle_to_quaternion([0, 0, 1], 0.3 * math.sin(2 * math.pi * t / 2))
+    left = None if (tick // 40) % 3 == 1 else Pose.make([0.3, 0.2 + 0.02 * math.sin(t), 1.1], [0, 0, 0, 1])
+    eye = EyeParams(upper_lid=-0.2 * abs(math.sin(t)), gaze_x=0.3 * math.sin(t))
+    targets = BodyTargets(
+        head, left, Pose.make([0.3, -0.2, 1.1], head), (0.1, -0.1 * math.cos(t)), eye, EyeParams(), stamp_ns=now_ns - 9_000_000
+    )
+    pose = TrackedPose(np.array([0.3, -0.2, 1.2]), head, tracked=tick % 50 != 7)
+    face = {name: 0.1 * i * abs(math.sin(t)) for i, name in enumerate(BLEND_SHAPES)}
+    sample = OperatorSample(
+        now_ns - 5_000_000,
+        "v1",
+        tick,
+        1_700_000_000_000_000_000 + tick,
+        TrackedPose(np.array([0.0, 0.0, 1.6]), head),
+        None if tick % 30 < 5 else ControllerInput(pose, trigger=0.2, grip=0.9),
+        ControllerInput(pose, trigger=0.0, grip=0.1),
+        face if tick % 20 else {},
+        gaze=head if tick % 2 else None,
+        mood="curious" if tick % 3 else None,
+        target_object=pose if tick % 4 else None,
+    )
+    mouse = None if tick % 25 == 3 else Pose.make([0.4, 0.0, 0.8 + 0.01 * math.sin(t)])
+    latency = LatestHops(1_500_000 + tick, None if tick % 2 else 300_000)
+    return TickSnapshot(now_ns, state, targets if tick % 37 else None, sample, mouse, Expression(eye, eye) if tick % 5 else None, latency)
+
+
+def _drive(recorder: Recorder, description: RobotDescription) -> None:
+    """The same 10 Hz slots, stall and bad value for both writers: two takes, a stalled tick that repeats slots, a NaN state."""
+    now = START
+    for tick in range(420):
+        if tick in (5, 250):
+            recorder.start("happy" if tick == 5 else "sad")
+        if tick in (200, 400):
+            recorder.stop()
+        snap = _snapshot(description, tick, now)
+        if 96 <= tick <= 104:  # a joint state the in-process writer refuses as malformed (one 10 Hz slot falls in here)
+            snap = TickSnapshot(now, JointState(now, np.full(description.n_joints, np.nan), np.zeros(description.n_joints)), None, None)
+        recorder.observe(now, lambda s=snap: s)
+        now += PERIOD * (40 if tick == 120 else 1)  # a stall of a third of a second: slots repeat
+
+
+def _record_in_process(root: Path, description: RobotDescription) -> dict:
+    writer = EpisodeWriter(root, build_features(description.joint_names)).start()
+    recorder = Recorder(writer, description, RecorderConfig(trigger_brackets=False))
+    _drive(recorder, description)
+    writer.close()
+    return recorder.status()
+
+
+def _record_through_process(root: Path, description: RobotDescription) -> dict:
+    writer = WriterProcess(root).start()
+    try:
+        notices: list[dict] = []
+        recorder = Recorder(writer, description, RecorderConfig(trigger_brackets=False), on_change=notices.append)
+        _drive(recorder, description)
+        assert [n["recording_event"]["event"] for n in notices] == ["started", "stopped", "started", "stopped"]
+    finally:
+        writer.close()
+    assert not writer.alive and writer.process.proc is not None and writer.process.proc.returncode == 0
+    return recorder.status()
+
+
+def test_a_take_through_the_writer_process_is_the_same_dataset_as_in_process(tmp_path: Path, description: RobotDescription) -> None:
+    here = _record_in_process(tmp_path / "here", description)
+    there = _record_through_process(tmp_path / "there", description)
+    for root in (tmp_path / "here", tmp_path / "there"):
+        assert validate(root) == [], root
+    a, b = LeRobotReader(tmp_path / "here"), LeRobotReader(tmp_path / "there")
+    assert len(a) == len(b) == 2
+    for ea, eb in zip(a.episodes, b.episodes):
+        for col in ("tasks", "length", "teleop/source", "teleop/rows_dropped", "teleop/rows_repeated", "teleop/recovered"):
+            assert ea[col] == eb[col], col
+    assert a.episodes[0]["teleop/rows_dropped"] == 1 and a.episodes[0]["teleop/rows_repeated"] == 2  # the NaN row, the stall
+    for i in range(2):
+        ra, rb = a.episode_arrays(i), b.episode_arrays(i)
+        assert set(ra) == set(rb)
+        for key in ra:
+            assert np.array_equal(ra[key], rb[key]), f"episode {i}: {key} differs"
+    for name in ("episodes", "overflows", "rejected_rows", "repeated_rows", "pending_commits", "error"):
+        assert here[name] == there[name], (name, here[name], there[name])
+    assert here["rejected_rows"] == 1 and here["episodes"] == 2
+
+
+# --- the wire, without processes ----------------------------------------------------------------------------------
+
+
+def test_messages_round_trip_and_bad_ones_are_refused(description: RobotDescription) -> None:
+    snap = _snapshot(description, 11, START)
+    body = encode_snapshot(snap)
+    msg = decode_message(encode_row(3, "20260101T000000-abcdef01", 4, True, body), description.n_joints)
+    assert (msg.kind, msg.n, msg.k, msg.repeated) == ("row", 3, 4, True)
+    assert msg.snap is not None and snapshot_object(msg.snap) == snapshot_object(snap)
+    with pytest.raises(ValueError):
+        encode_snapshot(TickSnapshot(1, JointState(1, np.full(description.n_joints, np.inf), np.zeros(description.n_joints)), None, None))
+
+
+def _bad_messages(description: RobotDescription, rid: str) -> list[bytes]:
+    good = json.loads(encode_row(1, rid, 0, False, encode_snapshot(_snapshot(description, 1, START))))
+
+    def variant(path: list[str], value: object) -> bytes:
+        obj = json.loads(json.dumps(good))
+        node = obj
+        for p in path[:-1]:
+            node = node[p]
+        node[path[-1]] = value
+        return json.dumps(obj).encode()
+
+    return [
+        b"not json",
+        b"\xff\xfe",
+        b"[]",
+        b"{" * 100_000,
+        b" " * (MAX_MESSAGE_BYTES + 1),
+        variant(["v"], 2),
+        variant(["type"], "drop_table"),
+        variant(["n"], -1),
+        variant(["n"], True),
+        variant(["rid"], "../../etc"),
+        variant(["rid"], "not-the-running-take"),  # a row of another take
+        variant(["snap", "state", "position"], [0.0] * (description.n_joints - 1)),
+        variant(["snap", "state", "position", 0], 1e400),  # json.dumps writes Infinity
+        variant(["snap", "targets", "head"], [0, 0, 0, 2]),  # not a unit quaternion
+        variant(["snap", "targets", "left_eye", 3], 5.0),  # eye scale out of range
+        variant(["snap", "target_pose"], [99.0, 0, 0, 0, 0, 0, 1]),  # a target 99 m away
+        variant(["snap", "sample", "mood"], "joyful"),
+        variant(["snap", "sample", "seq"], "7"),
+        variant(["snap", "extra"], 1),
+        json.dumps({"v": 1, "type": "begin", "n": 9, "rid": "x1", "mood": "joyful", "source": "cli", "start_unix_ns": 1}).encode(),
+        json.dumps({"v": 1, "type": "end", "n": 9, "rid": rid, "rows": -3, "dropped": 0}).encode(),
+        b'{"v": 1, "type": "row", "n": NaN}',
+    ]
+
+
+def test_every_bad_message_is_a_wire_error(description: RobotDescription) -> None:
+    for i, raw in enumerate(_bad_messages(description, "20260101T000000-abcdef01")):
+        if i == 10:  # a well-formed row of another take: only the writer knows it is not the running one
+            continue
+        with pytest.raises(WireError):
+            decode_message(raw, description.n_joints)
+
+
+# --- the process ------------------------------------------------------------------------------------------------
+
+
+def test_bad_messages_at_the_writers_key_are_refused_counted_and_change_nothing(tmp_path: Path, description: RobotDescription) -> None:
+    root = tmp_path / "ds"
+    writer = WriterProcess(root).start()
+    session = zenoh.open(session_config(connect=[writer.endpoint]))
+    try:
+        recorder = Recorder(writer, description, RecorderConfig(trigger_brackets=False))
+        now = START
+        recorder.start("calm")
+        for tick in range(60):
+            recorder.observe(now, lambda t=tick, n=now: _snapshot(description, t, n))
+            now += PERIOD
+        rid = writer.recording_id
+        assert rid is not None
+        bad = _bad_messages(description, rid)
+        for raw in bad:
+            session.put(writer.keys.input, raw)
+        st = wait_for(lambda: (s := writer.status())["process"]["rejected"] >= len(bad) and s, HANG_S, "the refusals counted")
+        assert st["process"]["last_refused"] and st["error"] is None
+        for tick in range(60, 120):
+            recorder.observe(now, lambda t=tick, n=now: _snapshot(description, t, n))
+            now += PERIOD
+        recorder.stop()
+        recorder.observe(now, lambda: _snapshot(description, 0, now))
+    finally:
+        session.close()
+        writer.close()
+    assert validate(root) == []
+    reader = LeRobotReader(root)
+    # every bad message was refused and changed nothing: one take, the loop's own 10 rows (1 s at 10 Hz)
+    assert len(reader) == 1 and reader.episodes[0]["tasks"] == ["calm"]
+    assert reader.episodes[0]["length"] == 10 and reader.episodes[0]["teleop/rows_dropped"] == 0
+
+
+def test_the_dataset_lock_refusal_and_a_disk_error_come_through_the_process(tmp_path: Path, description: RobotDescription) -> None:
+    root = tmp_path / "ds"
+    with DatasetLock(root):
+        with pytest.raises(DatasetLockedError, match="in use by pid"):
+            WriterProcess(root).start()
+    writer = WriterProcess(root).start()
+    try:
+        assert writer.process.proc is not None
+        pid = writer.process.proc.pid
+        resource.prlimit(pid, resource.RLIMIT_FSIZE, (32 * 1024, resource.RLIM_INFINITY))  # the child's files: 32 kB at most
+        recorder = Recorder(writer, description, RecorderConfig(trigger_brackets=False))
+        now = START
+        recorder.start("fear")
+        for tick in range(12 * 300):  # 30 s of rows: far more than 32 kB of journal and of parquet
+            recorder.observe(now, lambda t=tick, n=now: _snapshot(description, t, n))
+            now += PERIOD
+        recorder.stop()
+        recorder.observe(now, lambda: _snapshot(description, 0, now))
+        st = wait_for(lambda: (s := recorder.status())["error"] and s, HANG_S, "the disk error in the recording status")
+        assert "File too large" in st["error"], st
+        resource.prlimit(pid, resource.RLIMIT_FSIZE, (resource.RLIM_INFINITY, resource.RLIM_INFINITY))  # space again
+        wait_for(lambda: recorder.status()["episodes"] == 1 and recorder.status()["error"] is None, HANG_S, "the commit after the retry")
+    finally:
+        writer.close()
+    assert validate(root) == [] and LeRobotReader(root).episodes[0]["length"] == 300
+
+
+def test_a_killed_writer_process_stops_the_take_and_refuses_the_next(tmp_path: Path, description: RobotDescription) -> None:
+    root = tmp_path / "ds"
+    writer = WriterProcess(root).start()
+    notices: list[dict] = []
+    recorder = Recorder(writer, description, RecorderConfig(trigger_brackets=False), on_change=notices.append)
+    now = START
+    try:
+        recorder.start("bored")
+        for tick in range(120):
+            recorder.observe(now, lambda t=tick, n=now: _snapshot(description, t, n))
+            now += PERIOD
+        wait_for(lambda: writer.status()["process"]["received"] >= 5, HANG_S, "rows at the writer")
+        os.kill(writer.process.proc.pid, signal.SIGKILL)  # type: ignore[union-attr]  # started: it has a process
+        wait_for(lambda: writer.failed, HANG_S, "the dead writer seen")
+        recorder.observe(now, lambda: _snapshot(description, 0, now))
+        assert not recorder.recording
+        assert notices[-1]["recording_event"]["event"] == "stopped" and "died" in notices[-1]["recording_event"]["reason"]
+        st = recorder.status()
+        assert "recording writer process died" in st["error"] and st["writer_process"]["alive"] is False
+        recorder.start("calm")
+        recorder.observe(now + PERIOD, lambda: _snapshot(description, 0, now))
+        assert not recorder.recording and notices[-1]["recording_event"]["event"] == "refused"
+        assert "died" in notices[-1]["recording_event"]["reason"]
+    finally:
+        writer.close()
+    # The crash semantics of today: the next writer recovers the take's journal.
+    again = EpisodeWriter(root, build_features(description.joint_names))
+    try:
+        assert any(m.startswith("recovered episode 0 (bored") for m in again.startup_messages), again.startup_messages
+        assert any("took over a stale lock" in m for m in again.startup_messages)
+    finally:
+        again.close()
+    assert validate(root) == []
+
+
+PARENT = r"""
+import sys, time
+from teleop_rt.recording.writer_link import WriterProcess
+w = WriterProcess(sys.argv[1]).start()
+print(w.process.proc.pid, flush=True)
+time.sleep(600)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.parametrize("how", [signal.SIGKILL, signal.SIGTERM])
+def test_the_writer_process_never_outlives_its_parent(tmp_path: Path, how: signal.Signals) -> None:
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    parent = subprocess.Popen([sys.executable, "-c", PARENT, str(tmp_path / "ds")], stdout=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    try:
+        assert parent.stdout is not None
+        child = int(parent.stdout.readline())
+        assert _alive(child)
+        parent.send_signal(how)
+        parent.wait(HANG_S)
+        wait_for(lambda: not _alive(child), HANG_S, "the writer process gone with its parent")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait(HANG_S)
