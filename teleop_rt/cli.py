@@ -46,6 +46,7 @@ def _runtime_config(args: argparse.Namespace, link: OperatorLinkConfig) -> Runti
         link=link,
         loop=loop,
         dataset=args.record,
+        recording_process=getattr(args, "recording_process", None),
         mood=args.mood,
         autonomous=autonomous,
         checkpoint=checkpoint,
@@ -272,6 +273,13 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         help="record demonstrations (operator-bracketed episodes) into this LeRobot v3.0 dataset folder",
+    )
+    p.add_argument(
+        "--recording-process",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --record: the dataset writer in a process of its own (default: when the stand-in is one, --backend standin "
+        "or the demo's process layout; docs/dataset.md)",
     )
     p.add_argument(
         "--mood",

@@ -15,6 +15,9 @@ with ``--no-realtime`` every child is started with ``off`` (left as the OS gives
   light (60 JSON samples a second) and must not outrank the robot or the loop's process.
 - **the video process** (``teleop_rt.video_process``): nice 2. Its decoding and encoding are bulk work like the
   stand-in's rendering, but what is late there is the operator's picture, not the robot's physics.
+- **the recording writer** (``teleop_rt.recording.writer_process``, with ``--record``): nice 5. Forward kinematics,
+  JSON and fsyncs at 10 Hz, a parquet commit per take: light, and a late row waits in a bounded queue (25 s of
+  rows), so it ranks below the robot and the video, beside the operator.
 - **the demo's composer** (``teleop_rt.demo.composer``): nice 10. The heaviest work of the demo (two JPEG decodes
   and an MP4 encode a frame) and the only one whose lateness costs nothing but video frames.
 
@@ -44,9 +47,10 @@ class ChildRealtime:
     operator: RealtimeSettings = RealtimeSettings("nice", nice=5)
     composer: RealtimeSettings = RealtimeSettings("nice", nice=10)
     video: RealtimeSettings = RealtimeSettings("nice", nice=2)
+    recorder: RealtimeSettings = RealtimeSettings("nice", nice=5)
 
     def __post_init__(self) -> None:
-        for name in ("standin", "operator", "composer", "video"):
+        for name in ("standin", "operator", "composer", "video", "recorder"):
             s = getattr(self, name)
             if s.policy == "fifo" and s.priority >= LOOP_PRIORITY:
                 raise ValueError(f"{name}: SCHED_FIFO {s.priority} would not be below the control loop's {LOOP_PRIORITY}")
@@ -54,4 +58,4 @@ class ChildRealtime:
     def when(self, realtime: bool) -> ChildRealtime:
         """These settings, or all ``off`` when the runtime runs without realtime settings."""
         off = RealtimeSettings()
-        return self if realtime else ChildRealtime(off, off, off, off)
+        return self if realtime else ChildRealtime(off, off, off, off, off)

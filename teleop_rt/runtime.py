@@ -37,6 +37,7 @@ from video import BackendFrameSource, OperatorHead, VideoConfig, VideoService, r
 if TYPE_CHECKING:
     from drivers.backend import ZenohBackend
     from drivers.deployment import Deployment
+    from teleop_rt.recording.writer_link import WriterProcess
     from teleop_rt.standin import StandInProcess
     from teleop_rt.video_link import VideoProcess
 
@@ -71,6 +72,9 @@ class RuntimeConfig:
     # the video pipeline in its own process (teleop_rt/video_process.py; docs/video_stream.md, "The video process");
     # None: exactly when the stand-in is a child process (backend "standin"); False: in this process (threads)
     video_process: bool | None = None
+    # the recording writer in its own process (teleop_rt/recording/writer_process.py; docs/dataset.md, "The recorder's
+    # writer process"); None: exactly when the stand-in is a child process (backend "standin"); False: in this process
+    recording_process: bool | None = None
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -151,7 +155,7 @@ class Runtime:
         if self.policy is not None and config.mood_zenoh is not None:
             self.mood_zenoh = MoodZenoh(self.policy, config.mood_zenoh)
         self.robot_frames_sent = 0
-        self.writer: EpisodeWriter | None = None
+        self.writer: EpisodeWriter | WriterProcess | None = None
         self.recorder: Recorder | None = None
         self.video: VideoService | None = None
         if config.video.enabled and self.video_process is None:
@@ -169,7 +173,13 @@ class Runtime:
         status_sink = self._publish_status
         self.telemetry = LatencyTelemetry()  # the loop's per-hop latencies, in every status message and recording row
         if config.dataset is not None:
-            self.writer = EpisodeWriter(config.dataset, build_features(self.description.joint_names))
+            if config.recording_process if config.recording_process is not None else config.backend == "standin":
+                from teleop_rt.recording.writer_link import WriterProcess
+
+                realtime = self.config.processes.when(self.config.loop.realtime).recorder
+                self.writer = WriterProcess(config.dataset, robot=config.robot, realtime=realtime)  # started (and locks) in start()
+            else:
+                self.writer = EpisodeWriter(config.dataset, build_features(self.description.joint_names))
             self.recorder = Recorder(
                 self.writer, self.description, RecorderConfig(default_mood=config.mood), on_change=self._publish_recording_status
             )
@@ -237,7 +247,9 @@ class Runtime:
     def start(self) -> Runtime:
         """Connect the backend, open the link (and the dataset), start the loop thread."""
         if self.writer is not None:
-            self.writer.start()  # what it recovered from an earlier crash it has logged already
+            # what it recovered from an earlier crash it has logged already; the writer process locks the dataset here
+            # (DatasetLockedError, as the in-process writer's constructor raises it)
+            self.writer.start()
         if self.standin is not None:
             self.standin.start()  # the robot first: the backend connects to it
         if self.video_process is not None:

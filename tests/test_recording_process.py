@@ -204,8 +204,10 @@ def test_bad_messages_at_the_writers_key_are_refused_counted_and_change_nothing(
         rid = writer.recording_id
         assert rid is not None
         bad = _bad_messages(description, rid)
+        pub = session.declare_publisher(writer.keys.input)
+        wait_for(lambda: pub.matching_status.matching, HANG_S, "the writer's subscriber seen by the test's session")
         for raw in bad:
-            session.put(writer.keys.input, raw)
+            pub.put(raw)
         st = wait_for(lambda: (s := writer.status())["process"]["rejected"] >= len(bad) and s, HANG_S, "the refusals counted")
         assert st["process"]["last_refused"] and st["error"] is None
         for tick in range(60, 120):
@@ -317,3 +319,64 @@ def test_the_writer_process_never_outlives_its_parent(tmp_path: Path, how: signa
         if parent.poll() is None:
             parent.kill()
             parent.wait(HANG_S)
+
+
+# --- the runtime ------------------------------------------------------------------------------------------------
+
+
+def test_the_runtime_records_through_its_writer_process_and_sees_it_die(tmp_path: Path) -> None:
+    from teleop_rt.loop import LoopConfig
+    from teleop_rt.operator.server import OperatorLinkConfig
+    from teleop_rt.runtime import Runtime, RuntimeConfig
+
+    root = tmp_path / "ds"
+    config = RuntimeConfig(
+        link=OperatorLinkConfig(port=0, token="t" * 16),
+        loop=LoopConfig(realtime=False),
+        stream_cameras=(),
+        dataset=root,
+        mood="happy",
+        recording_process=True,
+    )
+    runtime = Runtime(config)
+    assert isinstance(runtime.writer, WriterProcess) and runtime.recorder is not None
+    recorder = runtime.recorder
+    try:
+        runtime.start()
+        recorder.start()
+        wait_for(lambda: recorder.status()["rows"] >= 10, HANG_S, "rows of the first take")
+        recorder.stop()
+        wait_for(lambda: (runtime.last_status or {}).get("recording", {}).get("episodes") == 1, HANG_S, "the take committed, in the status")
+        recorder.start("sad")
+        wait_for(lambda: recorder.status()["rows"] >= 5, HANG_S, "rows of the second take")
+        ticks = runtime.loop.timer.stats().ticks
+        runtime.writer.process.sigkill()
+
+        def seen() -> dict | None:
+            rec = dict((runtime.last_status or {}).get("recording") or {})
+            return rec if rec.get("error") and not rec.get("active") else None
+
+        rec = wait_for(seen, HANG_S, "the dead writer process in the runtime's status")
+        assert "recording writer process died" in rec["error"] and rec["writer_process"]["alive"] is False
+        wait_for(lambda: runtime.loop.timer.stats().ticks > ticks + 100, HANG_S, "the loop ticking on")
+        assert runtime.loop_error is None
+    finally:
+        runtime.stop()
+    assert not runtime.writer.alive
+    assert validate(root) == [] or any("journal(s) not yet in the dataset" in p for p in validate(root))
+    again = EpisodeWriter(root, build_features(runtime.description.joint_names))  # the killed take: recovered
+    try:
+        assert any(m.startswith("recovered episode 1 (sad") for m in again.startup_messages), again.startup_messages
+    finally:
+        again.close()
+
+
+def test_serve_exits_2_when_the_dataset_is_in_use(tmp_path: Path) -> None:
+    from tests.helpers import run_cli
+
+    root = tmp_path / "ds"
+    with DatasetLock(root):
+        out = run_cli(
+            "serve", "--record", str(root), "--recording-process", "--token", "t" * 16, "--duration", "5", "--no-realtime", timeout=HANG_S
+        )
+    assert out.returncode == 2 and "in use by pid" in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]

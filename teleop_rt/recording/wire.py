@@ -80,7 +80,8 @@ class RecordingKeys:
 
 
 def _arr(a: Any) -> list[float]:
-    return np.asarray(a, dtype=np.float64).tolist()  # type: ignore[no-any-return]  # tolist of a float array: a list of floats
+    out: list[float] = np.asarray(a, dtype=np.float64).tolist()
+    return out
 
 
 def _pose7(p: Pose | None) -> list[float] | None:

@@ -158,6 +158,12 @@ class WriterProcess:
                 s.declare_subscriber(self.keys.status, self._on_status),
                 s.liveliness().declare_subscriber(self.keys.alive, self._on_alive, history=True),
             ]
+            # the first message is the take's begin: send nothing before the child's subscriber is known here
+            deadline = time.monotonic() + self.process.ready_timeout_s
+            while not self._pub.matching_status.matching:  # type: ignore[attr-defined]  # zenoh 1.10's stub says bool; it is a MatchingStatus
+                if time.monotonic() > deadline or not self.process.alive:
+                    raise RuntimeError(f"the recording writer process at {self.endpoint} never subscribed to {self.keys.input}")
+                time.sleep(0.01)
         except BaseException:
             self._close_session()
             self.process.terminate()
@@ -376,7 +382,8 @@ class WriterProcess:
         quarter of a second old), this side's added in, and ``process``: the child and its key."""
         st = dict(self._status)
         proc = self.process.proc
-        wire = st.get("wire") if isinstance(st.get("wire"), dict) else {}
+        reported = st.get("wire")
+        wire: dict[str, Any] = reported if isinstance(reported, dict) else {}
         return {
             "recording": self.recording_id is not None,
             "recording_id": self.recording_id,
