@@ -204,11 +204,13 @@ def test_bad_messages_at_the_writers_key_are_refused_counted_and_change_nothing(
         rid = writer.recording_id
         assert rid is not None
         bad = _bad_messages(description, rid)
-        pub = session.declare_publisher(writer.keys.input)
+        pub = session.declare_publisher(writer.keys.input, congestion_control=zenoh.CongestionControl.BLOCK)  # none dropped here
         wait_for(lambda: pub.matching_status.matching, HANG_S, "the writer's subscriber seen by the test's session")
         for raw in bad:
             pub.put(raw)
-        st = wait_for(lambda: (s := writer.status())["process"]["rejected"] >= len(bad) and s, HANG_S, "the refusals counted")
+        st = wait_for(
+            lambda: (s := writer.status())["process"]["rejected"] >= len(bad) and s, HANG_S, "the refusals counted", lambda: writer.status()
+        )
         assert st["process"]["last_refused"] and st["error"] is None
         for tick in range(60, 120):
             recorder.observe(now, lambda t=tick, n=now: _snapshot(description, t, n))
