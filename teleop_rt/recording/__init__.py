@@ -3,6 +3,8 @@
 * :class:`~teleop_rt.recording.writer.EpisodeWriter`: the dataset folder, recovery at start, the writer thread.
 * :class:`~teleop_rt.recording.recorder.Recorder`: episode brackets and 10 Hz resampling, driven once per tick.
 * :class:`~teleop_rt.recording.source.RecordingSource`: wraps the loop's target source to feed the recorder.
+* :class:`~teleop_rt.recording.writer_link.WriterProcess`: the writer in a process of its own
+  (:mod:`~teleop_rt.recording.writer_process`), over Zenoh (:mod:`~teleop_rt.recording.wire`; issue #13).
 * :mod:`~teleop_rt.recording.unity_import`, :mod:`~teleop_rt.recording.replay`, :mod:`~teleop_rt.recording.cli`.
 
 The format is :mod:`policy.dataset` (``docs/dataset.md``).

@@ -7,7 +7,10 @@ or a direct call). It costs a few comparisons on most ticks: only when a
 newest joint state, targets, operator sample, mouse pose: no copies, no
 math) and hand it to the :class:`~teleop_rt.recording.writer.EpisodeWriter`'s
 bounded queue. Forward kinematics and formatting happen on the writer
-thread (:class:`RowBuilder`).
+thread (:class:`RowBuilder`). The writer may also be a
+:class:`~teleop_rt.recording.writer_link.WriterProcess` (the writer in a
+process of its own): then the snapshot is serialised at the slot and the
+row is built there, with the same :class:`RowBuilder`.
 
 Resampling: slot ``k`` of an episode is due at ``t0 + k * 100 ms`` on the
 loop clock (``t0`` = the tick the episode started on). The first tick at or
