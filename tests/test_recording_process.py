@@ -382,3 +382,36 @@ def test_serve_exits_2_when_the_dataset_is_in_use(tmp_path: Path) -> None:
             "serve", "--record", str(root), "--recording-process", "--token", "t" * 16, "--duration", "5", "--no-realtime", timeout=HANG_S
         )
     assert out.returncode == 2 and "in use by pid" in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
+
+
+def test_ctrl_c_stops_serve_and_its_writer_process_in_order(tmp_path: Path) -> None:
+    """Ctrl-C reaches the whole process group: the writer waits for the runtime's orderly stop, then goes with it."""
+    root = tmp_path / "ds"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    args = [sys.executable, "-m", "teleop_rt", "serve", "--record", str(root), "--recording-process", "--token", "t" * 16]
+    serve = subprocess.Popen(
+        [*args, "--no-realtime", "--no-panel"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=REPO,
+        start_new_session=True,
+    )
+    try:
+        assert serve.stdout is not None
+        assert "serving on" in serve.stdout.readline()  # started: the writer process is up (it starts first)
+        children = {
+            int(x) for x in subprocess.run(["ps", "-o", "pid=", "--ppid", str(serve.pid)], capture_output=True, text=True).stdout.split()
+        }
+        assert children and all(_alive(c) for c in children)
+        os.killpg(serve.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
+        _, err = serve.communicate(timeout=HANG_S)
+        assert serve.returncode == 0, err[-2000:]
+        assert "writer process died" not in err, err[-2000:]  # it stopped after the runtime, not on the Ctrl-C itself
+        wait_for(lambda: not any(_alive(c) for c in children), HANG_S, "no child left")
+    finally:
+        if serve.poll() is None:
+            os.killpg(serve.pid, signal.SIGKILL)
+            serve.wait(HANG_S)
+    assert validate(root) == []

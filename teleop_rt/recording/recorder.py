@@ -320,6 +320,7 @@ class Recorder:
     def _lost(self, why: str) -> None:
         """The writer is gone mid-take: stop without an ``end`` (its journal is recovered at the next start)."""
         rid, rows = self.writer.recording_id, self._k
+        self.writer.end()  # the link only forgets the take: nobody is there to hear an end
         self._t0, self._by = None, None
         log.error("recording stopped: %s (%d rows): %s", rid, rows, why)
         self._notify({"event": "stopped", "recording_id": rid, "mood": self._mood, "rows": rows, "reason": why})

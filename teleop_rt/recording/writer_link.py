@@ -314,12 +314,17 @@ class WriterProcess:
     # --- the sender thread, the child's status and liveliness -------------------------------
 
     def _send_run(self) -> None:
+        checked = time.monotonic()
         while True:
             try:
-                item = self._q.get(timeout=0.2)
+                item, idle = self._q.get(timeout=0.2), False
             except queue.Empty:
+                item, idle = None, True
+            if time.monotonic() - checked >= 0.2:  # besides the liveliness token: the process itself, 5 times a second
+                checked = time.monotonic()
                 if self.failed is None and not self.process.alive:
                     self._gone()
+            if idle:
                 continue
             if item is None:
                 return

@@ -16,9 +16,10 @@ recovery did), then ``recording writer: ready`` once its session, subscriber
 and liveliness token ``<prefix>/alive`` are up. A dataset in use by another
 recorder (or with other features) prints ``recording writer: refused {json}``
 and exits 3 before touching anything. It publishes its status on
-``<prefix>/status``; on SIGTERM / SIGINT (and when its parent dies:
-:func:`drivers.testing.exit_with_parent`) it closes the writer, which commits
-the running take, prints ``recording writer: closed {json}`` and exits 0.
+``<prefix>/status``; on SIGTERM (and when its parent dies:
+:func:`drivers.testing.exit_with_parent`; SIGINT too when it is not a child of
+the runtime) it closes the writer, which commits the running take, prints
+``recording writer: closed {json}`` and exits 0.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import signal
 import sys
 import threading
 from collections.abc import Callable, Sequence
@@ -196,7 +199,7 @@ def run(
 def main(argv: Sequence[str] | None = None) -> int:
     from drivers.realtime import add_realtime_argument, apply_process_realtime
     from drivers.signals import stop_on_signals
-    from drivers.testing import exit_with_parent
+    from drivers.testing import PARENT_ENV, exit_with_parent
 
     exit_with_parent()
     p = argparse.ArgumentParser(
@@ -222,7 +225,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(str(exc))
     apply_process_realtime(args.realtime)  # before any thread starts: they inherit it
     stop = threading.Event()
-    stop_on_signals(stop)  # not stop.set in the handler: it can deadlock on the event's own lock (drivers/signals.py)
+    if os.environ.get(PARENT_ENV):
+        # a child of the runtime: a terminal's Ctrl-C reaches the whole process group, but the runtime stops in order
+        # (it ends the take, waits until this process heard it, then sends SIGTERM); so only SIGTERM stops this one
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        stop_on_signals(stop, (signal.SIGTERM,))
+    else:
+        stop_on_signals(stop)  # not stop.set in the handler: it can deadlock on the event's own lock (drivers/signals.py)
     say: Callable[[str], None] = lambda line: print(line, flush=True)  # noqa: E731 - one line, the parent reads it
     return run(args.dataset, description, zconfig, keys, stop, say, WriterConfig(queue_size=args.queue_size))
 
