@@ -9,13 +9,15 @@ orphan) and one Zenoh session of its own that connects to the child's
 loopback endpoint (whatever the robot backend; like the mood session,
 teleop_rt/mood_zenoh.py).
 
-The loop's thread never waits on it. Per 10 Hz slot :meth:`put` serialises
-the snapshot (:func:`~teleop_rt.recording.wire.encode_snapshot`: list
-conversions and one ``json.dumps``, once per snapshot even when it fills
-several slots) and appends the message to a bounded queue; a full queue drops
-the row and counts it (``overflows``), as the in-process writer's queue does.
-A thread of its own (``recording-link``) puts the messages, in order, on one
-reliable publisher; so no Zenoh call is ever made on the loop's thread.
+The loop's thread never waits on it. Per 10 Hz slot :meth:`put` appends a
+reference to the snapshot to a bounded queue (a few microseconds); a full
+queue drops the row and counts it (``overflows``), as the in-process writer's
+queue does. A thread of its own (``recording-link``) serialises each snapshot
+(:func:`~teleop_rt.recording.wire.encode_snapshot`: list conversions and one
+``json.dumps``, about a quarter of the in-process writer's per-row work in
+this process, once per snapshot even when a stall makes it fill several
+slots) and puts the messages, in order, on one reliable publisher; so neither
+the serialisation nor any Zenoh call runs on the loop's thread.
 
 A dead child (its liveliness token ``<prefix>/alive`` gone, or its process
 exited) sets :attr:`failed`: the recorder ends the running take at its next
@@ -67,6 +69,9 @@ _RESERVE = 8  # queue slots kept for begin / end / discard
 _COUNTS = ("episodes", "overflows", "rejected_rows", "pending_commits", "commit_failures", "journal_failures")
 
 
+_Item = tuple[str, str, Any]  # (begin | row | end | discard, the take's id, what the message needs), queued by the loop
+
+
 class WriterGoneError(ValueError):
     """The writer process is not running: a take cannot start (the recorder refuses it with this sentence)."""
 
@@ -108,13 +113,16 @@ class WriterProcess:
         self.overflows = 0  # rows this side's queue refused
         self.refused_rows = 0  # rows with a value that is not finite (the in-process writer refuses them as malformed)
         self.status_rejected = 0  # messages on the status key that were not a status
-        self._q: queue.Queue[tuple[int, bytes] | None] = queue.Queue(self.config.queue_size + _RESERVE)
+        self._q: queue.Queue[_Item | None] = queue.Queue(self.config.queue_size + _RESERVE)
         self._lock = threading.Lock()
-        self._n = 0  # the next message counter
-        self._sent_n = -1  # the newest counter put on the wire
-        self._rows = 0  # row messages queued for the running take
-        self._dropped = 0  # rows of the running take this side never sent
-        self._last: tuple[TickSnapshot, bytes | None] | None = None  # the newest snapshot and its JSON (several slots share one)
+        self._overflowed = 0  # rows of the running take the queue refused (the loop's thread)
+        # the sender thread's: the next message counter, the newest one put, the running take's rows sent and refused,
+        # the newest snapshot and its JSON (several slots share one)
+        self._n = 0
+        self._sent_n = -1
+        self._rows = 0
+        self._refused = 0
+        self._last: tuple[TickSnapshot, bytes | None] | None = None
         self._status: dict[str, Any] = {}
         self._session: zenoh.Session | None = None
         self._entities: list[Any] = []
@@ -246,38 +254,22 @@ class WriterProcess:
         if self.recording_id is not None:
             self.end()
         rid = new_recording_id()
-        n = self._next()
-        self._control((n, encode_begin(n, rid, label, str(source)[:64] or "cli", start_unix_ns or time.time_ns())))
-        self.recording_id, self._rows, self._dropped, self._last = rid, 0, 0, None
+        self._control(("begin", rid, (label, str(source)[:64] or "cli", start_unix_ns or time.time_ns())))
+        self.recording_id, self._overflowed = rid, 0
         return rid
 
     def put(self, item: Any, repeated: bool = False) -> bool:
-        """Queue one row (``item``: the recorder's pending row, holding its :class:`TickSnapshot`); False (and counted)
-        when the queue is full, a value is not finite, or no take runs."""
+        """Queue one row (``item``: the recorder's pending row, holding its :class:`TickSnapshot`: a reference, serialised
+        by the sender thread); False (and counted) when the queue is full or no take runs."""
         rid = self.recording_id
         if rid is None or self.failed is not None:
             return False
         if self._q.qsize() >= self.config.queue_size:
             self.overflows += 1
-            self._dropped += 1
+            self._overflowed += 1
             self._rate_limited("overflow", "recording link: queue full, %d row(s) dropped so far (writer process stalled?)", self.overflows)
             return False
-        snap: TickSnapshot = item.snap
-        if self._last is None or self._last[0] is not snap:
-            try:
-                body: bytes | None = encode_snapshot(snap)
-            except ValueError as exc:  # NaN / inf: what the in-process writer refuses as a malformed row
-                body = None
-                self._rate_limited("row", "recording: row refused, episode continues: a value is not finite (%s)", exc)
-            self._last = (snap, body)
-        body = self._last[1]
-        if body is None:
-            self.refused_rows += 1
-            self._dropped += 1
-            return False
-        n = self._next()
-        self._q.put_nowait((n, encode_row(n, rid, self._rows, bool(repeated), body)))
-        self._rows += 1
+        self._q.put_nowait(("row", rid, (item.snap, bool(repeated))))
         return True
 
     def end(self) -> None:
@@ -287,8 +279,7 @@ class WriterProcess:
             return
         self.recording_id = None
         if self.failed is None:
-            n = self._next()
-            self._control((n, encode_end(n, rid, self._rows, self._dropped)))
+            self._control(("end", rid, self._overflowed))
 
     def discard(self) -> None:
         """Stop the running take and throw it away (the child deletes its journal)."""
@@ -297,15 +288,9 @@ class WriterProcess:
             return
         self.recording_id = None
         if self.failed is None:
-            n = self._next()
-            self._control((n, encode_discard(n, rid)))
+            self._control(("discard", rid, None))
 
-    def _next(self) -> int:
-        with self._lock:
-            n, self._n = self._n, self._n + 1
-        return n
-
-    def _control(self, msg: tuple[int, bytes]) -> None:
+    def _control(self, msg: _Item) -> None:
         try:
             self._q.put_nowait(msg)
         except queue.Full:  # only if someone floods begin/end: wait briefly rather than lose a bracket
@@ -330,11 +315,45 @@ class WriterProcess:
                 return
             if self.failed is not None:
                 continue  # nobody to hear it
+            msg = self._encode(item)
+            if msg is None:
+                continue
             try:
-                self._pub.put(item[1])
-                self._sent_n = item[0]
+                self._pub.put(msg)
+                self._sent_n = self._n - 1
             except Exception as exc:  # a closing session: counted as the child's death would be
                 self._rate_limited("put", "recording link: put failed: %s: %s", type(exc).__name__, exc)
+
+    def _encode(self, item: _Item) -> bytes | None:
+        """One queued item as its message (sender thread); None: a row refused here (a value that is not finite)."""
+        kind, rid, payload = item
+        n = self._n
+        if kind == "row":
+            snap, repeated = payload
+            if self._last is None or self._last[0] is not snap:  # a stall fills several slots with one snapshot
+                try:
+                    body: bytes | None = encode_snapshot(snap)
+                except ValueError as exc:  # NaN / inf: what the in-process writer refuses as a malformed row
+                    body = None
+                    self._rate_limited("row", "recording: row refused, episode continues: a value is not finite (%s)", exc)
+                self._last = (snap, body)
+            body = self._last[1]
+            if body is None:
+                self.refused_rows += 1
+                self._refused += 1
+                return None
+            msg = encode_row(n, rid, self._rows, repeated, body)
+            self._rows += 1
+        elif kind == "begin":
+            mood, source, start_unix_ns = payload
+            msg = encode_begin(n, rid, mood, source, start_unix_ns)
+            self._rows, self._refused, self._last = 0, 0, None
+        elif kind == "end":
+            msg = encode_end(n, rid, self._rows, int(payload) + self._refused)
+        else:
+            msg = encode_discard(n, rid)
+        self._n = n + 1
+        return msg
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
