@@ -114,7 +114,6 @@ class WriterProcess:
         self.refused_rows = 0  # rows with a value that is not finite (the in-process writer refuses them as malformed)
         self.status_rejected = 0  # messages on the status key that were not a status
         self._q: queue.Queue[_Item | None] = queue.Queue(self.config.queue_size + _RESERVE)
-        self._lock = threading.Lock()
         self._overflowed = 0  # rows of the running take the queue refused (the loop's thread)
         # the sender thread's: the next message counter, the newest one put, the running take's rows sent and refused,
         # the newest snapshot and its JSON (several slots share one)
@@ -125,6 +124,7 @@ class WriterProcess:
         self._last: tuple[TickSnapshot, bytes | None] | None = None
         self._status: dict[str, Any] = {}
         self._session: zenoh.Session | None = None
+        self._pub: Any = None  # the input key's publisher (start())
         self._entities: list[Any] = []
         self._thread: threading.Thread | None = None
         self._throttle = LogThrottle(5.0)
@@ -168,7 +168,7 @@ class WriterProcess:
             ]
             # the first message is the take's begin: send nothing before the child's subscriber is known here
             deadline = time.monotonic() + self.process.ready_timeout_s
-            while not self._pub.matching_status.matching:  # type: ignore[attr-defined]  # zenoh 1.10's stub says bool; it is a MatchingStatus
+            while not self._pub.matching_status.matching:  # (zenoh 1.10: a MatchingStatus, though its stub says bool)
                 if time.monotonic() > deadline or not self.process.alive:
                     raise RuntimeError(f"the recording writer process at {self.endpoint} never subscribed to {self.keys.input}")
                 time.sleep(0.01)
