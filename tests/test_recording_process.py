@@ -8,7 +8,6 @@ outlives its parent.
 from __future__ import annotations
 
 import json
-import math
 import os
 import resource
 import signal
@@ -23,53 +22,18 @@ import zenoh
 from drivers.session import session_config
 from drivers.testing import wait_for
 from kinematics.description import RobotDescription
-from kinematics.robot_interface import Expression, JointState
-from kinematics.rotations import axis_angle_to_quaternion
-from kinematics.targets import BodyTargets, EyeParams, Pose
+from kinematics.robot_interface import JointState
 from policy.dataset import LeRobotReader, build_features, validate
 from policy.dataset.lock import DatasetLock, DatasetLockedError
-from teleop_rt.operator.sample import BLEND_SHAPES, ControllerInput, OperatorSample, TrackedPose
 from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, TickSnapshot
+from teleop_rt.recording.synthetic import synthetic_snapshot as _snapshot
 from teleop_rt.recording.wire import MAX_MESSAGE_BYTES, WireError, decode_message, encode_row, encode_snapshot, snapshot_object
 from teleop_rt.recording.writer_link import WriterProcess
-from teleop_rt.telemetry import LatestHops
 
 HANG_S = 300.0  # hang guards only
 REPO = Path(__file__).resolve().parents[1]
 PERIOD = round(1e9 / 120)
 START = 7_000_000_000
-
-
-def _snapshot(description: RobotDescription, tick: int, now_ns: int) -> TickSnapshot:
-    """A realistic tick: a moving joint state, targets with one hand clutched at times, a v1 sample, the mouse, eyes."""
-    t = tick / 120
-    n = description.n_joints
-    q = np.array(description.rest, dtype=np.float64) + 0.05 * np.sin(t + np.arange(n))
-    state = JointState(now_ns - 2_000_000, q, 0.05 * np.cos(t + np.arange(n)))
-    head = axis_angle_to_quaternion([0, 0, 1], 0.3 * math.sin(2 * math.pi * t / 2))
-    left = None if (tick // 40) % 3 == 1 else Pose.make([0.3, 0.2 + 0.02 * math.sin(t), 1.1], [0, 0, 0, 1])
-    eye = EyeParams(upper_lid=-0.2 * abs(math.sin(t)), gaze_x=0.3 * math.sin(t))
-    targets = BodyTargets(
-        head, left, Pose.make([0.3, -0.2, 1.1], head), (0.1, -0.1 * math.cos(t)), eye, EyeParams(), stamp_ns=now_ns - 9_000_000
-    )
-    pose = TrackedPose(np.array([0.3, -0.2, 1.2]), head, tracked=tick % 50 != 7)
-    face = {name: 0.1 * i * abs(math.sin(t)) for i, name in enumerate(BLEND_SHAPES)}
-    sample = OperatorSample(
-        now_ns - 5_000_000,
-        "v1",
-        tick,
-        1_700_000_000_000_000_000 + tick,
-        TrackedPose(np.array([0.0, 0.0, 1.6]), head),
-        None if tick % 30 < 5 else ControllerInput(pose, trigger=0.2, grip=0.9),
-        ControllerInput(pose, trigger=0.0, grip=0.1),
-        face if tick % 20 else {},
-        gaze=head if tick % 2 else None,
-        mood="curious" if tick % 3 else None,
-        target_object=pose if tick % 4 else None,
-    )
-    mouse = None if tick % 25 == 3 else Pose.make([0.4, 0.0, 0.8 + 0.01 * math.sin(t)])
-    latency = LatestHops(1_500_000 + tick, None if tick % 2 else 300_000)
-    return TickSnapshot(now_ns, state, targets if tick % 37 else None, sample, mouse, Expression(eye, eye) if tick % 5 else None, latency)
 
 
 def _drive(recorder: Recorder, description: RobotDescription) -> None:
@@ -291,6 +255,7 @@ def test_a_killed_writer_process_stops_the_take_and_refuses_the_next(tmp_path: P
 
 PARENT = r"""
 import sys, time
+from teleop_rt.recording.synthetic import synthetic_snapshot as _snapshot
 from teleop_rt.recording.writer_link import WriterProcess
 w = WriterProcess(sys.argv[1]).start()
 print(w.process.proc.pid, flush=True)
@@ -415,3 +380,12 @@ def test_ctrl_c_stops_serve_and_its_writer_process_in_order(tmp_path: Path) -> N
             os.killpg(serve.pid, signal.SIGKILL)
             serve.wait(HANG_S)
     assert validate(root) == []
+
+
+def test_measure_recording_reports_both_writers_interleaved() -> None:
+    from teleop_rt.measure.recording_stage import run_recording_stage
+
+    report = run_recording_stage(rows=20)
+    assert report.baselines["in_process_writer_row_cpu_us"].n == 20 and report.figures["process_total_row_cpu_us"].n == 20
+    assert len(report.ratios) == 2 and all(r > 0 for r in report.ratios.values())
+    assert any("20 of 20 heard" in n for n in report.notes) and any("load average" in n for n in report.notes)
