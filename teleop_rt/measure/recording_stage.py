@@ -66,7 +66,7 @@ def run_recording_stage(rows: int = 2000) -> StageReport:
         loop_side = zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{port}"]))
         try:
             sub = writer_side.declare_subscriber(key, lambda _s: received.__setitem__(0, received[0] + 1))
-            pub = loop_side.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            pub: Any = loop_side.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)  # Any: see matching_status
             deadline = time.monotonic() + 60.0  # a hang guard
             while not pub.matching_status.matching and time.monotonic() < deadline:  # (zenoh 1.10: a MatchingStatus)
                 time.sleep(0.01)
