@@ -389,3 +389,22 @@ def test_measure_recording_reports_both_writers_interleaved() -> None:
     assert report.baselines["in_process_writer_row_cpu_us"].n == 20 and report.figures["process_total_row_cpu_us"].n == 20
     assert len(report.ratios) == 2 and all(r > 0 for r in report.ratios.values())
     assert any("20 of 20 heard" in n for n in report.notes) and any("load average" in n for n in report.notes)
+
+
+def test_a_discarded_take_leaves_nothing_behind(tmp_path: Path, description: RobotDescription) -> None:
+    from teleop_rt.recording.recorder import RowBuilder, _PendingRow
+
+    root = tmp_path / "ds"
+    builder = RowBuilder(description)
+    with WriterProcess(root) as writer:
+        writer.begin("angry")
+        for k in range(8):
+            assert writer.put(_PendingRow(builder, _snapshot(description, 12 * k, START + k * 100_000_000)))
+        wait_for(lambda: writer.status()["process"]["received"] >= 9, HANG_S, "the take at the writer")
+        writer.discard()
+        writer.begin("calm")
+        for k in range(3):
+            writer.put(_PendingRow(builder, _snapshot(description, 12 * k, START + k * 100_000_000)))
+    reader = LeRobotReader(root)
+    assert [e["tasks"] for e in reader.episodes] == [["calm"]] and reader.episodes[0]["length"] == 3
+    assert validate(root) == [] and not list((root / ".recording").glob("*.jsonl"))
