@@ -63,7 +63,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -75,6 +75,9 @@ from kinematics.rotations import matrix_to_quaternion, quaternion_slerp
 from kinematics.targets import BodyTargets, EyeParams, Pose
 from policy.dataset.targets import pose_vector, task_vector
 from teleop_rt.sources import SourceUpdate
+
+if TYPE_CHECKING:
+    from teleop_rt.policy_chunks import ChunkService
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +112,7 @@ class PolicySourceConfig:
     blend: int = 3  # AsyncChunker: steps blended at the switch
     seed: int | None = 0  # AsyncChunker's noise seed (None: random)
     threaded: bool = True  # steps on a worker thread (False: inside poll; lock-step tests)
+    mood_blend: bool = True  # from_service: a mood switch cross-fades and limits its steps (False: the naive switch)
 
 
 def _lerp_eye(a: EyeParams, b: EyeParams, w: float) -> EyeParams:
@@ -215,6 +219,9 @@ class PolicySource:
         self.steps = 0  # steps published
         self.skipped = 0  # due steps not run because the previous one was still running
         self.error: BaseException | None = None  # what stopped the worker (a refused history, a network failure)
+        self.not_ready = 0  # polls at which a due step had no chunk step yet (ChunkNotReady: the inference process's)
+        self.waiting: str | None = None  # why the newest due step has none (a dead inference process, a late chunk)
+        self._obs_cache: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None
         self.anchored: dict[str, Pose] | None = None
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
@@ -272,6 +279,39 @@ class PolicySource:
         chunker = AsyncChunker(policy, mood, lead=cfg.lead, blend=cfg.blend, seed=cfg.seed, threaded=cfg.threaded)
         return cls(description, backend, chunker, cfg, moods=moods, on_step=on_step)
 
+    @classmethod
+    def from_service(
+        cls,
+        description: RobotDescription,
+        backend: RobotBackend,
+        service: ChunkService,
+        mood: str = "calm",
+        config: PolicySourceConfig | None = None,
+        *,
+        moods: MoodFeed | None = None,
+        on_step: StepCallback | None = None,
+        owns_service: bool = False,
+        record: bool = False,
+    ) -> PolicySource:
+        """A source around a :class:`~teleop_rt.policy_chunks.ChunkExecutor` of ``service`` (the inference process, or a
+        :class:`~teleop_rt.policy_chunks.LocalChunkService`). Its steps run inside :meth:`poll` (``threaded`` is forced
+        off): the executor never waits, a chunk not there is no step (:class:`~teleop_rt.policy_chunks.ChunkNotReady`).
+
+        Raises:
+            UnknownMoodError: ``mood`` is not one of the seven.
+        """
+        from dataclasses import replace
+
+        from policy.flow.inference import check_mood
+        from teleop_rt.policy_chunks import ChunkExecutor
+
+        check_mood(mood)
+        cfg = replace(config or PolicySourceConfig(), threaded=False)
+        chunker = ChunkExecutor(
+            service, mood, lead=cfg.lead, blend=cfg.blend, mood_blend=cfg.mood_blend, owns_service=owns_service, record=record
+        )
+        return cls(description, backend, chunker, cfg, moods=moods, on_step=on_step)
+
     # -- mood ----------------------------------------------------------------------------------
 
     @property
@@ -305,13 +345,31 @@ class PolicySource:
     # -- steps ---------------------------------------------------------------------------------
 
     def _run_step(self, index: int, due_ns: int) -> None:
-        """Observe, ask the chunker for this step, publish it (worker thread, or poll when not threaded)."""
-        cur = self._current
-        eyes = (cur.targets.left_eye, cur.targets.right_eye) if cur is not None else (EyeParams(), EyeParams())
-        obs, target = self._obs.row(self.backend, eyes)
+        """Observe, ask the chunker for this step, publish it (worker thread, or poll when not threaded).
+
+        A chunker that has no step yet (:class:`~teleop_rt.policy_chunks.ChunkNotReady`, the inference process's)
+        leaves the history as it was; the step's observation is kept for the retry at the next poll.
+        """
+        from teleop_rt.policy_chunks import ChunkNotReady
+
+        cached = self._obs_cache
+        if cached is not None and cached[0] == index:
+            obs, target = cached[1], cached[2]
+        else:
+            cur = self._current
+            eyes = (cur.targets.left_eye, cur.targets.right_eye) if cur is not None else (EyeParams(), EyeParams())
+            obs, target = self._obs.row(self.backend, eyes)
         self._state_hist.append(obs)
         self._target_hist.append(target)
-        targets = self.chunker.next(np.asarray(self._state_hist), np.asarray(self._target_hist), due_ns)
+        try:
+            targets = self.chunker.next(np.asarray(self._state_hist), np.asarray(self._target_hist), due_ns)
+        except ChunkNotReady:
+            self._state_hist.pop()
+            self._target_hist.pop()
+            self._obs_cache = (index, obs, target)
+            raise
+        self._obs_cache = None
+        self.waiting = None
         step = _Step(index, due_ns, targets)
         with self._lock:
             self._previous, self._current = self._current, step
@@ -353,9 +411,15 @@ class PolicySource:
         if index > self._requested and self.error is None:
             due_ns = self._start_ns + index * self._step_ns
             if not self.config.threaded:
+                from teleop_rt.policy_chunks import ChunkNotReady
+
                 self._requested = index
                 try:
                     self._run_step(index, due_ns)
+                except ChunkNotReady as exc:  # the inference process's chunk is not here (yet): retried at the next poll
+                    self._requested = index - 1
+                    self.not_ready += 1
+                    self.waiting = str(exc)
                 except Exception as exc:  # noqa: BLE001 - the source goes stale; the loop holds
                     self.error = exc
                     log.error("policy step failed, autonomous mode stops: %s", exc)
@@ -372,7 +436,8 @@ class PolicySource:
         with self._lock:
             cur, prev = self._current, self._previous
         if cur is None:
-            return SourceUpdate(targets=None, sample_ns=None, stale_after_s=self.config.stale_after_s, info="policy: first chunk")
+            info = f"policy: {self.waiting}" if self.waiting else "policy: first chunk"
+            return SourceUpdate(targets=None, sample_ns=None, stale_after_s=self.config.stale_after_s, info=info)
         targets = cur.targets
         if self.config.interpolate and prev is not None and cur.index == prev.index + 1:
             w = min(1.0, max(0.0, (now_ns - cur.due_ns) / self._step_ns))
@@ -383,7 +448,7 @@ class PolicySource:
             sample_ns=cur.due_ns,
             engage_requested=engage,
             stale_after_s=self.config.stale_after_s,
-            info=f"policy {self.chunker.mood} step {cur.index}",
+            info=f"policy {self.chunker.mood} step {cur.index}" + (f" ({self.waiting})" if self.waiting else ""),
         )
 
     def _engagement(self, now_ns: int, sample_ns: int) -> bool:

@@ -37,6 +37,7 @@ from video import BackendFrameSource, OperatorHead, VideoConfig, VideoService, r
 if TYPE_CHECKING:
     from drivers.backend import ZenohBackend
     from drivers.deployment import Deployment
+    from teleop_rt.policy_link import PolicyProcess
     from teleop_rt.standin import StandInProcess
     from teleop_rt.video_link import VideoProcess
 
@@ -71,6 +72,9 @@ class RuntimeConfig:
     # the video pipeline in its own process (teleop_rt/video_process.py; docs/video_stream.md, "The video process");
     # None: exactly when the stand-in is a child process (backend "standin"); False: in this process (threads)
     video_process: bool | None = None
+    # autonomous: the policy's inference in its own process (teleop_rt/policy_process.py; docs/policy.md, "Autonomous
+    # mode"); None: exactly when the stand-in is a child process (backend "standin"); False: a thread of this process
+    policy_process: bool | None = None
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -133,18 +137,11 @@ class Runtime:
         self.teleop = TeleopSource(self.link, Retargeter(self.description, config.retarget), config.teleop)
         self.source: TargetSource = self.teleop
         self.policy: PolicySource | None = None
+        self.policy_process: PolicyProcess | None = None
         if config.autonomous:
             if config.dataset is not None:
                 raise ValueError("recording is not supported in autonomous mode (record demonstrations with teleoperation)")
-            self.policy = PolicySource.from_checkpoint(
-                self.description,
-                self.backend,
-                config.checkpoint,
-                config.mood or "calm",
-                config.policy,
-                moods=LinkMoods(self.link),
-                on_step=self._send_robot_frame,
-            )
+            self.policy = self._build_policy(config)
             self.source = self.policy
         # Mood over Zenoh (teleop_rt/mood_zenoh.py): no I/O here; start() opens its session last, stop() closes it.
         self.mood_zenoh: MoodZenoh | None = None
@@ -204,6 +201,39 @@ class Runtime:
         backend = standin.backend_via(standin.port, (self.video_process.endpoint,), ("sim", LIVELINESS_NAME), images=False)
         self.backend = standin.backend = self._video_session_backend = backend
 
+    def _build_policy(self, config: RuntimeConfig) -> PolicySource:
+        """The policy source: its chunks from the inference process (started by start()) or from a thread here.
+
+        Raises:
+            UnknownMoodError: a bad mood; CheckpointError: a bad checkpoint (in-process; the process's is refused by start()).
+        """
+        from policy.flow.inference import check_mood
+        from teleop_rt.policy_chunks import ChunkService, LocalChunkService
+
+        mood = config.mood or "calm"
+        check_mood(mood)
+        service: ChunkService
+        if config.policy_process if config.policy_process is not None else config.backend == "standin":
+            from drivers.realtime import RealtimeSettings
+            from teleop_rt.policy_link import PolicyProcess
+
+            self.policy_process = PolicyProcess(
+                config.checkpoint, seed=config.policy.seed, realtime=None if config.loop.realtime else RealtimeSettings()
+            )
+            service = self.policy_process
+        else:
+            service = LocalChunkService.from_checkpoint(config.checkpoint, config.policy.seed, threaded=True)
+        return PolicySource.from_service(
+            self.description,
+            self.backend,
+            service,
+            mood,
+            config.policy,
+            moods=LinkMoods(self.link),
+            on_step=self._send_robot_frame,
+            owns_service=self.policy_process is None,
+        )
+
     def _send_robot_frame(self, targets: BodyTargets, mood: str) -> None:
         """A policy step to the authors' app (their autonomous-mode frame; dropped when no legacy app is connected)."""
         if self.link.active_protocol == "legacy" and self.link.send_legacy_robot_frame(legacy_frame_of(targets, mood)):
@@ -216,6 +246,8 @@ class Runtime:
             extra.update(self.video.status_fields())
         elif self.video_process is not None:
             extra.update(self.video_process.status_fields())
+        if self.policy_process is not None:
+            extra.update(self.policy_process.status_fields())  # the inference process: alive, failure (why the robot holds)
         if self.recorder is not None:
             extra["recording"] = self.recorder.status()
         extra.update(self.teleop.status_fields())  # head_reach
@@ -235,7 +267,23 @@ class Runtime:
         return OperatorHead(targets.head_orientation, seq=sample.seq, sent_ns=sample.sent_ns)
 
     def start(self) -> Runtime:
-        """Connect the backend, open the link (and the dataset), start the loop thread."""
+        """Start the inference process (autonomous), connect the backend, open the link (and the dataset), start the loop thread.
+
+        Raises:
+            CheckpointError: the inference process could not load the checkpoint (nothing else was started).
+        """
+        if self.policy_process is None:
+            return self._start()
+        self.policy_process.start()  # first: a bad checkpoint stops the start before anything else runs
+        try:
+            if self.policy is not None and hasattr(self.policy.chunker, "configure"):
+                self.policy.chunker.configure()  # the child's chunking against lead / blend: a clear PolicyError now
+            return self._start()
+        except BaseException:
+            self.policy_process.stop()
+            raise
+
+    def _start(self) -> Runtime:
         if self.writer is not None:
             self.writer.start()  # what it recovered from an earlier crash it has logged already
         if self.standin is not None:
@@ -305,6 +353,8 @@ class Runtime:
             self.mood_zenoh.close()
         if self.policy is not None:
             self.policy.close()
+        if self.policy_process is not None:
+            self.policy_process.stop()
         self.link.stop()
         self.backend.disconnect()
         if self.video_process is not None:
