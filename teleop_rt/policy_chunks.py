@@ -14,7 +14,8 @@ next step, from the history executed so far), the old chunk keeps running meanwh
 output cross-fades from the old chunk's remaining steps to the new chunk's over their overlap (smoothstep weight),
 and from then until it has caught up with the new mood's trajectory each step is limited to the
 ``limit_percentile`` of the within-chunk steps seen so far (the step size of :func:`step_sizes`: mean |change| over
-the 38 dimensions in the policy's normalised units, the measure of ``teleop-rt measure mood-switch``). With
+the body's 26 dimensions, head, hands and ears, in units of the policy's action std, the measure of ``teleop-rt
+measure mood-switch``; the eyes blink by design and pass unlimited). With
 ``mood_blend=False`` (the naive switch, kept for comparison) the new mood takes effect from the next regular request
 and meets the old chunk with the ordinary ``blend``.
 """
@@ -61,13 +62,18 @@ class ChunkService(Protocol):
         """Why no chunk will come (a dead or silent process), None while it can."""
 
 
-def step_sizes(actions: ArrayLike, std: ArrayLike | None = None) -> NDArray[np.float64]:
-    """(n-1,) step sizes of an action sequence (n, 38): mean |a[k] - a[k-1]| over dimensions, each divided by ``std``."""
+#: The body's action dimensions (head, hands, ears: the first 26 of 38). Step sizes are measured on these: the
+#: eyes' lids and gaze blink and saccade by design (a blink is a within-chunk step of a full lid's travel).
+BODY_DIMS = slice(0, 26)
+
+
+def step_sizes(actions: ArrayLike, std: ArrayLike | None = None, dims: slice = BODY_DIMS) -> NDArray[np.float64]:
+    """(n-1,) step sizes of an action sequence (n, 38): mean |a[k] - a[k-1]| over ``dims``, each divided by ``std``."""
     a = np.asarray(actions, dtype=np.float64)
     d = np.abs(np.diff(a, axis=0))
     if std is not None:
         d = d / np.asarray(std, dtype=np.float64)
-    return d.mean(axis=1)
+    return d[:, dims].mean(axis=1)
 
 
 def _smoothstep(x: float) -> float:
@@ -275,12 +281,19 @@ class ChunkExecutor:
             self._limiting = False
             return action, event
         delta = action - self._last
-        size = float(np.mean(np.abs(delta) / self._std))
+        size = float(np.mean((np.abs(delta) / self._std)[BODY_DIMS]))
         if size <= bound:
             self._limiting = False
             return action, event
         self.limited_steps += 1
-        return self._last + delta * (bound / size), event or "limited"
+        out = action.copy()  # the eyes pass (a blink stays a blink); the body's step is shortened along its direction
+        out[BODY_DIMS] = self._last[BODY_DIMS] + delta[BODY_DIMS] * (bound / size)
+        return out, event or "limited"
+
+    @property
+    def std(self) -> NDArray[np.float64]:
+        """The per-dimension action scale of the step sizes (the policy's action std; ones when unknown)."""
+        return self._std.copy()
 
     @property
     def last_action(self) -> NDArray[np.float64] | None:

@@ -237,6 +237,11 @@ class PolicyProcess:
                     log.error("policy: %s; the robot holds", failure)
                 self._failure = failure
 
+    def counts(self) -> dict[str, int]:
+        """This side's counters (requests put, put errors, chunks accepted, bad status messages): a copy."""
+        with self._lock:
+            return dict(self._counts)
+
     def status_fields(self) -> dict[str, Any]:
         """``{"policy": {...}}``: the child's newest status with this side's view of it."""
         proc = self.process.proc
