@@ -15,7 +15,8 @@ output cross-fades from the old chunk's remaining steps to the new chunk's over 
 and from then until it has caught up with the new mood's trajectory each step is limited to the
 ``limit_percentile`` of the within-chunk steps seen so far (the step size of :func:`step_sizes`: mean |change| over
 the body's 26 dimensions, head, hands and ears, in units of the policy's action std, the measure of ``teleop-rt
-measure mood-switch``; the eyes blink by design and pass unlimited). With
+measure mood-switch``; the eyes blink by design and pass unlimited). The limit starts at that percentile (at least
+:data:`LIMIT_FLOOR`) and grows by :data:`LIMIT_GROWTH` each consecutive limited step, so the catch-up always ends. With
 ``mood_blend=False`` (the naive switch, kept for comparison) the new mood takes effect from the next regular request
 and meets the old chunk with the ordinary ``blend``.
 """
@@ -65,6 +66,8 @@ class ChunkService(Protocol):
 #: The body's action dimensions (head, hands, ears: the first 26 of 38). Step sizes are measured on these: the
 #: eyes' lids and gaze blink and saccade by design (a blink is a within-chunk step of a full lid's travel).
 BODY_DIMS = slice(0, 26)
+LIMIT_FLOOR = 0.005  # the catch-up limit's smallest step (std units): chunks that barely move still switch mood
+LIMIT_GROWTH = 1.1  # the limit grows by this each consecutive limited step, so a catch-up always ends
 
 
 def step_sizes(actions: ArrayLike, std: ArrayLike | None = None, dims: slice = BODY_DIMS) -> NDArray[np.float64]:
@@ -127,8 +130,11 @@ class ChunkExecutor:
         self._step = 0  # steps executed
         self._next_id = 0
         self._pending: tuple[int, int, bool] | None = None  # (request id, step of the request, is a mood request)
-        self._mood_wanted = False  # a mood switch waits for its request
+        self._mood_gen = 0  # set_mood's changes (another thread may call it: a Zenoh callback)
+        self._mood_sent = 0  # the change the newest mood request was sent for
         self._limiting = False
+        self._limited_run = 0  # consecutive limited steps of this catch-up
+        self._fade_left = 0  # steps of the cross-fade still to come (the limit lasts at least as long)
         self._last: NDArray[np.float64] | None = None  # the newest executed action
         self._within: deque[float] = deque(maxlen=512)  # within-chunk step sizes of the chunks taken
 
@@ -161,8 +167,8 @@ class ChunkExecutor:
 
         check_mood(mood)
         if mood != self.mood:
-            self.mood = mood
-            self._mood_wanted = self.mood_blend
+            self.mood = mood  # read by the next request; one attribute each, no lock the loop could wait on
+            self._mood_gen += 1
 
     # -- the schedule ------------------------------------------------------------------------
 
@@ -216,7 +222,8 @@ class ChunkExecutor:
             if got is None:
                 raise ChunkNotReady("waiting for the first chunk")
             self._chunk, self._chunk_mood, _ = got
-            self._mood_wanted = self._mood_wanted and self._chunk_mood != self.mood
+            if self._chunk_mood == self.mood:
+                self._mood_sent = self._mood_gen  # the first chunk already has the newest mood
             self._k, event = 0, "chunk"
             self.chunks += 1
         else:
@@ -236,9 +243,10 @@ class ChunkExecutor:
         chunk = self._chunk
         if chunk is None:  # next() sets it first; a check rather than an assert
             raise ChunkNotReady("no chunk")
-        if self._mood_wanted:
+        gen = self._mood_gen
+        if self.mood_blend and gen != self._mood_sent:
+            self._mood_sent = gen
             self._send(state, target, stamp_ns, mood_request=True)  # supersedes any request in flight
-            self._mood_wanted = False
         k = self._k
         switch = min(self.ta, len(chunk))
         request_at = max(0, switch - self.lead)
@@ -262,7 +270,7 @@ class ChunkExecutor:
             for j in range(n):
                 w = _smoothstep((j + 1) / (n + 1))
                 out[j] = w * out[j] + (1.0 - w) * old_tail[j]
-            self._limiting = True
+            self._limiting, self._limited_run, self._fade_left = True, 0, n
             self.mood_switches += 1
             event = "mood"
         else:
@@ -280,12 +288,17 @@ class ChunkExecutor:
         if bound is None or self._last is None:
             self._limiting = False
             return action, event
+        # the bound grows 10 % a limited step (from a floor): the catch-up always ends, however still the chunks were
+        bound = max(bound, LIMIT_FLOOR) * LIMIT_GROWTH**self._limited_run
         delta = action - self._last
         size = float(np.mean((np.abs(delta) / self._std)[BODY_DIMS]))
+        self._fade_left = max(0, self._fade_left - 1)
         if size <= bound:
-            self._limiting = False
+            if self._fade_left == 0:  # the cross-fade is over and the step fits: caught up
+                self._limiting, self._limited_run = False, 0
             return action, event
         self.limited_steps += 1
+        self._limited_run += 1
         out = action.copy()  # the eyes pass (a blink stays a blink); the body's step is shortened along its direction
         out[BODY_DIMS] = self._last[BODY_DIMS] + delta[BODY_DIMS] * (bound / size)
         return out, event or "limited"
