@@ -50,6 +50,7 @@ def _runtime_config(args: argparse.Namespace, link: OperatorLinkConfig) -> Runti
         autonomous=autonomous,
         checkpoint=checkpoint,
         deployment=deployment,
+        policy_process=getattr(args, "policy_process", None),
     )
 
 
@@ -176,6 +177,9 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
     except MoodZenohError as exc:
         print(f"teleop-rt: error: {exc} (--mood-listen another endpoint, or --no-mood-zenoh)", file=sys.stderr)
         return 2
+    except PolicyError as exc:  # the inference process could not load the checkpoint (nothing is left running)
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
     try:  # started above (not `with runtime`, whose __enter__ would start it again)
         mood_key = "" if runtime.mood_zenoh is None else f"; mood on Zenoh key {runtime.mood_zenoh.config.key!r}"
         print(
@@ -195,6 +199,8 @@ def _cmd_autonomous(args: argparse.Namespace) -> int:
             policy_error=str(policy.error) if policy.error else None,
             robot_frames_sent=runtime.robot_frames_sent,
         )
+        if runtime.policy_process is not None:  # the inference process: why the robot held, if it did
+            status.update(policy_process=runtime.policy_process.status_fields()["policy"]["failure"], policy_waiting=policy.waiting)
         if runtime.mood_zenoh is not None:
             status.update(mood=policy.mood, mood_zenoh=runtime.mood_zenoh.status())
     finally:
@@ -280,6 +286,16 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_policy_process_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--policy-process",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="autonomous: the policy's inference in a process of its own (default: with the stand-in as a process, i.e. "
+        "--backend standin and the demo's process layout; --no-policy-process: a thread of the loop's process)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every ``teleop-rt`` subcommand."""
     parser = argparse.ArgumentParser(prog="teleop-rt", description="Real-time teleoperation runtime for an expressive bimanual robot.")
@@ -319,6 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--autonomous", action="store_true", help="the policy drives the robot (use --mood; the built-in operator becomes a passive app)"
     )
     demo.add_argument("--checkpoint", type=Path, default=None, help="with --autonomous: policy checkpoint (default: the bundled one)")
+    _add_policy_process_flag(demo)
     demo.add_argument(
         "--layout",
         choices=["processes", "threads"],
@@ -337,6 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
     auto.add_argument(
         "--checkpoint", type=Path, default=None, help="policy checkpoint (default: the bundled policy/checkpoints/expression_small.pt)"
     )
+    _add_policy_process_flag(auto)
     auto.add_argument("--host", default="127.0.0.1", help="interface the operator link binds (default loopback)")
     auto.add_argument("--port", type=port, default=20000, help="operator link port (default 20000)")
     auto.add_argument("--token", default=None, help="shared secret for v1 clients (the legacy app needs none)")

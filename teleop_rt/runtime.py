@@ -276,7 +276,9 @@ class Runtime:
             return self._start()
         self.policy_process.start()  # first: a bad checkpoint stops the start before anything else runs
         try:
-            if self.policy is not None and hasattr(self.policy.chunker, "configure"):
+            from teleop_rt.policy_chunks import ChunkExecutor
+
+            if self.policy is not None and isinstance(self.policy.chunker, ChunkExecutor):
                 self.policy.chunker.configure()  # the child's chunking against lead / blend: a clear PolicyError now
             return self._start()
         except BaseException:
