@@ -85,8 +85,9 @@ class ViewReader:
                 "mood": rt.policy.mood,
                 "steps": rt.policy.steps,
                 "skipped": rt.policy.skipped,
-                "chunk_ms": getattr(chunk_policy, "last_chunk_ms", None),
+                "chunk_ms": getattr(chunk_policy if chunk_policy is not None else rt.policy.chunker, "last_chunk_ms", None),
                 "error": None if rt.policy.error is None else str(rt.policy.error),
+                "waiting": rt.policy.waiting,  # why a due step has none (a dead inference process)
             }
         return PanelView(status, stats, rt.link.active_client, rate, age, drivers, fps, last_commit, policy)
 
@@ -151,6 +152,7 @@ def panel_rows(view: PanelView) -> list[tuple[str, str]]:
     if view.policy is not None:
         p = view.policy
         err = f", ERROR {p['error']}" if p.get("error") else ""
+        err += f", no step: {p['waiting']}" if p.get("waiting") else ""
         rows.append(("policy", f"mood {p['mood']}, chunk {_ms(p.get('chunk_ms'))}, {p['steps']} steps, {p['skipped']} skipped{err}"))
     return rows
 

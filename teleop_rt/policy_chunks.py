@@ -124,6 +124,7 @@ class ChunkExecutor:
         self.limited_steps = 0  # steps shortened by the catch-up limit
         self.stale_replies = 0  # replies to a superseded request (ignored)
         self.records: list[StepRecord] | None = [] if record else None
+        self.last_chunk_ms: float | None = None  # the newest chunk's sampling time where it was computed (the panel shows it)
         self._chunk: NDArray[np.float64] | None = None
         self._chunk_mood = mood
         self._k = 0
@@ -189,6 +190,7 @@ class ChunkExecutor:
                 break
             self.stale_replies += 1
         self._pending = None
+        self.last_chunk_ms = reply.chunk_ms
         actions = reply.actions
         within = step_sizes(actions, self._std)
         self._within.extend(float(x) for x in within)

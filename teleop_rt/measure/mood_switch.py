@@ -212,13 +212,23 @@ def plot(runs: Sequence[Rollout], switch: int, window: int, path: Path, within: 
     plt.close(fig)
 
 
+def _switches(moods: Sequence[str], seeds: Sequence[int]) -> list[tuple[int, str, str]]:
+    return [(seed, a, b) for seed in seeds for a, b in zip(moods[:-1], moods[1:])]
+
+
 def paired(
-    description: RobotDescription, policy: ChunkPolicy, moods: Sequence[str], first_s: float, after_s: float, seed: int, window: int
+    description: RobotDescription,
+    policy: ChunkPolicy,
+    moods: Sequence[str],
+    first_s: float,
+    after_s: float,
+    seeds: Sequence[int],
+    window: int,
 ) -> tuple[list[tuple[Rollout, Rollout]], dict[bool, SwitchFigures]]:
-    """One naive and one blended roll-out per consecutive mood pair, same seed: identical up to the switch, so the
+    """One naive and one blended roll-out per consecutive mood pair and seed: identical up to the switch, so the
     two switches start from the same state. Figures pooled per variant (``largest`` / ``at_switch`` per pair)."""
     pairs = []
-    for a, b in zip(moods[:-1], moods[1:]):
+    for seed, a, b in _switches(moods, seeds):
         pairs.append(tuple(rollout(description, policy, (a, b), after_s, first_s, mb, seed) for mb in (False, True)))
     out: dict[bool, SwitchFigures] = {}
     for v, mb in enumerate((False, True)):
@@ -270,12 +280,13 @@ def run_stage(args: argparse.Namespace) -> int:
     policy = ChunkPolicy.load(args.checkpoint or bundled_checkpoint(), threads=1)
     load_before = os.getloadavg()
     print(
-        f"teleop-rt measure mood-switch: {len(moods) - 1} switches, each from the same {args.first:g} s start, naive and blended",
+        f"teleop-rt measure mood-switch: {len(moods) - 1} switches x {args.seeds} seeds, each from the same {args.first:g} s start, naive and blended",
         file=sys.stderr,
         flush=True,
     )
     window = args.window
-    pairs, figs = paired(description, policy, moods, args.first, args.after, args.seed, window)
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    pairs, figs = paired(description, policy, moods, args.first, args.after, seeds, window)
     rows = []
     print(f"\n== teleop-rt measure mood-switch (step = mean |da| over the body's 26 dims, action-std units; window {window} steps) ==")
     for name, f in (("naive", figs[False]), ("blended", figs[True])):
@@ -284,29 +295,24 @@ def run_stage(args: argparse.Namespace) -> int:
             f"chunk boundary median {f.boundary_median:.4f}; {f.extra}"
         )
     fn, fb = figs[False], figs[True]
-    print(f"per switch: the largest step in the {window} steps after it, and from the new mood's first step to the end of its blend")
-    print(f"{'switch':20}{'naive':>9}{'/p99':>7}{'blended':>9}{'/p99':>7}{'naive@':>9}{'blended@':>10}")
-    for i in range(len(moods) - 1):
-        n, b = fn.largest[i], fb.largest[i]
+    print("per switch: 'at switch' = the largest step from the new mood's first step to the end of its blend (naive: its 3")
+    print("  blend steps; blended: the cross-fade up to the next chunk and its blend); 'window' = the largest in the")
+    print(f"  {window} steps after the switch (the new mood's own motion too; the trajectories part after the switch)")
+    print(f"{'switch':22}{'naive@':>9}{'/p99':>7}{'blended@':>10}{'/p99':>7}{'naive win':>11}{'blended win':>13}")
+    labels = [f"{a}->{b}" for _, a, b in _switches(moods, seeds)]
+    for i, label in enumerate(labels):
+        n, b = fn.at_switch[i], fb.at_switch[i]
         rows.append(
-            {
-                "switch": f"{moods[i]}->{moods[i + 1]}",
-                "naive": n,
-                "blended": b,
-                "naive_at_switch": fn.at_switch[i],
-                "blended_at_switch": fb.at_switch[i],
-            }
+            {"switch": label, "naive_at_switch": n, "blended_at_switch": b, "naive_window": fn.largest[i], "blended_window": fb.largest[i]}
         )
+        print(f"{label:22}{n:9.4f}{n / fn.within_p99:7.2f}{b:10.4f}{b / fb.within_p99:7.2f}{fn.largest[i]:11.4f}{fb.largest[i]:13.4f}")
+    for what, xs, ys in (("at switch", fn.at_switch, fb.at_switch), ("window", fn.largest, fb.largest)):
         print(
-            f"{moods[i] + ' -> ' + moods[i + 1]:20}{n:9.4f}{n / fn.within_p99:7.2f}{b:9.4f}{b / fb.within_p99:7.2f}"
-            f"{fn.at_switch[i]:9.4f}{fb.at_switch[i]:10.4f}"
+            f"{what}: largest naive {max(xs):.4f} ({max(xs) / fn.within_p99:.2f}x within-chunk p99, {max(xs) / fn.within_median:.1f}x "
+            f"median), blended {max(ys):.4f} ({max(ys) / fb.within_p99:.2f}x, {max(ys) / fb.within_median:.1f}x); mean naive "
+            f"{np.mean(xs):.4f}, blended {np.mean(ys):.4f} (blended/naive {np.mean(ys) / np.mean(xs):.2f}); "
+            f"blended smaller at {sum(y < x for x, y in zip(xs, ys))} of {len(xs)}"
         )
-    worst_n, worst_b = max(fn.largest), max(fb.largest)
-    print(
-        f"largest step at any switch: naive {worst_n:.4f} ({worst_n / fn.within_p99:.2f}x its within-chunk p99, "
-        f"{worst_n / fn.within_median:.1f}x its median), blended {worst_b:.4f} ({worst_b / fb.within_p99:.2f}x, "
-        f"{worst_b / fb.within_median:.1f}x); mean over switches naive {np.mean(fn.largest):.4f}, blended {np.mean(fb.largest):.4f}"
-    )
     load_after = os.getloadavg()
     print(f"load average before {load_before[0]:.2f}, after {load_after[0]:.2f} (lock-step: the figures do not depend on it)")
     out = {
@@ -315,14 +321,14 @@ def run_stage(args: argparse.Namespace) -> int:
         "moods": list(moods),
         "first_s": args.first,
         "after_s": args.after,
-        "seed": args.seed,
+        "seeds": seeds,
         "switches": rows,
         "naive": dict(vars(fn)),
         "blended": dict(vars(fb)),
         "load_average": [load_before[0], load_after[0]],
     }
     png = args.png or (args.json.with_suffix(".png") if args.json else Path("out/measure_mood_switch.png"))
-    worst = int(np.argmax(fn.largest))
+    worst = int(np.argmax(fn.at_switch))
     plot(pairs[worst], 0, window, png, figs)
     print(f"wrote {png} (the switch with the largest naive step)")
     if args.json:
@@ -344,7 +350,8 @@ def register(stages: Any) -> None:
     p.add_argument(
         "--window", type=int_in(4, 100, "steps"), default=24, help="10 Hz steps after a switch searched for its step (default 24)"
     )
-    p.add_argument("--seed", type=int, default=0, help="noise and mouse-path seed")
+    p.add_argument("--seed", type=int, default=0, help="noise and mouse-path seed of the first roll-out pair")
+    p.add_argument("--seeds", type=int_in(1, 100, "a number of seeds"), default=1, help="seeds per switch (default 1)")
     p.add_argument("--checkpoint", type=Path, default=None, help="policy checkpoint (default: the bundled one)")
     p.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
     p.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
