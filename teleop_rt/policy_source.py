@@ -29,6 +29,16 @@ source asks to re-engage. With ``threaded=False`` (lock-step tests,
 offline roll-outs) the step runs inside :meth:`poll` and :meth:`start` has
 nothing to start.
 
+Chunks from elsewhere (:meth:`PolicySource.from_service`, what the runtime uses): the chunker is a
+:class:`~teleop_rt.policy_chunks.ChunkExecutor` around the inference process
+(:class:`~teleop_rt.policy_link.PolicyProcess`) or a thread of this process
+(:class:`~teleop_rt.policy_chunks.LocalChunkService`); steps run inside :meth:`poll` (``threaded`` off), and the
+executor never waits: a step whose chunk is not there raises
+:class:`~teleop_rt.policy_chunks.ChunkNotReady`, nothing is published (:attr:`waiting` says why, e.g. a dead
+inference process), the step's observation is kept and the step is tried again at the next poll. No step for
+``stale_after_s`` makes the loop hold, as above. :meth:`from_checkpoint` (the :class:`AsyncChunker` in this process,
+on the worker thread) stays for tests and offline roll-outs.
+
 Between steps the targets are interpolated at the loop rate (``interpolate``:
 positions, ears and eyes linearly, orientations by slerp) from the previous
 step to the current one, i.e. the motion trails the policy by one step

@@ -133,6 +133,7 @@ def _add_loop(stages: Any) -> None:
 def register(subparsers: Any) -> Any:
     """Add ``measure`` and all its stages to the ``teleop-rt`` subcommands; returns the stages' sub-parsers action."""
     from teleop_rt.measure import chain_stage, check_stage, fuzz, mood_switch, policy_stage, reliability, suite, video_stage, zenoh_stage
+    from teleop_rt.measure.policy_process_stage import register as register_policy_process
     from teleop_rt.webxr import measure as webxr_stage
 
     measure = subparsers.add_parser("measure", help="benchmarks: figures beside a naive baseline measured in the same run")
@@ -141,6 +142,7 @@ def register(subparsers: Any) -> Any:
     _add_loop(stages)
     for stage in (video_stage, zenoh_stage, policy_stage, mood_switch, suite, chain_stage, fuzz, reliability, check_stage, webxr_stage):
         stage.register(stages)
+    register_policy_process(stages)
     return stages
 
 
