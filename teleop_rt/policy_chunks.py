@@ -67,6 +67,7 @@ class ChunkService(Protocol):
 #: eyes' lids and gaze blink and saccade by design (a blink is a within-chunk step of a full lid's travel).
 BODY_DIMS = slice(0, 26)
 LIMIT_FLOOR = 0.005  # the catch-up limit's smallest step (std units): chunks that barely move still switch mood
+RETRY_AFTER_NS = 500_000_000  # an unanswered request is sent again after this (only while no step can be made)
 LIMIT_GROWTH = 1.1  # the limit grows by this each consecutive limited step, so a catch-up always ends
 
 
@@ -123,6 +124,7 @@ class ChunkExecutor:
         self.mood_switches = 0  # cross-fades begun
         self.limited_steps = 0  # steps shortened by the catch-up limit
         self.stale_replies = 0  # replies to a superseded request (ignored)
+        self.retries = 0  # requests sent again after RETRY_AFTER_NS without an answer while no step could be made
         self.records: list[StepRecord] | None = [] if record else None
         self.last_chunk_ms: float | None = None  # the newest chunk's sampling time where it was computed (the panel shows it)
         self._chunk: NDArray[np.float64] | None = None
@@ -130,7 +132,8 @@ class ChunkExecutor:
         self._k = 0
         self._step = 0  # steps executed
         self._next_id = 0
-        self._pending: tuple[int, int, bool] | None = None  # (request id, step of the request, is a mood request)
+        # (request id, step of the request, is a mood request, its stamp)
+        self._pending: tuple[int, int, bool, int] | None = None
         self._mood_gen = 0  # set_mood's changes (another thread may call it: a Zenoh callback)
         self._mood_sent = 0  # the change the newest mood request was sent for
         self._limiting = False
@@ -175,9 +178,19 @@ class ChunkExecutor:
 
     def _send(self, state: ArrayLike, target: ArrayLike, stamp_ns: int, mood_request: bool) -> None:
         req = ChunkRequest.of(self.mood, state, target, stamp_ns, self._next_id)
-        self._pending = (req.request_id, self._step, mood_request)
+        self._pending = (req.request_id, self._step, mood_request, int(stamp_ns))
         self._next_id = (self._next_id + 1) & 0xFFFFFFFF
         self.service.request(req)
+
+    def _retry(self, state: ArrayLike, target: ArrayLike, stamp_ns: int) -> None:
+        """No step can be made without the pending chunk: send the request (again, if unanswered for ``RETRY_AFTER_NS``:
+        a request or reply lost on the way, a process that was stopped, would otherwise stall the policy for good)."""
+        p = self._pending
+        if p is not None and stamp_ns - p[3] < RETRY_AFTER_NS:
+            return
+        if p is not None:
+            self.retries += 1
+        self._send(state, target, stamp_ns, mood_request=p[2] if p is not None else False)
 
     def _arrived(self) -> tuple[NDArray[np.float64], str, bool] | None:
         """The reply to the pending request, if here: (its actions aligned with now, its mood, was a mood request)."""
@@ -218,8 +231,7 @@ class ChunkExecutor:
             raise ChunkNotReady(failure)
         self.configure()
         if self._chunk is None:
-            if self._pending is None:
-                self._send(state, target, stamp_ns, mood_request=False)
+            self._retry(state, target, stamp_ns)
             got = self._arrived()
             if got is None:
                 raise ChunkNotReady("waiting for the first chunk")
@@ -260,6 +272,7 @@ class ChunkExecutor:
         got = self._arrived()
         if got is None:
             if k >= len(chunk):
+                self._retry(state, target, stamp_ns)
                 raise ChunkNotReady("the next chunk is late and the current one is used up")
             if k >= switch:
                 self.late += 1

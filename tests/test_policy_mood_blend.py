@@ -102,6 +102,9 @@ def test_no_step_while_no_chunk_and_a_failure_is_a_reason() -> None:
     with pytest.raises(ChunkNotReady):
         ex.next(np.zeros((1, 32)), np.zeros((1, 7)))
     assert len(service.requests) == 1  # asked once, not once a poll
+    with pytest.raises(ChunkNotReady):
+        ex.next(np.zeros((1, 32)), np.zeros((1, 7)), 600_000_000)
+    assert len(service.requests) == 2 and ex.retries == 1  # unanswered for 0.6 s: asked again (a lost message)
 
     class Dead(ScriptedService):
         def failure(self) -> str | None:

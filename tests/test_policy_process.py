@@ -136,6 +136,22 @@ def test_autonomous_through_the_inference_process_holds_when_it_dies_and_leaves_
         wait_for(lambda: policy.steps > steps + 10, HANG_S, "steps after the hostile messages")
         assert policy.error is None and policy.waiting is None
 
+        # the inference process stops answering (SIGSTOP: alive, silent): the robot holds, the status says why ...
+        assert pp.process.proc is not None
+        os.kill(pp.process.proc.pid, signal.SIGSTOP)
+        try:
+
+            def silent() -> bool:
+                s = status()
+                return s.get("mode") != "active" and "silent" in (s.get("policy", {}).get("failure") or "")
+
+            wait_for(silent, HANG_S, "the hold while the inference process is silent", detail=status)
+        finally:
+            os.kill(pp.process.proc.pid, signal.SIGCONT)
+        # ... and when it speaks again the steps come back
+        steps = policy.steps
+        wait_for(lambda: pp.failure() is None and policy.steps > steps + 5, HANG_S, "steps after the silence", detail=status)
+
         # the inference process dies: the source goes stale, the robot holds, the status says why
         pp.process.sigkill()
 
