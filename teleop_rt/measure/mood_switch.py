@@ -132,16 +132,16 @@ def rollout(
 
 
 def _blend_region_max(run: Rollout, steps: NDArray[np.float64], s: int, mood: str, blend: int) -> float:
-    """The largest step from the first step of the new mood's chunk to the end of its blend: the naive switch's
-    ``blend`` linear steps, the blended switch's cross-fade up to the next regular chunk and its ``blend``."""
+    """The largest step into the new mood: from the step into its first chunk's first step to the end of the blend with
+    the old chunk, i.e. the naive switch's boundary step and its ``blend`` linear steps, the blended switch's whole
+    cross-fade (up to the step into the next chunk, a regular same-mood boundary like the naive switch's next ones)."""
     recs = run.records
     e = next((i for i in range(s, len(recs)) if recs[i].mood == mood), None)
     if e is None:
         return float("nan")
-    end = e + blend
+    end = e + blend  # steps[i] is the step from record i to i + 1
     if run.mood_blend:
-        nxt = next((i for i in range(e + 1, len(recs)) if recs[i].event == "chunk"), len(recs) - 1)
-        end = nxt + blend
+        end = next((i for i in range(e + 1, len(recs)) if recs[i].event == "chunk"), len(recs)) - 1
     lo, hi = max(0, e - 1), min(len(steps), end)
     return float(steps[lo:hi].max()) if hi > lo else float("nan")
 
@@ -295,8 +295,8 @@ def run_stage(args: argparse.Namespace) -> int:
             f"chunk boundary median {f.boundary_median:.4f}; {f.extra}"
         )
     fn, fb = figs[False], figs[True]
-    print("per switch: 'at switch' = the largest step from the new mood's first step to the end of its blend (naive: its 3")
-    print("  blend steps; blended: the cross-fade up to the next chunk and its blend); 'window' = the largest in the")
+    print("per switch: 'at switch' = the largest step into the new mood (naive: the step into its first chunk and its 3")
+    print("  blend steps; blended: the whole cross-fade, up to the next, same-mood chunk); 'window' = the largest in the")
     print(f"  {window} steps after the switch (the new mood's own motion too; the trajectories part after the switch)")
     print(f"{'switch':22}{'naive@':>9}{'/p99':>7}{'blended@':>10}{'/p99':>7}{'naive win':>11}{'blended win':>13}")
     labels = [f"{a}->{b}" for _, a, b in _switches(moods, seeds)]
