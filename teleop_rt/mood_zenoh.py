@@ -23,8 +23,10 @@ logged reason (at most one log line a second) and a counter, and the mood
 stays as it was: larger than ``max_bytes`` (``rejected_oversized``), not a
 CDR String (``rejected_malformed``), not one of the seven moods
 (``rejected_unknown``). Otherwise :meth:`PolicySource.set_mood` is called
-(``applied``; it takes effect from the next requested chunk). Callbacks run
-on Zenoh's threads; ``set_mood`` only swaps the chunker's mood string.
+(``applied``; with the runtime's chunk executor a request for the new mood goes
+out at the next 10 Hz step and the output cross-fades into it, see
+:mod:`teleop_rt.policy_chunks`). Callbacks run on Zenoh's threads; ``set_mood``
+only swaps the chunker's mood string (and counts the change): no lock the loop waits on.
 
 The session is opened by :meth:`MoodZenoh.start` and closed by
 :meth:`MoodZenoh.close` (a process with a declared callback subscriber does

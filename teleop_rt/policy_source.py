@@ -52,7 +52,8 @@ and, if a ``moods`` feed is given (the operator link's), for its episode events'
 *change* of its samples' mood (the authors' app's ``ActionName``: their app
 repeats it in every frame, so only a new value counts, and a mood set over
 Zenoh is not undone by the next frame). The latest change wins. It takes
-effect from the next requested chunk.
+effect from the next requested chunk (the :class:`AsyncChunker`), or at once with a cross-fade (the runtime's
+:class:`~teleop_rt.policy_chunks.ChunkExecutor`).
 
 The source does not know the operator link: it is given ``moods``, a
 callable that returns the labels that arrived since its previous call
@@ -329,7 +330,7 @@ class PolicySource:
         return self.chunker.mood
 
     def set_mood(self, mood: str) -> None:
-        """Switch the mood (from the next requested chunk). Raises UnknownMoodError for anything but the seven."""
+        """Switch the mood (the chunker decides how: see the module docstring). Raises UnknownMoodError for anything but the seven."""
         from policy.flow.inference import check_mood
 
         label = str(mood).strip().lower() if isinstance(mood, str) else mood
