@@ -179,8 +179,9 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
-def test_the_inference_process_does_not_outlive_its_parent(sig: signal.Signals) -> None:
+def test_the_inference_process_does_not_outlive_its_parent() -> None:
+    sig = signal.SIGKILL  # no chance to clean up (SIGTERM of a parent without a handler ends it the same way; Ctrl-C of
+    # the runtime goes through Runtime.stop(), the test above)
     script = (
         "import sys, time\n"
         "from teleop_rt.policy_link import PolicyProcess\n"
