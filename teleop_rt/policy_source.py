@@ -233,6 +233,7 @@ class PolicySource:
         self.not_ready = 0  # polls at which a due step had no chunk step yet (ChunkNotReady: the inference process's)
         self.waiting: str | None = None  # why the newest due step has none (a dead inference process, a late chunk)
         self._obs_cache: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._health_index, self._health_fault = -1, False  # the backend's health, read once a step
         self.anchored: dict[str, Pose] | None = None
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
@@ -453,7 +454,7 @@ class PolicySource:
         if self.config.interpolate and prev is not None and cur.index == prev.index + 1:
             w = min(1.0, max(0.0, (now_ns - cur.due_ns) / self._step_ns))
             targets = interpolate_targets(prev.targets, cur.targets, w, cur.due_ns)
-        engage = self._engagement(now_ns, cur.due_ns)
+        engage = self._engagement(now_ns, cur.due_ns, cur.index)
         return SourceUpdate(
             targets=targets,
             sample_ns=cur.due_ns,
@@ -462,11 +463,22 @@ class PolicySource:
             info=f"policy {self.chunker.mood} step {cur.index}" + (f" ({self.waiting})" if self.waiting else ""),
         )
 
-    def _engagement(self, now_ns: int, sample_ns: int) -> bool:
-        """True on the first step, and after a stale spell once steps were on time for ``reengage_after_s``."""
+    def _backend_faulted(self, index: int) -> bool:
+        """Whether a backend component is down, read once a step (the loop holds for it as for a stale source)."""
+        if index != self._health_index:
+            self._health_index = index
+            try:
+                self._health_fault = any(not h.alive for h in self.backend.health())
+            except Exception:  # noqa: BLE001 - a table changing under the read (a liveliness callback): next step
+                self._health_fault = False
+        return self._health_fault
+
+    def _engagement(self, now_ns: int, sample_ns: int, index: int = -1) -> bool:
+        """True on the first step, and after a hold -- a stale spell of its own, or a backend fault (the loop then
+        waits for its source to re-engage) -- once steps were on time and the backend up for ``reengage_after_s``."""
         if self._engage:  # asked on every step until the loop engages (anchor()): a robot still starting up (a fault) does not lose it
             return True
-        if now_ns - sample_ns > int(self.config.stale_after_s * 1e9):
+        if now_ns - sample_ns > int(self.config.stale_after_s * 1e9) or self._backend_faulted(index):
             self._stale, self._fresh_since_ns = True, None
             return False
         if not self._stale or self.config.reengage_after_s is None:

@@ -136,6 +136,23 @@ def test_autonomous_through_the_inference_process_holds_when_it_dies_and_leaves_
         wait_for(lambda: policy.steps > steps + 10, HANG_S, "steps after the hostile messages")
         assert policy.error is None and policy.waiting is None
 
+        # the robot stops for a moment (the stand-in SIGSTOPped: its joint states stop, a backend fault): the loop holds;
+        # when it is back the policy, still on time, asks to re-engage by itself (no operator to ask in autonomous mode)
+        standin = runtime.standin
+        assert standin is not None and standin.process.proc is not None
+        engagements = runtime.loop.counters.engagements
+        os.kill(standin.process.proc.pid, signal.SIGSTOP)
+        try:
+            wait_for(lambda: status().get("mode") == "fault", HANG_S, "the backend fault while the stand-in is stopped", detail=status)
+        finally:
+            os.kill(standin.process.proc.pid, signal.SIGCONT)
+        wait_for(
+            lambda: runtime.loop.counters.engagements > engagements and status().get("mode") == "active",
+            HANG_S,
+            "the policy re-engaged after the backend recovered",
+            detail=status,
+        )
+
         # the inference process stops answering (SIGSTOP: alive, silent): the robot holds, the status says why ...
         assert pp.process.proc is not None
         os.kill(pp.process.proc.pid, signal.SIGSTOP)
@@ -202,3 +219,42 @@ def test_the_inference_process_does_not_outlive_its_parent() -> None:
         if parent.poll() is None:
             parent.kill()
             parent.wait(10)
+
+
+class PausableHealth:
+    """The lock-step stand-in, whose health can be made to report a fault for a while (a driver that stalls)."""
+
+    def __init__(self, sim: Any) -> None:
+        self.sim = sim
+        self.faulted = False
+
+    def health(self) -> list[Any]:
+        from kinematics.robot_interface import ComponentHealth
+
+        return [ComponentHealth("test.fault", False, "paused")] if self.faulted else self.sim.health()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.sim, name)
+
+
+def test_the_policy_re_engages_after_a_backend_fault_while_its_steps_stayed_on_time(backend: Any, policy: Any) -> None:
+    from teleop_rt.loop_factory import build_loop
+    from teleop_rt.policy_chunks import LocalChunkService
+    from teleop_rt.policy_source import PolicySource, PolicySourceConfig
+    from teleop_rt.supervisor import Mode
+    from teleop_rt.timing import SyntheticClock
+
+    description = load_description()
+    flaky = PausableHealth(backend)
+    source = PolicySource.from_service(description, flaky, LocalChunkService(policy, seed=0), "calm", PolicySourceConfig(seed=0))  # type: ignore[arg-type]  # duck-typed backend
+    clock = SyntheticClock(start_ns=5_000_000_000, read_ns=1)
+    loop = build_loop(description, flaky, source, LoopConfig(rate_hz=120.0), clock=clock)  # type: ignore[arg-type]
+    modes = []
+    for tick in range(120 * 4):
+        flaky.faulted = 120 <= tick < 150  # 0.25 s of fault after 1 s, the policy's steps on time throughout
+        modes.append(loop.tick(clock.t_ns).mode)
+        backend.step(1.0 / 120.0)
+        clock.t_ns += round(1e9 / 120.0)
+    assert Mode.FAULT in modes[120:150]
+    assert loop.counters.engagements == 2 and modes[-1] is Mode.ACTIVE  # re-engaged by itself once the robot was back
+    assert loop.supervisor.holds == 0  # never stale: the hold was the backend's
