@@ -29,6 +29,16 @@ source asks to re-engage. With ``threaded=False`` (lock-step tests,
 offline roll-outs) the step runs inside :meth:`poll` and :meth:`start` has
 nothing to start.
 
+Chunks from elsewhere (:meth:`PolicySource.from_service`, what the runtime uses): the chunker is a
+:class:`~teleop_rt.policy_chunks.ChunkExecutor` around the inference process
+(:class:`~teleop_rt.policy_link.PolicyProcess`) or a thread of this process
+(:class:`~teleop_rt.policy_chunks.LocalChunkService`); steps run inside :meth:`poll` (``threaded`` off), and the
+executor never waits: a step whose chunk is not there raises
+:class:`~teleop_rt.policy_chunks.ChunkNotReady`, nothing is published (:attr:`waiting` says why, e.g. a dead
+inference process), the step's observation is kept and the step is tried again at the next poll. No step for
+``stale_after_s`` makes the loop hold, as above. :meth:`from_checkpoint` (the :class:`AsyncChunker` in this process,
+on the worker thread) stays for tests and offline roll-outs.
+
 Between steps the targets are interpolated at the loop rate (``interpolate``:
 positions, ears and eyes linearly, orientations by slerp) from the previous
 step to the current one, i.e. the motion trails the policy by one step
@@ -42,7 +52,8 @@ and, if a ``moods`` feed is given (the operator link's), for its episode events'
 *change* of its samples' mood (the authors' app's ``ActionName``: their app
 repeats it in every frame, so only a new value counts, and a mood set over
 Zenoh is not undone by the next frame). The latest change wins. It takes
-effect from the next requested chunk.
+effect from the next requested chunk (the :class:`AsyncChunker`), or at once with a cross-fade (the runtime's
+:class:`~teleop_rt.policy_chunks.ChunkExecutor`).
 
 The source does not know the operator link: it is given ``moods``, a
 callable that returns the labels that arrived since its previous call
@@ -63,7 +74,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -75,6 +86,9 @@ from kinematics.rotations import matrix_to_quaternion, quaternion_slerp
 from kinematics.targets import BodyTargets, EyeParams, Pose
 from policy.dataset.targets import pose_vector, task_vector
 from teleop_rt.sources import SourceUpdate
+
+if TYPE_CHECKING:
+    from teleop_rt.policy_chunks import ChunkService
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +123,7 @@ class PolicySourceConfig:
     blend: int = 3  # AsyncChunker: steps blended at the switch
     seed: int | None = 0  # AsyncChunker's noise seed (None: random)
     threaded: bool = True  # steps on a worker thread (False: inside poll; lock-step tests)
+    mood_blend: bool = True  # from_service: a mood switch cross-fades and limits its steps (False: the naive switch)
 
 
 def _lerp_eye(a: EyeParams, b: EyeParams, w: float) -> EyeParams:
@@ -215,6 +230,10 @@ class PolicySource:
         self.steps = 0  # steps published
         self.skipped = 0  # due steps not run because the previous one was still running
         self.error: BaseException | None = None  # what stopped the worker (a refused history, a network failure)
+        self.not_ready = 0  # polls at which a due step had no chunk step yet (ChunkNotReady: the inference process's)
+        self.waiting: str | None = None  # why the newest due step has none (a dead inference process, a late chunk)
+        self._obs_cache: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._health_index, self._health_fault = -1, False  # the backend's health, read once a step
         self.anchored: dict[str, Pose] | None = None
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
@@ -272,6 +291,39 @@ class PolicySource:
         chunker = AsyncChunker(policy, mood, lead=cfg.lead, blend=cfg.blend, seed=cfg.seed, threaded=cfg.threaded)
         return cls(description, backend, chunker, cfg, moods=moods, on_step=on_step)
 
+    @classmethod
+    def from_service(
+        cls,
+        description: RobotDescription,
+        backend: RobotBackend,
+        service: ChunkService,
+        mood: str = "calm",
+        config: PolicySourceConfig | None = None,
+        *,
+        moods: MoodFeed | None = None,
+        on_step: StepCallback | None = None,
+        owns_service: bool = False,
+        record: bool = False,
+    ) -> PolicySource:
+        """A source around a :class:`~teleop_rt.policy_chunks.ChunkExecutor` of ``service`` (the inference process, or a
+        :class:`~teleop_rt.policy_chunks.LocalChunkService`). Its steps run inside :meth:`poll` (``threaded`` is forced
+        off): the executor never waits, a chunk not there is no step (:class:`~teleop_rt.policy_chunks.ChunkNotReady`).
+
+        Raises:
+            UnknownMoodError: ``mood`` is not one of the seven.
+        """
+        from dataclasses import replace
+
+        from policy.flow.inference import check_mood
+        from teleop_rt.policy_chunks import ChunkExecutor
+
+        check_mood(mood)
+        cfg = replace(config or PolicySourceConfig(), threaded=False)
+        chunker = ChunkExecutor(
+            service, mood, lead=cfg.lead, blend=cfg.blend, mood_blend=cfg.mood_blend, owns_service=owns_service, record=record
+        )
+        return cls(description, backend, chunker, cfg, moods=moods, on_step=on_step)
+
     # -- mood ----------------------------------------------------------------------------------
 
     @property
@@ -279,7 +331,7 @@ class PolicySource:
         return self.chunker.mood
 
     def set_mood(self, mood: str) -> None:
-        """Switch the mood (from the next requested chunk). Raises UnknownMoodError for anything but the seven."""
+        """Switch the mood (the chunker decides how: see the module docstring). Raises UnknownMoodError for anything but the seven."""
         from policy.flow.inference import check_mood
 
         label = str(mood).strip().lower() if isinstance(mood, str) else mood
@@ -305,13 +357,31 @@ class PolicySource:
     # -- steps ---------------------------------------------------------------------------------
 
     def _run_step(self, index: int, due_ns: int) -> None:
-        """Observe, ask the chunker for this step, publish it (worker thread, or poll when not threaded)."""
-        cur = self._current
-        eyes = (cur.targets.left_eye, cur.targets.right_eye) if cur is not None else (EyeParams(), EyeParams())
-        obs, target = self._obs.row(self.backend, eyes)
+        """Observe, ask the chunker for this step, publish it (worker thread, or poll when not threaded).
+
+        A chunker that has no step yet (:class:`~teleop_rt.policy_chunks.ChunkNotReady`, the inference process's)
+        leaves the history as it was; the step's observation is kept for the retry at the next poll.
+        """
+        from teleop_rt.policy_chunks import ChunkNotReady
+
+        cached = self._obs_cache
+        if cached is not None and cached[0] == index:
+            obs, target = cached[1], cached[2]
+        else:
+            cur = self._current
+            eyes = (cur.targets.left_eye, cur.targets.right_eye) if cur is not None else (EyeParams(), EyeParams())
+            obs, target = self._obs.row(self.backend, eyes)
         self._state_hist.append(obs)
         self._target_hist.append(target)
-        targets = self.chunker.next(np.asarray(self._state_hist), np.asarray(self._target_hist), due_ns)
+        try:
+            targets = self.chunker.next(np.asarray(self._state_hist), np.asarray(self._target_hist), due_ns)
+        except ChunkNotReady:
+            self._state_hist.pop()
+            self._target_hist.pop()
+            self._obs_cache = (index, obs, target)
+            raise
+        self._obs_cache = None
+        self.waiting = None
         step = _Step(index, due_ns, targets)
         with self._lock:
             self._previous, self._current = self._current, step
@@ -353,9 +423,15 @@ class PolicySource:
         if index > self._requested and self.error is None:
             due_ns = self._start_ns + index * self._step_ns
             if not self.config.threaded:
+                from teleop_rt.policy_chunks import ChunkNotReady
+
                 self._requested = index
                 try:
                     self._run_step(index, due_ns)
+                except ChunkNotReady as exc:  # the inference process's chunk is not here (yet): retried at the next poll
+                    self._requested = index - 1
+                    self.not_ready += 1
+                    self.waiting = str(exc)
                 except Exception as exc:  # noqa: BLE001 - the source goes stale; the loop holds
                     self.error = exc
                     log.error("policy step failed, autonomous mode stops: %s", exc)
@@ -372,25 +448,37 @@ class PolicySource:
         with self._lock:
             cur, prev = self._current, self._previous
         if cur is None:
-            return SourceUpdate(targets=None, sample_ns=None, stale_after_s=self.config.stale_after_s, info="policy: first chunk")
+            info = f"policy: {self.waiting}" if self.waiting else "policy: first chunk"
+            return SourceUpdate(targets=None, sample_ns=None, stale_after_s=self.config.stale_after_s, info=info)
         targets = cur.targets
         if self.config.interpolate and prev is not None and cur.index == prev.index + 1:
             w = min(1.0, max(0.0, (now_ns - cur.due_ns) / self._step_ns))
             targets = interpolate_targets(prev.targets, cur.targets, w, cur.due_ns)
-        engage = self._engagement(now_ns, cur.due_ns)
+        engage = self._engagement(now_ns, cur.due_ns, cur.index)
         return SourceUpdate(
             targets=targets,
             sample_ns=cur.due_ns,
             engage_requested=engage,
             stale_after_s=self.config.stale_after_s,
-            info=f"policy {self.chunker.mood} step {cur.index}",
+            info=f"policy {self.chunker.mood} step {cur.index}" + (f" ({self.waiting})" if self.waiting else ""),
         )
 
-    def _engagement(self, now_ns: int, sample_ns: int) -> bool:
-        """True on the first step, and after a stale spell once steps were on time for ``reengage_after_s``."""
+    def _backend_faulted(self, index: int) -> bool:
+        """Whether a backend component is down, read once a step (the loop holds for it as for a stale source)."""
+        if index != self._health_index:
+            self._health_index = index
+            try:
+                self._health_fault = any(not h.alive for h in self.backend.health())
+            except Exception:  # noqa: BLE001 - a table changing under the read (a liveliness callback): next step
+                self._health_fault = False
+        return self._health_fault
+
+    def _engagement(self, now_ns: int, sample_ns: int, index: int = -1) -> bool:
+        """True on the first step, and after a hold -- a stale spell of its own, or a backend fault (the loop then
+        waits for its source to re-engage) -- once steps were on time and the backend up for ``reengage_after_s``."""
         if self._engage:  # asked on every step until the loop engages (anchor()): a robot still starting up (a fault) does not lose it
             return True
-        if now_ns - sample_ns > int(self.config.stale_after_s * 1e9):
+        if now_ns - sample_ns > int(self.config.stale_after_s * 1e9) or self._backend_faulted(index):
             self._stale, self._fresh_since_ns = True, None
             return False
         if not self._stale or self.config.reengage_after_s is None:

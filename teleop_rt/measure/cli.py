@@ -136,6 +136,7 @@ def register(subparsers: Any) -> Any:
         chain_stage,
         check_stage,
         fuzz,
+        mood_switch,
         policy_stage,
         recording_stage,
         reliability,
@@ -143,14 +144,28 @@ def register(subparsers: Any) -> Any:
         video_stage,
         zenoh_stage,
     )
+    from teleop_rt.measure.policy_process_stage import register as register_policy_process
     from teleop_rt.webxr import measure as webxr_stage
 
     measure = subparsers.add_parser("measure", help="benchmarks: figures beside a naive baseline measured in the same run")
     stages = measure.add_subparsers(dest="stage", required=True)
     _add_ik(stages)
     _add_loop(stages)
-    for stage in (video_stage, zenoh_stage, policy_stage, suite, chain_stage, fuzz, reliability, recording_stage, check_stage, webxr_stage):
+    for stage in (
+        video_stage,
+        zenoh_stage,
+        policy_stage,
+        mood_switch,
+        suite,
+        chain_stage,
+        fuzz,
+        reliability,
+        recording_stage,
+        check_stage,
+        webxr_stage,
+    ):
         stage.register(stages)
+    register_policy_process(stages)
     return stages
 
 
