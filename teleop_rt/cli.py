@@ -50,6 +50,7 @@ def _runtime_config(args: argparse.Namespace, link: OperatorLinkConfig) -> Runti
         autonomous=autonomous,
         checkpoint=checkpoint,
         deployment=deployment,
+        link_process=getattr(args, "link_process", None),
     )
 
 
@@ -266,6 +267,12 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         default=True,
         help="SCHED_FIFO, CPU affinity and locked memory for the loop where permitted (warns where not; default on)",
+    )
+    p.add_argument(
+        "--link-process",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="the operator link in its own process (default: with the stand-in as a child process; docs/operator_link.md)",
     )
     p.add_argument(
         "--record",

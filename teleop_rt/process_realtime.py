@@ -15,6 +15,8 @@ with ``--no-realtime`` every child is started with ``off`` (left as the OS gives
   light (60 JSON samples a second) and must not outrank the robot or the loop's process.
 - **the video process** (``teleop_rt.video_process``): nice 2. Its decoding and encoding are bulk work like the
   stand-in's rendering, but what is late there is the operator's picture, not the robot's physics.
+- **the operator link** (``teleop_rt.link_process``): nice 1. The headset's samples reach the loop through it, so
+  it comes before the video and the operator; behind the robot's physics, which must keep real time.
 - **the demo's composer** (``teleop_rt.demo.composer``): nice 10. The heaviest work of the demo (two JPEG decodes
   and an MP4 encode a frame) and the only one whose lateness costs nothing but video frames.
 
@@ -24,7 +26,7 @@ their own core (``python -m drivers --realtime fifo:40@2 servo ...``, docs/drive
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from drivers.realtime import RealtimeSettings
 
@@ -44,9 +46,10 @@ class ChildRealtime:
     operator: RealtimeSettings = RealtimeSettings("nice", nice=5)
     composer: RealtimeSettings = RealtimeSettings("nice", nice=10)
     video: RealtimeSettings = RealtimeSettings("nice", nice=2)
+    link: RealtimeSettings = RealtimeSettings("nice", nice=1)
 
     def __post_init__(self) -> None:
-        for name in ("standin", "operator", "composer", "video"):
+        for name in (f.name for f in fields(self)):
             s = getattr(self, name)
             if s.policy == "fifo" and s.priority >= LOOP_PRIORITY:
                 raise ValueError(f"{name}: SCHED_FIFO {s.priority} would not be below the control loop's {LOOP_PRIORITY}")
@@ -54,4 +57,4 @@ class ChildRealtime:
     def when(self, realtime: bool) -> ChildRealtime:
         """These settings, or all ``off`` when the runtime runs without realtime settings."""
         off = RealtimeSettings()
-        return self if realtime else ChildRealtime(off, off, off, off)
+        return self if realtime else ChildRealtime(**{f.name: off for f in fields(self)})

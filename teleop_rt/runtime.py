@@ -22,6 +22,7 @@ from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.loop_factory import build_loop
 from teleop_rt.mood_zenoh import MoodZenoh, MoodZenohConfig
 from teleop_rt.observers import TickObserver
+from teleop_rt.operator.api import OperatorLink
 from teleop_rt.operator.legacy import legacy_frame_of
 from teleop_rt.operator.moods import LinkMoods
 from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
@@ -71,6 +72,10 @@ class RuntimeConfig:
     # the video pipeline in its own process (teleop_rt/video_process.py; docs/video_stream.md, "The video process");
     # None: exactly when the stand-in is a child process (backend "standin"); False: in this process (threads)
     video_process: bool | None = None
+    # the operator link in its own process (teleop_rt/link_process.py; docs/operator_link.md, "The link process");
+    # None: exactly when the stand-in is a child process (backend "standin") and the link is plain ws:// (no WebXR page);
+    # False: in this process (threads; tests and library use)
+    link_process: bool | None = None
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -123,7 +128,7 @@ class Runtime:
             )
             backend = self.standin.backend
         self.backend = backend or build_backend(self.description, config)
-        self.link = OperatorLinkServer(config.link)
+        self.link: OperatorLink = self._build_link()
         self.video_process: VideoProcess | None = None
         self._video_session_backend: ZenohBackend | None = None  # whose session reaches the video process
         if self.standin is not None and config.video.enabled and config.video_process is not False:
@@ -184,6 +189,21 @@ class Runtime:
         self.loop_error: BaseException | None = None
         self.last_status: dict[str, object] | None = None  # the newest status the headset was sent (set by the loop's thread)
 
+    def _build_link(self) -> OperatorLink:
+        """The in-process server, or the link process (``config.link_process``; None: with the stand-in as a child)."""
+        config = self.config
+        plain = config.link.ssl_context is None and config.link.process_request is None
+        wanted = config.link_process
+        if wanted is None:
+            wanted = False  # in this process until the link process has passed the runtime's tests
+        if not wanted:
+            return OperatorLinkServer(config.link)
+        if not plain:
+            raise ValueError("link_process serves plain ws:// only: the WebXR page (TLS, its files) runs with the link in this process")
+        from teleop_rt.link_proxy import LinkProcess
+
+        return LinkProcess(config.link, realtime=config.processes.when(config.loop.realtime).link)
+
     def _build_video_process(self, standin: StandInProcess) -> None:
         """The video pipeline as a child (teleop_rt/video_link.py); the backend also connects to it and requires its token."""
         from teleop_rt.video_link import VideoProcess
@@ -219,6 +239,9 @@ class Runtime:
         if self.recorder is not None:
             extra["recording"] = self.recorder.status()
         extra.update(self.teleop.status_fields())  # head_reach
+        link_fields = getattr(self.link, "status_fields", None)  # the link process: alive, exit code, heartbeat
+        if link_fields is not None:
+            extra.update(link_fields())
         self.last_status = {**status, **extra}  # what the terminal's status panel shows (teleop_rt/panel.py)
         self.link.publish_status(self.last_status)
 
@@ -250,7 +273,7 @@ class Runtime:
         self.backend.connect()
         try:
             self.link.start()
-        except OSError:
+        except (OSError, RuntimeError):  # RuntimeError: the link process did not get ready
             self.backend.disconnect()
             if self.video_process is not None:
                 self.video_process.stop()

@@ -7,8 +7,9 @@ from dataclasses import dataclass
 
 from kinematics.errors import InvalidTargetError
 from kinematics.targets import BodyTargets, Pose
+from teleop_rt.operator.api import OperatorLink
+from teleop_rt.operator.events import OperatorEvent
 from teleop_rt.operator.sample import OperatorSample
-from teleop_rt.operator.server import OperatorEvent, OperatorLinkServer
 from teleop_rt.retarget import Retargeter
 from teleop_rt.sources import SourceUpdate
 
@@ -29,11 +30,11 @@ class TeleopSourceConfig:
 
 
 class TeleopSource:
-    """Polls :class:`OperatorLinkServer` without waiting and retargets new samples."""
+    """Polls the operator link (the in-process server or the link process: :class:`OperatorLink`) without waiting and retargets new samples."""
 
     name = "teleop"
 
-    def __init__(self, link: OperatorLinkServer, retargeter: Retargeter, config: TeleopSourceConfig | None = None) -> None:
+    def __init__(self, link: OperatorLink, retargeter: Retargeter, config: TeleopSourceConfig | None = None) -> None:
         self.link = link
         self.retargeter = retargeter
         self.config = config or TeleopSourceConfig()

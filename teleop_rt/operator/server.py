@@ -100,11 +100,27 @@ class OperatorLinkServer:
                 link.publish_status({"mode": "teleop"})
     """
 
-    def __init__(self, config: OperatorLinkConfig | None = None) -> None:
+    def __init__(
+        self,
+        config: OperatorLinkConfig | None = None,
+        on_sample: Callable[[OperatorSample], None] | None = None,
+        on_event: Callable[[OperatorEvent], None] | None = None,
+        on_counters: Callable[[], None] | None = None,
+    ) -> None:
+        """Args:
+        config: what to serve.
+        on_sample, on_event: called on the event loop's thread with each accepted sample (after ``latest()``
+            has it) and each event (after ``active_client`` reflects it); the link process
+            (:mod:`teleop_rt.link_process`) hands them on. They must return quickly; what they raise is logged.
+        on_counters: called after each count :meth:`stats` shows, on the counting thread (the link process
+            writes its stats then, so whoever sees an effect sees it counted).
+        """
         self.config = config or OperatorLinkConfig()
+        self._on_sample = on_sample
+        self._on_event = on_event
         self._latest: OperatorSample | None = None
         self._events = EventQueue(self.config.event_capacity)
-        self._counters = LinkCounters()
+        self._counters = LinkCounters(on_counters)
         self._outbox = Outbox(self._counters, lambda: self._active)  # cross-thread: newest payload per kind
         self._runner = EventLoopThread("operator-link", self._main, self.config.stop_timeout_s)
         self._port: int | None = None  # while listening
@@ -315,7 +331,13 @@ class OperatorLinkServer:
             logger.warning(message + "%s", *args, suppressed_note(verdict.suppressed))
 
     def _emit(self, kind: EventKind, client: Client, receive_ns: int, mood: str | None = None, detail: str = "") -> None:
-        self._events.push(OperatorEvent(kind, receive_ns, client.protocol, client.number, mood, detail))
+        event = OperatorEvent(kind, receive_ns, client.protocol, client.number, mood, detail)
+        self._events.push(event)
+        if self._on_event is not None:
+            try:
+                self._on_event(event)
+            except Exception:
+                logger.exception("operator link: the event hook failed")
 
     def _reject(self, client: Client, rejection: RejectedMessage) -> None:
         self._counters.rejected(rejection.reason)
@@ -402,6 +424,11 @@ class OperatorLinkServer:
             return
         self._counters.accepted()  # counted first: whoever sees the sample sees it counted
         self._latest = sample
+        if self._on_sample is not None:
+            try:
+                self._on_sample(sample)
+            except Exception:
+                logger.exception("operator link: the sample hook failed")
 
     def _on_legacy(self, client: Client, message: str | bytes, receive_ns: int) -> None:
         if client is not self._active:  # replaced: nothing it sends counts any more
@@ -445,10 +472,11 @@ class OperatorLinkServer:
             ):  # the sender's own spacing: did it keep sending? (hold causes)
                 self._counters.send_gap(parsed.sent_ns - client.last_sent_ns)
             client.last_sent_ns = parsed.sent_ns
-            if parsed.recentre and not client.recentre_held:
-                self._emit("recentre", client, receive_ns)
+            recentre = parsed.recentre and not client.recentre_held
             client.recentre_held = parsed.recentre
             self._accept(client, parsed)
+            if recentre:  # after latest() has the sample: whoever sees the event re-centres on it (or a newer one)
+                self._emit("recentre", client, receive_ns)
         elif isinstance(parsed, Episode):
             self._emit("episode_start" if parsed.action == "start" else "episode_stop", client, receive_ns, mood=parsed.mood)
         elif isinstance(parsed, Ping):

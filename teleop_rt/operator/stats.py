@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,7 +41,9 @@ class OperatorLinkStats:
 class LinkCounters:
     """Every count the link keeps, behind one lock (the event loop and any publishing thread write them)."""
 
-    def __init__(self) -> None:
+    def __init__(self, on_change: Callable[[], None] | None = None) -> None:
+        """``on_change``: called (outside the lock, on the counting thread) after each count the snapshot shows."""
+        self._on_change = on_change
         self._lock = threading.Lock()
         self._accepted = 0
         self._rejected: Counter[str] = Counter()
@@ -54,30 +57,44 @@ class LinkCounters:
     def accepted(self) -> None:
         with self._lock:
             self._accepted += 1
+        if self._on_change is not None:
+            self._on_change()
 
     def rejected(self, reason: str) -> None:
         with self._lock:
             self._rejected[reason] += 1
+        if self._on_change is not None:
+            self._on_change()
 
     def connection(self) -> None:
         with self._lock:
             self._connections += 1
+        if self._on_change is not None:
+            self._on_change()
 
     def sent(self, kind: str) -> None:
         with self._lock:
             self._sent[kind] += 1
+        if self._on_change is not None:
+            self._on_change()
 
     def superseded(self, kind: str) -> None:
         with self._lock:
             self._superseded[kind] += 1
+        if self._on_change is not None:
+            self._on_change()
 
     def undeliverable(self, kind: str) -> None:
         with self._lock:
             self._undeliverable[kind] += 1
+        if self._on_change is not None:
+            self._on_change()
 
     def unserialisable(self) -> None:
         with self._lock:
             self._unserialisable += 1
+        if self._on_change is not None:
+            self._on_change()
 
     def send_gap(self, gap_ns: int) -> None:
         """One gap between the ``sent_ns`` of two consecutive v1 samples."""
