@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from drivers.realtime import process_realtime
 from teleop_rt.link_shm import AreaError, MappedFile
 from teleop_rt.link_wire import (
     CONFIG_ENV,
@@ -145,6 +146,7 @@ class Bridge:
             "unserialisable": s.unserialisable,
             "refused": dict(self.refused),
             "busy_reads": sum(slot.busy for slot in self.view.outbound.values()),
+            "realtime": process_realtime(),  # what --realtime asked for and got
         }
         raw = json.dumps(fields, sort_keys=True).encode()
         with self._stats_lock:

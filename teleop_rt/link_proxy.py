@@ -35,6 +35,7 @@ from teleop_rt.link_shm import MappedFile
 from teleop_rt.link_wire import (
     CONFIG_ENV,
     ERROR_PREFIX,
+    LINK_MODULE,
     MAGIC,
     OUTBOUND,
     PORT_PREFIX,
@@ -114,7 +115,7 @@ class LinkProcess:
             self._view.magic.set(MAGIC)
             self.process = DriverProcess(
                 ["--area", str(area.path), "--realtime", self._realtime.spec()],
-                module="teleop_rt.link_process",
+                module=LINK_MODULE,
                 env=self._env,
                 stdin=True,
                 ready_timeout_s=self.config.stop_timeout_s + 60.0,  # a loaded machine imports slowly
@@ -302,6 +303,12 @@ class LinkProcess:
         """``{"total": n, "by_reason": {reason: n}}`` (the child adds them to every status message itself)."""
         by_reason = dict(sorted(self._child_stats().get("rejected", {}).items()))
         return {"total": sum(by_reason.values()), "by_reason": by_reason}
+
+    @property
+    def realtime(self) -> dict[str, Any] | None:
+        """The child's scheduling as it reported it (requested, refused, policy, nice...); None before it did."""
+        value = self._child_stats().get("realtime")
+        return value if isinstance(value, dict) else None
 
     def pending_outbound(self) -> dict[int, dict[str, int]]:
         """Diagnostics of the in-process server only: {} here (the child's sockets are not visible from this side)."""

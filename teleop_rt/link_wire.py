@@ -26,6 +26,7 @@ from teleop_rt.operator.sample import BLEND_SHAPES, MOODS, ControllerInput, Oper
 
 MAGIC = 0x4B4E494C5452  # "RTLINK"
 VERSION = 1
+LINK_MODULE = "teleop_rt.link_process"  # what LinkProcess starts (``python -m``)
 CONFIG_ENV = "TELEOP_RT_LINK_CONFIG"  # the link's configuration (JSON, the token included: not on the command line)
 READY_LINE = "link: ready"
 PORT_PREFIX = "link: port "
@@ -155,32 +156,30 @@ class SampleRecord:
     gap_ns: int | None
 
 
-def _array(values: tuple[float, ...]) -> np.ndarray:
-    a = np.array(values, dtype=np.float64)
-    a.setflags(write=False)
-    return a
+_HEADER = struct.Struct("<qqqQqHBBB")  # SAMPLE without its doubles
 
 
-def _decode_pose(v: tuple[float, ...], at: int, tracked: bool) -> TrackedPose:
-    return TrackedPose(position=_array(v[at : at + 3]), orientation=_array(v[at + 3 : at + 7]), tracked=tracked)
+def _decode_pose(v: np.ndarray, at: int, tracked: bool) -> TrackedPose:
+    return TrackedPose(position=v[at : at + 3], orientation=v[at + 3 : at + 7], tracked=tracked)
 
 
 def decode_sample(raw: bytes) -> SampleRecord:
-    """The inverse of :func:`encode_sample`.
+    """The inverse of :func:`encode_sample`; the arrays are read-only views of one copy of ``raw``'s doubles.
 
     Raises:
         ValueError: not a sample record (wrong size, unknown protocol or mood).
     """
     if len(raw) != SAMPLE.size:
         raise ValueError(f"a sample record is {SAMPLE.size} bytes, got {len(raw)}")
-    receive_ns, seq, sent_ns, index, gap_ns, flags, protocol, mood, tracked, *rest = SAMPLE.unpack(raw)
+    receive_ns, seq, sent_ns, index, gap_ns, flags, protocol, mood, tracked = _HEADER.unpack_from(raw)
     if protocol >= len(_PROTOCOLS) or (mood != _NO_MOOD and mood >= len(MOODS)):
         raise ValueError(f"unknown protocol {protocol} or mood {mood}")
-    v = tuple(rest)
+    v = np.frombuffer(raw, dtype="<f8", count=43, offset=_HEADER.size)  # read-only: it views bytes
     hands: list[ControllerInput | None] = []
     for bit, tbit, at in ((_F_LEFT, 1, 7), (_F_RIGHT, 2, 16)):
         if flags & bit:
-            hands.append(ControllerInput(_decode_pose(v, at, bool(tracked >> tbit & 1)), trigger=v[at + 7], grip=v[at + 8]))
+            pose = _decode_pose(v, at, bool(tracked >> tbit & 1))
+            hands.append(ControllerInput(pose, trigger=float(v[at + 7]), grip=float(v[at + 8])))
         else:
             hands.append(None)
     sample = OperatorSample(
@@ -191,8 +190,8 @@ def decode_sample(raw: bytes) -> SampleRecord:
         head=_decode_pose(v, 0, bool(tracked & 1)),
         left=hands[0],
         right=hands[1],
-        face=dict(zip(BLEND_SHAPES, v[25:32], strict=True)) if flags & _F_FACE else {},
-        gaze=_array(v[32:36]) if flags & _F_GAZE else None,
+        face=dict(zip(BLEND_SHAPES, v[25:32].tolist(), strict=True)) if flags & _F_FACE else {},
+        gaze=v[32:36] if flags & _F_GAZE else None,
         mood=None if mood == _NO_MOOD else MOODS[mood],
         target_object=_decode_pose(v, 36, bool(tracked >> 3 & 1)) if flags & _F_TARGET else None,
         recentre=bool(flags & _F_RECENTRE),

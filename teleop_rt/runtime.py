@@ -195,7 +195,7 @@ class Runtime:
         plain = config.link.ssl_context is None and config.link.process_request is None
         wanted = config.link_process
         if wanted is None:
-            wanted = False  # in this process until the link process has passed the runtime's tests
+            wanted = config.backend == "standin" and plain
         if not wanted:
             return OperatorLinkServer(config.link)
         if not plain:

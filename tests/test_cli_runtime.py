@@ -61,16 +61,17 @@ def test_the_demo_runs_its_stand_in_composer_and_operator_as_children_that_never
     try:
         deadline = time.monotonic() + 120  # a hang guard: the stand-in renders its first frames on a loaded machine too
         children: set[int] = set()
-        while len(children) < 4 and time.monotonic() < deadline and demo.poll() is None:
+        while len(children) < 5 and time.monotonic() < deadline and demo.poll() is None:
             time.sleep(0.2)
             children = _children(demo.pid)
-        assert len(children) == 4, children  # the stand-in, the video process, the composer, the operator
+        assert len(children) == 5, children  # the stand-in, the video process, the link process, the composer, the operator
+        commands = {c: Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")[:120] for c in children}
         demo.kill()  # no chance to clean up: the children must still go
         demo.wait(10)
         deadline = time.monotonic() + 30
         while any(_alive(c) for c in children) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not [c for c in children if _alive(c)]
+        assert not [c for c in children if _alive(c)], [commands[c] for c in children if _alive(c)]
     finally:
         if demo.poll() is None:
             demo.kill()

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from drivers.protocol import Keys
+from teleop_rt.link_wire import LINK_MODULE
 from teleop_rt.video_wire import LIVELINESS_NAME, VideoKeys
 
 OPERATOR_MODULE = "teleop_rt.demo.operator_process"  # the built-in operator (a headset stand-in)
@@ -53,19 +54,22 @@ def demo_layout(keys: Keys | None = None) -> tuple[list[Process], list[Link]]:
             "teleop-rt demo",
             (
                 "control loop thread (SCHED_FIFO)",
-                "operator link (WebSocket server)",
+                "link proxy (copies the sample slot)",
                 "video link (forwards packets)",
                 "command publisher thread",
             ),
         ),
         Process("video", f"python -m {VIDEO_MODULE}", ("JPEG decode", "robot head at capture", "screen correction", "JPEG encode")),
+        Process("link", f"python -m {LINK_MODULE}", ("operator link (WebSocket server)", "both protocols, parsing", "status, frames out")),
         Process("operator", f"python -m {OPERATOR_MODULE}", ("synthesised head, hands, face", "v1 client, 60 Hz")),
         Process("standin", STANDIN_COMMAND, ("MuJoCo physics", "head + outside cameras", "CommandFollower (limits)", "JPEG encoding")),
         Process("composer", f"python -m {COMPOSER_MODULE}", ("decodes both streams", "composes, encodes", "out/demo/demo.mp4")),
     ]
     links = [
-        Link("operator", "loop", "WebSocket", "v1 samples"),
-        Link("loop", "operator", "WebSocket", "status, compensated frames"),
+        Link("operator", "link", "WebSocket", "v1 samples"),
+        Link("link", "operator", "WebSocket", "status, compensated frames"),
+        Link("link", "loop", "shared memory", "the newest sample and events"),
+        Link("loop", "link", "shared memory", "status and frames"),
         Link("loop", "standin", "Zenoh", k.commands("<group>")),
         Link("standin", "loop", "Zenoh", f"{k.joint_states}, {k.liveliness('sim')} (liveliness)"),
         Link("standin", "video", "Zenoh", f"{k.joint_states}, {k.image('head')}"),
@@ -78,7 +82,14 @@ def demo_layout(keys: Keys | None = None) -> tuple[list[Process], list[Link]]:
 
 
 # Where each process sits on the picture (axes fraction): the loop in the middle, the robot side right.
-_PLACES = {"operator": (0.14, 0.85), "loop": (0.2, 0.5), "standin": (0.84, 0.85), "video": (0.5, 0.08), "composer": (0.86, 0.4)}
+_PLACES = {
+    "operator": (0.42, 0.93),
+    "link": (0.12, 0.72),
+    "loop": (0.36, 0.36),
+    "standin": (0.84, 0.85),
+    "video": (0.6, 0.08),
+    "composer": (0.86, 0.4),
+}
 
 
 def draw(path: Path, keys: Keys | None = None) -> Path:
@@ -93,7 +104,7 @@ def draw(path: Path, keys: Keys | None = None) -> Path:
     ax.set_axis_off()
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
-    colours = {"WebSocket": "tab:blue", "Zenoh": "tab:green", "stdin": "tab:gray"}
+    colours = {"WebSocket": "tab:blue", "Zenoh": "tab:green", "stdin": "tab:gray", "shared memory": "tab:purple"}
     boxes = {}
     for p in processes:
         x, y = _PLACES[p.name]
@@ -141,7 +152,7 @@ def draw(path: Path, keys: Keys | None = None) -> Path:
             color=colours[link.transport],
             bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.9, "pad": 1},
         )
-    ax.set_title("teleop-rt demo: five processes (--layout processes)", fontsize=12)
+    ax.set_title("teleop-rt demo: six processes (--layout processes)", fontsize=12)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)

@@ -161,6 +161,9 @@ def _run(config: DemoConfig) -> DemoSummary:
             "video_frames": frames_written,
             "operator_error": client.error,
         }
+        arrival = runtime.telemetry.summary("arrival_to_command")  # operator sample received -> its command sent
+        counts["arrival_to_command_ms"] = None if arrival is None else arrival.as_dict()
+        counts["link_process"] = hasattr(runtime.link, "status_fields")  # the link in its own process (teleop_rt.link_proxy)
         if composer is not None and composer.error:
             counts["composer_error"] = composer.error
         counts["scheduling"] = _scheduling(runtime, client, composer)
@@ -370,6 +373,7 @@ def _scheduling(runtime: Runtime, client: object, composer: object) -> dict[str,
         out["standin"] = None if status is None else status.get("realtime")
     out["operator"] = getattr(client, "realtime", None)
     out["composer"] = getattr(composer, "realtime", None)
+    out["link"] = getattr(runtime.link, "realtime", None)  # the link process's report; None: the link is in this process
     return out
 
 
