@@ -87,8 +87,7 @@ class LinkProcess:
         self._undeliverable: Counter[str] = Counter()
         self._unserialisable = 0
         self._oversized: Counter[str] = Counter()
-        self._sample_seq = 0
-        self._record: SampleRecord | None = None
+        self._newest_pair: tuple[int, SampleRecord | None] = (0, None)  # (slot sequence, its decoded sample)
         self._gap_taken = 0
         self._presence_seq = 0
         self._presence: tuple[LinkProtocol, str] | None = None
@@ -194,19 +193,21 @@ class LinkProcess:
 
     def _newest(self) -> SampleRecord | None:
         view = self._view
+        known, record = self._newest_pair
         if view is None:
-            return self._record
-        got = view.sample.read(self._sample_seq)
+            return record
+        got = view.sample.read(known)
         if got is not None:
             seq, raw = got
             try:
-                record = decode_sample(raw)
+                decoded: SampleRecord | None = decode_sample(raw)
             except ValueError:
                 self._bad_records += 1
-            else:
-                self._record = record
-            self._sample_seq = seq
-        return self._record
+                decoded = record
+            # one reference swap; a slower reader (the panel) does not put back an older sample (checked just before)
+            if seq > self._newest_pair[0]:
+                self._newest_pair = (seq, decoded)
+        return self._newest_pair[1]
 
     def latest(self) -> OperatorSample | None:
         """The newest valid sample, or None. Never blocks (a copy of a few hundred bytes, a decode when it changed)."""

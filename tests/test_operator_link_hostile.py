@@ -16,6 +16,7 @@ import struct
 from collections.abc import Callable
 from typing import Any
 
+import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
@@ -136,8 +137,11 @@ def test_the_status_message_carries_the_rejection_counts(make_server: Callable[.
     assert status["link_rejections"] == {"total": 2, "by_reason": {"bad token": 1, "malformed json": 1}}
 
 
-def test_serve_prints_rejection_summaries_and_stops_on_sigint_under_load(tmp_path: Any) -> None:
-    """``serve``: a summary line when rejections change; SIGINT with a flooding operator and a peer that never reads."""
+@pytest.mark.parametrize("link", ["in-process", "process"])
+def test_serve_prints_rejection_summaries_and_stops_on_sigint_under_load(tmp_path: Any, link: str) -> None:
+    """``serve``: a summary line when rejections change; SIGINT with a flooding operator and a peer that never reads.
+
+    Also with the link in its own process (``--link-process``): one SIGINT stops both, and no child outlives serve."""
     import re
     import signal
     import subprocess
@@ -163,6 +167,7 @@ def test_serve_prints_rejection_summaries_and_stops_on_sigint_under_load(tmp_pat
             str(tmp_path / "ds"),
             "--mood",
             "calm",
+            "--link-process" if link == "process" else "--no-link-process",
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -191,8 +196,13 @@ def test_serve_prints_rejection_summaries_and_stops_on_sigint_under_load(tmp_pat
                     flood.send(json.dumps({"Head": {"rotation": dict(Q_ID)}, "ActionName": "calm", "k": k}))
                 except ConnectionClosed:
                     break
+        out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(proc.pid)], capture_output=True, text=True).stdout
+        children = [int(x) for x in out.split()]
+        commands = [Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace") for c in children]
+        assert any("teleop_rt.link_process" in c for c in commands) == (link == "process"), commands
         proc.send_signal(signal.SIGINT)
         rc = proc.wait(timeout=300)  # hang guard only; the stop itself is bounded by teleop_rt.shutdown
+        assert wait_for(lambda: not [c for c in children if Path(f"/proc/{c}").exists()], 60, "serve's children to be gone")
     finally:
         if stalled is not None:
             stalled.close()

@@ -39,6 +39,10 @@ def _cmd_measure_loop(args: argparse.Namespace) -> int:
     config = LoopBenchConfig(
         duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot, backend=args.backend
     )
+    if args.link_process:
+        from dataclasses import replace
+
+        config = replace(config, link_process=True)
     if args.panel:
         return _measure_panel_cost(args, config)
     print(
@@ -122,6 +126,12 @@ def _add_loop(stages: Any) -> None:
         help="sim: the stand-in steps and renders in this process; zenoh: in its own process (driver sim) over Zenoh (default sim)",
     )
     loop.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
+    loop.add_argument(
+        "--link-process",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="the operator link in its own process (teleop_rt.link_process) instead of threads of the loop's (default off)",
+    )
     loop.add_argument(
         "--panel",
         action="store_true",

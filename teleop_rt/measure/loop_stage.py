@@ -105,6 +105,7 @@ class LoopBenchConfig:
     netem: tuple[Any, Any] | None = None
     # [s] each machine-floor probe (teleop_rt.measure.floor) before the phases; None: min(2 s, duration_s); 0: none
     floor_s: float | None = None
+    link_process: bool = False  # the operator link in its own process (teleop_rt.link_process); False: threads of this one
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.duration_s) and MIN_DURATION_S <= self.duration_s <= MAX_DURATION_S):
@@ -195,6 +196,7 @@ def _run_phases(
         loop=loop_cfg,
         sim_seed=cfg.seed,
         stream_cameras=("head",) if cfg.render else (),
+        link_process=cfg.link_process,
     )
     recorder = PhaseProbe()
     runtime = Runtime(runtime_cfg, backend=backend, observers=(recorder,))
@@ -318,6 +320,7 @@ def _run_phases(
             "ik_failures": loop.counters.ik_failures,
             "backend_errors": loop.counters.backend_errors,
             "operator_error": client.error,
+            "link_process": cfg.link_process,  # the operator link in its own process
         }
         if proxy is not None:
             counts["netem"] = proxy.summary()
