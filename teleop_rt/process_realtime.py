@@ -18,6 +18,8 @@ with ``--no-realtime`` every child is started with ``off`` (left as the OS gives
 - **the recording writer** (``teleop_rt.recording.writer_process``, with ``--record``): nice 5. Forward kinematics,
   JSON and fsyncs at 10 Hz, a parquet commit per take: light, and a late row waits in a bounded queue (25 s of
   rows), so it ranks below the robot and the video, beside the operator.
+- **the operator link** (``teleop_rt.link_process``): nice 1. The headset's samples reach the loop through it, so
+  it comes before the video and the operator; behind the robot's physics, which must keep real time.
 - **the demo's composer** (``teleop_rt.demo.composer``): nice 10. The heaviest work of the demo (two JPEG decodes
   and an MP4 encode a frame) and the only one whose lateness costs nothing but video frames.
 
@@ -27,7 +29,7 @@ their own core (``python -m drivers --realtime fifo:40@2 servo ...``, docs/drive
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from drivers.realtime import RealtimeSettings
 
@@ -48,9 +50,10 @@ class ChildRealtime:
     composer: RealtimeSettings = RealtimeSettings("nice", nice=10)
     video: RealtimeSettings = RealtimeSettings("nice", nice=2)
     recorder: RealtimeSettings = RealtimeSettings("nice", nice=5)
+    link: RealtimeSettings = RealtimeSettings("nice", nice=1)
 
     def __post_init__(self) -> None:
-        for name in ("standin", "operator", "composer", "video", "recorder"):
+        for name in (f.name for f in fields(self)):
             s = getattr(self, name)
             if s.policy == "fifo" and s.priority >= LOOP_PRIORITY:
                 raise ValueError(f"{name}: SCHED_FIFO {s.priority} would not be below the control loop's {LOOP_PRIORITY}")
@@ -58,4 +61,4 @@ class ChildRealtime:
     def when(self, realtime: bool) -> ChildRealtime:
         """These settings, or all ``off`` when the runtime runs without realtime settings."""
         off = RealtimeSettings()
-        return self if realtime else ChildRealtime(off, off, off, off, off)
+        return self if realtime else ChildRealtime(**{f.name: off for f in fields(self)})
