@@ -86,6 +86,7 @@ def info_of(checkpoint: Path, data: str, **extra: object) -> dict[str, object]:
         "data": data,
         "backbone": pc.get("backbone", "unet") if isinstance(pc, dict) else "unet",
         "prediction": pc.get("prediction", "velocity") if isinstance(pc, dict) else "velocity",
+        "chunk_basis": pc.get("chunk_basis", "time") if isinstance(pc, dict) else "time",
         "steps": ck["step"],
         "epochs": ck["epoch"],
         "lr": tc.get("lr"),
@@ -114,6 +115,7 @@ def build(
     backbone: str = "transformer",
     warmup_steps: int = 500,
     prediction: str = "sample",
+    chunk_basis: str = "time",
 ) -> dict[str, object]:
     """Generate, train, slim; returns what was done (also stored in the checkpoint under ``bundle``)."""
     with tempfile.TemporaryDirectory(prefix="teleop-rt-bundle-") as tmp:
@@ -124,7 +126,7 @@ def build(
         cfg = TrainConfig(
             dataset=str(data),
             out_dir=str(Path(tmp) / "train"),
-            policy=policy_config(backbone, prediction),
+            policy=policy_config(backbone, prediction, chunk_basis),
             epochs=epochs,
             max_steps=max_steps,
             threads=threads,
@@ -139,6 +141,7 @@ def build(
             "data": f"SYNTHETIC (policy.flow.synthetic_demo.generate, {episodes_per_mood} episode(s) x 7 moods x {seconds:g} s, seed {seed})",
             "backbone": backbone,
             "prediction": prediction,
+            "chunk_basis": chunk_basis,
             "warmup_steps": warmup_steps,
             "generate_s": round(t_gen, 1),
             "train_s": round(r.seconds, 1),
@@ -156,13 +159,13 @@ def build(
     return info
 
 
-def policy_config(backbone: str, prediction: str = "velocity") -> PolicyConfig:
-    """The default network of ``backbone`` (``"unet"`` or ``"transformer"``) predicting ``prediction``."""
+def policy_config(backbone: str, prediction: str = "velocity", chunk_basis: str = "time") -> PolicyConfig:
+    """The default network of ``backbone`` (``"unet"`` or ``"transformer"``) predicting ``prediction`` in ``chunk_basis``."""
     if backbone == "transformer":
-        return PolicyConfig(backbone="transformer", transformer=TransformerConfig(), prediction=prediction)
+        return PolicyConfig(backbone="transformer", transformer=TransformerConfig(), prediction=prediction, chunk_basis=chunk_basis)
     if backbone != "unet":
         raise ValueError(f"unknown backbone {backbone!r}")
-    return PolicyConfig(prediction=prediction)
+    return PolicyConfig(prediction=prediction, chunk_basis=chunk_basis)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -179,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--prediction", choices=("velocity", "sample"), default="sample", help="what the network outputs (default sample: issue #17)"
     )
+    p.add_argument("--chunk-basis", choices=("time", "dct"), default="time", help="what the flow runs on (docs/policy.md)")
     p.add_argument(
         "--slim",
         type=Path,
@@ -210,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         backbone=a.backbone,
         warmup_steps=a.warmup_steps,
         prediction=a.prediction,
+        chunk_basis=a.chunk_basis,
     )
     print(json.dumps(info, indent=2))
     print(f"wrote {a.out}")

@@ -33,6 +33,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         transformer=tf if args.backbone == "transformer" else None,
         prediction=args.prediction,
         sampler=args.sampler,
+        chunk_basis=args.chunk_basis,
     )
     cfg = TrainConfig(
         dataset=str(args.dataset),
@@ -98,6 +99,12 @@ def register(subparsers: Any) -> None:
         default="velocity",
         choices=["velocity", "sample"],
         help="what the network outputs: the flow velocity (default, the paper's) or the clean chunk (docs/policy.md, Smoothness)",
+    )
+    t.add_argument(
+        "--chunk-basis",
+        default="time",
+        choices=["time", "dct"],
+        help="what the flow runs on: the chunk step by step (default) or its standardised temporal DCT coefficients (docs/policy.md)",
     )
     t.add_argument(
         "--sampler",

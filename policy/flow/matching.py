@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from policy.flow import integrators
+from policy.flow.basis import DctChunkBasis
 from policy.flow.config import BACKBONES, TransformerConfig
 from policy.flow.model import ConditionalUnet1D, UNetConfig
 
@@ -39,6 +40,8 @@ if TYPE_CHECKING:
 #: Smallest std used for standardising (units of the dimension: m, 6D component, eye parameter).
 STD_FLOOR = 1e-2
 N_MOODS = 7
+#: Representations of the chunk the flow runs on (``PolicyConfig.chunk_basis``).
+CHUNK_BASES = ("time", "dct")
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,8 @@ class PolicyConfig:
         backbone: the velocity network, ``"unet"`` (:class:`ConditionalUnet1D`, default) or
             ``"transformer"`` (:class:`policy.flow.transformer.ConditionalTransformer1D`).
         transformer: transformer sizes (``action_dim`` / ``cond_dim`` derived and filled; only with that backbone).
+        chunk_basis: what the flow runs on, ``"time"`` (the standardised chunk step by step; default) or ``"dct"``
+            (its standardised temporal DCT coefficients, :mod:`policy.flow.basis`; issue #17). Fixed at training.
 
     ``as_dict`` of a U-Net config has no ``backbone`` / ``transformer`` keys (the same dict as before the
     transformer existed, so older checkpoints resume); ``from_dict`` without ``backbone`` means the U-Net.
@@ -74,9 +79,12 @@ class PolicyConfig:
     transformer: TransformerConfig | None = field(default=None)
     sampler: str = "euler"
     prediction: str = "velocity"
+    chunk_basis: str = "time"
 
     def __post_init__(self) -> None:
         integrators.check(self.sampler, self.steps)
+        if self.chunk_basis not in CHUNK_BASES:
+            raise ValueError(f"chunk_basis must be one of {', '.join(CHUNK_BASES)} (got {self.chunk_basis!r})")
         if self.prediction not in integrators.PREDICTIONS:
             raise ValueError(f"prediction must be one of {', '.join(integrators.PREDICTIONS)} (got {self.prediction!r})")
         if self.backbone not in BACKBONES:
@@ -127,6 +135,8 @@ class PolicyConfig:
             d["sampler"] = self.sampler
         if self.prediction != "velocity":
             d["prediction"] = self.prediction
+        if self.chunk_basis != "time":
+            d["chunk_basis"] = self.chunk_basis
         return d
 
     @classmethod
@@ -252,6 +262,26 @@ class FlowPolicy(nn.Module):
         self.net = config.make_net()
         self.obs_norm = Normalizer(config.obs_dim)
         self.action_norm = Normalizer(config.action_dim)
+        # Only with chunk_basis="dct": a "time" policy's state_dict is the one before the option existed.
+        self.chunk_basis = DctChunkBasis(config.horizon, config.action_dim) if config.chunk_basis == "dct" else None
+
+    def fit_normalisers(self, obs: Tensor, actions: Tensor, chunks: Tensor) -> None:
+        """Training statistics: frames ``obs`` (N, obs_dim), ``actions`` (N, action_dim), raw chunks (M, Tp, action_dim) (the basis's)."""
+        self.obs_norm.fit(obs)
+        self.action_norm.fit(actions)
+        if self.chunk_basis is not None:
+            self.chunk_basis.fit(self.action_norm(chunks))
+
+    def encode(self, actions: Tensor) -> Tensor:
+        """Raw chunks (B, Tp, action_dim) -> the space the flow runs in (standardised; DCT coefficients with ``"dct"``)."""
+        x = self.action_norm(actions)
+        return x if self.chunk_basis is None else self.chunk_basis(x)
+
+    def decode(self, x: Tensor) -> Tensor:
+        """The flow's space -> raw chunks (B, Tp, action_dim); inverse of :meth:`encode`."""
+        if self.chunk_basis is not None:
+            x = self.chunk_basis.inverse(x)
+        return self.action_norm.inverse(x)
 
     def condition(self, mood: Tensor, obs: Tensor) -> Tensor:
         """(B, cond_dim): one-hot mood (B,) int, normalised history obs (B, history, obs_dim) flattened."""
@@ -260,7 +290,7 @@ class FlowPolicy(nn.Module):
 
     def loss(self, mood: Tensor, obs: Tensor, actions: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Flow-matching loss of a batch (raw obs (B, H, obs_dim), raw actions (B, Tp, action_dim))."""
-        return flow_matching_loss(self.net, self.action_norm(actions), self.condition(mood, obs), generator, self.config.prediction)
+        return flow_matching_loss(self.net, self.encode(actions), self.condition(mood, obs), generator, self.config.prediction)
 
     @torch.no_grad()
     def sample(
@@ -271,7 +301,7 @@ class FlowPolicy(nn.Module):
         x = sample_chunk(
             self.net, self.condition(mood, obs), c.horizon, steps or c.steps, generator, method=method or c.sampler, prediction=c.prediction
         )
-        return self.action_norm.inverse(x)
+        return self.decode(x)
 
     def compile_for_inference(self, steps: int | None = None, warmup: int = 3, method: str | None = None) -> FastSampler:
         """The batch-1 real-time sampler of this policy (a weight snapshot): see :class:`FastSampler`.
@@ -368,4 +398,4 @@ class FastSampler:
     @torch.no_grad()
     def sample(self, mood: Tensor, obs: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Raw action chunk (1, Tp, action_dim): :meth:`FlowPolicy.sample` of this sampler's ``steps`` for one mood (1,) and history (1, H, obs_dim)."""
-        return self.policy.action_norm.inverse(self.normalised(self.policy.condition(mood, obs), generator))
+        return self.policy.decode(self.normalised(self.policy.condition(mood, obs), generator))

@@ -159,8 +159,7 @@ def train(config: TrainConfig, progress: ProgressCallback = no_progress) -> Trai
         raise TrainError(f"{config.dataset}: no training windows (episodes shorter than the horizon {pc.horizon}?)")
     torch.manual_seed(config.seed)
     model = FlowPolicy(pc)
-    model.obs_norm.fit(windows.obs)
-    model.action_norm.fit(windows.actions)
+    model.fit_normalisers(windows.obs, windows.actions, windows.batch(torch.arange(n_train))[2])
     ema = copy.deepcopy(model).eval()
     for p in ema.parameters():
         p.requires_grad_(False)
