@@ -49,6 +49,8 @@ from kinematics.targets import BodyTargets
 
 FPS = 10
 DT = 1.0 / FPS
+EASE_SECONDS = 3.0  # the ease-in window at a mood's start (the demonstrator eases in over its first 1 s)
+DEMO_DIVERSITY_SEED = 7000  # first demonstrator seed of the same-condition demonstrations (their diversity)
 STUDY_HISTORIES = (1, 2, 4, 16)
 STUDY_HORIZONS = (16, 32)
 
@@ -59,6 +61,7 @@ class Rollout:
     seed: int
     actions: NDArray[np.float64]  # (T, 38) policy actions, one per 10 Hz step
     boundaries: list[int]  # step indices k > 0 where a new chunk starts
+    mouse: NDArray[np.float64] | None = None  # (T, 3) the mouse's position [m, base frame] at each step (the condition)
 
 
 class _RecordingChunker:
@@ -137,6 +140,7 @@ def rollout(
     steps = int(round(seconds * FPS))
     period_ns = round(1e9 / rate_hz)
     actions: list[NDArray[np.float64]] = []
+    mouse: list[NDArray[np.float64]] = []
     with SimBackend(description, SimConfig(realtime=False, mouse=MouseConfig(seed=mouse_seed))) as sim:
         chunker = _RecordingChunker(AsyncChunker(policy, mood, lead=lead, blend=blend, seed=seed, threaded=False))
         source = PolicySource(description, sim, chunker, cfg)
@@ -153,11 +157,13 @@ def rollout(
                     if source.latest_targets is None:  # a step counted without its targets: the source is broken
                         raise RuntimeError("the policy source counted a step but published no targets")
                     actions.append(targets_to_action(source.latest_targets))
+                    pose = sim.target_pose()
+                    mouse.append(np.full(3, np.nan) if pose is None else np.asarray(pose.position, dtype=np.float64))
                 sim.step(1.0 / rate_hz)
                 clock.t_ns += period_ns
         finally:
             source.close()
-    return Rollout(mood, seed, np.asarray(actions), [k for k in chunker.boundaries if k < steps])
+    return Rollout(mood, seed, np.asarray(actions), [k for k in chunker.boundaries if k < steps], np.asarray(mouse))
 
 
 # -- demonstrations -------------------------------------------------------------------------------
@@ -170,6 +176,7 @@ class Demonstrations:
     held_out: list[Any]
     root: Path  # what the study trains on
     root_is_train_only: bool  # False: root holds the held-out episodes too
+    synthetic: bool = False  # the synthetic demonstrator's (so it can also demonstrate under a roll-out's condition)
 
 
 def load_demonstrations(
@@ -195,7 +202,7 @@ def load_demonstrations(
             f"SYNTHETIC (policy.flow.synthetic_demo.generate: training 3 episodes x 7 moods x {per_episode:g} s seed 0; "
             f"held out 1 x 7 x {per_episode:g} s seed 1)"
         )
-        return Demonstrations(source, eps, held, root, True)
+        return Demonstrations(source, eps, held, root, True, synthetic=True)
     eps = load_episodes(dataset)
     last: dict[int, int] = {}
     for i, e in enumerate(eps):
@@ -258,6 +265,7 @@ class Evaluator:
     bank: Any = None  # policy.flow.recognisers.RecogniserBank: every recogniser on body (head + hands) and on all dims
     demo_metrics: dict[str, Any] = field(default_factory=dict)
     progress: ProgressCallback = no_progress
+    rest: Any = None  # (38,) the training demonstrations' mean first step (scaled): the rest pose an episode starts from
 
     def __post_init__(self) -> None:
         from policy.dataset.features import MOODS
@@ -274,6 +282,7 @@ class Evaluator:
                 f"the windows need {need} ({need / FPS:g} s at {FPS} Hz); record longer episodes or pass a smaller --window"
             )
         self.scale = ActionScale.fit([e.actions for e in self.demos.train])
+        self.rest = np.mean([self.scale(e.actions[0]) for e in self.demos.train], axis=0)
         self.bank = RecogniserBank(default_specs(s.window, s.cnn_window), len(MOODS), s.stride, s.cnn_epochs).fit(
             [(self.scale(e.actions), e.mood) for e in self.demos.train], self.progress
         )
@@ -299,6 +308,38 @@ class Evaluator:
         self.demo_metrics["cnn_window_steps"] = s.cnn_window
         ref = self.demos.held_out or self.demos.train
         self.demo_metrics["hf_share"] = _f(np.mean([high_frequency_share(self.scale(e.actions), FPS) for e in ref]))
+        self.demo_metrics["ease_in"] = {
+            m: self._ease_in([self.scale(e.actions) for e in self.demos.train + self.demos.held_out if e.mood == MOODS.index(m)])
+            for m in MOODS
+        }
+
+    def _ease_in(self, seqs: list[NDArray[np.float64]]) -> dict[str, Any] | None:
+        """:func:`policy.flow.evaluate.ease_in` of scaled sequences on each group of ``EASE_DIMS`` (None: none long enough)."""
+        from policy.flow.evaluate import EASE_DIMS, ease_in
+
+        seqs = [a for a in seqs if len(a) >= EASE_SECONDS * FPS]
+        if not seqs:
+            return None
+        return {g: asdict(ease_in(seqs, self.rest, d, FPS, EASE_SECONDS)) for g, d in EASE_DIMS.items()}
+
+    def _demo_diversity(self, description: RobotDescription, mood: str, mouse: NDArray[np.float64] | None, n: int) -> float | None:
+        """Diversity of ``n`` synthetic demonstrations of ``mood`` under a roll-out's own mouse path (the roll-outs' units).
+
+        The roll-outs of a mood share their condition and differ in the policy's noise; these share it too and differ in
+        the demonstrator's own draws (amplitude, rate, phase, noise, the face's), so the two spreads are comparable.
+        Only for the synthetic demonstrator (None otherwise, or without a recorded mouse path).
+        """
+        if not self.demos.synthetic or mouse is None or len(mouse) < 4 or not np.isfinite(mouse).all():
+            return None
+        from policy.flow.data import action_vectors
+        from policy.flow.evaluate import diversity
+        from policy.flow.synthetic_demo import Rig, demonstrate
+
+        rig = Rig.of(description)
+        seqs = [
+            self.scale(action_vectors(demonstrate(mood, mouse, np.random.default_rng(DEMO_DIVERSITY_SEED + i), rig=rig))) for i in range(n)
+        ]
+        return _f(diversity(seqs))
 
     def _windows(self, episodes: list[Any], moods: set[int] | None = None) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
         from policy.flow.evaluate import windows
@@ -375,7 +416,11 @@ class Evaluator:
             mi = {MOODS.index(mood)}
             held_w, _ = self._windows(self.demos.held_out, mi)
             train_w, _ = self._windows(self.demos.train, mi)
+            ease = self._ease_in(normed)
+            demo_ease = self.demo_metrics["ease_in"].get(mood)
             per_mood[mood] = {
+                "ease_in": {g: {**ease[g], "demo": demo_ease[g] if demo_ease else None} for g in ease} if ease else None,
+                "demo_diversity": self._demo_diversity(description, mood, mine[0].mouse, max(3, s.rollouts)) if mine else None,
                 "accuracy": float(np.mean(p == MOODS.index(mood))),
                 "posture_accuracy": float(np.mean(pp == MOODS.index(mood))),
                 "diversity": _f(diversity(normed)),
@@ -426,10 +471,24 @@ class Evaluator:
             "body_hf_share": _f(np.mean(body_hfs)),
             "demo_body_hf_share": _f(demo_body_hf),
             "body_hf_ratio": _f(np.mean(body_hfs) / demo_body_hf) if demo_body_hf > 0 else None,
+            "demo_diversity": _nanmean([v["demo_diversity"] for v in per_mood.values()]),
+            "ease_in": _ease_summary(per_mood),
             "recognisers": {k: asdict(j) for k, j in judged.items()},
             "per_mood": per_mood,
         }
         return metrics, rolls
+
+
+def _ease_summary(per_mood: dict[str, Any]) -> dict[str, Any] | None:
+    """Per group, the moods' mean ``first_fraction`` / ``half_rise_s`` of the roll-outs beside the demonstrations'."""
+    out: dict[str, Any] = {}
+    for g in ("body", "ears"):
+        rows = [v["ease_in"][g] for v in per_mood.values() if v.get("ease_in") and v["ease_in"][g]["demo"]]
+        if rows:
+            out[g] = {k: _nanmean([_f(r[k]) for r in rows]) for k in ("first_fraction", "half_rise_s", "level")} | {
+                f"demo_{k}": _nanmean([_f(r["demo"][k]) for r in rows]) for k in ("first_fraction", "half_rise_s", "level")
+            }
+    return out or None
 
 
 def run_study(

@@ -64,7 +64,9 @@ def single_report(m: dict[str, Any], demos: dict[str, Any], checkpoint: str, sou
         "",
         "## Diversity, coverage, smoothness",
         "",
-        f"* diversity (mean pairwise RMS distance, same mood and condition): {fmt_value(m['diversity'])}",
+        f"* diversity (mean pairwise RMS distance, same mood and condition): {fmt_value(m['diversity'])}; the demonstrator's own "
+        f"under the same condition (synthetic demonstrations along the roll-outs' mouse path, other demonstrator seeds): "
+        f"{fmt_value(m.get('demo_diversity'))}",
         f"* coverage (held-out demo window -> nearest roll-out window, RMS): {fmt_value(m['coverage'])} (nearest training-demo window: {fmt_value(m['coverage_by_train_demos'])})",
         f"* mean jerk: {fmt_value(m['jerk'], 1)} std/s^3 (held-out demonstrations: {fmt_value(m['demo_jerk'], 1)})",
         f"* chunk boundary step {fmt_value(m['boundary_step'])} vs within-chunk step {fmt_value(m['within_step'])}: ratio **{fmt_value(m['boundary_ratio'], 2)}**",
@@ -72,6 +74,7 @@ def single_report(m: dict[str, Any], demos: dict[str, Any], checkpoint: str, sou
         f"* share of velocity energy above 2.5 Hz: roll-outs {fmt_value(m.get('hf_share'))}, held-out demonstrations {fmt_value(m.get('demo_hf_share'))}: ratio **{fmt_value(m.get('hf_ratio'), 2)}**",
         f"* head and hands alone: jerk {fmt_value(m.get('body_jerk'), 1)} vs {fmt_value(m.get('demo_body_jerk'), 1)} std/s^3 (ratio **{fmt_value(m.get('body_jerk_ratio'), 2)}**), "
         f"energy above 2.5 Hz {fmt_value(m.get('body_hf_share'))} vs {fmt_value(m.get('demo_body_hf_share'))} (ratio **{fmt_value(m.get('body_hf_ratio'), 2)}**)",
+        *ease_in_lines(m),
         "",
         "![recognisers](recognisers.png)",
         "",
@@ -79,6 +82,21 @@ def single_report(m: dict[str, Any], demos: dict[str, Any], checkpoint: str, sou
         "",
     ]
     return "\n".join(lines)
+
+
+def ease_in_lines(m: dict[str, Any]) -> list[str]:
+    """The ease-in from rest at a mood's start, roll-outs beside the demonstrations (moods' means)."""
+    e = m.get("ease_in")
+    if not e:
+        return ["* ease-in from rest: n/a (roll-outs or demonstrations shorter than its window)"]
+    out = []
+    for g, v in e.items():
+        out.append(
+            f"* ease-in from rest, {g}: share of the way covered at the first step {fmt_value(v['first_fraction'], 2)} "
+            f"(demonstrations {fmt_value(v['demo_first_fraction'], 2)}), time to half of it {fmt_value(v['half_rise_s'], 1)} s "
+            f"(demonstrations {fmt_value(v['demo_half_rise_s'], 1)} s)"
+        )
+    return out
 
 
 def recogniser_table(m: dict[str, Any], demos: dict[str, Any]) -> list[str]:

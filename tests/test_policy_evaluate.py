@@ -21,6 +21,7 @@ from policy.flow.evaluate import (  # noqa: E402
     confusion_matrix,
     coverage,
     diversity,
+    ease_in,
     mean_jerk,
     per_class_accuracy,
     window_features,
@@ -77,6 +78,25 @@ def test_diversity_and_coverage() -> None:
     assert coverage(w, np.concatenate([w + 2.0, w[:2]])) < 2.0
 
 
+def test_ease_in_of_a_ramp_and_of_a_jump() -> None:
+    fps, rest = 10, np.zeros(4)
+    t = np.arange(40) / fps
+    level = np.array([2.0, -2.0, 2.0, -2.0])  # RMS 2
+    ramp = np.clip(t / 1.0, 0, 1)[:, None] * level  # eases in over 1 s, as the demonstrator does
+    e = ease_in([ramp, ramp], rest, slice(0, 4), fps)
+    assert e.level == pytest.approx(2.0) and e.first_fraction == pytest.approx(0.0) and e.half_rise_s == pytest.approx(0.5)
+    assert len(e.profile) == 30
+    jump = np.ones((40, 1)) * level  # at the mood's level from the first step
+    j = ease_in([jump], rest, slice(0, 4), fps)
+    assert j.first_fraction == pytest.approx(1.0) and j.half_rise_s == 0.0
+    assert ease_in([ramp], rest, slice(0, 2), fps).level == pytest.approx(2.0)  # only the group's dimensions
+    assert np.isnan(ease_in([np.zeros((40, 4))], rest, slice(0, 4), fps).first_fraction)  # never leaves rest
+    with pytest.raises(ValueError, match="shorter"):
+        ease_in([ramp[:20]], rest, slice(0, 4), fps)
+    with pytest.raises(ValueError, match="2 s"):
+        ease_in([], rest, slice(0, 4), fps)
+
+
 def test_confusion_and_scale() -> None:
     c = confusion_matrix([0, 0, 1, 1, 2], [0, 1, 1, 1, 0], 4)
     assert c.tolist() == [[1, 1, 0, 0], [0, 2, 0, 0], [1, 0, 0, 0], [0, 0, 0, 0]]
@@ -113,6 +133,8 @@ def test_rollout_records_actions_and_chunk_boundaries(description: RobotDescript
     r = rollout(description, policy, "curious", 3.0, seed=0)
     assert r.actions.shape == (30, 38) and np.all(np.isfinite(r.actions))
     assert r.boundaries == [8, 16, 24]  # lock-step: Ta = 8 executed steps per chunk
+    assert r.mouse is not None and r.mouse.shape == (30, 3) and np.all(np.isfinite(r.mouse))  # the condition, for demos along it
+    assert np.ptp(r.mouse[:, :2], axis=0).max() > 0.01  # the mouse moves
     again = rollout(description, policy, "curious", 3.0, seed=0)
     assert np.allclose(r.actions, again.actions)  # same seed, same condition: same roll-out (diversity means something)
     other = rollout(description, policy, "curious", 3.0, seed=1000)
@@ -136,6 +158,12 @@ def test_bundled_checkpoint_rollouts_metrics(description: RobotDescription, poli
     assert m["body_jerk"] > m["demo_body_jerk"]  # honest: head and hands are rougher than the demonstrations'
     assert m["body_hf_share"] > m["demo_body_hf_share"]
     assert m["coverage"] > m["coverage_by_train_demos"]  # ... and cover the held-out demos worse than the training demos do
+    # the demonstrator along the roll-outs' own mouse path: differently seeded demonstrations differ (a spread to compare to)
+    assert m["demo_diversity"] is not None and m["demo_diversity"] > 0.05
+    for g in ("body", "ears"):
+        e = m["ease_in"][g]
+        assert e["demo_first_fraction"] < 0.2 and e["demo_half_rise_s"] <= 1.5  # the demonstrations ease in from rest over ~1 s
+        assert e["first_fraction"] is not None and e["half_rise_s"] is not None
 
 
 def test_study_trains_and_tabulates(tmp_path: Path, description: RobotDescription, demos) -> None:  # type: ignore[no-untyped-def]

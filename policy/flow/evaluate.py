@@ -20,6 +20,8 @@ produce them on the stand-in live in :mod:`teleop_rt.evaluate`.
   boundaries vs. within chunks, and their ratio.
 * :func:`diversity`: mean pairwise RMS distance between equally long sequences.
 * :func:`coverage`: mean RMS distance from each reference window to its nearest candidate window.
+* :func:`ease_in`: how sequences leave the rest pose at a mood's start (their distance from rest over the first
+  seconds: the share of the way covered at the first step, the time to half of it).
 """
 
 from __future__ import annotations
@@ -66,6 +68,8 @@ FEATURES = ("full", "posture", "dynamics")
 #: Action dimensions a recogniser may be shown (policy.flow.data.ACTION_NAMES): ``body`` = head (6D) and both hands
 #: (position + 6D), what the robot's posture and motion are made of; ``all`` adds the ears and the eye parameters.
 DIMS: dict[str, slice] = {"body": slice(0, 24), "all": slice(0, 38)}
+#: Groups whose ease-in from rest :func:`ease_in` measures: the posture (head and hands) and the ears.
+EASE_DIMS: dict[str, slice] = {"body": slice(0, 24), "ears": slice(24, 26)}
 
 
 def select(w: ArrayLike, dims: str) -> FloatArray:
@@ -267,3 +271,44 @@ def coverage(reference: ArrayLike, candidates: ArrayLike) -> float:
     if len(r) == 0 or len(c) == 0:
         return float("nan")
     return float(_rms_dist(r.reshape(len(r), -1), c.reshape(len(c), -1)).min(1).mean())
+
+
+@dataclass(frozen=True)
+class EaseIn:
+    """How a set of sequences leaves the rest pose: ``d(k)`` = RMS over the group's dimensions of ``a[k] - rest``, mean over sequences.
+
+    Attributes:
+        level: mean ``d`` over the last second of the window (where the style is under way).
+        first_fraction: ``d(0) / level``: 0 = the first step still at rest (eases in), ~1 = jumps to the mood at once.
+        half_rise_s: time until ``d`` first reaches half of ``level`` (0 for a jump).
+        profile: ``d(k)`` for the window's steps.
+    """
+
+    level: float
+    first_fraction: float
+    half_rise_s: float
+    profile: list[float]
+
+
+def ease_in(seqs: Sequence[ArrayLike], rest: ArrayLike, dims: slice, fps: float, seconds: float = 3.0) -> EaseIn:
+    """:class:`EaseIn` of the first ``seconds`` of sequences (T, D) (at least that long) from ``rest`` (D,), on ``dims``.
+
+    Raises:
+        ValueError: no sequence, or one shorter than the window (``seconds`` >= 2 s so the level has its second).
+    """
+    n = int(round(seconds * fps))
+    if not seqs or n < 2 * fps:
+        raise ValueError(f"ease_in needs sequences and a window of >= 2 s (got {len(seqs)}, {seconds} s)")
+    r = np.asarray(rest, dtype=np.float64)[dims]
+    d = []
+    for s in seqs:
+        a = np.asarray(s, dtype=np.float64)
+        if len(a) < n:
+            raise ValueError(f"a sequence of {len(a)} steps is shorter than the ease-in window ({n})")
+        d.append(np.sqrt(np.mean((a[:n, dims] - r) ** 2, axis=1)))
+    profile = np.mean(d, axis=0)
+    level = float(profile[n - int(fps) :].mean())
+    if level <= 0:
+        return EaseIn(level, float("nan"), float("nan"), profile.tolist())
+    reached = np.flatnonzero(profile >= 0.5 * level)
+    return EaseIn(level, float(profile[0] / level), float(reached[0] / fps) if len(reached) else float("nan"), profile.tolist())
