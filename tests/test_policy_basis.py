@@ -79,6 +79,23 @@ def test_white_error_in_the_basis_comes_back_smooth() -> None:
     assert rough[0] < 0.2 * rough[1]
 
 
+def test_partial_whitening_scales_by_a_power_of_the_spread() -> None:
+    chunks = _smooth_chunks(400, 16, 5)
+    full, half = DctChunkBasis(16, 5), DctChunkBasis(16, 5, power=0.5)
+    full.fit(chunks)
+    half.fit(chunks)
+    assert torch.allclose(half.std, full.std.sqrt(), rtol=1e-5)
+    assert torch.allclose(half.inverse(half(chunks)), chunks, atol=1e-4)
+    with pytest.raises(ValueError, match="power"):
+        DctChunkBasis(16, 5, power=0.0)
+    d = _small(chunk_basis="dct", dct_power=0.5).as_dict()
+    assert d["dct_power"] == 0.5 and "dct_power" not in _small(chunk_basis="dct").as_dict()
+    basis = FlowPolicy(PolicyConfig.from_dict(d)).chunk_basis
+    assert basis is not None and basis.power == 0.5
+    with pytest.raises(ValueError, match="dct_power"):
+        PolicyConfig(dct_power=0.5)  # only with the DCT basis
+
+
 def test_config_option_is_recorded_and_time_basis_unchanged() -> None:
     assert "chunk_basis" not in PolicyConfig().as_dict()
     d = _small(chunk_basis="dct", prediction="sample").as_dict()

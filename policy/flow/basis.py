@@ -35,14 +35,21 @@ def dct_matrix(n: int) -> Tensor:
 
 
 class DctChunkBasis(nn.Module):
-    """Standardised DCT coefficients of a standardised chunk ``(B, Tp, A)`` and back; statistics are saved buffers."""
+    """Standardised DCT coefficients of a standardised chunk ``(B, Tp, A)`` and back; statistics are saved buffers.
+
+    ``power`` < 1 divides each coefficient by ``std ** power`` only (a partial whitening: the high-frequency coefficients
+    still shrink, by less, and the low ones, the posture, are not scaled up by their own large spread as much).
+    """
 
     mean: Tensor  # (Tp, A) buffers, saved with the model
     std: Tensor
     dct: Tensor  # (Tp, Tp), rebuilt from Tp (not saved)
 
-    def __init__(self, horizon: int, dim: int) -> None:
+    def __init__(self, horizon: int, dim: int, power: float = 1.0) -> None:
         super().__init__()
+        if not 0.0 < power <= 1.0:
+            raise ValueError(f"the coefficient scale's power must be in (0, 1] (got {power})")
+        self.power = power
         self.register_buffer("mean", torch.zeros(horizon, dim))
         self.register_buffer("std", torch.ones(horizon, dim))
         self.register_buffer("dct", dct_matrix(horizon), persistent=False)
@@ -57,7 +64,7 @@ class DctChunkBasis(nn.Module):
             raise ValueError(f"expected chunks (N, {tuple(self.mean.shape)}), got {tuple(chunks.shape)}")
         c = torch.matmul(self.dct.double(), chunks.double())
         self.mean.copy_(c.mean(0).float())
-        self.std.copy_(c.std(0, unbiased=False).clamp_min(COEF_STD_FLOOR).float())
+        self.std.copy_(c.std(0, unbiased=False).clamp_min(COEF_STD_FLOOR).pow(self.power).float())
 
     def forward(self, x: Tensor) -> Tensor:
         """Standardised coefficients of standardised chunks (B, Tp, A)."""

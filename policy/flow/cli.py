@@ -34,6 +34,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         prediction=args.prediction,
         sampler=args.sampler,
         chunk_basis=args.chunk_basis,
+        dct_power=args.dct_power,
     )
     cfg = TrainConfig(
         dataset=str(args.dataset),
@@ -105,6 +106,9 @@ def register(subparsers: Any) -> None:
         default="time",
         choices=["time", "dct"],
         help="what the flow runs on: the chunk step by step (default) or its standardised temporal DCT coefficients (docs/policy.md)",
+    )
+    t.add_argument(
+        "--dct-power", type=float, default=1.0, help="with --chunk-basis dct: divide each coefficient by std ** P (default 1; 0 < P <= 1)"
     )
     t.add_argument(
         "--sampler",

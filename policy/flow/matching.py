@@ -63,6 +63,7 @@ class PolicyConfig:
         transformer: transformer sizes (``action_dim`` / ``cond_dim`` derived and filled; only with that backbone).
         chunk_basis: what the flow runs on, ``"time"`` (the standardised chunk step by step; default) or ``"dct"``
             (its standardised temporal DCT coefficients, :mod:`policy.flow.basis`; issue #17). Fixed at training.
+        dct_power: with ``"dct"``, each coefficient is divided by ``std ** dct_power`` (1: standardised; (0, 1): partial).
 
     ``as_dict`` of a U-Net config has no ``backbone`` / ``transformer`` keys (the same dict as before the
     transformer existed, so older checkpoints resume); ``from_dict`` without ``backbone`` means the U-Net.
@@ -80,11 +81,14 @@ class PolicyConfig:
     sampler: str = "euler"
     prediction: str = "velocity"
     chunk_basis: str = "time"
+    dct_power: float = 1.0
 
     def __post_init__(self) -> None:
         integrators.check(self.sampler, self.steps)
         if self.chunk_basis not in CHUNK_BASES:
             raise ValueError(f"chunk_basis must be one of {', '.join(CHUNK_BASES)} (got {self.chunk_basis!r})")
+        if not 0.0 < self.dct_power <= 1.0 or (self.dct_power != 1.0 and self.chunk_basis != "dct"):
+            raise ValueError(f"dct_power must be in (0, 1], and other than 1 only with chunk_basis='dct' (got {self.dct_power})")
         if self.prediction not in integrators.PREDICTIONS:
             raise ValueError(f"prediction must be one of {', '.join(integrators.PREDICTIONS)} (got {self.prediction!r})")
         if self.backbone not in BACKBONES:
@@ -137,6 +141,8 @@ class PolicyConfig:
             d["prediction"] = self.prediction
         if self.chunk_basis != "time":
             d["chunk_basis"] = self.chunk_basis
+        if self.dct_power != 1.0:
+            d["dct_power"] = self.dct_power
         return d
 
     @classmethod
@@ -263,7 +269,7 @@ class FlowPolicy(nn.Module):
         self.obs_norm = Normalizer(config.obs_dim)
         self.action_norm = Normalizer(config.action_dim)
         # Only with chunk_basis="dct": a "time" policy's state_dict is the one before the option existed.
-        self.chunk_basis = DctChunkBasis(config.horizon, config.action_dim) if config.chunk_basis == "dct" else None
+        self.chunk_basis = DctChunkBasis(config.horizon, config.action_dim, config.dct_power) if config.chunk_basis == "dct" else None
 
     def fit_normalisers(self, obs: Tensor, actions: Tensor, chunks: Tensor) -> None:
         """Training statistics: frames ``obs`` (N, obs_dim), ``actions`` (N, action_dim), raw chunks (M, Tp, action_dim) (the basis's)."""
