@@ -116,6 +116,7 @@ def build(
     warmup_steps: int = 500,
     prediction: str = "sample",
     chunk_basis: str = "time",
+    dct_power: float = 1.0,
 ) -> dict[str, object]:
     """Generate, train, slim; returns what was done (also stored in the checkpoint under ``bundle``)."""
     with tempfile.TemporaryDirectory(prefix="teleop-rt-bundle-") as tmp:
@@ -126,7 +127,7 @@ def build(
         cfg = TrainConfig(
             dataset=str(data),
             out_dir=str(Path(tmp) / "train"),
-            policy=policy_config(backbone, prediction, chunk_basis),
+            policy=policy_config(backbone, prediction, chunk_basis, dct_power),
             epochs=epochs,
             max_steps=max_steps,
             threads=threads,
@@ -142,6 +143,7 @@ def build(
             "backbone": backbone,
             "prediction": prediction,
             "chunk_basis": chunk_basis,
+            "dct_power": dct_power,
             "warmup_steps": warmup_steps,
             "generate_s": round(t_gen, 1),
             "train_s": round(r.seconds, 1),
@@ -159,13 +161,15 @@ def build(
     return info
 
 
-def policy_config(backbone: str, prediction: str = "velocity", chunk_basis: str = "time") -> PolicyConfig:
+def policy_config(backbone: str, prediction: str = "velocity", chunk_basis: str = "time", dct_power: float = 1.0) -> PolicyConfig:
     """The default network of ``backbone`` (``"unet"`` or ``"transformer"``) predicting ``prediction`` in ``chunk_basis``."""
     if backbone == "transformer":
-        return PolicyConfig(backbone="transformer", transformer=TransformerConfig(), prediction=prediction, chunk_basis=chunk_basis)
+        return PolicyConfig(
+            backbone="transformer", transformer=TransformerConfig(), prediction=prediction, chunk_basis=chunk_basis, dct_power=dct_power
+        )
     if backbone != "unet":
         raise ValueError(f"unknown backbone {backbone!r}")
-    return PolicyConfig(prediction=prediction, chunk_basis=chunk_basis)
+    return PolicyConfig(prediction=prediction, chunk_basis=chunk_basis, dct_power=dct_power)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -183,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         "--prediction", choices=("velocity", "sample"), default="sample", help="what the network outputs (default sample: issue #17)"
     )
     p.add_argument("--chunk-basis", choices=("time", "dct"), default="time", help="what the flow runs on (docs/policy.md)")
+    p.add_argument("--dct-power", type=float, default=1.0, help="with --chunk-basis dct: divide each coefficient by std ** P")
     p.add_argument(
         "--slim",
         type=Path,
@@ -215,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         warmup_steps=a.warmup_steps,
         prediction=a.prediction,
         chunk_basis=a.chunk_basis,
+        dct_power=a.dct_power,
     )
     print(json.dumps(info, indent=2))
     print(f"wrote {a.out}")
