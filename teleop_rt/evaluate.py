@@ -106,6 +106,18 @@ def _nanmean(xs: list[Any]) -> float | None:
     return float(np.mean(v)) if v else None
 
 
+def _ease_summary(per_mood: dict[str, Any]) -> dict[str, Any] | None:
+    """Per group, the moods' mean ``first_fraction`` / ``half_rise_s`` of the roll-outs beside the demonstrations'."""
+    out: dict[str, Any] = {}
+    for g in ("body", "ears"):
+        rows = [v["ease_in"][g] for v in per_mood.values() if v.get("ease_in") and v["ease_in"][g]["demo"]]
+        if rows:
+            out[g] = {k: _nanmean([_f(r[k]) for r in rows]) for k in ("first_fraction", "half_rise_s", "level")} | {
+                f"demo_{k}": _nanmean([_f(r["demo"][k]) for r in rows]) for k in ("first_fraction", "half_rise_s", "level")
+            }
+    return out or None
+
+
 def targets_to_action(t: BodyTargets) -> NDArray[np.float64]:
     """(38,) policy action of one step's targets (the recorder's task vector, then the policy's 6D layout)."""
     from policy.dataset.targets import task_vector
@@ -477,18 +489,6 @@ class Evaluator:
             "per_mood": per_mood,
         }
         return metrics, rolls
-
-
-def _ease_summary(per_mood: dict[str, Any]) -> dict[str, Any] | None:
-    """Per group, the moods' mean ``first_fraction`` / ``half_rise_s`` of the roll-outs beside the demonstrations'."""
-    out: dict[str, Any] = {}
-    for g in ("body", "ears"):
-        rows = [v["ease_in"][g] for v in per_mood.values() if v.get("ease_in") and v["ease_in"][g]["demo"]]
-        if rows:
-            out[g] = {k: _nanmean([_f(r[k]) for r in rows]) for k in ("first_fraction", "half_rise_s", "level")} | {
-                f"demo_{k}": _nanmean([_f(r["demo"][k]) for r in rows]) for k in ("first_fraction", "half_rise_s", "level")
-            }
-    return out or None
 
 
 def run_study(
