@@ -150,3 +150,13 @@ def test_open_loop_figures_of_a_perfect_and_a_jittery_policy() -> None:
     assert noisy["body_jerk_ratio"] > 3 and noisy["all_hf_ratio"] > 2 and noisy["body_rms"] > 0.05
     with pytest.raises(ValueError, match="every"):
         chunk_starts([ep], 2, 16, 0)
+
+
+@pytest.mark.parametrize(
+    "flags", [["--dct-power", "0.5"], ["--chunk-basis", "dct", "--dct-power", "nan"], ["--chunk-basis", "dct", "--dct-power", "2"]]
+)
+def test_train_cli_refuses_bad_basis_options(tmp_path, capsys, flags: list[str]) -> None:  # type: ignore[no-untyped-def]
+    from policy.flow.cli import main
+
+    assert main(["train", str(tmp_path / "no-dataset"), "--out", str(tmp_path / "out"), *flags]) == 2
+    assert "dct_power" in capsys.readouterr().err and not (tmp_path / "out").exists()

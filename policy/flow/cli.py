@@ -22,20 +22,24 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from policy.flow.matching import PolicyConfig
     from policy.flow.train import TrainConfig, train
 
-    unet = UNetConfig(down_dims=tuple(args.down_dims), kernel_size=args.kernel)
-    tf = TransformerConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads, dropout=args.dropout)
-    pc = PolicyConfig(
-        history=args.history,
-        horizon=args.horizon,
-        n_action_steps=args.action_steps,
-        unet=unet,
-        backbone=args.backbone,
-        transformer=tf if args.backbone == "transformer" else None,
-        prediction=args.prediction,
-        sampler=args.sampler,
-        chunk_basis=args.chunk_basis,
-        dct_power=args.dct_power,
-    )
+    try:  # sizes / options that do not go together (e.g. --dct-power without --chunk-basis dct): a clear error, exit 2
+        unet = UNetConfig(down_dims=tuple(args.down_dims), kernel_size=args.kernel)
+        tf = TransformerConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads, dropout=args.dropout)
+        pc = PolicyConfig(
+            history=args.history,
+            horizon=args.horizon,
+            n_action_steps=args.action_steps,
+            unet=unet,
+            backbone=args.backbone,
+            transformer=tf if args.backbone == "transformer" else None,
+            prediction=args.prediction,
+            sampler=args.sampler,
+            chunk_basis=args.chunk_basis,
+            dct_power=args.dct_power,
+        )
+    except ValueError as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
     cfg = TrainConfig(
         dataset=str(args.dataset),
         out_dir=str(args.out),
