@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -155,7 +156,7 @@ def test_open_loop_figures_of_a_perfect_and_a_jittery_policy() -> None:
 @pytest.mark.parametrize(
     "flags", [["--dct-power", "0.5"], ["--chunk-basis", "dct", "--dct-power", "nan"], ["--chunk-basis", "dct", "--dct-power", "2"]]
 )
-def test_train_cli_refuses_bad_basis_options(tmp_path, capsys, flags: list[str]) -> None:  # type: ignore[no-untyped-def]
+def test_train_cli_refuses_bad_basis_options(tmp_path: Path, capsys: pytest.CaptureFixture[str], flags: list[str]) -> None:
     from policy.flow.cli import main
 
     assert main(["train", str(tmp_path / "no-dataset"), "--out", str(tmp_path / "out"), *flags]) == 2
