@@ -22,18 +22,24 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from policy.flow.matching import PolicyConfig
     from policy.flow.train import TrainConfig, train
 
-    unet = UNetConfig(down_dims=tuple(args.down_dims), kernel_size=args.kernel)
-    tf = TransformerConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads, dropout=args.dropout)
-    pc = PolicyConfig(
-        history=args.history,
-        horizon=args.horizon,
-        n_action_steps=args.action_steps,
-        unet=unet,
-        backbone=args.backbone,
-        transformer=tf if args.backbone == "transformer" else None,
-        prediction=args.prediction,
-        sampler=args.sampler,
-    )
+    try:  # sizes / options that do not go together (e.g. --dct-power without --chunk-basis dct): a clear error, exit 2
+        unet = UNetConfig(down_dims=tuple(args.down_dims), kernel_size=args.kernel)
+        tf = TransformerConfig(d_model=args.d_model, n_layers=args.layers, n_heads=args.heads, dropout=args.dropout)
+        pc = PolicyConfig(
+            history=args.history,
+            horizon=args.horizon,
+            n_action_steps=args.action_steps,
+            unet=unet,
+            backbone=args.backbone,
+            transformer=tf if args.backbone == "transformer" else None,
+            prediction=args.prediction,
+            sampler=args.sampler,
+            chunk_basis=args.chunk_basis,
+            dct_power=args.dct_power,
+        )
+    except ValueError as exc:
+        print(f"teleop-rt: error: {exc}", file=sys.stderr)
+        return 2
     cfg = TrainConfig(
         dataset=str(args.dataset),
         out_dir=str(args.out),
@@ -98,6 +104,15 @@ def register(subparsers: Any) -> None:
         default="velocity",
         choices=["velocity", "sample"],
         help="what the network outputs: the flow velocity (default, the paper's) or the clean chunk (docs/policy.md, Smoothness)",
+    )
+    t.add_argument(
+        "--chunk-basis",
+        default="time",
+        choices=["time", "dct"],
+        help="what the flow runs on: the chunk step by step (default) or its standardised temporal DCT coefficients (docs/policy.md)",
+    )
+    t.add_argument(
+        "--dct-power", type=float, default=1.0, help="with --chunk-basis dct: divide each coefficient by std ** P (default 1; 0 < P <= 1)"
     )
     t.add_argument(
         "--sampler",
