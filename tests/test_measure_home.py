@@ -9,7 +9,22 @@ import sys
 
 from teleop_rt.cli import build_parser
 
-STAGES = ["ik", "loop", "video", "zenoh", "policy", "all", "chain", "fuzz", "reliability", "check", "webxr"]
+STAGES = [
+    "ik",
+    "loop",
+    "video",
+    "zenoh",
+    "policy",
+    "mood-switch",
+    "all",
+    "chain",
+    "fuzz",
+    "reliability",
+    "recording",
+    "check",
+    "webxr",
+    "policy-process",
+]
 
 
 def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:

@@ -78,7 +78,7 @@ def test_legacy_app_session(make_server: Callable[..., OperatorLinkServer]) -> N
     assert sample.target_object is not None and np.allclose(sample.target_object.position, [0.5, 0.0, 0.8])
     assert sample.face == {**FACE, "DimplerL": 0.9}
     assert sample.mood == "happy"
-    assert server.stats().accepted == 2
+    wait_for(lambda: server.stats().accepted == 2, DEADLINE_S, "the accepted count")  # the link process: 0.1 s later
 
 
 @pytest.mark.parametrize("first", ["Hello from Unity!", json.dumps(legacy_frame())])
@@ -90,7 +90,7 @@ def test_legacy_refused_unless_enabled(make_server: Callable[..., OperatorLinkSe
         assert isinstance(text, str) and text.startswith("error: legacy protocol disabled")
         closed = expect_closed(ws)
     assert closed.rcvd is not None and closed.rcvd.code == 1008 and closed.rcvd.reason == "legacy protocol disabled"
-    assert server.stats().rejected["legacy protocol disabled"] == 1
+    wait_for(lambda: server.stats().rejected["legacy protocol disabled"] == 1, DEADLINE_S, "the rejection count")
     assert server.latest() is None
 
 
@@ -140,7 +140,7 @@ def test_v1_without_a_valid_hello_is_refused(
         closed = expect_closed(ws)
     assert error["type"] == "error" and error["reason"] == reason
     assert closed.rcvd is not None and closed.rcvd.code == 1008 and closed.rcvd.reason == reason
-    assert server.stats().rejected[reason] == 1
+    wait_for(lambda: server.stats().rejected[reason] == 1, DEADLINE_S, "the rejection count")
     assert server.latest() is None and server.stats().connections == 0
 
 
@@ -196,7 +196,7 @@ def test_v1_session(make_server: Callable[..., OperatorLinkServer]) -> None:
         ("episode_stop", None),
     ]
     assert all(e.protocol == "v1" and e.connection == welcome["connection"] for e in events)
-    assert server.stats().accepted == 3
+    wait_for(lambda: server.stats().accepted == 3, DEADLINE_S, "the accepted count")
 
 
 def test_status_and_binary_reach_the_v1_client(make_server: Callable[..., OperatorLinkServer]) -> None:
@@ -273,7 +273,7 @@ def test_events_deque_is_bounded(make_server: Callable[..., OperatorLinkServer])
         recv_json(ws)  # processed in order: all episodes are in
         events = server.poll_events()
     assert [e.kind for e in events] == ["episode_start", "episode_stop"] * 2
-    assert server.stats().events_dropped == 1 + 10 - 4
+    wait_for(lambda: server.stats().events_dropped == 1 + 10 - 4, DEADLINE_S, "the dropped-events count")
     assert [e.kind for e in wait_for(server.poll_events, DEADLINE_S, "the disconnect")] == ["disconnected"]
 
 
@@ -294,7 +294,7 @@ def test_the_newest_operator_wins(make_server: Callable[..., OperatorLinkServer]
     assert closed.rcvd is not None and closed.rcvd.code == 4001
     assert [(e.kind, e.connection) for e in events] == [("connected", one), ("connected", two), ("disconnected", one)]
     assert events[-1].detail == "replaced"
-    assert server.stats().connections == 2 and server.stats().accepted == 2
+    wait_for(lambda: (st := server.stats()).connections == 2 and st.accepted == 2, DEADLINE_S, "the counts")
 
 
 def test_browser_origins_are_refused(make_server: Callable[..., OperatorLinkServer]) -> None:
@@ -344,10 +344,12 @@ def test_v1_bad_input_is_rejected_and_the_connection_keeps_working(make_server: 
             error = recv_json(ws)
             assert (error["type"], error["reason"]) == ("error", reason), message[:80]
             assert server.latest() is good
-            assert server.stats().rejected[reason] == sum(1 for r, _ in bad[: i + 1] if r == reason)
+            # through the link process the counters arrive with its next stats slot (at most 0.1 s later)
+            count = sum(1 for r, _ in bad[: i + 1] if r == reason)
+            wait_for(lambda: server.stats().rejected[reason] == count, DEADLINE_S, reason)  # noqa: B023
         send_and_wait_v1(server, ws, 2)  # the same connection still works
-    stats = server.stats()
-    assert sum(stats.rejected.values()) == len(bad) and stats.accepted == 2
+    stats = wait_for(lambda: (st := server.stats()).accepted == 2 and st, DEADLINE_S, "the accepted count")
+    assert sum(stats.rejected.values()) == len(bad)
 
 
 def test_legacy_bad_input_is_rejected_and_the_connection_keeps_working(make_server: Callable[..., OperatorLinkServer]) -> None:

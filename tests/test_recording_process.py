@@ -235,8 +235,9 @@ def test_a_killed_writer_process_stops_the_take_and_refuses_the_next(tmp_path: P
         recorder.observe(now, lambda: _snapshot(description, 0, now))
         assert not recorder.recording
         assert notices[-1]["recording_event"]["event"] == "stopped" and "died" in notices[-1]["recording_event"]["reason"]
-        st = recorder.status()
-        assert "recording writer process died" in st["error"] and st["writer_process"]["alive"] is False
+        # the token goes while the child exits: the OS may not have reaped it yet when the loss is seen
+        wait_for(lambda: recorder.status()["writer_process"]["alive"] is False, HANG_S, "the dead writer reaped")
+        assert "recording writer process died" in recorder.status()["error"]
         recorder.start("calm")
         recorder.observe(now + PERIOD, lambda: _snapshot(description, 0, now))
         assert not recorder.recording and notices[-1]["recording_event"]["event"] == "refused"
