@@ -46,11 +46,10 @@ from numpy.typing import NDArray
 from kinematics.description import RobotDescription
 from kinematics.support.progress import ProgressCallback, no_progress
 from kinematics.targets import BodyTargets
+from teleop_rt.evaluate_study import STUDY_HISTORIES, STUDY_HORIZONS, run_study  # noqa: F401  (moved there; old imports work)
 
 FPS = 10
 DT = 1.0 / FPS
-STUDY_HISTORIES = (1, 2, 4, 16)
-STUDY_HORIZONS = (16, 32)
 
 
 @dataclass
@@ -430,53 +429,3 @@ class Evaluator:
             "per_mood": per_mood,
         }
         return metrics, rolls
-
-
-def run_study(
-    ev: Evaluator,
-    description: RobotDescription,
-    histories: list[int],
-    horizons: list[int],
-    steps: int,
-    workdir: Path,
-    threads: int | None,
-    progress: ProgressCallback = no_progress,
-) -> list[dict[str, Any]]:
-    """Train and evaluate one small model per (history, horizon); ``progress(k, n, history=, horizon=)`` before each,
-    ``progress(k + 1, n, model=..., accuracy=...)`` after."""
-    from policy.flow.inference import ChunkPolicy
-    from policy.flow.matching import PolicyConfig
-    from policy.flow.train import TrainConfig, train
-
-    # Trains on ev.demos.root: the training episodes only for the synthetic default; a --dataset's held-out episodes
-    # are included (reported as such).
-    rows: list[dict[str, Any]] = []
-    for tp in horizons:
-        for h in histories:
-            cfg = TrainConfig(
-                dataset=str(ev.demos.root),
-                out_dir=str(workdir / f"h{h}_tp{tp}"),
-                policy=PolicyConfig(history=h, horizon=tp),
-                epochs=10_000,
-                max_steps=steps,
-                lr=1e-3,
-                warmup_steps=max(1, min(100, steps // 10)),
-                val_every=10_000,
-                checkpoint_every=10_000,
-                threads=threads,
-            )
-            progress(len(rows), len(horizons) * len(histories), history=h, horizon=tp)
-            r = train(cfg)
-            metrics, _ = ev.run(description, ChunkPolicy.load(r.checkpoint, threads=threads))
-            rows.append(
-                {
-                    "history": h,
-                    "horizon": tp,
-                    "steps": r.steps,
-                    "final_loss": r.train_losses[-1],
-                    "train_s": round(r.seconds, 1),
-                    "metrics": metrics,
-                }
-            )
-            progress(len(rows), len(histories) * len(horizons), model=f"H={h} Tp={tp}", accuracy=float(metrics["accuracy"]))
-    return rows

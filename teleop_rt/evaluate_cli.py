@@ -15,8 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from kinematics.support.cli_args import positive_float
-from teleop_rt.evaluate import FPS, STUDY_HISTORIES, STUDY_HORIZONS, EvalSettings, Evaluator, load_demonstrations, run_study
-from teleop_rt.evaluate_report import fmt_value, recogniser_plot, single_report, spectrum_plot, study_plot, study_table
+from teleop_rt.evaluate import FPS, EvalSettings, Evaluator, load_demonstrations
+from teleop_rt.evaluate_report import fmt_value, recogniser_plot, single_report, spectrum_plot
+from teleop_rt.evaluate_study import STUDY_HISTORIES, STUDY_HORIZONS, run_study, study_plot, study_table
 from teleop_rt.progress import progress_of
 
 

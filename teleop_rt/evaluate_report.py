@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from teleop_rt.evaluate import FPS, EvalSettings
+from teleop_rt.evaluate_study import study_plot, study_table  # noqa: F401  (moved there; old imports work)
 
 
 def fmt_value(x: Any, p: int = 3) -> str:
@@ -158,46 +159,6 @@ def spectrum_plot(demo_seqs: list[NDArray[np.float64]], roll_seqs: list[NDArray[
     ax.set_ylabel("velocity power [std^2]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-STUDY_COLUMNS = ("accuracy", "posture_accuracy", "diversity", "coverage", "jerk", "boundary_ratio")
-
-
-def study_table(rows: list[dict[str, Any]]) -> str:
-    head = "| history | horizon | steps | final loss | " + " | ".join(STUDY_COLUMNS) + " |"
-    out = [head, "|---" * (4 + len(STUDY_COLUMNS)) + "|"]
-    for r in rows:
-        m = r["metrics"]
-        out.append(
-            f"| {r['history']} | {r['horizon']} | {r['steps']} | {fmt_value(r['final_loss'])} | "
-            + " | ".join(fmt_value(m[c], 1 if c == "jerk" else 3) for c in STUDY_COLUMNS)
-            + " |"
-        )
-    return "\n".join(out)
-
-
-def study_plot(rows: list[dict[str, Any]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(STUDY_COLUMNS), figsize=(4 * len(STUDY_COLUMNS), 3.4))
-    for ax, col in zip(axes, STUDY_COLUMNS):
-        for tp in sorted({r["horizon"] for r in rows}):
-            xs = [r["history"] for r in rows if r["horizon"] == tp]
-            ys = [np.nan if r["metrics"][col] is None else r["metrics"][col] for r in rows if r["horizon"] == tp]
-            ax.plot(range(len(xs)), ys, "o-", label=f"Tp={tp}")
-            ax.set_xticks(range(len(xs)), [str(x) for x in xs])
-        if col.endswith("accuracy"):
-            ax.axhline(1 / 7, color="grey", ls="--", lw=1, label="chance")
-        ax.set_xlabel("history H")
-        ax.set_title(col)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
