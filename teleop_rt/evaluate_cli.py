@@ -17,7 +17,7 @@ from typing import Any
 from kinematics.support.cli_args import positive_float
 from teleop_rt.evaluate import FPS, EvalSettings, Evaluator, load_demonstrations
 from teleop_rt.evaluate_report import fmt_value, recogniser_plot, single_report, spectrum_plot
-from teleop_rt.evaluate_study import STUDY_HISTORIES, STUDY_HORIZONS, run_study, study_plot, study_table
+from teleop_rt.evaluate_study import STUDY_HISTORIES, STUDY_HORIZONS, study_command
 from teleop_rt.progress import progress_of
 
 
@@ -44,7 +44,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     import torch
 
     from kinematics.description import load_description
-    from policy.dataset.features import MOODS
     from policy.flow.errors import PolicyError
     from policy.flow.inference import ChunkPolicy
 
@@ -95,22 +94,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 }
                 (out / "report.md").write_text(single_report(metrics, ev.demo_metrics, str(ckpt), demos.source, settings))
             else:
-                rows = run_study(ev, desc, args.histories, args.horizons, args.steps, out / "study", args.threads, log)
-                table = study_table(rows)
-                study_plot(rows, out / "study.png")
-                result = {
-                    "study": rows,
-                    "demonstrations": demos.source,
-                    "demo_classifier": ev.demo_metrics,
-                    "seconds_wall": round(time.monotonic() - t0, 1),
-                }
-                (out / "report.md").write_text(
-                    "# teleop-rt evaluate --study\n\n"
-                    f"* demonstrations: {demos.source}; models trained on {'the training episodes' if demos.root_is_train_only else 'all episodes (held-out ones included)'}, {args.steps} steps each (lr 1e-3, batch 256)\n"
-                    f"* roll-outs: {settings.rollouts} per mood x {settings.seconds:g} s; classifier on held-out demos: {fmt_value(ev.demo_metrics.get('held_out_accuracy'))}\n"
-                    f"* accuracy: classifier (trained on demonstrations) on roll-out windows, chance {1 / len(MOODS):.3f}; diversity / coverage / jerk in demo std units; boundary_ratio = boundary / within-chunk step\n\n"
-                    f"{table}\n\n![study](study.png)\n"
-                )
+                result = study_command(args, ev, desc, demos, out, log, t0)
         except (PolicyError, FileNotFoundError) as exc:
             print(f"teleop-rt: error: {exc}", file=sys.stderr)
             return 2
@@ -164,6 +148,9 @@ def register(sub: Any) -> None:
     e.add_argument("--steps", type=_positive_int, default=None, help="with --study: training steps per model (default 300)")
     e.add_argument("--histories", type=int, nargs="+", default=list(STUDY_HISTORIES), help="with --study: histories (default 1 2 4 16)")
     e.add_argument("--horizons", type=int, nargs="+", default=list(STUDY_HORIZONS), help="with --study: horizons Tp (default 16 32)")
+    e.add_argument(
+        "--curve", type=_positive_int, default=None, help="with --study: learning curves instead (evaluate a copy every N epochs)"
+    )
     e.set_defaults(func=_run, _evaluate_parser=e)
 
 
@@ -193,8 +180,8 @@ def validate(args: argparse.Namespace) -> None:
         if any(h < 1 for h in args.histories) or any(t not in (16, 32) for t in args.horizons):
             p.error("--histories must be >= 1 and --horizons 16 or 32")
     else:
-        if args.steps is not None or args.histories != list(STUDY_HISTORIES) or args.horizons != list(STUDY_HORIZONS):
-            p.error("--steps, --histories and --horizons need --study")
+        if args.steps is not None or args.histories != list(STUDY_HISTORIES) or args.horizons != list(STUDY_HORIZONS) or args.curve:
+            p.error("--steps, --histories, --horizons and --curve need --study")
         if args.checkpoint is not None and not args.checkpoint.exists():
             p.error(f"--checkpoint {args.checkpoint}: no such file")
     if args.study and (args.sampler is not None or args.nfe is not None):

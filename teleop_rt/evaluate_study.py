@@ -20,7 +20,7 @@ import json
 import math
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,7 @@ from kinematics.support.progress import ProgressCallback, no_progress
 STUDY_HISTORIES = (1, 2, 4, 16)
 STUDY_HORIZONS = (16, 32)
 PLAN_FORMAT = "teleop-rt/study-cell/1"
+VAL_FRACTION = 0.1  # the tail of every training episode the validation loss is computed on
 
 
 @dataclass(frozen=True)
@@ -76,16 +77,21 @@ def _write_json(path: Path, value: Any) -> None:
     tmp.replace(path)
 
 
-def _train_config(ev: Any, history: int, horizon: int, steps: int, out_dir: Path, threads: int | None, recipe: StudyRecipe) -> Any:
-    """The cell's TrainConfig: ``steps`` optimiser steps ending at an epoch's end (so its last epoch is validated)."""
+def _steps_per_epoch(dataset: Path | str, history: int, horizon: int, batch_size: int) -> int:
     from policy.flow.data import WindowSet, load_episodes
     from policy.flow.errors import TrainError
+
+    n_train = WindowSet(load_episodes(dataset), history, horizon, VAL_FRACTION).size("train")
+    if n_train == 0:
+        raise TrainError(f"{dataset}: no training windows for history {history}, horizon {horizon}")
+    return math.ceil(n_train / batch_size)
+
+
+def _train_config(ev: Any, history: int, horizon: int, steps: int, out_dir: Path, threads: int | None, recipe: StudyRecipe) -> Any:
+    """The cell's TrainConfig: ``steps`` optimiser steps ending at an epoch's end (so its last epoch is validated)."""
     from policy.flow.train import TrainConfig
 
-    n_train = WindowSet(load_episodes(ev.demos.root), history, horizon, 0.1).size("train")
-    if n_train == 0:
-        raise TrainError(f"{ev.demos.root}: no training windows for history {history}, horizon {horizon}")
-    per_epoch = math.ceil(n_train / recipe.batch_size)
+    per_epoch = _steps_per_epoch(ev.demos.root, history, horizon, recipe.batch_size)
     return TrainConfig(
         dataset=str(ev.demos.root),
         out_dir=str(out_dir),
@@ -94,7 +100,7 @@ def _train_config(ev: Any, history: int, horizon: int, steps: int, out_dir: Path
         batch_size=recipe.batch_size,
         lr=recipe.lr,
         warmup_steps=max(1, min(recipe.warmup_steps, steps // 10)),
-        val_fraction=0.1,
+        val_fraction=VAL_FRACTION,
         val_every=1,
         checkpoint_every=recipe.checkpoint_every,
         seed=recipe.seed,
@@ -115,7 +121,6 @@ def _plan(ev: Any, history: int, horizon: int, steps: int, recipe: StudyRecipe) 
         "recipe": asdict(recipe),
         "dataset": str(ev.demos.root),
         "fingerprint": dataset_fingerprint(ev.demos.root),
-        "eval_settings": asdict(ev.settings),
     }
 
 
@@ -136,34 +141,40 @@ def _check_plan(folder: Path, plan: dict[str, Any]) -> None:
         _write_json(path, plan)
 
 
-def _train_cell(cfg: Any, folder: Path, label: str, k: int, n: int, progress: ProgressCallback) -> dict[str, Any]:
-    """Train (or resume) one cell; its ``train.json``. A cell whose training had finished is not trained again."""
+def _train_cell(
+    cfg: Any, folder: Path, label: str, k: int, n: int, progress: ProgressCallback, hook: ProgressCallback = no_progress
+) -> dict[str, Any]:
+    """Train (or resume) one cell; its ``train.json``. A cell whose training had finished is not trained again.
+    ``hook`` sees every training step's progress call (the learning curve's copies)."""
     from policy.flow.train import train
 
-    done = folder / "train.json"
-    if done.exists():
-        return dict(json.loads(done.read_text()))
+    done_file = folder / "train.json"
+    if done_file.exists():
+        return dict(json.loads(done_file.read_text()))
 
-    def on_step(step: int, total: int | None, **fields: float | int | str) -> None:
-        progress(k, n, cell=label, step=step, **{f: v for f, v in fields.items() if f in ("loss", "val_loss")})
+    def on_step(done: int, total: int | None, **fields: float | int | str) -> None:
+        hook(done, total, **fields)
+        progress(k, n, cell=label, step=done, **{f: v for f, v in fields.items() if f in ("loss", "val_loss")})
 
     resumed = (folder / "last.pt").exists()
     wall0, cpu0 = time.monotonic(), time.process_time()
     r = train(cfg, on_step)
+    per_epoch = _steps_per_epoch(cfg.dataset, cfg.policy.history, cfg.policy.horizon, cfg.batch_size)
     info = {
         "steps": r.steps,
         "epochs": r.epochs,
-        # A resumed training counts only this process's part of the time: said so by "resumed".
+        "steps_per_epoch": per_epoch,
+        # A resumed training counts only this process's part of the time ("resumed": true says so).
         "train_wall_s": round(time.monotonic() - wall0, 1),
         "train_cpu_s": round(time.process_time() - cpu0, 1),
         "resumed": resumed,
         "final_train_loss": r.train_losses[-1] if r.train_losses else None,
         "final_val_loss": r.val_losses[-1][1] if r.val_losses else None,
         "train_losses": r.train_losses,
-        "val_losses": [[e, v] for e, v in r.val_losses],
+        "val_losses": [[e, v] for e, v in r.val_losses],  # (epoch, EMA validation loss)
         "checkpoint": str(r.checkpoint),
     }
-    _write_json(done, info)
+    _write_json(done_file, info)
     return info
 
 
@@ -203,6 +214,7 @@ def run_study(
     after it. Trains on ``ev.demos.root``: the training episodes only for the synthetic default; a ``--dataset``'s
     held-out episodes are included (the report says so).
     """
+    from policy.flow.errors import PolicyError
     from policy.flow.inference import ChunkPolicy
 
     cells = [(h, tp) for tp in horizons for h in histories]
@@ -213,7 +225,10 @@ def run_study(
         _check_plan(folder, _plan(ev, h, tp, steps, recipe))
         finished = folder / "cell.json"
         if finished.exists():
-            rows.append(dict(json.loads(finished.read_text())))
+            row = dict(json.loads(finished.read_text()))
+            if row.get("eval_settings") != json.loads(json.dumps(asdict(ev.settings))):
+                raise PolicyError(f"{finished}: evaluated with other settings ({row.get('eval_settings')}); use another --out or remove it")
+            rows.append(row)
             progress(k + 1, len(cells), cell=label, skipped="finished before")
             continue
         progress(k, len(cells), cell=label)
@@ -221,6 +236,7 @@ def run_study(
         wall0, cpu0 = time.monotonic(), time.process_time()
         metrics, _ = ev.run(description, ChunkPolicy.load(Path(info["checkpoint"]), threads=threads))
         row = cell_row(info, metrics, h, tp, time.monotonic() - wall0, time.process_time() - cpu0)
+        row["eval_settings"] = asdict(ev.settings)
         _write_json(finished, row)
         rows.append(row)
         progress(k + 1, len(cells), cell=label, accuracy=float(metrics["accuracy"]))
@@ -239,56 +255,59 @@ def learning_curve(
     progress: ProgressCallback = no_progress,
     recipe: StudyRecipe = StudyRecipe(),
 ) -> dict[str, Any]:
-    """Train one cell for ``steps`` with a copy of its checkpoint every ``every`` epochs, evaluate every copy.
+    """Train the cell (history, horizon) for ``steps`` with a copy of its checkpoint every ``every`` epochs; evaluate
+    every copy with ``ev``.
 
-    Returns (and writes to ``workdir/h{H}_tp{Tp}_curve/curve.json``) the validation loss of every epoch and, per copy,
-    the closed-loop metrics. One run with one cosine schedule: a copy at step s is not the model a run of s steps
-    would give (its learning rate has not decayed yet); the curve says where the losses stop falling.
+    The training is the study's own for that cell (the same folder, plan and ``train.json``: a later ``run_study`` with
+    the same steps only evaluates it). Returns and writes ``h{H}_tp{Tp}/curve.json``: the validation loss of every
+    epoch and the closed-loop metrics of every copy. One run, one cosine schedule: the copy at step s is not what a
+    run of s steps would give (its learning rate has not decayed); the curve says where the losses stop falling.
     """
+    from policy.flow.errors import PolicyError
     from policy.flow.inference import ChunkPolicy
 
-    folder = workdir / f"h{history}_tp{horizon}_curve"
-    folder.mkdir(parents=True, exist_ok=True)
-    cfg = _train_config(ev, history, horizon, steps, folder, threads, recipe)
-    cfg = type(cfg)(**{**asdict(cfg), "policy": cfg.policy, "checkpoint_every": every})
-    per_epoch = math.ceil(steps / cfg.epochs)
+    folder = cell_dir(workdir, history, horizon)
+    label = f"H={history} Tp={horizon}"
+    if (folder / "curve.json").exists():
+        return dict(json.loads((folder / "curve.json").read_text()))
+    _check_plan(folder, _plan(ev, history, horizon, steps, recipe))
+    if (folder / "last.pt").exists() and not (folder / "curve").exists():
+        raise PolicyError(f"{folder}: trained without the curve's copies; use another --out for the learning curve")
+    cfg = replace(_train_config(ev, history, horizon, steps, folder, threads, recipe), checkpoint_every=every, resume=False)
+    copies = folder / "curve"
+    shutil.rmtree(copies, ignore_errors=True)  # an interrupted curve starts again: its copies are of one run
+    copies.mkdir()
     snaps: list[tuple[int, Path]] = []
     seen = {"epoch": 0}
 
-    def on_step(step: int, total: int | None, **fields: Any) -> None:
+    def on_step(done: int, total: int | None, **fields: float | int | str) -> None:
         e = int(fields.get("epoch", 0))
         if e != seen["epoch"]:  # a new epoch began: the previous one's checkpoint (if any) is on disk
-            prev = seen["epoch"]
-            seen["epoch"] = e
+            prev, seen["epoch"] = seen["epoch"], e
             if prev and prev % every == 0:
-                dst = folder / f"step{step - 1}.pt"
+                dst = copies / f"step{done - 1}.pt"
                 shutil.copyfile(folder / "last.pt", dst)
-                snaps.append((step - 1, dst))
-        progress(step, total, cell=f"H={history} Tp={horizon}", **{f: v for f, v in fields.items() if f in ("loss", "val_loss")})
+                snaps.append((done - 1, dst))
 
-    wall0, cpu0 = time.monotonic(), time.process_time()
-    from policy.flow.train import train
-
-    r = train(cfg, on_step)
-    snaps.append((r.steps, r.checkpoint))
-    train_wall, train_cpu = time.monotonic() - wall0, time.process_time() - cpu0
+    (folder / "train.json").unlink(missing_ok=True)
+    info = _train_cell(cfg, folder, label, 0, 1, progress, on_step)
+    snaps.append((int(info["steps"]), Path(info["checkpoint"])))
     points = []
     for i, (s, path) in enumerate(snaps):
-        progress(i, len(snaps), cell=f"H={history} Tp={horizon}", evaluating=f"step {s}")
+        progress(i, len(snaps), cell=label, evaluating=f"step {s}")
         m, _ = ev.run(description, ChunkPolicy.load(path, threads=threads))
         points.append(
             {"step": s, **{k: m.get(k) for k in CURVE_METRICS}, "recognisers": {k: v["accuracy"] for k, v in m["recognisers"].items()}}
         )
+    per_epoch = int(info["steps_per_epoch"])
     out = {
         "history": history,
         "horizon": horizon,
-        "steps": r.steps,
-        "steps_per_epoch": per_epoch,
+        "eval_settings": asdict(ev.settings),
+        **{k: info[k] for k in ("steps", "steps_per_epoch", "train_wall_s", "train_cpu_s")},
         "recipe": asdict(recipe),
-        "train_wall_s": round(train_wall, 1),
-        "train_cpu_s": round(train_cpu, 1),
-        "val_losses": [[e * per_epoch, v] for e, v in r.val_losses],
-        "train_losses": [[(i + 1) * per_epoch, v] for i, v in enumerate(r.train_losses)],
+        "val_losses": [[min(steps, e * per_epoch), v] for e, v in info["val_losses"]],
+        "train_losses": [[min(steps, (i + 1) * per_epoch), v] for i, v in enumerate(info["train_losses"])],
         "points": points,
     }
     _write_json(folder / "curve.json", out)
@@ -415,3 +434,80 @@ def curve_plot(curves: list[dict[str, Any]], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+# -- command ------------------------------------------------------------------------------------------
+
+
+def study_command(
+    args: Any, ev: Any, description: RobotDescription, demos: Any, out: Path, progress: ProgressCallback, t0: float
+) -> dict[str, Any]:
+    """``evaluate --study`` (``--curve N``: the learning curves instead): writes report.md and the plot, returns
+    metrics.json's content. Cells live under ``WORK/study`` (``--work``; else ``OUT/study``): the same folder again
+    resumes them, and several runs with one ``--work`` (other cells, other ``--out``) share them."""
+    from policy.dataset.features import MOODS
+    from teleop_rt.evaluate_report import fmt_value
+
+    s = ev.settings
+    cells_root = (args.work if args.work is not None else out) / "study"  # with --work, several --out share the cells
+    trained_on = "the training episodes" if demos.root_is_train_only else "all episodes (held-out ones included)"
+    recipe = StudyRecipe()
+    head = (
+        f"* demonstrations: {demos.source}; models trained on {trained_on}, {args.steps} steps each "
+        f"(transformer d_model {recipe.d_model} x {recipe.n_layers} layers, prediction {recipe.prediction}, lr {recipe.lr:g}, "
+        f"batch {recipe.batch_size}, {args.threads} thread(s))\n"
+        f"* roll-outs: {s.rollouts} per mood x {s.seconds:g} s, mouse seed {s.mouse_seed}; logistic regression on held-out demos: "
+        f"{fmt_value(ev.demo_metrics.get('held_out_accuracy'))}\n"
+    )
+    if args.curve:
+        cells = [(h, tp) for tp in args.horizons for h in args.histories]
+        curves = []
+        for k, (h, tp) in enumerate(cells):
+            progress(k, len(cells), cell=f"H={h} Tp={tp}")
+            curves.append(
+                learning_curve(
+                    ev,
+                    description,
+                    h,
+                    tp,
+                    args.steps,
+                    args.curve,
+                    out / "study",
+                    args.threads,
+                    lambda done, total, k=k, **f: progress(k, len(cells), **f),
+                )
+            )
+        progress(len(cells), len(cells))
+        curve_plot(curves, out / "curve.png")
+        lines = [
+            f"| H={c['history']} Tp={c['horizon']} step {p['step']} | "
+            + " | ".join(fmt_value(p.get(m), 3) for m in CURVE_METRICS)
+            + f" | {fmt_value(p['recognisers'].get('cnn_body'), 3)} |"
+            for c in curves
+            for p in c["points"]
+        ]
+        table = (
+            "| cell, step | " + " | ".join(CURVE_METRICS) + " | cnn_body |\n" + "|---" * (2 + len(CURVE_METRICS)) + "|\n" + "\n".join(lines)
+        )
+        (out / "report.md").write_text(f"# teleop-rt evaluate --study --curve {args.curve}\n\n{head}\n{table}\n\n![curve](curve.png)\n")
+        return {
+            "curves": curves,
+            "demonstrations": demos.source,
+            "demo_classifier": ev.demo_metrics,
+            "seconds_wall": round(time.monotonic() - t0, 1),
+        }
+    rows = run_study(ev, description, args.histories, args.horizons, args.steps, cells_root, args.threads, progress, recipe)
+    study_plot(rows, out / "study.png")
+    (out / "report.md").write_text(
+        "# teleop-rt evaluate --study\n\n"
+        + head
+        + f"* recognisers (trained on demonstrations only) on roll-out windows, head + hands / all, "
+        f"chance {1 / len(MOODS):.3f}; ratios to the held-out demonstrations'; boundary / within = mean step at chunk switches / within chunks\n\n"
+        f"{study_table(rows)}\n\n![study](study.png)\n"
+    )
+    return {
+        "study": rows,
+        "demonstrations": demos.source,
+        "demo_classifier": ev.demo_metrics,
+        "seconds_wall": round(time.monotonic() - t0, 1),
+    }
