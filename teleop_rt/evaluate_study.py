@@ -472,7 +472,7 @@ def study_command(
                     tp,
                     args.steps,
                     args.curve,
-                    out / "study",
+                    cells_root,
                     args.threads,
                     lambda done, total, k=k, **f: progress(k, len(cells), **f),
                 )
