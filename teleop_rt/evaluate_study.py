@@ -38,11 +38,11 @@ VAL_FRACTION = 0.1  # the tail of every training episode the validation loss is 
 @dataclass(frozen=True)
 class StudyRecipe:
     """The model and optimiser of every cell: the bundled transformer recipe (clean-chunk prediction, lr 1e-3, batch
-    256), smaller (d_model 64, 3 layers: ~0.3 M parameters) so that eight cells train on one CPU thread each in about
-    an hour (docs/policy.md, "History x horizon study")."""
+    256), much smaller (d_model 32, 2 layers: ~0.07 M parameters, ~65 / 117 ms a step at Tp 16 / 32 on one thread) so
+    that eight cells train on the shared 2-core machine within the hour (docs/policy.md, "History x horizon study")."""
 
-    d_model: int = 64
-    n_layers: int = 3
+    d_model: int = 32
+    n_layers: int = 2
     n_heads: int = 4
     prediction: str = "sample"
     lr: float = 1e-3
@@ -77,7 +77,8 @@ def _write_json(path: Path, value: Any) -> None:
     tmp.replace(path)
 
 
-def _steps_per_epoch(dataset: Path | str, history: int, horizon: int, batch_size: int) -> int:
+def steps_per_epoch(dataset: Path | str, history: int, horizon: int, batch_size: int) -> int:
+    """Optimiser steps in one epoch of a cell's training windows (the validation tail left out)."""
     from policy.flow.data import WindowSet, load_episodes
     from policy.flow.errors import TrainError
 
@@ -91,7 +92,7 @@ def _train_config(ev: Any, history: int, horizon: int, steps: int, out_dir: Path
     """The cell's TrainConfig: ``steps`` optimiser steps ending at an epoch's end (so its last epoch is validated)."""
     from policy.flow.train import TrainConfig
 
-    per_epoch = _steps_per_epoch(ev.demos.root, history, horizon, recipe.batch_size)
+    per_epoch = steps_per_epoch(ev.demos.root, history, horizon, recipe.batch_size)
     return TrainConfig(
         dataset=str(ev.demos.root),
         out_dir=str(out_dir),
@@ -159,7 +160,7 @@ def _train_cell(
     resumed = (folder / "last.pt").exists()
     wall0, cpu0 = time.monotonic(), time.process_time()
     r = train(cfg, on_step)
-    per_epoch = _steps_per_epoch(cfg.dataset, cfg.policy.history, cfg.policy.horizon, cfg.batch_size)
+    per_epoch = steps_per_epoch(cfg.dataset, cfg.policy.history, cfg.policy.horizon, cfg.batch_size)
     info = {
         "steps": r.steps,
         "epochs": r.epochs,
@@ -238,7 +239,7 @@ def run_study(
         row = cell_row(info, metrics, h, tp, time.monotonic() - wall0, time.process_time() - cpu0)
         row["eval_settings"] = asdict(ev.settings)
         _write_json(finished, row)
-        rows.append(row)
+        rows.append(dict(json.loads(finished.read_text())))  # as a later run reads it (NaN as null)
         progress(k + 1, len(cells), cell=label, accuracy=float(metrics["accuracy"]))
     return rows
 
@@ -311,7 +312,7 @@ def learning_curve(
         "points": points,
     }
     _write_json(folder / "curve.json", out)
-    return out
+    return dict(json.loads((folder / "curve.json").read_text()))  # as a later run reads it (NaN as null)
 
 
 CURVE_METRICS = ("accuracy", "posture_accuracy", "jerk_ratio", "body_jerk_ratio", "hf_ratio", "boundary_ratio")

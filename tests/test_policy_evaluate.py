@@ -14,6 +14,7 @@ torch = pytest.importorskip("torch")
 
 from kinematics.description import RobotDescription  # noqa: E402
 from policy.dataset.features import MOODS  # noqa: E402
+from policy.flow.errors import PolicyError  # noqa: E402
 from policy.flow.evaluate import (  # noqa: E402
     ActionScale,
     MoodClassifier,
@@ -27,8 +28,8 @@ from policy.flow.evaluate import (  # noqa: E402
     windows,
 )
 from policy.flow.inference import ChunkPolicy  # noqa: E402
-from teleop_rt.evaluate import EvalSettings, Evaluator, load_demonstrations, rollout, run_study  # noqa: E402
-from teleop_rt.evaluate_report import study_plot, study_table  # noqa: E402
+from teleop_rt.evaluate import EvalSettings, Evaluator, load_demonstrations, rollout  # noqa: E402
+from teleop_rt.evaluate_study import StudyRecipe, curve_plot, learning_curve, run_study, steps_per_epoch, study_plot, study_table  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # every test here on one torch thread (the project's CPU setting)
 
@@ -138,14 +139,65 @@ def test_bundled_checkpoint_rollouts_metrics(description: RobotDescription, poli
     assert m["coverage"] > m["coverage_by_train_demos"]  # ... and cover the held-out demos worse than the training demos do
 
 
-def test_study_trains_and_tabulates(tmp_path: Path, description: RobotDescription, demos) -> None:  # type: ignore[no-untyped-def]
+def test_study_writes_each_cell_and_resumes(tmp_path: Path, description: RobotDescription, demos) -> None:  # type: ignore[no-untyped-def]
     ev = Evaluator(demos, EvalSettings(moods=("happy", "sad"), rollouts=2, seconds=2.0, cnn_epochs=1))
-    rows = run_study(ev, description, [1], [16, 32], 2, tmp_path / "study", 1)
-    assert [(r["history"], r["horizon"], r["steps"]) for r in rows] == [(1, 16, 2), (1, 32, 2)]
+    work = tmp_path / "study"
+    (first,) = run_study(ev, description, [1], [16], 3, work, 1)
+    cell = work / "h1_tp16"
+    assert {"plan.json", "last.pt", "train.json", "cell.json"} <= {p.name for p in cell.iterdir()}
+    assert json.loads((cell / "cell.json").read_text()) == json.loads(json.dumps(first))
+    assert first["steps"] == 3 and first["final_loss"] > 0 and first["final_val_loss"] > 0 and first["train_cpu_s"] >= 0
+    m = first["metrics"]
+    assert {f"{k}_{d}" for k in ("logreg_full", "logreg_posture", "logreg_dynamics", "cnn") for d in ("body", "all")} == set(
+        m["recognisers"]
+    )
+    assert m["jerk_ratio"] > 0 and m["hf_ratio"] > 0 and m["boundary_ratio"] > 0 and m["body_jerk_ratio"] > 0
+
+    # A second run over two cells: the finished one is read back (not trained, not rolled out again), the other is made.
+    trained = {p: p.stat().st_mtime_ns for p in (cell / "last.pt", cell / "cell.json")}
+    calls: list[dict[str, object]] = []
+    rows = run_study(ev, description, [1], [16, 32], 3, work, 1, lambda d, t, **f: calls.append(f))
+    assert {p: p.stat().st_mtime_ns for p in trained} == trained
+    assert rows[0] == json.loads(json.dumps(first)) and {"cell": "H=1 Tp=16", "skipped": "finished before"} in calls
+    assert (work / "h1_tp32" / "cell.json").exists() and rows[1]["horizon"] == 32
+
+    # Killed after training, before its cell.json: only the evaluation runs again.
+    (cell / "cell.json").unlink()
+    run_study(ev, description, [1], [16], 3, work, 1)
+    assert (cell / "last.pt").stat().st_mtime_ns == trained[cell / "last.pt"] and (cell / "cell.json").exists()
+    # Killed during training (a checkpoint, no train.json): training resumes from the checkpoint.
+    (cell / "cell.json").unlink()
+    (cell / "train.json").unlink()
+    (again,) = run_study(ev, description, [1], [16], 3, work, 1)
+    assert again["steps"] == 3 and json.loads((cell / "train.json").read_text())["resumed"] is True
+
     table = study_table(rows)
-    assert table.count("\n") == 3 and "| 1 | 32 | 2 |" in table
+    assert table.count("\n") == 3 and "| 1 | 32 | 3 |" in table and "CNN body / all" in table
     study_plot(rows, tmp_path / "study.png")
     assert (tmp_path / "study.png").read_bytes()[:4] == b"\x89PNG"
+
+    with pytest.raises(PolicyError, match="planned for another study"):  # another budget in the same folder: refused
+        run_study(ev, description, [1], [16], 4, work, 1)
+    other = Evaluator(demos, EvalSettings(moods=("happy",), rollouts=1, seconds=2.0, cnn_epochs=1))
+    with pytest.raises(PolicyError, match="evaluated with other settings"):
+        run_study(other, description, [1], [16], 3, work, 1)
+
+
+def test_learning_curve_is_the_cells_training(tmp_path: Path, description: RobotDescription, demos) -> None:  # type: ignore[no-untyped-def]
+    ev = Evaluator(demos, EvalSettings(moods=("calm",), rollouts=1, seconds=2.0, cnn_epochs=1))
+    work = tmp_path / "study"
+    per_epoch = steps_per_epoch(demos.root, 2, 16, StudyRecipe().batch_size)
+    steps = per_epoch + 3  # two epochs: a copy after the first, the last checkpoint
+    c = learning_curve(ev, description, 2, 16, steps, 1, work, 1)
+    assert [p["step"] for p in c["points"]] == [per_epoch, steps]
+    assert [s for s, _ in c["val_losses"]] == [per_epoch, steps] and all(v > 0 for _, v in c["val_losses"])
+    assert json.loads((work / "h2_tp16" / "curve.json").read_text())["points"] == json.loads(json.dumps(c["points"]))
+    curve_plot([c], tmp_path / "curve.png")
+    assert (tmp_path / "curve.png").read_bytes()[:4] == b"\x89PNG"
+    ckpt = work / "h2_tp16" / "last.pt"
+    stamp = ckpt.stat().st_mtime_ns
+    (row,) = run_study(ev, description, [2], [16], steps, work, 1)  # the study evaluates the curve's model, trains nothing
+    assert ckpt.stat().st_mtime_ns == stamp and row["steps"] == steps
 
 
 # -- the command --------------------------------------------------------------------------------------
@@ -193,6 +245,7 @@ def test_evaluate_command(tmp_path: Path, demos) -> None:  # type: ignore[no-unt
         (["--seconds", "1"], "fewer than --window"),
         (["--moods", "joyful"], "--moods must be among"),
         (["--steps", "5"], "need --study"),
+        (["--curve", "2"], "need --study"),
         (["--study", "--checkpoint", "x.pt"], "cannot be used with --study"),
         (["--study", "--horizons", "24"], "--horizons 16 or 32"),
         (["--sampler", "heun", "--nfe", "5"], "--nfe must be even"),
