@@ -387,7 +387,9 @@ def study_plot(rows: list[dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(PLOT_PANELS), figsize=(3.6 * len(PLOT_PANELS), 3.4))
+    cols = 3
+    fig, grid = plt.subplots(math.ceil(len(PLOT_PANELS) / cols), cols, figsize=(4.2 * cols, 3.2 * math.ceil(len(PLOT_PANELS) / cols)))
+    axes = list(np.ravel(grid))
     for ax, (title, key) in zip(axes, PLOT_PANELS):
         for tp in sorted({r["horizon"] for r in rows}):
             mine = sorted((r for r in rows if r["horizon"] == tp), key=lambda r: r["history"])
