@@ -136,7 +136,7 @@ def _check_plan(folder: Path, plan: dict[str, Any]) -> None:
             raise PolicyError(f"{path}: unreadable ({exc}); remove the folder to train this cell again") from exc
         if old != json.loads(json.dumps(plan)):  # compared as JSON (tuples read back as lists)
             diff = sorted(k for k in set(old) | set(plan) if old.get(k) != json.loads(json.dumps(plan.get(k))))
-            raise PolicyError(f"{folder}: planned for another study ({', '.join(diff)} differ); use another --out or remove it")
+            raise PolicyError(f"{folder}: planned for another study ({', '.join(diff)} differ); use another --work (or --out) or remove it")
     else:
         folder.mkdir(parents=True, exist_ok=True)
         _write_json(path, plan)
@@ -228,7 +228,9 @@ def run_study(
         if finished.exists():
             row = dict(json.loads(finished.read_text()))
             if row.get("eval_settings") != json.loads(json.dumps(asdict(ev.settings))):
-                raise PolicyError(f"{finished}: evaluated with other settings ({row.get('eval_settings')}); use another --out or remove it")
+                raise PolicyError(
+                    f"{finished}: evaluated with other settings ({row.get('eval_settings')}); use another --work (or --out) or remove it"
+                )
             rows.append(row)
             progress(k + 1, len(cells), cell=label, skipped="finished before")
             continue
