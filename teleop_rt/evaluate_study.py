@@ -392,11 +392,13 @@ def study_plot(rows: list[dict[str, Any]], path: Path) -> None:
     cols = 3
     fig, grid = plt.subplots(math.ceil(len(PLOT_PANELS) / cols), cols, figsize=(4.2 * cols, 3.2 * math.ceil(len(PLOT_PANELS) / cols)))
     axes = list(np.ravel(grid))
+    hs = sorted({r["history"] for r in rows})  # evenly spaced ticks (1, 2, 4, 16), numbers as positions
     for ax, (title, key) in zip(axes, PLOT_PANELS):
         for tp in sorted({r["horizon"] for r in rows}):
             mine = sorted((r for r in rows if r["horizon"] == tp), key=lambda r: r["history"])
             ys = [np.nan if _value(r, key) is None else float(_value(r, key)) for r in mine]
-            ax.plot([str(r["history"]) for r in mine], ys, "o-", label=f"Tp={tp}")
+            ax.plot([hs.index(r["history"]) for r in mine], ys, "o-", label=f"Tp={tp}")
+        ax.set_xticks(range(len(hs)), [str(h) for h in hs])
         if key.startswith("recognisers:"):
             ax.axhline(1 / 7, color="grey", ls="--", lw=1, label="chance")
         if "ratio" in key:
