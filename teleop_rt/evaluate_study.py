@@ -275,7 +275,7 @@ def learning_curve(
         return dict(json.loads((folder / "curve.json").read_text()))
     _check_plan(folder, _plan(ev, history, horizon, steps, recipe))
     if (folder / "last.pt").exists() and not (folder / "curve").exists():
-        raise PolicyError(f"{folder}: trained without the curve's copies; use another --out for the learning curve")
+        raise PolicyError(f"{folder}: trained without the curve's copies; use another --work (or --out) for the learning curve")
     cfg = replace(_train_config(ev, history, horizon, steps, folder, threads, recipe), checkpoint_every=every, resume=False)
     copies = folder / "curve"
     shutil.rmtree(copies, ignore_errors=True)  # an interrupted curve starts again: its copies are of one run
