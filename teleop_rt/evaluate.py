@@ -22,7 +22,7 @@ Metrics (:mod:`policy.flow.evaluate`), in units of the demonstrations' action st
   training demonstrations, a floor);
 * smoothness: mean jerk; mean step at chunk boundaries / within chunks.
 
-``--study``: train the paper's grid (history {1, 2, 4, 16} x horizon {16, 32})
+``--study`` (:mod:`teleop_rt.evaluate_study`): train the paper's grid (history {1, 2, 4, 16} x horizon {16, 32})
 for ``--steps`` optimiser steps each on the demonstrations' training
 episodes, evaluate each, and write a Markdown table and a PNG.
 
