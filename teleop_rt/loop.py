@@ -18,6 +18,7 @@ import logging
 import math
 import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -181,7 +182,9 @@ class ControlLoop:
         self._last_tick_ns = now_ns
         t2 = clock.now_ns()
         if decision.mode is Mode.ACTIVE and update.targets is not None:
+            cpu0 = time.thread_time_ns()  # the IK's CPU time beside its wall time: equal unless the solve waited
             result = self.ik.solve(update.targets)
+            self.times.add("ik_cpu", time.thread_time_ns() - cpu0)
             if not result.ok:
                 self.counters.ik_failures += 1
                 self.counters.last_ik_reason = result.reason

@@ -137,7 +137,7 @@ def _run(config: DemoConfig) -> DemoSummary:
             "wake_error_us": Figure.of(wake.wake_errors_ns / 1e3, "us"),
             **{
                 f"{stage}_us": Figure.of(loop.times.samples(stage) / 1e3, "us")
-                for stage in ("retarget", "ik", "smoothing", "backend_io", "tick")
+                for stage in ("retarget", "ik", "ik_cpu", "smoothing", "backend_io", "tick")
             },
         }
         if head_errors:
