@@ -58,15 +58,22 @@ def test_a_full_event_queue_drops_the_oldest_and_counts_it() -> None:
 def test_link_moods_are_episode_moods_and_changes_of_the_samples_mood(make_server: Callable[..., OperatorLinkServer]) -> None:
     server = make_server(allow_legacy=True)
     moods = LinkMoods(server)
+    seen = [server.latest()]
+
+    def frame(n: int, what: str) -> None:
+        # a sample is counted just before latest() has it: wait for both
+        wait_for(lambda: server.stats().accepted == n and server.latest() is not seen[-1], DEADLINE_S, what)
+        seen.append(server.latest())
+
     with client(server) as ws:
         ws.send("Hello from Unity!")
         ws.send(json.dumps(legacy_frame(mood="curious")))
-        wait_for(lambda: server.stats().accepted == 1, DEADLINE_S, "the first frame")
+        frame(1, "the first frame")
         assert moods() == ["curious"]
         ws.send(json.dumps(legacy_frame(mood="curious")))  # the app repeats its ActionName in every frame
-        wait_for(lambda: server.stats().accepted == 2, DEADLINE_S, "the second frame")
+        frame(2, "the second frame")
         assert moods() == []
         ws.send("start_transmit")  # an episode event carries the app's last ActionName
         ws.send(json.dumps(legacy_frame(mood="sad")))
-        wait_for(lambda: server.stats().accepted == 3, DEADLINE_S, "the third frame")
+        frame(3, "the third frame")
         assert moods() == ["curious", "sad"]

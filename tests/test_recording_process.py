@@ -25,7 +25,7 @@ from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointState
 from policy.dataset import LeRobotReader, build_features, validate
 from policy.dataset.lock import DatasetLock, DatasetLockedError
-from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, TickSnapshot
+from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, TickSnapshot, WriterConfig
 from teleop_rt.recording.synthetic import synthetic_snapshot as _snapshot
 from teleop_rt.recording.wire import MAX_MESSAGE_BYTES, WireError, decode_message, encode_row, encode_snapshot, snapshot_object
 from teleop_rt.recording.writer_link import WriterProcess
@@ -196,7 +196,7 @@ def test_the_dataset_lock_refusal_and_a_disk_error_come_through_the_process(tmp_
     with DatasetLock(root):
         with pytest.raises(DatasetLockedError, match="in use by pid"):
             WriterProcess(root).start()
-    writer = WriterProcess(root).start()
+    writer = WriterProcess(root, config=WriterConfig(queue_size=1024)).start()  # the 300 rows come at once, not at 10 Hz
     try:
         assert writer.process.proc is not None
         pid = writer.process.proc.pid
