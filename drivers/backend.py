@@ -59,7 +59,7 @@ from drivers.protocol import (
     encode_eye_params,
     sample_attachment,
 )
-from drivers.session import default_driver_endpoints, session_config
+from drivers.session import default_driver_endpoints, session_config, undeclare_all
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import (
     BackendError,
@@ -207,11 +207,7 @@ class ZenohBackend:
             if self._outbox is not None:
                 self._outbox.stop()
                 self._outbox = None
-            for e in reversed(self._entities):
-                try:
-                    e.undeclare()
-                except Exception:  # a closed session already dropped it
-                    pass
+            undeclare_all(self._entities)
             self._entities.clear()
             self._publishers.clear()
             if self._given_session is None and self._session is not None:

@@ -10,7 +10,7 @@ still declared keeps a process from exiting: whoever opens one closes it
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -72,3 +72,15 @@ def session_config(
 def open_session(config: zenoh.Config | None = None, **kwargs: Any) -> zenoh.Session:
     """Open a session with ``config`` (or ``session_config(**kwargs)``)."""
     return zenoh.open(config if config is not None else session_config(**kwargs))
+
+
+def undeclare_all(entities: Iterable[Any]) -> None:
+    """Undeclare Zenoh entities (subscribers, publishers, queryables, tokens) newest first.
+
+    One that fails is skipped: a closing session may have dropped it already, and the others must still go.
+    """
+    for entity in reversed(list(entities)):
+        try:
+            entity.undeclare()
+        except Exception:  # any failure means it is gone already
+            pass

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from drivers.deployment import Deployment
+from drivers.session import undeclare_all
 
 PROBE_PAYLOAD_DIMS: tuple[tuple[str, int, int], ...] = (("check", 0, 0),)
 
@@ -265,11 +266,7 @@ def run_check(
             _probe_commands(rep, session, deployment, keys, statuses, encode_float64_array)
         phases["probe_s"] = time.monotonic() - t0
     finally:
-        for e in reversed(entities):
-            try:
-                e.undeclare()
-            except Exception:
-                pass
+        undeclare_all(entities)
         session.close()
     rep.elapsed_s = time.monotonic() - t0
     return rep

@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.realtime import RealtimeSettings
+from drivers.session import undeclare_all
 from drivers.testing import DriverProcess, free_port
 from teleop_rt.policy_wire import ChunkReply, ChunkRequest, PolicyKeys, PolicyShape, PolicyWireError, decode_status
 
@@ -143,11 +144,7 @@ class PolicyProcess:
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except Exception:  # a closed session already dropped it
-                pass
+        undeclare_all(self._entities)
         self._entities, self._request_pub = [], None
         if self._session is not None:
             try:

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from drivers.session import undeclare_all
 from kinematics.support.samples import SampleRing, summarise
 from teleop_rt.policy_wire import VERSION, ChunkReply, ChunkRequest, PolicyKeys, PolicyWireError
 
@@ -181,11 +182,7 @@ def run(
     finally:
         if server is not None:
             server.stop()
-        for e in reversed(entities):
-            try:
-                e.undeclare()
-            except Exception:  # a closing session may have dropped it already
-                pass
+        undeclare_all(entities)
         session.close()
 
 

@@ -37,6 +37,7 @@ from typing import Any
 import zenoh
 
 from drivers.realtime import RealtimeSettings
+from drivers.session import undeclare_all
 from drivers.testing import DriverProcess, free_port
 from kinematics.support.clock import WireClock
 from kinematics.support.samples import SampleRing, summarise
@@ -195,11 +196,7 @@ class VideoProcess:
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except Exception:  # a closed session already dropped it
-                pass
+        undeclare_all(self._entities)
         self._entities = []
 
     def stop(self) -> None:

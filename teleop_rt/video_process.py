@@ -36,7 +36,7 @@ import zenoh
 from drivers.joint_state import JointStateAssembler
 from drivers.protocol import Keys, ProtocolError, decode_camera_info, decode_compressed_image, decode_image, sample_attachment
 from drivers.realtime import process_realtime
-from drivers.session import session_config
+from drivers.session import session_config, undeclare_all
 from kinematics.description import RobotDescription, load_description
 from kinematics.errors import DescriptionError
 from kinematics.robot_interface import CameraFrame, CameraIntrinsics, JointState
@@ -291,11 +291,7 @@ def run(
     finally:
         if service is not None:
             service.stop()
-        for e in reversed(entities):
-            try:
-                e.undeclare()
-            except Exception:  # a closing session may have dropped it already
-                pass
+        undeclare_all(entities)
         session.close()
 
 

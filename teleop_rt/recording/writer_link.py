@@ -40,7 +40,7 @@ from typing import Any
 import zenoh
 
 from drivers.realtime import RealtimeSettings
-from drivers.session import session_config
+from drivers.session import session_config, undeclare_all
 from drivers.testing import DriverProcess, free_port
 from kinematics.support.throttle import LogThrottle, suppressed_note
 from policy.dataset.features import MOODS
@@ -200,11 +200,7 @@ class WriterProcess:
             self._status = closed
 
     def _close_session(self) -> None:
-        for e in reversed(self._entities):
-            try:
-                e.undeclare()
-            except Exception:  # a closed session already dropped it
-                pass
+        undeclare_all(self._entities)
         self._entities = []
         if self._session is not None:
             self._session.close()

@@ -38,7 +38,7 @@ from typing import Any
 import zenoh
 
 from drivers.realtime import process_realtime
-from drivers.session import session_config
+from drivers.session import session_config, undeclare_all
 from kinematics.description import RobotDescription, load_description
 from kinematics.errors import DescriptionError
 from kinematics.support.throttle import LogThrottle, suppressed_note
@@ -173,22 +173,14 @@ def run(
             wake.wait(1.0 / STATUS_HZ)
             wake.clear()
             status_pub.put(_json(inbox.status()))
-        for e in reversed(entities):  # no more messages: then the writer finishes what it has
-            try:
-                e.undeclare()
-            except Exception:  # a closing session may have dropped it already
-                pass
+        undeclare_all(entities)  # no more messages: then the writer finishes what it has
         entities = []
         writer.close()
         final = inbox.status()
         final.pop("realtime", None)
         say(PREFIX + "closed " + _json(final))
     finally:
-        for e in reversed(entities):
-            try:
-                e.undeclare()
-            except Exception:
-                pass
+        undeclare_all(entities)
         if writer.lock.held:
             writer.close()
         if session is not None:
