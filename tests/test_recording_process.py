@@ -24,6 +24,7 @@ from drivers.testing import wait_for
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointState
 from policy.dataset import LeRobotReader, build_features, validate
+from policy.dataset.journal import STAGING_DIR
 from policy.dataset.lock import DatasetLock, DatasetLockedError
 from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, TickSnapshot, WriterConfig
 from teleop_rt.recording.synthetic import synthetic_snapshot as _snapshot
@@ -230,6 +231,9 @@ def test_a_killed_writer_process_stops_the_take_and_refuses_the_next(tmp_path: P
             recorder.observe(now, lambda t=tick, n=now: _snapshot(description, t, n))
             now += PERIOD
         wait_for(lambda: writer.status()["process"]["received"] >= 5, HANG_S, "rows at the writer")
+        # received is not yet journalled: the recovery below needs rows in the journal file when the child dies
+        journal = root / STAGING_DIR / f"{writer.recording_id}.jsonl"
+        wait_for(lambda: journal.exists() and journal.read_text().count('{"r"') >= 5, HANG_S, "rows in the journal")
         os.kill(writer.process.proc.pid, signal.SIGKILL)  # type: ignore[union-attr]  # started: it has a process
         wait_for(lambda: writer.failed, HANG_S, "the dead writer seen")
         recorder.observe(now, lambda: _snapshot(description, 0, now))
