@@ -85,6 +85,13 @@ class ProtocolError(ValueError):
 # --- keys ---------------------------------------------------------------------------------
 
 
+def check_plain_key(name: str, value: str, example: str) -> str:
+    """``value`` if it is a plain Zenoh key expression (no wildcards, no leading or trailing ``/``), else ValueError."""
+    if not isinstance(value, str) or not value or value.startswith("/") or value.endswith("/") or any(c in value for c in "*$?#@ "):
+        raise ValueError(f"{name} must be a plain key expression like {example}, got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class Keys:
     """The key expressions of one robot namespace."""
@@ -92,9 +99,7 @@ class Keys:
     namespace: str = DEFAULT_NAMESPACE
 
     def __post_init__(self) -> None:
-        ns = self.namespace
-        if not ns or ns.startswith("/") or ns.endswith("/") or any(c in ns for c in "*$?#@ "):
-            raise ValueError(f"namespace must be a plain key expression like 'robot' or 'lab/robot1', got {ns!r}")
+        check_plain_key("namespace", self.namespace, "'robot' or 'lab/robot1'")
 
     def _k(self, rest: str) -> str:
         return f"{self.namespace}/{rest}"

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from drivers.protocol import check_plain_key
 from policy.dataset.features import MOODS
 
 DEFAULT_PREFIX = "teleop/policy"
@@ -52,12 +53,6 @@ class PolicyWireError(ValueError):
     """A message that is not a valid one of its key (counted by the receiver, never used)."""
 
 
-def _check_chunk_key(value: str) -> str:
-    if not isinstance(value, str) or not value or value.startswith("/") or value.endswith("/") or any(c in value for c in "*$?#@ "):
-        raise ValueError(f"prefix must be a plain key expression like 'teleop/policy', got {value!r}")
-    return value
-
-
 @dataclass(frozen=True)
 class PolicyKeys:
     """The keys of one inference process."""
@@ -65,7 +60,7 @@ class PolicyKeys:
     prefix: str = DEFAULT_PREFIX
 
     def __post_init__(self) -> None:
-        _check_chunk_key(self.prefix)
+        check_plain_key("prefix", self.prefix, "'teleop/policy'")
 
     @property
     def request(self) -> str:

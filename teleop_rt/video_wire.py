@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from drivers.protocol import check_plain_key
+
 DEFAULT_PREFIX = "teleop/video"
 #: the liveliness name the video process declares (``<ns>/drivers/video``), required by the runtime's backend like a driver's
 LIVELINESS_NAME = "video"
@@ -36,12 +38,6 @@ class VideoControlError(ValueError):
     """A control message that is not one (the video process counts it and keeps the previous one)."""
 
 
-def _check_chunk(name: str, value: str) -> str:
-    if not isinstance(value, str) or not value or value.startswith("/") or value.endswith("/") or any(c in value for c in "*$?#@ "):
-        raise ValueError(f"{name} must be a plain key expression like 'teleop/video', got {value!r}")
-    return value
-
-
 @dataclass(frozen=True)
 class VideoKeys:
     """The keys of one camera's video process."""
@@ -50,8 +46,8 @@ class VideoKeys:
     camera: str = "head"
 
     def __post_init__(self) -> None:
-        _check_chunk("prefix", self.prefix)
-        _check_chunk("camera", self.camera)
+        check_plain_key("prefix", self.prefix, "'teleop/video'")
+        check_plain_key("camera", self.camera, "'teleop/video'")
         if "/" in self.camera:
             raise ValueError(f"camera must be one key chunk, got {self.camera!r}")
 

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.protocol import check_plain_key
 from kinematics.robot_interface import Expression, JointState
 from kinematics.targets import BodyTargets, EyeParams, Pose
 from policy.dataset.features import MOODS
@@ -59,9 +60,7 @@ class RecordingKeys:
     prefix: str = DEFAULT_PREFIX
 
     def __post_init__(self) -> None:
-        p = self.prefix
-        if not isinstance(p, str) or not p or p.startswith("/") or p.endswith("/") or any(c in p for c in "*$?#@ "):
-            raise ValueError(f"prefix must be a plain key expression like 'teleop/recording', got {p!r}")
+        check_plain_key("prefix", self.prefix, "'teleop/recording'")
 
     @property
     def input(self) -> str:
