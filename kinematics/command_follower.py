@@ -120,7 +120,7 @@ class JointLimiter:
         # chatters around a reached target by +-a dt^2.
         lock = (np.abs(e - v_ref * dt) <= a_dt * dt) & (np.abs(v_ref - self.velocity) <= a_dt) & (np.abs(e) <= self.vmax * dt)
         limited = bool(
-            np.any(~lock & ((np.abs(wanted) > self.vmax * (1.0 + tolerance)) | (np.abs(v_des - self.velocity) > a_dt * (1.0 + tolerance))))
+            (~lock & ((np.abs(wanted) > self.vmax * (1.0 + tolerance)) | (np.abs(v_des - self.velocity) > a_dt * (1.0 + tolerance)))).any()
         )
         self._integrate(np.where(lock, e / dt, v_new), dt, np.where(lock, v_ref, v_new))
         return limited

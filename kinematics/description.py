@@ -96,7 +96,7 @@ class RobotDescription:
 
     def within_limits(self, q: NDArray[np.float64], tolerance: float = 1e-9) -> bool:
         """True where every joint of ``q`` lies within its position limits."""
-        return bool(np.all(q >= self.lower - tolerance) and np.all(q <= self.upper + tolerance))
+        return bool((q >= self.lower - tolerance).all() and (q <= self.upper + tolerance).all())
 
 
 def load_description(path: str | Path | None = None) -> RobotDescription:

@@ -59,7 +59,7 @@ class ForwardKinematics:
             InvalidTargetError: wrong shape or non-finite.
         """
         arr = np.asarray(q, dtype=np.float64)
-        if arr.shape != (self.description.n_joints,) or not np.all(np.isfinite(arr)):
+        if arr.shape != (self.description.n_joints,) or not np.isfinite(arr).all():
             raise InvalidTargetError("q", f"expected {self.description.n_joints} finite joint positions")
         self._q[self.q_index] = arr
         self._pin.framesForwardKinematics(self.model, self.data, self._q)

@@ -96,14 +96,14 @@ class IKResult:
         reason: when ``ok`` is False, why the last good solution is held;
             when ``ok`` is True, ``None`` or a note on how the solution was
             obtained (self-collision recovery).
-        residuals: task errors of ``q`` against the tick's targets (against
-            the last good targets when ``ok`` is False).
+
+    The task errors of ``q`` are :meth:`WholeBodyIK.residuals`, on request:
+    three frame queries a tick that the loop does not read.
     """
 
     q: FloatArray
     ok: bool
     reason: str | None
-    residuals: TaskResiduals
 
 
 @dataclass(frozen=True)
@@ -224,7 +224,7 @@ class WholeBodyIK:
         """
         d = self.description
         q_new = np.array(d.rest if q is None else q, dtype=np.float64)
-        if q_new.shape != (d.n_joints,) or not np.all(np.isfinite(q_new)):
+        if q_new.shape != (d.n_joints,) or not np.isfinite(q_new).all():
             raise InvalidTargetError("q", f"expected {d.n_joints} finite joint positions")
         if not d.within_limits(q_new, tolerance=1e-6):
             raise InvalidTargetError("q", "joint positions outside the description's limits")
@@ -292,7 +292,7 @@ class WholeBodyIK:
             note = f"self-collision margin violated ({self.min_self_collision_distance():.3f} m); recovering with a soft constraint"
         self._robot.update_kinematics()
         q = self._read_q()
-        if not np.all(np.isfinite(q)):
+        if not np.isfinite(q).all():
             return self._held("IK produced a non-finite configuration")
         d = self.description
         # Placo's limits are inequality constraints of a QP solved to a tolerance;
@@ -300,7 +300,7 @@ class WholeBodyIK:
         q = np.clip(q, d.lower, d.upper)
         self._good_q = q
         self._good_tasks = tasks
-        return IKResult(q=q.copy(), ok=True, reason=note, residuals=self._residuals())
+        return IKResult(q=q.copy(), ok=True, reason=note)
 
     def _may_recover(self) -> bool:
         if self._collisions is None or not self.config.self_collision_recovery:
@@ -322,7 +322,7 @@ class WholeBodyIK:
         """Put back the last good configuration and task targets; report why."""
         self._write_q(self._good_q)
         self._apply(self._good_tasks)
-        return IKResult(q=self._good_q.copy(), ok=False, reason=reason, residuals=self._residuals())
+        return IKResult(q=self._good_q.copy(), ok=False, reason=reason)
 
     def _task_targets(self, targets: BodyTargets) -> _TaskTargets:
         if not isinstance(targets, BodyTargets):
@@ -332,7 +332,7 @@ class WholeBodyIK:
         right = self._target_matrix(targets.right_hand, good.right, "right_hand")
         head = targets.head_matrix
         ears = np.asarray(targets.ears, dtype=np.float64)
-        if ears.shape != (2,) or not np.all(np.isfinite(ears)) or head.shape != (3, 3) or not np.all(np.isfinite(head)):
+        if ears.shape != (2,) or not np.isfinite(ears).all() or head.shape != (3, 3) or not np.isfinite(head).all():
             raise InvalidTargetError("targets", "malformed head orientation or ears")
         return _TaskTargets(left=left, right=right, head=head, ears=ears)
 
@@ -350,11 +350,12 @@ class WholeBodyIK:
         if not isinstance(pose, Pose):
             raise InvalidTargetError(name, "expected Pose")
         T = pose.as_matrix()
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        if T.shape != (4, 4) or not np.isfinite(T).all():
             raise InvalidTargetError(name, "non-finite pose")
         return T
 
-    def _residuals(self) -> TaskResiduals:
+    def residuals(self) -> TaskResiduals:
+        """Task errors of the last good solution against its targets (the last solve's, or the held ones after a refusal)."""
         f = self.description.frames
         T_l = np.array(self._robot.get_T_world_frame(f.left_end_effector))
         T_r = np.array(self._robot.get_T_world_frame(f.right_end_effector))

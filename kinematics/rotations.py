@@ -29,8 +29,6 @@ FloatArray = NDArray[np.float64]
 UNITY_TO_ROBOT: FloatArray = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 UNITY_TO_ROBOT.setflags(write=False)
 
-_EYE3 = np.eye(3)
-_EYE3.setflags(write=False)
 _QUAT_NORM_TOLERANCE = 0.1  # |q| outside [0.9, 1.1] is a malformed quaternion, not rounding
 
 
@@ -46,9 +44,26 @@ def as_vector(value: ArrayLike, size: int, field: str = "value") -> FloatArray:
         raise InvalidTargetError(field, f"not numeric ({exc})") from None
     if arr.shape != (size,):
         raise InvalidTargetError(field, f"expected shape ({size},), got {arr.shape}")
-    if not np.isfinite(arr).all():  # the method: np.all() costs several us more per call
+    # The sum of a few floats is finite unless one is NaN or inf (or it overflows, when the exact check below decides):
+    # several times cheaper than np.isfinite on a small vector, and this runs a dozen times per retargeted sample.
+    if not math.isfinite(sum(arr.tolist())) and not np.isfinite(arr).all():
         raise InvalidTargetError(field, "contains NaN or inf")
     return arr
+
+
+def _unit_quaternion(q: ArrayLike, field: str) -> tuple[float, float, float, float]:
+    """``q`` validated and normalised with ``w >= 0``, as Python floats.
+
+    The loop calls the functions below several times per tick; arithmetic on
+    four Python floats costs a fraction of the same on a (4,) array.
+    """
+    x, y, z, w = as_vector(q, 4, field).tolist()
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
+        raise InvalidTargetError(field, f"quaternion norm {norm:.3g} is not ~1")
+    if w < 0:
+        norm = -norm
+    return x / norm, y / norm, z / norm, w / norm
 
 
 def normalize_quaternion(q: ArrayLike, field: str = "quaternion") -> FloatArray:
@@ -57,17 +72,12 @@ def normalize_quaternion(q: ArrayLike, field: str = "quaternion") -> FloatArray:
     Raises:
         InvalidTargetError: non-finite, wrong shape, or norm far from 1.
     """
-    arr = as_vector(q, 4, field)
-    norm = math.sqrt(float(arr @ arr))
-    if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
-        raise InvalidTargetError(field, f"quaternion norm {norm:.3g} is not ~1")
-    arr = arr / norm
-    return -arr if arr[3] < 0 else arr
+    return np.array(_unit_quaternion(q, field))
 
 
 def quaternion_to_matrix(q: ArrayLike) -> FloatArray:
     """Rotation matrix (3, 3) of a quaternion ``(x, y, z, w)``."""
-    x, y, z, w = normalize_quaternion(q)
+    x, y, z, w = _unit_quaternion(q, "quaternion")
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
@@ -83,42 +93,62 @@ def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
     Raises:
         InvalidTargetError: not a finite proper rotation (orthonormal, det +1).
     """
-    m = _as_rotation_matrix(R)
-    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = _checked_rotation(R)[1]
+    trace = m00 + m11 + m22
     # Shepperd's method: pick the largest diagonal term for numerical stability.
     if trace > 0:
         s = 2.0 * math.sqrt(trace + 1.0)
-        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+        x, y, z, w = (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        x, y, z, w = 0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        x, y, z, w = (m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s
     else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
-    arr = np.array(q)
-    arr /= np.linalg.norm(arr)
-    return -arr if arr[3] < 0 else arr
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        x, y, z, w = (m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0:
+        norm = -norm
+    return np.array((x / norm, y / norm, z / norm, w / norm))
 
 
 def _as_rotation_matrix(R: ArrayLike, field: str = "rotation") -> FloatArray:
+    return _checked_rotation(R, field)[0]
+
+
+def _checked_rotation(R: ArrayLike, field: str = "rotation") -> tuple[FloatArray, list[list[float]]]:
+    """A finite proper rotation matrix (3, 3), and its rows as Python floats.
+
+    Raises:
+        InvalidTargetError: not numeric, wrong shape, non-finite, not orthonormal or det -1.
+    """
     try:
         m = np.asarray(R, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise InvalidTargetError(field, f"not numeric ({exc})") from None
     if m.shape != (3, 3):
         raise InvalidTargetError(field, f"expected shape (3, 3), got {m.shape}")
-    if not np.isfinite(m).all():
+    rows: list[list[float]] = m.tolist()
+    (a, b, c), (d, e, f), (g, h, i) = rows
+    if not all(math.isfinite(v) for v in (a, b, c, d, e, f, g, h, i)):
         raise InvalidTargetError(field, "contains NaN or inf")
-    # Orthonormal with det +1; written out because np.allclose/np.linalg.det cost
-    # ~30 us per call, and this runs several times per retargeted sample.
-    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    # Orthonormal (|R^T R - I| <= 1e-6 entrywise) with det +1, written out on
+    # floats: np.allclose / np.linalg.det cost tens of us per call, and this
+    # runs several times per retargeted sample.
+    gram = (
+        a * a + d * d + g * g - 1.0,
+        b * b + e * e + h * h - 1.0,
+        c * c + f * f + i * i - 1.0,
+        a * b + d * e + g * h,
+        a * c + d * f + g * i,
+        b * c + e * f + h * i,
+    )
     det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    if float(np.abs(m.T @ m - _EYE3).max()) > 1e-6 or det < 0:
+    if max(abs(v) for v in gram) > 1e-6 or det < 0:
         raise InvalidTargetError(field, "not a proper rotation matrix")
-    return m
+    return m, rows
 
 
 def quaternion_multiply(a: ArrayLike, b: ArrayLike) -> FloatArray:

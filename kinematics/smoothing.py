@@ -154,7 +154,7 @@ class JointSmoother:
             raise InvalidTargetError(name, "not numeric") from None
         if arr.shape != (d.n_joints,):
             raise InvalidTargetError(name, f"expected shape ({d.n_joints},), got {arr.shape}")
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             raise InvalidTargetError(name, "contains NaN or inf")
         if limits:
             if not d.within_limits(arr, _LIMIT_TOLERANCE):
@@ -240,7 +240,7 @@ class JointSmoother:
         velocity = np.array(self._out.new_velocity)
         acceleration = np.array(self._out.new_acceleration)
         outside = (position < d.lower) | (position > d.upper)
-        clamped = bool(np.any(outside))
+        clamped = bool(outside.any())
         if clamped:
             # Last line of defence: never command beyond a limit.
             position = np.clip(position, d.lower, d.upper)
@@ -254,7 +254,7 @@ class JointSmoother:
         return self._output(rejected, clamped)
 
     def _output(self, rejected: str | None, clamped: bool) -> SmootherOutput:
-        at_rest = bool(np.all(np.abs(self._velocity) < self.config.rest_velocity))
+        at_rest = bool((np.abs(self._velocity) < self.config.rest_velocity).all())
         return SmootherOutput(
             position=self._position.copy(),
             velocity=self._velocity.copy(),

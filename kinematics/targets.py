@@ -53,15 +53,23 @@ class Pose:
                 :data:`MAX_TARGET_DISTANCE`, or a non-unit quaternion.
         """
         p = as_vector(position, 3, f"{field_name}.position")
-        if float(np.linalg.norm(p)) > MAX_TARGET_DISTANCE:
-            raise InvalidTargetError(f"{field_name}.position", f"{np.linalg.norm(p):.3g} m from the base exceeds {MAX_TARGET_DISTANCE} m")
-        q = normalize_quaternion(orientation, f"{field_name}.orientation")
-        return cls(_frozen(p), _frozen(q))
+        x, y, z = p.tolist()
+        distance = math.sqrt(x * x + y * y + z * z)
+        if distance > MAX_TARGET_DISTANCE:
+            raise InvalidTargetError(f"{field_name}.position", f"{distance:.3g} m from the base exceeds {MAX_TARGET_DISTANCE} m")
+        q = normalize_quaternion(orientation, f"{field_name}.orientation")  # a new array: only frozen
+        q.setflags(write=False)
+        # Both fields are validated just above: skip __post_init__'s second check (the loop builds two poses a tick).
+        pose = object.__new__(cls)
+        object.__setattr__(pose, "position", _frozen(p))
+        object.__setattr__(pose, "orientation", q)
+        object.__setattr__(pose, "_matrix", None)
+        return pose
 
     def __post_init__(self) -> None:
         for name, size in (("position", 3), ("orientation", 4)):
             value = getattr(self, name)
-            if not isinstance(value, np.ndarray) or value.shape != (size,) or not np.all(np.isfinite(value)):
+            if not isinstance(value, np.ndarray) or value.shape != (size,) or not np.isfinite(value).all():
                 raise InvalidTargetError(f"pose.{name}", "use Pose.make(); got a malformed array")
 
     def as_matrix(self) -> NDArray[np.float64]:
@@ -136,17 +144,20 @@ class BodyTargets:
     head_matrix: NDArray[np.float64] = field(init=False, repr=False, compare=False)  # (3, 3) of head_orientation
 
     def __post_init__(self) -> None:
-        q_head = _frozen(normalize_quaternion(self.head_orientation, "head_orientation"))
+        q_head = normalize_quaternion(self.head_orientation, "head_orientation")  # a new array: only frozen
+        q_head.setflags(write=False)
         object.__setattr__(self, "head_orientation", q_head)
-        object.__setattr__(self, "head_matrix", _frozen(quaternion_to_matrix(q_head)))
+        head_matrix = quaternion_to_matrix(q_head)
+        head_matrix.setflags(write=False)
+        object.__setattr__(self, "head_matrix", head_matrix)
         for name in ("left_hand", "right_hand"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Pose):
                 raise InvalidTargetError(name, f"expected Pose or None, got {type(value).__name__}")
-        ears = as_vector(self.ears, 2, "ears")
-        if np.any(np.abs(ears) > math.pi):
-            raise InvalidTargetError("ears", f"angles {ears} outside [-pi, pi]")
-        object.__setattr__(self, "ears", (float(ears[0]), float(ears[1])))
+        left_ear, right_ear = as_vector(self.ears, 2, "ears").tolist()
+        if abs(left_ear) > math.pi or abs(right_ear) > math.pi:
+            raise InvalidTargetError("ears", f"angles {[left_ear, right_ear]} outside [-pi, pi]")
+        object.__setattr__(self, "ears", (left_ear, right_ear))
         for name in ("left_eye", "right_eye"):
             if not isinstance(getattr(self, name), EyeParams):
                 raise InvalidTargetError(name, "expected EyeParams")

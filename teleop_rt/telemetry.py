@@ -32,7 +32,7 @@ import threading
 from dataclasses import dataclass
 
 from kinematics.support.clock import WireClock
-from kinematics.support.samples import SampleRing, percentile
+from kinematics.support.samples import SampleRing, percentiles
 from teleop_rt.observers import TickRecord
 
 HOPS = ("link_to_tick", "tick_to_command", "arrival_to_command", "command_to_state")
@@ -177,8 +177,8 @@ class LatencyTelemetry:
             values, total = ring.values(), ring.count
         if values.size == 0:
             return None
-        ms = values / 1e6
-        return HopSummary(percentile(ms, 50), percentile(ms, 99), float(ms.max()), int(values.size), total)
+        median, p99, top = percentiles(values, (50.0, 99.0, 100.0))
+        return HopSummary(median / 1e6, p99 / 1e6, top / 1e6, int(values.size), total)
 
     def latest(self) -> LatestHops:
         """The newest value of the hops a recording row carries."""

@@ -56,7 +56,7 @@ def test_reaches_reachable_targets(description: RobotDescription, ik: WholeBodyI
         for _ in range(600):  # 5 s of ticks
             result = ik.solve(targets)
             assert result.ok, result.reason
-        r = result.residuals
+        r = ik.residuals()
         assert r.left_position < 1e-3 and r.right_position < 1e-3, (trial, r)
         assert r.left_orientation < math.radians(0.5) and r.right_orientation < math.radians(0.5), (trial, r)
         assert r.head_orientation < math.radians(0.5), (trial, r)
@@ -123,7 +123,7 @@ def test_hands_driven_through_each_other_and_the_torso_keep_the_margin(descripti
             assert result.ok, result.reason
             closest = min(closest, ik.min_self_collision_distance())
         assert closest >= ik.config.self_collision_margin - MARGIN_TOLERANCE
-        assert result.residuals.left_position > 0.05  # it was stopped, not allowed through
+        assert ik.residuals().left_position > 0.05  # it was stopped, not allowed through
 
 
 def test_unreachable_target_gives_best_effort_within_limits(description: RobotDescription, ik: WholeBodyIK) -> None:
@@ -133,7 +133,7 @@ def test_unreachable_target_gives_best_effort_within_limits(description: RobotDe
     for _ in range(600):
         result = ik.solve(far)
         assert result.ok and description.within_limits(result.q)
-        errors.append(result.residuals.left_position)
+        errors.append(ik.residuals().left_position)
     assert errors[-1] < errors[0]  # it reached toward the target
     assert errors[-1] == pytest.approx(errors[-50], abs=1e-3)  # and settled there
 
@@ -143,11 +143,11 @@ def test_none_hands_hold_their_target(description: RobotDescription, ik: WholeBo
     start = hand_pose_of(ik, "right")
     target = BodyTargets(head_orientation=axis_angle_to_quaternion([0, 0, 1], 0.6), left_hand=None, right_hand=None)
     for _ in range(480):
-        result = ik.solve(target)
+        assert ik.solve(target).ok
     end = hand_pose_of(ik, "right")
     assert np.linalg.norm(end.position - start.position) < 1e-3
     assert quaternion_angle(end.orientation, start.orientation) < math.radians(0.5)
-    assert result.residuals.head_orientation < math.radians(0.5)
+    assert ik.residuals().head_orientation < math.radians(0.5)
 
 
 @pytest.mark.parametrize(

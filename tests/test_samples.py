@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from kinematics.support.samples import STATISTICS, SampleRing, SampleRings, percentile, summarise
+from kinematics.support.samples import STATISTICS, SampleRing, SampleRings, percentile, percentiles, summarise
 from teleop_rt.measure.report import Figure
 
 # -- statistics on known arrays ----------------------------------------------------------------
@@ -28,10 +28,22 @@ def test_percentiles_of_a_known_ramp() -> None:
     assert summarise(x for x in (3.0, 1.0, 2.0)).median == 2.0  # any iterable, not only arrays
 
 
+def test_percentiles_are_numpys_linear_percentiles_exactly() -> None:
+    # The project's one percentile skips numpy.percentile's Python layers (the loop's status computes several);
+    # it must still be the same number, bit for bit, on floats, integers and repeated values, small and large.
+    rng = np.random.default_rng(3)
+    ranks = (0.0, 1.0, 25.0, 33.3, 50.0, 90.0, 99.0, 99.9, 100.0)
+    for n in (*range(1, 40), 1023, 1024, 4099):
+        for values in (rng.normal(size=n) * 1e3, rng.integers(0, 10**9, size=n), rng.integers(0, 3, size=n)):
+            assert percentiles(values, ranks) == tuple(float(np.percentile(values, q)) for q in ranks)
+
+
 @pytest.mark.parametrize("q", [-1.0, 100.5, math.nan, math.inf])
 def test_percentile_refuses_a_rank_outside_0_100(q: float) -> None:
     with pytest.raises(ValueError, match="percentile"):
         percentile([1.0, 2.0], q)
+    with pytest.raises(ValueError, match="percentile"):
+        percentiles([1.0, 2.0], (50.0, q))
 
 
 def test_no_samples_and_unknown_statistics_are_refused() -> None:

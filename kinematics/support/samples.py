@@ -12,6 +12,7 @@ copy (:meth:`SampleRing.values`) may see a sample being replaced, which statisti
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -31,15 +32,40 @@ def _as_array(samples: Iterable[float] | NDArray[Any]) -> NDArray[np.float64]:
     return arr
 
 
+def percentiles(samples: Iterable[float] | NDArray[Any], qs: Iterable[float]) -> tuple[float, ...]:
+    """The ``qs``-th percentiles of ``samples``, each as :func:`numpy.percentile` computes it (linear).
+
+    One partial sort for all of them, without numpy.percentile's layers of
+    Python: the loop's status computes several a few times a second, and on a
+    cold CPU those layers cost a millisecond.
+
+    Raises:
+        ValueError: no samples, or a ``q`` outside [0, 100] (or not a number).
+    """
+    arr = _as_array(samples)
+    positions = []
+    for q in qs:
+        if not 0.0 <= q <= 100.0:  # also refuses NaN
+            raise ValueError(f"percentile must be in [0, 100], got {q}")
+        virtual = (arr.size - 1) * (q / 100.0)
+        below = math.floor(virtual)
+        positions.append((below, min(below + 1, arr.size - 1), virtual - below))
+    part = np.partition(arr, sorted({i for below, above, _ in positions for i in (below, above)})).tolist()
+    out = []
+    for below, above, t in positions:
+        a, b = part[below], part[above]
+        # numpy's lerp: from the nearer end, so t = 1 gives b exactly
+        out.append(b - (b - a) * (1.0 - t) if t >= 0.5 else a + (b - a) * t)
+    return tuple(out)
+
+
 def percentile(samples: Iterable[float] | NDArray[Any], q: float) -> float:
-    """The ``q``-th percentile of ``samples`` with linear interpolation.
+    """The ``q``-th percentile of ``samples`` with linear interpolation (numpy's default).
 
     Raises:
         ValueError: no samples, or ``q`` outside [0, 100] (or not a number).
     """
-    if not 0.0 <= q <= 100.0:  # also refuses NaN
-        raise ValueError(f"percentile must be in [0, 100], got {q}")
-    return float(np.percentile(_as_array(samples), q))
+    return percentiles(samples, (q,))[0]
 
 
 @dataclass(frozen=True)
@@ -71,8 +97,8 @@ def summarise(samples: Iterable[float] | NDArray[Any]) -> Summary:
         ValueError: no samples.
     """
     arr = _as_array(samples)
-    p90, p99, p999 = (float(v) for v in np.percentile(arr, [90.0, 99.0, 99.9]))
-    return Summary(median=float(np.median(arr)), p90=p90, p99=p99, p999=p999, max=float(arr.max()), n=int(arr.size))
+    median, p90, p99, p999, top = percentiles(arr, (50.0, 90.0, 99.0, 99.9, 100.0))
+    return Summary(median=median, p90=p90, p99=p99, p999=p999, max=top, n=int(arr.size))
 
 
 class SampleRing:
@@ -136,4 +162,4 @@ class SampleRings:
         return tuple(self._rings)
 
 
-__all__ = ["STATISTICS", "SampleRing", "SampleRings", "Summary", "percentile", "summarise"]
+__all__ = ["STATISTICS", "SampleRing", "SampleRings", "Summary", "percentile", "percentiles", "summarise"]
