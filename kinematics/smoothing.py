@@ -96,6 +96,8 @@ class JointSmoother:
         self._inp.max_jerk = description.jerk.tolist()
         # Joints move independently: a slow neck must not slow the arms down.
         self._inp.synchronization = ruckig.Synchronization.No
+        self._lower_tolerated = description.lower - _LIMIT_TOLERANCE
+        self._upper_tolerated = description.upper + _LIMIT_TOLERANCE
         self._braking = False
         self._position = np.array(description.rest, dtype=np.float64)
         self._velocity = np.zeros(n)
@@ -154,13 +156,17 @@ class JointSmoother:
             raise InvalidTargetError(name, "not numeric") from None
         if arr.shape != (d.n_joints,):
             raise InvalidTargetError(name, f"expected shape ({d.n_joints},), got {arr.shape}")
-        if not np.isfinite(arr).all():
-            raise InvalidTargetError(name, "contains NaN or inf")
         if limits:
-            if not d.within_limits(arr, _LIMIT_TOLERANCE):
-                bad = [d.joint_names[i] for i in np.flatnonzero((arr < d.lower - _LIMIT_TOLERANCE) | (arr > d.upper + _LIMIT_TOLERANCE))]
+            # One comparison pass for the common case (NaN fails it too); the messages only on failure.
+            if not ((arr >= self._lower_tolerated) & (arr <= self._upper_tolerated)).all():
+                if not np.isfinite(arr).all():
+                    raise InvalidTargetError(name, "contains NaN or inf")
+                bad = [d.joint_names[i] for i in np.flatnonzero((arr < self._lower_tolerated) | (arr > self._upper_tolerated))]
                 raise InvalidTargetError(name, f"outside position limits: {bad}")
-            arr = np.clip(arr, d.lower, d.upper)
+            np.maximum(arr, d.lower, out=arr)  # the last micro-radians of tolerance: within limits by construction
+            np.minimum(arr, d.upper, out=arr)
+        elif not np.isfinite(arr).all():
+            raise InvalidTargetError(name, "contains NaN or inf")
         return arr
 
     # -- brake ---------------------------------------------------------------
@@ -239,10 +245,10 @@ class JointSmoother:
         position = np.array(self._out.new_position)
         velocity = np.array(self._out.new_velocity)
         acceleration = np.array(self._out.new_acceleration)
-        outside = (position < d.lower) | (position > d.upper)
-        clamped = bool(outside.any())
+        clamped = not ((position >= d.lower) & (position <= d.upper)).all()
         if clamped:
             # Last line of defence: never command beyond a limit.
+            outside = (position < d.lower) | (position > d.upper)
             position = np.clip(position, d.lower, d.upper)
             velocity[outside] = 0.0
             acceleration[outside] = 0.0
@@ -254,11 +260,14 @@ class JointSmoother:
         return self._output(rejected, clamped)
 
     def _output(self, rejected: str | None, clamped: bool) -> SmootherOutput:
+        # The state arrays are replaced, never written in place, once they are out: hand them out read-only, uncopied.
+        for arr in (self._position, self._velocity, self._acceleration):
+            arr.setflags(write=False)
         at_rest = bool((np.abs(self._velocity) < self.config.rest_velocity).all())
         return SmootherOutput(
-            position=self._position.copy(),
-            velocity=self._velocity.copy(),
-            acceleration=self._acceleration.copy(),
+            position=self._position,
+            velocity=self._velocity,
+            acceleration=self._acceleration,
             braking=self._braking,
             at_rest=at_rest,
             rejected=rejected,
