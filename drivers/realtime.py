@@ -134,6 +134,57 @@ def apply_realtime(settings: RealtimeSettings) -> list[str]:
     return problems
 
 
+@dataclass(frozen=True)
+class ThreadLift:
+    """What :func:`lift_normal_threads` did: the threads it moved to ``SCHED_FIFO``, and what the OS refused."""
+
+    priority: int
+    lifted: int
+    refused: tuple[str, ...] = ()
+
+    def as_dict(self) -> dict[str, object]:
+        return {"policy": "SCHED_FIFO", "priority": self.priority, "lifted": self.lifted, "refused": list(self.refused)}
+
+
+def lift_normal_threads(priority: int, skip: frozenset[int] = frozenset()) -> ThreadLift:
+    """``SCHED_FIFO`` ``priority`` for every thread of this process that runs with normal scheduling now, but ``skip``.
+
+    ``skip`` holds native thread ids (``threading.get_native_id()``). Threads started later inherit the setting of
+    the thread that starts them. Linux only (``/proc/self/task``); elsewhere, and where the OS refuses, nothing
+    changes and the refusal is reported (and logged once).
+
+    Raises:
+        ValueError: ``priority`` outside 1..99.
+    """
+    if isinstance(priority, bool) or not isinstance(priority, int) or not 1 <= priority <= 99:
+        raise ValueError(f"SCHED_FIFO priority must be an int in 1..99, got {priority!r}")
+    try:
+        tids = [int(name) for name in os.listdir("/proc/self/task")]
+    except (OSError, ValueError) as exc:
+        return _lift_refused(priority, 0, [f"threads not listed ({exc})"])
+    lifted, refused = 0, []
+    for tid in tids:
+        if tid in skip:
+            continue
+        try:
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                continue  # already realtime (the loop), or idle / batch on purpose
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            lifted += 1
+        except ProcessLookupError:
+            continue  # ended since the listing
+        except (AttributeError, OSError) as exc:
+            refused.append(f"SCHED_FIFO {priority} for thread {tid} refused ({exc})")
+    return _lift_refused(priority, lifted, refused)
+
+
+def _lift_refused(priority: int, lifted: int, refused: list[str]) -> ThreadLift:
+    if refused and "thread lift" not in _warned:
+        _warned.add("thread lift")
+        log.warning("%s%s", refused[0], f" (and {len(refused) - 1} more)" if len(refused) > 1 else "")
+    return ThreadLift(priority, lifted, tuple(refused))
+
+
 _process: dict[str, object] | None = None  # what apply_process_realtime asked for and got
 
 

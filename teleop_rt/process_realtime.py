@@ -6,6 +6,12 @@ with ``--no-realtime`` every child is started with ``off`` (left as the OS gives
 
 - **the control loop's thread**: ``SCHED_FIFO`` 50, locked memory, ``LoopConfig.realtime_cpus`` if given. It
   pre-empts everything else on its core the moment its deadline comes.
+- **the other threads of the loop's process** (the command publisher, the video link's control thread, Zenoh's
+  threads and the ones its callbacks run on): ``SCHED_FIFO`` 10 once the runtime has started, when nothing in the
+  process does bulk work (:func:`light_loop_process`). Each of them takes the interpreter lock the loop needs; at
+  normal scheduling, two busy processes beside the runtime pre-empt one of them while it holds the lock, and the
+  loop's thread waits behind it (priority inversion: the demo beside two busy processes overran in 0.11-0.21 % of
+  its ticks that way, 0-0.04 % with them lifted). The main thread is left as it is (a library's caller, the panel).
 - **the stand-in** (``python -m drivers sim``): normal scheduling at nice 0. Not ``SCHED_FIFO``: its rendering and
   JPEG encoding are bulk work (tens of ms a frame) that would pre-empt the loop process's own normal threads (the
   command publisher, the operator link, Zenoh's), and on two cores nothing would be left for them. Not a positive
@@ -34,6 +40,7 @@ from dataclasses import dataclass, fields
 from drivers.realtime import RealtimeSettings
 
 LOOP_PRIORITY = 50  # SCHED_FIFO priority of the control loop's thread: above every child
+LOOP_PROCESS_THREADS_PRIORITY = 10  # SCHED_FIFO priority of the loop process's other threads (light work only)
 
 
 def loop_settings(cpus: frozenset[int] | None = None) -> RealtimeSettings:
@@ -62,3 +69,14 @@ class ChildRealtime:
         """These settings, or all ``off`` when the runtime runs without realtime settings."""
         off = RealtimeSettings()
         return self if realtime else ChildRealtime(**{f.name: off for f in fields(self)})
+
+
+def light_loop_process(in_process_work: dict[str, bool]) -> bool:
+    """Whether the loop's process may lift its other threads to ``SCHED_FIFO`` :data:`LOOP_PROCESS_THREADS_PRIORITY`.
+
+    ``in_process_work``: for each kind of bulk work (the stand-in's physics and rendering, the video pipeline, the
+    operator link's parsing of untrusted input, the policy's inference, the recorder's writer) whether it runs in
+    this process. Any of them at ``SCHED_FIFO`` would take its core from the stand-in's physics; so only a process
+    with none of them lifts.
+    """
+    return not any(in_process_work.values())

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from drivers.realtime import ThreadLift, lift_normal_threads
 from kinematics.description import RobotDescription, load_description
 from kinematics.robot_interface import RobotBackend
 from kinematics.targets import BodyTargets
@@ -27,7 +28,7 @@ from teleop_rt.operator.legacy import legacy_frame_of
 from teleop_rt.operator.moods import LinkMoods
 from teleop_rt.operator.server import OperatorLinkConfig, OperatorLinkServer
 from teleop_rt.policy_source import PolicySource, PolicySourceConfig
-from teleop_rt.process_realtime import ChildRealtime
+from teleop_rt.process_realtime import LOOP_PROCESS_THREADS_PRIORITY, ChildRealtime, light_loop_process
 from teleop_rt.recording import EpisodeWriter, Recorder, RecorderConfig, RecordingSource
 from teleop_rt.retarget import RetargetConfig, Retargeter
 from teleop_rt.sources import TargetSource
@@ -198,6 +199,7 @@ class Runtime:
         self._thread: threading.Thread | None = None
         self.loop_error: BaseException | None = None
         self.last_status: dict[str, object] | None = None  # the newest status the headset was sent (set by the loop's thread)
+        self.thread_lift: ThreadLift | None = None  # what start() did to this process's other threads (None: nothing)
 
     def _build_link(self) -> OperatorLink:
         """The in-process server, or the link process (``config.link_process``; None: with the stand-in as a child)."""
@@ -366,7 +368,29 @@ class Runtime:
             except BaseException:  # MoodZenohError (endpoint in use, bad config): undo the start, then raise
                 self.stop()
                 raise
+        self._lift_loop_process_threads()
         return self
+
+    def _in_process_work(self) -> dict[str, bool]:
+        """Which bulk work runs in this process (teleop_rt/process_realtime.py, :func:`light_loop_process`)."""
+        from drivers.backend import ZenohBackend
+        from teleop_rt.link_proxy import LinkProcess
+
+        return {
+            "stand-in": not isinstance(self.backend, ZenohBackend),
+            "video": self.video is not None,
+            "link": not isinstance(self.link, LinkProcess),
+            "policy": self.policy is not None and self.policy_process is None,
+            "recorder": isinstance(self.writer, EpisodeWriter),
+        }
+
+    def _lift_loop_process_threads(self) -> None:
+        """With ``--realtime`` and nothing heavy here: this process's other threads ``SCHED_FIFO`` below the loop's."""
+        self.thread_lift = None
+        if not self.config.loop.realtime or self._thread is None or not light_loop_process(self._in_process_work()):
+            return
+        skip = {threading.main_thread().native_id, self._thread.native_id}
+        self.thread_lift = lift_normal_threads(LOOP_PROCESS_THREADS_PRIORITY, frozenset(t for t in skip if t is not None))
 
     def _run_loop(self) -> None:
         try:

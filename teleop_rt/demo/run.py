@@ -374,6 +374,8 @@ def _scheduling(runtime: Runtime, client: object, composer: object) -> dict[str,
     out["operator"] = getattr(client, "realtime", None)
     out["composer"] = getattr(composer, "realtime", None)
     out["link"] = getattr(runtime.link, "realtime", None)  # the link process's report; None: the link is in this process
+    # the loop process's other threads, lifted below the loop when nothing heavy runs here; None: left as they were
+    out["loop_process_threads"] = None if runtime.thread_lift is None else runtime.thread_lift.as_dict()
     return out
 
 
