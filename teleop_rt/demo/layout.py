@@ -53,15 +53,16 @@ def demo_layout(keys: Keys | None = None) -> tuple[list[Process], list[Link]]:
             "loop",
             "teleop-rt demo",
             (
-                "control loop thread (SCHED_FIFO)",
+                "control loop thread (SCHED_FIFO 50)",
                 "link proxy (copies the sample slot)",
                 "video link (forwards packets)",
                 "command publisher thread",
+                "its other threads: SCHED_FIFO 10",
             ),
         ),
         Process("video", f"python -m {VIDEO_MODULE}", ("raw frame (shm)", "robot head at capture", "screen correction", "JPEG encode")),
         Process("link", f"python -m {LINK_MODULE}", ("operator link (WebSocket server)", "both protocols, parsing", "status, frames out")),
-        Process("operator", f"python -m {OPERATOR_MODULE}", ("synthesised head, hands, face", "v1 client, 60 Hz")),
+        Process("operator", f"python -m {OPERATOR_MODULE}", ("synthesised head, hands, face", "v1 client, 72 Hz")),
         Process("standin", STANDIN_COMMAND, ("MuJoCo physics", "head + outside cameras", "CommandFollower (limits)", "raw + JPEG frames")),
         Process("composer", f"python -m {COMPOSER_MODULE}", ("decodes both streams", "composes, encodes", "out/demo/demo.mp4")),
     ]
@@ -85,7 +86,7 @@ def demo_layout(keys: Keys | None = None) -> tuple[list[Process], list[Link]]:
 _PLACES = {
     "operator": (0.42, 0.93),
     "link": (0.12, 0.72),
-    "loop": (0.36, 0.36),
+    "loop": (0.36, 0.39),
     "standin": (0.84, 0.85),
     "video": (0.6, 0.08),
     "composer": (0.86, 0.4),

@@ -31,7 +31,7 @@ class OperatorClientConfig:
     url: str = "ws://127.0.0.1:20000"
     protocol: Literal["v1", "legacy"] = "v1"
     token: str = ""  # v1 only
-    rate_hz: float = 60.0  # a headset's tracking rate; the authors' app sends 10 Hz
+    rate_hz: float = 72.0  # a Quest's rate, not a divisor of the loop's 120 Hz; the authors' app sends 10 Hz
     recentre_first: bool = True  # v1: the first sample asks to re-centre (engages the robot)
     ping_hz: float = 0.0  # v1: clock-offset pings per second (0: none); answers land in OperatorClient.pongs
     log_limit: int = 0  # v1: keep up to this many (seq, sent_ns) sends and received frame headers (0: none), for measurements

@@ -1,6 +1,6 @@
 """The built-in operator in a process of its own: ``python -m teleop_rt.demo.operator_process``.
 
-A headset is another machine: the demo's synthetic operator (JSON at 60 Hz,
+A headset is another machine: the demo's synthetic operator (JSON at 72 Hz,
 statuses and the compensated video stream coming back) should not share the
 control loop's interpreter lock either. The token comes in the environment
 (``TELEOP_RT_TOKEN``), never on the command line. It prints
@@ -45,7 +45,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--url", required=True)
     p.add_argument("--protocol", choices=["v1", "legacy"], default="v1")
-    p.add_argument("--rate", type=float, default=60.0)
+    p.add_argument("--rate", type=float, default=72.0)
     p.add_argument("--duration", type=float, required=True)
     p.add_argument("--record", action="store_true", help="hold the right trigger from 1 s to 1 s before the end (one episode)")
     add_realtime_argument(p)

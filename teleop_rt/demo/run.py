@@ -34,7 +34,9 @@ class DemoConfig:
     duration_s: float = 20.0
     out_dir: Path = Path("out/demo")
     protocol: Literal["v1", "legacy"] = "v1"
-    operator_rate_hz: float = 60.0  # a headset's tracking rate (the authors' app: 10 Hz)
+    # a Quest's rate (the authors' app: 10 Hz); 60 Hz would phase-lock to the 120 Hz loop, every sample landing at
+    # the same point of the tick all run long, so the latency figures would be whatever phase the start-up gave
+    operator_rate_hz: float = 72.0
     video: bool = True
     video_fps: float = 30.0
     seed: int = 0
