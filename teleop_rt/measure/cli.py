@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from kinematics.support.cli_args import float_in, int_in, seed
 from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
+from teleop_rt.measure.paced import MAX_PACED_TICKS
 
 if TYPE_CHECKING:
     from teleop_rt.measure.loop_stage import LoopBenchConfig
@@ -25,7 +26,15 @@ def _cmd_measure_ik(args: argparse.Namespace) -> int:
     from teleop_rt.measure.ik_stage import IKBenchConfig, run_ik_stage
 
     description = load_description(args.robot)
-    report = run_ik_stage(description, IKBenchConfig(ticks=args.ticks, seed=args.seed))
+    if args.paced_ticks:
+        print(
+            f"teleop-rt measure ik: back-to-back, then 3 solvers paced at 120 Hz for {args.paced_ticks} ticks each "
+            f"(~{3 * args.paced_ticks / 120:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
+    config = IKBenchConfig(ticks=args.ticks, seed=args.seed, paced_ticks=args.paced_ticks, realtime=args.realtime)
+    report = run_ik_stage(description, config)
     report.print()
     if args.json:
         report.write_json(args.json)
@@ -92,6 +101,19 @@ def _add_ik(stages: Any) -> None:
         type=int_in(1, 10_000_000, "a number of ticks"),
         default=3000,
         help="length of the target stream (default 3000 = 25 s at 120 Hz)",
+    )
+    ik.add_argument(
+        "--paced-ticks",
+        type=int_in(0, MAX_PACED_TICKS, "a number of ticks"),
+        default=1200,
+        help="calls per solver paced at 120 Hz, as the loop calls them (cold caches): the *_paced figures "
+        "(default 1200 = 10 s each, three solvers; 0: back-to-back only)",
+    )
+    ik.add_argument(
+        "--realtime",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the paced runs on a thread with the loop's SCHED_FIFO and locked memory where permitted (default on)",
     )
     ik.add_argument("--seed", type=int, default=0, help="seed of the synthetic target stream")
     ik.add_argument("--robot", type=Path, default=None, help="robot description TOML (default: the bundled robot)")
