@@ -46,7 +46,13 @@ def _cmd_measure_loop(args: argparse.Namespace) -> int:
     from teleop_rt.measure.loop_stage import LoopBenchConfig, budget_summary, default_png_path, run_loop_stage, write_histogram
 
     config = LoopBenchConfig(
-        duration_s=args.duration, render=args.render, realtime=args.realtime, seed=args.seed, robot=args.robot, backend=args.backend
+        duration_s=args.duration,
+        render=args.render,
+        realtime=args.realtime,
+        seed=args.seed,
+        robot=args.robot,
+        backend=args.backend,
+        ik_probe_ticks=args.ik_probe_ticks,
     )
     if args.link_process:
         from dataclasses import replace
@@ -153,6 +159,13 @@ def _add_loop(stages: Any) -> None:
         action=argparse.BooleanOptionalAction,
         default=False,
         help="the operator link in its own process (teleop_rt.link_process) instead of threads of the loop's (default off)",
+    )
+    loop.add_argument(
+        "--ik-probe-ticks",
+        type=int_in(0, MAX_PACED_TICKS, "a number of ticks"),
+        default=None,
+        help="whole-body IK solves paced at 120 Hz alone before the phases: the tick goal's IK-alone figure "
+        "(default min(600, 120 x --duration); 0: none)",
     )
     loop.add_argument(
         "--panel",

@@ -18,6 +18,7 @@ from teleop_rt.observers import TickRecord
 
 if TYPE_CHECKING:
     from teleop_rt.measure.loop_stage import LoopBenchConfig
+    from teleop_rt.measure.paced import PacedRun
 
 RATE_HZ = 120.0  # the loop's rate (LoopConfig default, the paper's)
 
@@ -119,3 +120,4 @@ class LoopBenchResult:
     ours: PhaseResult
     naive: PhaseResult
     config: LoopBenchConfig
+    ik_alone: PacedRun | None = None  # the whole-body IK alone, paced at 120 Hz in the same run (LoopBenchConfig.ik_probe_ticks)

@@ -10,11 +10,12 @@ from numpy.typing import NDArray
 from kinematics.support.samples import percentile
 from teleop_rt.measure.floor import MachineFloor, add_floor_to
 from teleop_rt.measure.loop_phases import RATE_HZ, PhaseResult
-from teleop_rt.measure.report import Figure, StageReport
+from teleop_rt.measure.report import Budget, Figure, StageReport
 
 if TYPE_CHECKING:
     from kinematics.description import RobotDescription
     from teleop_rt.measure.loop_stage import LoopBenchConfig
+    from teleop_rt.measure.paced import PacedRun
 
 WAKE_P99_BUDGET_US = 250.0  # DESIGN.md: loop wake-up error p99 < 0.25 ms
 TICK_P99_BUDGET_US = 1000.0  # DESIGN.md: one tick's compute (retarget + IK + smoothing + backend I/O) p99 < 1 ms
@@ -25,17 +26,58 @@ OVERRUN_BUDGET_PERCENT = 0.1  # DESIGN.md: < 0.1 % overruns
 DRIFT_BUDGET_US = WAKE_P99_BUDGET_US
 ARRIVAL_EXTRA_BUDGET_US = 1000.0  # DESIGN.md: operator sample arrival -> command on the wire p99 < one tick + 1 ms
 STAGE_NAMES = ("retarget", "ik", "smoothing", "backend_io", "tick")  # teleop_rt.loop.STAGES, in print order
+# Issue 13's goals against the machine's own floor, beside the absolute budgets:
+WAKE_FLOOR_GOAL = 1.5  # the loop's wake-up error p99 within 1.5 x the bare SCHED_FIFO sleep loop's
+WAKE_FLOOR_KEY = "wake_error.p99_vs_floor"  # budget: limit 1.5 x the bare loop's p99
+TICK_FLOOR_KEY = "tick_compute.p99_vs_ik_alone_plus_floor"  # budget: limit IK-alone paced p99 + floor_steal_1ms p99
 
 
 def add_floor(report: StageReport, floor: MachineFloor) -> None:
-    """Put the machine floor beside the loop's figures, with the wake-up ratio to it."""
+    """Put the machine floor beside the loop's figures, with the wake-up ratio to it and the wake-up goal."""
     add_floor_to(report, floor)
     f, b = report.figures, report.baselines
     if "wake_error" in f and b["floor_sleep_wake_error"].p99 > 0:
         ratio = report.add_ratio("wake_error", "floor_sleep_wake_error", "p99")
+        goal = report.budgets[WAKE_FLOOR_KEY] = Budget(limit=WAKE_FLOOR_GOAL * b["floor_sleep_wake_error"].p99, value=f["wake_error"].p99)
         report.notes.append(
-            f"wake-up error p99 / the bare sleep loop's: {ratio:.2f} (goal <= 1.5: {'holds' if ratio <= 1.5 else 'missed'})"
+            f"wake-up error p99 / the bare sleep loop's: {ratio:.2f} (goal < {WAKE_FLOOR_GOAL:g}: {'holds' if goal.holds else 'missed'})"
         )
+
+
+def add_ik_alone(report: StageReport, ik_alone: PacedRun) -> None:
+    """The whole-body IK alone paced at 120 Hz (a baseline), the loop's IK stage against it, and the tick goal.
+
+    The goal (issue 13): the tick's p99 within the IK-alone time plus the machine's floor. The IK-alone time is
+    the paced figure (what a solve costs when it starts after the thread idled a period, caches cold), not the
+    back-to-back one, which no paced loop reaches. The floor added to it is ``floor_steal_1ms``'s p99: what the
+    host took from a 1 ms compute (the tick budget's length) started at a moment the spin probe ran, in its worst
+    1 % (a gap's length alone, ``floor_spin_gap``, says nothing of how often one falls in a tick; the bare sleep
+    loop's wake-up error is what the wake-up goal is checked against). Needs :func:`add_floor` first; without a floor the tick goal is left out, with a note.
+    """
+    f, b = report.figures, report.baselines
+    alone = b["ik_alone_paced"] = Figure.of(ik_alone.times_us, "us")
+    text = (
+        f"IK alone paced at {RATE_HZ:g} Hz ({ik_alone.describe()}, before the phases): median {alone.median:.0f} / p99 {alone.p99:.0f} us"
+    )
+    if "stage_ik" in f:
+        ratio = report.add_ratio("stage_ik", "ik_alone_paced", "median")
+        text += f"; the loop's IK stage median {f['stage_ik'].median:.0f} us = {ratio:.2f} x it"
+    report.notes.append(text)
+    steal = b.get("floor_steal_1ms")
+    if steal is None or "tick_compute" not in f:
+        report.notes.append("tick goal (p99 within IK-alone paced + the floor) not checked: no machine floor in this run")
+        return
+    allowance = alone.p99 + steal.p99
+    tick = f["tick_compute"].p99
+    ratio = tick / allowance
+    report.ratios["tick_compute/ik_alone_paced+floor_steal_1ms"] = ratio
+    goal = report.budgets[TICK_FLOOR_KEY] = Budget(limit=allowance, value=tick)
+    absolute = "holds" if tick < TICK_P99_BUDGET_US else "missed"
+    report.notes.append(
+        f"tick compute p99 {tick:.0f} us / (IK alone paced p99 {alone.p99:.0f} us + what the host took from a 1 ms compute, p99 {steal.p99:.0f} us "
+        f"= {allowance:.0f} us): {ratio:.2f} (goal < 1: {'holds' if goal.holds else 'missed'}); "
+        f"absolute budget p99 < {TICK_P99_BUDGET_US:g} us: {absolute}"
+    )
 
 
 def add_peak_speeds(

@@ -44,6 +44,14 @@ Definitions (``t_k``: the start of tick ``k`` as handed to the tick, ``T``: the 
   to ``send_command`` returning in the first tick that used it (ticks with
   the robot engaged only).
 
+Before the phases, with nothing of ours running yet: the machine floor
+(:mod:`~teleop_rt.measure.floor`) and the whole-body IK alone, paced at
+120 Hz as the loop paces it (``ik_alone_paced``,
+:mod:`~teleop_rt.measure.paced`). The report states issue 13's goals beside
+the absolute budgets: wake-up error p99 under 1.5 x the bare sleep loop's, and
+tick compute p99 under the IK-alone paced p99 plus the floor (what the host
+took from a 1 ms compute during the spin probe, p99).
+
 Measuring probe: one tick observer (:class:`~teleop_rt.measure.loop_phases.PhaseProbe`,
 given to the runtime's loop beside its telemetry, :mod:`teleop_rt.observers`)
 notes each tick's start, the sample it saw and when its command was handed
@@ -77,7 +85,17 @@ from kinematics.robot_interface import RobotBackend
 from kinematics.support.samples import percentile
 from teleop_rt.measure.floor import measure_floor
 from teleop_rt.measure.loop_phases import RATE_HZ, LoopBenchResult, PhaseProbe, PhaseResult
-from teleop_rt.measure.loop_report import STAGE_NAMES, TICK_P99_BUDGET_US, WAKE_P99_BUDGET_US, add_floor, add_peak_speeds, build_report, us
+from teleop_rt.measure.loop_report import (
+    STAGE_NAMES,
+    TICK_P99_BUDGET_US,
+    WAKE_P99_BUDGET_US,
+    add_floor,
+    add_ik_alone,
+    add_peak_speeds,
+    build_report,
+    us,
+)
+from teleop_rt.measure.paced import MAX_PACED_TICKS, PacedRun
 from teleop_rt.measure.report import Figure, StageReport
 
 log = logging.getLogger(__name__)
@@ -106,8 +124,17 @@ class LoopBenchConfig:
     # [s] each machine-floor probe (teleop_rt.measure.floor) before the phases; None: min(2 s, duration_s); 0: none
     floor_s: float | None = None
     link_process: bool = False  # the operator link in its own process (teleop_rt.link_process); False: threads of this one
+    # whole-body IK solves paced at 120 Hz alone (teleop_rt.measure.paced), after the floor, before the phases: the
+    # tick's "IK-alone" figure from the same machine state; None: min(600, 120 x duration_s); 0: none
+    ik_probe_ticks: int | None = None
 
     def __post_init__(self) -> None:
+        if self.ik_probe_ticks is not None and (
+            isinstance(self.ik_probe_ticks, bool)
+            or not isinstance(self.ik_probe_ticks, int)
+            or not 0 <= self.ik_probe_ticks <= MAX_PACED_TICKS
+        ):
+            raise ValueError(f"ik_probe_ticks must be an int in [0, {MAX_PACED_TICKS}] or None, got {self.ik_probe_ticks!r}")
         if not (math.isfinite(self.duration_s) and MIN_DURATION_S <= self.duration_s <= MAX_DURATION_S):
             raise ValueError(f"duration_s must be in [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}] s, got {self.duration_s!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -162,6 +189,7 @@ def run_loop_stage(
     cfg = config or LoopBenchConfig()
     floor_s = min(2.0, cfg.duration_s) if cfg.floor_s is None else cfg.floor_s
     floor = measure_floor(floor_s) if floor_s > 0 else None  # before anything of ours runs
+    ik_alone = _ik_alone_probe(cfg)  # then the IK alone, paced, before the runtime starts
     if cfg.backend == "zenoh":
         from teleop_rt.measure.standin import standin_process
 
@@ -171,7 +199,21 @@ def run_loop_stage(
         result = _run_phases(cfg, progress, None, observer)
     if floor is not None:
         add_floor(result.report, floor)
+    if ik_alone is not None:
+        add_ik_alone(result.report, ik_alone)
+        result.ik_alone = ik_alone
     return result
+
+
+def _ik_alone_probe(cfg: LoopBenchConfig) -> PacedRun | None:
+    """The whole-body IK alone, paced as the loop paces it, on the synthetic stream of ``measure ik``."""
+    ticks = min(600, int(RATE_HZ * cfg.duration_s)) if cfg.ik_probe_ticks is None else cfg.ik_probe_ticks
+    if ticks <= 0:
+        return None
+    from kinematics.description import load_description
+    from teleop_rt.measure.ik_stage import ik_alone_paced
+
+    return ik_alone_paced(load_description(cfg.robot), ticks, realtime=cfg.realtime, seed=cfg.seed)
 
 
 def _run_phases(

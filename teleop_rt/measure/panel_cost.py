@@ -80,9 +80,9 @@ class PanelCostRow:
 
 
 def run_panel_cost(config: LoopBenchConfig) -> list[PanelCostRow]:
-    """Panel off, on, off again: one full ``measure loop`` run each (machine floor probed once, before the first)."""
+    """Panel off, on, off again: one full ``measure loop`` run each (machine floor and IK alone probed once, before the first)."""
     rows = [PanelCostRow.of("panel off", run_loop_stage(config))]
-    later = replace(config, floor_s=0)
+    later = replace(config, floor_s=0, ik_probe_ticks=0)
     rows.append(PanelCostRow.of("panel on (pty)", run_loop_stage(later, observer=panel_on_a_pty)))
     rows.append(PanelCostRow.of("panel off again", run_loop_stage(later)))
     return rows
