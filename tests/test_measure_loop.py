@@ -8,6 +8,7 @@ period-error arithmetic is checked exactly on synthetic tick starts.
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 from pathlib import Path
 
@@ -57,6 +58,19 @@ def test_measure_loop_writes_the_stable_json_shape(measured: tuple[subprocess.Co
     # The printed table carries p99.9 and says which budgets hold.
     assert "p99.9" in proc.stdout and "wake_error" in proc.stdout
     assert "budgets:" in proc.stdout and "hold" in proc.stdout
+    # Issue 13's goals against the floor measured in the same run: ratios, budgets, a verdict line each.
+    alone = data["baselines"]["ik_alone_paced"]
+    assert alone["n"] == 2 * 120 - 12 and 0 < alone["median"] <= alone["p99"] < math.inf  # 2 s paced, warm-up left out
+    assert "floor_steal_1ms" in data["baselines"]
+    tick_goal = data["budgets"]["tick_compute.p99_vs_ik_alone_plus_floor"]
+    assert tick_goal["value"] == data["figures"]["tick_compute"]["p99"]
+    assert tick_goal["limit"] == pytest.approx(alone["p99"] + data["baselines"]["floor_steal_1ms"]["p99"])
+    wake_goal = data["budgets"]["wake_error.p99_vs_floor"]
+    assert wake_goal["limit"] == pytest.approx(1.5 * data["baselines"]["floor_sleep_wake_error"]["p99"])
+    for ratio in ("tick_compute/ik_alone_paced+floor_steal_1ms", "wake_error/floor_sleep_wake_error", "stage_ik/ik_alone_paced"):
+        assert 0 < data["ratios"][ratio] < math.inf, ratio
+    assert "tick compute p99" in proc.stdout and "(goal < 1: " in proc.stdout
+    assert "wake-up error p99 / the bare sleep loop's" in proc.stdout and "(goal < 1.5: " in proc.stdout
 
 
 def test_measure_loop_writes_a_png(measured: tuple[subprocess.CompletedProcess[str], dict, Path]) -> None:
@@ -65,6 +79,7 @@ def test_measure_loop_writes_a_png(measured: tuple[subprocess.CompletedProcess[s
 
 
 BAD_FLAGS = [["--duration", v] for v in ("-1", "nan", "abc", "inf", "1e9")] + [["--seed", "-3"]]
+BAD_FLAGS += [["--ik-probe-ticks", v] for v in ("-1", "abc", "2.5", "99999999")]
 
 
 @pytest.mark.parametrize("args", BAD_FLAGS)
@@ -123,6 +138,9 @@ def test_config_bounds() -> None:
             LoopBenchConfig(duration_s=bad)
     with pytest.raises(ValueError):
         LoopBenchConfig(seed=-1)
+    for bad_ticks in (-1, 10**9, 2.5, True):
+        with pytest.raises(ValueError, match="ik_probe_ticks"):
+            LoopBenchConfig(ik_probe_ticks=bad_ticks)  # type: ignore[arg-type]  # wrong types on purpose
     assert default_png_path(Path("a/b.json")) == Path("a/b.png")
     assert default_png_path(None) == Path("out/measure_loop.png")
 

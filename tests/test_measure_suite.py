@@ -16,7 +16,15 @@ from teleop_rt.measure.loop_phases import schedule_errors
 from teleop_rt.measure.netem import LinkImpairment
 from teleop_rt.measure.report import Budget, Figure, StageReport
 from teleop_rt.measure.suite_plan import StageRun, SuiteConfig, plan, variant_name
-from teleop_rt.measure.suite_report import DESIGN_BUDGETS, budget_rows, comparison_rows, render_report, summary_text, write_outputs
+from teleop_rt.measure.suite_report import (
+    DESIGN_BUDGETS,
+    FLOOR_GOALS,
+    budget_rows,
+    comparison_rows,
+    render_report,
+    summary_text,
+    write_outputs,
+)
 
 MACHINE = {"cpu_model": "test cpu", "cpus": 2, "platform": "test", "python": "3.11"}
 
@@ -93,8 +101,22 @@ def test_budget_verdicts_and_summary() -> None:
     assert rows["loop: no drift"][0] == "holds"
     assert rows[DESIGN_BUDGETS[8][0]][0] == "not measured" and "torch" in rows[DESIGN_BUDGETS[8][0]][1]
     text = summary_text(_synthetic_runs())
-    assert text.startswith("teleop-rt measure all: 2 budgets hold, 1 missed, 7 not measured")
+    assert text.startswith("teleop-rt measure all: 2 budgets hold, 1 missed, 9 not measured")  # 7 DESIGN.md rows, 2 floor goals
     assert "stage policy: skipped" in text and "stage zenoh: FAILED" in text
+
+
+def test_the_floor_goals_have_their_rows_beside_the_design_budgets() -> None:
+    runs = _synthetic_runs()
+    loop = runs[1].report
+    assert loop is not None
+    loop.budgets[FLOOR_GOALS[0][2]] = Budget(limit=0.45, value=77.0)  # wake-up p99 against 1.5 x the bare loop's
+    loop.budgets[FLOOR_GOALS[1][2]] = Budget(limit=1900.0, value=1500.0)  # tick p99 against IK alone paced + floor
+    rows = {t: (v, x) for t, v, x in budget_rows(runs)}
+    assert rows[FLOOR_GOALS[0][0]] == ("MISSED", "77 (limit 0.45)")
+    assert rows[FLOOR_GOALS[1][0]] == ("holds", "1500 (limit 1900)")
+    assert not [t for t in rows if any(key in t for _, _, key in FLOOR_GOALS)]  # not listed again among the other budgets
+    md = render_report(runs, "synthetic", MACHINE)
+    assert f"| {FLOOR_GOALS[1][0]} | holds | 1500 (limit 1900) |" in md
 
 
 def test_write_outputs_writes_json_samples_plots_and_summary(tmp_path: Path) -> None:
@@ -159,6 +181,10 @@ def test_measure_all_quick_on_the_ik_stage_idle_and_busy(tmp_path: Path) -> None
     assert data["stage"] == "ik" and "ik_self_collision.p99" in data["budgets"]
     samples = json.loads((out / "ik_samples.json").read_text())
     assert len(samples["ik_self_collision"]["values"]) == data["figures"]["ik_self_collision"]["n"]
+    # The solvers paced as the loop calls them, beside back-to-back, with their raw samples and ratios.
+    assert len(samples["ik_self_collision_paced"]["values"]) == data["figures"]["ik_self_collision_paced"]["n"] == 120 - 12
+    assert data["ratios"]["ik_self_collision_paced/ik_self_collision"] > 0
+    assert "| ik_self_collision_paced |" in (out / "report.md").read_text()
     assert "## Stage `ik`" in (out / "report.md").read_text()
 
 

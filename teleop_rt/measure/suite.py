@@ -81,7 +81,8 @@ def _run_ik(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> StageRun
     from teleop_rt.measure.ik_stage import IKBenchConfig, run_ik_stage
 
     raw: dict[str, list[float]] = {}
-    report = run_ik_stage(load_description(), IKBenchConfig(ticks=300 if cfg.quick else 3000, seed=cfg.seed), samples=raw)
+    config = IKBenchConfig(ticks=300 if cfg.quick else 3000, seed=cfg.seed, paced_ticks=120 if cfg.quick else 1200, realtime=cfg.realtime)
+    report = run_ik_stage(load_description(), config, samples=raw)
     return StageRun("ik", report, {k: _arr(v) for k, v in raw.items()})
 
 
@@ -116,6 +117,8 @@ def _loop_run(name: str, cfg: SuiteConfig, out: Path, netem: tuple[Any, Any] | N
         samples["arrival_to_command"] = us(ours.arrival_to_command_ns)
     if naive.arrival_to_command_ns.size:
         samples["naive_arrival_to_command"] = us(naive.arrival_to_command_ns)
+    if result.ik_alone is not None:  # the IK alone, paced, before the phases
+        samples["ik_alone_paced"] = _arr(result.ik_alone.times_us)
     png = f"{name}.png"
     write_histogram(result, out / png)
     if netem is not None:

@@ -40,6 +40,17 @@ DESIGN_BUDGETS: tuple[tuple[str, str, str], ...] = (
 )
 
 
+# Issue 13's goals against the machine's own floor (teleop_rt.measure.loop_report), beside the absolute budgets.
+FLOOR_GOALS: tuple[tuple[str, str, str], ...] = (
+    ("loop wake-up error p99 within 1.5 x the bare SCHED_FIFO sleep loop's (same run)", "loop", "wake_error.p99_vs_floor"),
+    (
+        "tick compute p99 within the IK alone paced at 120 Hz (p99) + the floor (what the host took from a 1 ms compute, p99)",
+        "loop",
+        "tick_compute.p99_vs_ik_alone_plus_floor",
+    ),
+)
+
+
 def _stats_of(figure: Figure, samples: np.ndarray | None) -> dict[str, float | None]:
     if samples is not None and samples.size == figure.n and samples.size > 0:
         return dict(summarise(samples).as_dict())
@@ -142,11 +153,11 @@ def write_plots(run: StageRun, out: Path) -> list[str]:
 
 
 def budget_rows(runs: Sequence[StageRun]) -> list[tuple[str, str, str]]:
-    """(DESIGN.md budget, verdict, measured) for every budget row, in DESIGN.md's order, then any other budget a stage checked."""
+    """(budget, verdict, measured) for every DESIGN.md budget row in its order, the floor goals, then any other budget a stage checked."""
     by_stage = {r.name: r for r in runs}
     rows = []
     covered: set[tuple[str, str]] = set()
-    for text, stage, key in DESIGN_BUDGETS:
+    for text, stage, key in DESIGN_BUDGETS + FLOOR_GOALS:
         run = by_stage.get(stage)
         if run is None:
             rows.append((text, "not measured", f"stage {stage} not selected"))
@@ -287,6 +298,7 @@ def _comparison_markdown(runs: Sequence[StageRun]) -> list[str]:
 
 __all__ = [
     "DESIGN_BUDGETS",
+    "FLOOR_GOALS",
     "STAT_COLUMNS",
     "budget_rows",
     "comparison_rows",
