@@ -28,7 +28,7 @@ from kinematics.ik import IKConfig, WholeBodyIK
 from kinematics.rotations import axis_angle_to_quaternion, matrix_to_quaternion, quaternion_multiply
 from kinematics.smoothing import JointSmoother, SmootherConfig
 from kinematics.targets import BodyTargets, Pose
-from teleop_rt.measure.paced import MAX_PACED_TICKS, WHY, PacedConfig, PacedRun, time_paced
+from teleop_rt.measure.paced import MAX_PACED_TICKS, WHY, PacedConfig, PacedRun, thread_scheduling, time_paced
 from teleop_rt.measure.report import Figure, StageReport
 
 IK_P99_BUDGET_US = 300.0  # DESIGN.md: whole-body IK solve (20 DoF, self-collision on) p99 < 0.3 ms
@@ -221,8 +221,10 @@ def _add_paced(
     ik_p99 = report.figures["ik_self_collision_paced"].p99
     verdict = "holds" if ik_p99 < IK_P99_BUDGET_US else "missed"
     report.notes.append(
-        f"{WHY}. Paced ({runs['ik_self_collision'].describe()} each): " + "; ".join(parts) + f". "
-        f"The IK budget (p99 < {IK_P99_BUDGET_US:g} us) paced: {ik_p99:.0f} us, {verdict}"
+        f"{WHY}. Paced ({runs['ik_self_collision'].describe()} each; back-to-back ran on the calling thread, "
+        f"{thread_scheduling()}): "
+        + "; ".join(parts)
+        + f". The IK budget (p99 < {IK_P99_BUDGET_US:g} us) paced: {ik_p99:.0f} us, {verdict}"
     )
 
 

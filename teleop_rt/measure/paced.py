@@ -95,7 +95,7 @@ def time_paced(call: Callable[[int], object], config: PacedConfig | None = None)
                 from teleop_rt.process_realtime import loop_settings
 
                 apply_realtime(loop_settings())
-            scheduling[0] = _scheduling()
+            scheduling[0] = thread_scheduling()
             timer.start()
             for k in range(cfg.ticks):
                 timer.wait()
@@ -117,7 +117,8 @@ def time_paced(call: Callable[[int], object], config: PacedConfig | None = None)
     return PacedRun(times_us=times, wake_errors_us=wakes, overruns=wake.overruns, scheduling=scheduling[0])
 
 
-def _scheduling() -> str:
+def thread_scheduling() -> str:
+    """The calling thread's scheduling in a few words (``SCHED_FIFO 50``, ``SCHED_OTHER``)."""
     from drivers.realtime import scheduling
 
     s = scheduling()
@@ -125,4 +126,4 @@ def _scheduling() -> str:
     return f"{policy} {s['priority']}" if policy in ("SCHED_FIFO", "SCHED_RR") else policy
 
 
-__all__ = ["MAX_PACED_TICKS", "WHY", "PacedConfig", "PacedRun", "time_paced"]
+__all__ = ["MAX_PACED_TICKS", "WHY", "PacedConfig", "PacedRun", "thread_scheduling", "time_paced"]
