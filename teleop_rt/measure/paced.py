@@ -29,8 +29,9 @@ RATE_HZ = 120.0  # the loop's rate (LoopConfig default)
 MAX_PACED_TICKS = 72_000  # 10 min at 120 Hz per paced run
 WHY = (
     "paced: one call per 1/120 s period, the thread sleeping then spinning to each absolute deadline as the loop's "
-    "LoopTimer does, nothing else between calls; between two calls the vCPU idles ~8 ms (it halts, the host runs "
-    "other work), so each call starts with caches, TLB and branch predictors cold: the paced figure is what the "
+    "LoopTimer does, nothing else between calls; between two calls the thread waits ~8 ms (an idle vCPU halts and the "
+    "host runs other work; on a busy one other processes run), so each call starts with caches, TLB and branch "
+    "predictors cold: the paced figure is what the "
     "loop's tick pays, the back-to-back one is the solver's best case"
 )
 
