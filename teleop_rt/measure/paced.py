@@ -23,6 +23,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from drivers.realtime import apply_realtime, scheduling
+from teleop_rt.process_realtime import loop_settings
 from teleop_rt.timing import LoopTimer, LoopTimerConfig
 
 RATE_HZ = 120.0  # the loop's rate (LoopConfig default)
@@ -92,9 +94,6 @@ def time_paced(call: Callable[[int], object], config: PacedConfig | None = None)
     def run() -> None:
         try:
             if cfg.realtime:
-                from drivers.realtime import apply_realtime
-                from teleop_rt.process_realtime import loop_settings
-
                 apply_realtime(loop_settings())
             scheduling[0] = thread_scheduling()
             timer.start()
@@ -120,8 +119,6 @@ def time_paced(call: Callable[[int], object], config: PacedConfig | None = None)
 
 def thread_scheduling() -> str:
     """The calling thread's scheduling in a few words (``SCHED_FIFO 50``, ``SCHED_OTHER``)."""
-    from drivers.realtime import scheduling
-
     s = scheduling()
     policy = str(s["policy"])
     return f"{policy} {s['priority']}" if policy in ("SCHED_FIFO", "SCHED_RR") else policy
