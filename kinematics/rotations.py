@@ -263,10 +263,16 @@ def rotation_6d_to_quaternion(r6: ArrayLike) -> FloatArray:
 
 def pose_to_matrix(position: ArrayLike, quaternion: ArrayLike) -> FloatArray:
     """Homogeneous transform (4, 4) from a position [m] and a quaternion ``(x, y, z, w)``."""
-    T = np.eye(4)
-    T[:3, :3] = quaternion_to_matrix(quaternion)
-    T[:3, 3] = as_vector(position, 3, "position")
-    return T
+    x, y, z, w = _unit_quaternion(quaternion, "quaternion")
+    px, py, pz = as_vector(position, 3, "position").tolist()
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), px],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), py],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), pz],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def unity_position_to_robot(p_unity: ArrayLike) -> FloatArray:
