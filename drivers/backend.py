@@ -44,6 +44,8 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from drivers.backend_health import STATE_COMPONENT as STATE_COMPONENT  # re-exported: the component's name
+from drivers.backend_health import HealthComponents
 from drivers.clock_sync import ClockOffset, ClockQueryError, measure_clock_offset
 from drivers.command_publisher import CommandPublisher, OutgoingCommand
 from drivers.imaging import decode_jpeg
@@ -55,11 +57,11 @@ from drivers.protocol import (
     decode_camera_info,
     decode_compressed_image,
     decode_pose_stamped,
-    encode_command,
     encode_eye_params,
     sample_attachment,
 )
 from drivers.session import default_driver_endpoints, session_config, undeclare_all
+from drivers.wire_commands import CommandEncoder
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import (
     BackendError,
@@ -76,7 +78,12 @@ from kinematics.targets import Pose
 
 log = logging.getLogger(__name__)
 
-STATE_COMPONENT = "zenoh.joint_states"
+_F64 = np.dtype(np.float64)
+_all = np.logical_and.reduce
+_isfinite = np.isfinite
+_minimum = np.minimum
+_maximum = np.maximum
+_new_tuple = tuple.__new__
 
 
 @dataclass(frozen=True)
@@ -141,10 +148,23 @@ class ZenohBackend:
             for g in self._groups
         }
         n = description.n_joints
+        self._shape = (n,)
+        # lower, upper, -velocity, velocity: the clip of every command (read-only arrays)
+        neg_velocity = -np.asarray(description.velocity, dtype=np.float64)
+        neg_velocity.setflags(write=False)
+        self._limits = (description.lower, description.upper, neg_velocity, description.velocity)
+        self._threaded = config.threaded_commands
+        self._encoder = CommandEncoder(description, self._feedforward)
         self._states = JointStateAssembler(description, self.clock)  # the merge (callback threads)
         self._state: JointState | None = None
         self._peak_speed = np.zeros(n)  # highest |velocity| in the states received since reset_peak_speed()
         self._alive: dict[str, bool] = {d: False for d in config.drivers}
+        served = config.driver_groups or {}
+        joints = {
+            name: np.array([i for g in served.get(name, ()) if g in self._groups for i in self._groups[g]], dtype=np.intp)
+            for name in self._alive
+        }
+        self._health = HealthComponents(description.joint_names, tuple(self._alive), joints, config.state_timeout_s)
         self._seq = 0
         # (highest command seq acknowledged by a driver's state, monotonic receive time of the state that raised it,
         # that state's send time on the driver's wire clock): one tuple, replaced whole, so a reader never sees a mix
@@ -242,23 +262,28 @@ class ZenohBackend:
         """
         if not self._connected:
             raise BackendError("send_command: zenoh backend is not connected")
-        d = self.description
+        # Every tick: as few numpy calls as the checks need (each costs 5-20 us in the loop, its caches cold
+        # after the sleep between ticks); arrays of float64 (the loop's) are not converted again.
         try:
-            q = np.asarray(command.position, dtype=np.float64)
-            v = np.asarray(command.velocity, dtype=np.float64)
+            q, v = command.position, command.velocity
+            if type(q) is not np.ndarray or q.dtype is not _F64:
+                q = np.asarray(q, dtype=np.float64)
+            if type(v) is not np.ndarray or v.dtype is not _F64:
+                v = np.asarray(v, dtype=np.float64)
         except (TypeError, ValueError, AttributeError) as exc:
             raise BackendError(f"malformed command: {exc}") from None
-        if q.shape != (d.n_joints,) or v.shape != (d.n_joints,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
-            raise BackendError(f"malformed command: expected {d.n_joints} finite positions and velocities")
-        q = np.clip(q, d.lower, d.upper)
-        v = np.clip(v, -d.velocity, d.velocity)
-        q.setflags(write=False)
-        v.setflags(write=False)
+        if q.shape != self._shape or v.shape != self._shape or not (_all(_isfinite(q)) and _all(_isfinite(v))):
+            raise BackendError(f"malformed command: expected {self._shape[0]} finite positions and velocities")
+        lim = self._limits
+        q = _minimum(_maximum(q, lim[0]), lim[1])  # np.clip without its Python wrapper; new arrays, never the caller's
+        v = _minimum(_maximum(v, lim[2]), lim[3])
+        q.flags.writeable = False
+        v.flags.writeable = False
         self._seq += 1
         effective = command.effective_ns
         outgoing = OutgoingCommand(self._seq, q, v, None if effective is None else self.clock.to_wire(int(effective)), time.monotonic_ns())
-        if self._outbox is not None and self.config.threaded_commands:
-            self._outbox.offer(outgoing)  # the puts happen on the publisher's thread
+        if self._outbox is not None and self._threaded:
+            self._outbox.offer(outgoing)  # the encoding and the puts happen on the publisher's thread
         else:
             self._put_command(outgoing)
         self._counts["commands"] += 1
@@ -267,8 +292,7 @@ class ZenohBackend:
     def _put_command(self, command: OutgoingCommand) -> None:
         """One Float64MultiArray per group, all with the same attachment (seq, send time, effective time)."""
         attachment = Attachment(command.seq, time.time_ns(), effective_time_ns=command.effective_wire_ns).encode()
-        for group, idx in self._groups.items():
-            payload = encode_command(group, command.position[idx], command.velocity[idx] if self._feedforward[group] else None)
+        for group, payload in self._encoder.encode(command.position, command.velocity):
             self._publishers[group].put(payload, attachment=attachment)
 
     @property
@@ -294,8 +318,7 @@ class ZenohBackend:
 
     def command_ack(self) -> CommandAck:
         """The last command's seq and the newest acknowledgement a driver's state carried (the contract's ack)."""
-        acked = self._acked
-        return CommandAck(self._seq, acked[0], acked[1], acked[2])
+        return _new_tuple(CommandAck, (self._seq, *self._acked))  # the NamedTuple without its Python-level __new__
 
     @property
     def state_ack(self) -> int:
@@ -360,39 +383,11 @@ class ZenohBackend:
         return self._target
 
     def health(self) -> list[ComponentHealth]:
-        now = time.monotonic_ns()
-        heard = self._states.heard_ns()
-        never = heard == 0
-        stale = (now - heard) > int(self.config.state_timeout_s * 1e9)
-        out = []
-        served = self.config.driver_groups or {}
-        for name, alive in self._alive.items():
-            idx = [i for g in served.get(name, ()) if g in self._groups for i in self._groups[g]]
-            if alive and idx and bool(np.all(stale[idx] & ~never[idx])):
-                out.append(
-                    ComponentHealth(
-                        f"driver.{name}",
-                        False,
-                        f"frozen: liveliness token present but no joint state within {self.config.state_timeout_s * 1e3:.0f} ms",
-                    )
-                )
-            else:
-                out.append(
-                    ComponentHealth(
-                        f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)"
-                    )
-                )
-        if not self._connected:
-            out.append(ComponentHealth(STATE_COMPONENT, False, "not connected"))
-        elif np.any(never | stale):
-            names = [self.description.joint_names[i] for i in np.flatnonzero(never | stale)]
-            shown = ", ".join(names[:4]) + (f" (+{len(names) - 4})" if len(names) > 4 else "")
-            out.append(
-                ComponentHealth(STATE_COMPONENT, False, f"no joint state within {self.config.state_timeout_s * 1e3:.0f} ms for {shown}")
-            )
-        else:
-            out.append(ComponentHealth(STATE_COMPONENT, True, f"{self.counters['states']} states"))
-        return out
+        """``driver.<name>`` per required driver and ``zenoh.joint_states`` (module docstring); cheap every tick."""
+        states = self._states
+        return self._health.components(
+            self._connected, tuple(self._alive.values()), states.oldest_heard_ns, states.heard_view(), time.monotonic_ns()
+        )
 
     def __enter__(self) -> ZenohBackend:
         self.connect()

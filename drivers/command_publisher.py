@@ -2,10 +2,13 @@
 
 A tick's command is one Float64MultiArray per joint group (the keys and
 types the hardware drivers expect), five puts that cost 0.3-0.7 ms of the
-tick when made in it. :class:`CommandPublisher` takes the command in a
-single slot (newest wins: a command not yet put when the next one comes is
-superseded and counted, never queued) and a thread of its own encodes and
-puts it. The tick only copies references and sets an event.
+tick when made in it. :class:`CommandPublisher` hands the command to a
+thread of its own that encodes and puts it; newest wins: a command not yet
+put when the next one comes is superseded and counted, never put. The tick
+pays one ``SimpleQueue.put`` (C, no Python-level lock or condition); the
+thread takes everything waiting and puts only the newest, so at most the
+commands of one put's duration wait (bounded by ``MAX_WAITING`` whatever
+happens to the thread).
 
 :meth:`CommandPublisher.publish_now` puts synchronously (a brake on
 disconnect must be on the wire before the publishers go).
@@ -14,11 +17,12 @@ disconnect must be on the wire before the publishers go).
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,9 +32,8 @@ log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class OutgoingCommand:
-    """One tick's command, in canonical joint order, with its wire attachment fields."""
+class OutgoingCommand(NamedTuple):
+    """One tick's command, in canonical joint order, with its wire attachment fields (a NamedTuple: built every tick)."""
 
     seq: int
     position: FloatArray
@@ -41,21 +44,31 @@ class OutgoingCommand:
 
 PutCommand = Callable[[OutgoingCommand], None]
 
+MAX_WAITING = 64  # commands handed over and not yet taken by the thread; beyond, the oldest is dropped (superseded)
+
 
 class CommandPublisher:
-    """A single-slot outbox and the thread that empties it with ``put``."""
+    """An outbox (newest wins) and the thread that empties it with ``put``."""
 
     def __init__(self, put: PutCommand, name: str = "zenoh-commands") -> None:
         self._put = put
         self._name = name
-        self._cond = threading.Condition()
-        self._pending: OutgoingCommand | None = None
+        self._waiting: queue.SimpleQueue[OutgoingCommand | None] = queue.SimpleQueue()  # None: wake up and check _stop
         self._put_lock = threading.Lock()  # one put sequence at a time (thread vs publish_now)
+        self._last_put_seq = -1  # never put an older command after a newer one (a brake put while the thread held one)
         self._stop = False
         self._thread: threading.Thread | None = None
-        self.superseded = 0  # commands replaced in the slot before they were put
+        # commands replaced by a newer one before they were put, counted where it happens (one writer each):
+        self._superseded_taken = 0  # the thread took a newer one with it
+        self._superseded_order = 0  # a newer one was put first (under the put lock)
+        self._superseded_dropped = 0  # the queue was full (the offering thread)
         self.put_errors = 0
         self.handoff_ns: deque[int] = deque(maxlen=1 << 16)  # handed over -> every group put, per command (benchmarks)
+
+    @property
+    def superseded(self) -> int:
+        """Commands replaced by a newer one before they were put."""
+        return self._superseded_taken + self._superseded_order + self._superseded_dropped
 
     def start(self) -> None:
         """Start the publishing thread (idempotent)."""
@@ -67,16 +80,14 @@ class CommandPublisher:
 
     def offer(self, command: OutgoingCommand) -> None:
         """Hand a command to the thread; returns at once."""
-        with self._cond:
-            if self._pending is not None:
-                self.superseded += 1
-            self._pending = command
-            self._cond.notify()
+        waiting = self._waiting
+        waiting.put(command)
+        if waiting.qsize() > MAX_WAITING:  # the thread is stuck or not started: keep the newest only, counted
+            self._drop_waiting(count=True)
 
     def publish_now(self, command: OutgoingCommand) -> None:
         """Put ``command`` in the caller's thread, superseding anything pending."""
-        with self._cond:
-            self._pending = None
+        self._drop_waiting(count=False)
         self._put_one(command)
 
     def stop(self, timeout_s: float = 1.0) -> None:
@@ -84,28 +95,52 @@ class CommandPublisher:
         thread = self._thread
         if thread is None:
             return
-        with self._cond:
-            self._stop = True
-            self._cond.notify()
+        self._stop = True
+        self._waiting.put(None)
         thread.join(timeout_s)
         if thread.is_alive():
             log.error("%s did not stop within %.1f s", self._name, timeout_s)
         self._thread = None
 
-    def _run(self) -> None:
+    def _drop_waiting(self, count: bool) -> None:
+        """Empty the queue but for its newest command (``count=False``: drop all, uncounted)."""
+        newest: OutgoingCommand | None = None
         while True:
-            with self._cond:
-                while self._pending is None and not self._stop:
-                    self._cond.wait()
-                command, self._pending = self._pending, None
-                stopping = self._stop
-            if command is not None:
-                self._put_one(command)
-            if stopping:
+            try:
+                item = self._waiting.get_nowait()
+            except queue.Empty:
+                break
+            if item is not None:
+                if newest is not None and count:
+                    self._superseded_dropped += 1
+                newest = item
+        if count and newest is not None:
+            self._waiting.put(newest)
+
+    def _run(self) -> None:
+        waiting = self._waiting
+        while True:
+            newest = waiting.get()
+            while True:  # everything that came meanwhile: only the newest is put
+                try:
+                    item = waiting.get_nowait()
+                except queue.Empty:
+                    break
+                if item is not None:
+                    if newest is not None:
+                        self._superseded_taken += 1
+                    newest = item
+            if newest is not None:
+                self._put_one(newest)
+            if self._stop and waiting.empty():  # stop() puts what was pending first
                 return
 
     def _put_one(self, command: OutgoingCommand) -> None:
         with self._put_lock:
+            if command.seq <= self._last_put_seq:  # a newer one (publish_now) went first: this one is superseded
+                self._superseded_order += 1
+                return
+            self._last_put_seq = command.seq
             try:
                 self._put(command)
             except Exception as exc:  # a closed session, a dropped publisher: counted, the next tick tries again

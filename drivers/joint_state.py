@@ -72,7 +72,10 @@ class JointStateAssembler:
         self._pos = np.array(description.rest, dtype=np.float64)
         self._vel = np.zeros(n)
         self._stamp = np.full(n, np.iinfo(np.int64).min, dtype=np.int64)  # wire stamp merged per joint
-        self._heard_ns = np.zeros(n, dtype=np.int64)  # monotonic receive time per joint, 0: never
+        # monotonic receive time per joint, 0: never; replaced whole (read-only) on every merge, so a reader takes it without the lock
+        self._heard_ns = np.zeros(n, dtype=np.int64)
+        self._heard_ns.setflags(write=False)
+        self._oldest_heard_ns = 0  # min of _heard_ns (<= 0 while a joint was never heard): the per-tick health check reads only this
         self._name_maps: dict[tuple[str, ...], tuple[NDArray[np.intp], NDArray[np.intp], bool]] = {}
         self._state: JointState | None = None
         self.counters = dict.fromkeys(COUNTERS, 0)
@@ -84,8 +87,16 @@ class JointStateAssembler:
 
     def heard_ns(self) -> NDArray[np.int64]:
         """Per joint, the monotonic time a message last updated it (0: never); a copy."""
-        with self._lock:
-            return self._heard_ns.copy()
+        return self._heard_ns.copy()
+
+    def heard_view(self) -> NDArray[np.int64]:
+        """:meth:`heard_ns` without the copy: a read-only snapshot, never changed after it is returned."""
+        return self._heard_ns
+
+    @property
+    def oldest_heard_ns(self) -> int:
+        """The oldest of :meth:`heard_ns` (<= 0 while some joint was never heard): one int, for checks every tick."""
+        return self._oldest_heard_ns
 
     def add(self, payload: bytes, received_ns: int) -> Merge:
         """Decode and merge one message received at ``received_ns`` (monotonic).
@@ -114,9 +125,13 @@ class JointStateAssembler:
             pos[dst], vel[dst] = msg.position[src], msg.velocity[src]
             self._pos, self._vel = pos, vel
             self._stamp[dst] = msg.stamp_ns
-            self._heard_ns[dst] = received_ns
+            heard = self._heard_ns.copy()
+            heard[dst] = received_ns
+            heard.setflags(write=False)
+            oldest = int(heard.min())
+            self._heard_ns, self._oldest_heard_ns = heard, oldest
             self.counters["states"] += 1
-            if not bool(np.all(self._heard_ns > 0)):
+            if oldest <= 0:  # some joint never heard
                 return Merge(True, None)
             pos.setflags(write=False)
             vel.setflags(write=False)

@@ -15,6 +15,10 @@ Floor (same run): a raw zenoh ping-pong between this process and a plain
 echo process (no project code, no CDR) with the same payload sizes: a
 command-sized ping, a state-sized pong.
 
+The loop-side calls per tick (``health``, ``send_command``, ``command_ack``),
+back to back and paced like the loop, beside the pre-#13 implementation in
+the same run: :mod:`teleop_rt.measure.backend_calls`.
+
 Also: what ``send_command`` costs the loop, CDR encode/decode of the real
 messages, the driver's idle state rate (inter-arrival times), and the
 driver's clock offset against the runtime's (NTP-style exchanges on its
@@ -47,6 +51,7 @@ import zenoh
 from drivers.clock_sync import ClockOffset, ClockSyncEstimator, clock_exchanges
 from drivers.protocol import decode_joint_state, encode_command, encode_joint_state
 from drivers.testing import DriverProcess, free_port
+from teleop_rt.measure.backend_calls import BackendCallsResult
 
 PING_KEY = "bench/ping"
 PONG_KEY = "bench/pong"
@@ -69,13 +74,17 @@ class ZenohBenchConfig:
     impaired_ack_timeout_s: float = 5.0  # a stalled chunk (netem "loss") holds a round trip for its RTO
     secured: bool = False  # also through a router: plain tcp, then TLS + user/password + the ACL of secure-router.json5
     secured_samples: int = 1000  # round trips per router run
+    # the loop-side backend calls per tick, new beside the pre-#13 implementation (teleop_rt/measure/backend_calls.py);
+    # ticks per implementation, back to back and paced (0: not measured)
+    call_ticks: int = 2000
+    paced_call_ticks: int = 500
 
     def __post_init__(self) -> None:
         for name in ("samples", "impaired_samples", "clock_exchanges", "secured_samples"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an int >= 1, got {v!r}")
-        for name in ("warmup", "impaired_warmup", "port"):
+        for name in ("warmup", "impaired_warmup", "port", "call_ticks", "paced_call_ticks"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name} must be an int >= 0, got {v!r}")
@@ -109,6 +118,7 @@ class ZenohBenchResult:
     secured_rtt_us: np.ndarray | None = None  # through the secured router: TLS + user/password + ACL
     routed_lost: int = 0
     secured_lost: int = 0
+    backend_calls: BackendCallsResult | None = None  # health / send_command / command_ack per tick, new and old
 
 
 def _echo_main(port: int, pong_size: int) -> None:
@@ -277,6 +287,7 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
     """
     from drivers.backend import ZenohBackend, ZenohBackendConfig
     from kinematics.description import load_description
+    from teleop_rt.measure.backend_calls import measure_backend_calls
 
     d = load_description()
     n_total = config.samples + config.warmup
@@ -320,6 +331,9 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
             rtt, send, lost = _round_trips(b, hold, n_total, config.warmup, config.spacing_s, 0.5)
         finally:
             b.disconnect()
+        calls = None
+        if config.call_ticks or config.paced_call_ticks:
+            calls = measure_backend_calls(d, (f"tcp/127.0.0.1:{port}",), config.call_ticks, config.paced_call_ticks)
         if proxy is not None:
             with proxy(port) as proxied_port:
                 # Only the proxy's port: every byte between the two sessions crosses it (no scouting).
@@ -367,6 +381,7 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
         secured_rtt_us=None if secured is None else np.asarray(secured),
         routed_lost=routed_lost,
         secured_lost=secured_lost,
+        backend_calls=calls,
     )
 
 

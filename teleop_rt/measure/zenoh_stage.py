@@ -93,6 +93,10 @@ def zenoh_report(result: ZenohBenchResult, samples: dict[str, Any] | None = None
             f"through the secured router {secured.median:.0f} / {secured.p99:.0f} "
             f"(lost: routed {result.routed_lost}, secured {result.secured_lost}); router, driver and runtime in three processes"
         )
+    if result.backend_calls is not None:
+        from teleop_rt.measure.backend_calls import add_backend_call_figures
+
+        add_backend_call_figures(r, result.backend_calls, raw_samples)
     n_rt = result.rtt_us.size
     r.notes.append(
         f"message rates in the round-trip run: {n_rt} ticks -> {5 * n_rt} commands and {n_rt} on-command states (one per tick seq) plus the 250 Hz periodic ones"
@@ -206,6 +210,8 @@ def _cmd_measure_zenoh(args: argparse.Namespace) -> int:
         impaired_samples=args.netem_samples,
         secured=args.secured,
         secured_samples=args.secured_samples,
+        call_ticks=args.call_ticks,
+        paced_call_ticks=args.paced_call_ticks,
     )
     if args.netem:
         try:
@@ -268,6 +274,18 @@ def register(measure_stages: Any) -> argparse.ArgumentParser:
         type=int_in(1, 1_000_000, "a number of round trips"),
         default=1000,
         help="round trips per router run (default 1000)",
+    )
+    z.add_argument(
+        "--call-ticks",
+        type=int_in(0, 1_000_000, "a number of ticks"),
+        default=2000,
+        help="ticks of the backend's loop-side calls (health, send_command, command_ack) back to back, per implementation (default 2000; 0: none)",
+    )
+    z.add_argument(
+        "--paced-call-ticks",
+        type=int_in(0, 100_000, "a number of ticks"),
+        default=500,
+        help="the same calls paced like the loop (a 1/120 s sleep before each tick), per implementation (default 500, ~8 s; 0: none)",
     )
     add_impairment_flags(z)
     z.set_defaults(func=_cmd_measure_zenoh, delay_ms=40.0, jitter_ms=10.0, loss=0.01)  # as measure all --netem
