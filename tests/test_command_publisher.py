@@ -58,3 +58,26 @@ def test_a_failing_put_is_counted_and_the_next_goes_on() -> None:
     pub.publish_now(command(1))
     pub.publish_now(command(2))
     assert pub.put_errors == 1 and put == [2]
+
+
+def test_an_older_command_is_never_put_after_a_newer_one() -> None:
+    put: list[int] = []
+    pub = CommandPublisher(lambda c: put.append(c.seq))
+    pub.publish_now(command(5))  # a brake went first
+    pub.offer(command(4))  # taken by the thread afterwards: older, superseded
+    pub.start()
+    pub.stop(timeout_s=10)
+    assert put == [5] and pub.superseded == 1
+
+
+def test_what_waits_for_a_stuck_thread_stays_bounded_and_the_newest_is_kept() -> None:
+    from drivers.command_publisher import MAX_WAITING
+
+    put: list[int] = []
+    pub = CommandPublisher(lambda c: put.append(c.seq))  # not started: nothing takes them
+    for seq in range(1, 3 * MAX_WAITING + 1):
+        pub.offer(command(seq))
+        assert pub._waiting.qsize() <= MAX_WAITING + 1
+    pub.start()
+    pub.stop(timeout_s=10)
+    assert put == [3 * MAX_WAITING] and pub.superseded == 3 * MAX_WAITING - 1

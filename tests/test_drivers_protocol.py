@@ -115,3 +115,29 @@ def test_decode_command_takes_the_layout_from_the_message_not_the_length() -> No
     ):
         with pytest.raises(ProtocolError):
             decode_command(raw, n)
+
+
+@pytest.mark.parametrize("feedforward", [False, True])
+def test_the_command_encoder_writes_the_serializers_bytes(description: RobotDescription, feedforward: bool) -> None:
+    """drivers.wire_commands: byte for byte what encode_command (rosbags) writes, for every group and odd values."""
+    from drivers.protocol import decode_command, encode_command
+    from drivers.wire_commands import CommandEncoder
+
+    d = description
+    enc = CommandEncoder(d, {g: feedforward for g in d.groups})
+    rng = np.random.default_rng(3)
+    n = d.n_joints
+    for values in (rng.normal(size=2 * n), np.full(2 * n, -0.0), np.full(2 * n, 1e300), np.full(2 * n, 5e-324)):
+        q, v = values[:n], values[n:]
+        got = dict(enc.encode(q, v))
+        assert list(got) == list(d.groups)
+        for g in d.groups:
+            idx = d.group_indices(g)
+            assert got[g] == encode_command(g, q[idx], v[idx] if feedforward else None), g
+            dq, dv = decode_command(got[g], idx.size, g)
+            np.testing.assert_array_equal(dq, q[idx])
+            assert (dv is not None) == feedforward
+    strided = np.arange(4 * n, dtype=np.float64)[::2]  # a non-contiguous view is encoded by value
+    assert enc.encode(strided[:n], strided[n:]) == enc.encode(strided[:n].copy(), strided[n:].copy())
+    with pytest.raises(ValueError, match="expected 20 positions"):
+        enc.encode(np.zeros(n - 1), np.zeros(n))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -143,19 +144,40 @@ class ReferenceBackend(ZenohBackend):
 def reference_health(b: ZenohBackend) -> list[ComponentHealth]:
     """``health()`` as it was before issue 13 (every list, mask and message rebuilt on every call)."""
     now = time.monotonic_ns()
-    heard = b._states.heard_ns()
+    return reference_health_components(
+        b.description.joint_names,
+        b._groups,
+        b._alive,
+        b.config.driver_groups or {},
+        b._connected,
+        b._states.heard_ns(),
+        now,
+        b.config.state_timeout_s,
+        lambda: b.counters["states"],
+    )
+
+
+def reference_health_components(
+    joint_names: tuple[str, ...],
+    groups: Mapping[str, np.ndarray],
+    alive_by_driver: Mapping[str, bool],
+    served: Mapping[str, tuple[str, ...]],
+    connected: bool,
+    heard: np.ndarray,
+    now: int,
+    state_timeout_s: float,
+    states_count: Callable[[], int],
+) -> list[ComponentHealth]:
+    """The pre-#13 computation from its inputs (also the oracle of tests/test_backend_health.py)."""
     never = heard == 0
-    stale = (now - heard) > int(b.config.state_timeout_s * 1e9)
+    stale = (now - heard) > int(state_timeout_s * 1e9)
     out = []
-    served = b.config.driver_groups or {}
-    for name, alive in b._alive.items():
-        idx = [i for g in served.get(name, ()) if g in b._groups for i in b._groups[g]]
+    for name, alive in alive_by_driver.items():
+        idx = [i for g in served.get(name, ()) if g in groups for i in groups[g]]
         if alive and idx and bool(np.all(stale[idx] & ~never[idx])):
             out.append(
                 ComponentHealth(
-                    f"driver.{name}",
-                    False,
-                    f"frozen: liveliness token present but no joint state within {b.config.state_timeout_s * 1e3:.0f} ms",
+                    f"driver.{name}", False, f"frozen: liveliness token present but no joint state within {state_timeout_s * 1e3:.0f} ms"
                 )
             )
         else:
@@ -164,16 +186,14 @@ def reference_health(b: ZenohBackend) -> list[ComponentHealth]:
                     f"driver.{name}", alive, "liveliness token present" if alive else "driver not present (no liveliness token)"
                 )
             )
-    if not b._connected:
+    if not connected:
         out.append(ComponentHealth("zenoh.joint_states", False, "not connected"))
     elif np.any(never | stale):
-        names = [b.description.joint_names[i] for i in np.flatnonzero(never | stale)]
+        names = [joint_names[i] for i in np.flatnonzero(never | stale)]
         shown = ", ".join(names[:4]) + (f" (+{len(names) - 4})" if len(names) > 4 else "")
-        out.append(
-            ComponentHealth("zenoh.joint_states", False, f"no joint state within {b.config.state_timeout_s * 1e3:.0f} ms for {shown}")
-        )
+        out.append(ComponentHealth("zenoh.joint_states", False, f"no joint state within {state_timeout_s * 1e3:.0f} ms for {shown}"))
     else:
-        out.append(ComponentHealth("zenoh.joint_states", True, f"{b.counters['states']} states"))
+        out.append(ComponentHealth("zenoh.joint_states", True, f"{states_count()} states"))
     return out
 
 
