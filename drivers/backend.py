@@ -10,9 +10,11 @@ Never blocks the loop:
   reference (:class:`drivers.joint_state.JointStateAssembler`, which refuses
   and counts malformed, non-finite and out-of-order ones); :meth:`read_state`
   returns that reference.
-- :meth:`send_command` validates, clips, splits per group and puts on
-  publishers declared at :meth:`connect` (a Zenoh put does not wait for
-  the network; congestion drops, it never blocks).
+- :meth:`send_command` validates and clips; the publisher thread
+  (:mod:`drivers.command_publisher`) splits per group, encodes
+  (:mod:`drivers.wire_commands`) and puts on publishers declared at
+  :meth:`connect` (a Zenoh put does not wait for the network; congestion
+  drops, it never blocks).
 - camera frames are kept as received (JPEG) and decoded on the first
   :meth:`latest_frame` call that wants them, in the caller's thread (the
   video thread, not the loop).
@@ -28,7 +30,8 @@ description heard within ``state_timeout_s``: the signal for drivers that
 declare no token, e.g. ros2_kortex behind zenoh-bridge-ros2dds). Any
 ``alive=False`` makes the supervisor hold and report the fault; when the
 driver returns, the components come back alive and the loop waits for the
-operator to re-engage.
+operator to re-engage. Called every tick, it answers from a cache
+(:mod:`drivers.backend_health`).
 """
 
 from __future__ import annotations
