@@ -280,11 +280,13 @@ class ZenohBackend:
         lim = self._limits
         q = _minimum(_maximum(q, lim[0]), lim[1])  # np.clip without its Python wrapper; new arrays, never the caller's
         v = _minimum(_maximum(v, lim[2]), lim[3])
-        q.flags.writeable = False
-        v.flags.writeable = False
+        q.setflags(write=False)  # (not .flags.writeable: that builds a flags object first)
+        v.setflags(write=False)
         self._seq += 1
         effective = command.effective_ns
-        outgoing = OutgoingCommand(self._seq, q, v, None if effective is None else self.clock.to_wire(int(effective)), time.monotonic_ns())
+        wire_effective = None if effective is None else self.clock.to_wire(int(effective))
+        # OutgoingCommand's fields in order, without the NamedTuple's Python-level __new__ (half the time)
+        outgoing: OutgoingCommand = _new_tuple(OutgoingCommand, (self._seq, q, v, wire_effective, time.monotonic_ns()))
         if self._outbox is not None and self._threaded:
             self._outbox.offer(outgoing)  # the encoding and the puts happen on the publisher's thread
         else:

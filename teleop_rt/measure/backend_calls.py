@@ -34,6 +34,7 @@ from kinematics.description import RobotDescription
 from kinematics.robot_interface import BackendError, CommandAck, ComponentHealth, JointCommand
 
 CALLS = ("health", "send_command", "command_ack")
+TICK = "health + send_command + command_ack"  # the three together: where the cold-cache cost of a tick's first call lands differs
 MODES = ("back-to-back", "paced")
 PACED_SLEEP_S = 1 / 120
 
@@ -218,6 +219,7 @@ def _tick_calls(b: ZenohBackend, hold: np.ndarray, zeros: np.ndarray, out: dict[
     out["health"].append(t1 - t0)
     out["send_command"].append(t2 - t1)
     out["command_ack"].append(t3 - t2)
+    out[TICK].append(t3 - t0)
 
 
 def measure_backend_calls(
@@ -245,7 +247,7 @@ def measure_backend_calls(
         hold = np.array(state.position)
         zeros = np.zeros_like(hold)
         for mode, ticks in (("back-to-back", back_to_back), ("paced", paced)):
-            raw: dict[str, dict[str, list[int]]] = {k: {c: [] for c in CALLS} for k in impls}
+            raw: dict[str, dict[str, list[int]]] = {k: {c: [] for c in (*CALLS, TICK)} for k in impls}
             order = list(impls)
             for i in range(2 * ticks):
                 name = order[(i + i // 2) % 2]  # new, old, old, new, new, old, ...
@@ -271,7 +273,7 @@ def add_backend_call_figures(report: Any, result: BackendCallsResult, samples: d
     from teleop_rt.measure.report import Figure
 
     for mode in MODES:
-        for call in CALLS:
+        for call in (*CALLS, TICK):
             new, old = result.samples.get(("new", call, mode)), result.samples.get(("old", call, mode))
             if new is None or old is None or not new.size or not old.size:
                 continue
