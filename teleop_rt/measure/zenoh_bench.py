@@ -51,6 +51,7 @@ import zenoh
 from drivers.clock_sync import ClockOffset, ClockSyncEstimator, clock_exchanges
 from drivers.protocol import decode_joint_state, encode_command, encode_joint_state
 from drivers.testing import DriverProcess, free_port
+from drivers.wire_commands import CommandEncoder
 from teleop_rt.measure.backend_calls import BackendCallsResult
 
 PING_KEY = "bench/ping"
@@ -118,6 +119,7 @@ class ZenohBenchResult:
     secured_rtt_us: np.ndarray | None = None  # through the secured router: TLS + user/password + ACL
     routed_lost: int = 0
     secured_lost: int = 0
+    prefix_encode_us: np.ndarray | None = None  # the 5 group commands by drivers/wire_commands.py (what the runtime sends)
     backend_calls: BackendCallsResult | None = None  # health / send_command / command_ack per tick, new and old
 
 
@@ -295,8 +297,10 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
     cmd_sizes = [len(encode_command(g, d.rest[idx], d.rest[idx] * 0)) for g, idx in groups.items()]
     state_payload = encode_joint_state(time.time_ns(), d.joint_names, d.rest, d.rest * 0)
 
-    # CDR costs of the real messages.
-    enc, dec = [], []
+    # CDR costs of the real messages; the runtime's prefix encoder (drivers/wire_commands.py) beside rosbags.
+    prefix = CommandEncoder(d, dict.fromkeys(groups, True))
+    zeros = d.rest * 0
+    enc, dec, enc_prefix = [], [], []
     for _ in range(500):
         t0 = time.perf_counter_ns()
         for g, idx in groups.items():
@@ -304,8 +308,11 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
         t1 = time.perf_counter_ns()
         decode_joint_state(state_payload)
         t2 = time.perf_counter_ns()
+        prefix.encode(d.rest, zeros)
+        t3 = time.perf_counter_ns()
         enc.append((t1 - t0) / 1e3)
         dec.append((t2 - t1) / 1e3)
+        enc_prefix.append((t3 - t2) / 1e3)
 
     port = config.port or free_port()
     intervals: list[float] = []
@@ -381,6 +388,7 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
         secured_rtt_us=None if secured is None else np.asarray(secured),
         routed_lost=routed_lost,
         secured_lost=secured_lost,
+        prefix_encode_us=np.asarray(enc_prefix),
         backend_calls=calls,
     )
 

@@ -67,6 +67,10 @@ def zenoh_report(result: ZenohBenchResult, samples: dict[str, Any] | None = None
     figure(ROUND_TRIP, result.rtt_us)
     figure("send_command (loop cost: encode + 5 puts)", result.send_us)
     figure("CDR encode, 5 group commands", result.encode_us)
+    if result.prefix_encode_us is not None and result.prefix_encode_us.size:
+        prefix = "CDR encode, 5 group commands, the runtime's prefix encoder (drivers/wire_commands.py)"
+        figure(prefix, result.prefix_encode_us)
+        r.ratios[f"{prefix}/CDR encode, 5 group commands"] = float(np.median(result.prefix_encode_us) / np.median(result.encode_us))
     figure("CDR decode, 20-joint JointState", result.decode_us)
     if result.state_interval_us.size:
         figure("idle joint_states inter-arrival", result.state_interval_us)
