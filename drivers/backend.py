@@ -60,11 +60,10 @@ from drivers.protocol import (
     decode_camera_info,
     decode_compressed_image,
     decode_pose_stamped,
-    encode_eye_params,
     sample_attachment,
 )
 from drivers.session import default_driver_endpoints, session_config, undeclare_all
-from drivers.wire_commands import CommandEncoder
+from drivers.wire_commands import CommandEncoder, EyeParamsEncoder
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import (
     BackendError,
@@ -158,6 +157,7 @@ class ZenohBackend:
         self._limits = (description.lower, description.upper, neg_velocity, description.velocity)
         self._threaded = config.threaded_commands
         self._encoder = CommandEncoder(description, self._feedforward)
+        self._eye_encoder = EyeParamsEncoder()
         self._states = JointStateAssembler(description, self.clock)  # the merge (callback threads)
         self._state: JointState | None = None
         self._peak_speed = np.zeros(n)  # highest |velocity| in the states received since reset_peak_speed()
@@ -216,7 +216,7 @@ class ZenohBackend:
         # A driver acknowledges the highest seq it has applied, and outlives runtimes: start the numbering
         # at the realtime clock's microseconds, so a restarted runtime's commands are newer than the last one's.
         self._seq = max(self._seq, time.time_ns() // 1000)
-        self._outbox = CommandPublisher(self._put_command)
+        self._outbox = CommandPublisher(self._put_command, put_expression=self._eye_pub.put)
         self._outbox.start()
         self._connected = True
 
@@ -341,10 +341,14 @@ class ZenohBackend:
         return self._acked[2]
 
     def set_expression(self, expression: Expression) -> None:
-        """Publish the eye parameters (latest wins)."""
+        """Publish the eye parameters (latest wins): on the command publisher's thread, like commands."""
         if not self._connected or self._eye_pub is None:
             return
-        self._eye_pub.put(encode_eye_params(expression.left_eye.as_array(), expression.right_eye.as_array()))
+        payload = self._eye_encoder.encode(expression.left_eye.as_array(), expression.right_eye.as_array())
+        if self._outbox is not None and self.config.threaded_commands:
+            self._outbox.offer_expression(payload)
+        else:
+            self._eye_pub.put(payload)
 
     def brake(self) -> None:
         """Command every group to hold its measured position with zero velocity (never raises)."""

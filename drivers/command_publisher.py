@@ -12,6 +12,10 @@ happens to the thread).
 
 :meth:`CommandPublisher.publish_now` puts synchronously (a brake on
 disconnect must be on the wire before the publishers go).
+
+The eye display's message goes the same way (:meth:`CommandPublisher.offer_expression`,
+newest wins too): encoding and putting it in the tick cost 0.1-0.25 ms of
+every tick that carried a new operator sample.
 """
 
 from __future__ import annotations
@@ -42,7 +46,15 @@ class OutgoingCommand(NamedTuple):
     handed_ns: int = 0  # monotonic time send_command handed it over (0: not recorded)
 
 
+class OutgoingExpression(NamedTuple):
+    """The eye display's message, encoded (it carries no sequence number: the newest handed over wins)."""
+
+    payload: bytes
+
+
 PutCommand = Callable[[OutgoingCommand], None]
+PutExpression = Callable[[bytes], None]
+_Item = OutgoingCommand | OutgoingExpression | None  # None: wake up and check _stop
 
 MAX_WAITING = 64  # commands handed over and not yet taken by the thread; beyond, the oldest is dropped (superseded)
 
@@ -50,10 +62,16 @@ MAX_WAITING = 64  # commands handed over and not yet taken by the thread; beyond
 class CommandPublisher:
     """An outbox (newest wins) and the thread that empties it with ``put``."""
 
-    def __init__(self, put: PutCommand, name: str = "zenoh-commands") -> None:
+    def __init__(self, put: PutCommand, name: str = "zenoh-commands", put_expression: PutExpression | None = None) -> None:
+        """Args:
+        put: puts one command (every group's message), on this publisher's thread or in ``publish_now``'s caller.
+        name: the thread's name.
+        put_expression: puts one eye-display message (None: :meth:`offer_expression` refuses).
+        """
         self._put = put
+        self._put_expression = put_expression
         self._name = name
-        self._waiting: queue.SimpleQueue[OutgoingCommand | None] = queue.SimpleQueue()  # None: wake up and check _stop
+        self._waiting: queue.SimpleQueue[_Item] = queue.SimpleQueue()
         self._put_lock = threading.Lock()  # one put sequence at a time (thread vs publish_now)
         self._last_put_seq = -1  # never put an older command after a newer one (a brake put while the thread held one)
         self._stop = False
@@ -85,6 +103,19 @@ class CommandPublisher:
         if waiting.qsize() > MAX_WAITING:  # the thread is stuck or not started: keep the newest only, counted
             self._drop_waiting(count=True)
 
+    def offer_expression(self, payload: bytes) -> None:
+        """Hand an encoded eye-display message to the thread; returns at once (newest wins, like commands).
+
+        Raises:
+            RuntimeError: made without ``put_expression``.
+        """
+        if self._put_expression is None:
+            raise RuntimeError("this command publisher puts no expressions (no put_expression given)")
+        waiting = self._waiting
+        waiting.put(OutgoingExpression(payload))
+        if waiting.qsize() > MAX_WAITING:
+            self._drop_waiting(count=True)
+
     def publish_now(self, command: OutgoingCommand) -> None:
         """Put ``command`` in the caller's thread, superseding anything pending."""
         self._drop_waiting(count=False)
@@ -103,35 +134,44 @@ class CommandPublisher:
         self._thread = None
 
     def _drop_waiting(self, count: bool) -> None:
-        """Empty the queue but for its newest command (``count=False``: drop all, uncounted)."""
-        newest: OutgoingCommand | None = None
+        """Empty the queue but for its newest command and expression (``count=False``: drop all, uncounted)."""
+        command, expression, superseded = self._take_newest(self._waiting.get_nowait)
+        if count:
+            self._superseded_dropped += superseded
+            for item in (command, expression):
+                if item is not None:
+                    self._waiting.put(item)
+
+    def _take_newest(self, first: Callable[[], _Item]) -> tuple[OutgoingCommand | None, OutgoingExpression | None, int]:
+        """Everything waiting (starting with ``first()``): the newest command, the newest expression, and how many
+        older commands they replaced."""
+        command: OutgoingCommand | None = None
+        expression: OutgoingExpression | None = None
+        superseded = 0
+        take = first
         while True:
             try:
-                item = self._waiting.get_nowait()
+                item = take()
             except queue.Empty:
                 break
-            if item is not None:
-                if newest is not None and count:
-                    self._superseded_dropped += 1
-                newest = item
-        if count and newest is not None:
-            self._waiting.put(newest)
+            take = self._waiting.get_nowait
+            if isinstance(item, OutgoingExpression):
+                expression = item  # an older one is simply stale: eyes carry no sequence to count
+            elif item is not None:
+                superseded += command is not None
+                command = item
+        return command, expression, superseded
 
     def _run(self) -> None:
         waiting = self._waiting
         while True:
-            newest = waiting.get()
-            while True:  # everything that came meanwhile: only the newest is put
-                try:
-                    item = waiting.get_nowait()
-                except queue.Empty:
-                    break
-                if item is not None:
-                    if newest is not None:
-                        self._superseded_taken += 1
-                    newest = item
-            if newest is not None:
-                self._put_one(newest)
+            # block for the first item, then everything that came meanwhile: only the newest of each is put
+            command, expression, superseded = self._take_newest(waiting.get)
+            self._superseded_taken += superseded
+            if command is not None:
+                self._put_one(command)
+            if expression is not None:
+                self._put_one_expression(expression.payload)
             if self._stop and waiting.empty():  # stop() puts what was pending first
                 return
 
@@ -150,3 +190,15 @@ class CommandPublisher:
                 return
             if command.handed_ns:
                 self.handoff_ns.append(time.monotonic_ns() - command.handed_ns)
+
+    def _put_one_expression(self, payload: bytes) -> None:
+        put = self._put_expression
+        if put is None:
+            return
+        with self._put_lock:
+            try:
+                put(payload)
+            except Exception as exc:  # as a command's put: counted, the next one tries again
+                self.put_errors += 1
+                if self.put_errors == 1 or self.put_errors % 1000 == 0:
+                    log.warning("expression put failed (%d so far): %s", self.put_errors, exc)

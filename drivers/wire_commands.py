@@ -21,7 +21,7 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.protocol import encode_command
+from drivers.protocol import EYE_PARAM_COUNT, encode_command, encode_eye_params
 from kinematics.description import RobotDescription
 
 FloatArray = NDArray[np.float64]
@@ -86,3 +86,29 @@ class CommandEncoder:
         if both.shape != (2 * self._n,):
             raise ValueError(f"expected {self._n} positions and {self._n} velocities, got {np.shape(position)} and {np.shape(velocity)}")
         return [(group, enc.encode(both.take(take))) for group, enc, take in self._parts]
+
+
+class EyeParamsEncoder:
+    """The eye-display message (:func:`drivers.protocol.encode_eye_params`) from its twelve values, by the same prefix."""
+
+    def __init__(self) -> None:
+        """Raises:
+        RuntimeError: the serializer's bytes do not end with the values.
+        """
+        probe = np.arange(1.0, 2 * EYE_PARAM_COUNT + 1.0, dtype=np.float64)
+        reference = encode_eye_params(probe[:EYE_PARAM_COUNT], probe[EYE_PARAM_COUNT:])
+        data = probe.astype(_LE_F64).tobytes()
+        if not reference.endswith(data):
+            raise RuntimeError("the CDR of the eye-display message does not end with its values; cannot precompute its prefix")
+        self._prefix = reference[: len(reference) - len(data)]
+
+    def encode(self, left: FloatArray, right: FloatArray) -> bytes:
+        """The message of ``left`` then ``right`` (six values each).
+
+        Raises:
+            ValueError: not six values each.
+        """
+        data = np.concatenate([np.asarray(left, dtype=_LE_F64), np.asarray(right, dtype=_LE_F64)])
+        if data.shape != (2 * EYE_PARAM_COUNT,):
+            raise ValueError(f"expected {EYE_PARAM_COUNT} values per eye, got {np.shape(left)} and {np.shape(right)}")
+        return self._prefix + data.tobytes()

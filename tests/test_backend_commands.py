@@ -154,3 +154,22 @@ def test_any_float_input_is_taken_by_value_and_returned_read_only(description: R
     caller[:] = 0.5  # the caller reuses its buffer: what was sent does not change
     np.testing.assert_array_equal(sent.position, base)
     np.testing.assert_array_equal(wire.command(backend.last_seq)[0], base)
+
+
+def test_the_eye_parameters_reach_the_display_key_from_the_publisher_thread(
+    description: RobotDescription, wired: tuple[ZenohBackend, Wire], pair: tuple[Any, Any]
+) -> None:
+    from drivers.protocol import decode_eye_params
+    from kinematics.robot_interface import Expression
+    from kinematics.targets import EyeParams
+
+    backend, _ = wired
+    got: list[tuple[np.ndarray, np.ndarray]] = []
+    sub = pair[0].declare_subscriber(Keys("robot").eye_display, lambda s: got.append(decode_eye_params(s.payload.to_bytes())))
+    try:
+        left, right = EyeParams(upper_lid=-0.3, gaze_x=0.5), EyeParams(scale=0.4, rotation=-0.2)
+        # the subscriber's route may take a moment: each round hands a new message to the publisher thread
+        wait_for(lambda: (backend.set_expression(Expression(left, right)), bool(got))[1], HANG_S, "the eye parameters")
+        assert np.array_equal(got[-1][0], left.as_array()) and np.array_equal(got[-1][1], right.as_array())
+    finally:
+        sub.undeclare()

@@ -6,6 +6,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from drivers.command_publisher import CommandPublisher, OutgoingCommand
 
@@ -81,3 +82,40 @@ def test_what_waits_for_a_stuck_thread_stays_bounded_and_the_newest_is_kept() ->
     pub.start()
     pub.stop(timeout_s=10)
     assert put == [3 * MAX_WAITING] and pub.superseded == 3 * MAX_WAITING - 1
+
+
+def test_expressions_go_on_the_same_thread_newest_wins_after_the_command_of_the_same_round() -> None:
+    wire: list[object] = []
+    busy, release = threading.Event(), threading.Event()
+
+    def held_put(c: OutgoingCommand) -> None:
+        busy.set()
+        release.wait(10)  # the first put stays on the wire until the test has offered the rest
+        wire.append(c.seq)
+
+    pub = CommandPublisher(held_put, put_expression=wire.append)
+    pub.start()
+    pub.offer(command(1))
+    assert busy.wait(10)
+    pub.offer_expression(b"eyes-1")
+    pub.offer(command(2))
+    pub.offer_expression(b"eyes-2")  # replaces eyes-1 before it was put: the newest wins
+    release.set()
+    pub.stop(timeout_s=10)
+    assert wire == [1, 2, b"eyes-2"] and pub.superseded == 0
+
+
+def test_expressions_need_a_put_and_a_stuck_thread_keeps_only_the_newest_of_each() -> None:
+    from drivers.command_publisher import MAX_WAITING
+
+    with pytest.raises(RuntimeError, match="no put_expression"):
+        CommandPublisher(lambda c: None).offer_expression(b"eyes")
+    wire: list[object] = []
+    pub = CommandPublisher(lambda c: wire.append(c.seq), put_expression=wire.append)  # not started: nothing takes them
+    for k in range(1, 2 * MAX_WAITING + 1):
+        pub.offer(command(k))
+        pub.offer_expression(f"eyes-{k}".encode())
+        assert pub._waiting.qsize() <= MAX_WAITING + 2
+    pub.start()
+    pub.stop(timeout_s=10)
+    assert wire == [2 * MAX_WAITING, f"eyes-{2 * MAX_WAITING}".encode()]
