@@ -343,7 +343,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--duration", type=positive_float, default=20.0, help="seconds to run (default 20)")
     demo.add_argument("--out", type=Path, default=Path("out/demo"), help="output folder (default out/demo)")
     demo.add_argument("--protocol", choices=["v1", "legacy"], default="v1", help="wire protocol of the built-in operator")
-    demo.add_argument("--operator-rate", type=positive_float, default=60.0, help="samples per second the operator sends (default 60)")
+    demo.add_argument(
+        "--operator-rate",
+        type=positive_float,
+        default=72.0,
+        help="samples per second the operator sends (default 72, a Quest's rate; a divisor of the loop's 120 Hz phase-locks every sample to one point of the tick)",
+    )
     demo.add_argument("--no-video", action="store_true", help="skip rendering the MP4")
     demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")
     demo.add_argument(
