@@ -39,6 +39,7 @@ from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock
 log = logging.getLogger(__name__)
 
 STAGES = ("retarget", "ik", "smoothing", "backend_io", "tick")
+STATUS_WINDOW = 1024  # ticks behind the status's tick_p99_us: the newest ~8.5 s at 120 Hz, like the latency hops
 StatusSink = Callable[[dict[str, object]], None]
 
 
@@ -251,16 +252,17 @@ class ControlLoop:
 
     def status(self) -> dict[str, object]:
         """What the headset's status message carries."""
-        wake = self.timer.stats()
-        tick_ns = self.times.samples("tick")
+        # cheap reads only: the loop builds this inside a tick, status_hz times a second (no copy of the long rings)
+        timer = self.timer
+        tick_ns = self.times.newest("tick", STATUS_WINDOW)
         decision = self.last_decision
         status: dict[str, object] = {
             "mode": decision.mode.value if decision else "starting",
             "reason": decision.reason if decision else "",
             "source": self.source.name,
-            "rate_hz": round(wake.achieved_rate_hz, 2),
+            "rate_hz": round(timer.achieved_rate_hz, 2),
             "ticks": self.counters.ticks,
-            "overruns": wake.overruns,
+            "overruns": timer.overruns,
             "tick_p99_us": percentile(tick_ns, 99) / 1e3 if tick_ns.size else None,
             "ik_failures": self.counters.ik_failures,
             "backend_errors": self.counters.backend_errors,

@@ -171,6 +171,17 @@ class LoopTimer:
         self._errors[self._count % self.config.history] = error_ns
         self._count += 1
 
+    @property
+    def overruns(self) -> int:
+        """Ticks whose work ended after the next deadline, since :meth:`start` (no copy: the status reads it)."""
+        return self._overruns
+
+    @property
+    def achieved_rate_hz(self) -> float:
+        """Ticks per second since :meth:`start`, as :attr:`WakeStats.achieved_rate_hz` (without copying the errors)."""
+        elapsed = (self._last_ns - self._t0_ns) if self._t0_ns is not None else 0
+        return self._count / (elapsed / 1e9) if elapsed > 0 else 0.0
+
     def stats(self) -> WakeStats:
         """Statistics since :meth:`start`."""
         n = min(self._count, self.config.history)

@@ -107,3 +107,23 @@ def test_a_ring_holds_at_least_one_sample(size: int) -> None:
         SampleRing(size)
     with pytest.raises(ValueError, match="at least 1"):
         SampleRings(size)
+
+
+def test_the_newest_samples_of_a_ring_in_order_across_its_wrap() -> None:
+    ring = SampleRing(8)
+    assert ring.newest(3).size == 0
+    for value in range(1, 4):
+        ring.add(value)
+    assert ring.newest(2).tolist() == [2, 3] and ring.newest(10).tolist() == [1, 2, 3]
+    for value in range(4, 12):  # 11 added: the ring keeps 4..11, its write position wrapped to 3
+        ring.add(value)
+    assert ring.newest(3).tolist() == [9, 10, 11]
+    assert ring.newest(5).tolist() == [7, 8, 9, 10, 11]  # across the wrap
+    assert ring.newest(100).tolist() == list(range(4, 12))
+    with pytest.raises(ValueError, match="k >= 1"):
+        ring.newest(0)
+    rings = SampleRings(4)
+    assert rings.newest("tick", 2).size == 0
+    for value in (5, 6, 7):
+        rings.add("tick", value)
+    assert rings.newest("tick", 2).tolist() == [6, 7]

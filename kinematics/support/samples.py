@@ -122,6 +122,21 @@ class SampleRing:
         """A copy of the kept samples."""
         return self._buf[: min(self._n, self._buf.size)].copy()
 
+    def newest(self, k: int) -> NDArray[np.int64]:
+        """A copy of the newest ``min(k, kept)`` samples, oldest first (a short window of a long ring, cheaply).
+
+        Raises:
+            ValueError: ``k`` < 1.
+        """
+        if k < 1:
+            raise ValueError(f"newest needs k >= 1, got {k}")
+        size = self._buf.size
+        k = min(k, self._n, size)
+        end = self._n % size
+        if k <= end:
+            return self._buf[end - k : end].copy()
+        return np.concatenate([self._buf[size - (k - end) :], self._buf[:end]])
+
     @property
     def count(self) -> int:
         """Samples ever added (kept or replaced)."""
@@ -156,6 +171,11 @@ class SampleRings:
         """A copy of the kept samples of ``name`` (empty for a name never added)."""
         ring = self._rings.get(name)
         return ring.values() if ring is not None else np.zeros(0, dtype=np.int64)
+
+    def newest(self, name: str, k: int) -> NDArray[np.int64]:
+        """A copy of the newest ``k`` samples of ``name`` (fewer when fewer were kept; empty for a name never added)."""
+        ring = self._rings.get(name)
+        return ring.newest(k) if ring is not None else np.zeros(0, dtype=np.int64)
 
     def names(self) -> tuple[str, ...]:
         """The names with at least one sample, in the order of their first."""
