@@ -19,6 +19,7 @@ from kinematics.description import RobotDescription, load_description
 from kinematics.robot_interface import RobotBackend
 from kinematics.targets import BodyTargets
 from policy.dataset import build_features
+from teleop_rt.child_restart import RestartPolicy
 from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.loop_factory import build_loop
 from teleop_rt.mood_zenoh import MoodZenoh, MoodZenohConfig
@@ -88,6 +89,8 @@ class RuntimeConfig:
     # None: exactly when the stand-in is a child process (backend "standin") and the link is plain ws:// (no WebXR page);
     # False: in this process (threads; tests and library use)
     link_process: bool | None = None
+    # when a dead link process is started again (teleop_rt/child_restart.py; docs/operator_link.md, "The link process")
+    link_restart: RestartPolicy = field(default_factory=RestartPolicy)
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -214,7 +217,7 @@ class Runtime:
             raise ValueError("link_process serves plain ws:// only: the WebXR page (TLS, its files) runs with the link in this process")
         from teleop_rt.link_proxy import LinkProcess
 
-        return LinkProcess(config.link, realtime=config.processes.when(config.loop.realtime).link)
+        return LinkProcess(config.link, realtime=config.processes.when(config.loop.realtime).link, restart=config.link_restart)
 
     def _build_video_process(self, standin: StandInProcess) -> None:
         """The video pipeline as a child (teleop_rt/video_link.py); the backend also connects to it and requires its token."""

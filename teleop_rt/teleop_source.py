@@ -44,6 +44,7 @@ class TeleopSource:
         self.clamped_blend_shapes = 0
         self.events: list[OperatorEvent] = []  # kept for consumers such as the recorder (bounded)
         self._streak_start_ns: int | None = None  # first sample of the current uninterrupted legacy stream
+        self._link_generation = 0  # the link process's deaths seen (teleop_rt/link_proxy.py)
 
     @property
     def last_sample(self) -> OperatorSample | None:
@@ -58,6 +59,11 @@ class TeleopSource:
     def poll(self, now_ns: int) -> SourceUpdate:
         """Newest targets; retargets only when a new sample arrived."""
         engage = False
+        generation = getattr(self.link, "generation", 0)  # the link process counts its children's deaths
+        if generation != self._link_generation:  # its session died with it: hold now; only a new engage moves again
+            self._link_generation = generation
+            self._sample = self._targets = None
+            self._streak_start_ns = None
         for event in self.link.poll_events():
             self.events.append(event)
             if event.kind == "recentre":
