@@ -18,6 +18,7 @@ import pytest
 
 from drivers.testing import wait_for
 from kinematics.rotations import axis_angle_to_quaternion
+from teleop_rt.child_restart import RestartPolicy
 from teleop_rt.link_proxy import LinkProcess
 from teleop_rt.loop import LoopConfig
 from teleop_rt.operator.server import OperatorLinkConfig
@@ -47,27 +48,35 @@ def runtime_and_token() -> Iterator[tuple[Runtime, str]]:
     assert not runtime.link.alive
 
 
-def test_a_dead_link_process_is_a_stale_source_the_robot_holds_and_the_status_says_why(
-    runtime_and_token: tuple[Runtime, str],
-) -> None:
-    runtime, token = runtime_and_token
-    link = runtime.link
-    assert isinstance(link, LinkProcess) and link.pid is not None
-    operator = Operator(runtime, token)
-    with operator.client:
-        assert wait_for(lambda: runtime.loop.last_decision is not None and runtime.loop.last_decision.mode is Mode.ACTIVE)
-        operator.state = still(head_q=axis_angle_to_quaternion([0, 0, 1], 1.2))
-        assert wait_for(lambda: measured(runtime, "neck_yaw") > 0.3)  # moving when the link dies
-        os.kill(link.pid, signal.SIGKILL)
-        assert wait_for(lambda: runtime.loop.last_decision is not None and runtime.loop.last_decision.mode is Mode.HOLD)
-        assert wait_for(lambda: runtime.loop.last_command is not None and float(np.max(np.abs(runtime.loop.last_command.velocity))) < 1e-6)
-        assert measured(runtime, "neck_yaw") < 1.1  # braked where it was, not carried on to the target
-        status = wait_for(lambda: (s := runtime.last_status) is not None and s["mode"] == "hold" and s)
-        why = status["link_process"]
-        assert why["alive"] is False and why["exit_code"] == -signal.SIGKILL, why
-        assert "link process is gone" in why["detail"]
-        assert runtime.link.active_protocol is None  # nobody to send video or status to
-    assert runtime.loop.last_decision.mode is Mode.HOLD
+def test_a_dead_link_process_is_a_stale_source_the_robot_holds_and_the_status_says_why() -> None:
+    """With restarts off (``max_restarts=0``) its death is final; tests/test_link_process_restart.py has the restarts."""
+    token = secrets.token_urlsafe(12)
+    config = RuntimeConfig(
+        link=OperatorLinkConfig(port=0, token=token),
+        loop=LoopConfig(realtime=False),
+        link_process=True,
+        link_restart=RestartPolicy(max_restarts=0),
+    )
+    with Runtime(config) as runtime:
+        link = runtime.link
+        assert isinstance(link, LinkProcess) and link.pid is not None
+        operator = Operator(runtime, token)
+        with operator.client:
+            assert wait_for(lambda: runtime.loop.last_decision is not None and runtime.loop.last_decision.mode is Mode.ACTIVE)
+            operator.state = still(head_q=axis_angle_to_quaternion([0, 0, 1], 1.2))
+            assert wait_for(lambda: measured(runtime, "neck_yaw") > 0.3)  # moving when the link dies
+            os.kill(link.pid, signal.SIGKILL)
+            assert wait_for(lambda: runtime.loop.last_decision is not None and runtime.loop.last_decision.mode is Mode.HOLD)
+            assert wait_for(
+                lambda: runtime.loop.last_command is not None and float(np.max(np.abs(runtime.loop.last_command.velocity))) < 1e-6
+            )
+            assert measured(runtime, "neck_yaw") < 1.1  # braked where it was, not carried on to the target
+            status = wait_for(lambda: (s := runtime.last_status) is not None and s["mode"] == "hold" and s["link_process"]["gave_up"] and s)
+            why = status["link_process"]
+            assert why["alive"] is False and why["exit_code"] == -signal.SIGKILL, why
+            assert "link process is gone" in why["detail"] and why["restarts"] == 0
+            assert runtime.link.active_protocol is None  # nobody to send video or status to
+        assert runtime.loop.last_decision.mode is Mode.HOLD
 
 
 def test_the_link_process_leaves_nothing_behind(tmp_path: Path) -> None:
