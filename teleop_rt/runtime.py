@@ -79,6 +79,8 @@ class RuntimeConfig:
     # what the video process hears from the stand-in: "raw" (uncompressed image_raw through Zenoh's shared memory:
     # no JPEG encoded by the stand-in and decoded again) or "compressed" (the camera driver's JPEG, as hardware sends)
     video_input: str = "raw"
+    # when a dead video process is started again (teleop_rt/child_restart.py; docs/video_stream.md, "The video process")
+    video_restart: RestartPolicy = field(default_factory=RestartPolicy)
     # the recording writer in its own process (teleop_rt/recording/writer_process.py; docs/dataset.md, "The recorder's
     # writer process"); None: exactly when the stand-in is a child process (backend "standin"); False: in this process
     recording_process: bool | None = None
@@ -235,6 +237,7 @@ class Runtime:
             robot=self.config.robot,
             realtime=self.config.processes.when(self.config.loop.realtime).video,
             image=self.config.video_input,
+            restart=self.config.video_restart,
         )
         # the frames go to the video process only: this process neither copies nor decodes them
         backend = standin.backend_via(standin.port, (self.video_process.endpoint,), ("sim", LIVELINESS_NAME), images=False)

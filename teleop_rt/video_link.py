@@ -20,7 +20,11 @@ reaches it, does the little that must happen in the loop's process:
 A dead child is seen twice: its liveliness token ``<ns>/drivers/video``
 goes (the runtime's backend requires it, so the loop holds with the fault
 ``driver.video``), and ``status_fields()["video"]["process"]`` says
-``alive: false`` with its exit code.
+``alive: false`` with its exit code. A watcher thread
+(:class:`~teleop_rt.child_restart.ChildWatcher`) starts it again on the same
+endpoint after a backoff, up to its budget; its token comes back, the fault
+clears, and the robot waits for the operator to re-engage (the supervisor's
+rule after any fault).
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from drivers.session import undeclare_all
 from drivers.testing import DriverProcess, free_port
 from kinematics.support.clock import WireClock
 from kinematics.support.samples import SampleRing, summarise
+from teleop_rt.child_restart import ChildWatcher, RestartPolicy
 from teleop_rt.process_realtime import ChildRealtime
 from teleop_rt.video_wire import VideoControl, VideoKeys
 from video.errors import PacketError
@@ -95,6 +100,7 @@ class VideoProcess:
         keepalive_s: float = 0.2,
         realtime: RealtimeSettings | None = None,
         image: str = "compressed",
+        restart: RestartPolicy | None = None,
     ) -> None:
         """Args:
         connect: the drivers' Zenoh endpoints (the stand-in's).
@@ -106,6 +112,7 @@ class VideoProcess:
         realtime: the child's own scheduling, applied by it (None: teleop_rt.process_realtime's default for it).
         image: the frames it hears: ``"compressed"`` (a camera driver's JPEG) or ``"raw"`` (the stand-in's
             uncompressed ``image_raw``, through Zenoh's shared memory on this machine).
+        restart: when a dead child is started again (None: ``RestartPolicy()``; ``max_restarts=0``: never).
         """
         from teleop_rt.video_process import IMAGE_INPUTS
 
@@ -150,7 +157,13 @@ class VideoProcess:
             args.append("--reproject")
         if robot is not None:
             args += ["--robot", str(Path(robot).resolve())]  # the child runs in the repository root, not our cwd
+        self._args = args
         self.process = DriverProcess(args, module="teleop_rt.video_process")
+        self._started_s = 0.0
+        self._stopped = False
+        self._spawning: DriverProcess | None = None  # a restart waiting for its child's ready line (stop kills it)
+        self._life = threading.Lock()  # start / restart / stop
+        self.watcher = ChildWatcher("video", restart or RestartPolicy(), self._exit_code, self._respawn, self._died)
         self.wire_clock = WireClock()
         self._entities: list[Any] = []
         self._control_pub: Any = None
@@ -166,13 +179,46 @@ class VideoProcess:
     # --- lifecycle ---------------------------------------------------------------------------
 
     def start(self) -> VideoProcess:
-        """Start the child and wait for its ready line.
+        """Start the child, wait for its ready line, start watching it.
 
         Raises:
-            RuntimeError: it did not get ready (its last output is in the message).
+            RuntimeError: it did not get ready (its last output is in the message), or it was stopped.
         """
-        self.process.start()
+        with self._life:
+            if self._stopped:
+                raise RuntimeError("the video process cannot be restarted; make a new one")
+            self.process.start()
+            self._started_s = time.monotonic()
+        self.watcher.start()
         return self
+
+    # the watcher's side (its thread; teleop_rt/child_restart.py)
+
+    def _exit_code(self) -> int | None:
+        proc = self.process.proc
+        return None if proc is None else proc.poll()
+
+    def _died(self, code: int) -> float:
+        return time.monotonic() - self._started_s
+
+    def _respawn(self) -> bool:
+        """A new child on the same endpoint (False: stopped meanwhile; raises RuntimeError when it does not get ready)."""
+        with self._life:
+            if self._stopped:
+                return False
+            process = self._spawning = DriverProcess(self._args, module="teleop_rt.video_process")
+        try:
+            process.start()
+        finally:
+            with self._life:
+                self._spawning = None
+        with self._life:
+            if self._stopped:  # stop() came meanwhile: this one must not outlive it
+                process.kill()
+                return False
+            self.process = process
+            self._started_s = time.monotonic()
+        return True
 
     def attach(self, session: zenoh.Session) -> None:
         """Subscribe to the child's keys on ``session`` (one that reaches :attr:`endpoint`) and start the control thread."""
@@ -200,7 +246,13 @@ class VideoProcess:
         self._entities = []
 
     def stop(self) -> None:
-        """Detach, then SIGTERM the child (SIGKILL if it does not stop)."""
+        """Stop watching (a restart under way is cut short), detach, then SIGTERM the child (SIGKILL if it does not stop)."""
+        with self._life:
+            self._stopped = True
+            spawning = self._spawning
+        if spawning is not None:
+            spawning.kill()
+        self.watcher.stop(timeout_s=self.process.ready_timeout_s + 10.0)  # a restart's start waits for ready at most that
         self.detach()
         self.process.terminate()
 
@@ -308,6 +360,7 @@ class VideoProcess:
             **child,
             "alive": self.alive,
             "exit_code": None if proc is None else proc.poll(),
+            **self.watcher.status(),
             "link": counts,
             "last_error": error,
         }

@@ -21,6 +21,7 @@ from teleop_rt.loop import LoopConfig
 from teleop_rt.measure.standin import wait_alive
 from teleop_rt.operator.server import OperatorLinkConfig
 from teleop_rt.runtime import Runtime, RuntimeConfig
+from teleop_rt.supervisor import Mode
 from teleop_rt.video_wire import MAX_CONTROL_BYTES, VideoControl, VideoControlError, VideoKeys
 from video.compensation import angle_deg
 from video.errors import PacketError
@@ -220,16 +221,24 @@ def test_frames_from_the_video_process_carry_their_capture_and_its_death_is_a_fa
         for f in list(client.frames):
             parse_header(f.header)  # the headset got frames only (garbage would raise PacketError)
 
-        # the video process dies: the loop holds and says why; the status says the process is gone
+        # the video process dies: the loop holds and says why (the headset's statuses keep it: the restart may be quick)
         runtime.video_process.process.sigkill()
-
-        def reported() -> bool:
-            s = status()
-            return "driver.video" in s.get("faults", []) and s.get("mode") != "active" and s["video"]["process"]["alive"] is False
-
-        wait_for(reported, HANG_S, "the dead video process in the status")
-        assert runtime.loop_error is None and runtime.standin.process.alive
         wait_for(lambda: any("driver.video" in list(m.get("faults") or []) for m in client.statuses()), HANG_S, "the fault at the headset")  # type: ignore[call-overload]  # faults is a JSON list
+        assert runtime.loop_error is None and runtime.standin.process.alive
+
+        # ... and is started again on its endpoint: the fault clears, frames flow, the robot waits for a re-engage
+        def recovered() -> bool:
+            s = status()
+            process = s["video"]["process"]
+            return process.get("restarts") == 1 and process["alive"] is True and "driver.video" not in s.get("faults", [])
+
+        wait_for(recovered, HANG_S, "the video process restarted")
+        process = status()["video"]["process"]
+        assert process["last_restart"]["cause"] == "killed by SIGKILL" and process["gave_up"] is False, process
+        forwarded = vp.stats().forwarded
+        wait_for(lambda: vp.stats().forwarded > forwarded + 5, HANG_S, "frames from the restarted video process")
+        assert status()["mode"] == "hold" and runtime.loop.last_decision is not None
+        assert runtime.loop.last_decision.mode is Mode.HOLD  # the operator kept sending but did not re-engage
     finally:
         if client is not None:
             client.stop()
