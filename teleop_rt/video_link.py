@@ -260,6 +260,11 @@ class VideoProcess:
     def alive(self) -> bool:
         return self.process.alive
 
+    @property
+    def starting(self) -> bool:
+        """A restarted child is starting (waiting for its ready line)."""
+        return self._spawning is not None
+
     # --- the runtime's side of the keys ------------------------------------------------------
 
     def _on_frame(self, sample: zenoh.Sample) -> None:

@@ -37,7 +37,12 @@ def _mode(runtime: Runtime) -> Mode | None:
 
 
 def _link_children() -> set[int]:
-    """Pids of this process's children that run ``teleop_rt.link_process`` (alive or not yet reaped)."""
+    """Pids of this process's children that run ``teleop_rt.link_process`` (not zombies)."""
+    return children_running("teleop_rt.link_process")
+
+
+def children_running(module: str) -> set[int]:
+    """Pids of this process's children whose command line names ``module`` (not zombies)."""
     found = set()
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -48,7 +53,7 @@ def _link_children() -> set[int]:
         except OSError:
             continue
         ppid = next((line.split()[1] for line in status.splitlines() if line.startswith("PPid:")), "")
-        if ppid == str(os.getpid()) and b"teleop_rt.link_process" in cmdline and "State:\tZ" not in status:
+        if ppid == str(os.getpid()) and module.encode() in cmdline and "State:\tZ" not in status:
             found.add(int(entry.name))
     return found
 
