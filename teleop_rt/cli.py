@@ -10,12 +10,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from kinematics.support.cli_args import port, positive_float
+from kinematics.support.cli_args import float_in, int_in, port, positive_float
 
 if TYPE_CHECKING:
     import threading
 
     from drivers.deployment import Deployment
+    from teleop_rt.child_restart import RestartPolicy
     from teleop_rt.mood_zenoh import MoodZenohConfig
     from teleop_rt.operator.server import OperatorLinkConfig
     from teleop_rt.runtime import Runtime, RuntimeConfig
@@ -53,6 +54,20 @@ def _runtime_config(args: argparse.Namespace, link: OperatorLinkConfig) -> Runti
         deployment=deployment,
         policy_process=getattr(args, "policy_process", None),
         link_process=getattr(args, "link_process", None),
+        link_restart=_restart_policy(args),
+        video_restart=_restart_policy(args),
+    )
+
+
+def _restart_policy(args: argparse.Namespace) -> RestartPolicy:
+    """``--child-restarts`` / ``--child-restart-backoff``: when a dead link or video process is started again."""
+    from teleop_rt.child_restart import RestartPolicy
+
+    backoff = float(getattr(args, "child_restart_backoff", RestartPolicy.backoff_s))
+    return RestartPolicy(
+        backoff_s=backoff,
+        backoff_max_s=max(RestartPolicy.backoff_max_s, backoff),
+        max_restarts=int(getattr(args, "child_restarts", RestartPolicy.max_restarts)),
     )
 
 
@@ -280,6 +295,19 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="the operator link in its own process (default: with the stand-in as a child process; docs/operator_link.md)",
+    )
+    p.add_argument(
+        "--child-restarts",
+        type=int_in(0, 1000, "a number of restarts"),
+        default=5,
+        help="restart a dead link or video process at most this many times within 60 s, then give up and say so in the "
+        "status; 0: never (default 5; docs/operator_link.md, 'The link process')",
+    )
+    p.add_argument(
+        "--child-restart-backoff",
+        type=float_in(0.05, 600.0, "seconds"),
+        default=0.5,
+        help="seconds before the first restart of a dead link or video process, doubling per restart (default 0.5)",
     )
     p.add_argument(
         "--record",

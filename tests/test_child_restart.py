@@ -56,3 +56,11 @@ def test_the_cause_names_the_signal_or_the_exit_code() -> None:
     assert describe_exit(-signal.SIGKILL) == "killed by SIGKILL"
     assert describe_exit(3) == "exit code 3"
     assert describe_exit(None) == "still running"
+
+
+def test_the_command_line_flags_make_the_policy_of_both_children() -> None:
+    from teleop_rt.cli import _restart_policy, build_parser
+
+    args = build_parser().parse_args(["serve", "--token", "x", "--child-restarts", "0", "--child-restart-backoff", "20"])
+    assert _restart_policy(args) == RestartPolicy(backoff_s=20.0, backoff_max_s=20.0, max_restarts=0)
+    assert _restart_policy(build_parser().parse_args(["demo"])) == RestartPolicy()

@@ -130,6 +130,8 @@ def test_serve_refuses_to_run_without_a_token_or_legacy() -> None:
         ["serve", "--port", "70000", "--token", "x"],
         ["serve", "--stale-ms", "0", "--token", "x"],
         ["serve", "--backend", "ros1", "--token", "x"],
+        ["serve", "--child-restarts", "-1", "--token", "x"],
+        ["serve", "--child-restart-backoff", "nan", "--token", "x"],
     ],
 )
 def test_bad_flags_get_a_clear_error(args: list[str]) -> None:
