@@ -21,11 +21,11 @@ from kinematics.rotations import axis_angle_to_quaternion
 from teleop_rt.child_restart import RestartPolicy
 from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
 from teleop_rt.demo.trace import OperatorTrace
-from teleop_rt.link_proxy import LinkProcess
+from teleop_rt.link_proxy import RESTART_SEND_GAP_NS, LinkProcess
 from teleop_rt.loop import LoopConfig
 from teleop_rt.operator.server import OperatorLinkConfig
 from teleop_rt.runtime import Runtime, RuntimeConfig
-from teleop_rt.supervisor import Mode
+from teleop_rt.supervisor import Mode, SafetySupervisor, SupervisorConfig
 from tests.test_e2e_teleop import Operator, measured, still
 
 FAST = RestartPolicy(backoff_s=0.05, backoff_max_s=0.2, max_restarts=5, window_s=60.0)
@@ -56,6 +56,19 @@ def children_running(module: str) -> set[int]:
         if ppid == str(os.getpid()) and module.encode() in cmdline and "State:\tZ" not in status:
             found.add(int(entry.name))
     return found
+
+
+def test_the_restart_gap_keeps_a_hold_the_runtime_began_from_resuming_by_itself() -> None:
+    """A hold that began on a late tick resumes by itself on the next fresh sample; one across a restart must not."""
+    ms = 1_000_000
+    for gap, resumes in ((None, True), (RESTART_SEND_GAP_NS, False)):
+        sup = SafetySupervisor(SupervisorConfig(stale_after_s=0.1, auto_resume_max_s=2.0))
+        assert sup.update(0, 0, engage_requested=True, backend_ok=True).engaged_now
+        assert sup.update(10 * ms, 10 * ms, engage_requested=False, backend_ok=True).mode is Mode.ACTIVE
+        assert sup.update(200 * ms, None, engage_requested=False, backend_ok=True).mode is Mode.HOLD  # a late tick, no sample
+        assert sup.hold_cause == "loop late"
+        decision = sup.update(700 * ms, 695 * ms, engage_requested=False, backend_ok=True, send_gap_ns=gap)
+        assert decision.resumed is resumes and (decision.mode is Mode.ACTIVE) is resumes
 
 
 @pytest.fixture()
