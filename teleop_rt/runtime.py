@@ -19,6 +19,7 @@ from kinematics.description import RobotDescription, load_description
 from kinematics.robot_interface import RobotBackend
 from kinematics.targets import BodyTargets
 from policy.dataset import build_features
+from teleop_rt.child_restart import RestartPolicy
 from teleop_rt.loop import ControlLoop, LoopConfig
 from teleop_rt.loop_factory import build_loop
 from teleop_rt.mood_zenoh import MoodZenoh, MoodZenohConfig
@@ -78,6 +79,8 @@ class RuntimeConfig:
     # what the video process hears from the stand-in: "raw" (uncompressed image_raw through Zenoh's shared memory:
     # no JPEG encoded by the stand-in and decoded again) or "compressed" (the camera driver's JPEG, as hardware sends)
     video_input: str = "raw"
+    # when a dead video process is started again (teleop_rt/child_restart.py; docs/video_stream.md, "The video process")
+    video_restart: RestartPolicy = field(default_factory=RestartPolicy)
     # the recording writer in its own process (teleop_rt/recording/writer_process.py; docs/dataset.md, "The recorder's
     # writer process"); None: exactly when the stand-in is a child process (backend "standin"); False: in this process
     recording_process: bool | None = None
@@ -88,6 +91,8 @@ class RuntimeConfig:
     # None: exactly when the stand-in is a child process (backend "standin") and the link is plain ws:// (no WebXR page);
     # False: in this process (threads; tests and library use)
     link_process: bool | None = None
+    # when a dead link process is started again (teleop_rt/child_restart.py; docs/operator_link.md, "The link process")
+    link_restart: RestartPolicy = field(default_factory=RestartPolicy)
 
 
 def build_backend(description: RobotDescription, config: RuntimeConfig) -> RobotBackend:
@@ -214,7 +219,7 @@ class Runtime:
             raise ValueError("link_process serves plain ws:// only: the WebXR page (TLS, its files) runs with the link in this process")
         from teleop_rt.link_proxy import LinkProcess
 
-        return LinkProcess(config.link, realtime=config.processes.when(config.loop.realtime).link)
+        return LinkProcess(config.link, realtime=config.processes.when(config.loop.realtime).link, restart=config.link_restart)
 
     def _build_video_process(self, standin: StandInProcess) -> None:
         """The video pipeline as a child (teleop_rt/video_link.py); the backend also connects to it and requires its token."""
@@ -232,6 +237,7 @@ class Runtime:
             robot=self.config.robot,
             realtime=self.config.processes.when(self.config.loop.realtime).video,
             image=self.config.video_input,
+            restart=self.config.video_restart,
         )
         # the frames go to the video process only: this process neither copies nor decodes them
         backend = standin.backend_via(standin.port, (self.video_process.endpoint,), ("sim", LIVELINESS_NAME), images=False)
