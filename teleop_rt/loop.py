@@ -14,6 +14,7 @@ runtime through it).
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import sys
@@ -57,6 +58,10 @@ class LoopConfig:
     # composes video would start its tick that late. 0.2 ms bounds that wait;
     # the setting is process-wide, applied when the loop runs. None: leave it.
     gil_switch_interval_s: float | None = 0.0002
+    # Collect once and freeze every object alive when the loop starts (gc.freeze; unfrozen when it stops): the
+    # collector then scans only what was made since. Without it a collection the tick's allocations trigger walks
+    # the start-up's ~66k objects too (1.7 ms for a generation-1 pass measured in the demo's tick, 12 ms for a full one).
+    freeze_gc: bool = True
     history: int = 1 << 16  # per-stage timing samples kept (~9 min at 120 Hz)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
 
@@ -286,6 +291,9 @@ class ControlLoop:
             apply_realtime(loop_settings(self.config.realtime_cpus))
         self.scheduling = scheduling()
         self.sync_to_robot()
+        if self.config.freeze_gc:
+            gc.collect()
+            gc.freeze()
         t_start = self.timer.start()
         end_ns = None if duration_s is None else t_start + int(duration_s * 1e9)
         try:
@@ -295,6 +303,8 @@ class ControlLoop:
                     break
                 self.tick(now)
         finally:
+            if self.config.freeze_gc:
+                gc.unfreeze()  # back to the oldest generation: the host process collects them as before
             self._brake_on_exit()
 
     def _brake_on_exit(self) -> None:

@@ -133,3 +133,26 @@ def test_parts_for_another_period_are_refused(description: RobotDescription, bac
 
 def test_the_in_process_stand_in_says_it_has_nothing_to_acknowledge(backend: SimBackend) -> None:
     assert isinstance(backend, RobotBackend) and backend.command_ack() is None  # the Zenoh backend's acks: test_zenoh_hil
+
+
+@pytest.mark.parametrize("freeze", [True, False])
+def test_the_loop_freezes_what_lived_before_it_while_it_runs(description: RobotDescription, backend: SimBackend, freeze: bool) -> None:
+    import gc
+
+    frozen_during: list[int] = []
+
+    class FreezeCount(Notes):
+        def on_tick(self, tick: TickRecord) -> None:
+            frozen_during.append(gc.get_freeze_count())
+
+    clock = SyntheticClock(start_ns=START_NS, read_ns=1)
+    source = ReplaySource(sweep(description, 4), start_ns=START_NS)
+    loop = build_loop(description, backend, source, LoopConfig(rate_hz=RATE, freeze_gc=freeze), clock=clock, observers=(FreezeCount(),))
+    assert gc.get_freeze_count() == 0
+    loop.run(duration_s=5 / RATE)
+    assert len(frozen_during) >= 3
+    if freeze:  # the start-up's objects sat out of the collector's way during the ticks, and are back in it after
+        assert min(frozen_during) > 1000
+    else:
+        assert max(frozen_during) == 0
+    assert gc.get_freeze_count() == 0
