@@ -21,6 +21,7 @@ the parent-death signal, when its parent dies (:func:`drivers.testing.exit_with_
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import os
@@ -218,6 +219,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         bridge.write_presence()
         bridge.write_stats()
         view.heartbeat.set(time.monotonic_ns())
+        gc.collect()  # as the control loop does: later collections scan only what the samples make, not start-up's objects
+        gc.freeze()
         print(f"{PORT_PREFIX}{server.port}", flush=True)
         print(READY_LINE, flush=True)
         os.set_blocking(sys.stdin.fileno(), False)
