@@ -74,10 +74,13 @@ class RuntimeConfig:
     # all "off" without loop.realtime (teleop_rt/process_realtime.py)
     processes: ChildRealtime = field(default_factory=ChildRealtime)
     # the video pipeline in its own process (teleop_rt/video_process.py; docs/video_stream.md, "The video process");
-    # None: exactly when the stand-in is a child process (backend "standin"); False: in this process (threads)
+    # None: when the stand-in is a child process (backend "standin"), and with backend "zenoh" when the runtime builds
+    # the backend and its session is a peer (the drivers' network, the deployment's session settings); True: also a
+    # zenoh client's (through its router); False: in this process (threads)
     video_process: bool | None = None
     # what the video process hears from the stand-in: "raw" (uncompressed image_raw through Zenoh's shared memory:
-    # no JPEG encoded by the stand-in and decoded again) or "compressed" (the camera driver's JPEG, as hardware sends)
+    # no JPEG encoded by the stand-in and decoded again) or "compressed" (the camera driver's JPEG, as hardware sends);
+    # backend "zenoh": always "compressed"
     video_input: str = "raw"
     # when a dead video process is started again (teleop_rt/child_restart.py; docs/video_stream.md, "The video process")
     video_restart: RestartPolicy = field(default_factory=RestartPolicy)
@@ -150,8 +153,12 @@ class Runtime:
         self._video_session_backend: ZenohBackend | None = None  # whose session reaches the video process
         if self.standin is not None and config.video.enabled and config.video_process is not False:
             self._build_video_process(self.standin)
-        elif config.video_process:
-            raise ValueError("video_process needs backend 'standin' (the stand-in as a child process) and video enabled")
+        elif backend is None and config.backend == "zenoh" and config.video.enabled and config.video_process is not False:
+            self._build_hardware_video_process()
+        if config.video_process and self.video_process is None:
+            raise ValueError(
+                "video_process needs video enabled and backend 'standin', or backend 'zenoh' with the backend built by the runtime"
+            )
         self.teleop = TeleopSource(self.link, Retargeter(self.description, config.retarget), config.teleop)
         self.source: TargetSource = self.teleop
         self.policy: PolicySource | None = None
@@ -242,6 +249,47 @@ class Runtime:
         # the frames go to the video process only: this process neither copies nor decodes them
         backend = standin.backend_via(standin.port, (self.video_process.endpoint,), ("sim", LIVELINESS_NAME), images=False)
         self.backend = standin.backend = self._video_session_backend = backend
+
+    def _build_hardware_video_process(self) -> None:
+        """Backend "zenoh": the video process on the drivers' network, with this backend's session settings.
+
+        Made by default when that session is a peer (the video process listens on loopback, the backend connects
+        there too); a client's or router's only with ``video_process=True`` (the two reach each other through the
+        router, whose access control must allow the video keys). The backend then subscribes to no images.
+        """
+        from dataclasses import replace
+
+        from drivers.backend import ZenohBackend
+        from teleop_rt.video_link import VideoProcess, session_settings
+        from teleop_rt.video_wire import LIVELINESS_NAME
+
+        if not isinstance(self.backend, ZenohBackend):
+            return
+        zcfg = self.backend.config
+        mode, connect = session_settings(zcfg.config_path, zcfg.mode, zcfg.connect)
+        if self.config.video_process is None and (mode != "peer" or zcfg.session_extra):
+            return  # the video keys may not pass a router (its access control), or the child cannot have the settings
+        if zcfg.session_extra:
+            raise ValueError("video_process cannot take the backend's session_extra settings: put them in its config_path file")
+        self.video_process = VideoProcess(
+            zcfg.connect,
+            send_binary=self.link.send_binary,
+            send_head=self.link.publish_robot_head,
+            operator_head=self._operator_head,
+            robot_flags=lambda: int(robot_flags_from_mode(self.loop.last_decision.mode.value if self.loop.last_decision else None)),
+            consumer_ready=lambda: self.link.active_protocol == "v1",
+            config=self.config.video,
+            robot=self.config.robot,
+            namespace=zcfg.namespace,
+            realtime=self.config.processes.when(self.config.loop.realtime).video,
+            image="compressed",  # what a camera driver publishes
+            restart=self.config.video_restart,
+            zenoh_config=zcfg.config_path,
+            mode=zcfg.mode,
+        )
+        also = (self.video_process.endpoint,) if mode == "peer" else ()
+        zcfg = replace(zcfg, connect=connect + also, images=False, drivers=(*zcfg.drivers, LIVELINESS_NAME))
+        self.backend = self._video_session_backend = ZenohBackend(self.description, zcfg)
 
     def _build_policy(self, config: RuntimeConfig) -> PolicySource:
         """The policy source: its chunks from the inference process (started by start()) or from a thread here.

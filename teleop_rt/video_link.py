@@ -81,12 +81,31 @@ class VideoLinkStats:
     controls: int
 
 
+def session_settings(config_path: str | None, mode: str | None, connect: Sequence[str] | None) -> tuple[str, tuple[str, ...]]:
+    """The mode and connect endpoints a session opened with these settings gets (a None takes the JSON5 file's).
+
+    Raises:
+        FileNotFoundError, ValueError: as :func:`drivers.session.session_config`.
+    """
+    from drivers.session import session_config
+
+    zconfig = session_config(config_path)
+    file_mode = json.loads(zconfig.get_json("mode"))
+    resolved_mode = mode if mode is not None else file_mode if isinstance(file_mode, str) else "peer"
+    if connect is not None:
+        return resolved_mode, tuple(connect)
+    endpoints = json.loads(zconfig.get_json("connect/endpoints"))
+    if isinstance(endpoints, dict):  # per mode: {"peer": [...], "router": [...]}
+        endpoints = endpoints.get(resolved_mode, [])
+    return resolved_mode, tuple(str(e) for e in endpoints or ())
+
+
 class VideoProcess:
     """``python -m teleop_rt.video_process`` on a free loopback port, and the runtime's end of its keys."""
 
     def __init__(
         self,
-        connect: Sequence[str],
+        connect: Sequence[str] | None,
         send_binary: Callable[[bytes], bool],
         send_head: Callable[[dict[str, Any]], bool],
         operator_head: Callable[[], OperatorHead | None],
@@ -101,9 +120,11 @@ class VideoProcess:
         realtime: RealtimeSettings | None = None,
         image: str = "compressed",
         restart: RestartPolicy | None = None,
+        zenoh_config: str | Path | None = None,
+        mode: str | None = None,
     ) -> None:
         """Args:
-        connect: the drivers' Zenoh endpoints (the stand-in's).
+        connect: the drivers' Zenoh endpoints (the stand-in's); None: the ``zenoh_config`` file's.
         send_binary, send_head: the operator link's ``send_binary`` and ``publish_robot_head``.
         operator_head, robot_flags, consumer_ready: as :class:`~video.service.VideoService` takes them.
         config: the stream (rate, JPEG, size, reprojection, head rate); ``camera`` names the camera.
@@ -113,6 +134,10 @@ class VideoProcess:
         image: the frames it hears: ``"compressed"`` (a camera driver's JPEG) or ``"raw"`` (the stand-in's
             uncompressed ``image_raw``, through Zenoh's shared memory on this machine).
         restart: when a dead child is started again (None: ``RestartPolicy()``; ``max_restarts=0``: never).
+        zenoh_config, mode: the child's Zenoh session file (JSON5: TLS, credentials) and mode, as the runtime's
+            backend has them (None: the loopback peer's file, the file's mode). It always listens on
+            :attr:`endpoint` (replacing the file's listen endpoints); a peer runtime connects there, a client
+            reaches it through its router (docs/video_stream.md, "The video process").
         """
         from teleop_rt.video_process import IMAGE_INPUTS
 
@@ -147,8 +172,12 @@ class VideoProcess:
             "--image",
             image,
         ]
-        for endpoint in connect:
+        for endpoint in connect or ():
             args += ["--connect", endpoint]
+        if zenoh_config is not None:
+            args += ["--zenoh-config", str(Path(zenoh_config).resolve())]  # the child runs in the repository root
+        if mode is not None:
+            args += ["--mode", mode]
         args += ["--rate", f"{stream.rate_hz if stream.rate_hz is not None else 1000.0:g}", "--quality", str(stream.encoder.quality)]
         args += ["--head-rate", f"{self.config.head_rate_hz:g}"]
         if stream.encoder.width is not None:

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from drivers.deployment import MODES
 from drivers.joint_state import JointStateAssembler
 from drivers.protocol import Keys, ProtocolError, decode_camera_info, decode_compressed_image, decode_image, sample_attachment
 from drivers.realtime import process_realtime
@@ -306,6 +307,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint of the drivers (repeatable)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="Zenoh endpoint the runtime connects to (repeatable)")
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="Zenoh JSON5 session config, as the runtime's (TLS, credentials; default: config/zenoh/peer-loopback.json5)",
+    )
+    p.add_argument("--mode", choices=MODES, default=None, help="Zenoh session mode (default: the config file's)")
     p.add_argument("--namespace", default="robot", help="the drivers' key namespace (default robot)")
     p.add_argument("--camera", default="head", help="the camera streamed (default head)")
     p.add_argument("--prefix", default=VideoKeys.prefix, help=f"key prefix of the video keys (default {VideoKeys.prefix})")
@@ -336,7 +345,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         video = VideoConfig(camera=args.camera, stream=stream, head_rate_hz=args.head_rate)
         keys = VideoKeys(args.prefix, args.camera)
         Keys(args.namespace)
-        zconfig = session_config(listen=args.listen, connect=args.connect)
+        # no --connect / --listen: the config file's endpoints
+        zconfig = session_config(args.zenoh_config, mode=args.mode, listen=args.listen or None, connect=args.connect or None)
         description = load_description(args.robot)
     except (ValueError, FileNotFoundError, DescriptionError) as exc:  # VideoConfigError is a ValueError
         p.error(str(exc))
