@@ -67,35 +67,52 @@ def test_the_zenoh_backend_streams_video_from_its_own_process(tmp_path: Path) ->
         args = vp._args
         assert args[args.index("--zenoh-config") + 1] == str(tmp_path / "session.json5")
         assert args[args.index("--mode") + 1] == "peer" and args[args.index("--image") + 1] == "compressed"
-        client: OperatorClient | None = None
-        try:
-            runtime.start()
-            wait_alive(runtime.backend, HANG_S)  # the driver and the video process's token
-            client = OperatorClient(
-                OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", token=token, rate_hz=30.0, log_limit=100_000)
-            )
-            client.start()
-
-            def engaged_frames() -> list[FrameHeader]:
-                headers = [parse_header(f.header) for f in list(client.frames)]
-                return [h for h in headers if h.operator_seq >= 0 and not h.flags & Flags.BRAKED]
-
-            wait_for(lambda: len(engaged_frames()) >= 5 or client.error is not None, HANG_S, "frames of the engaged robot at the headset")
-            assert client.error is None
-            frames = engaged_frames()
-            assert all(b.frame_id > a.frame_id for a, b in zip(frames, frames[1:]))
-            sends = dict(client.sends)
-            assert all(sends.get(h.operator_seq) == h.operator_sent_ns for h in frames)  # the headset's own samples, via control
-            assert all(h.send_ns >= h.capture_ns for h in frames)
-            assert runtime.backend.latest_frame("head") is None  # this process heard no image
-            status = dict(runtime.last_status or {})
-            assert status["video"]["process"]["alive"] and status["video"]["process"]["inputs"]["frames"] > 0
-            assert runtime.loop_error is None
-        finally:
-            if client is not None:
-                client.stop()
-            runtime.stop()
+        _frames_reach_the_headset(runtime, token, kill=True)
         assert not vp.alive  # no orphan
+
+
+def _frames_reach_the_headset(runtime: Runtime, token: str, kill: bool = False) -> None:
+    """Start ``runtime``; a v1 operator engages and gets the video process's frames; ``kill``: its death is a fault, and it comes back."""
+    vp = runtime.video_process
+    assert vp is not None
+    client: OperatorClient | None = None
+    try:
+        runtime.start()
+        wait_alive(runtime.backend, HANG_S)  # the driver and the video process's token
+        client = OperatorClient(
+            OperatorClientConfig(url=f"ws://127.0.0.1:{runtime.link.port}", token=token, rate_hz=30.0, log_limit=100_000)
+        )
+        client.start()
+
+        def engaged_frames() -> list[FrameHeader]:
+            headers = [parse_header(f.header) for f in list(client.frames)]
+            return [h for h in headers if h.operator_seq >= 0 and not h.flags & Flags.BRAKED]
+
+        wait_for(lambda: len(engaged_frames()) >= 5 or client.error is not None, HANG_S, "frames of the engaged robot at the headset")
+        assert client.error is None
+        frames = engaged_frames()
+        assert all(b.frame_id > a.frame_id for a, b in zip(frames, frames[1:]))
+        sends = dict(client.sends)
+        assert all(sends.get(h.operator_seq) == h.operator_sent_ns for h in frames)  # the headset's own samples, via control
+        assert all(h.send_ns >= h.capture_ns for h in frames)
+        assert runtime.backend.latest_frame("head") is None  # this process heard no image
+        video = lambda: dict(runtime.last_status or {}).get("video", {})  # noqa: E731
+        wait_for(lambda: video().get("process", {}).get("inputs", {}).get("frames", 0) > 0, HANG_S, "the video process's status")
+        assert video()["process"]["alive"] and video()["source_alive"]
+        assert runtime.loop_error is None
+        if kill:  # the backend requires its token: a dead video process is a fault, and the restart clears it
+            vp.process.sigkill()
+            wait_for(
+                lambda: any("driver.video" in list(m.get("faults") or []) for m in client.statuses()), HANG_S, "the fault at the headset"
+            )  # type: ignore[call-overload]  # faults is a JSON list
+            forwarded = vp.stats().forwarded
+            wait_for(lambda: vp.stats().forwarded > forwarded + 5, HANG_S, "frames from the restarted video process")
+            assert vp.status_fields()["video"]["process"]["restarts"] == 1 and runtime.loop_error is None
+    finally:
+        if client is not None:
+            client.stop()
+        runtime.stop()
+    assert not vp.alive  # no orphan
 
 
 def test_video_process_false_keeps_the_pipeline_in_process(tmp_path: Path) -> None:
@@ -115,6 +132,28 @@ def test_a_client_session_keeps_video_in_process_unless_asked(tmp_path: Path) ->
     assert forced.video_process is not None and forced.video is None
     cfg = forced.backend.config  # type: ignore[attr-defined]
     assert cfg.images is False and forced.video_process.endpoint not in cfg.connect  # a client reaches it through the router
+
+
+def test_a_client_session_streams_through_its_router_when_asked(tmp_path: Path) -> None:
+    """``video_process=True`` on a client session: the runtime, the driver and the video process all clients of one router."""
+    router = f"tcp/127.0.0.1:{free_port()}"
+    p = _deployment(tmp_path, 1)
+    p.write_text(p.read_text().replace('mode = "peer"', 'mode = "client"').replace("tcp/127.0.0.1:1", router))
+    token = secrets.token_urlsafe(12)
+    config = RuntimeConfig(
+        backend="zenoh",
+        deployment=load_deployment(p),
+        link=OperatorLinkConfig(port=0, token=token),
+        loop=LoopConfig(realtime=False),
+        video_process=True,
+    )
+    with (
+        DriverProcess(["router", "--listen", router]),
+        DriverProcess(["--realtime", "off", "sim", "--mode", "client", "--connect", router, "--cameras", "head"], ready_timeout_s=180.0),
+    ):
+        runtime = Runtime(config)
+        assert runtime.backend.config.connect == (router,)  # type: ignore[attr-defined]  # no direct link: the router carries it
+        _frames_reach_the_headset(runtime, token)
 
 
 def _video_process(*flags: str) -> subprocess.CompletedProcess[str]:
