@@ -75,8 +75,8 @@ class RuntimeConfig:
     processes: ChildRealtime = field(default_factory=ChildRealtime)
     # the video pipeline in its own process (teleop_rt/video_process.py; docs/video_stream.md, "The video process");
     # None: when the stand-in is a child process (backend "standin"), and with backend "zenoh" when the runtime builds
-    # the backend and its session is a peer (the drivers' network, the deployment's session settings); True: also a
-    # zenoh client's (through its router); False: in this process (threads)
+    # the backend and its session has no credentials (the drivers' network, the deployment's session settings); True:
+    # also then (the router's access control must allow the video keys); False: in this process (threads)
     video_process: bool | None = None
     # what the video process hears from the stand-in: "raw" (uncompressed image_raw through Zenoh's shared memory:
     # no JPEG encoded by the stand-in and decoded again) or "compressed" (the camera driver's JPEG, as hardware sends);
@@ -253,9 +253,10 @@ class Runtime:
     def _build_hardware_video_process(self) -> None:
         """Backend "zenoh": the video process on the drivers' network, with this backend's session settings.
 
-        Made by default when that session is a peer (the video process listens on loopback, the backend connects
-        there too); a client's or router's only with ``video_process=True`` (the two reach each other through the
-        router, whose access control must allow the video keys). The backend then subscribes to no images.
+        A peer's (or router's) video process listens on loopback and the backend connects there too; a client's
+        reaches the backend through their router. Not by default where the session has credentials (the router's
+        access control must allow the video keys: the shipped secure router's does not) or ``session_extra``
+        settings (the child takes a file, not them). The backend then subscribes to no images.
         """
         from dataclasses import replace
 
@@ -266,9 +267,9 @@ class Runtime:
         if not isinstance(self.backend, ZenohBackend):
             return
         zcfg = self.backend.config
-        mode, connect = session_settings(zcfg.config_path, zcfg.mode, zcfg.connect)
-        if self.config.video_process is None and (mode != "peer" or zcfg.session_extra):
-            return  # the video keys may not pass a router (its access control), or the child cannot have the settings
+        session = session_settings(zcfg.config_path, zcfg.mode, zcfg.connect)
+        if self.config.video_process is None and (session.user is not None or zcfg.session_extra):
+            return
         if zcfg.session_extra:
             raise ValueError("video_process cannot take the backend's session_extra settings: put them in its config_path file")
         self.video_process = VideoProcess(
@@ -287,8 +288,8 @@ class Runtime:
             zenoh_config=zcfg.config_path,
             mode=zcfg.mode,
         )
-        also = (self.video_process.endpoint,) if mode == "peer" else ()
-        zcfg = replace(zcfg, connect=connect + also, images=False, drivers=(*zcfg.drivers, LIVELINESS_NAME))
+        also = () if session.mode == "client" else (self.video_process.endpoint,)  # a client connects to one endpoint only
+        zcfg = replace(zcfg, connect=session.connect + also, images=False, drivers=(*zcfg.drivers, LIVELINESS_NAME))
         self.backend = self._video_session_backend = ZenohBackend(self.description, zcfg)
 
     def _build_policy(self, config: RuntimeConfig) -> PolicySource:

@@ -81,8 +81,17 @@ class VideoLinkStats:
     controls: int
 
 
-def session_settings(config_path: str | None, mode: str | None, connect: Sequence[str] | None) -> tuple[str, tuple[str, ...]]:
-    """The mode and connect endpoints a session opened with these settings gets (a None takes the JSON5 file's).
+@dataclass(frozen=True)
+class SessionSettings:
+    """What a session opened with a backend's settings gets: its mode, its connect endpoints, its user (None: no credentials)."""
+
+    mode: str
+    connect: tuple[str, ...]
+    user: str | None
+
+
+def session_settings(config_path: str | None, mode: str | None, connect: Sequence[str] | None) -> SessionSettings:
+    """The settings a session opened with these gets (a None takes the JSON5 file's).
 
     Raises:
         FileNotFoundError, ValueError: as :func:`drivers.session.session_config`.
@@ -92,12 +101,14 @@ def session_settings(config_path: str | None, mode: str | None, connect: Sequenc
     zconfig = session_config(config_path)
     file_mode = json.loads(zconfig.get_json("mode"))
     resolved_mode = mode if mode is not None else file_mode if isinstance(file_mode, str) else "peer"
+    user = json.loads(zconfig.get_json("transport/auth/usrpwd/user"))
+    user = user if isinstance(user, str) and user else None
     if connect is not None:
-        return resolved_mode, tuple(connect)
+        return SessionSettings(resolved_mode, tuple(connect), user)
     endpoints = json.loads(zconfig.get_json("connect/endpoints"))
     if isinstance(endpoints, dict):  # per mode: {"peer": [...], "router": [...]}
         endpoints = endpoints.get(resolved_mode, [])
-    return resolved_mode, tuple(str(e) for e in endpoints or ())
+    return SessionSettings(resolved_mode, tuple(str(e) for e in endpoints or ()), user)
 
 
 class VideoProcess:
@@ -136,8 +147,8 @@ class VideoProcess:
         restart: when a dead child is started again (None: ``RestartPolicy()``; ``max_restarts=0``: never).
         zenoh_config, mode: the child's Zenoh session file (JSON5: TLS, credentials) and mode, as the runtime's
             backend has them (None: the loopback peer's file, the file's mode). It always listens on
-            :attr:`endpoint` (replacing the file's listen endpoints); a peer runtime connects there, a client
-            reaches it through its router (docs/video_stream.md, "The video process").
+            :attr:`endpoint` (replacing the file's listen endpoints); a peer's (or router's) runtime connects
+            there, a client's reaches it through its router (docs/video_stream.md, "The video process").
         """
         from teleop_rt.video_process import IMAGE_INPUTS
 

@@ -123,19 +123,22 @@ def test_video_process_false_keeps_the_pipeline_in_process(tmp_path: Path) -> No
     assert runtime.backend.config.images is True  # type: ignore[attr-defined]  # the in-process pipeline reads them
 
 
-def test_a_client_session_keeps_video_in_process_unless_asked(tmp_path: Path) -> None:
+def test_a_session_with_credentials_keeps_video_in_process_unless_asked(tmp_path: Path) -> None:
     p = _deployment(tmp_path, free_port())
+    session = tmp_path / "session.json5"  # as config/zenoh/secure-client.json5: a user the router's access control knows
+    session.write_text("{ mode: 'client', transport: { auth: { usrpwd: { user: 'runtime', password: 'x' } } } }")
     p.write_text(p.read_text().replace('mode = "peer"', 'mode = "client"'))
     base = RuntimeConfig(backend="zenoh", deployment=load_deployment(p), link=OperatorLinkConfig(port=0))
-    assert Runtime(base).video_process is None  # a router's access control may refuse the video keys
+    kept = Runtime(base)  # the router's access control must allow the video keys: the shipped secure router's does not
+    assert kept.video_process is None and kept.video is not None
     forced = Runtime(replace(base, video_process=True))
     assert forced.video_process is not None and forced.video is None
     cfg = forced.backend.config  # type: ignore[attr-defined]
     assert cfg.images is False and forced.video_process.endpoint not in cfg.connect  # a client reaches it through the router
 
 
-def test_a_client_session_streams_through_its_router_when_asked(tmp_path: Path) -> None:
-    """``video_process=True`` on a client session: the runtime, the driver and the video process all clients of one router."""
+def test_a_client_session_streams_through_its_router(tmp_path: Path) -> None:
+    """A client session (config/deploy/robot.toml's): the runtime, the driver and the video process all clients of one router."""
     router = f"tcp/127.0.0.1:{free_port()}"
     p = _deployment(tmp_path, 1)
     p.write_text(p.read_text().replace('mode = "peer"', 'mode = "client"').replace("tcp/127.0.0.1:1", router))
@@ -145,7 +148,6 @@ def test_a_client_session_streams_through_its_router_when_asked(tmp_path: Path) 
         deployment=load_deployment(p),
         link=OperatorLinkConfig(port=0, token=token),
         loop=LoopConfig(realtime=False),
-        video_process=True,
     )
     with (
         DriverProcess(["router", "--listen", router]),
