@@ -11,6 +11,10 @@ runtime's side (:mod:`teleop_rt.video_link`) forwards the bytes to the
 operator link and sends back the operator head, the robot's flags and
 whether a v1 operator listens (``<prefix>/<camera>/control``).
 
+With real hardware (the runtime's ``backend="zenoh"``) the runtime gives it its
+own session's settings (``--zenoh-config``, ``--mode``, ``--connect``,
+``--namespace``) and a loopback ``--listen`` port of its own.
+
 It declares the liveliness token ``<ns>/drivers/video`` (the runtime requires
 it like a driver's: a dead video process makes the loop hold, with the fault
 in its status), prints ``video: ready`` when its session is up, stops on
