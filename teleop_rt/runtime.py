@@ -393,7 +393,14 @@ class Runtime:
                 if self.standin is not None:
                     self.standin.stop()
                 raise
-        self.backend.connect()
+        try:
+            self.backend.connect()
+        except BaseException:  # the children started above must not outlive a failed start
+            if self.video_process is not None:
+                self.video_process.stop()
+            if self.standin is not None:
+                self.standin.stop()
+            raise
         try:
             self.link.start()
         except (OSError, RuntimeError):  # RuntimeError: the link process did not get ready

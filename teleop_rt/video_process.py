@@ -357,7 +357,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     apply_process_realtime(args.realtime)  # before any thread starts: they inherit it
     stop = threading.Event()
     stop_on_signals(stop)  # not stop.set in the handler: it can deadlock on the event's own lock (drivers/signals.py)
-    run(description, zconfig, args.namespace, keys, video, stop, ready=lambda: print(READY_LINE, flush=True), image=args.image)
+    try:
+        run(description, zconfig, args.namespace, keys, video, stop, ready=lambda: print(READY_LINE, flush=True), image=args.image)
+    except zenoh.ZError as exc:  # no router where the file says, refused credentials: say so, no traceback
+        print(f"video process: zenoh session: {exc}", file=sys.stderr, flush=True)
+        return 1
     return 0
 
 

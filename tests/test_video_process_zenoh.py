@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from drivers.backend import BackendError
 from drivers.deployment import load_deployment
 from drivers.session import DEFAULT_CONFIG
 from drivers.testing import REPO_ROOT, DriverProcess, free_port, wait_for
@@ -183,3 +184,17 @@ def test_bad_session_flags_exit_2_with_a_clear_error(tmp_path: Path, flags: list
     assert out.returncode == 2, out.stderr[-2000:]
     assert "error" in out.stderr and why in out.stderr, out.stderr[-2000:]
     assert "video: ready" not in out.stdout
+
+
+def test_a_start_that_fails_leaves_no_video_process(tmp_path: Path) -> None:
+    """No router where the client session says: the start raises, and nothing it started lives on."""
+    p = _deployment(tmp_path, free_port())  # nobody listens there
+    p.write_text(p.read_text().replace('mode = "peer"', 'mode = "client"'))
+    runtime = Runtime(RuntimeConfig(backend="zenoh", deployment=load_deployment(p), link=OperatorLinkConfig(port=0)))
+    vp = runtime.video_process
+    assert vp is not None
+    with pytest.raises((RuntimeError, BackendError)) as exc:
+        runtime.start()
+    assert not vp.alive and vp.process.proc is not None  # it was started, and it is gone
+    assert vp.process.proc.returncode == 1 and "video process: zenoh session" in str(exc.value)  # said, no traceback
+    assert "Traceback" not in str(exc.value)
