@@ -269,6 +269,7 @@ class Runtime:
         zcfg = self.backend.config
         session = session_settings(zcfg.config_path, zcfg.mode, zcfg.connect)
         if self.config.video_process is None and (session.user is not None or zcfg.session_extra):
+            log.info("video pipeline in this process: the Zenoh session has credentials (video_process=True to move it out)")
             return
         if zcfg.session_extra:
             raise ValueError("video_process cannot take the backend's session_extra settings: put them in its config_path file")
