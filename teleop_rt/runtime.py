@@ -91,8 +91,8 @@ class RuntimeConfig:
     # mode"); None: exactly when the stand-in is a child process (backend "standin"); False: a thread of this process
     policy_process: bool | None = None
     # the operator link in its own process (teleop_rt/link_process.py; docs/operator_link.md, "The link process");
-    # None: exactly when the stand-in is a child process (backend "standin") and the link is plain ws:// (no WebXR page);
-    # False: in this process (threads; tests and library use)
+    # None: exactly when the robot is another process (backend "standin": the stand-in as a child; "zenoh": drivers)
+    # and the link is plain ws:// (no WebXR page); False: in this process (threads; tests and library use)
     link_process: bool | None = None
     # when a dead link process is started again (teleop_rt/child_restart.py; docs/operator_link.md, "The link process")
     link_restart: RestartPolicy = field(default_factory=RestartPolicy)
@@ -214,12 +214,12 @@ class Runtime:
         self.thread_lift: ThreadLift | None = None  # what start() did to this process's other threads (None: nothing)
 
     def _build_link(self) -> OperatorLink:
-        """The in-process server, or the link process (``config.link_process``; None: with the stand-in as a child)."""
+        """The in-process server, or the link process (``config.link_process``; None: when the robot is another process)."""
         config = self.config
         plain = config.link.ssl_context is None and config.link.process_request is None
         wanted = config.link_process
         if wanted is None:
-            wanted = config.backend == "standin" and plain
+            wanted = config.backend in ("standin", "zenoh") and plain
         if not wanted:
             return OperatorLinkServer(config.link)
         if not plain:
