@@ -12,7 +12,7 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from drivers.realtime import ThreadLift, lift_normal_threads
 from kinematics.description import RobotDescription, load_description
@@ -228,13 +228,12 @@ class Runtime:
 
         return LinkProcess(config.link, realtime=config.processes.when(config.loop.realtime).link, restart=config.link_restart)
 
-    def _build_video_process(self, standin: StandInProcess) -> None:
-        """The video pipeline as a child (teleop_rt/video_link.py); the backend also connects to it and requires its token."""
+    def _new_video_process(self, connect: tuple[str, ...] | None, **reach: Any) -> VideoProcess:
+        """A video process wired to this runtime's link, loop and settings; ``reach``: how it hears the robot."""
         from teleop_rt.video_link import VideoProcess
-        from teleop_rt.video_wire import LIVELINESS_NAME
 
-        self.video_process = VideoProcess(
-            (standin.endpoint,),
+        return VideoProcess(
+            connect,
             send_binary=self.link.send_binary,
             send_head=self.link.publish_robot_head,
             operator_head=self._operator_head,
@@ -243,9 +242,15 @@ class Runtime:
             config=self.config.video,
             robot=self.config.robot,
             realtime=self.config.processes.when(self.config.loop.realtime).video,
-            image=self.config.video_input,
             restart=self.config.video_restart,
+            **reach,
         )
+
+    def _build_video_process(self, standin: StandInProcess) -> None:
+        """The video pipeline as a child (teleop_rt/video_link.py); the backend also connects to it and requires its token."""
+        from teleop_rt.video_wire import LIVELINESS_NAME
+
+        self.video_process = self._new_video_process((standin.endpoint,), image=self.config.video_input)
         # the frames go to the video process only: this process neither copies nor decodes them
         backend = standin.backend_via(standin.port, (self.video_process.endpoint,), ("sim", LIVELINESS_NAME), images=False)
         self.backend = standin.backend = self._video_session_backend = backend
@@ -261,7 +266,7 @@ class Runtime:
         from dataclasses import replace
 
         from drivers.backend import ZenohBackend
-        from teleop_rt.video_link import VideoProcess, session_settings
+        from teleop_rt.video_link import session_settings
         from teleop_rt.video_wire import LIVELINESS_NAME
 
         if not isinstance(self.backend, ZenohBackend):
@@ -273,19 +278,10 @@ class Runtime:
             return
         if zcfg.session_extra:
             raise ValueError("video_process cannot take the backend's session_extra settings: put them in its config_path file")
-        self.video_process = VideoProcess(
+        self.video_process = self._new_video_process(
             zcfg.connect,
-            send_binary=self.link.send_binary,
-            send_head=self.link.publish_robot_head,
-            operator_head=self._operator_head,
-            robot_flags=lambda: int(robot_flags_from_mode(self.loop.last_decision.mode.value if self.loop.last_decision else None)),
-            consumer_ready=lambda: self.link.active_protocol == "v1",
-            config=self.config.video,
-            robot=self.config.robot,
             namespace=zcfg.namespace,
-            realtime=self.config.processes.when(self.config.loop.realtime).video,
             image="compressed",  # what a camera driver publishes
-            restart=self.config.video_restart,
             zenoh_config=zcfg.config_path,
             mode=zcfg.mode,
         )
