@@ -249,6 +249,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             runtime=runtime,
             autonomous=args.autonomous,
             layout=args.layout,
+            floor_s=args.floor_s,
+            ik_probe_ticks=args.ik_probe_ticks,
         )
     )
     print("\n".join(summary.lines()))
@@ -393,6 +395,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument(
         "--webxr", action="store_true", help="drive it with the WebXR page on an emulated Quest in headless Chromium (docs/webxr.md)"
+    )
+    demo.add_argument(
+        "--floor-s",
+        type=float_in(0.0, 60.0, "seconds"),
+        default=1.0,
+        help="before the run, each machine-floor probe (spin gaps, a bare SCHED_FIFO sleep loop) for this long (default 1; 0: none)",
+    )
+    demo.add_argument(
+        "--ik-probe-ticks",
+        type=int_in(0, 72_000, "solves"),
+        default=240,
+        help="before the run, the whole-body IK alone paced at 120 Hz for this many solves (default 240; 0: none)",
     )
     demo.set_defaults(func=_cmd_demo)
 

@@ -37,6 +37,11 @@ def test_demo_writes_a_video_and_a_summary(tmp_path: Path) -> None:
     assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == counts["video_frames"] > 30
     assert "video:" in proc.stdout and "tick_us" in proc.stdout
     assert counts["layout"] == "processes" and "x its limit" in counts["peak_joint_speed"]
+    # the machine's floor and the IK alone, measured before the run, and issue 13's goals stated against them
+    figures = summary["figures"]
+    assert figures["floor_sleep_wake_error_us"]["n"] > 0 and figures["ik_alone_paced_us"]["n"] > 0
+    assert "machine floor" in counts["machine_floor"]
+    assert re.search(r"goal < 1: (holds|missed)", counts["goal_tick_p99_vs_ik_alone_plus_floor"])
 
 
 def _children(pid: int) -> set[int]:
@@ -127,6 +132,8 @@ def test_serve_refuses_to_run_without_a_token_or_legacy() -> None:
         ["demo", "--duration", "-1"],
         ["demo", "--duration", "nan"],
         ["demo", "--protocol", "carrier-pigeon"],
+        ["demo", "--floor-s", "inf"],
+        ["demo", "--ik-probe-ticks", "-5"],
         ["serve", "--port", "70000", "--token", "x"],
         ["serve", "--stale-ms", "0", "--token", "x"],
         ["serve", "--backend", "ros1", "--token", "x"],

@@ -13,16 +13,21 @@ import secrets
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 
+from kinematics.description import load_description
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import matrix_to_quaternion, quaternion_angle
 from teleop_rt.demo.layout import COMPOSER_MODULE, OPERATOR_MODULE
 from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
 from teleop_rt.measure.report import Figure
 from teleop_rt.runtime import Runtime, RuntimeConfig
+
+if TYPE_CHECKING:
+    from teleop_rt.measure.floor import MachineFloor
+    from teleop_rt.measure.paced import PacedRun
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +51,12 @@ class DemoConfig:
     # "threads": all in this process (the in-process stand-in; tests and comparisons).
     layout: Literal["processes", "threads"] = "processes"
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    # before the runtime starts, the machine's own floor (teleop_rt.measure.floor: a spin-gap probe and a bare
+    # SCHED_FIFO sleep loop, floor_s each; 0: none) and the whole-body IK alone paced at 120 Hz (ik_probe_ticks
+    # solves; 0: none), so the summary states issue 13's goals against them: the wake-up error p99 within 1.5 x the
+    # bare loop's, the tick p99 within the IK alone plus what the host takes from a 1 ms compute
+    floor_s: float = 1.0
+    ik_probe_ticks: int = 240
 
 
 @dataclass
@@ -89,6 +100,7 @@ def _run(config: DemoConfig) -> DemoSummary:
     )
     video_path = out_dir / "demo.mp4" if config.video else None
     head_errors: list[float] = []
+    floor, ik_alone = _machine_floor(config)  # before anything of ours runs
     with Runtime(runtime_cfg) as runtime:
         from drivers.backend import ZenohBackend
 
@@ -144,6 +156,7 @@ def _run(config: DemoConfig) -> DemoSummary:
         }
         if head_errors:
             figures["head_tracking_error_deg"] = Figure.of(np.degrees(head_errors), "deg")
+        goals = _floor_goals(figures, floor, ik_alone)
         peak = getattr(runtime.backend, "peak_speed", None)
         counts: dict[str, object] = {
             "layout": config.layout,
@@ -169,6 +182,9 @@ def _run(config: DemoConfig) -> DemoSummary:
         if composer is not None and composer.error:
             counts["composer_error"] = composer.error
         counts["scheduling"] = _scheduling(runtime, client, composer)
+        if floor is not None:
+            counts["machine_floor"] = floor.note()
+        counts.update(goals)
         if runtime.recorder is not None:
             counts["recording"] = runtime.recorder.status()
         if runtime.policy is not None:
@@ -190,6 +206,47 @@ def _run(config: DemoConfig) -> DemoSummary:
         + "\n"
     )
     return DemoSummary(figures=figures, counts=counts, video_path=video_path if frames_written else None, summary_path=summary_path)
+
+
+# -- the machine's floor and issue 13's goals against it ------------------------------------------------------
+
+
+def _machine_floor(config: DemoConfig) -> tuple[MachineFloor | None, PacedRun | None]:
+    """The floor probes and the IK alone, paced, as ``measure loop`` runs them (None where switched off)."""
+    from teleop_rt.measure.floor import measure_floor
+    from teleop_rt.measure.ik_stage import ik_alone_paced
+
+    floor = measure_floor(config.floor_s) if config.floor_s > 0 else None
+    ik_alone = None
+    if config.ik_probe_ticks > 0:
+        ik_alone = ik_alone_paced(load_description(config.runtime.robot), config.ik_probe_ticks, realtime=config.runtime.loop.realtime)
+    return floor, ik_alone
+
+
+def _floor_goals(figures: dict[str, Figure], floor: MachineFloor | None, ik_alone: PacedRun | None) -> dict[str, object]:
+    """Adds the floor's figures and the IK alone to ``figures``; returns the goals' lines for the counts."""
+    from teleop_rt.measure.loop_report import WAKE_FLOOR_GOAL
+
+    goals: dict[str, object] = {}
+    if floor is not None:
+        figures.update({f"{name}_us": figure for name, figure in floor.figures().items()})
+        bare = figures["floor_sleep_wake_error_us"].p99
+        wake = figures["wake_error_us"].p99
+        if bare > 0:
+            ratio = wake / bare
+            holds = "holds" if ratio < WAKE_FLOOR_GOAL else "missed"
+            goals["goal_wake_p99_vs_floor"] = f"{wake:.1f} / {bare:.1f} us = {ratio:.2f} x (goal < {WAKE_FLOOR_GOAL:g} x: {holds})"
+    if ik_alone is not None:
+        alone = figures["ik_alone_paced_us"] = Figure.of(ik_alone.times_us, "us")
+        steal = figures.get("floor_steal_1ms_us")
+        if steal is not None:
+            allowance = alone.p99 + steal.p99
+            tick = figures["tick_us"].p99
+            holds = "holds" if tick < allowance else "missed"
+            goals["goal_tick_p99_vs_ik_alone_plus_floor"] = (
+                f"{tick:.0f} / ({alone.p99:.0f} + {steal.p99:.0f}) us = {tick / allowance:.2f} x (goal < 1: {holds})"
+            )
+    return goals
 
 
 # -- the built-in operator, in this process or its own ---------------------------------------------------------
