@@ -31,6 +31,9 @@ class RestartPolicy:
     max_restarts: int = 5  # at most this many restarts within ``window_s``; one more and it gives up
     window_s: float = 60.0
     check_period_s: float = 0.1  # how often the watcher looks at the child (one waitpid; never in the loop's tick)
+    # a child that runs but has not shown a sign of life (its heartbeat) for this long is hung: killed, then restarted
+    # like a dead one; None: a hung child is only reported (where the owner gives no sign of life, always so)
+    hang_s: float | None = 10.0
 
     def __post_init__(self) -> None:
         for name in ("backoff_s", "backoff_max_s", "window_s", "check_period_s"):
@@ -45,6 +48,10 @@ class RestartPolicy:
             raise ValueError(f"restart window_s must be within [1, 86400] s, got {self.window_s}")
         if not 0.01 <= self.check_period_s <= 5:
             raise ValueError(f"restart check_period_s must be within [0.01, 5] s, got {self.check_period_s}")
+        if self.hang_s is not None and (
+            isinstance(self.hang_s, bool) or not isinstance(self.hang_s, (int, float)) or not 1.0 <= self.hang_s <= 3600
+        ):
+            raise ValueError(f"restart hang_s must be None or within [1, 3600] s, got {self.hang_s!r}")
         if isinstance(self.max_restarts, bool) or not isinstance(self.max_restarts, int) or not 0 <= self.max_restarts <= 1000:
             raise ValueError(f"restart max_restarts must be an integer within [0, 1000], got {self.max_restarts!r}")
 
@@ -97,6 +104,8 @@ class ChildWatcher:
     and ``respawn()`` (a new child, ready; False: the owner is stopping; raises ``OSError`` / ``RuntimeError``
     when the new one fails, which counts as a failed restart and waits the next backoff). One check is one
     ``waitpid`` every ``check_period_s``, in this thread: nothing of it runs in the control loop's tick.
+    Optionally ``silent_s()`` (how long the running child has shown no sign of life, None: unknown) and
+    ``kill()``: a child silent for ``policy.hang_s`` is killed, and then restarted as a dead one is.
     """
 
     def __init__(
@@ -106,12 +115,18 @@ class ChildWatcher:
         exit_code: Callable[[], int | None],
         respawn: Callable[[], bool],
         died: Callable[[int], float],
+        silent_s: Callable[[], float | None] | None = None,
+        kill: Callable[[], None] | None = None,
     ) -> None:
         self.name = name
         self.policy = policy
         self._exit_code = exit_code
         self._respawn = respawn
         self._died = died
+        self._silent_s = silent_s
+        self._kill = kill
+        self._hang: str | None = None  # why this watcher killed the current child (its death's cause then)
+        self.hangs = 0  # children killed for being hung
         self._budget = RestartBudget(policy)
         self._halt = threading.Event()
         self._thread: threading.Thread | None = None
@@ -136,11 +151,12 @@ class ChildWatcher:
             thread.join(timeout_s)
 
     def status(self) -> dict[str, Any]:
-        """``restarts``, ``failed_restarts``, ``gave_up``, ``restarting`` and ``last_restart`` (docs/operator_link.md)."""
+        """``restarts``, ``failed_restarts``, ``hangs``, ``gave_up``, ``restarting``, ``last_restart`` (docs/operator_link.md)."""
         with self._lock:
             return {
                 "restarts": self.restarts,
                 "failed_restarts": self.failed_restarts,
+                "hangs": self.hangs,
                 "gave_up": self.gave_up,
                 "restarting": self.restarting,
                 "last_restart": None if self._last is None else dict(self._last),
@@ -150,12 +166,14 @@ class ChildWatcher:
         while not self._halt.wait(self.policy.check_period_s):
             code = self._exit_code()
             if code is None:
+                self._kill_if_hung()
                 continue
             ran_s = self._died(code)
+            hang, self._hang = self._hang, None
             with self._lock:
                 self.restarting = True
                 self._last = {
-                    "cause": describe_exit(code),
+                    "cause": describe_exit(code) if hang is None else f"{hang}; {describe_exit(code)}",
                     "exit_code": code,
                     "ran_s": round(ran_s, 1),
                     "at_unix_s": round(time.time(), 3),
@@ -163,6 +181,23 @@ class ChildWatcher:
                 }
             if not self._recover(code, ran_s):
                 return
+
+    def _kill_if_hung(self) -> None:
+        """A running child silent for ``hang_s``: kill it (the next check sees it dead and restarts it)."""
+        hang_s = self.policy.hang_s
+        if hang_s is None or self._silent_s is None or self._kill is None or self._hang is not None:
+            return
+        silent = self._silent_s()
+        if silent is None or silent < hang_s:
+            return
+        self._hang = f"hung: no sign of life for {silent:.1f} s"
+        with self._lock:
+            self.hangs += 1
+        log.warning("the %s process is %s: killing it", self.name, self._hang)
+        try:
+            self._kill()
+        except OSError as exc:  # gone meanwhile: the next check sees its exit code
+            log.info("killing the hung %s process: %s", self.name, exc)
 
     def _recover(self, code: int, ran_s: float) -> bool:
         """Restart until a child is up (True) or the budget is spent or the owner stops (False)."""

@@ -124,7 +124,9 @@ class LinkProcess:
         self._oversized: Counter[str] = Counter()
         self._bad_records = 0
         self.generation = 0  # children that died so far: a new value means the session before it is over
-        self.watcher = ChildWatcher("operator link", restart or RestartPolicy(), self._exit_code, self._respawn, self._died)
+        self.watcher = ChildWatcher(
+            "operator link", restart or RestartPolicy(), self._exit_code, self._respawn, self._died, self._silent_s, self._kill_child
+        )
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -200,6 +202,17 @@ class LinkProcess:
         child = self._child
         proc = None if child is None or child.process is None else child.process.proc
         return None if proc is None else proc.poll()
+
+    def _silent_s(self) -> float | None:
+        """How long the running child's heartbeat has not moved (it beats at least every 0.1 s); None: none yet."""
+        child = self._child
+        beat = None if child is None else child.view.heartbeat.get()
+        return None if not beat else (time.monotonic_ns() - beat) / 1e9
+
+    def _kill_child(self) -> None:
+        child = self._child
+        if child is not None and child.process is not None:
+            child.process.kill()
 
     def _died(self, code: int) -> float:
         """The child is gone: its session is over (:attr:`generation`). Returns how long it had run [s]."""

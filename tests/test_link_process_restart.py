@@ -150,6 +150,39 @@ def test_the_restart_budget_runs_out_and_the_status_says_it_is_final() -> None:
     assert not _link_children()
 
 
+def test_a_hung_link_process_is_killed_and_restarted_and_the_status_says_why() -> None:
+    """SIGSTOP: the child runs but beats no more. After ``hang_s`` the watcher kills it and starts another."""
+    token = secrets.token_urlsafe(12)
+    policy = RestartPolicy(backoff_s=0.05, backoff_max_s=0.2, max_restarts=5, window_s=60.0, hang_s=1.5)
+    config = RuntimeConfig(
+        link=OperatorLinkConfig(port=0, token=token), loop=LoopConfig(realtime=False), link_process=True, link_restart=policy
+    )
+    with Runtime(config) as runtime:
+        link = runtime.link
+        assert isinstance(link, LinkProcess) and link.pid is not None
+        hung = link.pid
+        os.kill(hung, signal.SIGSTOP)
+        try:
+            assert wait_for(lambda: link.watcher.restarts == 1 and link.alive and link.pid != hung)
+        finally:
+            try:
+                os.kill(hung, signal.SIGCONT)  # only if the test failed before the watcher killed it
+            except ProcessLookupError:
+                pass
+        status = wait_for(lambda: (s := runtime.last_status) is not None and s["link_process"]["restarts"] == 1 and s)
+        fields = status["link_process"]
+        assert fields["hangs"] == 1 and fields["alive"] is True, fields
+        assert fields["last_restart"]["cause"].startswith("hung: no sign of life for"), fields
+        assert "SIGKILL" in fields["last_restart"]["cause"], fields
+    assert not _link_children()
+
+
+@pytest.mark.parametrize("hang_s", [0.5, 0.0, -1.0, float("nan"), True, "10"])
+def test_a_bad_hang_timeout_is_refused(hang_s: object) -> None:
+    with pytest.raises(ValueError, match="hang_s"):
+        RestartPolicy(hang_s=hang_s)  # type: ignore[arg-type]  # the wrong values are the point
+
+
 def test_a_restarted_link_process_leaves_nothing_behind() -> None:
     before = {p.name for p in Path("/dev/shm").glob("teleop-rt-link-*")}
     token = secrets.token_urlsafe(12)
