@@ -198,11 +198,15 @@ class DriverNode:
 
     # --- building ---------------------------------------------------------------------------
 
-    def subscribe(self, key: str, handler: Callable[[bytes, Attachment | None], None]) -> None:
+    def subscribe(self, key: str, handler: Callable[[bytes, Attachment | None], None], direct: bool = False) -> None:
         """Call ``handler(payload, attachment)`` for every sample on ``key``.
 
         A handler raising :class:`CommandRejected` counts a rejection; any other exception is
-        counted as malformed and logged.
+        counted as malformed and logged. ``direct``: call it on the Zenoh thread that received the
+        sample (``zenoh.handlers.Callback(indirect=False)``), not on a Python thread of this
+        subscriber's own (zenoh-python's default): no thread hand-over per sample, and samples of
+        one connection are handled one after the other in arrival order. Only for short handlers:
+        while one runs, that connection's next samples wait.
         """
 
         exact = not any(c in key for c in "*$?#")
@@ -222,7 +226,7 @@ class DriverNode:
                 self._count_reject("malformed", f"{key}: {type(exc).__name__}: {exc}")
                 log.exception("handler for %s failed", key)
 
-        self._entities.append(self.session.declare_subscriber(key, on_sample))
+        self._entities.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=not direct)))
 
     def publisher(self, key: str, express: bool = True, priority: zenoh.Priority = zenoh.Priority.DATA) -> zenoh.Publisher:
         """Declare a publisher (undeclared by :meth:`stop`)."""
@@ -265,7 +269,10 @@ class DriverNode:
             self.device.start()
             self._state_pub = self.publisher(self.keys.joint_states)
             for group in self.device.groups:
-                self.subscribe(self.keys.commands(group), self._command_handler(group))
+                # Direct: a tick's five group messages arrive together; on five subscriber threads they
+                # contended for the interpreter lock and the node's lock, and the acknowledging state
+                # waited for them (command callback -> ack on the wire 1030 -> 470 us median, measure zenoh).
+                self.subscribe(self.keys.commands(group), self._command_handler(group), direct=True)
             self.every(1.0 / cfg.rate_hz, self._joint_tick, "joints")
             ack = threading.Thread(target=self._run_ack, name=f"{cfg.name}-ack", daemon=True)
             self._threads.append(ack)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 import numpy as np
@@ -114,6 +115,52 @@ def test_reject_or_clamp_out_of_limit_commands(pair: tuple[zenoh.Session, zenoh.
         pub = client.declare_publisher("t/b_controller/commands")
         wait_for(lambda: (pub.put(encode_float64_array(np.array([0.9]))), len(device.commands) > 0)[1])
         assert device.commands[0][1] == [0.5] and node.counters.clamped >= 1
+    finally:
+        node.stop()
+
+
+class ThreadRecordingDevice(FakeDevice):
+    """Records which thread applied each command."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.threads: list[tuple[str, int]] = []
+
+    def command(self, group: str, position: np.ndarray, velocity: np.ndarray, effective_ns: int | None = None) -> None:
+        self.threads.append((group, threading.get_ident()))
+        super().command(group, position, velocity, effective_ns)
+
+
+def test_a_ticks_group_commands_are_handled_in_put_order_on_the_receiving_thread(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    # A tick's group messages, put back to back, are handled one after the other in the order they were put, on
+    # the Zenoh thread that received them: not each on a Python thread of its own subscriber (zenoh-python's
+    # default), where the groups of one tick contended with each other and with the acknowledging state.
+    drv, client = pair
+    device = ThreadRecordingDevice()
+    node = DriverNode(drv, NodeConfig(name="fake", namespace="t", watchdog_s=10.0), device, own_session=False).start()  # type: ignore[arg-type]
+    acks: list[int] = []
+    client.declare_subscriber("t/joint_states", lambda s: acks.append(getattr(sample_attachment(s), "ack", 0) or 0))
+    try:
+        pub_a = client.declare_publisher("t/a_controller/commands")
+        pub_b = client.declare_publisher("t/b_controller/commands")
+        warm_up = np.array([-0.1, 0.0])  # routed yet? (some of these may still arrive after the ticks' first ones: left out below)
+        wait_for(
+            lambda: (pub_a.put(encode_command("a", warm_up), attachment=Attachment(1, time.time_ns()).encode()), acks and max(acks) >= 1)[1]
+        )
+        ticks = 30
+        for seq in range(2, 2 + ticks):
+            att = Attachment(seq, time.time_ns()).encode()
+            pub_a.put(encode_command("a", np.array([0.01 * seq, 0.0])), attachment=att)
+            pub_b.put(encode_command("b", np.array([0.01 * seq])), attachment=att)
+            time.sleep(0.002)
+        wait_for(lambda: max(acks) >= 1 + ticks and sum(c[1][0] > 0 for c in device.commands) >= 2 * ticks)
+        ticks_applied = [(c, t) for c, t in zip(device.commands, device.threads) if c[1][0] > 0]
+        assert [c[0] for c, _ in ticks_applied] == ["a", "b"] * ticks  # in put order
+        assert [c[1][0] for c, _ in ticks_applied[::2]] == [0.01 * seq for seq in range(2, 2 + ticks)]
+        by_thread: dict[int, set[str]] = {}
+        for _, (group, ident) in ticks_applied:
+            by_thread.setdefault(ident, set()).add(group)
+        assert any(groups == {"a", "b"} for groups in by_thread.values())  # not one thread per group
     finally:
         node.stop()
 
