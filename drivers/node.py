@@ -48,9 +48,10 @@ import zenoh
 from numpy.typing import NDArray
 
 from drivers.clock_sync import serve_clock_query
-from drivers.protocol import Attachment, Keys, ProtocolError, decode_command, encode_joint_state, sample_attachment
+from drivers.protocol import Attachment, Keys, ProtocolError, sample_attachment
 from drivers.realtime import process_realtime
 from drivers.signals import stop_on_signals
+from drivers.wire_states import CommandDecoder, JointStateEncoder
 from kinematics.support.clock import WireClock
 
 log = logging.getLogger(__name__)
@@ -191,6 +192,7 @@ class DriverNode:
         self._started = False
         if device is not None:
             self._names = device.joint_names
+            self._state_encoder = JointStateEncoder(device.joint_names)  # the serializer's bytes, ~10x faster
             self._group_idx = {
                 g: np.array([device.joint_names.index(j) for j in joints], dtype=np.intp) for g, joints in device.groups.items()
             }
@@ -391,6 +393,7 @@ class DriverNode:
         idx = self._group_idx[group]
         lo, hi, vmax = device.lower[idx], device.upper[idx], device.velocity_limit[idx]
         n = idx.size
+        decoder = CommandDecoder(group, n)  # decode_command's results, the runtime's layouts read straight from the values
         tol = self.config.tolerance
         clamp = self.config.out_of_limits == "clamp"
         brake_ns = int(self.config.watchdog_s * 1e9)
@@ -400,7 +403,7 @@ class DriverNode:
             with self._lock:
                 self.counters.received += 1
             try:
-                q, v_or_none = decode_command(payload, n, group)
+                q, v_or_none = decoder.decode(payload)
             except ProtocolError as exc:
                 raise CommandRejected("malformed", str(exc)) from None
             v = np.zeros(n) if v_or_none is None else v_or_none
@@ -476,7 +479,7 @@ class DriverNode:
             self._last_state_ns = time.monotonic_ns()
             self.counters.states_published += 1
         stamp = self.clock.to_wire(state.stamp_ns)
-        payload = encode_joint_state(stamp, self._names, state.position, state.velocity)
+        payload = self._state_encoder.encode(stamp, state.position, state.velocity)
         self._state_pub.put(payload, attachment=Attachment(seq, time.time_ns(), ack).encode())
         return True
 
