@@ -31,7 +31,8 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.protocol import ProtocolError, decode_joint_state
+from drivers.protocol import ProtocolError
+from drivers.wire_states import JointStateDecoder
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import JointState
 from kinematics.support.clock import WireClock
@@ -78,6 +79,7 @@ class JointStateAssembler:
         self._oldest_heard_ns = 0  # min of _heard_ns (<= 0 while a joint was never heard): the per-tick health check reads only this
         self._name_maps: dict[tuple[str, ...], tuple[NDArray[np.intp], NDArray[np.intp], bool]] = {}
         self._state: JointState | None = None
+        self._decoder = JointStateDecoder()  # decode_joint_state's results; a driver's repeated layout read straight (~10x faster)
         self.counters = dict.fromkeys(COUNTERS, 0)
 
     @property
@@ -105,7 +107,7 @@ class JointStateAssembler:
             Whether it was merged, and the merged state it made (None until every joint has been heard).
         """
         try:
-            msg = decode_joint_state(payload)
+            msg = self._decoder.decode(payload)
         except ProtocolError:
             return self._count("bad_states")
         if not (np.all(np.isfinite(msg.position)) and np.all(np.isfinite(msg.velocity))):

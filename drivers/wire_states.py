@@ -8,6 +8,10 @@ commands a tick). The bytes are exactly the serializer's:
   ``sensor_msgs/JointState`` but the stamp and the position and velocity values is the same; it takes
   that template from :func:`drivers.protocol.encode_joint_state` itself (checked against it at
   construction with a second probe) and fills in the three holes.
+- :class:`JointStateDecoder` (the runtime's side): a JointState whose bytes are those of a template it
+  learned from an earlier message of the same size (decoded by :func:`drivers.protocol.decode_joint_state`
+  and re-encoded to the same bytes) is read straight from its stamp and values; anything else is decoded
+  by the serializer.
 - :class:`CommandDecoder`: a group command whose bytes are those of
   :func:`drivers.protocol.encode_command` for the group's size (positions, or positions then velocities:
   what the runtime's :mod:`drivers.wire_commands` sends) is read straight from its values; anything else
@@ -23,7 +27,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.protocol import ProtocolError, decode_command, encode_command, encode_joint_state
+from drivers.protocol import JointStateMsg, ProtocolError, decode_command, decode_joint_state, encode_command, encode_joint_state
 
 FloatArray = NDArray[np.float64]
 _LE_F64 = np.dtype("<f8")
@@ -77,6 +81,53 @@ class JointStateEncoder:
             return encode_joint_state(stamp_ns, self.names, p, v, self.frame_id)
         return b"".join((self._head, _STAMP.pack(sec, nsec), self._mid, p.tobytes(), self._tail, v.tobytes(), self._end))
 
+    def read(self, raw: bytes) -> JointStateMsg | None:
+        """The message, if ``raw`` is this template's bytes with some stamp and values in its holes (else None)."""
+        p_at = 12 + len(self._mid)
+        v_at = p_at + 8 * self._n + len(self._tail)
+        if not (
+            len(raw) == v_at + 8 * self._n + len(self._end)
+            and raw.startswith(self._head)
+            and raw[12:p_at] == self._mid
+            and raw[p_at + 8 * self._n : v_at] == self._tail
+            and raw.endswith(self._end)
+        ):
+            return None
+        sec, nsec = _STAMP.unpack_from(raw, 4)
+        pos = np.frombuffer(raw, dtype=_LE_F64, count=self._n, offset=p_at).astype(np.float64)
+        vel = np.frombuffer(raw, dtype=_LE_F64, count=self._n, offset=v_at).astype(np.float64)
+        return JointStateMsg(sec * 1_000_000_000 + nsec, self.names, pos, vel)
+
+
+class JointStateDecoder:
+    """``decode_joint_state(raw)``, reading messages that match a template learned from earlier ones straight."""
+
+    MAX_TEMPLATES = 8  # message sizes with a template (a driver each, typically); a publisher varying its size gets no more
+
+    def __init__(self) -> None:
+        self._templates: dict[int, JointStateEncoder] = {}
+
+    def decode(self, raw: bytes) -> JointStateMsg:
+        """As :func:`drivers.protocol.decode_joint_state`.
+
+        Raises:
+            ProtocolError: as :func:`drivers.protocol.decode_joint_state`.
+        """
+        template = self._templates.get(len(raw))
+        if template is not None:
+            msg = template.read(raw)
+            if msg is not None:
+                return msg
+        msg = decode_joint_state(raw)
+        if template is None and msg.names and len(self._templates) < self.MAX_TEMPLATES:
+            try:
+                learned = JointStateEncoder(msg.names)
+                if learned.encode(msg.stamp_ns, msg.position, msg.velocity) == raw:  # the publisher's bytes are canonical
+                    self._templates[len(raw)] = learned
+            except (RuntimeError, ValueError, struct.error):  # no template for this one: the serializer goes on decoding it
+                pass
+        return msg
+
 
 class CommandDecoder:
     """``decode_command(raw, n, group)``, reading the canonical layouts straight from their values."""
@@ -115,4 +166,4 @@ class CommandDecoder:
         return (data[:n], data[n:]) if layout[1] else (data, None)
 
 
-__all__ = ["CommandDecoder", "JointStateEncoder"]
+__all__ = ["CommandDecoder", "JointStateDecoder", "JointStateEncoder"]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from drivers.protocol import ProtocolError, decode_command, decode_joint_state, encode_command, encode_float64_array, encode_joint_state
-from drivers.wire_states import CommandDecoder, JointStateEncoder
+from drivers.wire_states import CommandDecoder, JointStateDecoder, JointStateEncoder
 from kinematics.description import RobotDescription
 
 
@@ -58,3 +58,33 @@ def test_command_decoder_matches_decode_command_on_good_and_bad_messages() -> No
             decoder.decode(raw)
     with pytest.raises(ValueError):
         CommandDecoder("neck", 0)
+
+
+def test_joint_state_decoder_matches_decode_joint_state(description: RobotDescription) -> None:
+    rng = np.random.default_rng(5)
+    names = description.joint_names
+    decoder = JointStateDecoder()
+
+    def same(raw: bytes) -> None:
+        got, want = decoder.decode(raw), decode_joint_state(raw)
+        assert (got.stamp_ns, got.names) == (want.stamp_ns, want.names)
+        assert np.array_equal(got.position, want.position, equal_nan=True) and np.array_equal(got.velocity, want.velocity, equal_nan=True)
+
+    for stamp in (1_766_000_000_123_456_789, 5, 1_766_000_000_999_999_999):  # the first learns the template, the rest use it
+        same(encode_joint_state(stamp, names, rng.normal(size=len(names)), rng.normal(size=len(names))))
+    same(
+        encode_joint_state(3, names, np.full(len(names), np.nan), np.zeros(len(names)))
+    )  # non-finite: decoded as is (the assembler refuses it)
+    swapped = (names[1], names[0], *names[2:])  # the same size, other bytes where the names are
+    same(encode_joint_state(7, swapped, np.arange(len(names), dtype=np.float64), np.zeros(len(names))))
+    same(encode_joint_state(7, names, np.ones(len(names)), np.ones(len(names)), frame_id="base"))
+    same(encode_joint_state(8, names[:3], np.ones(3), np.ones(3)))
+    good = encode_joint_state(9, names, np.ones(len(names)), np.ones(len(names)))
+    for bad in (good[:-8], good[:40], b"nonsense", good[:-1] + b"\x01"):
+        with pytest.raises(ProtocolError):
+            decode_joint_state(bad)
+        with pytest.raises(ProtocolError):
+            decoder.decode(bad)
+    for k in range(1, 3 * JointStateDecoder.MAX_TEMPLATES):  # publishers of many sizes: decoded right, templates bounded
+        same(encode_joint_state(k, tuple(f"j{i}" for i in range(k)), np.ones(k), np.zeros(k)))
+    assert len(decoder._templates) <= JointStateDecoder.MAX_TEMPLATES
