@@ -48,9 +48,10 @@ import zenoh
 from numpy.typing import NDArray
 
 from drivers.clock_sync import serve_clock_query
-from drivers.protocol import Attachment, Keys, ProtocolError, decode_command, encode_joint_state, sample_attachment
+from drivers.protocol import Attachment, Keys, ProtocolError, sample_attachment
 from drivers.realtime import process_realtime
 from drivers.signals import stop_on_signals
+from drivers.wire_states import CommandDecoder, JointStateEncoder
 from kinematics.support.clock import WireClock
 
 log = logging.getLogger(__name__)
@@ -191,6 +192,7 @@ class DriverNode:
         self._started = False
         if device is not None:
             self._names = device.joint_names
+            self._state_encoder = JointStateEncoder(device.joint_names)  # the serializer's bytes, ~10x faster
             self._group_idx = {
                 g: np.array([device.joint_names.index(j) for j in joints], dtype=np.intp) for g, joints in device.groups.items()
             }
@@ -198,11 +200,15 @@ class DriverNode:
 
     # --- building ---------------------------------------------------------------------------
 
-    def subscribe(self, key: str, handler: Callable[[bytes, Attachment | None], None]) -> None:
+    def subscribe(self, key: str, handler: Callable[[bytes, Attachment | None], None], direct: bool = False) -> None:
         """Call ``handler(payload, attachment)`` for every sample on ``key``.
 
         A handler raising :class:`CommandRejected` counts a rejection; any other exception is
-        counted as malformed and logged.
+        counted as malformed and logged. ``direct``: call it on the Zenoh thread that received the
+        sample (``zenoh.handlers.Callback(indirect=False)``), not on a Python thread of this
+        subscriber's own (zenoh-python's default): no thread hand-over per sample, and samples of
+        one connection are handled one after the other in arrival order. Only for short handlers:
+        while one runs, that connection's next samples wait.
         """
 
         exact = not any(c in key for c in "*$?#")
@@ -222,7 +228,7 @@ class DriverNode:
                 self._count_reject("malformed", f"{key}: {type(exc).__name__}: {exc}")
                 log.exception("handler for %s failed", key)
 
-        self._entities.append(self.session.declare_subscriber(key, on_sample))
+        self._entities.append(self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=not direct)))
 
     def publisher(self, key: str, express: bool = True, priority: zenoh.Priority = zenoh.Priority.DATA) -> zenoh.Publisher:
         """Declare a publisher (undeclared by :meth:`stop`)."""
@@ -265,7 +271,10 @@ class DriverNode:
             self.device.start()
             self._state_pub = self.publisher(self.keys.joint_states)
             for group in self.device.groups:
-                self.subscribe(self.keys.commands(group), self._command_handler(group))
+                # Direct: a tick's five group messages arrive together; on five subscriber threads they
+                # contended for the interpreter lock and the node's lock, and the acknowledging state
+                # waited for them (command callback -> ack on the wire 1030 -> 470 us median, measure zenoh).
+                self.subscribe(self.keys.commands(group), self._command_handler(group), direct=True)
             self.every(1.0 / cfg.rate_hz, self._joint_tick, "joints")
             ack = threading.Thread(target=self._run_ack, name=f"{cfg.name}-ack", daemon=True)
             self._threads.append(ack)
@@ -384,6 +393,7 @@ class DriverNode:
         idx = self._group_idx[group]
         lo, hi, vmax = device.lower[idx], device.upper[idx], device.velocity_limit[idx]
         n = idx.size
+        decoder = CommandDecoder(group, n)  # decode_command's results, the runtime's layouts read straight from the values
         tol = self.config.tolerance
         clamp = self.config.out_of_limits == "clamp"
         brake_ns = int(self.config.watchdog_s * 1e9)
@@ -393,7 +403,7 @@ class DriverNode:
             with self._lock:
                 self.counters.received += 1
             try:
-                q, v_or_none = decode_command(payload, n, group)
+                q, v_or_none = decoder.decode(payload)
             except ProtocolError as exc:
                 raise CommandRejected("malformed", str(exc)) from None
             v = np.zeros(n) if v_or_none is None else v_or_none
@@ -469,7 +479,7 @@ class DriverNode:
             self._last_state_ns = time.monotonic_ns()
             self.counters.states_published += 1
         stamp = self.clock.to_wire(state.stamp_ns)
-        payload = encode_joint_state(stamp, self._names, state.position, state.velocity)
+        payload = self._state_encoder.encode(stamp, state.position, state.velocity)
         self._state_pub.put(payload, attachment=Attachment(seq, time.time_ns(), ack).encode())
         return True
 
