@@ -98,10 +98,7 @@ class CommandPublisher:
 
     def offer(self, command: OutgoingCommand) -> None:
         """Hand a command to the thread; returns at once."""
-        waiting = self._waiting
-        waiting.put(command)
-        if waiting.qsize() > MAX_WAITING:  # the thread is stuck or not started: keep the newest only, counted
-            self._drop_waiting(count=True)
+        self._hand_over(command)
 
     def offer_expression(self, payload: bytes) -> None:
         """Hand an encoded eye-display message to the thread; returns at once (newest wins, like commands).
@@ -111,9 +108,12 @@ class CommandPublisher:
         """
         if self._put_expression is None:
             raise RuntimeError("this command publisher puts no expressions (no put_expression given)")
+        self._hand_over(OutgoingExpression(payload))
+
+    def _hand_over(self, item: OutgoingCommand | OutgoingExpression) -> None:
         waiting = self._waiting
-        waiting.put(OutgoingExpression(payload))
-        if waiting.qsize() > MAX_WAITING:
+        waiting.put(item)
+        if waiting.qsize() > MAX_WAITING:  # the thread is stuck or not started: keep the newest only, counted
             self._drop_waiting(count=True)
 
     def publish_now(self, command: OutgoingCommand) -> None:
