@@ -13,6 +13,7 @@ import copy
 import json
 import subprocess
 import sys
+import time
 from typing import Any
 
 import pytest
@@ -109,3 +110,20 @@ def expect_closed(ws: ClientConnection) -> ConnectionClosed:
 def run_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
     """``python -m teleop_rt ARGS`` from the repository root (this worktree's code), output captured."""
     return subprocess.run([sys.executable, "-m", "teleop_rt", *args], capture_output=True, text=True, timeout=timeout, cwd=REPO_ROOT)
+
+
+def require_steady_realtime_clock(window_s: float = 0.2, max_ppm: float = 100.0) -> None:
+    """Skip unless the realtime clock runs with the monotonic one (within ``max_ppm`` over ``window_s``).
+
+    Every process's wire clock is the realtime clock read once at its start-up, then advanced by the monotonic one
+    (kinematics.support.clock.WireClock): on one machine two processes' wire clocks agree only while nothing slews
+    the realtime clock. This VM's host was seen slewing it at 5000 ppm for minutes, during which "the offset on one
+    machine contains 0" is not true of any implementation; such a test checks this first.
+    """
+    before = time.time_ns() - time.monotonic_ns()
+    time.sleep(window_s)
+    slew_ppm = abs(time.time_ns() - time.monotonic_ns() - before) / (window_s * 1e9) * 1e6
+    if slew_ppm > max_ppm:
+        pytest.skip(
+            f"the realtime clock is being slewed against the monotonic one ({slew_ppm:.0f} ppm): wire clocks of one machine disagree"
+        )

@@ -34,6 +34,7 @@ from drivers.session import session_config
 from drivers.testing import wait_for
 from kinematics.description import RobotDescription
 from kinematics.robot_interface import BackendError
+from tests.helpers import require_steady_realtime_clock
 
 BASE_NS = 1_750_000_000_000_000_000  # a realtime clock value of 2025
 
@@ -235,6 +236,7 @@ def status(session: zenoh.Session) -> dict:
 
 
 def test_clock_queryable_answers_another_process_and_the_offset_on_one_machine_contains_zero(backend: ZenohBackend) -> None:
+    require_steady_realtime_clock()  # one machine's wire clocks agree only then
     got = backend.estimate_clock_offset("eyes", exchanges=16)
     assert got.n == 16
     assert got.rtt_ns > 0 and got.uncertainty_ns == pytest.approx(got.rtt_ns / 2)
@@ -244,6 +246,7 @@ def test_clock_queryable_answers_another_process_and_the_offset_on_one_machine_c
 
 
 def test_malformed_clock_requests_get_an_error_reply_and_change_nothing(backend: ZenohBackend, eyes_port: int) -> None:
+    require_steady_realtime_clock()  # one machine's wire clocks agree only then
     s = zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{eyes_port}"]))
     try:
         wait_for(lambda: bool([r for r in s.liveliness().get("robot/drivers/eyes", timeout=1.0) if r.ok is not None]), what="the token")
@@ -274,6 +277,7 @@ def test_missing_driver_is_a_clear_error_not_a_hang(description: RobotDescriptio
 
 
 def test_driver_clock_cli_prints_the_offset_and_writes_json(eyes_port: int, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    require_steady_realtime_clock()  # one machine's wire clocks agree only then
     from drivers.cli import main
 
     out = tmp_path / "clock.json"

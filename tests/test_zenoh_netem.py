@@ -16,6 +16,7 @@ from drivers.backend import ZenohBackend, ZenohBackendConfig
 from drivers.testing import wait_for
 from kinematics.description import RobotDescription
 from teleop_rt.measure.netem import LinkImpairment, NetemConfig, NetemProxy
+from tests.helpers import require_steady_realtime_clock
 
 DELAY_MS = 30.0
 MS = 1_000_000
@@ -35,6 +36,7 @@ def connected(description: RobotDescription, port: int) -> ZenohBackend:
 def test_zenoh_through_netem_shows_the_added_delay_and_the_offset_still_contains_zero(
     description: RobotDescription, eyes_port: int
 ) -> None:
+    require_steady_realtime_clock()  # one machine's wire clocks agree only then
     link = LinkImpairment(delay_ms=DELAY_MS)
     with NetemProxy(NetemConfig(listen_port=0, target_port=eyes_port, upstream=link, downstream=link, duration_s=60)) as proxy:
         direct = connected(description, eyes_port)
@@ -56,6 +58,7 @@ def test_zenoh_through_netem_shows_the_added_delay_and_the_offset_still_contains
 
 
 def test_one_way_delay_shows_up_as_an_offset_inside_the_uncertainty(description: RobotDescription, eyes_port: int) -> None:
+    require_steady_realtime_clock()  # one machine's wire clocks agree only then
     # Only the request leg (runtime -> driver) is delayed: the offset reads about +delay/2, and the bound still holds.
     config = NetemConfig(
         listen_port=0, target_port=eyes_port, upstream=LinkImpairment(delay_ms=2 * DELAY_MS), downstream=LinkImpairment(), duration_s=60
@@ -101,6 +104,7 @@ def test_measure_zenoh_takes_the_netem_flags() -> None:
 
 
 def test_zenoh_bench_through_netem_reports_clean_and_impaired_round_trips_with_their_ratio(tmp_path: Path) -> None:
+    require_steady_realtime_clock()  # one machine's wire clocks agree only then
     from teleop_rt.measure.zenoh_bench import ZenohBenchConfig
     from teleop_rt.measure.zenoh_stage import (
         CLEAN_ROUND_TRIP,
