@@ -35,6 +35,19 @@ HANG_S = 300.0  # hang guards only: nothing here is a timing assertion
 # --- the pieces, without processes -----------------------------------------------------------
 
 
+def engaged_frames(client: OperatorClient) -> list[FrameHeader]:
+    """The headers of the frames the client got while the robot was engaged (an operator sample behind, not braked)."""
+    headers = [parse_header(f.header) for f in list(client.frames)]
+    return [h for h in headers if h.operator_seq >= 0 and not h.flags & Flags.BRAKED]
+
+
+def wait_for_engaged_frames(client: OperatorClient, n: int) -> list[FrameHeader]:
+    """At least ``n`` engaged frames at the client (a hang guard only), then all of them; the client had no error."""
+    wait_for(lambda: len(engaged_frames(client)) >= n or client.error is not None, HANG_S, "frames of the engaged robot at the headset")
+    assert client.error is None
+    return engaged_frames(client)
+
+
 def _packet(frame_id: int = 7, capture_ns: int = 1_000, send_ns: int = 2_000) -> bytes:
     q = np.array([0.0, 0.0, 0.0, 1.0])
     header = FrameHeader(frame_id, capture_ns, send_ns, guess_intrinsics(64, 48, 70.0), q, q, q, Flags.BRAKED)
@@ -151,13 +164,7 @@ def test_frames_from_the_video_process_carry_their_capture_and_its_death_is_a_fa
         )
         client.start()
 
-        def engaged_frames() -> list[FrameHeader]:
-            headers = [parse_header(f.header) for f in list(client.frames)]
-            return [h for h in headers if h.operator_seq >= 0 and not h.flags & Flags.BRAKED]
-
-        wait_for(lambda: len(engaged_frames()) >= 10 or client.error is not None, HANG_S, "frames of the engaged robot at the headset")
-        assert client.error is None
-        frames = engaged_frames()
+        frames = wait_for_engaged_frames(client, 10)
 
         # the video process's status reaches the loop's status (and so the headset's)
         def status() -> dict[str, Any]:

@@ -26,7 +26,7 @@ from teleop_rt.measure.standin import wait_alive
 from teleop_rt.operator.server import OperatorLinkConfig
 from teleop_rt.runtime import Runtime, RuntimeConfig
 from teleop_rt.video_wire import LIVELINESS_NAME
-from video.packet import Flags, FrameHeader, parse_header
+from tests.test_video_process import wait_for_engaged_frames
 
 HANG_S = 300.0  # hang guards only: nothing here is a timing assertion
 
@@ -85,13 +85,7 @@ def _frames_reach_the_headset(runtime: Runtime, token: str, kill: bool = False) 
         )
         client.start()
 
-        def engaged_frames() -> list[FrameHeader]:
-            headers = [parse_header(f.header) for f in list(client.frames)]
-            return [h for h in headers if h.operator_seq >= 0 and not h.flags & Flags.BRAKED]
-
-        wait_for(lambda: len(engaged_frames()) >= 5 or client.error is not None, HANG_S, "frames of the engaged robot at the headset")
-        assert client.error is None
-        frames = engaged_frames()
+        frames = wait_for_engaged_frames(client, 5)
         assert all(b.frame_id > a.frame_id for a, b in zip(frames, frames[1:]))
         sends = dict(client.sends)
         assert all(sends.get(h.operator_seq) == h.operator_sent_ns for h in frames)  # the headset's own samples, via control
