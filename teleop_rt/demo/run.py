@@ -225,26 +225,26 @@ def _machine_floor(config: DemoConfig) -> tuple[MachineFloor | None, PacedRun | 
 
 def _floor_goals(figures: dict[str, Figure], floor: MachineFloor | None, ik_alone: PacedRun | None) -> dict[str, object]:
     """Adds the floor's figures and the IK alone to ``figures``; returns the goals' lines for the counts."""
-    from teleop_rt.measure.loop_report import WAKE_FLOOR_GOAL
+    from teleop_rt.measure.loop_report import WAKE_FLOOR_GOAL, tick_floor_goal, wake_floor_goal
 
     goals: dict[str, object] = {}
     if floor is not None:
         figures.update({f"{name}_us": figure for name, figure in floor.figures().items()})
         bare = figures["floor_sleep_wake_error_us"].p99
-        wake = figures["wake_error_us"].p99
         if bare > 0:
-            ratio = wake / bare
-            holds = "holds" if ratio < WAKE_FLOOR_GOAL else "missed"
-            goals["goal_wake_p99_vs_floor"] = f"{wake:.1f} / {bare:.1f} us = {ratio:.2f} x (goal < {WAKE_FLOOR_GOAL:g} x: {holds})"
+            wake = wake_floor_goal(figures["wake_error_us"].p99, bare)
+            goals["goal_wake_p99_vs_floor"] = (
+                f"{wake.value:.1f} / {bare:.1f} us = {wake.value / bare:.2f} x "
+                f"(goal < {WAKE_FLOOR_GOAL:g} x: {'holds' if wake.holds else 'missed'})"
+            )
     if ik_alone is not None:
         alone = figures["ik_alone_paced_us"] = Figure.of(ik_alone.times_us, "us")
         steal = figures.get("floor_steal_1ms_us")
         if steal is not None:
-            allowance = alone.p99 + steal.p99
-            tick = figures["tick_us"].p99
-            holds = "holds" if tick < allowance else "missed"
+            tick = tick_floor_goal(figures["tick_us"].p99, alone.p99, steal.p99)
             goals["goal_tick_p99_vs_ik_alone_plus_floor"] = (
-                f"{tick:.0f} / ({alone.p99:.0f} + {steal.p99:.0f}) us = {tick / allowance:.2f} x (goal < 1: {holds})"
+                f"{tick.value:.0f} / ({alone.p99:.0f} + {steal.p99:.0f}) us = {tick.value / tick.limit:.2f} x "
+                f"(goal < 1: {'holds' if tick.holds else 'missed'})"
             )
     return goals
 

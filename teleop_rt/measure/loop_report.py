@@ -32,13 +32,23 @@ WAKE_FLOOR_KEY = "wake_error.p99_vs_floor"  # budget: limit 1.5 x the bare loop'
 TICK_FLOOR_KEY = "tick_compute.p99_vs_ik_alone_plus_floor"  # budget: limit IK-alone paced p99 + floor_steal_1ms p99
 
 
+def wake_floor_goal(wake_p99_us: float, bare_p99_us: float) -> Budget:
+    """Issue 13's wake-up goal: the loop's wake-up p99 within :data:`WAKE_FLOOR_GOAL` x the bare sleep loop's."""
+    return Budget(limit=WAKE_FLOOR_GOAL * bare_p99_us, value=wake_p99_us)
+
+
+def tick_floor_goal(tick_p99_us: float, ik_alone_p99_us: float, steal_p99_us: float) -> Budget:
+    """Issue 13's tick goal: the tick's p99 within the IK alone (paced) p99 plus what the host took from a 1 ms compute."""
+    return Budget(limit=ik_alone_p99_us + steal_p99_us, value=tick_p99_us)
+
+
 def add_floor(report: StageReport, floor: MachineFloor) -> None:
     """Put the machine floor beside the loop's figures, with the wake-up ratio to it and the wake-up goal."""
     add_floor_to(report, floor)
     f, b = report.figures, report.baselines
     if "wake_error" in f and b["floor_sleep_wake_error"].p99 > 0:
         ratio = report.add_ratio("wake_error", "floor_sleep_wake_error", "p99")
-        goal = report.budgets[WAKE_FLOOR_KEY] = Budget(limit=WAKE_FLOOR_GOAL * b["floor_sleep_wake_error"].p99, value=f["wake_error"].p99)
+        goal = report.budgets[WAKE_FLOOR_KEY] = wake_floor_goal(f["wake_error"].p99, b["floor_sleep_wake_error"].p99)
         report.notes.append(
             f"wake-up error p99 / the bare sleep loop's: {ratio:.2f} (goal < {WAKE_FLOOR_GOAL:g}: {'holds' if goal.holds else 'missed'})"
         )
@@ -67,11 +77,10 @@ def add_ik_alone(report: StageReport, ik_alone: PacedRun) -> None:
     if steal is None or "tick_compute" not in f:
         report.notes.append("tick goal (p99 within IK-alone paced + the floor) not checked: no machine floor in this run")
         return
-    allowance = alone.p99 + steal.p99
-    tick = f["tick_compute"].p99
+    goal = report.budgets[TICK_FLOOR_KEY] = tick_floor_goal(f["tick_compute"].p99, alone.p99, steal.p99)
+    allowance, tick = goal.limit, goal.value
     ratio = tick / allowance
     report.ratios["tick_compute/ik_alone_paced+floor_steal_1ms"] = ratio
-    goal = report.budgets[TICK_FLOOR_KEY] = Budget(limit=allowance, value=tick)
     absolute = "holds" if tick < TICK_P99_BUDGET_US else "missed"
     report.notes.append(
         f"tick compute p99 {tick:.0f} us / (IK alone paced p99 {alone.p99:.0f} us + what the host took from a 1 ms compute, p99 {steal.p99:.0f} us "
