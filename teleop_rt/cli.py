@@ -6,7 +6,7 @@ import argparse
 import logging
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -341,16 +341,7 @@ def _add_policy_process_flag(p: argparse.ArgumentParser) -> None:
     )
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every ``teleop-rt`` subcommand."""
-    parser = argparse.ArgumentParser(prog="teleop-rt", description="Real-time teleoperation runtime for an expressive bimanual robot.")
-    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    from teleop_rt.measure.cli import register as register_measure  # every `measure <stage>`
-
-    stages = register_measure(sub)
-
+def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     serve = sub.add_parser("serve", help="run the robot backend and wait for a headset on the operator link")
     _add_runtime_flags(serve)
     serve.add_argument("--host", default="127.0.0.1", help="interface to bind (default loopback; the headset needs a LAN address)")
@@ -368,6 +359,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_webxr_flags(serve)
     serve.set_defaults(func=_cmd_serve)
 
+
+def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     demo = sub.add_parser("demo", help="the stand-in driven through the operator link by a built-in operator; writes an MP4 and a summary")
     _add_runtime_flags(demo)
     demo.add_argument("--duration", type=positive_float, default=20.0, help="seconds to run (default 20)")
@@ -410,6 +403,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.set_defaults(func=_cmd_demo)
 
+
+def _add_autonomous(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     auto = sub.add_parser("autonomous", help="the flow-matching policy drives the robot; the authors' app shows it (legacy link)")
     _add_runtime_flags(auto)
     auto.set_defaults(mood="calm")
@@ -455,40 +450,89 @@ def build_parser() -> argparse.ArgumentParser:
     )
     auto.set_defaults(func=_cmd_autonomous)
 
-    from teleop_rt.recording.cli import register as register_dataset
 
-    register_dataset(sub)
+def _registrar(module: str) -> Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], object]:
+    """A part's own ``register(subparsers)``, imported when its command is built."""
 
-    from drivers.cli import register as register_drivers
+    def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> object:
+        import importlib
 
-    register_drivers(sub)
+        return importlib.import_module(module).register(sub)
 
-    from policy.flow.cli import register as register_policy  # torch itself loads only when a policy command runs
+    return register
 
-    register_policy(sub)
 
-    from teleop_rt.measure.netem import register as register_netem
+# Every command and what adds it, in the order of ``teleop-rt --help``. A part's module is imported only when its
+# command is built: ``teleop-rt dataset info`` need not load the runtime, the operator link, zenoh or OpenCV.
+COMMANDS: dict[str, Callable[[argparse._SubParsersAction[argparse.ArgumentParser]], object]] = {
+    "measure": _registrar("teleop_rt.measure.cli"),  # replaced in build_parser: it builds one stage when one is named
+    "serve": _add_serve,
+    "demo": _add_demo,
+    "autonomous": _add_autonomous,
+    "dataset": _registrar("teleop_rt.recording.cli"),
+    "driver": _registrar("drivers.cli"),
+    "train": _registrar("policy.flow.cli"),  # torch itself loads only when a policy command runs
+    "netem": _registrar("teleop_rt.measure.netem"),
+    "check": _registrar("teleop_rt.check"),
+    "evaluate": _registrar("teleop_rt.evaluate_cli"),  # roll-outs on the stand-in; torch loads only when it runs
+}
 
-    register_netem(sub)
 
-    from teleop_rt.check import register as register_check
+def named_command(argv: Sequence[str]) -> tuple[str | None, str | None]:
+    """The command (and the ``measure`` stage) ``argv`` names, (None, None) where it names none or asks for help first."""
+    words: list[str] = []
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--log-level":
+            skip = True
+        elif arg in ("-h", "--help") and not words:
+            return None, None
+        elif not arg.startswith("-"):
+            words.append(arg)
+            if len(words) == 2 or (words[0] != "measure"):
+                break
+    if not words or words[0] not in COMMANDS:
+        return None, None
+    return words[0], (words[1] if words[0] == "measure" and len(words) > 1 else None)
 
-    register_check(sub)
 
-    from teleop_rt.evaluate_cli import register as register_evaluate  # roll-outs on the stand-in; torch loads only when it runs
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The argument parser of the ``teleop-rt`` subcommands.
 
-    register_evaluate(sub)
+    ``argv``: the command line to be parsed. Where it names a command, only that command is built (and of
+    ``measure``, only the stage it names); None, or a line naming no known command, builds them all.
+    """
+    parser = argparse.ArgumentParser(prog="teleop-rt", description="Real-time teleoperation runtime for an expressive bimanual robot.")
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    sub = parser.add_subparsers(dest="command", required=True)
+    command, stage = named_command(argv) if argv is not None else (None, None)
+    stages = None
+    for name, add in COMMANDS.items():
+        if command not in (None, name):
+            continue
+        if name == "measure":
+            from teleop_rt.measure.cli import register as register_measure  # every `measure <stage>`, or the one named
+
+            stages = register_measure(sub, stage)
+        else:
+            add(sub)
 
     from teleop_rt.progress import install as install_progress  # --quiet, and the renderer the parts' handlers use
 
-    install_progress(parser, [sub.choices["train"], sub.choices["evaluate"], stages.choices["all"]])
+    long_commands = [sub.choices[name] for name in ("train", "evaluate") if name in sub.choices]
+    if stages is not None and "all" in stages.choices:
+        long_commands.append(stages.choices["all"])
+    install_progress(parser, long_commands)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``teleop-rt`` console script."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    line = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(line)
+    args = parser.parse_args(line)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(max(logging.WARNING, logging.getLevelName(args.log_level)))
     from drivers.deployment import DeploymentError

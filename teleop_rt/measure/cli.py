@@ -2,8 +2,9 @@
 
 ``teleop_rt/cli.py`` calls :func:`register` once; each stage module adds its
 own sub-parser (``register(stages)``) and runs its benchmark only when the
-stage is chosen, so building the parser loads neither torch, zenoh nor OpenCV.
-The stages appear in ``teleop-rt measure --help`` in the order they are added here.
+stage is chosen. A command line that names its stage builds (and imports) that
+stage alone; the stages appear in ``teleop-rt measure --help`` in the order of
+:data:`STAGES`.
 """
 
 from __future__ import annotations
@@ -14,8 +15,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from kinematics.support.cli_args import float_in, int_in, seed
-from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
-from teleop_rt.measure.paced import MAX_PACED_TICKS
 
 if TYPE_CHECKING:
     from teleop_rt.measure.loop_stage import LoopBenchConfig
@@ -101,6 +100,8 @@ def _measure_panel_cost(args: argparse.Namespace, config: LoopBenchConfig) -> in
 
 
 def _add_ik(stages: Any) -> None:
+    from teleop_rt.measure.paced import MAX_PACED_TICKS
+
     ik = stages.add_parser("ik", help="whole-body IK and smoothing cost vs. a two-arm DLS baseline")
     ik.add_argument(
         "--ticks",
@@ -128,6 +129,9 @@ def _add_ik(stages: Any) -> None:
 
 
 def _add_loop(stages: Any) -> None:
+    from teleop_rt.measure.loop_stage import MAX_DURATION_S, MIN_DURATION_S
+    from teleop_rt.measure.paced import MAX_PACED_TICKS
+
     loop = stages.add_parser("loop", help="loop wake-up error, overruns, drift and tick cost in the running runtime vs. a naive sleep loop")
     loop.add_argument(
         "--duration",
@@ -175,43 +179,42 @@ def _add_loop(stages: Any) -> None:
     loop.set_defaults(func=_cmd_measure_loop)
 
 
-def register(subparsers: Any) -> Any:
-    """Add ``measure`` and all its stages to the ``teleop-rt`` subcommands; returns the stages' sub-parsers action."""
-    from teleop_rt.measure import (
-        chain_stage,
-        check_stage,
-        fuzz,
-        mood_switch,
-        policy_stage,
-        recording_stage,
-        reliability,
-        suite,
-        video_stage,
-        zenoh_stage,
-    )
-    from teleop_rt.measure.policy_process_stage import register as register_policy_process
-    from teleop_rt.webxr import measure as webxr_stage
+# Each stage's module (imported only when the stage is built: they import the runtime, the link, zenoh, OpenCV).
+STAGE_MODULES: dict[str, str] = {
+    "video": "teleop_rt.measure.video_stage",
+    "zenoh": "teleop_rt.measure.zenoh_stage",
+    "policy": "teleop_rt.measure.policy_stage",
+    "mood-switch": "teleop_rt.measure.mood_switch",
+    "all": "teleop_rt.measure.suite",
+    "chain": "teleop_rt.measure.chain_stage",
+    "fuzz": "teleop_rt.measure.fuzz",
+    "reliability": "teleop_rt.measure.reliability",
+    "recording": "teleop_rt.measure.recording_stage",
+    "check": "teleop_rt.measure.check_stage",
+    "webxr": "teleop_rt.webxr.measure",
+    "policy-process": "teleop_rt.measure.policy_process_stage",
+}
+STAGES: tuple[str, ...] = ("ik", "loop", *STAGE_MODULES)  # the order of ``teleop-rt measure --help``
+
+
+def register(subparsers: Any, only: str | None = None) -> Any:
+    """Add ``measure`` and its stages to the ``teleop-rt`` subcommands; returns the stages' sub-parsers action.
+
+    ``only``: a stage's name builds that stage alone (the command line names it, so nothing else is imported);
+    None or an unknown name builds every stage (``--help``, and argparse's list of choices in its error).
+    """
+    import importlib
 
     measure = subparsers.add_parser("measure", help="benchmarks: figures beside a naive baseline measured in the same run")
     stages = measure.add_subparsers(dest="stage", required=True)
-    _add_ik(stages)
-    _add_loop(stages)
-    for stage in (
-        video_stage,
-        zenoh_stage,
-        policy_stage,
-        mood_switch,
-        suite,
-        chain_stage,
-        fuzz,
-        reliability,
-        recording_stage,
-        check_stage,
-        webxr_stage,
-    ):
-        stage.register(stages)
-    register_policy_process(stages)
+    for name in (only,) if only in STAGES else STAGES:
+        if name == "ik":
+            _add_ik(stages)
+        elif name == "loop":
+            _add_loop(stages)
+        else:
+            importlib.import_module(STAGE_MODULES[name]).register(stages)
     return stages
 
 
-__all__ = ["register"]
+__all__ = ["STAGES", "register"]
