@@ -59,7 +59,22 @@ def _alive(pid: int) -> bool:
 
 def test_the_demo_runs_its_stand_in_composer_and_operator_as_children_that_never_outlive_it(tmp_path: Path) -> None:
     demo = subprocess.Popen(
-        [sys.executable, "-m", "teleop_rt", "demo", "--duration", "60", "--out", str(tmp_path), "--no-realtime"],
+        # no machine-floor or IK probes before the run: the children are what this test is about
+        [
+            sys.executable,
+            "-m",
+            "teleop_rt",
+            "demo",
+            "--duration",
+            "60",
+            "--out",
+            str(tmp_path),
+            "--no-realtime",
+            "--floor-s",
+            "0",
+            "--ik-probe-ticks",
+            "0",
+        ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )

@@ -207,6 +207,10 @@ def test_demo_autonomous_runs_as_a_command(tmp_path: Path) -> None:
             "--out",
             str(tmp_path),
             "--no-realtime",
+            "--floor-s",  # no machine-floor or IK probes before the run (tests/test_cli_runtime.py runs them)
+            "0",
+            "--ik-probe-ticks",
+            "0",
         ],
         capture_output=True,
         text=True,

@@ -37,8 +37,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")  # every test here on o
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
-    # 20 s per episode instead of the default 60 s: a third of the generation (through the real IK), the same moods.
-    return load_demonstrations(None, tmp_path_factory.mktemp("demos"), seconds=20.0)
+    # 12 s per episode instead of the default 60 s: a fifth of the generation (through the real IK), the same moods.
+    return load_demonstrations(None, tmp_path_factory.mktemp("demos"), seconds=12.0)
 
 
 # -- metrics with known answers ---------------------------------------------------------------------

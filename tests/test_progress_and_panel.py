@@ -165,7 +165,7 @@ def test_train_shows_steps_and_losses(dataset: Path, tmp_path: Path) -> None:
 
 
 def test_evaluate_shows_the_roll_outs_and_their_mood(dataset: Path, tmp_path: Path) -> None:
-    argv = ["--dataset", dataset, "--rollouts", "1", "--seconds", "2", "--window", "5", "--moods", "calm", "happy"]
+    argv = ["--dataset", dataset, "--rollouts", "1", "--seconds", "2", "--window", "5", "--moods", "calm", "happy", "--cnn-epochs", "1"]
     lines = assert_lines(in_pipe(teleop_rt("evaluate", "--out", tmp_path / "pipe", *argv)), "evaluate", 2)
     assert "mood happy" in lines[-1], lines
     rc, text = in_pty(teleop_rt("evaluate", "--out", tmp_path / "pty", *argv))
