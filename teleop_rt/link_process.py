@@ -8,7 +8,8 @@ and meets the runtime (:mod:`teleop_rt.link_proxy`) in a shared area (:mod:`tele
 - each accepted sample is written, in a fixed binary layout, into the ``sample`` slot (a seqlock: the loop
   copies it without any lock), with the largest send gap the loop has not taken yet;
 - each event goes into the ``events`` ring, and who is connected into ``presence``;
-- the counters go into ``stats`` when they change (checked 10 times a second), with a ``heartbeat``;
+- the counters go into ``stats`` when they change (checked 10 times a second), with a ``heartbeat`` (the older
+  of this process's main loop and the server's event loop: :func:`heartbeat_ns`);
 - a byte on stdin means the runtime put something in an outbound slot: the newest status, robot-head
   message, legacy robot frame and video packet go to the server (newest wins, as in-process).
 
@@ -49,12 +50,15 @@ from teleop_rt.link_wire import (
     encode_sample,
 )
 from teleop_rt.operator.events import OperatorEvent
+from teleop_rt.operator.loop_thread import BEAT_PERIOD_S
 from teleop_rt.operator.sample import OperatorSample
 from teleop_rt.operator.server import OperatorLinkServer
 
 log = logging.getLogger(__name__)
 
 STATS_PERIOD_S = 0.1
+# a turning event loop stamps its beat every BEAT_PERIOD_S: a beat younger than two periods is a loop that turns
+EVENT_LOOP_BEAT_SLACK_NS = int(2 * BEAT_PERIOD_S * 1e9)
 
 
 class Bridge:
@@ -156,6 +160,17 @@ class Bridge:
                 self._last_stats = raw
 
 
+def heartbeat_ns(server: OperatorLinkServer) -> int:
+    """The child's sign of life: now, unless the server's event loop (the WebSocket side) stopped turning earlier.
+
+    The main loop below and the event loop both have to run for the link to work; the heartbeat is the older of the two,
+    so a child whose event loop hangs while this loop still runs ages like a silent one (and is killed as hung).
+    """
+    now = time.monotonic_ns()
+    turned = server.event_loop_beat_ns
+    return now if turned is None else min(now, turned + EVENT_LOOP_BEAT_SLACK_NS)
+
+
 def serve(bridge: Bridge, server: OperatorLinkServer, wake_fd: int, stop: threading.Event) -> None:
     """Until ``stop`` is set or ``wake_fd`` closes: forward outbound payloads when woken, beat, write stats."""
     view = bridge.view
@@ -171,7 +186,7 @@ def serve(bridge: Bridge, server: OperatorLinkServer, wake_fd: int, stop: thread
                 log.info("link process: the runtime closed our stdin; stopping")
                 return
             bridge.forward_outbound()
-        view.heartbeat.set(time.monotonic_ns())
+        view.heartbeat.set(heartbeat_ns(server))
         now = time.monotonic()
         if now >= next_stats:
             next_stats = now + STATS_PERIOD_S

@@ -4,6 +4,9 @@ The server's coroutine ``main(ready, stop)`` runs on it: it calls ``ready()`` on
 when the ``stop`` event is set. :meth:`EventLoopThread.start` returns once ``ready()`` was called (or raises
 what ``main`` raised before it); :meth:`EventLoopThread.stop` sets ``stop`` from any thread and joins.
 A stopped thread is not restarted (make a new one).
+
+While it serves, the loop stamps :attr:`EventLoopThread.beat_ns` every :data:`BEAT_PERIOD_S`: a loop that stops
+turning (a handler that blocks it, a deadlock) shows as a stamp that ages although the thread is alive.
 """
 
 from __future__ import annotations
@@ -11,11 +14,13 @@ from __future__ import annotations
 import asyncio
 import logging
 import threading
+import time
 from collections.abc import Awaitable, Callable
 
 logger = logging.getLogger(__name__)
 
 Main = Callable[[Callable[[], None], asyncio.Event], Awaitable[None]]
+BEAT_PERIOD_S = 0.1  # how often a turning loop stamps beat_ns
 
 
 class EventLoopThread:
@@ -33,6 +38,12 @@ class EventLoopThread:
         self._served = False  # main called ready()
         self._startup_error: BaseException | None = None
         self._stopped = False
+        self._beat_ns: int | None = None  # time.monotonic_ns() of the loop's newest beat
+
+    @property
+    def beat_ns(self) -> int | None:
+        """``time.monotonic_ns()`` when the loop last turned (stamped every :data:`BEAT_PERIOD_S`); None before it ran."""
+        return self._beat_ns
 
     @property
     def loop(self) -> asyncio.AbstractEventLoop | None:
@@ -114,4 +125,13 @@ class EventLoopThread:
             self._served = True
             self._ready.set()
 
-        await self._main(ready, stop)
+        beat = asyncio.get_running_loop().create_task(self._beat())
+        try:
+            await self._main(ready, stop)
+        finally:
+            beat.cancel()
+
+    async def _beat(self) -> None:
+        while True:
+            self._beat_ns = time.monotonic_ns()
+            await asyncio.sleep(BEAT_PERIOD_S)

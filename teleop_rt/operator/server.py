@@ -175,6 +175,11 @@ class OperatorLinkServer:
         """True between a successful :meth:`start` and :meth:`stop`."""
         return self._runner.alive and self._port is not None
 
+    @property
+    def event_loop_beat_ns(self) -> int | None:
+        """``time.monotonic_ns()`` when the server's event loop last turned (every 0.1 s while it serves); None before."""
+        return self._runner.beat_ns
+
     async def _main(self, ready: Callable[[], None], stop: asyncio.Event) -> None:
         cfg = self.config
         server: Server = await serve(self._handle, cfg.host, cfg.port, **cfg.websockets_options())
