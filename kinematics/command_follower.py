@@ -32,7 +32,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
+from math import sqrt
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -71,6 +73,12 @@ class FollowerCounters:
     limited_steps: int = 0  # output steps where the velocity or acceleration clamp was needed
 
 
+def _clip(x: float, lo: float, hi: float) -> float:
+    """``np.clip`` on one float, to the bit: the value itself on a tie (a signed zero stays), ``hi`` when ``lo > hi``."""
+    m = lo if x < lo else x
+    return hi if m > hi else m
+
+
 class JointLimiter:
     """Second-order per-joint rate limiter: position, velocity and acceleration bounded, no overshoot of the reference.
 
@@ -78,6 +86,12 @@ class JointLimiter:
     (about ``sqrt(2 a |e|)``, relative to the reference's own velocity), so a step in the reference becomes an
     accelerate-cruise-brake motion. The reference is clipped into the position limits, so the same braking
     keeps the joint inside them.
+
+    The state is kept in Python floats, one joint after the other: a driver steps this on every physics
+    chunk and every reading on demand, where some 25 numpy calls on 20-element arrays cost ~145 us a step
+    (the plain loop ~20 us) on the command -> acknowledging state path. The arithmetic is numpy's, in the
+    same order, so the results are the same doubles (tests/test_command_follower.py checks it against the
+    numpy implementation it replaced). ``position``, ``velocity`` and ``acceleration`` are numpy copies.
     """
 
     def __init__(self, lower: ArrayLike, upper: ArrayLike, velocity: ArrayLike, acceleration: ArrayLike, margin: float = 1.0) -> None:
@@ -88,59 +102,110 @@ class JointLimiter:
         n = self.lower.shape[0]
         if not all(a.shape == (n,) for a in (self.upper, self.vmax, self.amax)) or np.any(self.vmax <= 0) or np.any(self.amax <= 0):
             raise KinematicsError("JointLimiter: limits must be (n,) arrays with positive velocity and acceleration")
-        self.position = np.zeros(n)
-        self.velocity = np.zeros(n)
-        self.acceleration = np.zeros(n)  # over the last step: what a servo's acceleration feed-forward wants
+        self.n = n
+        self._lo: list[float] = self.lower.tolist()
+        self._hi: list[float] = self.upper.tolist()
+        self._vmax: list[float] = self.vmax.tolist()
+        self._amax: list[float] = self.amax.tolist()
+        self._p = [0.0] * n
+        self._v = [0.0] * n
+        self._a = [0.0] * n  # over the last step: what a servo's acceleration feed-forward wants
+
+    @property
+    def position(self) -> FloatArray:
+        """The output's position (a copy)."""
+        return np.array(self._p)
+
+    @property
+    def velocity(self) -> FloatArray:
+        """The output's velocity (a copy)."""
+        return np.array(self._v)
+
+    @property
+    def acceleration(self) -> FloatArray:
+        """The output's acceleration over the last step (a copy)."""
+        return np.array(self._a)
 
     def reset(self, position: ArrayLike, velocity: ArrayLike | None = None) -> None:
         """Start from a measured state (clipped into the limits)."""
-        self.position = np.clip(np.array(position, dtype=np.float64), self.lower, self.upper)
-        v = np.zeros_like(self.position) if velocity is None else np.array(velocity, dtype=np.float64)
-        self.velocity = np.clip(v, -self.vmax, self.vmax)
-        self.acceleration = np.zeros_like(self.position)
+        p = np.clip(np.array(position, dtype=np.float64), self.lower, self.upper)
+        v = np.zeros_like(p) if velocity is None else np.array(velocity, dtype=np.float64)
+        self._p = p.tolist()
+        self._v = np.clip(v, -self.vmax, self.vmax).tolist()
+        self._a = [0.0] * self.n
 
-    def track(self, ref_position: FloatArray, ref_velocity: FloatArray, dt: float, tolerance: float = 0.01) -> bool:
+    def set_joints(self, indices: Sequence[int], position: Sequence[float]) -> None:
+        """Put these joints at ``position`` (within the limits: the caller's), at rest."""
+        for i, q in zip(indices, position):
+            self._p[i], self._v[i], self._a[i] = float(q), 0.0, 0.0
+
+    def track(
+        self, ref_position: Sequence[float] | FloatArray, ref_velocity: Sequence[float] | FloatArray, dt: float, tolerance: float = 0.01
+    ) -> bool:
         """Advance ``dt`` toward the reference; True when a clamp bit by more than ``tolerance`` of its limit."""
         if dt <= 0:
             return False
-        p_ref = np.clip(ref_position, self.lower, self.upper)
-        # A reference held at a position limit does not push on through it.
-        v_ref = np.clip(ref_velocity, np.where(p_ref <= self.lower, 0.0, -self.vmax), np.where(p_ref >= self.upper, 0.0, self.vmax))
-        e = p_ref - self.position  # the reference is where the joint should be at the end of this step
-        # Land on it in this step, unless closing the gap that fast relative to the reference would not leave
-        # room to stop: then close it no faster than the speed from which steps of dt decelerating by a dt
-        # each cover exactly |e| (v^2 / 2a + v dt / 2 = |e|), so the approach lands without overshoot.
-        a_dt = self.amax * dt
-        closing = a_dt * (np.sqrt(0.25 + 2.0 * np.abs(e) / (a_dt * dt)) - 0.5)
-        wanted = v_ref + np.clip(e / dt - v_ref, -closing, closing)
-        v_des = np.clip(wanted, -self.vmax, self.vmax)
-        v_new = self.velocity + np.clip(v_des - self.velocity, -a_dt, a_dt)
-        # Within one step's acceleration of the reference (position relative to its own motion, and velocity):
-        # lock onto it, landing on it exactly and leaving at its velocity. Without this the discrete approach
-        # chatters around a reached target by +-a dt^2.
-        lock = (np.abs(e - v_ref * dt) <= a_dt * dt) & (np.abs(v_ref - self.velocity) <= a_dt) & (np.abs(e) <= self.vmax * dt)
-        limited = bool(
-            (~lock & ((np.abs(wanted) > self.vmax * (1.0 + tolerance)) | (np.abs(v_des - self.velocity) > a_dt * (1.0 + tolerance)))).any()
-        )
-        self._integrate(np.where(lock, e / dt, v_new), dt, np.where(lock, v_ref, v_new))
+        refs = ref_position.tolist() if isinstance(ref_position, np.ndarray) else ref_position
+        vrefs = ref_velocity.tolist() if isinstance(ref_velocity, np.ndarray) else ref_velocity
+        return self._track(refs, vrefs, dt, tolerance)
+
+    def _track(self, refs: Sequence[float], vrefs: Sequence[float], dt: float, tolerance: float) -> bool:
+        limited = False
+        grow = 1.0 + tolerance
+        p_out, v_out, a_out = [], [], []
+        for r, vr, lo, hi, vmax, amax, p, v in zip(refs, vrefs, self._lo, self._hi, self._vmax, self._amax, self._p, self._v):
+            # (Each clip written out as _clip is: a call per clip would double this loop's time.)
+            m = lo if r < lo else r
+            p_ref = hi if m > hi else m
+            # A reference held at a position limit does not push on through it.
+            lo_v = 0.0 if p_ref <= lo else -vmax
+            hi_v = 0.0 if p_ref >= hi else vmax
+            v_ref = lo_v if vr < lo_v else (hi_v if vr > hi_v else vr)  # (lo_v <= 0 <= hi_v: the one-sided form is _clip)
+            e = p_ref - p  # the reference is where the joint should be at the end of this step
+            # Land on it in this step, unless closing the gap that fast relative to the reference would not leave
+            # room to stop: then close it no faster than the speed from which steps of dt decelerating by a dt
+            # each cover exactly |e| (v^2 / 2a + v dt / 2 = |e|), so the approach lands without overshoot.
+            a_dt = amax * dt
+            closing = a_dt * (sqrt(0.25 + 2.0 * abs(e) / (a_dt * dt)) - 0.5)
+            x = e / dt - v_ref
+            wanted = v_ref + (-closing if x < -closing else (closing if x > closing else x))
+            v_des = -vmax if wanted < -vmax else (vmax if wanted > vmax else wanted)
+            x = v_des - v
+            v_new = v + (-a_dt if x < -a_dt else (a_dt if x > a_dt else x))
+            # Within one step's acceleration of the reference (position relative to its own motion, and velocity):
+            # lock onto it, landing on it exactly and leaving at its velocity. Without this the discrete approach
+            # chatters around a reached target by +-a dt^2.
+            if abs(e - v_ref * dt) <= a_dt * dt and abs(v_ref - v) <= a_dt and abs(e) <= vmax * dt:
+                v_step, v_end = e / dt, v_ref
+            else:
+                v_step = v_end = v_new
+                if abs(wanted) > vmax * grow or abs(v_des - v) > a_dt * grow:
+                    limited = True
+            # Semi-implicit Euler (see brake): the position moves by exactly v_step * dt.
+            m = p + v_step * dt
+            m = lo if m < lo else m
+            p_out.append(hi if m > hi else m)
+            a_out.append((v_end - v) / dt)
+            v_out.append(v_end)
+        self._p, self._v, self._a = p_out, v_out, a_out
         return limited
 
     def brake(self, dt: float) -> None:
         """Decelerate every joint toward rest at the acceleration limit (and hold there)."""
         if dt <= 0:
             return
-        dv = np.clip(-self.velocity, -self.amax * dt, self.amax * dt)
-        self._integrate(self.velocity + dv, dt)
-
-    def _integrate(self, v_step: FloatArray, dt: float, v_end: FloatArray | None = None) -> None:
-        # Semi-implicit Euler: the position moves by exactly v_step * dt, so the bounds on it bound the motion;
-        # the step ends at v_end (default v_step). Braking toward a reference inside the limits keeps the position
-        # inside them but for the last step's rounding (< a dt^2); the clip absorbs that, and the velocity still
-        # decays within the acceleration limit over the next step instead of jumping to zero.
-        v_end = v_step if v_end is None else v_end
-        self.position = np.clip(self.position + v_step * dt, self.lower, self.upper)
-        self.acceleration = (v_end - self.velocity) / dt
-        self.velocity = v_end
+        # Semi-implicit Euler: the position moves by exactly v_step * dt, so the bounds on it bound the motion.
+        # Braking toward a reference inside the limits keeps the position inside them but for the last step's
+        # rounding (< a dt^2); the clip absorbs that, and the velocity still decays within the acceleration limit
+        # over the next step instead of jumping to zero.
+        p_out, v_out, a_out = [], [], []
+        for lo, hi, amax, p, v in zip(self._lo, self._hi, self._amax, self._p, self._v):
+            a_dt = amax * dt
+            v_step = v + _clip(-v, -a_dt, a_dt)
+            p_out.append(_clip(p + v_step * dt, lo, hi))
+            a_out.append((v_step - v) / dt)
+            v_out.append(v_step)
+        self._p, self._v, self._a = p_out, v_out, a_out
 
 
 class _SlidingMin:
@@ -161,7 +226,11 @@ class _SlidingMin:
 
 
 class CommandFollower:
-    """A driver's view of a timed command stream: newest command, mapped to the driver's clock, extrapolated, limited."""
+    """A driver's view of a timed command stream: newest command, mapped to the driver's clock, extrapolated, limited.
+
+    Like :class:`JointLimiter`, on Python floats (lists) inside: every group command a driver gets goes through
+    :meth:`submit` and every physics chunk through :meth:`step`; arrays go in and come out.
+    """
 
     def __init__(
         self, lower: ArrayLike, upper: ArrayLike, velocity: ArrayLike, acceleration: ArrayLike, config: FollowerConfig | None = None
@@ -172,16 +241,17 @@ class CommandFollower:
         self._offset = _SlidingMin(int(self.config.offset_window_s * 1e9))
         self._offset_ns = 0
         self._newest_effective: int | None = None  # sender clock
-        n = self.limiter.position.shape[0]
-        self._ref_position = self.limiter.position.copy()
-        self._cmd_velocity = np.zeros(n)  # as the newest command gave it
-        self._ref_velocity = np.zeros(n)  # the motion the extrapolation uses (see _motion)
-        self._ref_acceleration = np.zeros(n)
+        n = self.limiter.n
+        self._n = n
+        self._ref_position: list[float] = list(self.limiter._p)
+        self._cmd_velocity = [0.0] * n  # as the newest command gave it
+        self._ref_velocity = [0.0] * n  # the motion the extrapolation uses (see _motion)
+        self._ref_acceleration = [0.0] * n
         self._ref_local_ns: int | None = None  # driver clock; None: hold the reference (no command yet, or braking)
-        self._prev: tuple[FloatArray, FloatArray | None, int] | None = (
+        self._prev: tuple[list[float], list[float] | None, int] | None = (
             None  # the command before the newest: position, its _v_mid, local time
         )
-        self._v_mid: FloatArray | None = None  # mean velocity between the newest two commands (None: not known)
+        self._v_mid: list[float] | None = None  # mean velocity between the newest two commands (None: not known)
         self._braking = True
 
     @property
@@ -192,10 +262,9 @@ class CommandFollower:
     def reset(self, position: ArrayLike, velocity: ArrayLike | None = None) -> None:
         """Start where the joints are, braking until the first command."""
         self.limiter.reset(position, velocity)
-        self._ref_position = self.limiter.position.copy()
-        self._cmd_velocity = np.zeros_like(self._ref_position)
-        self._ref_velocity = np.zeros_like(self._ref_position)
-        self._ref_acceleration = np.zeros_like(self._ref_position)
+        n = self._n
+        self._ref_position = list(self.limiter._p)
+        self._cmd_velocity, self._ref_velocity, self._ref_acceleration = [0.0] * n, [0.0] * n, [0.0] * n
         self._ref_local_ns = None
         self._prev = self._v_mid = None
         self._braking = True
@@ -231,13 +300,14 @@ class CommandFollower:
         self.counters.accepted += 1
         return True
 
-    def _set_reference(self, position: FloatArray, velocity: FloatArray, local_ns: int) -> None:
-        self._ref_position = np.array(position, dtype=np.float64)
-        self._cmd_velocity = np.array(velocity, dtype=np.float64)
+    def _set_reference(self, position: ArrayLike, velocity: ArrayLike, local_ns: int) -> None:
+        # New lists (never the caller's arrays, never a list _prev still holds): a refinement replaces, not edits.
+        self._ref_position = np.asarray(position, dtype=np.float64).tolist()
+        self._cmd_velocity = np.asarray(velocity, dtype=np.float64).tolist()
         self._ref_local_ns = local_ns
         self._ref_velocity, self._ref_acceleration = self._motion()
 
-    def _motion(self) -> tuple[FloatArray, FloatArray]:
+    def _motion(self) -> tuple[list[float], list[float]]:
         """Velocity and acceleration of the reference at the newest command, for the extrapolation.
 
         From the commands' own positions and times (their finite difference), so a position-only stream (a
@@ -245,28 +315,31 @@ class CommandFollower:
         velocity; the command's velocity only for the first command of a stream.
         """
         prev = self._prev
-        amax = self.limiter.amax
         if prev is None or self._ref_local_ns is None:
             self._v_mid = None
-            return self._cmd_velocity.copy(), np.zeros_like(self._cmd_velocity)
+            return list(self._cmd_velocity), [0.0] * self._n
         p0, v_mid0, t0 = prev
         gap = (self._ref_local_ns - t0) * 1e-9
         if not (0.0 < gap <= 0.1):
             self._v_mid = None
-            return self._cmd_velocity.copy(), np.zeros_like(self._cmd_velocity)
-        v_mid = (self._ref_position - p0) / gap  # the mean velocity over the gap: the velocity at its middle
-        v_mid[np.abs(v_mid) > self.limiter.vmax] = 0.0  # faster than the joint can go: a step to reach, not a motion to carry on
+            return list(self._cmd_velocity), [0.0] * self._n
+        # the mean velocity over the gap (the velocity at its middle); faster than the joint can go: a step to
+        # reach, not a motion to carry on
+        v_mid = [(p - q) / gap for p, q in zip(self._ref_position, p0)]
+        v_mid = [0.0 if abs(v) > vmax else v for v, vmax in zip(v_mid, self.limiter._vmax)]
         self._v_mid = v_mid
         if v_mid0 is None:
-            return v_mid, np.zeros_like(v_mid)
-        a = np.clip((v_mid - v_mid0) / gap, -amax, amax)  # between the middles of the last two gaps (about one gap apart)
-        return v_mid + 0.5 * gap * a, a
+            return list(v_mid), [0.0] * self._n
+        # between the middles of the last two gaps (about one gap apart)
+        a = [_clip((v - v0) / gap, -amax, amax) for v, v0, amax in zip(v_mid, v_mid0, self.limiter._amax)]
+        half_gap = 0.5 * gap
+        return [v + half_gap * ai for v, ai in zip(v_mid, a)], a
 
     def reference(self) -> tuple[FloatArray, FloatArray]:
         """The newest command's (position, velocity), a copy; while braking, where the output is, at rest."""
         if self._braking or self._ref_local_ns is None:
-            return self.limiter.position.copy(), np.zeros_like(self._cmd_velocity)
-        return self._ref_position.copy(), self._cmd_velocity.copy()
+            return self.limiter.position, np.zeros(self._n)
+        return np.array(self._ref_position), np.array(self._cmd_velocity)
 
     def brake(self) -> None:
         """Stop within the acceleration limits and hold, until the next accepted command."""
@@ -279,16 +352,25 @@ class CommandFollower:
         lim = self.limiter
         v = lim.velocity[idx]
         stop = np.clip(lim.position[idx] + v * np.abs(v) / (2.0 * lim.amax[idx]), lim.lower[idx], lim.upper[idx])
-        self._freeze(idx, stop)
+        self._freeze(idx.tolist(), stop.tolist())
 
-    def _freeze(self, idx: NDArray[np.intp], position: FloatArray) -> None:
+    def _freeze(self, idx: list[int], position: list[float]) -> None:
         """The reference of these joints: ``position``, at rest, with no motion carried across."""
-        self._ref_position[idx] = position
-        for arr in (self._cmd_velocity, self._ref_velocity, self._ref_acceleration):
-            arr[idx] = 0.0
+        # copies, edited: a list may be shared with _prev (see _set_reference)
+        ref, cmd_v, ref_v, ref_a = (
+            list(self._ref_position),
+            list(self._cmd_velocity),
+            list(self._ref_velocity),
+            list(self._ref_acceleration),
+        )
+        for i, q in zip(idx, position):
+            ref[i], cmd_v[i], ref_v[i], ref_a[i] = q, 0.0, 0.0, 0.0
+        self._ref_position, self._cmd_velocity, self._ref_velocity, self._ref_acceleration = ref, cmd_v, ref_v, ref_a
         if self._prev is not None:
-            self._prev[0][idx] = position
-            self._prev = (self._prev[0], None, self._prev[2])
+            p0 = list(self._prev[0])
+            for i, q in zip(idx, position):
+                p0[i] = q
+            self._prev = (p0, None, self._prev[2])
         self._v_mid = None
 
     def hold_at(self, indices: ArrayLike, position: ArrayLike) -> None:
@@ -296,14 +378,13 @@ class CommandFollower:
         output had got to); the others go on. The next command for them moves them from there, within the limits."""
         idx = np.asarray(indices, dtype=np.intp)
         q = np.clip(np.asarray(position, dtype=np.float64), self.limiter.lower[idx], self.limiter.upper[idx])
-        lim = self.limiter
-        lim.position[idx], lim.velocity[idx], lim.acceleration[idx] = q, 0.0, 0.0
-        self._freeze(idx, q)  # no motion across the hold: the next command's finite difference starts here
+        self.limiter.set_joints(idx.tolist(), q.tolist())
+        self._freeze(idx.tolist(), q.tolist())  # no motion across the hold: the next command's finite difference starts here
 
     @property
     def acceleration(self) -> FloatArray:
         """The output's acceleration over the last step (a copy)."""
-        return self.limiter.acceleration.copy()
+        return self.limiter.acceleration
 
     def step(self, now_ns: int, dt: float) -> tuple[FloatArray, FloatArray]:
         """The output at ``now_ns`` (driver clock) after ``dt`` seconds since the last step: (position, velocity)."""
@@ -313,8 +394,8 @@ class CommandFollower:
         else:
             age = min(max((now_ns - self._ref_local_ns) * 1e-9, 0.0), self.config.extrapolate_s)
             moving = age < self.config.extrapolate_s
-            ref = self._ref_position + (self._ref_velocity + 0.5 * self._ref_acceleration * age) * age
-            v_ref = self._ref_velocity + self._ref_acceleration * age if moving else np.zeros_like(ref)
-            if lim.track(ref, v_ref, dt, self.config.limited_tolerance):
+            ref = [p + (v + 0.5 * a * age) * age for p, v, a in zip(self._ref_position, self._ref_velocity, self._ref_acceleration)]
+            v_ref = [v + a * age for v, a in zip(self._ref_velocity, self._ref_acceleration)] if moving else [0.0] * self._n
+            if dt > 0 and lim._track(ref, v_ref, dt, self.config.limited_tolerance):
                 self.counters.limited_steps += 1
-        return lim.position.copy(), lim.velocity.copy()
+        return np.array(lim._p), np.array(lim._v)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -218,3 +220,59 @@ def test_hostile_effective_times_change_nothing_beyond_the_limits() -> None:
     _, ps, vs = simulate(f, commands, 4.0)
     assert_within_limits(ps, vs)
     np.testing.assert_allclose(ps[-1], [0.5, -0.5], atol=1e-6)
+
+
+def test_the_python_float_follower_gives_the_numpy_followers_doubles() -> None:
+    """The follower on Python floats (the driver's hot path) against the numpy implementation it replaced
+    (tests/reference_command_follower_numpy.py, main 988170b), on random streams of the robot's 20 joints: bunched,
+    late, duplicated, reordered, refined and far-off commands, positions beyond the limits, braking, braking some
+    joints, holds at a measured position, steps of every length: the same doubles and counters at every step."""
+    from tests.reference_command_follower_numpy import CommandFollower as NumpyFollower
+
+    d = load_description()
+    n = d.n_joints
+    rng = np.random.default_rng(13)
+    for stream in range(6):
+        config = FollowerConfig(margin=0.9 + 0.02 * stream, extrapolate_s=0.01 + 0.01 * stream)
+        new = CommandFollower(d.lower, d.upper, d.velocity, d.acceleration, config)
+        old = NumpyFollower(d.lower, d.upper, d.velocity, d.acceleration, config)
+        start = rng.uniform(d.lower, d.upper)
+        new.reset(start, rng.normal(0, 0.5, n))
+        old.reset(start.copy(), None if stream == 0 else new.limiter.velocity)  # the same clipped velocity
+        if stream == 0:
+            new.reset(start)
+        now, eff = 0, 10**12 * (stream + 1)
+        for _ in range(1500):
+            action = rng.random()
+            if action < 0.55:  # a command: mostly the next tick, sometimes a refinement, stale, late or far off
+                kind = rng.random()
+                step = int(rng.choice([8_333_333, 4_000_000, 0, -8_333_333, 3 * 10**9, -3 * 10**9], p=[0.6, 0.1, 0.15, 0.05, 0.05, 0.05]))
+                eff += step if kind < 0.97 else 0
+                q = rng.uniform(d.lower - 0.2, d.upper + 0.2) if rng.random() < 0.1 else rng.uniform(d.lower, d.upper) * 0.3
+                v = rng.normal(0, 2.0, n)
+                arrival = now + int(rng.integers(0, 30_000_000))
+                assert new.submit(q, v, eff, arrival) == old.submit(q.copy(), v.copy(), eff, arrival)
+            elif action < 0.93:
+                dt = float(rng.choice([0.004, 0.002, 0.0003, 1e-6, 0.0, 0.05]))
+                now += int(dt * 1e9) + int(rng.integers(0, 2_000_000))
+                p_new, v_new = new.step(now, dt)
+                p_old, v_old = old.step(now, dt)
+                assert np.array_equal(p_new, p_old) and np.array_equal(v_new, v_old)
+                assert np.array_equal(new.acceleration, old.acceleration)
+            elif action < 0.95:
+                new.brake()
+                old.brake()
+            elif action < 0.975:
+                idx = rng.choice(n, size=int(rng.integers(1, 6)), replace=False)
+                new.brake_joints(idx)
+                old.brake_joints(idx)
+            else:
+                idx = rng.choice(n, size=int(rng.integers(1, 6)), replace=False)
+                measured = rng.uniform(d.lower[idx] - 0.1, d.upper[idx] + 0.1)
+                new.hold_at(idx, measured)
+                old.hold_at(idx, measured.copy())
+            for a, b in zip(new.reference(), old.reference()):
+                assert np.array_equal(a, b)
+            assert new.braking == old.braking
+            assert dataclasses.astuple(new.counters) == dataclasses.astuple(old.counters)
+        assert new.counters.accepted > 100 and new.counters.stale > 5 and new.counters.limited_steps > 5 and new.counters.late > 5
