@@ -52,6 +52,7 @@ from drivers.protocol import Attachment, Keys, ProtocolError, sample_attachment
 from drivers.realtime import process_realtime
 from drivers.signals import stop_on_signals
 from drivers.wire_states import CommandDecoder, JointStateEncoder
+from kinematics.command_follower import clip_float
 from kinematics.support.clock import WireClock
 
 log = logging.getLogger(__name__)
@@ -399,21 +400,30 @@ class DriverNode:
         brake_ns = int(self.config.watchdog_s * 1e9)
         foreign_ns = int(self.config.hold_last_s * 1e9) if self.config.watchdog == "hold-last" else brake_ns
 
+        # The checks on Python floats: a group has a handful of joints, and each numpy call costs more than its
+        # loop (~12 of them a group, five groups a tick, on the command -> acknowledging state path). The same
+        # doubles as numpy's (lo - tol etc. computed by numpy once; clips as np.clip's).
+        names = device.groups[group]
+        lo_l, hi_l, vmax_l = lo.tolist(), hi.tolist(), vmax.tolist()
+        nvmax_l = (-vmax).tolist()
+        lo_tol, hi_tol, vmax_tol = (lo - tol).tolist(), (hi + tol).tolist(), (vmax + tol).tolist()
+        zeros = [0.0] * n
+        joints = range(n)
+
         def handle(payload: bytes, attachment: Attachment | None) -> None:
             with self._lock:
                 self.counters.received += 1
             try:
-                q, v_or_none = decoder.decode(payload)
+                q_in, v_or_none = decoder.decode_values(payload)
             except ProtocolError as exc:
                 raise CommandRejected("malformed", str(exc)) from None
-            v = np.zeros(n) if v_or_none is None else v_or_none
-            outside = (q < lo - tol) | (q > hi + tol) | (np.abs(v) > vmax + tol)
-            clamped = bool(np.any(outside))
+            v_in = zeros if v_or_none is None else v_or_none
+            outside = [i for i in joints if q_in[i] < lo_tol[i] or q_in[i] > hi_tol[i] or abs(v_in[i]) > vmax_tol[i]]
+            clamped = bool(outside)
             if clamped and not clamp:
-                names = [device.groups[group][i] for i in np.flatnonzero(outside)]
-                raise CommandRejected("limits", f"{group}: outside the limits: {names}")
-            q = np.clip(q, lo, hi)
-            v = np.clip(v, -vmax, vmax)
+                raise CommandRejected("limits", f"{group}: outside the limits: {[names[i] for i in outside]}")
+            q = np.array([clip_float(x, a, b) for x, a, b in zip(q_in, lo_l, hi_l)])
+            v = np.array([clip_float(x, a, b) for x, a, b in zip(v_in, nvmax_l, vmax_l)])
             effective = (
                 None if attachment is None or attachment.effective_time_ns is None else self.clock.from_wire(attachment.effective_time_ns)
             )

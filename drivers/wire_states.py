@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Sequence
+from math import isfinite
 
 import numpy as np
 from numpy.typing import NDArray
@@ -149,6 +150,7 @@ class CommandDecoder:
             if len(ref) in self._layouts:  # cannot happen (the velocity layout has one more dim); a check, not a guess
                 raise RuntimeError(f"group {group!r}: both command layouts are {len(ref)} bytes long")
             self._layouts[len(ref)] = (ref[: len(ref) - len(data)], with_velocity)
+        self._values = {k: struct.Struct(f"<{2 * n if v else n}d") for k, (_, v) in self._layouts.items()}  # length -> the values
 
     def decode(self, raw: bytes) -> tuple[FloatArray, FloatArray | None]:
         """(positions, velocities or None), as :func:`drivers.protocol.decode_command`.
@@ -164,6 +166,23 @@ class CommandDecoder:
             raise ProtocolError(f"{self.group}: non-finite values")
         n = self.n
         return (data[:n], data[n:]) if layout[1] else (data, None)
+
+    def decode_values(self, raw: bytes) -> tuple[list[float], list[float] | None]:
+        """:meth:`decode` as Python floats (the same doubles): a driver's per-group checks on a handful of joints
+        cost less in plain Python than in numpy calls.
+
+        Raises:
+            ProtocolError: as :meth:`decode`.
+        """
+        layout = self._layouts.get(len(raw))
+        if layout is None or not raw.startswith(layout[0]):
+            q, v = decode_command(raw, self.n, self.group)
+            return q.tolist(), None if v is None else v.tolist()
+        data = self._values[len(raw)].unpack_from(raw, len(layout[0]))
+        if not all(map(isfinite, data)):
+            raise ProtocolError(f"{self.group}: non-finite values")
+        n = self.n
+        return (list(data[:n]), list(data[n:])) if layout[1] else (list(data), None)
 
 
 __all__ = ["CommandDecoder", "JointStateDecoder", "JointStateEncoder"]

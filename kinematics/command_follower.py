@@ -73,10 +73,11 @@ class FollowerCounters:
     limited_steps: int = 0  # output steps where the velocity or acceleration clamp was needed
 
 
-def _clip(x: float, lo: float, hi: float) -> float:
-    """``np.clip`` on one float, to the bit: the value itself on a tie (a signed zero stays), ``hi`` when ``lo > hi``."""
-    m = lo if x < lo else x
-    return hi if m > hi else m
+def clip_float(x: float, lo: float, hi: float) -> float:
+    """``np.clip`` with array bounds on one float, to the bit: the bound on a tie (0.0 clipped to [-0.0, 0.0] is
+    the upper 0.0, -0.0 to [0.0, 1] the lower 0.0), ``hi`` when ``lo > hi``."""
+    m = lo if x <= lo else x
+    return hi if m >= hi else m
 
 
 class JointLimiter:
@@ -154,24 +155,28 @@ class JointLimiter:
         grow = 1.0 + tolerance
         p_out, v_out, a_out = [], [], []
         for r, vr, lo, hi, vmax, amax, p, v in zip(refs, vrefs, self._lo, self._hi, self._vmax, self._amax, self._p, self._v):
-            # (Each clip written out as _clip is: a call per clip would double this loop's time.)
-            m = lo if r < lo else r
-            p_ref = hi if m > hi else m
+            # (Each clip written out as clip_float is, bound on a tie: a call per clip would double this loop's time.)
+            m = lo if r <= lo else r
+            p_ref = hi if m >= hi else m
             # A reference held at a position limit does not push on through it.
             lo_v = 0.0 if p_ref <= lo else -vmax
             hi_v = 0.0 if p_ref >= hi else vmax
-            v_ref = lo_v if vr < lo_v else (hi_v if vr > hi_v else vr)  # (lo_v <= 0 <= hi_v: the one-sided form is _clip)
+            m = lo_v if vr <= lo_v else vr
+            v_ref = hi_v if m >= hi_v else m
             e = p_ref - p  # the reference is where the joint should be at the end of this step
             # Land on it in this step, unless closing the gap that fast relative to the reference would not leave
             # room to stop: then close it no faster than the speed from which steps of dt decelerating by a dt
             # each cover exactly |e| (v^2 / 2a + v dt / 2 = |e|), so the approach lands without overshoot.
             a_dt = amax * dt
             closing = a_dt * (sqrt(0.25 + 2.0 * abs(e) / (a_dt * dt)) - 0.5)
-            x = e / dt - v_ref
-            wanted = v_ref + (-closing if x < -closing else (closing if x > closing else x))
-            v_des = -vmax if wanted < -vmax else (vmax if wanted > vmax else wanted)
-            x = v_des - v
-            v_new = v + (-a_dt if x < -a_dt else (a_dt if x > a_dt else x))
+            m = e / dt - v_ref
+            m = -closing if m <= -closing else m
+            wanted = v_ref + (closing if m >= closing else m)
+            m = -vmax if wanted <= -vmax else wanted
+            v_des = vmax if m >= vmax else m
+            m = v_des - v
+            m = -a_dt if m <= -a_dt else m
+            v_new = v + (a_dt if m >= a_dt else m)
             # Within one step's acceleration of the reference (position relative to its own motion, and velocity):
             # lock onto it, landing on it exactly and leaving at its velocity. Without this the discrete approach
             # chatters around a reached target by +-a dt^2.
@@ -183,8 +188,8 @@ class JointLimiter:
                     limited = True
             # Semi-implicit Euler (see brake): the position moves by exactly v_step * dt.
             m = p + v_step * dt
-            m = lo if m < lo else m
-            p_out.append(hi if m > hi else m)
+            m = lo if m <= lo else m
+            p_out.append(hi if m >= hi else m)
             a_out.append((v_end - v) / dt)
             v_out.append(v_end)
         self._p, self._v, self._a = p_out, v_out, a_out
@@ -201,8 +206,8 @@ class JointLimiter:
         p_out, v_out, a_out = [], [], []
         for lo, hi, amax, p, v in zip(self._lo, self._hi, self._amax, self._p, self._v):
             a_dt = amax * dt
-            v_step = v + _clip(-v, -a_dt, a_dt)
-            p_out.append(_clip(p + v_step * dt, lo, hi))
+            v_step = v + clip_float(-v, -a_dt, a_dt)
+            p_out.append(clip_float(p + v_step * dt, lo, hi))
             a_out.append((v_step - v) / dt)
             v_out.append(v_step)
         self._p, self._v, self._a = p_out, v_out, a_out
@@ -331,7 +336,7 @@ class CommandFollower:
         if v_mid0 is None:
             return list(v_mid), [0.0] * self._n
         # between the middles of the last two gaps (about one gap apart)
-        a = [_clip((v - v0) / gap, -amax, amax) for v, v0, amax in zip(v_mid, v_mid0, self.limiter._amax)]
+        a = [clip_float((v - v0) / gap, -amax, amax) for v, v0, amax in zip(v_mid, v_mid0, self.limiter._amax)]
         half_gap = 0.5 * gap
         return [v + half_gap * ai for v, ai in zip(v_mid, a)], a
 

@@ -144,6 +144,7 @@ class SimBackend:
         ids = self.scene.ids
         self._qadr, self._dadr, self._act = ids.qpos_adr, ids.dof_adr, ids.actuator_ids
         self._lower, self._upper, self._vmax = description.lower, description.upper, description.velocity
+        self._neg_vmax = -self._vmax
         self._lead = self.scene.gains.lead_time
         self._accel_full = np.zeros(self._model.nv)  # reference accelerations at the robot's dofs, for M(q) a
         self._torque_full = np.zeros(self._model.nv)
@@ -292,8 +293,10 @@ class SimBackend:
         effective = command.effective_ns
         if effective is not None and (isinstance(effective, bool) or not isinstance(effective, (int, np.integer))):
             raise InvalidCommandError("command.effective_ns", f"expected an int [ns] or None, got {type(effective).__name__}")
-        position = np.clip(position, self._lower, self._upper)
-        velocity = np.clip(velocity, -self._vmax, self._vmax)
+        # np.clip without its Python wrapper (5 us each on the driver's command path): the same doubles, the
+        # bound on a tie (the inputs are finite).
+        position = np.minimum(np.maximum(position, self._lower), self._upper)
+        velocity = np.minimum(np.maximum(velocity, self._neg_vmax), self._vmax)
         position.setflags(write=False)
         velocity.setflags(write=False)
         arrival = self._now_ns()
@@ -744,6 +747,11 @@ class SimBackend:
 
     def _joint_vector(self, value: object, name: str) -> FloatArray:
         n = self.description.n_joints
+        if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (n,):  # a driver's every command: no wrappers
+            if not np.isfinite(value).all():
+                bad = [self.description.joint_names[i] for i in np.flatnonzero(~np.isfinite(value))]
+                raise InvalidCommandError(name, f"non-finite values for {bad}")
+            return value.copy()
         try:
             arr = np.asarray(value)
         except (TypeError, ValueError) as exc:

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from kinematics.command_follower import CommandFollower, FollowerConfig, JointLimiter
+from kinematics.command_follower import CommandFollower, FollowerConfig, JointLimiter, clip_float
 from kinematics.description import load_description
 
 VMAX = np.array([1.5, 0.6])
@@ -222,6 +222,11 @@ def test_hostile_effective_times_change_nothing_beyond_the_limits() -> None:
     np.testing.assert_allclose(ps[-1], [0.5, -0.5], atol=1e-6)
 
 
+def same_doubles(a: np.ndarray, b: np.ndarray) -> bool:
+    """Bit for bit: equal values and equal signs (a -0.0 where the other has 0.0 is a different double)."""
+    return bool(np.array_equal(a, b) and np.array_equal(np.signbit(a), np.signbit(b)))
+
+
 def test_the_python_float_follower_gives_the_numpy_followers_doubles() -> None:
     """The follower on Python floats (the driver's hot path) against the numpy implementation it replaced
     (tests/reference_command_follower_numpy.py, main 988170b), on random streams of the robot's 20 joints: bunched,
@@ -248,8 +253,14 @@ def test_the_python_float_follower_gives_the_numpy_followers_doubles() -> None:
                 kind = rng.random()
                 step = int(rng.choice([8_333_333, 4_000_000, 0, -8_333_333, 3 * 10**9, -3 * 10**9], p=[0.6, 0.1, 0.15, 0.05, 0.05, 0.05]))
                 eff += step if kind < 0.97 else 0
-                q = rng.uniform(d.lower - 0.2, d.upper + 0.2) if rng.random() < 0.1 else rng.uniform(d.lower, d.upper) * 0.3
-                v = rng.normal(0, 2.0, n)
+                shape = rng.random()
+                if shape < 0.1:  # beyond the limits
+                    q, v = rng.uniform(d.lower - 0.2, d.upper + 0.2), rng.normal(0, 2.0, n)
+                elif shape < 0.3:  # at rest on the limits or where it stands: the ties of every clip (signed zeros)
+                    q = np.where(rng.random(n) < 0.5, d.lower, d.upper) if shape < 0.2 else new.limiter.position
+                    v = np.zeros(n) if rng.random() < 0.5 else -np.zeros(n)
+                else:
+                    q, v = rng.uniform(d.lower, d.upper) * 0.3, rng.normal(0, 2.0, n)
                 arrival = now + int(rng.integers(0, 30_000_000))
                 assert new.submit(q, v, eff, arrival) == old.submit(q.copy(), v.copy(), eff, arrival)
             elif action < 0.93:
@@ -257,8 +268,8 @@ def test_the_python_float_follower_gives_the_numpy_followers_doubles() -> None:
                 now += int(dt * 1e9) + int(rng.integers(0, 2_000_000))
                 p_new, v_new = new.step(now, dt)
                 p_old, v_old = old.step(now, dt)
-                assert np.array_equal(p_new, p_old) and np.array_equal(v_new, v_old)
-                assert np.array_equal(new.acceleration, old.acceleration)
+                for a, b in ((p_new, p_old), (v_new, v_old), (new.acceleration, old.acceleration)):
+                    assert same_doubles(a, b)
             elif action < 0.95:
                 new.brake()
                 old.brake()
@@ -272,7 +283,16 @@ def test_the_python_float_follower_gives_the_numpy_followers_doubles() -> None:
                 new.hold_at(idx, measured)
                 old.hold_at(idx, measured.copy())
             for a, b in zip(new.reference(), old.reference()):
-                assert np.array_equal(a, b)
+                assert same_doubles(a, b)
             assert new.braking == old.braking
             assert dataclasses.astuple(new.counters) == dataclasses.astuple(old.counters)
         assert new.counters.accepted > 100 and new.counters.stale > 5 and new.counters.limited_steps > 5 and new.counters.late > 5
+
+
+def test_clip_float_is_numpys_clip_to_the_bit() -> None:
+    """Every tie of signed zeros and bounds, and bounds the wrong way round, as np.clip with array bounds gives them."""
+    values = [-0.0, 0.0, -1.0, 1.0, 0.5, -2.0, 2.0]
+    x, lo, hi = (np.array(t) for t in zip(*[(a, b, c) for a in values for b in values for c in values]))
+    want = np.clip(x, lo, hi)
+    got = np.array([clip_float(a, b, c) for a, b, c in zip(x.tolist(), lo.tolist(), hi.tolist())])
+    assert same_doubles(got, want)

@@ -43,6 +43,9 @@ def test_command_decoder_matches_decode_command_on_good_and_bad_messages() -> No
     for raw in cases:
         got, want = decoder.decode(raw), decode_command(raw, n, "neck")
         assert np.array_equal(got[0], want[0]) and ((got[1] is None and want[1] is None) or np.array_equal(got[1], want[1]))  # type: ignore[arg-type]
+        values = decoder.decode_values(raw)  # the same doubles as Python floats
+        assert values[0] == want[0].tolist() and values[1] == (None if want[1] is None else want[1].tolist())
+        assert all(type(x) is float for x in values[0] + (values[1] or []))
     bad = [
         encode_command("neck", np.array([0.1, np.nan, 0.3])),  # non-finite, on the prefix path
         encode_command("neck", q, np.array([np.inf, 0.0, 0.0])),
@@ -56,6 +59,8 @@ def test_command_decoder_matches_decode_command_on_good_and_bad_messages() -> No
             decode_command(raw, n, "neck")
         with pytest.raises(ProtocolError):
             decoder.decode(raw)
+        with pytest.raises(ProtocolError):
+            decoder.decode_values(raw)
     with pytest.raises(ValueError):
         CommandDecoder("neck", 0)
 
