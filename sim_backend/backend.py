@@ -590,7 +590,7 @@ class SimBackend:
         # Velocity feed-forward through the position target, and the reference's acceleration as computed torque
         # M(q) a_ref: the servo tracks the reference without lag, and one joint's acceleration does not throw
         # another (the light wrists overshot their speed limit by 20 % when the big joints accelerated).
-        self._data.ctrl[self._act] = np.clip(q_ref + self._lead * v_ref, self._lower, self._upper)
+        self._data.ctrl[self._act] = np.minimum(np.maximum(q_ref + self._lead * v_ref, self._lower), self._upper)  # np.clip's doubles
         self._accel_full[:] = 0.0
         self._accel_full[self._dadr] = a_ref
         mujoco.mj_mulM(self._model, self._data, self._torque_full, self._accel_full)

@@ -8,6 +8,7 @@ bounds on time.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -99,6 +100,10 @@ def test_measure_zenoh_takes_the_netem_flags() -> None:
     assert (up.delay_ms, up.jitter_ms, up.loss) == (30.0, 0.0, 0.0) and down.is_clean
     plain = build_parser().parse_args(["measure", "zenoh"])
     assert not plain.netem and (plain.delay_ms, plain.jitter_ms, plain.loss) == (40.0, 10.0, 0.01)  # as measure all --netem
+    assert (
+        plain.switch_interval == "loop"
+        and build_parser().parse_args(["measure", "zenoh", "--switch-interval", "python"]).switch_interval == "python"
+    )
     with pytest.raises(SystemExit):
         build_parser().parse_args(["measure", "zenoh", "--netem", "--delay-ms", "-1"])
 
@@ -117,7 +122,10 @@ def test_zenoh_bench_through_netem_reports_clean_and_impaired_round_trips_with_t
     link = LinkImpairment(delay_ms=DELAY_MS)
     config = ZenohBenchConfig(samples=20, warmup=5, idle_s=0.2, clock_exchanges=8, impaired_samples=8, impaired_warmup=2)
     samples: dict = {}
+    before = sys.getswitchinterval()
     report = zenoh_netem_report(run_zenoh_netem(config, link, link), samples)
+    assert sys.getswitchinterval() == before  # the loop's interval only while it measured
+    assert any("switch interval in the measuring process (the runtime's side): 0.2 ms (the control loop's" in n for n in report.notes)
     out = tmp_path / "zenoh.json"
     report.write_json(out)
     data = json.loads(out.read_text())

@@ -79,6 +79,9 @@ class ZenohBenchConfig:
     # ticks per implementation, back to back and paced (0: not measured)
     call_ticks: int = 2000
     paced_call_ticks: int = 500
+    # The control loop's interpreter switch interval (teleop_rt.loop.LoopConfig.gil_switch_interval_s, 0.2 ms) in
+    # this process while it measures, as the loop's process runs with it; False: Python's own (5 ms by default).
+    loop_switch_interval: bool = True
 
     def __post_init__(self) -> None:
         for name in ("samples", "impaired_samples", "clock_exchanges", "secured_samples"):
@@ -120,6 +123,8 @@ class ZenohBenchResult:
     routed_lost: int = 0
     secured_lost: int = 0
     prefix_encode_us: np.ndarray | None = None  # the 5 group commands by drivers/wire_commands.py (what the runtime sends)
+    switch_interval_s: float = 0.005  # the interpreter switch interval this process measured with (sys.getswitchinterval)
+    loop_switch_interval: bool = False  # ... and it was the control loop's (LoopConfig.gil_switch_interval_s)
     backend_calls: BackendCallsResult | None = None  # health / send_command / command_ack per tick, new and old
 
 
@@ -278,6 +283,9 @@ def _clock(b: Any, name: str, exchanges: int, timeout_s: float) -> tuple[ClockOf
 def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortProxy | None = None) -> ZenohBenchResult:
     """The benchmark: the sim driver in its own process, our round trip beside a raw ping-pong.
 
+    With ``config.loop_switch_interval`` this process measures with the control loop's interpreter switch
+    interval (0.2 ms, as the loop's process runs), put back afterwards; the interval used is in the result.
+
     Args:
         config: sample counts and pacing.
         proxy: also measure through this (``driver port -> context yielding the port to connect to``):
@@ -287,6 +295,24 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
     Raises:
         RuntimeError: the driver does not start or sends no state.
     """
+    previous = sys.getswitchinterval()
+    interval = None
+    if config.loop_switch_interval:
+        from teleop_rt.loop import LoopConfig
+
+        interval = LoopConfig().gil_switch_interval_s
+        if interval is not None:
+            sys.setswitchinterval(interval)
+    try:
+        result = _run_zenoh_bench(config, proxy)
+        result.switch_interval_s = sys.getswitchinterval()
+        result.loop_switch_interval = interval is not None
+        return result
+    finally:
+        sys.setswitchinterval(previous)
+
+
+def _run_zenoh_bench(config: ZenohBenchConfig, proxy: PortProxy | None) -> ZenohBenchResult:
     from drivers.backend import ZenohBackend, ZenohBackendConfig
     from kinematics.description import load_description
     from teleop_rt.measure.backend_calls import measure_backend_calls

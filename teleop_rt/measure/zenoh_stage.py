@@ -83,6 +83,11 @@ def zenoh_report(result: ZenohBenchResult, samples: dict[str, Any] | None = None
     r.add_budget(ROUND_TRIP, "p99", ROUND_TRIP_BUDGET_US)
     if result.clock is not None:
         r.notes.append(clock_line("sim", result.clock) + f" ({result.clock_lost} of the exchanges unanswered)")
+    r.notes.append(
+        f"interpreter switch interval in the measuring process (the runtime's side): {result.switch_interval_s * 1e3:.3g} ms"
+        + (" (the control loop's, as its process runs)" if result.loop_switch_interval else " (Python's, not the control loop's)")
+        + "; the driver process keeps its own"
+    )
     r.notes.append(f"payloads: commands {result.command_bytes} B per tick (5 messages), state {result.state_bytes} B")
     r.notes.append(f"lost round trips: ours {result.lost}, raw {result.raw_lost}")
     if result.secured_rtt_us is not None and result.routed_rtt_us is not None:
@@ -216,6 +221,7 @@ def _cmd_measure_zenoh(args: argparse.Namespace) -> int:
         secured_samples=args.secured_samples,
         call_ticks=args.call_ticks,
         paced_call_ticks=args.paced_call_ticks,
+        loop_switch_interval=args.switch_interval == "loop",
     )
     if args.netem:
         try:
@@ -290,6 +296,13 @@ def register(measure_stages: Any) -> argparse.ArgumentParser:
         type=int_in(0, 100_000, "a number of ticks"),
         default=500,
         help="the same calls paced like the loop (a 1/120 s sleep before each tick), per implementation (default 500, ~8 s; 0: none)",
+    )
+    z.add_argument(
+        "--switch-interval",
+        choices=("loop", "python"),
+        default="loop",
+        help="interpreter switch interval of the measuring process: the control loop's 0.2 ms, as the loop's process runs "
+        "(default), or Python's own 5 ms",
     )
     add_impairment_flags(z)
     z.set_defaults(func=_cmd_measure_zenoh, delay_ms=40.0, jitter_ms=10.0, loss=0.01)  # as measure all --netem
