@@ -38,6 +38,7 @@ client side over Zenoh (it imports ``zenoh`` only when called).
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 import struct
@@ -461,11 +462,56 @@ def measure_clock_offset(
     return est.estimate()
 
 
-def clock_line(who: str, offset: ClockOffset) -> str:
-    """``clock offset <who> (driver - runtime): ...; 0 within the uncertainty: yes`` (on one machine it must be)."""
-    return (
+BOOT_ID_PATH = "/proc/sys/kernel/random/boot_id"
+
+
+@functools.cache
+def machine_boot_id() -> str | None:
+    """This boot of this machine (Linux's ``boot_id``; None where there is none): processes that report the same one
+    read the same ``CLOCK_MONOTONIC``."""
+    try:
+        with open(BOOT_ID_PATH, encoding="ascii") as f:
+            return f.read().strip() or None
+    except (OSError, UnicodeDecodeError):
+        return None
+
+
+def wire_clock_status(offset_ns: int) -> dict[str, Any]:
+    """A driver status's ``wire_clock``: its :class:`~kinematics.support.clock.WireClock` start-up offset
+    (realtime - monotonic, read once) and this machine's boot id."""
+    return {"offset_ns": int(offset_ns), "boot_id": machine_boot_id()}
+
+
+def same_machine_offset_ns(status: Any, own_offset_ns: int) -> int | None:
+    """What a clock exchange with that driver must find (driver - runtime [ns]) when it runs on this machine and boot.
+
+    Both processes' wire clocks are the one monotonic clock plus each one's realtime offset read at its start-up,
+    so on one machine the true offset is the difference of the two start-up offsets: 0 while nothing moved the
+    realtime clock between the start-ups, else how far a host's slew or step moved it. None: another machine (or
+    boot), no boot id here, or a status without a well-formed ``wire_clock`` (an older driver, a bridge).
+    """
+    wire = status.get("wire_clock") if isinstance(status, dict) else None
+    if not isinstance(wire, dict):
+        return None
+    offset, boot = wire.get("offset_ns"), wire.get("boot_id")
+    here = machine_boot_id()
+    if isinstance(offset, bool) or not isinstance(offset, int) or not isinstance(boot, str) or here is None or boot != here:
+        return None
+    return offset - int(own_offset_ns)
+
+
+def clock_line(who: str, offset: ClockOffset, same_machine_ns: int | None = None) -> str:
+    """``clock offset <who> (driver - runtime): ...; 0 within the uncertainty: yes`` and, for a driver on this machine
+    (``same_machine_ns``: :func:`same_machine_offset_ns`), whether that truth is within it, which must be so."""
+    line = (
         f"clock offset {who} (driver - runtime): {offset.describe()}; 0 within the uncertainty: {'yes' if offset.contains(0.0) else 'NO'}"
     )
+    if same_machine_ns is not None:
+        line += (
+            f"; same machine: the start-up offsets differ by {same_machine_ns / 1e3:+.1f} us, "
+            f"within the uncertainty: {'yes' if offset.contains(same_machine_ns) else 'NO'}"
+        )
+    return line
 
 
 __all__ = [
@@ -478,6 +524,9 @@ __all__ = [
     "Exchange",
     "clock_exchanges",
     "clock_line",
+    "machine_boot_id",
+    "same_machine_offset_ns",
+    "wire_clock_status",
     "decode_clock_reply",
     "decode_clock_request",
     "encode_clock_reply",

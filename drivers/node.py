@@ -47,7 +47,7 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from drivers.clock_sync import serve_clock_query
+from drivers.clock_sync import serve_clock_query, wire_clock_status
 from drivers.protocol import Attachment, Keys, ProtocolError, sample_attachment
 from drivers.realtime import process_realtime
 from drivers.signals import stop_on_signals
@@ -350,6 +350,7 @@ class DriverNode:
                 "held_groups": sorted(self._held),
                 "last_reject": c.last_reject,
                 "realtime": process_realtime(),  # the process's scheduling (drivers.realtime; None: not applied)
+                "wire_clock": wire_clock_status(self.clock.offset_ns),  # a same-machine clock check's truth (clock_sync)
                 **c.extra,
             }
         health = self.device.health if self.device is not None else self._health

@@ -132,7 +132,7 @@ def run_check(
     """
     import zenoh
 
-    from drivers.clock_sync import ClockQueryError, measure_clock_offset
+    from drivers.clock_sync import ClockQueryError, measure_clock_offset, same_machine_offset_ns
     from drivers.protocol import Keys, encode_float64_array
     from drivers.session import session_config
     from kinematics.description import load_description
@@ -244,10 +244,20 @@ def run_check(
                         session, keys.clock(dr.name), clock_exchanges, 1.0, lambda: clock.to_wire(time.monotonic_ns())
                     )
                     info["clock"] = off.as_dict()
-                    rep.lines.append(
-                        f"  clock (driver - runtime): {off.describe()}; 0 within the uncertainty: {'yes' if off.contains(0.0) else 'no'}"
-                    )
-                    if not off.contains(0.0) and abs(off.offset_ns) > 1e6:
+                    # A driver on this machine (same boot id in its status): the truth is the difference of the two
+                    # processes' start-up wire-clock offsets, not 0, when a host moved the realtime clock between them.
+                    same = same_machine_offset_ns(statuses.get(dr.name), clock.offset_ns)
+                    info["clock"]["same_machine_ns"] = same
+                    line = f"  clock (driver - runtime): {off.describe()}; 0 within the uncertainty: {'yes' if off.contains(0.0) else 'no'}"
+                    if same is not None:
+                        line += f"; same machine: start-up offsets {same / 1e3:+.1f} us apart, within the uncertainty: {'yes' if off.contains(same) else 'no'}"
+                    rep.lines.append(line)
+                    if same is not None and abs(same) > 1e6:
+                        rep.warn(
+                            f"{dr.name}: this machine's realtime clock moved {same / 1e6:+.2f} ms between the driver's start-up and this check's: "
+                            "their wire stamps disagree by that (a host slewing or stepping the clock; restart the driver to re-read it)"
+                        )
+                    elif same is None and not off.contains(0.0) and abs(off.offset_ns) > 1e6:
                         rep.warn(
                             f"{dr.name}: clock {off.offset_ns / 1e6:+.2f} ms +- {off.uncertainty_ns / 1e6:.2f} ms off this machine's (fix chrony/PTP: capture times would be wrong)"
                         )

@@ -24,10 +24,13 @@ from drivers.clock_sync import (
     ClockSyncError,
     ClockSyncEstimator,
     Exchange,
+    clock_line,
     decode_clock_reply,
     decode_clock_request,
     encode_clock_reply,
     encode_clock_request,
+    machine_boot_id,
+    same_machine_offset_ns,
     theil_sen_slope,
 )
 from drivers.session import session_config
@@ -243,6 +246,40 @@ def test_clock_queryable_answers_another_process_and_the_offset_on_one_machine_c
     assert got.contains(0.0), got.describe()  # same machine, same clock
     again = backend.estimate_clock_offset("driver.eyes", exchanges=4)  # the health component's name works too
     assert again.n == 4 and again.contains(0.0)
+
+
+def test_a_driver_on_this_machine_says_its_start_up_offset_and_the_exchanges_find_that_difference(backend: ZenohBackend) -> None:
+    """No steady realtime clock needed: whatever a host's slew did between the two start-ups, the exchanges find the
+    difference of the two processes' start-up offsets (one monotonic clock underneath), and the status says it."""
+    st = backend.driver_status("eyes", timeout_s=5.0)
+    assert st is not None
+    wire = st["wire_clock"]
+    assert isinstance(wire["offset_ns"], int) and wire["boot_id"] == machine_boot_id() is not None
+    same = same_machine_offset_ns(st, backend.clock.offset_ns)
+    assert same == wire["offset_ns"] - backend.clock.offset_ns
+    got = backend.estimate_clock_offset("eyes", exchanges=16)
+    assert got.contains(same), (got.describe(), same)
+    assert "same machine: the start-up offsets differ by" in clock_line("eyes", got, same) and clock_line("eyes", got).count(";") == 1
+
+
+def test_the_same_machine_truth_is_only_taken_from_a_well_formed_status_of_this_boot() -> None:
+    boot = machine_boot_id()
+    assert boot is not None  # Linux
+    assert same_machine_offset_ns({"wire_clock": {"offset_ns": 1_000_500, "boot_id": boot}}, 1_000_000) == 500
+    for bad in (
+        None,
+        [],
+        "x",
+        {},
+        {"wire_clock": None},
+        {"wire_clock": {"offset_ns": 5, "boot_id": "another-boot"}},  # another machine: its monotonic clock is its own
+        {"wire_clock": {"offset_ns": 5.0, "boot_id": boot}},
+        {"wire_clock": {"offset_ns": True, "boot_id": boot}},
+        {"wire_clock": {"offset_ns": "5", "boot_id": boot}},
+        {"wire_clock": {"offset_ns": 5, "boot_id": None}},
+        {"wire_clock": {"boot_id": boot}},
+    ):
+        assert same_machine_offset_ns(bad, 0) is None, bad
 
 
 def test_malformed_clock_requests_get_an_error_reply_and_change_nothing(backend: ZenohBackend, eyes_port: int) -> None:

@@ -109,7 +109,7 @@ def test_measure_zenoh_takes_the_netem_flags() -> None:
 
 
 def test_zenoh_bench_through_netem_reports_clean_and_impaired_round_trips_with_their_ratio(tmp_path: Path) -> None:
-    require_steady_realtime_clock()  # one machine's wire clocks agree only then
+    # No steady realtime clock needed: the clock notes are checked against the driver's own start-up offset.
     from teleop_rt.measure.zenoh_bench import ZenohBenchConfig
     from teleop_rt.measure.zenoh_stage import (
         CLEAN_ROUND_TRIP,
@@ -139,4 +139,10 @@ def test_zenoh_bench_through_netem_reports_clean_and_impaired_round_trips_with_t
     assert "command->state round trip (tick: 5 groups -> JointState ack).p99" in data["budgets"]  # the clean budget stays
     assert data["figures"][IMPAIRED_CLOCK_ROUND_TRIP]["median"] >= 50_000
     assert set(samples) == set(data["figures"]) | set(data["baselines"])  # raw samples for measure all, by name
-    assert any("0 within the uncertainty: yes" in n and "through netem" in n for n in report.notes)
+    same = "same machine: the start-up offsets differ by"
+
+    def truth_within(note: str) -> bool:  # the same-machine truth (not 0: a host may have slewed the clock) is inside
+        return same in note and "within the uncertainty: yes" in note.split(same)[1]
+
+    assert any(truth_within(n) and "through netem" in n for n in report.notes)
+    assert any(truth_within(n) and n.startswith("clock offset sim (driver") for n in report.notes)

@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from drivers.clock_sync import ClockOffset, ClockSyncEstimator, clock_exchanges
+from drivers.clock_sync import ClockOffset, ClockSyncEstimator, clock_exchanges, same_machine_offset_ns
 from drivers.protocol import decode_joint_state, encode_command, encode_joint_state
 from drivers.testing import DriverProcess, free_port
 from drivers.wire_commands import CommandEncoder
@@ -113,6 +113,8 @@ class ZenohBenchResult:
     clock: ClockOffset | None = None  # the sim driver's clock against the runtime's, direct link
     clock_rtt_us: np.ndarray | None = None  # delay of every clock exchange (server hold excluded)
     clock_lost: int = 0
+    clock_same_machine_ns: int | None = None  # what the offset must be on this machine (drivers.clock_sync.same_machine_offset_ns)
+    impaired_clock_same_machine_ns: int | None = None
     impaired_rtt_us: np.ndarray | None = None  # the same round trip through the proxy (None: no proxy)
     impaired_lost: int = 0
     impaired_clock: ClockOffset | None = None
@@ -344,6 +346,8 @@ def _run_zenoh_bench(config: ZenohBenchConfig, proxy: PortProxy | None) -> Zenoh
     intervals: list[float] = []
     imp_rtt: list[float] | None = None
     imp_lost, imp_clock, imp_clock_rtt, imp_clock_lost = 0, None, None, 0
+    status: Any = None
+    same_machine = imp_same_machine = None
     with DriverProcess(["sim", "--listen", f"tcp/127.0.0.1:{port}", "--cameras", "none"]):
         b = ZenohBackend(d, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True))
         b.connect()
@@ -360,6 +364,9 @@ def _run_zenoh_bench(config: ZenohBenchConfig, proxy: PortProxy | None) -> Zenoh
             sub.undeclare()
             intervals = list(np.diff(arrivals) / 1e3)
             clock, clock_rtt, clock_lost = _clock(b, "sim", config.clock_exchanges, 5.0)
+            # The driver's start-up wire-clock offset: on this machine the exchanges must find the difference to ours.
+            status = b.driver_status("sim", 5.0)
+            same_machine = same_machine_offset_ns(status, b.clock.offset_ns)
             hold = np.array(state.position)
             rtt, send, lost = _round_trips(b, hold, n_total, config.warmup, config.spacing_s, 0.5)
         finally:
@@ -375,6 +382,7 @@ def _run_zenoh_bench(config: ZenohBenchConfig, proxy: PortProxy | None) -> Zenoh
                 try:
                     state = _wait_state(bi, 30.0)
                     imp_clock, imp_clock_rtt, imp_clock_lost = _clock(bi, "sim", config.clock_exchanges, 30.0)
+                    imp_same_machine = same_machine_offset_ns(status, bi.clock.offset_ns)
                     n_imp = config.impaired_samples + config.impaired_warmup
                     hold = np.array(state.position)
                     imp_rtt, _, imp_lost = _round_trips(
@@ -405,6 +413,8 @@ def _run_zenoh_bench(config: ZenohBenchConfig, proxy: PortProxy | None) -> Zenoh
         clock=clock,
         clock_rtt_us=clock_rtt,
         clock_lost=clock_lost,
+        clock_same_machine_ns=same_machine,
+        impaired_clock_same_machine_ns=imp_same_machine,
         impaired_rtt_us=None if imp_rtt is None else np.asarray(imp_rtt),
         impaired_lost=imp_lost,
         impaired_clock=imp_clock,

@@ -82,7 +82,9 @@ def zenoh_report(result: ZenohBenchResult, samples: dict[str, Any] | None = None
     r.add_ratio(ROUND_TRIP, raw, "median")
     r.add_budget(ROUND_TRIP, "p99", ROUND_TRIP_BUDGET_US)
     if result.clock is not None:
-        r.notes.append(clock_line("sim", result.clock) + f" ({result.clock_lost} of the exchanges unanswered)")
+        r.notes.append(
+            clock_line("sim", result.clock, result.clock_same_machine_ns) + f" ({result.clock_lost} of the exchanges unanswered)"
+        )
     r.notes.append(
         f"interpreter switch interval in the measuring process (the runtime's side): {result.switch_interval_s * 1e3:.3g} ms"
         + (" (the control loop's, as its process runs)" if result.loop_switch_interval else " (Python's, not the control loop's)")
@@ -203,7 +205,8 @@ def zenoh_netem_report(run: ZenohNetemRun, samples: dict[str, Any] | None = None
     report.notes.append(f"through netem / clean: median x{ratio:.3g}, p99 x{p99_ratio:.3g}; lost through netem {res.impaired_lost}")
     if res.impaired_clock is not None:
         report.notes.append(
-            clock_line("sim, through netem", res.impaired_clock) + f" ({res.impaired_clock_lost} of the exchanges unanswered)"
+            clock_line("sim, through netem", res.impaired_clock, res.impaired_clock_same_machine_ns)
+            + f" ({res.impaired_clock_lost} of the exchanges unanswered)"
         )
     report.notes += run.proxy_summaries
     return report
