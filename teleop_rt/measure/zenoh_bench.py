@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from drivers.clock_sync import ClockOffset, ClockSyncEstimator, clock_exchanges
+from drivers.clock_sync import ClockOffset, ClockSyncEstimator, clock_exchanges, same_machine_offset_ns
 from drivers.protocol import decode_joint_state, encode_command, encode_joint_state
 from drivers.testing import DriverProcess, free_port
 from drivers.wire_commands import CommandEncoder
@@ -79,6 +79,9 @@ class ZenohBenchConfig:
     # ticks per implementation, back to back and paced (0: not measured)
     call_ticks: int = 2000
     paced_call_ticks: int = 500
+    # The control loop's interpreter switch interval (teleop_rt.loop.LoopConfig.gil_switch_interval_s, 0.2 ms) in
+    # this process while it measures, as the loop's process runs with it; False: Python's own (5 ms by default).
+    loop_switch_interval: bool = True
 
     def __post_init__(self) -> None:
         for name in ("samples", "impaired_samples", "clock_exchanges", "secured_samples"):
@@ -110,6 +113,8 @@ class ZenohBenchResult:
     clock: ClockOffset | None = None  # the sim driver's clock against the runtime's, direct link
     clock_rtt_us: np.ndarray | None = None  # delay of every clock exchange (server hold excluded)
     clock_lost: int = 0
+    clock_same_machine_ns: int | None = None  # what the offset must be on this machine (drivers.clock_sync.same_machine_offset_ns)
+    impaired_clock_same_machine_ns: int | None = None
     impaired_rtt_us: np.ndarray | None = None  # the same round trip through the proxy (None: no proxy)
     impaired_lost: int = 0
     impaired_clock: ClockOffset | None = None
@@ -120,6 +125,8 @@ class ZenohBenchResult:
     routed_lost: int = 0
     secured_lost: int = 0
     prefix_encode_us: np.ndarray | None = None  # the 5 group commands by drivers/wire_commands.py (what the runtime sends)
+    switch_interval_s: float = 0.005  # the interpreter switch interval this process measured with (sys.getswitchinterval)
+    loop_switch_interval: bool = False  # ... and it was the control loop's (LoopConfig.gil_switch_interval_s)
     backend_calls: BackendCallsResult | None = None  # health / send_command / command_ack per tick, new and old
 
 
@@ -278,6 +285,9 @@ def _clock(b: Any, name: str, exchanges: int, timeout_s: float) -> tuple[ClockOf
 def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortProxy | None = None) -> ZenohBenchResult:
     """The benchmark: the sim driver in its own process, our round trip beside a raw ping-pong.
 
+    With ``config.loop_switch_interval`` this process measures with the control loop's interpreter switch
+    interval (0.2 ms, as the loop's process runs), put back afterwards; the interval used is in the result.
+
     Args:
         config: sample counts and pacing.
         proxy: also measure through this (``driver port -> context yielding the port to connect to``):
@@ -287,6 +297,24 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
     Raises:
         RuntimeError: the driver does not start or sends no state.
     """
+    previous = sys.getswitchinterval()
+    interval = None
+    if config.loop_switch_interval:
+        from teleop_rt.loop import LoopConfig
+
+        interval = LoopConfig().gil_switch_interval_s
+        if interval is not None:
+            sys.setswitchinterval(interval)
+    try:
+        result = _run_zenoh_bench(config, proxy)
+        result.switch_interval_s = sys.getswitchinterval()
+        result.loop_switch_interval = interval is not None
+        return result
+    finally:
+        sys.setswitchinterval(previous)
+
+
+def _run_zenoh_bench(config: ZenohBenchConfig, proxy: PortProxy | None) -> ZenohBenchResult:
     from drivers.backend import ZenohBackend, ZenohBackendConfig
     from kinematics.description import load_description
     from teleop_rt.measure.backend_calls import measure_backend_calls
@@ -318,6 +346,8 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
     intervals: list[float] = []
     imp_rtt: list[float] | None = None
     imp_lost, imp_clock, imp_clock_rtt, imp_clock_lost = 0, None, None, 0
+    status: Any = None
+    same_machine = imp_same_machine = None
     with DriverProcess(["sim", "--listen", f"tcp/127.0.0.1:{port}", "--cameras", "none"]):
         b = ZenohBackend(d, ZenohBackendConfig(connect=(f"tcp/127.0.0.1:{port}",), velocity_feedforward=True))
         b.connect()
@@ -334,6 +364,9 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
             sub.undeclare()
             intervals = list(np.diff(arrivals) / 1e3)
             clock, clock_rtt, clock_lost = _clock(b, "sim", config.clock_exchanges, 5.0)
+            # The driver's start-up wire-clock offset: on this machine the exchanges must find the difference to ours.
+            status = b.driver_status("sim", 5.0)
+            same_machine = same_machine_offset_ns(status, b.clock.offset_ns)
             hold = np.array(state.position)
             rtt, send, lost = _round_trips(b, hold, n_total, config.warmup, config.spacing_s, 0.5)
         finally:
@@ -349,6 +382,7 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
                 try:
                     state = _wait_state(bi, 30.0)
                     imp_clock, imp_clock_rtt, imp_clock_lost = _clock(bi, "sim", config.clock_exchanges, 30.0)
+                    imp_same_machine = same_machine_offset_ns(status, bi.clock.offset_ns)
                     n_imp = config.impaired_samples + config.impaired_warmup
                     hold = np.array(state.position)
                     imp_rtt, _, imp_lost = _round_trips(
@@ -379,6 +413,8 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
         clock=clock,
         clock_rtt_us=clock_rtt,
         clock_lost=clock_lost,
+        clock_same_machine_ns=same_machine,
+        impaired_clock_same_machine_ns=imp_same_machine,
         impaired_rtt_us=None if imp_rtt is None else np.asarray(imp_rtt),
         impaired_lost=imp_lost,
         impaired_clock=imp_clock,

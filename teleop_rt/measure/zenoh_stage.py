@@ -82,7 +82,14 @@ def zenoh_report(result: ZenohBenchResult, samples: dict[str, Any] | None = None
     r.add_ratio(ROUND_TRIP, raw, "median")
     r.add_budget(ROUND_TRIP, "p99", ROUND_TRIP_BUDGET_US)
     if result.clock is not None:
-        r.notes.append(clock_line("sim", result.clock) + f" ({result.clock_lost} of the exchanges unanswered)")
+        r.notes.append(
+            clock_line("sim", result.clock, result.clock_same_machine_ns) + f" ({result.clock_lost} of the exchanges unanswered)"
+        )
+    r.notes.append(
+        f"interpreter switch interval in the measuring process (the runtime's side): {result.switch_interval_s * 1e3:.3g} ms"
+        + (" (the control loop's, as its process runs)" if result.loop_switch_interval else " (Python's, not the control loop's)")
+        + "; the driver process keeps its own"
+    )
     r.notes.append(f"payloads: commands {result.command_bytes} B per tick (5 messages), state {result.state_bytes} B")
     r.notes.append(f"lost round trips: ours {result.lost}, raw {result.raw_lost}")
     if result.secured_rtt_us is not None and result.routed_rtt_us is not None:
@@ -198,7 +205,8 @@ def zenoh_netem_report(run: ZenohNetemRun, samples: dict[str, Any] | None = None
     report.notes.append(f"through netem / clean: median x{ratio:.3g}, p99 x{p99_ratio:.3g}; lost through netem {res.impaired_lost}")
     if res.impaired_clock is not None:
         report.notes.append(
-            clock_line("sim, through netem", res.impaired_clock) + f" ({res.impaired_clock_lost} of the exchanges unanswered)"
+            clock_line("sim, through netem", res.impaired_clock, res.impaired_clock_same_machine_ns)
+            + f" ({res.impaired_clock_lost} of the exchanges unanswered)"
         )
     report.notes += run.proxy_summaries
     return report
@@ -216,6 +224,7 @@ def _cmd_measure_zenoh(args: argparse.Namespace) -> int:
         secured_samples=args.secured_samples,
         call_ticks=args.call_ticks,
         paced_call_ticks=args.paced_call_ticks,
+        loop_switch_interval=args.switch_interval == "loop",
     )
     if args.netem:
         try:
@@ -290,6 +299,13 @@ def register(measure_stages: Any) -> argparse.ArgumentParser:
         type=int_in(0, 100_000, "a number of ticks"),
         default=500,
         help="the same calls paced like the loop (a 1/120 s sleep before each tick), per implementation (default 500, ~8 s; 0: none)",
+    )
+    z.add_argument(
+        "--switch-interval",
+        choices=("loop", "python"),
+        default="loop",
+        help="interpreter switch interval of the measuring process: the control loop's 0.2 ms, as the loop's process runs "
+        "(default), or Python's own 5 ms",
     )
     add_impairment_flags(z)
     z.set_defaults(func=_cmd_measure_zenoh, delay_ms=40.0, jitter_ms=10.0, loss=0.01)  # as measure all --netem
