@@ -56,11 +56,12 @@ def _runtime_config(args: argparse.Namespace, link: OperatorLinkConfig) -> Runti
         link_process=getattr(args, "link_process", None),
         link_restart=_restart_policy(args),
         video_restart=_restart_policy(args),
+        policy_restart=_restart_policy(args),
     )
 
 
 def _restart_policy(args: argparse.Namespace) -> RestartPolicy:
-    """``--child-restarts`` / ``--child-restart-backoff``: when a dead link or video process is started again."""
+    """``--child-restarts`` / ``--child-restart-backoff``: when a dead link, video or inference process is started again."""
     from teleop_rt.child_restart import RestartPolicy
 
     backoff = float(getattr(args, "child_restart_backoff", RestartPolicy.backoff_s))
@@ -302,14 +303,14 @@ def _add_runtime_flags(p: argparse.ArgumentParser) -> None:
         "--child-restarts",
         type=int_in(0, 1000, "a number of restarts"),
         default=5,
-        help="restart a dead link or video process at most this many times within 60 s, then give up and say so in the "
+        help="restart a dead link, video or inference process at most this many times within 60 s, then give up and say so in the "
         "status; 0: never (default 5; docs/operator_link.md, 'The link process')",
     )
     p.add_argument(
         "--child-restart-backoff",
         type=float_in(0.05, 600.0, "seconds"),
         default=0.5,
-        help="seconds before the first restart of a dead link or video process, doubling per restart (default 0.5)",
+        help="seconds before the first restart of a dead link, video or inference process, doubling per restart (default 0.5)",
     )
     p.add_argument(
         "--record",

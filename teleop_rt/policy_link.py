@@ -13,7 +13,10 @@ the :class:`~teleop_rt.policy_chunks.ChunkService` of the source's :class:`~tele
 - each status message: the child's counters and its heartbeat;
 - a watch thread (``policy-watch``, 20 Hz) that sets :meth:`failure` when the child has exited (its exit code) or
   has been silent for ``silent_after_s``: the executor then gives no step, the source goes stale, the loop holds and
-  brakes, and the status (:meth:`status_fields`) says why.
+  brakes, and the status (:meth:`status_fields`) says why;
+- a :class:`~teleop_rt.child_restart.ChildWatcher` (``restart``) that starts a dead child again on the same endpoint,
+  after a backoff and within a budget, and kills one silent for ``restart.hang_s`` first. The new child's first
+  status clears the failure; chunks flow again and the policy goes on from the robot's pose as after any hold.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from numpy.typing import NDArray
 from drivers.realtime import RealtimeSettings
 from drivers.session import undeclare_all
 from drivers.testing import DriverProcess, free_port
+from teleop_rt.child_restart import ChildWatcher, RestartPolicy
 from teleop_rt.policy_wire import ChunkReply, ChunkRequest, PolicyKeys, PolicyShape, PolicyWireError, decode_status
 
 log = logging.getLogger(__name__)
@@ -54,6 +58,7 @@ class PolicyProcess:
         silent_after_s: float = 2.0,
         realtime: RealtimeSettings | None = None,
         ready_timeout_s: float = 120.0,
+        restart: RestartPolicy | None = None,
     ) -> None:
         """Args:
         checkpoint: the policy checkpoint (None: the bundled one), loaded by the child.
@@ -63,6 +68,7 @@ class PolicyProcess:
         silent_after_s: no status for this long is a failure (the child sends 5 a second).
         realtime: the child's own scheduling, applied by it (None: nice 1).
         ready_timeout_s: how long start() waits for the child (torch import, checkpoint, warm-up) and its first status.
+        restart: when a dead (or hung) child is started again (None: the defaults; ``max_restarts=0``: never).
         """
         if not 0.2 <= silent_after_s <= 60:
             raise ValueError(f"silent_after_s must be in [0.2, 60], got {silent_after_s!r}")
@@ -93,6 +99,11 @@ class PolicyProcess:
         self.last_rejection: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._started_s = 0.0  # time.monotonic() when the current child got ready
+        self._death: str | None = None  # how the last child ended (the failure while it is restarted)
+        self.watcher = ChildWatcher(
+            "policy", restart or RestartPolicy(), self._exit_code, self._respawn, self._died, self._silent_s, self.process.kill
+        )
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -125,22 +136,33 @@ class PolicyProcess:
                 self._session.declare_subscriber(k.chunk, self._on_chunk),
                 self._session.declare_subscriber(k.status, self._on_status),
             ]
-            deadline = time.monotonic() + self.ready_timeout_s
-            while not self._shape_known:
-                if not self.process.alive or time.monotonic() > deadline:
-                    raise PolicyProcessError("the inference process sent no status:\n" + "".join(self.process.output[-20:]))
-                time.sleep(0.02)
+            self._await_status(0)
         except BaseException:
             self.stop()
             raise
         self._stop.clear()
         self._thread = threading.Thread(target=self._watch, name="policy-watch", daemon=True)
         self._thread.start()
+        self.watcher.start()
         return self
 
+    def _await_status(self, after_ns: int) -> None:
+        """Wait for a status heard after ``after_ns`` (the current child's first).
+
+        Raises:
+            PolicyProcessError: the child died or sent none within ``ready_timeout_s``.
+        """
+        deadline = time.monotonic() + self.ready_timeout_s
+        while not (self._shape_known and self._heard_ns > after_ns):
+            if not self.process.alive or time.monotonic() > deadline or (after_ns and self._stop.is_set()):
+                raise PolicyProcessError("the inference process sent no status:\n" + "".join(self.process.output[-20:]))
+            time.sleep(0.02)
+        self._started_s = time.monotonic()
+
     def stop(self) -> None:
-        """Stop the watch thread, close the session, SIGTERM the child (SIGKILL if it does not stop); idempotent."""
+        """Stop the watchers, close the session, SIGTERM the child (SIGKILL if it does not stop); idempotent."""
         self._stop.set()
+        self.watcher.stop(timeout_s=self.ready_timeout_s + 15.0)  # a restart in progress ends: _respawn sees the stop
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
@@ -219,12 +241,52 @@ class PolicyProcess:
             self.shape, self._shape_known = shape, True
         self._status, self._heard_ns = obj, time.monotonic_ns()
 
+    # --- the restart watcher's side (its thread; teleop_rt/child_restart.py) ---------------------------
+
+    def _exit_code(self) -> int | None:
+        proc = self.process.proc
+        return None if proc is None else proc.poll()
+
+    def _silent_s(self) -> float | None:
+        """How long the running child has sent no status (it sends 5 a second); None: none yet."""
+        heard = self._heard_ns
+        return None if not heard else (time.monotonic_ns() - heard) / 1e9
+
+    def _died(self, code: int) -> float:
+        """The child is gone: how long it ran (the watch thread has set the failure: the robot holds)."""
+        self._death = f"the inference process exited (code {code})"
+        return time.monotonic() - self._started_s
+
+    def _respawn(self) -> bool:
+        """A new child on the same endpoint, ready and heard from; False: stopping.
+
+        Raises:
+            RuntimeError: it did not start or report (a failed restart: the watcher waits the next backoff).
+        """
+        if self._stop.is_set():
+            return False
+        heard = self._heard_ns
+        self.process.start()  # the same arguments and port: this side's session reconnects to it
+        try:
+            self._await_status(heard)
+        except PolicyProcessError:
+            self.process.kill()
+            raise
+        if self._stop.is_set():  # stop() raced the restart: it terminates what runs now
+            return False
+        log.info("policy: the inference process was restarted; the policy goes on")
+        return True
+
     def _watch(self) -> None:
         while not self._stop.wait(0.05):
             proc = self.process.proc
             code = None if proc is None else proc.poll()
-            if code is not None:
-                failure: str | None = f"the inference process exited (code {code})"
+            watcher = self.watcher
+            if watcher.gave_up or watcher.restarting:  # the death stays the cause until a new child speaks
+                then = self._death or "the inference process exited"
+                failure: str | None = f"{then}; {'not restarted again: restart the runtime' if watcher.gave_up else 'restarting it'}"
+            elif code is not None:
+                failure = f"the inference process exited (code {code})"
             elif time.monotonic_ns() - self._heard_ns > self.silent_after_ns:
                 failure = f"the inference process has been silent for over {self.silent_after_ns / 1e9:g} s"
             else:
@@ -251,6 +313,7 @@ class PolicyProcess:
                     "alive": self.alive,
                     "pid": None if proc is None else proc.pid,
                     "exit_code": None if proc is None else proc.poll(),
+                    **self.watcher.status(),  # restarts, failed_restarts, hangs, gave_up, restarting, last_restart
                 },
                 "failure": self._failure,
                 "link": link,

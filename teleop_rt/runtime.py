@@ -84,6 +84,8 @@ class RuntimeConfig:
     video_input: str = "raw"
     # when a dead video process is started again (teleop_rt/child_restart.py; docs/video_stream.md, "The video process")
     video_restart: RestartPolicy = field(default_factory=RestartPolicy)
+    # when a dead (or hung) inference process is started again (teleop_rt/policy_link.py; docs/policy.md)
+    policy_restart: RestartPolicy = field(default_factory=RestartPolicy)
     # the recording writer in its own process (teleop_rt/recording/writer_process.py; docs/dataset.md, "The recorder's
     # writer process"); None: exactly when the stand-in is a child process (backend "standin"); False: in this process
     recording_process: bool | None = None
@@ -306,7 +308,10 @@ class Runtime:
             from teleop_rt.policy_link import PolicyProcess
 
             self.policy_process = PolicyProcess(
-                config.checkpoint, seed=config.policy.seed, realtime=None if config.loop.realtime else RealtimeSettings()
+                config.checkpoint,
+                seed=config.policy.seed,
+                realtime=None if config.loop.realtime else RealtimeSettings(),
+                restart=config.policy_restart,
             )
             service = self.policy_process
         else:

@@ -18,6 +18,7 @@ pytest.importorskip("torch")
 from drivers.testing import REPO_ROOT, wait_for  # noqa: E402
 from kinematics.description import load_description  # noqa: E402
 from policy.flow.errors import CheckpointError  # noqa: E402
+from teleop_rt.child_restart import RestartPolicy  # noqa: E402
 from teleop_rt.loop import LoopConfig  # noqa: E402
 from teleop_rt.measure.standin import wait_alive  # noqa: E402
 from teleop_rt.operator.server import OperatorLinkConfig  # noqa: E402
@@ -86,7 +87,7 @@ def test_a_bad_checkpoint_is_a_clear_error_at_start(tmp_path: Path) -> None:
     assert not process.alive
 
 
-def test_autonomous_through_the_inference_process_holds_when_it_dies_and_leaves_no_child() -> None:
+def test_autonomous_through_the_inference_process_holds_when_it_dies_is_restarted_and_leaves_no_child() -> None:
     description = load_description()
     config = RuntimeConfig(
         backend="standin",
@@ -169,20 +170,53 @@ def test_autonomous_through_the_inference_process_holds_when_it_dies_and_leaves_
         steps = policy.steps
         wait_for(lambda: pp.failure() is None and policy.steps > steps + 5, HANG_S, "steps after the silence", detail=status)
 
-        # the inference process dies: the source goes stale, the robot holds, the status says why
+        # the inference process dies: the source goes stale, the robot holds, the status says why ...
+        first_pid = pp.process.proc.pid
         pp.process.sigkill()
 
         def held() -> bool:
             s = status()
             failure = s.get("policy", {}).get("failure") or ""
-            return s.get("mode") != "active" and "exited" in failure and s["policy"]["process"]["alive"] is False
+            return s.get("mode") != "active" and "exited (code -9)" in failure
 
         wait_for(held, HANG_S, "the hold after the inference process died", detail=status)
         assert runtime.loop.supervisor.holds >= 1 and runtime.loop_error is None
-        assert "exited" in (policy.waiting or "")
+        # ... then the watcher starts another on the same endpoint; its first status clears the failure and the policy
+        # drives the robot again by itself, as after any hold in autonomous mode
+        wait_for(lambda: status()["policy"]["process"]["restarts"] == 1, HANG_S, "the inference process restarted", detail=status)
+        engagements = runtime.loop.counters.engagements
+        steps = policy.steps
+        wait_for(
+            lambda: pp.failure() is None and policy.steps > steps + 5 and status().get("mode") == "active",
+            HANG_S,
+            "steps from the restarted inference process",
+            detail=status,
+        )
+        process = status()["policy"]["process"]
+        assert process["alive"] and process["pid"] != first_pid and process["last_restart"]["cause"] == "killed by SIGKILL"
+        assert runtime.loop.counters.engagements > engagements and runtime.loop_error is None
     finally:
         runtime.stop()
     assert runtime.policy_process is not None and not runtime.policy_process.alive
+
+
+def test_a_hung_inference_process_is_killed_and_restarted_then_the_budget_runs_out() -> None:
+    restart = RestartPolicy(backoff_s=0.1, max_restarts=1, hang_s=2.0)  # one restart within the window, then final
+    pp = PolicyProcess(restart=restart).start()
+    try:
+        first = pp.process.proc
+        assert first is not None
+        os.kill(first.pid, signal.SIGSTOP)  # alive, silent: after hang_s the watcher kills it and starts another
+        wait_for(lambda: pp.watcher.status()["restarts"] == 1 and pp.failure() is None, HANG_S, "the hung child replaced")
+        process = pp.status_fields()["policy"]["process"]
+        assert process["hangs"] == 1 and process["pid"] != first.pid and first.poll() == -signal.SIGKILL
+        assert process["last_restart"]["cause"].startswith("hung: no sign of life for ")
+        pp.process.sigkill()  # a second death within the window: not restarted, and the status says it is final
+        wait_for(lambda: "not restarted again" in (pp.failure() or ""), HANG_S, "the final failure")
+        assert pp.watcher.status()["gave_up"] and pp.watcher.status()["restarts"] == 1 and not pp.alive
+    finally:
+        pp.stop()
+    assert not pp.alive
 
 
 def _alive(pid: int) -> bool:
