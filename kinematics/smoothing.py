@@ -27,6 +27,7 @@ FloatArray = NDArray[np.float64]
 
 _LIMIT_TOLERANCE = 1e-6  # [rad] IK outputs sit on limits up to QP tolerance
 _MIN_STEP_S = 1e-4  # [s] the shortest step update() takes (ticks closer than this are bunched, not a new instant)
+_FLOAT64 = np.dtype(np.float64)  # numpy's one native float64 descriptor: an identity test, not a dtype comparison
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,14 @@ class JointSmoother:
         self._inp.synchronization = ruckig.Synchronization.No
         self._lower_tolerated = description.lower - _LIMIT_TOLERANCE
         self._upper_tolerated = description.upper + _LIMIT_TOLERANCE
+        # The tick's checks run on Python floats: paced at 120 Hz every numpy call starts cold (a dozen of them cost
+        # the wrapper ~200 us a tick against ~90 us for Ruckig itself on the project's VM), a loop over 20 floats not.
+        self._bounds = tuple(
+            zip(self._lower_tolerated.tolist(), self._upper_tolerated.tolist(), description.lower.tolist(), description.upper.tolist())
+        )
+        self._limits = tuple(zip(description.lower.tolist(), description.upper.tolist()))
+        self._delta_time = self._otg.delta_time  # a Python copy: reading the binding's property costs a call
+        self._ok_results = (ruckig.Result.Working, ruckig.Result.Finished)
         self._braking = False
         self._position = np.array(description.rest, dtype=np.float64)
         self._velocity = np.zeros(n)
@@ -206,19 +215,18 @@ class JointSmoother:
         """
         period = self.config.dt
         step = period if dt is None or not math.isfinite(dt) else min(max(dt, _MIN_STEP_S), 12.0 * period)
-        if step != self._otg.delta_time:
+        if step != self._delta_time:
             self._otg.delta_time = step
+            self._delta_time = step
         rejected: str | None = None
         if not self._braking and target is not None:
             try:
-                new_target = self._checked(target, "target")
+                self._set_target(self._checked_target(target))
             except InvalidTargetError as exc:
                 rejected = str(exc)
-            else:
-                self._set_target(new_target)
         try:
             result = self._otg.update(self._inp, self._out)
-            failed = result not in (self._ruckig.Result.Working, self._ruckig.Result.Finished)
+            failed = result not in self._ok_results
         except self._ruckig.RuckigError as exc:
             failed, result = True, exc
         if failed:
@@ -231,39 +239,74 @@ class JointSmoother:
                 return self._output(rejected, clamped=False)  # hold the last command
         return self._advance(rejected)
 
-    def _set_target(self, target: FloatArray) -> None:
+    def _checked_target(self, target: ArrayLike) -> list[float]:
+        """``target`` as Python floats within the position limits (as :meth:`_checked`, on floats for an array).
+
+        Raises:
+            InvalidTargetError: as :meth:`_checked`.
+        """
+        if type(target) is not np.ndarray or target.dtype is not _FLOAT64 or target.ndim != 1:
+            return self._checked(target, "target").tolist()  # the general path, and its messages
+        values: list[float] = target.tolist()
+        if len(values) != len(self._bounds):
+            return self._checked(target, "target").tolist()  # raises, saying why
+        for i, (value, (lo_tol, hi_tol, lo, hi)) in enumerate(zip(values, self._bounds)):
+            if not lo_tol <= value <= hi_tol:  # NaN fails it too
+                return self._checked(target, "target").tolist()  # raises, saying why
+            # the last micro-radians of tolerance: within limits by construction (as np.maximum / np.minimum)
+            if value < lo:
+                values[i] = lo
+            elif value > hi:
+                values[i] = hi
+        return values
+
+    def _set_target(self, target: list[float]) -> None:
         # Every target is one to stop at (zero target velocity). A trajectory
         # that can always stop at its target never overshoots it, so with
         # targets inside the limits the output stays inside them although
         # community Ruckig ignores position limits. Feeding the target's
         # velocity forward would cut the tracking lag, but could carry a joint
         # past a limit it approaches at speed.
-        self._inp.target_position = target.tolist()
+        self._inp.target_position = target
 
     def _advance(self, rejected: str | None) -> SmootherOutput:
-        d = self.description
-        position = np.array(self._out.new_position)
-        velocity = np.array(self._out.new_velocity)
-        acceleration = np.array(self._out.new_acceleration)
-        clamped = not ((position >= d.lower) & (position <= d.upper)).all()
+        out = self._out
+        position: list[float] = out.new_position
+        velocity: list[float] = out.new_velocity
+        acceleration: list[float] = out.new_acceleration
+        clamped = False
+        for i, (value, (lo, hi)) in enumerate(zip(position, self._limits)):
+            if not lo <= value <= hi:
+                # Last line of defence: never command beyond a limit.
+                position[i] = min(max(value, lo), hi)
+                velocity[i] = acceleration[i] = 0.0
+                clamped = True
+        # One array for the three (one numpy call instead of three), read-only before its rows are taken: they are handed
+        # out uncopied and replaced, never written in place.
+        state = np.array((position, velocity, acceleration))
+        state.setflags(write=False)
+        self._position, self._velocity, self._acceleration = state
         if clamped:
-            # Last line of defence: never command beyond a limit.
-            outside = (position < d.lower) | (position > d.upper)
-            position = np.clip(position, d.lower, d.upper)
-            velocity[outside] = 0.0
-            acceleration[outside] = 0.0
-            self._position, self._velocity, self._acceleration = position, velocity, acceleration
             self._load_current()
         else:
-            self._out.pass_to_input(self._inp)
-            self._position, self._velocity, self._acceleration = position, velocity, acceleration
-        return self._output(rejected, clamped)
+            out.pass_to_input(self._inp)
+        rest = self.config.rest_velocity
+        return SmootherOutput(
+            position=self._position,
+            velocity=self._velocity,
+            acceleration=self._acceleration,
+            braking=self._braking,
+            at_rest=all(-rest < v < rest for v in velocity),
+            rejected=rejected,
+            clamped=clamped,
+        )
 
     def _output(self, rejected: str | None, clamped: bool) -> SmootherOutput:
         # The state arrays are replaced, never written in place, once they are out: hand them out read-only, uncopied.
         for arr in (self._position, self._velocity, self._acceleration):
             arr.setflags(write=False)
-        at_rest = bool((np.abs(self._velocity) < self.config.rest_velocity).all())
+        rest = self.config.rest_velocity
+        at_rest = all(-rest < v < rest for v in self._velocity.tolist())
         return SmootherOutput(
             position=self._position,
             velocity=self._velocity,
