@@ -16,6 +16,7 @@ input and raise :class:`~kinematics.errors.InvalidTargetError` on bad input.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -30,6 +31,10 @@ UNITY_TO_ROBOT: FloatArray = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, 
 UNITY_TO_ROBOT.setflags(write=False)
 
 _QUAT_NORM_TOLERANCE = 0.1  # |q| outside [0.9, 1.1] is a malformed quaternion, not rounding
+_FLOAT64 = np.dtype(np.float64)  # numpy's one native float64 descriptor: an identity test, not a dtype comparison
+
+#: A 3 x 3 matrix as nine Python floats, row by row: the tick's rotations (teleop_rt.retarget) are composed on these.
+Rows = tuple[float, float, float, float, float, float, float, float, float]
 
 
 def as_vector(value: ArrayLike, size: int, field: str = "value") -> FloatArray:
@@ -51,19 +56,50 @@ def as_vector(value: ArrayLike, size: int, field: str = "value") -> FloatArray:
     return arr
 
 
-def _unit_quaternion(q: ArrayLike, field: str) -> tuple[float, float, float, float]:
-    """``q`` validated and normalised with ``w >= 0``, as Python floats.
+def as_floats(value: ArrayLike, size: int, field: str = "value") -> list[float]:
+    """``as_vector(value, size, field).tolist()``, without making an array when ``value`` is already floats.
 
-    The loop calls the functions below several times per tick; arithmetic on
-    four Python floats costs a fraction of the same on a (4,) array.
+    A float64 vector, or a tuple or list of Python floats, is checked as it is: paced at the loop's rate every
+    numpy call starts cold (tens of microseconds each on the project's VM), and the tick validates a dozen vectors.
+
+    Raises:
+        InvalidTargetError: as :func:`as_vector`.
     """
-    x, y, z, w = as_vector(q, 4, field).tolist()
+    values: list[float] = []
+    if isinstance(value, np.ndarray):
+        if value.dtype is _FLOAT64 and value.ndim == 1:
+            values = value.tolist()
+    elif isinstance(value, (tuple, list)) and all(type(v) is float for v in value):
+        values = list(value)
+    if len(values) != size:
+        return as_vector(value, size, field).tolist()  # anything else, and the errors, as before
+    if not math.isfinite(sum(values)) and not all(math.isfinite(v) for v in values):
+        raise InvalidTargetError(field, "contains NaN or inf")
+    return values
+
+
+def unit_quaternion(x: float, y: float, z: float, w: float, field: str = "quaternion") -> tuple[float, float, float, float]:
+    """The finite quaternion ``(x, y, z, w)`` normalised with ``w >= 0``, on Python floats.
+
+    Raises:
+        InvalidTargetError: its norm is far from 1.
+    """
     norm = math.sqrt(x * x + y * y + z * z + w * w)
     if abs(norm - 1.0) > _QUAT_NORM_TOLERANCE:
         raise InvalidTargetError(field, f"quaternion norm {norm:.3g} is not ~1")
     if w < 0:
         norm = -norm
     return x / norm, y / norm, z / norm, w / norm
+
+
+def _unit_quaternion(q: ArrayLike, field: str) -> tuple[float, float, float, float]:
+    """``q`` validated and normalised with ``w >= 0``, as Python floats.
+
+    The loop calls the functions below several times per tick; arithmetic on
+    four Python floats costs a fraction of the same on a (4,) array.
+    """
+    x, y, z, w = as_floats(q, 4, field)
+    return unit_quaternion(x, y, z, w, field)
 
 
 def normalize_quaternion(q: ArrayLike, field: str = "quaternion") -> FloatArray:
@@ -77,14 +113,68 @@ def normalize_quaternion(q: ArrayLike, field: str = "quaternion") -> FloatArray:
 
 def quaternion_to_matrix(q: ArrayLike) -> FloatArray:
     """Rotation matrix (3, 3) of a quaternion ``(x, y, z, w)``."""
+    m = quaternion_to_rows(q)
+    return np.array((m[0:3], m[3:6], m[6:9]))
+
+
+def quaternion_to_rows(q: ArrayLike) -> Rows:
+    """:func:`quaternion_to_matrix` as nine Python floats, row by row."""
     x, y, z, w = _unit_quaternion(q, "quaternion")
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
+    return (
+        1 - 2 * (y * y + z * z),
+        2 * (x * y - z * w),
+        2 * (x * z + y * w),
+        2 * (x * y + z * w),
+        1 - 2 * (x * x + z * z),
+        2 * (y * z - x * w),
+        2 * (x * z - y * w),
+        2 * (y * z + x * w),
+        1 - 2 * (x * x + y * y),
     )
+
+
+def rows_multiply(a: Rows, b: Rows) -> Rows:
+    """``a @ b`` of two 3 x 3 matrices given as rows (:data:`Rows`)."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return (
+        a0 * b0 + a1 * b3 + a2 * b6,
+        a0 * b1 + a1 * b4 + a2 * b7,
+        a0 * b2 + a1 * b5 + a2 * b8,
+        a3 * b0 + a4 * b3 + a5 * b6,
+        a3 * b1 + a4 * b4 + a5 * b7,
+        a3 * b2 + a4 * b5 + a5 * b8,
+        a6 * b0 + a7 * b3 + a8 * b6,
+        a6 * b1 + a7 * b4 + a8 * b7,
+        a6 * b2 + a7 * b5 + a8 * b8,
+    )
+
+
+def rows_transposed(a: Rows) -> Rows:
+    """The transpose of a 3 x 3 matrix given as rows."""
+    return (a[0], a[3], a[6], a[1], a[4], a[7], a[2], a[5], a[8])
+
+
+def rows_apply(a: Rows, v: Sequence[float]) -> tuple[float, float, float]:
+    """``a @ v`` for a 3 x 3 matrix given as rows and a 3-vector."""
+    x, y, z = v
+    return (a[0] * x + a[1] * y + a[2] * z, a[3] * x + a[4] * y + a[5] * z, a[6] * x + a[7] * y + a[8] * z)
+
+
+def as_rows(R: ArrayLike) -> Rows:
+    """A (3, 3) matrix as nine Python floats, row by row (not checked: see :func:`rows_to_quaternion`)."""
+    (a, b, c), (d, e, f), (g, h, i) = np.asarray(R, dtype=np.float64).tolist()
+    return (a, b, c, d, e, f, g, h, i)
+
+
+def rows_to_quaternion(m: Rows, field: str = "rotation") -> tuple[float, float, float, float]:
+    """:func:`matrix_to_quaternion` of a matrix given as rows, as Python floats.
+
+    Raises:
+        InvalidTargetError: not a finite proper rotation (orthonormal, det +1).
+    """
+    _require_rotation(m, field)
+    return _shepperd(m)
 
 
 def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
@@ -94,6 +184,12 @@ def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
         InvalidTargetError: not a finite proper rotation (orthonormal, det +1).
     """
     (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = _checked_rotation(R)[1]
+    return np.array(_shepperd((m00, m01, m02, m10, m11, m12, m20, m21, m22)))
+
+
+def _shepperd(m: Rows) -> tuple[float, float, float, float]:
+    """The unit quaternion with ``w >= 0`` of a proper rotation given as rows."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
     trace = m00 + m11 + m22
     # Shepperd's method: pick the largest diagonal term for numerical stability.
     if trace > 0:
@@ -111,7 +207,7 @@ def matrix_to_quaternion(R: ArrayLike) -> FloatArray:
     norm = math.sqrt(x * x + y * y + z * z + w * w)
     if w < 0:
         norm = -norm
-    return np.array((x / norm, y / norm, z / norm, w / norm))
+    return x / norm, y / norm, z / norm, w / norm
 
 
 def _as_rotation_matrix(R: ArrayLike, field: str = "rotation") -> FloatArray:
@@ -132,7 +228,14 @@ def _checked_rotation(R: ArrayLike, field: str = "rotation") -> tuple[FloatArray
         raise InvalidTargetError(field, f"expected shape (3, 3), got {m.shape}")
     rows: list[list[float]] = m.tolist()
     (a, b, c), (d, e, f), (g, h, i) = rows
-    if not all(math.isfinite(v) for v in (a, b, c, d, e, f, g, h, i)):
+    _require_rotation((a, b, c, d, e, f, g, h, i), field)
+    return m, rows
+
+
+def _require_rotation(m: Rows, field: str) -> None:
+    """Raises InvalidTargetError unless ``m`` (rows) is a finite proper rotation."""
+    a, b, c, d, e, f, g, h, i = m
+    if not all(math.isfinite(v) for v in m):
         raise InvalidTargetError(field, "contains NaN or inf")
     # Orthonormal (|R^T R - I| <= 1e-6 entrywise) with det +1, written out on
     # floats: np.allclose / np.linalg.det cost tens of us per call, and this
@@ -148,7 +251,6 @@ def _checked_rotation(R: ArrayLike, field: str = "rotation") -> tuple[FloatArray
     det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
     if max(abs(v) for v in gram) > 1e-6 or det < 0:
         raise InvalidTargetError(field, "not a proper rotation matrix")
-    return m, rows
 
 
 def quaternion_multiply(a: ArrayLike, b: ArrayLike) -> FloatArray:

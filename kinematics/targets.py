@@ -16,19 +16,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from kinematics.errors import InvalidTargetError
-from kinematics.rotations import as_vector, normalize_quaternion, pose_to_matrix, quaternion_to_matrix
+from kinematics.rotations import as_floats, pose_to_matrix, quaternion_to_rows, unit_quaternion
 
 #: A target farther than this from the base frame origin is a malformed
 #: message (a robot this size reaches ~1.5 m), not an ambitious operator.
 MAX_TARGET_DISTANCE = 5.0  # [m]
 
 IDENTITY_QUATERNION = (0.0, 0.0, 0.0, 1.0)
-
-
-def _frozen(arr: NDArray[np.float64]) -> NDArray[np.float64]:
-    arr = arr.copy()
-    arr.setflags(write=False)
-    return arr
 
 
 @dataclass(frozen=True)
@@ -52,16 +46,19 @@ class Pose:
             InvalidTargetError: non-finite, wrong shape, farther than
                 :data:`MAX_TARGET_DISTANCE`, or a non-unit quaternion.
         """
-        p = as_vector(position, 3, f"{field_name}.position")
-        x, y, z = p.tolist()
+        # Checked on Python floats (kinematics.rotations.as_floats): the loop builds two poses a tick.
+        x, y, z = as_floats(position, 3, f"{field_name}.position")
         distance = math.sqrt(x * x + y * y + z * z)
         if distance > MAX_TARGET_DISTANCE:
             raise InvalidTargetError(f"{field_name}.position", f"{distance:.3g} m from the base exceeds {MAX_TARGET_DISTANCE} m")
-        q = normalize_quaternion(orientation, f"{field_name}.orientation")  # a new array: only frozen
+        qx, qy, qz, qw = as_floats(orientation, 4, f"{field_name}.orientation")
+        p = np.array((x, y, z))
+        p.setflags(write=False)
+        q = np.array(unit_quaternion(qx, qy, qz, qw, f"{field_name}.orientation"))
         q.setflags(write=False)
-        # Both fields are validated just above: skip __post_init__'s second check (the loop builds two poses a tick).
+        # Both fields are validated just above: skip __post_init__'s second check.
         pose = object.__new__(cls)
-        object.__setattr__(pose, "position", _frozen(p))
+        object.__setattr__(pose, "position", p)
         object.__setattr__(pose, "orientation", q)
         object.__setattr__(pose, "_matrix", None)
         return pose
@@ -76,7 +73,8 @@ class Pose:
         """Homogeneous transform (4, 4) ``T_base_frame`` (computed once, read-only)."""
         T = self._matrix
         if T is None:
-            T = _frozen(pose_to_matrix(self.position, self.orientation))
+            T = pose_to_matrix(self.position, self.orientation)  # a new array: only frozen
+            T.setflags(write=False)
             object.__setattr__(self, "_matrix", T)
         return T
 
@@ -144,17 +142,20 @@ class BodyTargets:
     head_matrix: NDArray[np.float64] = field(init=False, repr=False, compare=False)  # (3, 3) of head_orientation
 
     def __post_init__(self) -> None:
-        q_head = normalize_quaternion(self.head_orientation, "head_orientation")  # a new array: only frozen
+        x, y, z, w = as_floats(self.head_orientation, 4, "head_orientation")
+        unit = unit_quaternion(x, y, z, w, "head_orientation")
+        q_head = np.array(unit)
         q_head.setflags(write=False)
         object.__setattr__(self, "head_orientation", q_head)
-        head_matrix = quaternion_to_matrix(q_head)
+        m = quaternion_to_rows(unit)
+        head_matrix = np.array((m[0:3], m[3:6], m[6:9]))
         head_matrix.setflags(write=False)
         object.__setattr__(self, "head_matrix", head_matrix)
         for name in ("left_hand", "right_hand"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Pose):
                 raise InvalidTargetError(name, f"expected Pose or None, got {type(value).__name__}")
-        left_ear, right_ear = as_vector(self.ears, 2, "ears").tolist()
+        left_ear, right_ear = as_floats(self.ears, 2, "ears")
         if abs(left_ear) > math.pi or abs(right_ear) > math.pi:
             raise InvalidTargetError("ears", f"angles {[left_ear, right_ear]} outside [-pi, pi]")
         object.__setattr__(self, "ears", (left_ear, right_ear))

@@ -42,7 +42,16 @@ from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
 from kinematics.fk import ForwardKinematics
-from kinematics.rotations import matrix_to_quaternion, quaternion_to_matrix
+from kinematics.rotations import (
+    Rows,
+    as_floats,
+    as_rows,
+    quaternion_to_rows,
+    rows_apply,
+    rows_multiply,
+    rows_to_quaternion,
+    rows_transposed,
+)
 from kinematics.targets import BodyTargets, Pose
 from teleop_rt.face import FaceMappingConfig, gaze_angles, map_face
 from teleop_rt.operator.sample import ControllerInput, OperatorSample
@@ -97,17 +106,21 @@ class HeadReach:
         }
 
 
-def _zyx(R: FloatArray) -> tuple[float, float, float]:
-    """(yaw, pitch, roll) of R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    yaw = math.atan2(R[1, 0], R[0, 0])
-    pitch = math.atan2(-R[2, 0], math.hypot(R[2, 1], R[2, 2]))
-    roll = math.atan2(R[2, 1], R[2, 2])
+def _zyx(R: Rows) -> tuple[float, float, float]:
+    """(yaw, pitch, roll) of R = Rz(yaw) Ry(pitch) Rx(roll), R given as rows."""
+    yaw = math.atan2(R[3], R[0])
+    pitch = math.atan2(-R[6], math.hypot(R[7], R[8]))
+    roll = math.atan2(R[7], R[8])
     return yaw, pitch, roll
 
 
-def _rot_z(a: float) -> FloatArray:
+def _rot_z(a: float) -> Rows:
     c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return (c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+
+
+_IDENTITY: Rows = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+_ZERO3 = (0.0, 0.0, 0.0)
 
 
 def _head_yaw_range(description: RobotDescription, margin: float) -> tuple[float, float]:
@@ -121,11 +134,9 @@ def _head_yaw_range(description: RobotDescription, margin: float) -> tuple[float
     return (float(description.lower[i]) - rest + margin, float(description.upper[i]) - rest - margin)
 
 
-def _yaw_only(R: FloatArray) -> FloatArray:
+def _yaw_only(R: Rows) -> Rows:
     """The rotation about z that points R's forward axis the same way, level."""
-    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return _rot_z(math.atan2(R[3], R[0]))
 
 
 class Retargeter:
@@ -141,18 +152,21 @@ class Retargeter:
         fk = ForwardKinematics(description)
         fk.update(description.rest)
         f = description.frames
+        # The tick composes its rotations on nine Python floats (kinematics.rotations.Rows), not (3, 3) arrays: paced at
+        # 120 Hz each numpy call starts cold, and a sample took ~30 of them.
         T_cam = fk.transform(f.head_camera)
-        self._anchor = T_cam[:3, 3].copy()  # the robot's "eyes" stand for the operator's
-        self._R_head_rest = fk.transform(f.head)[:3, :3]
+        ax, ay, az = T_cam[:3, 3].tolist()
+        self._anchor = (ax, ay, az)  # the robot's "eyes" stand for the operator's
+        self._R_head_rest = as_rows(fk.transform(f.head)[:3, :3])
         # A controller at identity (pointing forward, level) maps to each gripper's rest orientation.
-        self._R_ctrl_to_ee = {side: fk.transform(getattr(f, f"{side}_end_effector"))[:3, :3] for side in SIDES}
-        self._R_neutral_yaw = np.eye(3)  # heading of the neutral head pose: where "forward" is
+        self._R_ctrl_to_ee = {side: as_rows(fk.transform(getattr(f, f"{side}_end_effector"))[:3, :3]) for side in SIDES}
+        self._R_neutral_yaw_T = _IDENTITY  # the transpose of the neutral head pose's heading: where "forward" is
         self._calibrated = False
-        self._offset_p = {side: np.zeros(3) for side in SIDES}  # [m] clutch re-anchoring
-        self._offset_R = {side: np.eye(3) for side in SIDES}
+        self._offset_p = {side: _ZERO3 for side in SIDES}  # [m] clutch re-anchoring
+        self._offset_R = {side: _IDENTITY for side in SIDES}
         self._held: dict[str, Pose | None] = {side: None for side in SIDES}
         self._last: dict[str, Pose | None] = {side: None for side in SIDES}
-        self._last_head = matrix_to_quaternion(self._R_head_rest)
+        self._last_head = np.array(rows_to_quaternion(self._R_head_rest))
         self._yaw_range = self.config.head_yaw_range or _head_yaw_range(description, self.config.head_yaw_margin_rad)
         self._yaw_raw: float | None = None  # previous wrapped heading, to unwrap the next
         self._yaw_unwrapped = 0.0
@@ -170,14 +184,14 @@ class Retargeter:
         pitch and roll are already absolute. An operator who calibrates while
         looking down at the table keeps the robot looking down at it.
         """
-        self._R_neutral_yaw = _yaw_only(quaternion_to_matrix(sample.head.orientation))
+        self._R_neutral_yaw_T = rows_transposed(_yaw_only(quaternion_to_rows(sample.head.orientation)))
         self._calibrated = True
         self._yaw_raw = None  # forward is here now: the turn count starts again
         self._yaw_unwrapped = 0.0
         self.reach = HeadReach(0.0, 0.0, self._yaw_range, None)
         for side in SIDES:
-            self._offset_p[side] = np.zeros(3)
-            self._offset_R[side] = np.eye(3)
+            self._offset_p[side] = _ZERO3
+            self._offset_R[side] = _IDENTITY
             self._held[side] = None
 
     def anchor_hands(self, sample: OperatorSample, poses: dict[str, Pose]) -> None:
@@ -192,10 +206,7 @@ class Retargeter:
             controller: ControllerInput | None = getattr(sample, side)
             if controller is None or side not in poses:
                 continue
-            p, R = self._map_hand(side, controller, sample.head.position, with_offset=False)
-            self._offset_p[side] = poses[side].position - p
-            self._offset_R[side] = quaternion_to_matrix(poses[side].orientation) @ R.T
-            self._held[side] = None
+            self._anchor_to(side, poses[side], controller, sample.head.position)
 
     def retarget(self, sample: OperatorSample) -> RetargetResult:
         """Targets for one sample.
@@ -207,8 +218,8 @@ class Retargeter:
         if not self._calibrated:
             self.recentre(sample)
         if sample.head.tracked:
-            R_head = self._within_reach(self._R_neutral_yaw.T @ quaternion_to_matrix(sample.head.orientation))
-            head_q = matrix_to_quaternion(self._R_head_rest @ R_head)
+            R_head = self._within_reach(rows_multiply(self._R_neutral_yaw_T, quaternion_to_rows(sample.head.orientation)))
+            head_q = np.array(rows_to_quaternion(rows_multiply(self._R_head_rest, R_head)))
             self._last_head = head_q
         else:
             head_q = self._last_head  # lost head tracking: keep looking where we looked
@@ -233,7 +244,7 @@ class Retargeter:
             targets=targets, clutched=(clutched[0], clutched[1]), clamped_blend_shapes=face.clamped, head_beyond=self.reach.beyond
         )
 
-    def _within_reach(self, R_head: FloatArray) -> FloatArray:
+    def _within_reach(self, R_head: Rows) -> Rows:
         """R_head (relative to neutral) with its heading unwrapped and clamped to the neck's yaw range."""
         yaw, pitch, roll = _zyx(R_head)
         if self._yaw_raw is None:
@@ -249,19 +260,32 @@ class Retargeter:
         if beyond is None:
             return R_head
         # Same pitch and roll, the heading held at the limit: R = Rz(held) Ry(pitch) Rx(roll) = Rz(held - yaw) R_head.
-        return _rot_z(held - yaw) @ R_head
+        return rows_multiply(_rot_z(held - yaw), R_head)
 
     def _map_hand(
         self, side: str, controller: ControllerInput, head_position: FloatArray, with_offset: bool = True
-    ) -> tuple[FloatArray, FloatArray]:
-        """Hand position [m] and rotation in the robot base frame."""
-        p_rel = self._R_neutral_yaw.T @ (controller.pose.position - head_position)
-        p = self._anchor + self.config.hand_scale * p_rel
-        R = self._R_neutral_yaw.T @ quaternion_to_matrix(controller.pose.orientation) @ self._R_ctrl_to_ee[side]
+    ) -> tuple[tuple[float, float, float], Rows]:
+        """Hand position [m] and rotation (rows) in the robot base frame."""
+        cx, cy, cz = as_floats(controller.pose.position, 3, "controller.position")
+        hx, hy, hz = as_floats(head_position, 3, "head.position")
+        rx, ry, rz = rows_apply(self._R_neutral_yaw_T, (cx - hx, cy - hy, cz - hz))
+        ax, ay, az = self._anchor
+        scale = self.config.hand_scale
+        p = (ax + scale * rx, ay + scale * ry, az + scale * rz)
+        R = rows_multiply(rows_multiply(self._R_neutral_yaw_T, quaternion_to_rows(controller.pose.orientation)), self._R_ctrl_to_ee[side])
         if with_offset:
-            p = p + self._offset_p[side]
-            R = self._offset_R[side] @ R
+            ox, oy, oz = self._offset_p[side]
+            p = (p[0] + ox, p[1] + oy, p[2] + oz)
+            R = rows_multiply(self._offset_R[side], R)
         return p, R
+
+    def _anchor_to(self, side: str, pose: Pose, controller: ControllerInput, head_position: FloatArray) -> None:
+        """Offsets that map ``controller`` exactly onto ``pose`` (re-anchoring)."""
+        p, R = self._map_hand(side, controller, head_position, with_offset=False)
+        px, py, pz = as_floats(pose.position, 3, "pose.position")
+        self._offset_p[side] = (px - p[0], py - p[1], pz - p[2])
+        self._offset_R[side] = rows_multiply(quaternion_to_rows(pose.orientation), rows_transposed(R))
+        self._held[side] = None
 
     def _hand_target(self, side: str, controller: ControllerInput | None, head_position: FloatArray) -> tuple[Pose | None, bool]:
         if controller is None:
@@ -271,14 +295,10 @@ class Retargeter:
             if self._held[side] is None:
                 self._held[side] = self._last[side]
             return self._held[side], True
-        if self._held[side] is not None:  # clutch released: continue from the held pose
-            held = self._held[side]
-            p, R = self._map_hand(side, controller, head_position, with_offset=False)
-            if held is not None:
-                self._offset_p[side] = held.position - p
-                self._offset_R[side] = quaternion_to_matrix(held.orientation) @ R.T
-            self._held[side] = None
+        held = self._held[side]
+        if held is not None:  # clutch released: continue from the held pose
+            self._anchor_to(side, held, controller, head_position)
         p, R = self._map_hand(side, controller, head_position)
-        pose = Pose.make(p, matrix_to_quaternion(R), f"{side}_hand")
+        pose = Pose.make(p, rows_to_quaternion(R), f"{side}_hand")
         self._last[side] = pose
         return pose, False
