@@ -35,7 +35,7 @@ from teleop_rt.observers import TickObserver, TickRecord
 from teleop_rt.process_realtime import loop_settings
 from teleop_rt.sources import TargetSource
 from teleop_rt.supervisor import Decision, Mode, SafetySupervisor, SupervisorConfig
-from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock
+from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock, SwitchIntervalClock
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +58,12 @@ class LoopConfig:
     # composes video would start its tick that late. 0.2 ms bounds that wait;
     # the setting is process-wide, applied when the loop runs. None: leave it.
     gil_switch_interval_s: float | None = 0.0002
+    # The switch interval while the loop's thread holds the lock, from its wake-up to the end of its tick (the interval
+    # is what a *waiting* thread waits before it forces the holder to drop the lock): another thread that asks for the
+    # lock in the loop's last 0.3 ms of spinning or during its tick gets it when the loop sleeps again, instead of
+    # forcing the loop out after 0.2 ms and delaying its tick start or stretching the tick. gil_switch_interval_s
+    # still bounds how long the waking loop waits for another thread's lock. None: one interval throughout.
+    gil_hold_interval_s: float | None = 0.005
     # Collect once and freeze every object alive when the loop starts (gc.freeze; unfrozen when it stops): the
     # collector then scans only what was made since. Without it a collection the tick's allocations trigger walks
     # the start-up's ~66k objects too (1.7 ms for a generation-1 pass measured in the demo's tick, 12 ms for a full one).
@@ -285,15 +291,19 @@ class ControlLoop:
 
     def run(self, duration_s: float | None = None, stop: threading.Event | None = None) -> None:
         """Tick at the configured rate until ``duration_s`` passes or ``stop`` is set; brakes on exit."""
-        if self.config.gil_switch_interval_s is not None:
-            sys.setswitchinterval(self.config.gil_switch_interval_s)
-        if self.config.realtime:
-            apply_realtime(loop_settings(self.config.realtime_cpus))
+        cfg = self.config
+        if cfg.gil_switch_interval_s is not None:
+            sys.setswitchinterval(cfg.gil_switch_interval_s)
+        if cfg.realtime:
+            apply_realtime(loop_settings(cfg.realtime_cpus))
         self.scheduling = scheduling()
         self.sync_to_robot()
-        if self.config.freeze_gc:
+        if cfg.freeze_gc:
             gc.collect()
             gc.freeze()
+        timer_clock = self.timer.clock
+        if cfg.gil_switch_interval_s is not None and cfg.gil_hold_interval_s is not None:
+            self.timer.clock = SwitchIntervalClock(timer_clock, cfg.gil_switch_interval_s, cfg.gil_hold_interval_s)
         t_start = self.timer.start()
         end_ns = None if duration_s is None else t_start + int(duration_s * 1e9)
         try:
@@ -303,7 +313,10 @@ class ControlLoop:
                     break
                 self.tick(now)
         finally:
-            if self.config.freeze_gc:
+            self.timer.clock = timer_clock
+            if cfg.gil_switch_interval_s is not None:
+                sys.setswitchinterval(cfg.gil_switch_interval_s)
+            if cfg.freeze_gc:
                 gc.unfreeze()  # back to the oldest generation: the host process collects them as before
             self._brake_on_exit()
 

@@ -13,6 +13,7 @@ The clock is injected: :class:`MonotonicClock` in production,
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -44,6 +45,36 @@ class MonotonicClock:
         """Sleep (the OS may wake us late: that is what spinning is for)."""
         if duration_ns > 0:
             time.sleep(duration_ns / 1e9)
+
+
+class SwitchIntervalClock:
+    """A clock whose sleeps set the interpreter's switch interval: ``sleeping_s`` while asleep, ``holding_s`` after.
+
+    ``sys.setswitchinterval`` is how long a thread waiting for the interpreter lock waits before it forces the holder
+    to drop it. The loop's timer sleeps on this clock (``LoopConfig.gil_hold_interval_s``): the loop, waking, waits at
+    most ``sleeping_s`` for another thread's lock, and another thread asking while the loop spins to its deadline and
+    ticks waits ``holding_s`` (or until the loop sleeps again, which hands the lock over at once).
+    """
+
+    def __init__(self, clock: Clock, sleeping_s: float, holding_s: float) -> None:
+        for name, value in (("sleeping_s", sleeping_s), ("holding_s", holding_s)):
+            if not (isinstance(value, (int, float)) and 0 < value < 1):
+                raise ValueError(f"{name} must be in (0, 1) s, got {value!r}")
+        self._clock = clock
+        self._sleeping_s = float(sleeping_s)
+        self._holding_s = float(holding_s)
+
+    def now_ns(self) -> int:
+        """The wrapped clock's time [ns]."""
+        return self._clock.now_ns()
+
+    def sleep_ns(self, duration_ns: int) -> None:
+        """Sleep on the wrapped clock with the short interval, then set the long one."""
+        sys.setswitchinterval(self._sleeping_s)
+        try:
+            self._clock.sleep_ns(duration_ns)
+        finally:
+            sys.setswitchinterval(self._holding_s)
 
 
 class SyntheticClock:

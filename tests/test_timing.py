@@ -66,3 +66,40 @@ def test_config_is_validated() -> None:
         LoopTimerConfig(spin_ns=-1)
     with pytest.raises(RuntimeError):
         LoopTimer(LoopTimerConfig(), SyntheticClock()).wait()
+
+
+class RecordingClock(SyntheticClock):
+    """A synthetic clock that notes the interpreter's switch interval at each sleep."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.intervals: list[float] = []
+
+    def sleep_ns(self, duration_ns: int) -> None:
+        import sys
+
+        self.intervals.append(sys.getswitchinterval())
+        super().sleep_ns(duration_ns)
+
+
+def test_the_switch_interval_is_short_while_the_loop_sleeps_and_long_while_it_holds_the_lock() -> None:
+    import sys
+
+    from teleop_rt.timing import SwitchIntervalClock
+
+    before = sys.getswitchinterval()
+    inner = RecordingClock()
+    try:
+        timer = LoopTimer(LoopTimerConfig(rate_hz=120.0), SwitchIntervalClock(inner, 0.0002, 0.004))
+        timer.start()
+        for _ in range(5):
+            timer.wait()
+            assert sys.getswitchinterval() == pytest.approx(0.004)  # woken: the tick holds the lock
+            inner.advance(1_000_000)
+        assert inner.intervals == [pytest.approx(0.0002)] * 5  # every sleep with the short one
+    finally:
+        sys.setswitchinterval(before)
+    with pytest.raises(ValueError):
+        SwitchIntervalClock(inner, 0.0002, 0.0)
+    with pytest.raises(ValueError):
+        SwitchIntervalClock(inner, float("nan"), 0.004)
