@@ -106,8 +106,13 @@ class HeadReach:
         }
 
 
-def _zyx(R: Rows) -> tuple[float, float, float]:
-    """(yaw, pitch, roll) of R = Rz(yaw) Ry(pitch) Rx(roll), R given as rows."""
+def _zyx(R: FloatArray) -> tuple[float, float, float]:
+    """(yaw, pitch, roll) of R (3, 3) = Rz(yaw) Ry(pitch) Rx(roll)."""
+    return _zyx_rows(as_rows(R))
+
+
+def _zyx_rows(R: Rows) -> tuple[float, float, float]:
+    """:func:`_zyx` of R given as rows."""
     yaw = math.atan2(R[3], R[0])
     pitch = math.atan2(-R[6], math.hypot(R[7], R[8]))
     roll = math.atan2(R[7], R[8])
@@ -246,7 +251,7 @@ class Retargeter:
 
     def _within_reach(self, R_head: Rows) -> Rows:
         """R_head (relative to neutral) with its heading unwrapped and clamped to the neck's yaw range."""
-        yaw, pitch, roll = _zyx(R_head)
+        yaw, pitch, roll = _zyx_rows(R_head)
         if self._yaw_raw is None:
             self._yaw_unwrapped = yaw
         else:
