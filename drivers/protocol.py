@@ -181,8 +181,11 @@ class Attachment:
     send_time_ns: int  # realtime clock
     ack: int | None = None  # joint states only
     effective_time_ns: int | None = None  # commands only: realtime clock; None: take effect on arrival
+    ready_time_ns: int | None = None  # images only: realtime clock, when the image was ready (rendered, read out)
 
     def encode(self) -> bytes:
+        if self.ready_time_ns is not None:
+            return _ATTACH_STATE.pack(self.seq, self.send_time_ns, self.ready_time_ns)  # the same three 8-byte fields
         if self.ack is not None:
             return _ATTACH_STATE.pack(self.seq, self.send_time_ns, self.ack)
         if self.effective_time_ns is not None:
@@ -190,10 +193,11 @@ class Attachment:
         return _ATTACH_CMD.pack(self.seq, self.send_time_ns)
 
     @classmethod
-    def decode(cls, raw: bytes | None, command: bool = False) -> Attachment | None:
+    def decode(cls, raw: bytes | None, command: bool = False, image: bool = False) -> Attachment | None:
         """None for no attachment or one of another shape (foreign publishers).
 
-        ``command``: the third field of 24 bytes is a command's effective time, not a state's ack.
+        ``command``: the third field of 24 bytes is a command's effective time, not a state's ack;
+        ``image``: it is an image's ready time.
         """
         if raw is None:
             return None
@@ -202,14 +206,17 @@ class Attachment:
             return cls(seq, t)
         if len(raw) == _ATTACH_STATE.size:
             seq, t, third = _ATTACH_STATE.unpack(raw)
+            if image:
+                return cls(seq, t, ready_time_ns=third)
             return cls(seq, t, effective_time_ns=third) if command else cls(seq, t, third)
         return None
 
 
-def sample_attachment(sample: Any, command: bool = False) -> Attachment | None:
-    """The :class:`Attachment` of a zenoh sample, if it has one of the documented shape (``command``: on a command key)."""
+def sample_attachment(sample: Any, command: bool = False, image: bool = False) -> Attachment | None:
+    """The :class:`Attachment` of a zenoh sample, if it has one of the documented shape (``command``: on a command key,
+    ``image``: on an image key)."""
     att = sample.attachment
-    return None if att is None else Attachment.decode(att.to_bytes(), command)
+    return None if att is None else Attachment.decode(att.to_bytes(), command, image)
 
 
 # --- CDR ----------------------------------------------------------------------------------

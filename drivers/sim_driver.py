@@ -17,12 +17,12 @@ import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
 
-from drivers.imaging import encode_jpeg
+from drivers.imaging import RawImageTemplate, encode_jpeg
 from drivers.node import CommandRejected, DeviceState, DriverNode, FloatArray, NodeConfig
 from drivers.protocol import (
     Attachment,
@@ -30,7 +30,6 @@ from drivers.protocol import (
     decode_eye_params,
     encode_camera_info,
     encode_compressed_image,
-    encode_image,
     encode_pose_stamped,
 )
 from kinematics.description import RobotDescription
@@ -121,6 +120,20 @@ def _matching(publisher: zenoh.Publisher) -> bool:
     return bool(getattr(status, "matching", status))
 
 
+SHM_POOL_FRAMES = 8  # shared-memory buffers of raw frames a camera keeps: readers copy a frame out at once
+
+
+def _shm_provider(size: int) -> Any:
+    """A zenoh shared-memory provider of ``size`` bytes, None (logged) where there is none (no /dev/shm, no SHM support)."""
+    try:
+        from zenoh import shm
+
+        return shm.ShmProvider.default_backend(size)
+    except (ImportError, zenoh.ZError) as exc:
+        log.warning("no Zenoh shared memory for camera frames (%s): they go as bytes", exc)
+        return None
+
+
 def _summary_ms(ring: SampleRing) -> dict[str, float | int] | None:
     values = ring.values()
     if not values.size:
@@ -139,12 +152,21 @@ class CameraPublisher:
     with the frame's capture time (the sim time of the state the image shows). Where a frame's time
     goes here is kept for the status: capture -> rendered (the GL work) and rendered -> put (encoding,
     CDR, the puts).
+
+    ``shm_images`` (the default): the ``image_raw`` message is written straight into a buffer of Zenoh's
+    shared memory (:class:`drivers.imaging.RawImageTemplate`: one copy of the pixels, no serialiser) and
+    that buffer is put; a subscriber on this machine maps it, one elsewhere gets the bytes over the network.
+    False, or where no shared memory can be had (or the pool of :data:`SHM_POOL_FRAMES` frames is full:
+    counted as ``<camera>_shm_full``), the message is put as bytes (Zenoh then copies it into its own pool).
     """
 
-    def __init__(self, node: DriverNode, camera: str, frame_id: str, jpeg_quality: int) -> None:
+    def __init__(self, node: DriverNode, camera: str, frame_id: str, jpeg_quality: int, shm_images: bool = True) -> None:
         self.camera = camera
         self.frame_id = frame_id
         self.jpeg_quality = int(jpeg_quality)
+        self.shm_images = bool(shm_images)
+        self._raw_template: RawImageTemplate | None = None
+        self._shm: Any = None  # zenoh.shm.ShmProvider, made with the first raw frame
         self._node = node
         self._image_pub = node.publisher(node.keys.image(camera), express=True)
         self._raw_pub = node.publisher(node.keys.raw_image(camera), express=True)
@@ -166,21 +188,43 @@ class CameraPublisher:
                 node.count(f"{self.camera}_frames_skipped", frame.frame_id - self._last_id - 1)
             self._last_id = frame.frame_id
             stamp = node.clock.to_wire(frame.stamp_ns)
+            ready = node.clock.to_wire(rendered_ns)  # the attachment's ready time: the render returned
             k = frame.intrinsics
             self._info_pub.put(
                 encode_camera_info(stamp, self.frame_id, k.width, k.height, k.fx, k.fy, k.cx, k.cy)
             )  # first: it describes the image
             if _matching(self._raw_pub):
-                raw = encode_image(stamp, self.frame_id, frame.image)
-                self._raw_pub.put(raw, attachment=Attachment(frame.frame_id, time.time_ns()).encode())
+                raw = self._raw_message(stamp, frame.image)
+                self._raw_pub.put(raw, attachment=Attachment(frame.frame_id, time.time_ns(), ready_time_ns=ready).encode())
                 node.count(f"{self.camera}_raw_frames")
             if _matching(self._image_pub):
                 jpeg = encode_compressed_image(stamp, self.frame_id, encode_jpeg(frame.image, self.jpeg_quality, rgb=True))
-                self._image_pub.put(jpeg, attachment=Attachment(frame.frame_id, time.time_ns()).encode())
+                self._image_pub.put(jpeg, attachment=Attachment(frame.frame_id, time.time_ns(), ready_time_ns=ready).encode())
                 node.count(f"{self.camera}_compressed_frames")
             self._published.add(time.monotonic_ns() - rendered_ns)
             self._rendered.add(rendered_ns - frame.stamp_ns)
         node.count(f"{self.camera}_frames")
+
+    def _raw_message(self, stamp: int, image: np.ndarray) -> Any:
+        """The ``image_raw`` message: a filled shared-memory buffer where one can be had, else bytes."""
+        template = self._raw_template
+        if template is None or not template.matches(image):
+            if image.ndim != 3 or image.dtype != np.uint8:
+                raise ProtocolError(f"an rgb8 image must be (h, w, 3) uint8, got {image.shape} {image.dtype}")
+            template = self._raw_template = RawImageTemplate(self.frame_id, image.shape[1], image.shape[0])
+            self._shm = _shm_provider(SHM_POOL_FRAMES * template.size) if self.shm_images else None
+        if self._shm is not None:
+            from zenoh import shm
+
+            try:
+                buf = self._shm.alloc(template.size, policy=shm.GarbageCollect())
+            except zenoh.ZError:  # every buffer still held by a reader: this one goes as bytes
+                self._node.count(f"{self.camera}_shm_full")
+            else:
+                template.write_into(buf, stamp, image)
+                self._node.count(f"{self.camera}_shm_frames")
+                return buf
+        return template.encode(stamp, image)
 
     def close(self) -> None:
         """Publish nothing more (waits for a publish in progress); idempotent."""
@@ -203,6 +247,7 @@ class SimDriverConfig:
     height: int = 480
     seed: int = 0  # the mouse's path
     target_pose_hz: float = 30.0
+    shm_images: bool = True  # image_raw written into Zenoh's shared memory (CameraPublisher); False: put as bytes
 
 
 def build_sim_driver(session: zenoh.Session, description: RobotDescription, config: SimDriverConfig = SimDriverConfig()) -> DriverNode:
@@ -239,7 +284,7 @@ def build_sim_driver(session: zenoh.Session, description: RobotDescription, conf
 
     for camera in config.cameras:
         publisher = CameraPublisher(
-            node, camera, description.frames.head_camera_optical if camera == "head" else camera, config.jpeg_quality
+            node, camera, description.frames.head_camera_optical if camera == "head" else camera, config.jpeg_quality, config.shm_images
         )
         sim.add_frame_listener(publisher)
         node.on_stop(publisher.close)  # before the publishers are undeclared; the render thread stops after

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import logging
+import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -38,7 +39,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
+from numpy.typing import NDArray
 
 from drivers.realtime import RealtimeSettings
 from drivers.session import undeclare_all
@@ -47,7 +50,7 @@ from kinematics.support.clock import WireClock
 from kinematics.support.samples import SampleRing, summarise
 from teleop_rt.child_restart import ChildWatcher, RestartPolicy
 from teleop_rt.process_realtime import ChildRealtime
-from teleop_rt.video_wire import VideoControl, VideoKeys
+from teleop_rt.video_wire import FrameHops, VideoControl, VideoKeys
 from video.errors import PacketError
 from video.packet import restamp_send
 from video.service import VideoConfig
@@ -57,6 +60,35 @@ log = logging.getLogger(__name__)
 
 MAX_HEAD_BYTES = 1024
 MAX_STATUS_BYTES = 65536
+_SEND_NS = struct.Struct("<q")  # the packet header's send_ns, at byte 32: the video process wrote its JPEG's end there
+
+
+class FrameHopLog:
+    """Per forwarded frame, the realtime stamps [ns] of its hops (0: unknown), the newest ``capacity`` rows.
+
+    Columns (:data:`COLUMNS`): the packet's ``frame_id`` and ``capture_ns``; from its :class:`FrameHops`
+    ``rendered_ns``, ``camera_sent_ns``, ``arrival_ns``, ``put_ns``; ``encoded_ns`` (the send_ns the video
+    process wrote) and ``handover_ns`` (this process handed it to the link: the send_ns the client reads).
+    """
+
+    COLUMNS = ("frame_id", "capture_ns", "rendered_ns", "camera_sent_ns", "arrival_ns", "encoded_ns", "put_ns", "handover_ns")
+
+    def __init__(self, capacity: int = 8192) -> None:
+        self._rows = np.zeros((capacity, len(self.COLUMNS)), dtype=np.int64)
+        self._n = 0
+        self._lock = threading.Lock()
+
+    def add(self, row: tuple[int, ...]) -> None:
+        with self._lock:
+            self._rows[self._n % self._rows.shape[0]] = row
+            self._n += 1
+
+    def columns(self) -> dict[str, NDArray[np.int64]]:
+        """A copy of the rows, oldest first, by column name."""
+        with self._lock:
+            cap, n = self._rows.shape[0], self._n
+            rows = self._rows[:n].copy() if n <= cap else np.roll(self._rows, -(n % cap), axis=0)
+        return {name: rows[:, i] for i, name in enumerate(self.COLUMNS)}
 
 
 @dataclass(frozen=True)
@@ -211,6 +243,7 @@ class VideoProcess:
         self._last_frame_id = -1
         self._counts = {"forwarded": 0, "undeliverable": 0, "refused": 0, "stale": 0, "heads": 0, "bad_heads": 0, "controls": 0}
         self._latency = SampleRing(4096)  # capture -> handed to the link [ns]
+        self.hops = FrameHopLog()  # per forwarded frame: where its time went (measure chain joins it with the client's frames)
         self._status: dict[str, Any] = {}
         self._last_error: str | None = None
         self._stop = threading.Event()
@@ -309,8 +342,9 @@ class VideoProcess:
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
         now = time.monotonic_ns()
+        raw = sample.payload.to_bytes()
         try:
-            header, data = restamp_send(sample.payload.to_bytes(), self.wire_clock.to_wire(now))
+            header, data = restamp_send(raw, self.wire_clock.to_wire(now))
         except PacketError as exc:
             self._refuse("refused", f"a packet on {self.keys.frame} is not a frame: {exc}")
             return
@@ -324,6 +358,12 @@ class VideoProcess:
             self._counts["forwarded" if ok else "undeliverable"] += 1
             if ok:
                 self._latency.add(header.send_ns - header.capture_ns)
+        if ok:
+            att = sample.attachment
+            hops = FrameHops.decode(None if att is None else att.to_bytes())
+            stamps = (0, 0, 0, 0) if hops is None or hops.frame_id != header.frame_id else hops.stamps()
+            (encoded,) = _SEND_NS.unpack_from(raw, 32)
+            self.hops.add((header.frame_id, header.capture_ns, *stamps[:3], encoded, stamps[3], header.send_ns))
 
     def _on_head(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()

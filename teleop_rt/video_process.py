@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import struct
 import sys
 import threading
 import time
@@ -47,7 +48,7 @@ from kinematics.errors import DescriptionError
 from kinematics.robot_interface import CameraFrame, CameraIntrinsics, JointState
 from kinematics.support.clock import WireClock
 from kinematics.support.samples import SampleRing, summarise
-from teleop_rt.video_wire import LIVELINESS_NAME, VideoControl, VideoControlError, VideoKeys
+from teleop_rt.video_wire import LIVELINESS_NAME, FrameHops, VideoControl, VideoControlError, VideoKeys
 from video.encoder import EncoderConfig, scale_intrinsics
 from video.packet import Flags
 from video.service import VideoConfig, VideoService
@@ -61,6 +62,8 @@ STATUS_HZ = 5.0
 
 
 IMAGE_INPUTS = ("compressed", "raw")
+HOP_FRAMES = 64  # frames whose arrival stamps are kept for their packet's FrameHops (the stream takes the newest)
+_FRAME_ID = struct.Struct("<Q")  # the packet header's frame_id, at byte 16 (docs/video_stream.md, "Binary frame")
 
 
 class WireInputs:
@@ -91,6 +94,7 @@ class WireInputs:
         self.arrival_ns = SampleRing(1024)  # capture -> the image is here [ns]: the camera driver's encoding and the wire
         self._frame_id = 0  # raw frames without an attachment
         self.wire_ns = SampleRing(1024)  # the camera driver's send stamp (its attachment) -> here [ns]: the wire alone
+        self._hops: dict[int, tuple[int, int, int]] = {}  # frame id -> (ready, camera sent, arrival) [realtime ns, 0 unknown]
 
     def declare(self, session: zenoh.Session) -> list[Any]:
         """The subscribers (the caller undeclares them)."""
@@ -106,6 +110,20 @@ class WireInputs:
     def counters(self) -> dict[str, int]:
         """Joint states merged and refused (:data:`drivers.joint_state.COUNTERS`), frames, bad ones, frames before a camera_info."""
         return {**self.states.counters, **self._counts}
+
+    def hops_of(self, frame_id: int) -> tuple[int, int, int]:
+        """(ready, camera sent, arrival) of a frame heard lately, realtime ns (0: unknown), for its :class:`FrameHops`."""
+        return self._hops.get(frame_id, (0, 0, 0))
+
+    def _heard(self, frame_id: int, att: Any, now_ns: int) -> None:
+        hops = self._hops
+        hops[frame_id] = (
+            0 if att is None or att.ready_time_ns is None else int(att.ready_time_ns),
+            0 if att is None else int(att.send_time_ns),
+            self.wire_clock.to_wire(now_ns),
+        )
+        if len(hops) > HOP_FRAMES:
+            del hops[next(iter(hops))]  # the oldest (insertion order)
 
     def read_state(self) -> JointState | None:
         """The newest complete joint state (monotonic stamp), None before every joint was heard."""
@@ -124,13 +142,14 @@ class WireInputs:
         if intrinsics is None:  # the camera_info follows each image: only the very first frames wait for it
             self._counts["frames_without_camera_info"] += 1
             return
-        att = sample_attachment(sample)
+        att = sample_attachment(sample, image=True)
         self._counts["frames"] += 1
         stamp = self.wire_clock.from_wire(msg.stamp_ns)
         now = time.monotonic_ns()
         self.arrival_ns.add(now - stamp)
         if att is not None:
             self.wire_ns.add(now - self.wire_clock.from_wire(att.send_time_ns))
+            self._heard(att.seq, att, now)
         source = self.source
         if isinstance(source, CompressedFrameSource):
             source.push(msg.data, stamp, intrinsics, None if att is None else att.seq)
@@ -149,7 +168,7 @@ class WireInputs:
         h, w = msg.image.shape[:2]
         if (intrinsics.width, intrinsics.height) != (w, h):
             intrinsics = scale_intrinsics(intrinsics, w, h)
-        att = sample_attachment(sample)
+        att = sample_attachment(sample, image=True)
         self._counts["frames"] += 1
         self._counts["frames_via_shm"] += int(payload.as_shm() is not None)  # Zenoh moved it through shared memory
         stamp = self.wire_clock.from_wire(msg.stamp_ns)
@@ -159,6 +178,7 @@ class WireInputs:
             self.wire_ns.add(now - self.wire_clock.from_wire(att.send_time_ns))
         self._frame_id += 1
         frame_id = att.seq if att is not None else self._frame_id
+        self._heard(frame_id, att, now)
         source = self.source
         if isinstance(source, PushFrameSource):
             source.publish(CameraFrame(stamp_ns=stamp, image=msg.image, camera=self.camera, intrinsics=intrinsics, frame_id=frame_id))
@@ -250,7 +270,9 @@ def run(
         entities += [frame_pub, head_pub, status_pub]
 
         def send_binary(data: bytes) -> bool:
-            frame_pub.put(data)
+            (frame_id,) = _FRAME_ID.unpack_from(data, 16)
+            hops = FrameHops(frame_id, *inputs.hops_of(frame_id), wire_clock.to_wire(time.monotonic_ns()))
+            frame_pub.put(data, attachment=hops.encode())
             return True
 
         def send_head(message: Mapping[str, Any]) -> bool:

@@ -5,7 +5,8 @@ the runtime's side) use these definitions; docs/video_stream.md ("The video
 process") is the contract:
 
 - ``<prefix>/<camera>/frame``: video process -> runtime, one encoded packet
-  (docs/video_stream.md's binary frame, byte for byte) per streamed frame;
+  (docs/video_stream.md's binary frame, byte for byte) per streamed frame, with
+  :class:`FrameHops` attached (where the frame's time went before the put);
 - ``<prefix>/<camera>/robot_head``: video process -> runtime, one robot-head
   message (JSON, without ``type``) at the head stream's rate;
 - ``<prefix>/<camera>/status``: video process -> runtime, JSON, a few per second:
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from dataclasses import dataclass
 from typing import Any
 
@@ -147,3 +149,38 @@ class VideoControl:
             raise VideoControlError(f"operator.q must be a unit quaternion, norm {norm:.4f}")
         head = (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
         return cls(head, _int_or_none(op, "seq", 0, _I64), _int_or_none(op, "sent_ns", -_I64, _I64), flags, ready)
+
+
+@dataclass(frozen=True)
+class FrameHops:
+    """The attachment of a ``frame`` packet: when the frame passed each hop before the packet was put (docs/video_stream.md).
+
+    40 bytes, little-endian: ``u64 frame_id`` (the packet's), then ``i64`` realtime stamps [ns], 0 where
+    unknown: ``rendered_ns`` (the camera had the image: the stand-in's render returned; its image attachment's
+    ready time), ``camera_sent_ns`` (the camera driver put it: its attachment's send time), ``arrival_ns``
+    (the video process had the image) and ``put_ns`` (the packet was put on the frame key). The packet's own
+    ``send_ns``, as the video process writes it, is when its JPEG was encoded.
+    """
+
+    frame_id: int
+    rendered_ns: int
+    camera_sent_ns: int
+    arrival_ns: int
+    put_ns: int
+
+    def encode(self) -> bytes:
+        return _FRAME_HOPS.pack(self.frame_id, self.rendered_ns, self.camera_sent_ns, self.arrival_ns, self.put_ns)
+
+    def stamps(self) -> tuple[int, int, int, int]:
+        """(rendered, camera sent, arrival, put) [realtime ns, 0 unknown]."""
+        return self.rendered_ns, self.camera_sent_ns, self.arrival_ns, self.put_ns
+
+    @classmethod
+    def decode(cls, raw: bytes | None) -> FrameHops | None:
+        """None for no attachment or one of another size (an older video process, a foreign publisher)."""
+        if raw is None or len(raw) != _FRAME_HOPS.size:
+            return None
+        return cls(*_FRAME_HOPS.unpack(raw))
+
+
+_FRAME_HOPS = struct.Struct("<Qqqqq")

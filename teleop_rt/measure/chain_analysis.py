@@ -148,11 +148,15 @@ def analyse(
     wire_offset_ns: int,
     counts: dict[str, object],
     driver_offset: tuple[float, float] | None = None,
+    frame_hops: dict[str, NDArray[np.int64]] | None = None,
 ) -> ChainResult:
     """Join the client's and the runtime's stamps into per-hop samples and build the report.
 
     ``driver_offset``: (offset, uncertainty) [ns] of the driver's clock minus the runtime's (Zenoh
     clock exchange), to split ``command_to_state`` at the driver's send stamp; None: not split.
+    ``frame_hops``: the video process's per-frame stamps (:class:`teleop_rt.video_link.FrameHopLog`
+    columns), joined with the client's frames by ``frame_id`` and ``send_ns`` to split ``capture_to_socket``
+    (:data:`FRAME_HOPS`); None: not split.
     """
     from video.packet import parse_header
 
@@ -221,6 +225,8 @@ def analyse(
         angle = np.array([h.raw_angle_deg for _, h in parsed], dtype=np.float64)
         fid = np.array([h.frame_id for _, h in parsed], dtype=np.int64)
         samples["capture_to_socket"] = ms(send - capture)
+        if frame_hops is not None:
+            samples.update(split_frame_hops(fid, send, frame_hops))
         if offset is not None:
             samples["socket_to_client"] = ms(rx - (send - off_ns))
             samples["capture_to_client"] = ms(rx - (capture - off_ns))
@@ -283,6 +289,34 @@ def _step_answers(
     return np.asarray(view, dtype=np.int64), np.asarray(corr, dtype=np.int64)
 
 
+#: capture_to_socket's hops, each from -> to of the frame log's stamps (a frame whose stamps lack one is left out of it)
+FRAME_HOPS: dict[str, tuple[str, str]] = {
+    "capture_to_rendered": ("capture_ns", "rendered_ns"),  # the stand-in's software render (capture: the state's sim time)
+    "rendered_to_camera_put": ("rendered_ns", "camera_sent_ns"),  # its CDR (or JPEG) and the puts before the image's
+    "camera_put_to_arrival": ("camera_sent_ns", "arrival_ns"),  # Zenoh to the video process (shared memory here)
+    "arrival_to_encoded": ("arrival_ns", "encoded_ns"),  # the stream thread wakes, looks up, compensates, JPEG
+    "encoded_to_put": ("encoded_ns", "put_ns"),  # the packet, its put on the frame key
+    "put_to_handover": ("put_ns", "handover_ns"),  # Zenoh to the runtime, its checks, the hand-over to the link
+    "rendered_to_socket": ("rendered_ns", "handover_ns"),  # all of it but the render: the part this code owns
+}
+
+
+def split_frame_hops(
+    frame_id: NDArray[np.int64], send_ns: NDArray[np.int64], log: dict[str, NDArray[np.int64]]
+) -> dict[str, NDArray[np.float64]]:
+    """Per hop of :data:`FRAME_HOPS`: its durations [ms] over the client's frames (``frame_id``, their ``send_ns``) found in ``log``."""
+    rows = {int(f): i for i, f in enumerate(log["frame_id"])}
+    idx = [rows.get(int(f), -1) for f in frame_id]
+    keep = np.array([i >= 0 and int(log["handover_ns"][i]) == int(s) for i, s in zip(idx, send_ns)], dtype=bool)
+    sel = np.asarray(idx, dtype=np.int64)[keep] if keep.size else np.zeros(0, dtype=np.int64)
+    out: dict[str, NDArray[np.float64]] = {}
+    for name, (a, b) in FRAME_HOPS.items():
+        t0, t1 = log[a][sel], log[b][sel]
+        ok = (t0 != 0) & (t1 != 0)
+        out[name] = (t1[ok] - t0[ok]).astype(np.float64) / 1e6
+    return out
+
+
 FIGURE_ORDER = (
     "operator_to_link",
     "link_to_tick",
@@ -292,6 +326,7 @@ FIGURE_ORDER = (
     "command_to_driver",
     "driver_to_runtime",
     "capture_to_socket",
+    *FRAME_HOPS,
     "socket_to_client",
     "capture_to_client",
     "correction_sample_age",
@@ -320,14 +355,34 @@ def _build_report(
         report.add_budget("arrival_to_command", "p99", (1e6 / RATE_HZ + ARRIVAL_EXTRA_BUDGET_US) / 1e3)
     if "capture_to_socket" in report.figures:
         report.add_budget("capture_to_socket", "p99", CAPTURE_BUDGET_MS)
+    render = report.figures.get("capture_to_rendered")
+    rest = report.figures.get("rendered_to_socket")
+    if render is not None and rest is not None:
+        verdict = (
+            "the render alone misses the budget, so no code after it can make capture_to_socket hold on this machine"
+            if render.p99 >= CAPTURE_BUDGET_MS
+            else f"{CAPTURE_BUDGET_MS - render.p99:.1f} ms of the budget are left after the render's p99"
+        )
+        report.notes.append(
+            f"capture_to_socket = capture_to_rendered (the stand-in's software render, from the stamp of the physics state"
+            f" it shows: median {render.median:.2f} / p99 {render.p99:.2f} ms) + rendered_to_socket (everything after it,"
+            f" this code: median {rest.median:.2f} / p99 {rest.p99:.2f} ms); {verdict}. The hops join each frame the client"
+            " received with the video process's stamps of it; they cross the processes' realtime clocks (each process"
+            " samples its realtime - monotonic offset when it starts)"
+        )
     if cfg.deployment is not None:
         where = f"drivers {', '.join(cfg.drivers)} of {cfg.deployment.path}, over Zenoh"
     elif cfg.connect is not None:
         where = f"drivers {', '.join(cfg.drivers)} already running at {', '.join(cfg.connect)}, over Zenoh"
     elif cfg.backend == "sim":
         where = "the stand-in in this process (renders here)"
+    elif cfg.backend == "standin" and cfg.video_process is not False:
+        where = (
+            "the runtime's layout (teleop-rt demo, serve --backend standin): the stand-in as a child process over Zenoh"
+            f" (renders there), the video pipeline in its own process ({cfg.video_input} frames from the stand-in)"
+        )
     else:
-        where = "the stand-in as its own process over Zenoh (renders there)"
+        where = "the stand-in as its own process over Zenoh (renders there), the video pipeline in the runtime's process"
     report.notes.append(
         f"robot: {where}; operator v1 at {cfg.operator_rate_hz:g} Hz, head yaw steps of {cfg.step_deg:g} deg every {cfg.step_period_s:g} s"
     )

@@ -98,9 +98,10 @@ class ChainBenchConfig:
     """What ``measure chain`` runs."""
 
     duration_s: float = 20.0
-    # zenoh: the stand-in as its own process (renders there); standin: the same, started by the runtime
-    # (RuntimeConfig(backend="standin")), with the video pipeline in a process of its own unless video_process is False
-    backend: Literal["sim", "zenoh", "standin"] = "sim"
+    # standin (the default: the layout `teleop-rt demo` and `serve --backend standin` run): the stand-in as a child of
+    # the runtime (RuntimeConfig(backend="standin")), rendering there, with the video pipeline in a process of its own
+    # unless video_process is False; zenoh: the stand-in as its own process, the video in the runtime's; sim: in-process
+    backend: Literal["sim", "zenoh", "standin"] = "standin"
     video_process: bool | None = None  # RuntimeConfig.video_process (backend "standin" only)
     video_input: str = "raw"  # RuntimeConfig.video_input: the frames the video process hears (raw image_raw or compressed)
     realtime: bool = True  # SCHED_FIFO + mlockall for the loop where permitted
@@ -236,6 +237,7 @@ def _run(
     from teleop_rt.supervisor import Mode
 
     ticks = TickLog(int(cfg.duration_s * RATE_HZ * 1.2) + 1024)
+    hop_log = None  # the video process's per-frame hop stamps (teleop_rt.video_link.FrameHopLog), joined by analyse
     runtime: Runtime | None = None
     client: OperatorClient | None = None
     try:
@@ -295,6 +297,7 @@ def _run(
             "operator_error": client.error,
             "ticks": int(ticks.n),
         }
+        hop_log = runtime.video_process.hops.columns() if runtime.video_process is not None else None
         split = {
             k: child["process"][k]
             for k in ("sent_to_arrival_ms", "capture_to_arrival_ms", "capture_to_put_ms")
@@ -332,16 +335,7 @@ def _run(
             runtime.stop()
         for proxy, _ in proxies:
             proxy.stop()
-    result = analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts, driver_offset)
-    hops = counts.get("video_process")
-    if isinstance(hops, dict):
-        result.report.notes.append(
-            "video process (median / p99 ms over its last frames): "
-            + ", ".join(f"{name.removesuffix('_ms')} {v['median_ms']:g} / {v['p99_ms']:g}" for name, v in hops.items())
-            + " (the stand-in renders the frame, encodes and puts it; the wire; the video process has the image;"
-            " its packet is put; the runtime hands it to the link; capture_* are from the frame's capture stamp,"
-            " the sim time of the state the image shows)"
-        )
+    result = analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts, driver_offset, hop_log)
     if isinstance(counts.get("video_input"), dict):
         result.report.notes.append(f"video process input: {counts['video_input']}")
     return result
@@ -485,9 +479,10 @@ def register(measure_stages: Any) -> Any:
     p.add_argument(
         "--backend",
         choices=["sim", "zenoh", "standin"],
-        default="sim",
-        help="sim: the stand-in in this process; zenoh: the stand-in as its own process (driver sim) over Zenoh; "
-        "standin: the same, started by the runtime, with the video pipeline in its own process too (default sim)",
+        default="standin",
+        help="standin (default): the layout teleop-rt demo runs, the stand-in started by the runtime as its own process, "
+        "the video pipeline in its own process too; zenoh: the stand-in as its own process (driver sim), the video in the "
+        "runtime's; sim: the stand-in in this process",
     )
     p.add_argument(
         "--video-process",
