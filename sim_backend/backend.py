@@ -9,8 +9,7 @@ Two modes (``SimConfig.realtime``):
   steps ``chunk_steps`` physics steps per wake-up on absolute monotonic
   deadlines (sim time tracks the wall clock; a backlog beyond ``max_lag_s``
   is dropped and counted, never raced through), and a render thread that
-  renders the streamed cameras at ``camera_fps`` (each of the physics stepped to the present first, a
-  reading on demand as below) into one latest-wins slot
+  renders the streamed cameras at ``camera_fps`` into one latest-wins slot
   per camera (an unread frame that is replaced counts as dropped), handing
   each to the frame listeners at once (:meth:`SimBackend.add_frame_listener`:
   the sim driver publishes from there, no polling). MuJoCo's
@@ -660,9 +659,6 @@ class SimBackend:
             next_ns = time.monotonic_ns()
             while not self._stop.is_set():
                 for cam, cid in cams:
-                    # The exposure is of the present: the physics steps to now first (a reading on demand), so the
-                    # image does not show a state up to one chunk (4 ms) old, stamped that old, before the render starts.
-                    self.advance_to_now()
                     frame = self._render_frame(renderer, cid, cam)
                     rendered_ns = time.monotonic_ns()
                     self._publish_frame(frame, bool(self._frame_listeners))

@@ -309,6 +309,10 @@ def run(
                 ("sent_to_arrival_ms", inputs.wire_ns.values() / 1e6),
                 ("capture_to_arrival_ms", inputs.arrival_ns.values() / 1e6),
                 ("capture_to_put_ms", service.streamer.latencies_ns() / 1e6),
+                # what arrival -> encoded spends working (the rest is waiting for the CPU or the interpreter lock)
+                ("lookup_ms", service.streamer.stage_ns("lookup") / 1e6),
+                ("encode_ms", service.streamer.stage_ns("encode") / 1e6),
+                ("stream_cpu_ms", service.streamer.cpu_ns() / 1e6),
             ):
                 if values_ms.size:
                     lat = summarise(values_ms)

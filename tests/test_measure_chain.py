@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,8 @@ from kinematics.robot_interface import CameraIntrinsics
 from teleop_rt.demo.operator_client import Pong, ReceivedFrame
 from teleop_rt.measure.chain_analysis import TickLog, analyse, first_frame_at_or_after, head_step_yaw
 from teleop_rt.measure.chain_stage import ChainBenchConfig, run_chain_stage
-from video.packet import HEADER_SIZE, FrameHeader, pack_frame
+from teleop_rt.video_link import FrameHopLog
+from video.packet import HEADER_SIZE, FrameHeader, pack_frame, parse_header
 
 MS = 1_000_000
 OFFSET = 5 * MS  # runtime clock - client clock
@@ -130,7 +132,7 @@ def test_head_steps_alternate() -> None:
     [
         {"duration_s": 0.5},
         {"backend": "ros"},
-        {"video_process": True},
+        {"video_process": True, "backend": "sim"},
         {"settle_deg": 30.0},
         {"zenoh_netem": (None, None)},
         {"ping_hz": float("nan")},
@@ -144,8 +146,50 @@ def test_bad_config_is_refused(bad: dict) -> None:
 # -- real runs --------------------------------------------------------------------------------------
 
 
-def test_real_run_on_the_in_process_stand_in_measures_every_hop() -> None:
+def test_the_frame_hops_come_back_per_frame() -> None:
+    """Known delays on each hop of a frame's way (the video process's log), joined with the frames the client got."""
+    cfg, ticks, sends, frames, pongs = synthetic_run()
+    headers = [parse_header(f.header) for f in frames]
+    delays = {"rendered_ns": 9, "camera_sent_ns": 1, "arrival_ns": 2, "encoded_ns": 3, "put_ns": 1}  # [ms] after the one before
+    log: dict[str, list[int]] = {c: [] for c in FrameHopLog.COLUMNS}
+    for h in headers + [replace(headers[0], frame_id=10_000)]:  # one frame the client never got: left out
+        t = h.capture_ns
+        log["frame_id"].append(h.frame_id)
+        log["capture_ns"].append(t)
+        for name, d in delays.items():
+            t += d * MS
+            log[name].append(t)
+        log["handover_ns"].append(h.send_ns)
+    log["rendered_ns"][0] = 0  # an image without a ready time: its render and the hop after it are left out
+    result = analyse(cfg, ticks, sends, frames, pongs, 0, {}, None, {k: np.array(v, dtype=np.int64) for k, v in log.items()})
+    n = len(frames)
+    expected = {"capture_to_rendered": 9.0, "rendered_to_camera_put": 1.0, "camera_put_to_arrival": 2.0, "arrival_to_encoded": 3.0}
+    for name, ms in expected.items():
+        assert result.samples[name].size == (n - 1 if "rendered" in name else n), name
+        np.testing.assert_allclose(result.samples[name], ms, err_msg=name)
+    np.testing.assert_allclose(result.samples["encoded_to_put"], 1.0)
+    np.testing.assert_allclose(result.samples["put_to_handover"], 6.0 - 16.0)  # the synthetic send is 6 ms after capture
+    np.testing.assert_allclose(result.samples["rendered_to_socket"], 6.0 - 9.0)
+    assert "capture_to_rendered" in result.report.figures and any("rendered_to_socket" in n for n in result.report.notes)
+
+
+def test_real_run_in_the_runtime_layout_splits_capture_to_socket_per_frame() -> None:
+    """The default: the stand-in and the video pipeline as the runtime's children (teleop-rt demo's layout)."""
     result = run_chain_stage(ChainBenchConfig(duration_s=3.0, realtime=False, step_period_s=1.0), progress=None)
+    total = result.samples["capture_to_socket"]
+    assert total.size > 0 and result.counts["frames_received"] > 0
+    hops = [result.samples[k] for k in ("capture_to_rendered", "rendered_to_camera_put", "camera_put_to_arrival")]
+    hops += [result.samples[k] for k in ("arrival_to_encoded", "encoded_to_put", "put_to_handover")]
+    assert all(h.size == total.size for h in hops), "every frame the client got has all its stamps"
+    np.testing.assert_allclose(np.sum(hops, axis=0), total, atol=1e-6)  # the hops add up to the whole, frame by frame
+    assert np.all(result.samples["capture_to_rendered"] > 0) and np.all(result.samples["arrival_to_encoded"] >= 0)
+    video_input = result.counts["video_input"]
+    assert isinstance(video_input, dict) and video_input["frames_via_shm"] > 0  # the stand-in's frames through shared memory
+    assert any("video pipeline in its own process" in n for n in result.report.notes)
+
+
+def test_real_run_on_the_in_process_stand_in_measures_every_hop() -> None:
+    result = run_chain_stage(ChainBenchConfig(duration_s=3.0, backend="sim", realtime=False, step_period_s=1.0), progress=None)
     for name in (
         "operator_to_link",
         "link_to_tick",

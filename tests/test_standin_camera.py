@@ -16,6 +16,7 @@ import pytest
 import zenoh
 
 from drivers.backend import ZenohBackend, ZenohBackendConfig
+from drivers.imaging import RawImageTemplate
 from drivers.protocol import (
     Attachment,
     Keys,
@@ -162,10 +163,22 @@ def test_the_sim_driver_publishes_each_representation_only_to_its_subscribers(de
         assert counts()[1:] == (0, 0), "no subscriber: no image encoded"
         session = zenoh.open(session_config(connect=[endpoint]))
         raw: list[Any] = []
-        sub = session.declare_subscriber(Keys("robot").raw_image("head"), lambda s: raw.append(decode_image(s.payload.to_bytes())))
+        heard: list[tuple[bool, Attachment | None]] = []
+
+        def on_raw(s: zenoh.Sample) -> None:
+            raw.append(decode_image(s.payload.to_bytes()))
+            heard.append((s.payload.as_shm() is not None, sample_attachment(s, image=True)))
+
+        sub = session.declare_subscriber(Keys("robot").raw_image("head"), on_raw)
         wait_for(lambda: len(raw) >= 3, HANG_S, "raw frames")
         assert raw[-1].image.shape == (480, 640, 3) and raw[-1].image.std() > 1.0  # a real picture, full size
         assert counts()[2] == 0, "raw only: no JPEG"
+        # written into Zenoh's shared memory and mapped here; the attachment says when the render returned
+        shm, att = heard[-1]
+        assert shm, "the raw frame came through shared memory"
+        assert att is not None and att.ready_time_ns is not None and raw[-1].stamp_ns <= att.ready_time_ns <= att.send_time_ns
+        status = backend.driver_status("sim", timeout_s=5.0) or {}
+        assert status.get("head_shm_frames", 0) >= 1 and status.get("head_shm_full", 0) == 0
         sub.undeclare()
     finally:
         if session is not None:
@@ -195,6 +208,26 @@ def test_raw_images_round_trip_and_bad_ones_are_refused() -> None:
             decode_image(raw)
     padded = decode_image(_image_msg(step=16, data=np.arange(4 * 16, dtype=np.uint8)))  # rows padded to 16 bytes
     np.testing.assert_array_equal(padded.image, np.arange(4 * 16, dtype=np.uint8).reshape(4, 16)[:, :15].reshape(4, 5, 3))
+
+
+def test_the_raw_image_template_writes_what_the_serialiser_writes() -> None:
+    image = np.random.default_rng(1).integers(0, 255, (6, 10, 3), dtype=np.uint8)
+    template = RawImageTemplate("head_camera_optical", 10, 6)
+    for stamp in (0, 999_999_999, 1_718_031_234_567_890_123):
+        expected = encode_image(stamp, "head_camera_optical", image)
+        assert bytes(template.encode(stamp, image)) == expected
+        out = bytearray(template.size)
+        template.write_into(out, stamp, image)
+        assert bytes(out) == expected and template.size == len(expected)
+    assert decode_image(bytes(template.encode(5, image))).stamp_ns == 5
+    for bad in (np.zeros((6, 10), np.uint8), np.zeros((6, 11, 3), np.uint8), np.zeros((6, 10, 3), np.float32)):
+        with pytest.raises(ValueError):
+            template.encode(1, bad)
+    # an image's attachment carries its ready time; the other keys' readings of 24 bytes are unchanged
+    raw = Attachment(3, 20, ready_time_ns=10).encode()
+    assert Attachment.decode(raw, image=True) == Attachment(3, 20, ready_time_ns=10)
+    assert Attachment.decode(raw) == Attachment(3, 20, ack=10)
+    assert Attachment.decode(Attachment(3, 20).encode(), image=True) == Attachment(3, 20)
 
 
 def _image_msg(encoding: str = "rgb8", height: int = 4, width: int = 5, step: int = 15, data: Any = None) -> bytes:

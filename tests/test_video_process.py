@@ -22,7 +22,8 @@ from teleop_rt.measure.standin import wait_alive
 from teleop_rt.operator.server import OperatorLinkConfig
 from teleop_rt.runtime import Runtime, RuntimeConfig
 from teleop_rt.supervisor import Mode
-from teleop_rt.video_wire import MAX_CONTROL_BYTES, VideoControl, VideoControlError, VideoKeys
+from teleop_rt.video_link import FrameHopLog
+from teleop_rt.video_wire import MAX_CONTROL_BYTES, FrameHops, VideoControl, VideoControlError, VideoKeys
 from video.compensation import angle_deg
 from video.errors import PacketError
 from video.history import JointStateHistory
@@ -102,6 +103,18 @@ def test_control_round_trip() -> None:
 def test_control_refuses_bad_messages(raw: bytes) -> None:
     with pytest.raises(VideoControlError):
         VideoControl.decode(raw)
+
+
+def test_frame_hops_round_trip_and_the_log_keeps_the_newest() -> None:
+    hops = FrameHops(9, 1, 2, 3, 4)
+    assert FrameHops.decode(hops.encode()) == hops and hops.stamps() == (1, 2, 3, 4)
+    for raw in (None, b"", hops.encode()[:-1], hops.encode() + b"x"):
+        assert FrameHops.decode(raw) is None  # another shape: no stamps, the frame still goes
+    log = FrameHopLog(capacity=3)
+    for k in range(5):
+        log.add((k, *(10 * k + j for j in range(7))))
+    cols = log.columns()
+    assert list(cols["frame_id"]) == [2, 3, 4] and list(cols["handover_ns"]) == [26, 36, 46]
 
 
 def test_video_keys_refuse_wildcards() -> None:
@@ -200,6 +213,14 @@ def test_frames_from_the_video_process_carry_their_capture_and_its_death_is_a_fa
             checked += 1
         assert checked >= 5
         assert all(b.frame_id > a.frame_id for a, b in zip(frames, frames[1:]))
+        # each forwarded frame's hops (FrameHops on the frame key), in order on each process's own clock
+        log = runtime.video_process.hops.columns()
+        rows = {int(f): i for i, f in enumerate(log["frame_id"])}
+        for h in frames:
+            i = rows[h.frame_id]
+            assert log["handover_ns"][i] == h.send_ns and log["capture_ns"][i] == h.capture_ns
+            assert h.capture_ns <= log["rendered_ns"][i] <= log["camera_sent_ns"][i], "the stand-in: capture, render, put"
+            assert 0 < log["arrival_ns"][i] <= log["encoded_ns"][i] <= log["put_ns"][i], "the video process: arrival, JPEG, put"
 
         # hostile messages on every video key: refused and counted, the stream goes on
         vp = runtime.video_process

@@ -130,8 +130,8 @@ class ChainBenchConfig:
             raise ValueError(f"duration_s must be in [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}] s, got {self.duration_s!r}")
         if self.backend not in ("sim", "zenoh", "standin"):
             raise ValueError(f"backend must be 'sim', 'zenoh' or 'standin', got {self.backend!r}")
-        if self.video_process and self.backend != "standin":
-            raise ValueError("video_process needs backend 'standin'")
+        if self.video_process and self.backend != "standin" and self.deployment is None:
+            raise ValueError("video_process needs backend 'standin' or a deployment")
         if self.video_input not in ("raw", "compressed"):
             raise ValueError(f"video_input must be 'raw' or 'compressed', got {self.video_input!r}")
         for name, lo, hi in (
@@ -201,15 +201,17 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
     proxies: list[tuple[Any, str]] = []  # (netem proxy, which link), stopped by _run
     with contextlib.ExitStack() as stack:
         backend: ZenohBackend | None = None
-        if cfg.connect is not None or cfg.deployment is not None:
+        if cfg.deployment is not None:
+            # as `serve --config` runs: the runtime builds the backend from the deployment and, where its session
+            # allows, the video pipeline in its own process on the drivers' network (docs/video_stream.md)
+            from dataclasses import replace
+
+            runtime_cfg = replace(runtime_cfg, backend="zenoh", deployment=cfg.deployment)
+        elif cfg.connect is not None:
             from drivers.backend import ZenohBackend, ZenohBackendConfig
             from kinematics.description import load_description
 
-            zcfg = (
-                cfg.deployment.backend_config()
-                if cfg.deployment is not None
-                else ZenohBackendConfig(connect=cfg.connect, drivers=cfg.drivers, velocity_feedforward=True)
-            )
+            zcfg = ZenohBackendConfig(connect=cfg.connect, drivers=cfg.drivers, velocity_feedforward=True)
             backend = ZenohBackend(load_description(cfg.robot), zcfg)
         elif cfg.backend == "zenoh":
             impairment = cfg.zenoh_netem
@@ -300,7 +302,7 @@ def _run(
         hop_log = runtime.video_process.hops.columns() if runtime.video_process is not None else None
         split = {
             k: child["process"][k]
-            for k in ("sent_to_arrival_ms", "capture_to_arrival_ms", "capture_to_put_ms")
+            for k in ("sent_to_arrival_ms", "capture_to_arrival_ms", "capture_to_put_ms", "lookup_ms", "encode_ms", "stream_cpu_ms")
             if k in child.get("process", {})
         }
         if split and "capture_to_send_ms" in child:  # the video process: where a frame's time goes before the link has it
@@ -314,7 +316,7 @@ def _run(
         frames = list(client.frames)
         pongs = list(client.pongs)
         driver_offset = None
-        if backend is None and runtime.standin is not None:  # backend "standin": the runtime built the Zenoh backend
+        if backend is None:  # backend "standin" or a deployment: the runtime built the Zenoh backend
             from drivers.backend import ZenohBackend
 
             backend = runtime.backend if isinstance(runtime.backend, ZenohBackend) else None
@@ -336,6 +338,16 @@ def _run(
         for proxy, _ in proxies:
             proxy.stop()
     result = analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts, driver_offset, hop_log)
+    work = counts.get("video_process")
+    if isinstance(work, dict) and work:
+        result.report.notes.append(
+            "inside the hops (median / p99 ms over each process's last frames, not only the client's): "
+            + ", ".join(
+                f"{name.removesuffix('_ms')} {v['median_ms']:g} / {v['p99_ms']:g}" for name, v in work.items() if isinstance(v, dict)
+            )
+            + " (capture_to_rendered and rendered_to_put: the stand-in's status; lookup, encode and stream_cpu: the video"
+            " process's stream thread, its work of arrival_to_encoded, the rest of which is waiting)"
+        )
     if isinstance(counts.get("video_input"), dict):
         result.report.notes.append(f"video process input: {counts['video_input']}")
     return result

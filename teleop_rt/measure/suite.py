@@ -34,7 +34,9 @@ report's "Conditions compared" section (idle against each condition):
   a thread of the same process: ``loop_policy``;
 - ``separate``: ``loop`` and ``chain`` with the stand-in as its own process
   behind Zenoh, stepping and rendering there instead of in the runtime's
-  process: ``loop_separate``, ``chain_separate``.
+  process: ``loop_separate``, ``chain_separate`` (the idle ``chain`` already
+  runs the runtime's own layout, the stand-in and the video pipeline as its
+  children; ``chain_separate`` keeps the video in the runtime's process).
 
 A stage whose extra is missing
 (torch for ``policy``, eclipse-zenoh for ``zenoh``) is skipped with a note;
@@ -140,7 +142,9 @@ def _run_chain(cfg: SuiteConfig, out: Path, say: Callable[[str], None]) -> Stage
     netem = cfg.netem if cfg.condition == "netem" else None
     config = ChainBenchConfig(
         duration_s=4.0 if cfg.quick else 20.0,
-        backend="zenoh" if cfg.condition in ("separate", "netem") else "sim",
+        # the runtime's own layout (stand-in and video pipeline as its children); netem and separate: the stand-in
+        # behind the Zenoh proxy / as its own process with the video in the runtime's process
+        backend="zenoh" if cfg.condition in ("separate", "netem") else "standin",
         realtime=cfg.realtime,
         seed=cfg.seed,
         netem=netem,
