@@ -13,7 +13,6 @@ mouse prop's pose on ``target_pose``.
 from __future__ import annotations
 
 import logging
-import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -249,11 +248,6 @@ class SimDriverConfig:
     seed: int = 0  # the mouse's path
     target_pose_hz: float = 30.0
     shm_images: bool = True  # image_raw written into Zenoh's shared memory (CameraPublisher); False: put as bytes
-    # the process's interpreter switch interval (sys.setswitchinterval) while the driver runs; None: Python's (5 ms).
-    # The render, physics and Zenoh threads share one lock: at 5 ms a thread coming back from a GL call or mj_step
-    # waited behind a Python thread's whole slice; 0.5 ms cut capture -> socket 0.66 x (median) and 0.22 x (p99)
-    # in `measure chain`, three interleaved pairs (README, "Capture -> socket hop by hop").
-    switch_interval_s: float | None = 0.0005
 
 
 def build_sim_driver(session: zenoh.Session, description: RobotDescription, config: SimDriverConfig = SimDriverConfig()) -> DriverNode:
@@ -264,10 +258,6 @@ def build_sim_driver(session: zenoh.Session, description: RobotDescription, conf
 
     if not isinstance(session, zenoh.Session):
         raise TypeError(f"build_sim_driver needs an open zenoh.Session, got {type(session).__name__}")
-    if config.switch_interval_s is not None:
-        if not (isinstance(config.switch_interval_s, float) and 1e-5 <= config.switch_interval_s <= 0.1):
-            raise ValueError(f"switch_interval_s must be in [1e-5, 0.1] s or None, got {config.switch_interval_s!r}")
-        sys.setswitchinterval(config.switch_interval_s)  # process-wide: the stand-in is its process's one job
     sim_cfg = SimConfig(
         realtime=True, stream_cameras=tuple(config.cameras), camera_fps=config.camera_fps, width=config.width, height=config.height
     )
