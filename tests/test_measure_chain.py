@@ -176,8 +176,9 @@ def test_the_frame_hops_come_back_per_frame() -> None:
 def test_real_run_in_the_runtime_layout_splits_capture_to_socket_per_frame() -> None:
     """The default: the stand-in and the video pipeline as the runtime's children (teleop-rt demo's layout)."""
     result = run_chain_stage(ChainBenchConfig(duration_s=3.0, realtime=False, step_period_s=1.0), progress=None)
-    total = result.samples["capture_to_socket"]
+    total = result.samples["capture_to_socket_joined"]  # the frames the client got that were found in the hop log
     assert total.size > 0 and result.counts["frames_received"] > 0
+    assert result.counts["frames_without_hops"] == result.samples["capture_to_socket"].size - total.size
     hops = [result.samples[k] for k in ("capture_to_rendered", "rendered_to_camera_put", "camera_put_to_arrival")]
     hops += [result.samples[k] for k in ("arrival_to_encoded", "encoded_to_put", "put_to_handover")]
     assert all(h.size == total.size for h in hops), "every frame the client got has all its stamps"

@@ -227,6 +227,7 @@ def analyse(
         samples["capture_to_socket"] = ms(send - capture)
         if frame_hops is not None:
             samples.update(split_frame_hops(fid, send, frame_hops))
+            counts["frames_without_hops"] = int(send.size - samples["capture_to_socket_joined"].size)
         if offset is not None:
             samples["socket_to_client"] = ms(rx - (send - off_ns))
             samples["capture_to_client"] = ms(rx - (capture - off_ns))
@@ -309,7 +310,8 @@ def split_frame_hops(
     idx = [rows.get(int(f), -1) for f in frame_id]
     keep = np.array([i >= 0 and int(log["handover_ns"][i]) == int(s) for i, s in zip(idx, send_ns)], dtype=bool)
     sel = np.asarray(idx, dtype=np.int64)[keep] if keep.size else np.zeros(0, dtype=np.int64)
-    out: dict[str, NDArray[np.float64]] = {}
+    # the frames joined, their whole capture -> socket (what the hops add up to)
+    out: dict[str, NDArray[np.float64]] = {"capture_to_socket_joined": (log["handover_ns"][sel] - log["capture_ns"][sel]) / 1e6}
     for name, (a, b) in FRAME_HOPS.items():
         t0, t1 = log[a][sel], log[b][sel]
         ok = (t0 != 0) & (t1 != 0)

@@ -299,7 +299,6 @@ def _run(
             "operator_error": client.error,
             "ticks": int(ticks.n),
         }
-        hop_log = runtime.video_process.hops.columns() if runtime.video_process is not None else None
         split = {
             k: child["process"][k]
             for k in ("sent_to_arrival_ms", "capture_to_arrival_ms", "capture_to_put_ms", "lookup_ms", "encode_ms", "stream_cpu_ms")
@@ -314,6 +313,9 @@ def _run(
             counts[f"netem_{what}"] = proxy.summary()
         sends = list(client.sends)
         frames = list(client.frames)
+        # after the client's frames: each of them was forwarded, and its row logged, before (but for the
+        # microseconds between the hand-over and the row: such a frame is left out of the split, counted)
+        hop_log = runtime.video_process.hops.columns() if runtime.video_process is not None else None
         pongs = list(client.pongs)
         driver_offset = None
         if backend is None:  # backend "standin" or a deployment: the runtime built the Zenoh backend
