@@ -98,9 +98,10 @@ class ChainBenchConfig:
     """What ``measure chain`` runs."""
 
     duration_s: float = 20.0
-    # zenoh: the stand-in as its own process (renders there); standin: the same, started by the runtime
-    # (RuntimeConfig(backend="standin")), with the video pipeline in a process of its own unless video_process is False
-    backend: Literal["sim", "zenoh", "standin"] = "sim"
+    # standin (the default: the layout `teleop-rt demo` and `serve --backend standin` run): the stand-in as a child of
+    # the runtime (RuntimeConfig(backend="standin")), rendering there, with the video pipeline in a process of its own
+    # unless video_process is False; zenoh: the stand-in as its own process, the video in the runtime's; sim: in-process
+    backend: Literal["sim", "zenoh", "standin"] = "standin"
     video_process: bool | None = None  # RuntimeConfig.video_process (backend "standin" only)
     video_input: str = "raw"  # RuntimeConfig.video_input: the frames the video process hears (raw image_raw or compressed)
     realtime: bool = True  # SCHED_FIFO + mlockall for the loop where permitted
@@ -129,8 +130,8 @@ class ChainBenchConfig:
             raise ValueError(f"duration_s must be in [{MIN_DURATION_S:g}, {MAX_DURATION_S:g}] s, got {self.duration_s!r}")
         if self.backend not in ("sim", "zenoh", "standin"):
             raise ValueError(f"backend must be 'sim', 'zenoh' or 'standin', got {self.backend!r}")
-        if self.video_process and self.backend != "standin":
-            raise ValueError("video_process needs backend 'standin'")
+        if self.video_process and self.backend != "standin" and self.deployment is None:
+            raise ValueError("video_process needs backend 'standin' or a deployment")
         if self.video_input not in ("raw", "compressed"):
             raise ValueError(f"video_input must be 'raw' or 'compressed', got {self.video_input!r}")
         for name, lo, hi in (
@@ -200,15 +201,17 @@ def run_chain_stage(config: ChainBenchConfig | None = None, progress: TextIO | N
     proxies: list[tuple[Any, str]] = []  # (netem proxy, which link), stopped by _run
     with contextlib.ExitStack() as stack:
         backend: ZenohBackend | None = None
-        if cfg.connect is not None or cfg.deployment is not None:
+        if cfg.deployment is not None:
+            # as `serve --config` runs: the runtime builds the backend from the deployment and, where its session
+            # allows, the video pipeline in its own process on the drivers' network (docs/video_stream.md)
+            from dataclasses import replace
+
+            runtime_cfg = replace(runtime_cfg, backend="zenoh", deployment=cfg.deployment)
+        elif cfg.connect is not None:
             from drivers.backend import ZenohBackend, ZenohBackendConfig
             from kinematics.description import load_description
 
-            zcfg = (
-                cfg.deployment.backend_config()
-                if cfg.deployment is not None
-                else ZenohBackendConfig(connect=cfg.connect, drivers=cfg.drivers, velocity_feedforward=True)
-            )
+            zcfg = ZenohBackendConfig(connect=cfg.connect, drivers=cfg.drivers, velocity_feedforward=True)
             backend = ZenohBackend(load_description(cfg.robot), zcfg)
         elif cfg.backend == "zenoh":
             impairment = cfg.zenoh_netem
@@ -236,6 +239,7 @@ def _run(
     from teleop_rt.supervisor import Mode
 
     ticks = TickLog(int(cfg.duration_s * RATE_HZ * 1.2) + 1024)
+    hop_log = None  # the video process's per-frame hop stamps (teleop_rt.video_link.FrameHopLog), joined by analyse
     runtime: Runtime | None = None
     client: OperatorClient | None = None
     try:
@@ -297,7 +301,7 @@ def _run(
         }
         split = {
             k: child["process"][k]
-            for k in ("sent_to_arrival_ms", "capture_to_arrival_ms", "capture_to_put_ms")
+            for k in ("sent_to_arrival_ms", "capture_to_arrival_ms", "capture_to_put_ms", "lookup_ms", "encode_ms", "stream_cpu_ms")
             if k in child.get("process", {})
         }
         if split and "capture_to_send_ms" in child:  # the video process: where a frame's time goes before the link has it
@@ -309,9 +313,12 @@ def _run(
             counts[f"netem_{what}"] = proxy.summary()
         sends = list(client.sends)
         frames = list(client.frames)
+        # after the client's frames: each of them was forwarded, and its row logged, before (but for the
+        # microseconds between the hand-over and the row: such a frame is left out of the split, counted)
+        hop_log = runtime.video_process.hops.columns() if runtime.video_process is not None else None
         pongs = list(client.pongs)
         driver_offset = None
-        if backend is None and runtime.standin is not None:  # backend "standin": the runtime built the Zenoh backend
+        if backend is None:  # backend "standin" or a deployment: the runtime built the Zenoh backend
             from drivers.backend import ZenohBackend
 
             backend = runtime.backend if isinstance(runtime.backend, ZenohBackend) else None
@@ -332,15 +339,16 @@ def _run(
             runtime.stop()
         for proxy, _ in proxies:
             proxy.stop()
-    result = analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts, driver_offset)
-    hops = counts.get("video_process")
-    if isinstance(hops, dict):
+    result = analyse(cfg, ticks, sends, frames, pongs, wire.offset_ns, counts, driver_offset, hop_log)
+    work = counts.get("video_process")
+    if isinstance(work, dict) and work:
         result.report.notes.append(
-            "video process (median / p99 ms over its last frames): "
-            + ", ".join(f"{name.removesuffix('_ms')} {v['median_ms']:g} / {v['p99_ms']:g}" for name, v in hops.items())
-            + " (the stand-in renders the frame, encodes and puts it; the wire; the video process has the image;"
-            " its packet is put; the runtime hands it to the link; capture_* are from the frame's capture stamp,"
-            " the sim time of the state the image shows)"
+            "inside the hops (median / p99 ms over each process's last frames, not only the client's): "
+            + ", ".join(
+                f"{name.removesuffix('_ms')} {v['median_ms']:g} / {v['p99_ms']:g}" for name, v in work.items() if isinstance(v, dict)
+            )
+            + " (capture_to_rendered and rendered_to_put: the stand-in's status; lookup, encode and stream_cpu: the video"
+            " process's stream thread, its work of arrival_to_encoded, the rest of which is waiting)"
         )
     if isinstance(counts.get("video_input"), dict):
         result.report.notes.append(f"video process input: {counts['video_input']}")
@@ -485,9 +493,10 @@ def register(measure_stages: Any) -> Any:
     p.add_argument(
         "--backend",
         choices=["sim", "zenoh", "standin"],
-        default="sim",
-        help="sim: the stand-in in this process; zenoh: the stand-in as its own process (driver sim) over Zenoh; "
-        "standin: the same, started by the runtime, with the video pipeline in its own process too (default sim)",
+        default="standin",
+        help="standin (default): the layout teleop-rt demo runs, the stand-in started by the runtime as its own process, "
+        "the video pipeline in its own process too; zenoh: the stand-in as its own process (driver sim), the video in the "
+        "runtime's; sim: the stand-in in this process",
     )
     p.add_argument(
         "--video-process",
