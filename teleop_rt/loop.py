@@ -17,7 +17,6 @@ from __future__ import annotations
 import gc
 import logging
 import math
-import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -35,7 +34,7 @@ from teleop_rt.observers import TickObserver, TickRecord
 from teleop_rt.process_realtime import loop_settings
 from teleop_rt.sources import TargetSource
 from teleop_rt.supervisor import Decision, Mode, SafetySupervisor, SupervisorConfig
-from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock, SwitchIntervalClock
+from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock, SwitchIntervalClock, set_switch_interval
 
 log = logging.getLogger(__name__)
 
@@ -293,7 +292,7 @@ class ControlLoop:
         """Tick at the configured rate until ``duration_s`` passes or ``stop`` is set; brakes on exit."""
         cfg = self.config
         if cfg.gil_switch_interval_s is not None:
-            sys.setswitchinterval(cfg.gil_switch_interval_s)
+            set_switch_interval(cfg.gil_switch_interval_s)
         if cfg.realtime:
             apply_realtime(loop_settings(cfg.realtime_cpus))
         self.scheduling = scheduling()
@@ -315,7 +314,7 @@ class ControlLoop:
         finally:
             self.timer.clock = timer_clock
             if cfg.gil_switch_interval_s is not None:
-                sys.setswitchinterval(cfg.gil_switch_interval_s)
+                set_switch_interval(cfg.gil_switch_interval_s)
             if cfg.freeze_gc:
                 gc.unfreeze()  # back to the oldest generation: the host process collects them as before
             self._brake_on_exit()

@@ -24,6 +24,16 @@ from numpy.typing import NDArray
 log = logging.getLogger(__name__)
 
 
+def set_switch_interval(seconds: float) -> None:
+    """``sys.setswitchinterval`` to the nearest whole microsecond.
+
+    CPython keeps the interval in whole microseconds and truncates: ``setswitchinterval(0.0002)`` gives 199 us, and
+    setting back what ``getswitchinterval()`` returned loses another microsecond each time. This sets exactly
+    ``round(seconds * 1e6)`` microseconds, so a saved interval restores to itself.
+    """
+    sys.setswitchinterval((round(seconds * 1e6) + 0.5) / 1e6)
+
+
 class Clock(Protocol):
     """Monotonic nanoseconds and a way to wait."""
 
@@ -70,11 +80,11 @@ class SwitchIntervalClock:
 
     def sleep_ns(self, duration_ns: int) -> None:
         """Sleep on the wrapped clock with the short interval, then set the long one."""
-        sys.setswitchinterval(self._sleeping_s)
+        set_switch_interval(self._sleeping_s)
         try:
             self._clock.sleep_ns(duration_ns)
         finally:
-            sys.setswitchinterval(self._holding_s)
+            set_switch_interval(self._holding_s)
 
 
 class SyntheticClock:

@@ -103,3 +103,20 @@ def test_the_switch_interval_is_short_while_the_loop_sleeps_and_long_while_it_ho
         SwitchIntervalClock(inner, 0.0002, 0.0)
     with pytest.raises(ValueError):
         SwitchIntervalClock(inner, float("nan"), 0.004)
+
+
+def test_a_saved_switch_interval_restores_to_itself() -> None:
+    import sys
+
+    from teleop_rt.timing import set_switch_interval
+
+    before = sys.getswitchinterval()
+    try:
+        set_switch_interval(0.0002)
+        saved = sys.getswitchinterval()
+        assert round(saved * 1e6) == 200  # sys.setswitchinterval(0.0002) then back its own reading gives 199 us, then 198
+        for _ in range(5):
+            set_switch_interval(sys.getswitchinterval())
+        assert sys.getswitchinterval() == saved
+    finally:
+        set_switch_interval(before)

@@ -124,7 +124,7 @@ def test_zenoh_bench_through_netem_reports_clean_and_impaired_round_trips_with_t
     samples: dict = {}
     before = sys.getswitchinterval()
     report = zenoh_netem_report(run_zenoh_netem(config, link, link), samples)
-    assert sys.getswitchinterval() == before  # the loop's interval only while it measured
+    assert sys.getswitchinterval() == before  # the loop's interval only while it measured (restored to itself)
     assert any("switch interval in the measuring process (the runtime's side): 0.2 ms (the control loop's" in n for n in report.notes)
     out = tmp_path / "zenoh.json"
     report.write_json(out)

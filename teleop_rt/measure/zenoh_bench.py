@@ -297,6 +297,8 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
     Raises:
         RuntimeError: the driver does not start or sends no state.
     """
+    from teleop_rt.timing import set_switch_interval
+
     previous = sys.getswitchinterval()
     interval = None
     if config.loop_switch_interval:
@@ -304,14 +306,14 @@ def run_zenoh_bench(config: ZenohBenchConfig = ZenohBenchConfig(), proxy: PortPr
 
         interval = LoopConfig().gil_switch_interval_s
         if interval is not None:
-            sys.setswitchinterval(interval)
+            set_switch_interval(interval)
     try:
         result = _run_zenoh_bench(config, proxy)
         result.switch_interval_s = sys.getswitchinterval()
         result.loop_switch_interval = interval is not None
         return result
     finally:
-        sys.setswitchinterval(previous)
+        set_switch_interval(previous)
 
 
 def _run_zenoh_bench(config: ZenohBenchConfig, proxy: PortProxy | None) -> ZenohBenchResult:
