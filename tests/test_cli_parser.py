@@ -57,7 +57,7 @@ def test_a_named_command_imports_nothing_heavy() -> None:
     # Fresh interpreters: what building one command's parser loads. The whole parser loads the runtime, the operator
     # link, zenoh and OpenCV: ~1 s of CPU on every invocation, a bad flag's refusal included.
     heavy = ("teleop_rt.runtime", "teleop_rt.operator", "zenoh", "cv2", "torch", "mujoco", "websockets")
-    for line, allowed in ((["demo"], ()), (["train", "x"], ()), (["measure", "ik"], ("zenoh", "cv2"))):
+    for line, allowed in ((["demo"], ()), (["train", "x"], ()), (["dataset", "info", "x"], ()), (["measure", "ik"], ("zenoh", "cv2"))):
         code = (
             "import json, sys\n"
             "from teleop_rt.cli import build_parser\n"
