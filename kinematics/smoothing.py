@@ -290,23 +290,17 @@ class JointSmoother:
             self._load_current()
         else:
             out.pass_to_input(self._inp)
-        rest = self.config.rest_velocity
-        return SmootherOutput(
-            position=self._position,
-            velocity=self._velocity,
-            acceleration=self._acceleration,
-            braking=self._braking,
-            at_rest=all(-rest < v < rest for v in velocity),
-            rejected=rejected,
-            clamped=clamped,
-        )
+        return self._output(rejected, clamped, velocity)
 
-    def _output(self, rejected: str | None, clamped: bool) -> SmootherOutput:
-        # The state arrays are replaced, never written in place, once they are out: hand them out read-only, uncopied.
-        for arr in (self._position, self._velocity, self._acceleration):
-            arr.setflags(write=False)
+    def _output(self, rejected: str | None, clamped: bool, velocity: list[float] | None = None) -> SmootherOutput:
+        """The output of the current state; ``velocity``: its floats where the caller has them (state already read-only)."""
+        if velocity is None:
+            # The state arrays are replaced, never written in place, once they are out: hand them out read-only, uncopied.
+            for arr in (self._position, self._velocity, self._acceleration):
+                arr.setflags(write=False)
+            velocity = self._velocity.tolist()
         rest = self.config.rest_velocity
-        at_rest = all(-rest < v < rest for v in self._velocity.tolist())
+        at_rest = all(-rest < v < rest for v in velocity)
         return SmootherOutput(
             position=self._position,
             velocity=self._velocity,
