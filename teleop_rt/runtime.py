@@ -7,9 +7,10 @@ backend, the link's server thread, the loop thread) and stops them in
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -382,57 +383,51 @@ class Runtime:
             raise
 
     def _start(self) -> Runtime:
-        if self.writer is not None:
-            # what it recovered from an earlier crash it has logged already; the writer process locks the dataset here
-            # (DatasetLockedError, as the in-process writer's constructor raises it)
-            self.writer.start()
-        if self.standin is not None:
-            self.standin.start()  # the robot first: the backend connects to it
-        if self.video_process is not None:
-            try:
+        # a start that fails part-way stops what it had started, newest first, before it raises: no child process,
+        # Zenoh session, dataset lock or loop thread outlives it (a daemon loop thread with open sessions hangs the exit)
+        with contextlib.ExitStack() as undo:
+            if self.writer is not None:
+                # what it recovered from an earlier crash it has logged already; the writer process locks the dataset
+                # here (DatasetLockedError, as the in-process writer's constructor raises it)
+                self.writer.start()
+                undo.callback(_undo, self.writer.close)
+            if self.standin is not None:
+                self.standin.start()  # the robot first: the backend connects to it
+                undo.callback(_undo, self.standin.stop)
+            if self.video_process is not None:
                 self.video_process.start()  # then the video process: it connects to the robot, the backend to it
-            except BaseException:
-                if self.standin is not None:
-                    self.standin.stop()
-                raise
-        try:
+                undo.callback(_undo, self.video_process.stop)
             self.backend.connect()
-        except BaseException:  # the children started above must not outlive a failed start
-            if self.video_process is not None:
-                self.video_process.stop()
-            if self.standin is not None:
-                self.standin.stop()
-            raise
-        try:
-            self.link.start()
-        except (OSError, RuntimeError):  # RuntimeError: the link process did not get ready
-            self.backend.disconnect()
-            if self.video_process is not None:
-                self.video_process.stop()
-            if self.standin is not None:
-                self.standin.stop()
-            raise
-        if self.video is not None:
-            self.video.start()
-        if self.video_process is not None and self._video_session_backend is not None and self._video_session_backend.session is not None:
-            self.video_process.attach(self._video_session_backend.session)
-        if self.policy is not None:
-            self.policy.start()  # its worker before the loop that polls it
-        self._thread = threading.Thread(target=self._run_loop, name="control-loop", daemon=True)
-        self._thread.start()
-        log.info(
-            "operator link on ws://%s:%d (legacy %s)",
-            self.config.link.host,
-            self.link.port,
-            "on" if self.config.link.allow_legacy else "off",
-        )
-        if self.mood_zenoh is not None:
-            try:
-                self.mood_zenoh.start()
-            except BaseException:  # MoodZenohError (endpoint in use, bad config): undo the start, then raise
-                self.stop()
-                raise
-        self._lift_loop_process_threads()
+            undo.callback(_undo, self.backend.disconnect)
+            self.link.start()  # OSError: the port is taken; RuntimeError: the link process did not get ready
+            undo.callback(_undo, self.link.stop)
+            if self.video is not None:
+                self.video.start()
+                undo.callback(_undo, self.video.stop)
+            if (
+                self.video_process is not None
+                and self._video_session_backend is not None
+                and self._video_session_backend.session is not None
+            ):
+                self.video_process.attach(self._video_session_backend.session)
+                undo.callback(_undo, self.video_process.detach)
+            if self.policy is not None:
+                self.policy.start()  # its worker before the loop that polls it
+                undo.callback(_undo, self.policy.close)
+            self._thread = threading.Thread(target=self._run_loop, name="control-loop", daemon=True)
+            self._thread.start()
+            undo.callback(_undo, self._stop_loop_thread)
+            log.info(
+                "operator link on ws://%s:%d (legacy %s)",
+                self.config.link.host,
+                self.link.port,
+                "on" if self.config.link.allow_legacy else "off",
+            )
+            if self.mood_zenoh is not None:
+                self.mood_zenoh.start()  # MoodZenohError: the endpoint is in use, a bad config
+                undo.callback(_undo, self.mood_zenoh.close)
+            self._lift_loop_process_threads()
+            undo.pop_all()  # started: stop() undoes it from here on
         return self
 
     def _in_process_work(self) -> dict[str, bool]:
@@ -470,10 +465,7 @@ class Runtime:
 
     def stop(self) -> None:
         """Stop the loop (it brakes), then the link, then the backend; bounded."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(5.0)
-            self._thread = None
+        self._stop_loop_thread()
         if self.video is not None:
             self.video.stop()
         if self.video_process is not None:
@@ -493,8 +485,23 @@ class Runtime:
         if self.writer is not None:
             self.writer.close()  # commits a running episode
 
+    def _stop_loop_thread(self) -> None:
+        """Stop the loop (it brakes in its finally) and wait for its thread; bounded."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+
     def __enter__(self) -> Runtime:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def _undo(stop: Callable[[], object]) -> None:
+    """Run one step of a failed start's undo; its own error is logged so that the start's error is the one raised."""
+    try:
+        stop()
+    except Exception:
+        log.exception("while undoing a failed start")
