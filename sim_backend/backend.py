@@ -682,6 +682,12 @@ class SimBackend:
                 renderer.close()
 
     def _render_frame(self, renderer: _render.HeadlessRenderer, camera_id: int, camera: str) -> CameraFrame:
+        # Real time: the physics to the present first (readings on demand: the whole steps due, then one shorter step
+        # for the rest), so the image shows the state of now, as a camera's shutter would; otherwise it showed the last
+        # chunk's, 2.0-2.5 ms old at the median and up to 4-5 ms, and that age was part of every frame's capture ->
+        # socket. The stamp stays the sim time of the state shown. Lock-step: both return None, nothing is stepped.
+        if self.advance_to_now() is not None:
+            self.advance_to_now()
         with self._lock:
             self._prepare_render()
             stamp = self._anchor_ns + self._sim_ns

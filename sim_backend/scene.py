@@ -382,7 +382,14 @@ def _add_environment(spec: mujoco.MjSpec, config: SceneConfig) -> None:
     )
     floor_mat = spec.add_material(name="floor", texrepeat=[8.0, 8.0], reflectance=0.0)
     floor_mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "floor_checker"
-    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[4.0, 4.0, 0.05], material="floor", group=_SCENE_GROUP)
+    # A plane's third size is its render grid spacing: MuJoCo draws it as (2 * 4 m / spacing)^2 quads for per-vertex
+    # lighting. With directional lights a flat floor lights the same at any spacing (images within 1 grey level of
+    # 0.05 m's); 0.25 m draws 1 024 quads instead of 25 600, which cost llvmpipe 1.4 ms of a 4.2 ms head-camera render
+    # looking ahead and 7 ms of 12.7 looking down at the table.
+    floor_grid = 0.25
+    spec.worldbody.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[4.0, 4.0, floor_grid], material="floor", group=_SCENE_GROUP
+    )
     spec.worldbody.add_light(
         name="sun",
         pos=[1.0, -0.5, 3.0],

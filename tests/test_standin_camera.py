@@ -76,6 +76,29 @@ def test_every_rendered_frame_reaches_a_listener_once_in_order_after_its_exposur
         assert max(f.frame_id for f, _ in got) <= cut.frame_id
 
 
+def test_each_frame_shows_the_physics_brought_to_its_exposure_not_the_last_chunk(description: RobotDescription) -> None:
+    # Physics chunks of 0.2 s: six frames at 30 Hz fall within one. Rendering the last chunk's state would give them
+    # one stamp; the render steps the physics to the present first (readings on demand), so each frame is a new state.
+    sim = SimBackend(description, SimConfig(realtime=True, chunk_steps=100, stream_cameras=("head",), width=160, height=120))
+    lock = threading.Lock()
+    stamps: list[tuple[int, int]] = []
+
+    def listener(frame: CameraFrame, rendered_ns: int) -> None:
+        with lock:
+            stamps.append((frame.stamp_ns, rendered_ns))
+
+    sim.add_frame_listener(listener)
+    try:
+        sim.connect()
+        wait_for(lambda: len(stamps) >= 8, HANG_S, "frames at the listener")
+    finally:
+        sim.disconnect()
+    with lock:
+        got = list(stamps)
+    assert all(b[0] > a[0] for a, b in zip(got, got[1:])), "every frame a newer state than the one before"
+    assert all(stamp <= rendered for stamp, rendered in got), "never a state ahead of the render"
+
+
 def test_a_failing_listener_is_counted_and_the_camera_goes_on(realtime_sim: SimBackend) -> None:
     seen: list[int] = []
 
