@@ -25,12 +25,23 @@ goes (the runtime's backend requires it, so the loop holds with the fault
 endpoint after a backoff, up to its budget; its token comes back, the fault
 clears, and the robot waits for the operator to re-engage (the supervisor's
 rule after any fault).
+
+A hung child (``SIGSTOP``, a wedged stream thread) dies no death a ``waitpid``
+sees. Its status (5 a second) is its heartbeat: each says how long its stream
+thread has been still beyond a slack (``heartbeat_age_ms``, 0 while it turns;
+teleop_rt/video_process.py), so the child's newest sign of life is the
+status's arrival less that. Once that is over 1 s old the status says
+``alive: false`` and ``source_alive: false`` (the stream is stale); once it is
+``RestartPolicy.hang_s`` old the watcher kills it (``SIGKILL``) and restarts it
+like a dead one. Before :meth:`VideoProcess.attach` nothing of the child can be
+heard, so nothing is judged.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import struct
 import threading
 import time
@@ -60,6 +71,7 @@ log = logging.getLogger(__name__)
 
 MAX_HEAD_BYTES = 1024
 MAX_STATUS_BYTES = 65536
+HEARTBEAT_STALE_S = 1.0  # a heartbeat older than this: the status says alive false and the source not alive (the stream is stale)
 _SEND_NS = struct.Struct("<q")  # the packet header's send_ns, at byte 32: the video process wrote its JPEG's end there
 
 
@@ -235,7 +247,10 @@ class VideoProcess:
         self._stopped = False
         self._spawning: DriverProcess | None = None  # a restart waiting for its child's ready line (stop kills it)
         self._life = threading.Lock()  # start / restart / stop
-        self.watcher = ChildWatcher("video", restart or RestartPolicy(), self._exit_code, self._respawn, self._died)
+        self._beat_ns = 0  # this process's monotonic ns of the current child's newest sign of life (0: none heard yet)
+        self.watcher = ChildWatcher(
+            "video", restart or RestartPolicy(), self._exit_code, self._respawn, self._died, self._silent_s, self._kill_child
+        )
         self.wire_clock = WireClock()
         self._entities: list[Any] = []
         self._control_pub: Any = None
@@ -262,6 +277,7 @@ class VideoProcess:
                 raise RuntimeError("the video process cannot be restarted; make a new one")
             self.process.start()
             self._started_s = time.monotonic()
+            self._beat_ns = time.monotonic_ns()  # ready: its silence counts from here
         self.watcher.start()
         return self
 
@@ -273,6 +289,16 @@ class VideoProcess:
 
     def _died(self, code: int) -> float:
         return time.monotonic() - self._started_s
+
+    def _silent_s(self) -> float | None:
+        """How long the current child has shown no sign of life (its status, 5 a second, says how long its stream
+        thread has been still); None while detached (nothing of it can be heard, so nothing is judged)."""
+        if self._thread is None:
+            return None
+        return (time.monotonic_ns() - self._beat_ns) / 1e9
+
+    def _kill_child(self) -> None:
+        self.process.kill()  # SIGKILL (a stopped process too); the watcher's next check sees it dead and restarts it
 
     def _respawn(self) -> bool:
         """A new child on the same endpoint (False: stopped meanwhile; raises RuntimeError when it does not get ready)."""
@@ -291,6 +317,7 @@ class VideoProcess:
                 return False
             self.process = process
             self._started_s = time.monotonic()
+            self._beat_ns = time.monotonic_ns()  # the new child is ready: its silence counts from here
         return True
 
     def attach(self, session: zenoh.Session) -> None:
@@ -306,6 +333,7 @@ class VideoProcess:
             session.declare_subscriber(k.status, self._on_status),
         ]
         self._stop.clear()
+        self._beat_ns = max(self._beat_ns, time.monotonic_ns())  # heard from now on: its silence counts from here
         self._thread = threading.Thread(target=self._run_control, name="video-control", daemon=True)
         self._thread.start()
 
@@ -393,6 +421,12 @@ class VideoProcess:
             self._refuse(None, f"a message on {self.keys.status} refused: {exc}")
             return
         self._status = fields
+        # a sign of life: now, less how long the child says its stream thread has been still (teleop_rt/video_process.py)
+        process = fields["video"].get("process")
+        age_ms = process.get("heartbeat_age_ms") if isinstance(process, dict) else None
+        if isinstance(age_ms, bool) or not isinstance(age_ms, (int, float)) or not (math.isfinite(age_ms) and 0 <= age_ms < 1e9):
+            age_ms = 0.0  # not said (an older child): the status itself is the sign
+        self._beat_ns = max(self._beat_ns, time.monotonic_ns() - int(age_ms * 1e6))
 
     def _refuse(self, counter: str | None, message: str) -> None:
         with self._lock:
@@ -441,9 +475,12 @@ class VideoProcess:
             counts = dict(self._counts)
             latencies_ms = self._latency.values() / 1e6
             error = self._last_error
+        heartbeat_age_ms = round((time.monotonic_ns() - self._beat_ns) / 1e6, 1) if self._thread is not None else None
+        stale = heartbeat_age_ms is not None and heartbeat_age_ms > HEARTBEAT_STALE_S * 1e3
         video["process"] = {
             **child,
-            "alive": self.alive,
+            "alive": self.alive and not stale,
+            "heartbeat_age_ms": heartbeat_age_ms,
             "exit_code": None if proc is None else proc.poll(),
             **self.watcher.status(),
             "link": counts,
@@ -453,7 +490,7 @@ class VideoProcess:
             lat = summarise(latencies_ms)
             video["capture_to_send_ms"] = {"median_ms": round(lat.median, 3), "p99_ms": round(lat.p99, 3), "n": lat.n}
         video.setdefault("source_alive", False)
-        if not self.alive:
+        if not self.alive or stale:  # dead, or hung (SIGSTOP, a wedged stream thread): its last status is old news
             video["source_alive"] = False
         fields["video"] = video
         return fields

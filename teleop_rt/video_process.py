@@ -17,7 +17,8 @@ own session's settings (``--zenoh-config``, ``--mode``, ``--connect``,
 
 It declares the liveliness token ``<ns>/drivers/video`` (the runtime requires
 it like a driver's: a dead video process makes the loop hold, with the fault
-in its status), prints ``video: ready`` when its session is up, stops on
+in its status), carries its heartbeat in its status (:func:`heartbeat_age_ns`:
+a hung one is killed and restarted), prints ``video: ready`` when its session is up, stops on
 SIGTERM / SIGINT and gets SIGTERM when its parent dies
 (:func:`drivers.testing.exit_with_parent`).
 """
@@ -53,12 +54,15 @@ from video.encoder import EncoderConfig, scale_intrinsics
 from video.packet import Flags
 from video.service import VideoConfig, VideoService
 from video.sources import CompressedFrameSource, PushFrameSource
-from video.streamer import OperatorHead, VideoStreamConfig
+from video.streamer import OperatorHead, VideoStreamConfig, VideoStreamer
 
 log = logging.getLogger(__name__)
 
 READY_LINE = "video: ready"
 STATUS_HZ = 5.0
+# the stream thread turns at least every VideoStreamConfig.wait_timeout_s (0.1 s) and after each frame (a few ms of
+# work, more on a loaded machine): a turn within this is a thread that works (the heartbeat's slack, like the link's)
+STREAM_BEAT_SLACK_NS = 500_000_000
 
 
 IMAGE_INPUTS = ("compressed", "raw")
@@ -233,6 +237,17 @@ class ControlInbox:
         return c is not None and c.ready
 
 
+def heartbeat_age_ns(streamer: VideoStreamer, now_ns: int) -> int:
+    """How old this process's sign of life is at ``now_ns``: 0 while the stream thread turns, else its silence less the slack.
+
+    The status loop (the caller, 5 a second) and the stream thread both have to run for frames to flow; a status
+    says ``heartbeat_age_ms`` = the older of the two, so a process whose stream thread is wedged while this loop
+    still publishes ages like a silent one (and is killed as hung); a stopped or wedged process publishes nothing.
+    """
+    beat = streamer.beat_ns
+    return 0 if beat is None else max(0, now_ns - beat - STREAM_BEAT_SLACK_NS)
+
+
 def _json_default(value: Any) -> Any:
     if isinstance(value, np.generic):
         return value.item()
@@ -303,6 +318,8 @@ def run(
                 "inputs": dict(inputs.counters),
                 "control": {"received": inbox.received, "rejected": inbox.rejected},
                 "realtime": process_realtime(),  # what --realtime asked for and got
+                # the runtime's watcher reads it (teleop_rt/video_link.py): the stream thread's silence beyond its slack
+                "heartbeat_age_ms": round(heartbeat_age_ns(service.streamer, time.monotonic_ns()) / 1e6, 1),
             }
             # where a frame's time goes before the runtime has it: capture -> here, capture -> put on the frame key
             for name, values_ms in (

@@ -234,6 +234,7 @@ class VideoStreamer:
         self._stages = {k: SampleRing(self.config.samples) for k in ("lookup", "reproject", "encode", "send")}
         self.last_correction: Correction | None = None
         self._operator_meta: OperatorHead | None = None
+        self._beat_ns: int | None = None  # the stream thread's last turn (time.monotonic_ns), None before it turns
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -282,6 +283,12 @@ class VideoStreamer:
         """True while the thread runs."""
         return self._thread is not None and self._thread.is_alive()
 
+    @property
+    def beat_ns(self) -> int | None:
+        """When the stream thread last turned (``time.monotonic_ns``): at least every ``wait_timeout_s`` while it
+        waits for frames, after each frame while it works; None before it started. A wedged thread stops it."""
+        return self._beat_ns
+
     def __enter__(self) -> VideoStreamer:
         return self.start()
 
@@ -290,6 +297,7 @@ class VideoStreamer:
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            self._beat_ns = time.monotonic_ns()
             try:
                 self.step(self.config.wait_timeout_s)
             except Exception as exc:  # step() handles VideoErrors; anything else is a bug: count it, keep streaming
