@@ -13,6 +13,14 @@ A :class:`HeadlessRenderer` owns one GL context, which is bound to the
 thread that created it: create, use and close it in one thread.
 Shadows, reflections, skybox, fog and haze are off (software rendering pays
 for each), and so is multisampling (``SceneConfig.multisamples``).
+
+Frustum culling: MuJoCo hands every geom to OpenGL, and llvmpipe transforms
+each one's vertices even where none of its pixels is on screen (at the head
+camera's rest view, the robot's own arms, torso and pedestal: 1.1 ms of a
+2.7 ms render). :meth:`HeadlessRenderer.update_scene` leaves out the geoms
+whose bounding sphere (``geom_rbound``, with a margin) lies wholly outside the
+camera's view volume, so the image is the same pixel for pixel: what is left
+out could not have drawn a pixel (no shadows, no reflections).
 """
 
 from __future__ import annotations
@@ -31,6 +39,9 @@ from numpy.typing import NDArray  # noqa: E402
 from kinematics.robot_interface import CameraIntrinsics  # noqa: E402
 from sim_backend.errors import RenderError  # noqa: E402
 
+_NONE = np.zeros(0, dtype=np.intp)
+
+_CULL_MARGIN = 1.05  # the bounding spheres grown by 5 % (and 1 mm) before the test: rounding never culls a visible geom
 _OFF_FLAGS = (
     mujoco.mjtRndFlag.mjRND_SHADOW,
     mujoco.mjtRndFlag.mjRND_REFLECTION,
@@ -118,6 +129,8 @@ class HeadlessRenderer:
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._perturb = mujoco.MjvPerturb()
+        self._culled_aspect = math.inf  # the widest aspect the scene's culling allows (update_scene)
+        self.culled = 0  # geoms left out of the last update_scene
         self._rgb = np.empty((self._max_h, self._max_w, 3), dtype=np.uint8)  # read-back buffer, bottom row first
 
     @property
@@ -125,11 +138,14 @@ class HeadlessRenderer:
         """The rendered model."""
         return self._model
 
-    def update_scene(self, data: mujoco.MjData, camera_id: int) -> None:
+    def update_scene(self, data: mujoco.MjData, camera_id: int, cull: bool = True) -> None:
         """Copy the geometry of ``data`` as seen from ``camera_id`` into the scene.
 
         ``data`` must have current kinematics (``mj_kinematics`` and
         ``mj_camlight``, or a step/forward) at the state to be shown.
+        ``cull``: leave out the geoms wholly outside the view of an image of the
+        renderer's maximum size's aspect (:meth:`render` refuses a wider one
+        until the next update_scene without culling); the image is the same.
 
         Raises:
             RenderError: unknown camera id.
@@ -137,9 +153,42 @@ class HeadlessRenderer:
         if not 0 <= camera_id < self._model.ncam:
             raise RenderError(f"camera id {camera_id} out of range [0, {self._model.ncam})")
         self._camera.fixedcamid = camera_id
-        mujoco.mjv_updateScene(self._model, data, self._option, self._perturb, self._camera, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        rgba = self._model.geom_rgba
+        hidden = self._outside_view(data, camera_id) if cull else _NONE
+        alpha = rgba[hidden, 3].copy()
+        rgba[hidden, 3] = 0.0  # mjv_updateScene skips a geom of alpha 0; put back at once (the model is shared)
+        try:
+            mujoco.mjv_updateScene(
+                self._model, data, self._option, self._perturb, self._camera, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene
+            )
+        finally:
+            rgba[hidden, 3] = alpha
+        self._culled_aspect = self._max_w / self._max_h if cull else math.inf
+        self.culled = int(hidden.size)
         for flag in _OFF_FLAGS:
             self._scene.flags[flag] = 0
+
+    def _outside_view(self, data: mujoco.MjData, camera_id: int) -> NDArray[np.intp]:
+        """Geoms whose bounding sphere is wholly outside the perspective view volume of ``camera_id`` (none for
+        an orthographic camera or one with a sensor size; planes, whose bound is 0, are always kept)."""
+        m = self._model
+        if int(m.cam_projection[camera_id]) != 0 or np.any(m.cam_sensorsize[camera_id] > 0):
+            return _NONE
+        # geom centres in the camera frame (x right, y up, looking along -z): rows of R^T (c - o)
+        p = (data.geom_xpos - data.cam_xpos[camera_id]) @ data.cam_xmat[camera_id].reshape(3, 3)
+        r = m.geom_rbound * _CULL_MARGIN + 1e-3
+        ty = math.tan(0.5 * math.radians(float(m.cam_fovy[camera_id])))
+        tx = ty * self._max_w / self._max_h
+        x, y, z = p[:, 0], p[:, 1], p[:, 2]
+        out = z > r  # behind the camera
+        for t, u in ((tx, x), (ty, y)):  # each side plane through the eye: outward unit normal (+-cos, sin) in (u, z)
+            c, s_ = 1.0 / math.sqrt(1.0 + t * t), t / math.sqrt(1.0 + t * t)
+            out |= (u * c + z * s_ > r) | (-u * c + z * s_ > r)
+        groups = np.asarray(self._option.geomgroup, dtype=bool)
+        g = m.geom_group
+        drawn = (g >= 0) & (g < groups.size) & groups[np.clip(g, 0, groups.size - 1)] & (m.geom_rgba[:, 3] > 0)
+        out &= drawn & (m.geom_rbound > 0)  # only what would be drawn (``culled`` counts it)
+        return np.flatnonzero(out)
 
     def render(self, width: int, height: int, out: NDArray[np.uint8] | None = None) -> NDArray[np.uint8]:
         """Render the last updated scene.
@@ -155,6 +204,8 @@ class HeadlessRenderer:
             RenderError: closed, wrong thread, size too large, or a bad ``out``.
         """
         self._check(width, height)
+        if width / height > self._culled_aspect * (1 + 1e-9):
+            raise RenderError(f"{width}x{height} is wider than the view update_scene culled for; update_scene(cull=False) first")
         if out is None:
             out = np.empty((height, width, 3), dtype=np.uint8)
         elif out.shape != (height, width, 3) or out.dtype != np.uint8:
