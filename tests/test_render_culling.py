@@ -90,3 +90,16 @@ def test_a_culled_scene_refuses_a_wider_image_until_updated_without_culling(
         renderer.render(W, H // 2)
     renderer.update_scene(data, cid, cull=False)
     assert renderer.render(W, H // 2).shape == (H // 2, W, 3)
+
+
+def test_the_render_benchmark_times_every_variant_and_view(capsys: pytest.CaptureFixture[str]) -> None:
+    from teleop_rt.measure.video_render import main
+
+    assert main(["--frames", "2", "--rounds", "1", "--size", "64x48"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[2:]]
+    assert {(r[0], r[1]) for r in rows} == {(n, v) for n in ("before", "grid", "after") for v in ("ahead", "down")}
+    assert all(float(r[2]) > 0 and int(r[4]) == 2 for r in rows)
+    with pytest.raises(SystemExit):
+        main(["--frames", "0"])
+    with pytest.raises(SystemExit):
+        main(["--size", "big"])
