@@ -90,3 +90,87 @@ def test_a_stopped_simulation_gives_no_reading_on_demand(description: RobotDescr
     finally:
         backend.disconnect()
     assert backend.advance_to_now() is None
+
+
+def test_readings_on_demand_back_to_back_keep_the_joint_moving_within_its_limits(description: RobotDescription, sim: SimBackend) -> None:
+    # Readings far more often than a physics step hold the servo reference over their short steps; the follower
+    # must still be stepped at least every timestep (else the joint would stop), and never faster than the limits.
+    i = description.index("neck_yaw")
+    wait_for(lambda: sim.sim_time_s > 0.05, 30.0, "the physics thread to step")
+    state = sim.read_state()
+    assert state is not None
+    q = np.array(state.position)
+    q[i] = min(q[i] + 0.5, description.upper[i] - 0.05)
+    sim.send_command(JointCommand(stamp_ns=time.monotonic_ns(), position=q, velocity=np.zeros_like(q)))
+    speeds: list[float] = []
+
+    def reached() -> bool:
+        reading = sim.advance_to_now()
+        if reading is None:
+            return False
+        speeds.append(abs(float(reading.velocity[i])))
+        return abs(float(reading.position[i]) - q[i]) < 1e-2
+
+    deadline = time.monotonic() + 60.0  # a hang guard only; back to back, no sleep between readings
+    while not reached():
+        assert time.monotonic() < deadline, "the neck did not get there under back-to-back readings on demand"
+    assert len(speeds) > 10
+    assert max(speeds) <= description.velocity[i], (max(speeds), description.velocity[i])
+
+
+def _lockstep(description: RobotDescription) -> SimBackend:
+    backend = SimBackend(description, SimConfig(realtime=False))
+    backend.connect()
+    return backend
+
+
+def test_a_ticks_group_messages_are_one_command_to_the_follower(description: RobotDescription) -> None:
+    # A tick's groups arrive one by one with one effective time (the sim driver merges each into the whole vector);
+    # the follower gets what they add up to, exactly as one command with the final vector, and counts one command.
+    rest = np.array(description.rest)
+    zeros = np.zeros_like(rest)
+    split, whole = _lockstep(description), _lockstep(description)
+    try:
+        t = split.read_state().stamp_ns  # type: ignore[union-attr]  # connected: there is a state
+        target = rest.copy()
+        for n, group in enumerate(description.groups):
+            idx = description.group_indices(group)
+            target[idx] = np.clip(rest[idx] + 0.1 * (n + 1), description.lower[idx], description.upper[idx])
+            split.send_command(JointCommand(stamp_ns=t, position=target.copy(), velocity=zeros, effective_ns=t + 8_000_000))
+        whole.send_command(JointCommand(stamp_ns=t, position=target.copy(), velocity=zeros, effective_ns=t + 8_000_000))
+        for _ in range(50):
+            a, b = split.step(0.004), whole.step(0.004)
+            np.testing.assert_array_equal(a.position, b.position)
+        assert split.command_counters().accepted == whole.command_counters().accepted == 1
+        # An older tick's messages, all of them stale: each counted, none moves anything.
+        before = split.last_command
+        for _ in description.groups:
+            split.send_command(JointCommand(stamp_ns=t, position=rest.copy(), velocity=zeros, effective_ns=t + 4_000_000))
+        assert split.command_counters().stale == len(description.groups)
+        assert split.last_command is before
+    finally:
+        split.disconnect()
+        whole.disconnect()
+
+
+def test_a_brake_after_a_queued_command_wins_and_a_held_joint_stays_held(description: RobotDescription) -> None:
+    i, j = description.index("neck_yaw"), description.index("neck_pitch")
+    rest = np.array(description.rest)
+    q = rest.copy()
+    q[i] += 0.3
+    q[j] = min(q[j] + 0.3, description.upper[j] - 0.01)
+    sim = _lockstep(description)
+    try:
+        t = sim.read_state().stamp_ns  # type: ignore[union-attr]  # connected: there is a state
+        sim.send_command(JointCommand(stamp_ns=t, position=q, velocity=np.zeros_like(q), effective_ns=t))
+        sim.brake()  # before any physics step: the command came first, the brake overrides it
+        state = sim.step(1.0)
+        assert abs(state.position[i] - rest[i]) < 1e-3 and abs(state.position[j] - rest[j]) < 1e-3
+        t = state.stamp_ns
+        sim.send_command(JointCommand(stamp_ns=t, position=q, velocity=np.zeros_like(q), effective_ns=t))
+        sim.brake_joints([i])  # only the neck's yaw held; the pitch goes on to its target
+        state = sim.step(1.5)
+        assert abs(state.position[i] - rest[i]) < 1e-3
+        assert state.position[j] == pytest.approx(q[j], abs=2e-3)
+    finally:
+        sim.disconnect()
