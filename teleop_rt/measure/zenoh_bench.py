@@ -128,10 +128,17 @@ class ZenohBenchResult:
     switch_interval_s: float = 0.005  # the interpreter switch interval this process measured with (sys.getswitchinterval)
     loop_switch_interval: bool = False  # ... and it was the control loop's (LoopConfig.gil_switch_interval_s)
     backend_calls: BackendCallsResult | None = None  # health / send_command / command_ack per tick, new and old
+    # the raw ping-pong with both callbacks on Zenoh's receiving threads (Callback(indirect=False)), as ours run
+    raw_direct_rtt_us: np.ndarray | None = None
+    raw_direct_lost: int = 0
 
 
-def _echo_main(port: int, pong_size: int) -> None:
-    """The floor's echo peer: every ping is answered by a pong of ``pong_size`` bytes (plain zenoh)."""
+def _echo_main(port: int, pong_size: int, direct: bool = False) -> None:
+    """The floor's echo peer: every ping is answered by a pong of ``pong_size`` bytes (plain zenoh).
+
+    ``direct``: the ping's callback runs on the Zenoh thread that received it (``Callback(indirect=False)``, as the
+    driver's command handlers do); else on a Python thread of the subscriber's own (zenoh-python's default).
+    """
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -143,7 +150,7 @@ def _echo_main(port: int, pong_size: int) -> None:
     def on_ping(sample: zenoh.Sample) -> None:
         pong.put(body, attachment=sample.attachment)
 
-    sub = s.declare_subscriber(PING_KEY, on_ping)
+    sub = s.declare_subscriber(PING_KEY, zenoh.handlers.Callback(on_ping, indirect=not direct))
     print("driver echo: ready", flush=True)
     try:
         sys.stdin.read()  # until the parent closes our stdin or kills us
@@ -401,6 +408,9 @@ def _run_zenoh_bench(config: ZenohBenchConfig, proxy: PortProxy | None) -> Zenoh
 
     # The floor: raw zenoh, same sizes, an echo process in the same language.
     raw, raw_lost = _raw_pingpong(n_total, config, ping_size=max(cmd_sizes), pong_size=len(state_payload))
+    # ... and with the callbacks ours use: the driver's command handlers and the runtime's state callback run on
+    # the Zenoh threads that received the sample (no Python thread hand-over), so the fair floor does too.
+    raw_direct, raw_direct_lost = _raw_pingpong(n_total, config, ping_size=max(cmd_sizes), pong_size=len(state_payload), direct=True)
     return ZenohBenchResult(
         rtt_us=np.asarray(rtt),
         raw_rtt_us=np.asarray(raw[config.warmup :]),
@@ -412,6 +422,8 @@ def _run_zenoh_bench(config: ZenohBenchConfig, proxy: PortProxy | None) -> Zenoh
         state_bytes=len(state_payload),
         lost=lost,
         raw_lost=raw_lost,
+        raw_direct_rtt_us=np.asarray(raw_direct[config.warmup :]),
+        raw_direct_lost=raw_direct_lost,
         clock=clock,
         clock_rtt_us=clock_rtt,
         clock_lost=clock_lost,
@@ -431,11 +443,11 @@ def _run_zenoh_bench(config: ZenohBenchConfig, proxy: PortProxy | None) -> Zenoh
     )
 
 
-def _raw_pingpong(n: int, config: ZenohBenchConfig, ping_size: int, pong_size: int) -> tuple[list[float], int]:
-
+def _raw_pingpong(n: int, config: ZenohBenchConfig, ping_size: int, pong_size: int, direct: bool = False) -> tuple[list[float], int]:
+    """``n`` raw ping-pongs [us] and the lost ones; ``direct``: both callbacks on Zenoh's own threads (see _echo_main)."""
     port = free_port()
     proc = subprocess.Popen(
-        [sys.executable, "-c", f"from teleop_rt.measure.zenoh_bench import _echo_main; _echo_main({port}, {pong_size})"],
+        [sys.executable, "-c", f"from teleop_rt.measure.zenoh_bench import _echo_main; _echo_main({port}, {pong_size}, {direct})"],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
@@ -457,7 +469,7 @@ def _raw_pingpong(n: int, config: ZenohBenchConfig, ping_size: int, pong_size: i
                 recv_ns[0] = time.monotonic_ns()
                 got.set()
 
-            sub = s.declare_subscriber(PONG_KEY, on_pong)
+            sub = s.declare_subscriber(PONG_KEY, zenoh.handlers.Callback(on_pong, indirect=not direct))
             ping = s.declare_publisher(PING_KEY, express=True)
             body = bytes(ping_size)
             deadline = time.monotonic() + 10

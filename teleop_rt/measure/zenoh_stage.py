@@ -44,6 +44,8 @@ ROUND_TRIP = "command->state round trip (tick: 5 groups -> JointState ack)"
 CLOCK_ROUND_TRIP = "clock exchange round trip (8 B query -> 24 B reply, hold excluded)"
 ROUTED_ROUND_TRIP = "command->state round trip through a tcp router (clean)"
 SECURED_ROUND_TRIP = "command->state round trip through the secured router (TLS + user/password + ACL)"
+# the floor with the callbacks ours use (on Zenoh's receiving threads, no Python thread hand-over)
+RAW_DIRECT = "raw zenoh ping-pong, same payload sizes, direct callbacks (as ours)"
 
 IMPAIRED_ROUND_TRIP = "command->state round trip through netem"
 CLEAN_ROUND_TRIP = "command->state round trip, clean loopback (same run)"
@@ -80,6 +82,9 @@ def zenoh_report(result: ZenohBenchResult, samples: dict[str, Any] | None = None
     raw = "raw zenoh ping-pong, same payload sizes"
     figure(raw, result.raw_rtt_us, baseline=True)
     r.add_ratio(ROUND_TRIP, raw, "median")
+    if result.raw_direct_rtt_us is not None and result.raw_direct_rtt_us.size:
+        figure(RAW_DIRECT, result.raw_direct_rtt_us, baseline=True)
+        r.add_ratio(ROUND_TRIP, RAW_DIRECT, "median")
     r.add_budget(ROUND_TRIP, "p99", ROUND_TRIP_BUDGET_US)
     if result.clock is not None:
         r.notes.append(
@@ -91,7 +96,7 @@ def zenoh_report(result: ZenohBenchResult, samples: dict[str, Any] | None = None
         + "; the driver process keeps its own"
     )
     r.notes.append(f"payloads: commands {result.command_bytes} B per tick (5 messages), state {result.state_bytes} B")
-    r.notes.append(f"lost round trips: ours {result.lost}, raw {result.raw_lost}")
+    r.notes.append(f"lost round trips: ours {result.lost}, raw {result.raw_lost}, raw with direct callbacks {result.raw_direct_lost}")
     if result.secured_rtt_us is not None and result.routed_rtt_us is not None:
         figure(ROUTED_ROUND_TRIP, result.routed_rtt_us, baseline=True)  # the same hop without the security: its baseline
         figure(SECURED_ROUND_TRIP, result.secured_rtt_us)
@@ -317,6 +322,7 @@ __all__ = [
     "CLOCK_ROUND_TRIP",
     "IMPAIRED_CLOCK_ROUND_TRIP",
     "IMPAIRED_ROUND_TRIP",
+    "RAW_DIRECT",
     "ROUND_TRIP",
     "ROUTED_ROUND_TRIP",
     "SECURED_ROUND_TRIP",
