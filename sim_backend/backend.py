@@ -84,7 +84,6 @@ FloatArray = NDArray[np.float64]
 PHYSICS_COMPONENT = "sim.physics"
 RENDER_COMPONENT = "sim.renderer"
 MIN_STEP_NS = 1_000  # [ns] the shortest step of a reading on demand (SimBackend.advance_to_now)
-MAX_PENDING_COMMANDS = 64  # commands queued for the follower before send_command offers them itself
 
 
 @dataclass(frozen=True)
@@ -168,11 +167,6 @@ class SimBackend:
         d = description
         self._follower = CommandFollower(d.lower, d.upper, d.velocity, d.acceleration, config.follower)  # guarded by _swap
         self._follower.reset(q0)
-        # Commands not yet offered to the follower (guarded by _swap): send_command queues them and the next physics
-        # step (or anything that reads the follower) offers them in order; consecutive ones with the same time (a
-        # tick's joint groups, each a refinement of one command) are merged into one entry: (position, velocity,
-        # time, arrival, applied, messages). Off the command -> acknowledging state path (see _drain_commands).
-        self._pending: list[tuple[FloatArray, FloatArray, int, int, JointCommand, int]] = []
         self._braking = False
         self._last_command: JointCommand | None = None
         self._expression = Expression()
@@ -309,38 +303,11 @@ class SimBackend:
         applied = JointCommand(
             stamp_ns=int(command.stamp_ns), position=position, velocity=velocity, effective_ns=None if effective is None else int(effective)
         )
-        at = arrival if effective is None else int(effective)
         with self._swap:
-            pending = self._pending
-            if pending and pending[-1][2] == at:
-                # More of the same command (the next joint group of a tick): the follower would take it as a
-                # refinement of the one before, so it replaces it; the first one's arrival stays the arrival.
-                first = pending[-1]
-                pending[-1] = (position, velocity, at, first[3], applied, first[5] + 1)
-            else:
-                pending.append((position, velocity, at, arrival, applied, 1))
-                if len(pending) > MAX_PENDING_COMMANDS:  # nobody steps (lock-step without step()): offer them now
-                    self._drain_commands()
-        return applied
-
-    def _drain_commands(self) -> None:
-        """Offer the queued commands to the follower, in order (caller holds ``_swap``).
-
-        The same as offering each when it came: a merged entry is what its messages' refinements add up to, and
-        its messages are accepted or dropped as stale together (a refinement has the time of the command before
-        it), so the follower's counters count every message as before.
-        """
-        pending = self._pending
-        if not pending:
-            return
-        self._pending = []
-        follower = self._follower
-        for position, velocity, at, arrival, applied, messages in pending:
-            if follower.submit(position, velocity, at, arrival):
+            if self._follower.submit(position, velocity, arrival if effective is None else int(effective), arrival):
                 self._braking = False
                 self._last_command = applied
-            elif messages > 1:
-                follower.counters.stale += messages - 1  # each message of a stale run would have been dropped
+        return applied
 
     def set_expression(self, expression: Expression) -> None:
         """Show eye parameters on the face display (latest wins; applied at the next step or frame).
@@ -356,7 +323,6 @@ class SimBackend:
     def brake(self) -> None:
         """Stop every joint within its acceleration limit and hold there, until the next command. Never raises."""
         with self._swap:
-            self._drain_commands()  # a command before the brake is overridden by it, as when it was offered at once
             self._follower.brake()
             held = self._follower.limiter.position.copy()
             self._braking = True
@@ -369,7 +335,6 @@ class SimBackend:
     def brake_joints(self, indices: object) -> None:
         """Brake only these joints (canonical indices) within their acceleration limits and hold them; the others go on."""
         with self._swap:
-            self._drain_commands()
             self._follower.brake_joints(np.asarray(indices, dtype=np.intp))
 
     def peak_speed(self) -> FloatArray:
@@ -382,7 +347,6 @@ class SimBackend:
     def command_counters(self) -> FollowerCounters:
         """What the command follower accepted, dropped as stale, saw late and had to limit (a copy)."""
         with self._swap:
-            self._drain_commands()
             return replace(self._follower.counters)
 
     def add_frame_listener(self, listener: FrameListener) -> None:
@@ -485,9 +449,7 @@ class SimBackend:
     @property
     def last_command(self) -> JointCommand | None:
         """The latest command handed to the servos (by :meth:`send_command` or :meth:`brake`)."""
-        with self._swap:
-            self._drain_commands()
-            return self._last_command
+        return self._last_command
 
     @property
     def mouse(self) -> MouseTrajectory:
@@ -622,7 +584,6 @@ class SimBackend:
         """The servo reference for the next ``duration_ns`` of physics, and the latest expression, to MuJoCo (caller holds ``_lock``)."""
         end_ns = self._anchor_ns + self._sim_ns + duration_ns
         with self._swap:
-            self._drain_commands()
             q_ref, v_ref = self._follower.step(end_ns, duration_ns * 1e-9)
             a_ref = self._follower.acceleration if duration_ns else np.zeros_like(v_ref)
             expression = self._expression

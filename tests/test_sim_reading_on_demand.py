@@ -93,8 +93,9 @@ def test_a_stopped_simulation_gives_no_reading_on_demand(description: RobotDescr
 
 
 def test_readings_on_demand_back_to_back_keep_the_joint_moving_within_its_limits(description: RobotDescription, sim: SimBackend) -> None:
-    # Readings far more often than a physics step hold the servo reference over their short steps; the follower
-    # must still be stepped at least every timestep (else the joint would stop), and never faster than the limits.
+    # Readings far more often than a physics step (each one a short step of its own): the joint still gets to the
+    # target, never faster than its limit. (A reading that held the servo reference over its short step instead of
+    # stepping the follower, tried as a cheaper reading on demand, reached 1.0005-1.004 x the limit here.)
     i = description.index("neck_yaw")
     wait_for(lambda: sim.sim_time_s > 0.05, 30.0, "the physics thread to step")
     state = sim.read_state()
@@ -153,7 +154,7 @@ def test_a_ticks_group_messages_are_one_command_to_the_follower(description: Rob
         whole.disconnect()
 
 
-def test_a_brake_after_a_queued_command_wins_and_a_held_joint_stays_held(description: RobotDescription) -> None:
+def test_a_brake_right_after_a_command_wins_and_a_held_joint_stays_held(description: RobotDescription) -> None:
     i, j = description.index("neck_yaw"), description.index("neck_pitch")
     rest = np.array(description.rest)
     q = rest.copy()
