@@ -115,6 +115,8 @@ def test_zenoh_bench_through_netem_reports_clean_and_impaired_round_trips_with_t
         CLEAN_ROUND_TRIP,
         IMPAIRED_CLOCK_ROUND_TRIP,
         IMPAIRED_ROUND_TRIP,
+        RAW_DIRECT,
+        ROUND_TRIP,
         run_zenoh_netem,
         zenoh_netem_report,
     )
@@ -137,6 +139,12 @@ def test_zenoh_bench_through_netem_reports_clean_and_impaired_round_trips_with_t
     ratio = data["ratios"][f"{IMPAIRED_ROUND_TRIP}/{CLEAN_ROUND_TRIP}"]
     assert ratio == pytest.approx(impaired["median"] / clean["median"])
     assert "command->state round trip (tick: 5 groups -> JointState ack).p99" in data["budgets"]  # the clean budget stays
+    # the floor twice: zenoh-python's default callbacks and direct ones (as the driver's), each with its ratio
+    assert 0 < data["baselines"][RAW_DIRECT]["n"] <= 20 and data["baselines"][RAW_DIRECT]["median"] > 0
+    assert data["ratios"][f"{ROUND_TRIP}/{RAW_DIRECT}"] == pytest.approx(
+        data["figures"][ROUND_TRIP]["median"] / data["baselines"][RAW_DIRECT]["median"]
+    )
+    assert any(n.startswith("lost round trips: ") and "raw with direct callbacks" in n for n in report.notes)
     assert data["figures"][IMPAIRED_CLOCK_ROUND_TRIP]["median"] >= 50_000
     assert set(samples) == set(data["figures"]) | set(data["baselines"])  # raw samples for measure all, by name
     same = "same machine: the start-up offsets differ by"
