@@ -302,24 +302,6 @@ class WholeBodyIK:
         self._good_tasks = tasks
         return IKResult(q=q.copy(), ok=True, reason=note)
 
-    def warm_up(self) -> None:
-        """Solve once toward the current task targets, then put the robot's state back exactly as it was.
-
-        The loop calls it just before its deadline (``LoopConfig.warm_up``): between two ticks the CPU loses its
-        caches to other work, and a solve right before the tick's brings the solver's code and data back. The
-        next :meth:`solve` is bit for bit what it would have been without it (the solver keeps no state of its
-        own between solves; the robot's ``q``, ``qd`` and ``qdd`` are restored and its kinematics recomputed).
-        """
-        state = self._robot.state
-        q, qd, qdd = np.array(state.q), np.array(state.qd), np.array(state.qdd)
-        try:
-            self._solver.solve(True)
-        except RuntimeError:
-            pass  # the tick's own solve reports it
-        finally:
-            state.q, state.qd, state.qdd = q, qd, qdd
-            self._robot.update_kinematics()
-
     def _may_recover(self) -> bool:
         if self._collisions is None or not self.config.self_collision_recovery:
             return False

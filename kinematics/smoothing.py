@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -112,7 +111,6 @@ class JointSmoother:
         self._position = np.array(description.rest, dtype=np.float64)
         self._velocity = np.zeros(n)
         self._acceleration = np.zeros(n)
-        self._shadow: tuple[Any, Any, Any] | None = None  # warm_up's own Ruckig, input and output (made on first use)
         self.reset(description.rest)
 
     # -- state ---------------------------------------------------------------
@@ -240,43 +238,6 @@ class JointSmoother:
             except self._ruckig.RuckigError:
                 return self._output(rejected, clamped=False)  # hold the last command
         return self._advance(rejected)
-
-    def warm_up(self) -> None:
-        """Run the trajectory generation once on a copy of the current input; changes nothing here.
-
-        A second Ruckig instance of the same size (its own input and output) plans from this one's current state
-        toward its current target: the loop calls it just before its deadline (``LoopConfig.warm_up``), so the
-        tick's :meth:`update` finds Ruckig's code in the caches. This generator, its input and output are not
-        touched: :meth:`update`'s results are bit for bit what they would have been.
-        """
-        shadow = self._shadow
-        if shadow is None:
-            r = self._ruckig
-            n = self.description.n_joints
-            shadow = self._shadow = (r.Ruckig(n, self.config.dt), r.InputParameter(n), r.OutputParameter(n))
-            inp = shadow[1]
-            inp.max_velocity, inp.max_acceleration, inp.max_jerk = self._inp.max_velocity, self._inp.max_acceleration, self._inp.max_jerk
-            inp.synchronization = self._inp.synchronization
-        otg, inp, out = shadow
-        live = self._inp
-        inp.control_interface = live.control_interface
-        inp.current_position, inp.current_velocity, inp.current_acceleration = (
-            live.current_position,
-            live.current_velocity,
-            live.current_acceleration,
-        )
-        inp.target_position, inp.target_velocity, inp.target_acceleration = (
-            live.target_position,
-            live.target_velocity,
-            live.target_acceleration,
-        )
-        if otg.delta_time != self._delta_time:
-            otg.delta_time = self._delta_time
-        try:
-            otg.update(inp, out)
-        except self._ruckig.RuckigError:
-            return  # the tick's own update reports it
-        out.new_position, out.new_velocity, out.new_acceleration  # noqa: B018  (read as the tick's _advance reads them)
 
     def _checked_target(self, target: ArrayLike) -> list[float]:
         """``target`` as Python floats within the position limits (as :meth:`_checked`, on floats for an array).

@@ -39,7 +39,6 @@ from teleop_rt.timing import Clock, LoopTimer, LoopTimerConfig, MonotonicClock, 
 log = logging.getLogger(__name__)
 
 STAGES = ("retarget", "ik", "smoothing", "backend_io", "tick")
-WARM_UP_STAGES = ("retarget", "ik", "smoothing")  # LoopConfig.warm_up's choices, in the order they run
 STATUS_WINDOW = 1024  # ticks behind the status's tick_p99_us: the newest ~8.5 s at 120 Hz, like the latency hops
 StatusSink = Callable[[dict[str, object]], None]
 
@@ -68,14 +67,6 @@ class LoopConfig:
     # collector then scans only what was made since. Without it a collection the tick's allocations trigger walks
     # the start-up's ~66k objects too (1.7 ms for a generation-1 pass measured in the demo's tick, 12 ms for a full one).
     freeze_gc: bool = True
-    # The tick's stages run once more, side-effect free, after the timer's sleep and before its deadline (in the spin):
-    # between two ticks the CPU loses its caches, TLB and branch predictors to other work, and a run just before the tick
-    # brings the stage's code and data back (a warm-up call right before a timed one cut the smoother and retargeting to
-    # about half, README #13). Each restores its state exactly (the tick's outputs are bit for bit those without it) and
-    # runs only when its previous warm-up's duration fits before the deadline less warm_up_margin_ns. Stages of
-    # WARM_UP_STAGES; (): none.
-    warm_up: tuple[str, ...] = WARM_UP_STAGES
-    warm_up_margin_ns: int = 20_000
     history: int = 1 << 16  # per-stage timing samples kept (~9 min at 120 Hz)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
 
@@ -125,11 +116,6 @@ class ControlLoop:
             ValueError: ``ik`` or ``smoother`` is of another robot (joint names) or steps another period than the loop's.
         """
         self.config = config or LoopConfig()
-        unknown = [stage for stage in self.config.warm_up if stage not in WARM_UP_STAGES]
-        if unknown or len(set(self.config.warm_up)) != len(self.config.warm_up):
-            raise ValueError(f"LoopConfig.warm_up: stages of {WARM_UP_STAGES}, each once; got {self.config.warm_up!r}")
-        if self.config.warm_up_margin_ns < 0:
-            raise ValueError(f"LoopConfig.warm_up_margin_ns must be >= 0, got {self.config.warm_up_margin_ns!r}")
         dt = 1.0 / self.config.rate_hz
         for name, part in (("ik", ik), ("smoother", smoother)):
             if part.description.joint_names != description.joint_names:
@@ -156,11 +142,6 @@ class ControlLoop:
         self._period_ns = int(round(1e9 / self.config.rate_hz))
         self._last_tick_ns: int | None = None  # the smoother steps by the time between ticks, not by their count
         self._started = False
-        # the warm-up's stages in tick order, each with its previous warm-up's duration [ns] (what must fit)
-        self._warm_costs = {stage: 0 for stage in WARM_UP_STAGES if stage in self.config.warm_up}
-        self.warm_ups = dict.fromkeys(self._warm_costs, 0)  # warm-ups run per stage (tests, diagnostics)
-        if self._warm_costs:
-            self.timer.warm_up = self.warm_up
 
     @property
     def last_expression(self) -> Expression | None:
@@ -261,39 +242,6 @@ class ControlLoop:
         if self.status_sink is not None and self.counters.ticks % self._status_every == 0:
             self.status_sink(self.status())
         return decision
-
-    def warm_up(self, deadline_ns: int) -> None:
-        """Run the configured stages side-effect free before the tick at ``deadline_ns`` (``LoopConfig.warm_up``).
-
-        The timer calls it after its sleep. A stage runs only when its previous warm-up's duration fits before the
-        deadline less the margin; the IK only while the loop tracks (otherwise the tick does not solve). Nothing a
-        tick computes changes: the retargeter, the IK and the smoother each put their state back or use a copy.
-        """
-        clock = self.clock
-        start = now = clock.now_ns()
-        limit = deadline_ns - self.config.warm_up_margin_ns
-        decision = self.last_decision
-        tracking = decision is not None and decision.mode is Mode.ACTIVE
-        costs = self._warm_costs
-        for stage, cost in costs.items():
-            if now + cost > limit:
-                continue
-            if stage == "retarget":
-                run = getattr(self.source, "warm_up", None)  # sources without one (replay, policy) have nothing to warm
-                if run is None:
-                    continue
-                run()
-            elif stage == "ik":
-                if not tracking:
-                    continue
-                self.ik.warm_up()
-            else:
-                self.smoother.warm_up()
-            t = clock.now_ns()
-            costs[stage] = t - now
-            self.warm_ups[stage] += 1
-            now = t
-        self.times.add("warm_up", now - start)
 
     def _engage(self) -> None:
         """(Re-)engage: continue from the commanded pose, no jump."""

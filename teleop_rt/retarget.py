@@ -41,7 +41,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics.description import RobotDescription
-from kinematics.errors import InvalidTargetError
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import (
     Rows,
@@ -249,43 +248,6 @@ class Retargeter:
         return RetargetResult(
             targets=targets, clutched=(clutched[0], clutched[1]), clamped_blend_shapes=face.clamped, head_beyond=self.reach.beyond
         )
-
-    def warm_up(self, sample: OperatorSample) -> None:
-        """Retarget ``sample`` and put every piece of state back as it was: nothing changes here.
-
-        The loop calls it with the newest sample just before its deadline (``LoopConfig.warm_up``), so the tick's
-        :meth:`retarget` finds its code and data in the caches; what :meth:`retarget` returns afterwards is bit
-        for bit what it would have returned without it.
-        """
-        saved = (
-            self._calibrated,
-            self._R_neutral_yaw_T,
-            dict(self._offset_p),
-            dict(self._offset_R),
-            dict(self._held),
-            dict(self._last),
-            self._last_head,
-            self._yaw_raw,
-            self._yaw_unwrapped,
-            self.reach,
-        )
-        try:
-            self.retarget(sample)
-        except InvalidTargetError:
-            pass  # the tick's own retarget counts and logs it
-        finally:
-            (
-                self._calibrated,
-                self._R_neutral_yaw_T,
-                self._offset_p,
-                self._offset_R,
-                self._held,
-                self._last,
-                self._last_head,
-                self._yaw_raw,
-                self._yaw_unwrapped,
-                self.reach,
-            ) = saved
 
     def _within_reach(self, R_head: Rows) -> Rows:
         """R_head (relative to neutral) with its heading unwrapped and clamped to the neck's yaw range."""

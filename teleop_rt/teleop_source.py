@@ -103,12 +103,6 @@ class TeleopSource:
             send_gap_ns=send_gap,
         )
 
-    def warm_up(self) -> None:
-        """Retarget the last sample again without changing anything (:meth:`Retargeter.warm_up`; the loop's warm-up)."""
-        sample = self._sample
-        if sample is not None:
-            self.retargeter.warm_up(sample)
-
     def status_fields(self) -> dict[str, object]:
         """``head_reach``: is the operator's heading past what the neck can follow (``beyond``, ``hint``)."""
         return {"head_reach": self.retargeter.reach.status()}

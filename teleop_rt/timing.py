@@ -15,7 +15,6 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -147,21 +146,12 @@ class WakeStats:
         return self.ticks / (self.elapsed_ns / 1e9) if self.elapsed_ns > 0 else 0.0
 
 
-WarmUp = Callable[[int], None]  # called with the deadline [ns] between the timer's sleep and its spin
-
-
 @dataclass
 class LoopTimer:
-    """Absolute-deadline pacing with statistics; one per loop, owned by the loop.
-
-    ``warm_up``, when set, is called with the deadline after every sleep, before the spin (the control loop's
-    side-effect-free warm-up of its stages, ``LoopConfig.warm_up``); it must return before the deadline to keep
-    the wake-up on time, and the wake-up error records it when it does not.
-    """
+    """Absolute-deadline pacing with statistics; one per loop, owned by the loop."""
 
     config: LoopTimerConfig = field(default_factory=LoopTimerConfig)
     clock: Clock = field(default_factory=MonotonicClock)
-    warm_up: WarmUp | None = None
 
     def __post_init__(self) -> None:
         self._errors = np.zeros(self.config.history, dtype=np.int64)
@@ -210,8 +200,6 @@ class LoopTimer:
             remaining = deadline - now - self.config.spin_ns
             if remaining > 0:
                 clock.sleep_ns(remaining)
-                if self.warm_up is not None:  # after a sleep only: a tick that ended in the spin left the caches warm
-                    self.warm_up(deadline)
             now = clock.now_ns()
             while now < deadline:
                 now = clock.now_ns()
