@@ -167,3 +167,20 @@ def test_measure_loop_with_the_stand_in_as_its_own_process() -> None:
     assert any("own process, over Zenoh" in note for note in report.notes)
     with pytest.raises(ValueError, match="backend"):
         LoopBenchConfig(backend="ros")
+
+
+def _largest_phase_gap_ms(rate_hz: float, seconds: float) -> float:
+    """The widest stretch of the 120 Hz tick that no sample of a ``rate_hz`` sender lands in over ``seconds``."""
+    tick_s = 1.0 / 120.0
+    phases = np.sort(np.mod(np.arange(int(seconds * rate_hz)) / rate_hz, tick_s))
+    return float(np.max(np.diff(np.concatenate([phases, [phases[0] + tick_s]])))) * 1e3
+
+
+def test_the_built_in_operators_default_rate_sweeps_every_phase_of_the_tick() -> None:
+    """arrival -> command depends on where in the tick a sample lands: the benchmarks' operator must visit all of it."""
+    from teleop_rt.demo.run import OPERATOR_RATE_HZ, DemoConfig
+
+    assert DemoConfig().operator_rate_hz == LoopBenchConfig().operator_rate_hz == OPERATOR_RATE_HZ
+    assert _largest_phase_gap_ms(OPERATOR_RATE_HZ, 10.0) < 0.05  # a 10 s run leaves no 50 us of the tick unvisited
+    assert _largest_phase_gap_ms(72.0, 20.0) > 2.7  # exactly 72 Hz: three points 2.8 ms apart, whatever the length
+    assert _largest_phase_gap_ms(60.0, 20.0) > 8.3  # a divisor of 120: one point
