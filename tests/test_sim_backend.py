@@ -192,6 +192,31 @@ def test_the_stand_in_never_moves_faster_than_its_limits(description, sim) -> No
     assert counters.limited_steps > 0 and counters.accepted == 1 + 48 and counters.late > 0
 
 
+def test_stalls_and_bunched_commands_on_every_joint_stay_within_the_speed_limits(description, sim) -> None:
+    """Full swings on every joint at once, and every 40 ticks a stall of 2-13 ticks whose commands then come at
+    once. With one servo reference held over each physics chunk the servos overshot the followed speed by up to
+    ~5 % (the left wrist reached 1.004 x its limit here, the follower at 0.96 of it); with one per step, ~1.5 %."""
+    vmax, zeros = description.velocity, np.zeros(description.n_joints)
+    lo, hi = description.lower, description.upper
+    rng = np.random.default_rng(0)
+    sim.reset_peak_speed()
+    for n in range(1, 120 * 20):
+        now = sim.read_state().stamp_ns
+        target = 0.5 * (lo + hi) + (0.35 if (n // 72) % 2 else -0.35) * (hi - lo)
+        if n % 40 == 0:
+            gap = int(rng.integers(2, 14))
+            sim.step(gap / 120)
+            arrival = sim.read_state().stamp_ns
+            for k in range(gap):  # each meant for its own tick, from the stall's start
+                sim.send_command(JointCommand(stamp_ns=arrival, position=target, velocity=zeros, effective_ns=now + (k + 1) * 8_333_333))
+        sim.send_command(JointCommand(stamp_ns=now, position=target, velocity=zeros, effective_ns=now + 8_333_333))
+        sim.step(1 / 120)
+    ratio = sim.peak_speed() / vmax
+    assert np.all(ratio <= 1.0), dict(zip(description.joint_names, ratio.round(3)))
+    assert ratio.max() > 0.9  # they did swing as fast as allowed
+    assert sim.command_counters().late > 0
+
+
 def test_a_late_stale_or_repeated_command_changes_nothing_it_should_not(description, sim) -> None:
     i = description.index("neck_yaw")
     q_new, q_old = np.array(description.rest), np.array(description.rest)
