@@ -366,8 +366,13 @@ class Runtime:
     def start(self) -> Runtime:
         """Start the inference process (autonomous), connect the backend, open the link (and the dataset), start the loop thread.
 
+        A start that fails part-way stops what it had started, newest first, before the error is raised: no child
+        process, session, port, dataset lock or loop thread is left behind.
+
         Raises:
             CheckpointError: the inference process could not load the checkpoint (nothing else was started).
+            OSError: the link's port is taken. DatasetLockedError: another writer holds the dataset.
+            BackendError, RuntimeError, MoodZenohError: a part did not start (the message says which).
         """
         if self.policy_process is None:
             return self._start()
