@@ -541,9 +541,9 @@ class SimBackend:
         """``nsteps`` equal steps over ``duration_ns`` (caller holds ``_lock``): the model's timestep, or one shorter
         step of a reading on demand (the timestep is put back after it); then the state is published.
 
-        Each step gets its own servo reference. One reference for a whole chunk (the one at its end, held over
-        both steps) made the servos overshoot the followed speed by up to ~5 % (the light wrists, after stalls and
-        bunched commands: 1.004 x a wrist's limit with the follower at 0.96 of it); per step, ~1.5 %."""
+        Each step gets its own servo reference (:meth:`_apply_pending`). One reference for a whole chunk (the one
+        at its end, held over both steps) made the servos overshoot the followed speed by up to ~5 % (the light
+        wrists, after stalls and bunched commands: 1.004 x a wrist's limit with the follower at 0.96 of it)."""
         self._set_mouse((self._sim_ns + duration_ns) * 1e-9)
         step_ns = duration_ns // nsteps
         if step_ns != self._dt_ns:
@@ -590,13 +590,18 @@ class SimBackend:
         expression, to MuJoCo (caller holds ``_lock``)."""
         end_ns = self._anchor_ns + (self._sim_ns if sim_ns is None else sim_ns) + duration_ns
         with self._swap:
+            q_start = self._follower.limiter.position
             q_ref, v_ref = self._follower.step(end_ns, duration_ns * 1e-9)
             a_ref = self._follower.acceleration if duration_ns else np.zeros_like(v_ref)
             expression = self._expression
         # Velocity feed-forward through the position target, and the reference's acceleration as computed torque
         # M(q) a_ref: the servo tracks the reference without lag, and one joint's acceleration does not throw
-        # another (the light wrists overshot their speed limit by 20 % when the big joints accelerated).
-        self._data.ctrl[self._act] = np.minimum(np.maximum(q_ref + self._lead * v_ref, self._lower), self._upper)  # np.clip's doubles
+        # another (the light wrists overshot their speed limit by 20 % when the big joints accelerated). The
+        # position target is the reference at the step's start: implicitfast integrates the servo's stiffness
+        # explicitly, on the step's start position. Aimed at the step's end, the servo saw a step of travel as
+        # error and drove the joint faster by kp / kv * v * dt (4 % of v at 2 ms): the followed speed was
+        # overshot by 1.5-2 % (5 % with one reference held over a chunk); now by 0.2-0.4 %.
+        self._data.ctrl[self._act] = np.minimum(np.maximum(q_start + self._lead * v_ref, self._lower), self._upper)  # np.clip's doubles
         self._accel_full[:] = 0.0
         self._accel_full[self._dadr] = a_ref
         mujoco.mj_mulM(self._model, self._data, self._torque_full, self._accel_full)

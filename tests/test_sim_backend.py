@@ -195,7 +195,8 @@ def test_the_stand_in_never_moves_faster_than_its_limits(description, sim) -> No
 def test_stalls_and_bunched_commands_on_every_joint_stay_within_the_speed_limits(description, sim) -> None:
     """Full swings on every joint at once, and every 40 ticks a stall of 2-13 ticks whose commands then come at
     once. With one servo reference held over each physics chunk the servos overshot the followed speed by up to
-    ~5 % (the left wrist reached 1.004 x its limit here, the follower at 0.96 of it); with one per step, ~1.5 %."""
+    ~5 % (the left wrist reached 1.004 x its limit here, the follower at 0.96 of it); with one per step aimed at
+    the step's end, ~1.5 %; aimed at its start (the explicit stiffness's), 0.2-0.4 %."""
     vmax, zeros = description.velocity, np.zeros(description.n_joints)
     lo, hi = description.lower, description.upper
     rng = np.random.default_rng(0)
@@ -213,6 +214,7 @@ def test_stalls_and_bunched_commands_on_every_joint_stay_within_the_speed_limits
         sim.step(1 / 120)
     ratio = sim.peak_speed() / vmax
     assert np.all(ratio <= 1.0), dict(zip(description.joint_names, ratio.round(3)))
+    assert ratio.max() <= 1.01 * FollowerConfig().margin  # the servos follow the follower's speed, not faster
     assert ratio.max() > 0.9  # they did swing as fast as allowed
     assert sim.command_counters().late > 0
 
