@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from kinematics.support.cli_args import float_in, int_in, port, positive_float
+from teleop_rt.demo import OPERATOR_RATE_HZ
 
 if TYPE_CHECKING:
     import threading
@@ -370,8 +371,8 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     demo.add_argument(
         "--operator-rate",
         type=positive_float,
-        default=72.07,
-        help="samples per second the operator sends (default 72.07: a Quest's 72 Hz, 0.1 %% fast, so the samples' phase against the 120 Hz tick sweeps; at exactly 72 every sample lands at one of three points of the tick all run long, at a divisor of 120 at one)",
+        default=OPERATOR_RATE_HZ,
+        help=f"samples per second the operator sends (default {OPERATOR_RATE_HZ}: a Quest's 72 Hz, 0.1 %% fast, so the samples' phase against the 120 Hz tick sweeps; at exactly 72 every sample lands at one of three points of the tick all run long, at a divisor of 120 at one)",
     )
     demo.add_argument("--no-video", action="store_true", help="skip rendering the MP4")
     demo.add_argument("--seed", type=int, default=0, help="seed of the mouse's path")

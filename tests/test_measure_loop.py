@@ -178,9 +178,12 @@ def _largest_phase_gap_ms(rate_hz: float, seconds: float) -> float:
 
 def test_the_built_in_operators_default_rate_sweeps_every_phase_of_the_tick() -> None:
     """arrival -> command depends on where in the tick a sample lands: the benchmarks' operator must visit all of it."""
-    from teleop_rt.demo.run import OPERATOR_RATE_HZ, DemoConfig
+    from teleop_rt.demo import OPERATOR_RATE_HZ
+    from teleop_rt.demo.run import DemoConfig
+    from teleop_rt.measure.chain_stage import ChainBenchConfig
 
     assert DemoConfig().operator_rate_hz == LoopBenchConfig().operator_rate_hz == OPERATOR_RATE_HZ
+    assert ChainBenchConfig().operator_rate_hz == OPERATOR_RATE_HZ
     assert _largest_phase_gap_ms(OPERATOR_RATE_HZ, 10.0) < 0.05  # a 10 s run leaves no 50 us of the tick unvisited
     assert _largest_phase_gap_ms(72.0, 20.0) > 2.7  # exactly 72 Hz: three points 2.8 ms apart, whatever the length
     assert _largest_phase_gap_ms(60.0, 20.0) > 8.3  # a divisor of 120: one point

@@ -20,6 +20,7 @@ import numpy as np
 from kinematics.description import load_description
 from kinematics.fk import ForwardKinematics
 from kinematics.rotations import matrix_to_quaternion, quaternion_angle
+from teleop_rt.demo import OPERATOR_RATE_HZ
 from teleop_rt.demo.layout import COMPOSER_MODULE, OPERATOR_MODULE
 from teleop_rt.demo.operator_client import OperatorClient, OperatorClientConfig
 from teleop_rt.measure.report import Figure
@@ -31,8 +32,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-OPERATOR_RATE_HZ = 72.07  # the built-in operator's default rate (DemoConfig.operator_rate_hz says why not 72)
-
 
 @dataclass(frozen=True)
 class DemoConfig:
@@ -41,12 +40,7 @@ class DemoConfig:
     duration_s: float = 20.0
     out_dir: Path = Path("out/demo")
     protocol: Literal["v1", "legacy"] = "v1"
-    # a Quest's rate (the authors' app: 10 Hz), 0.1 % fast. At 60 Hz every sample would land at one point of the 120 Hz
-    # tick all run long; at exactly 72 Hz (3 samples per 5 ticks) at three points 2.8 ms apart, so arrival -> command
-    # was whatever phase the start-up gave (samples waiting a whole tick: 0.1-16 % of them in runs of the same code).
-    # 0.1 % off sweeps those points across the tick by 1 ms a second: every run sees every phase, as a headset's
-    # arrivals do through a network's jitter.
-    operator_rate_hz: float = OPERATOR_RATE_HZ
+    operator_rate_hz: float = OPERATOR_RATE_HZ  # teleop_rt.demo says why not 72 (the authors' app sends 10 Hz)
     video: bool = True
     video_fps: float = 30.0
     seed: int = 0

@@ -80,6 +80,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics.rotations import quaternion_multiply
+from teleop_rt.demo import OPERATOR_RATE_HZ
 from teleop_rt.measure.chain_analysis import RATE_HZ, ChainResult, TickLog, analyse, head_step_yaw
 from teleop_rt.measure.loop_stage import StatusLine
 from teleop_rt.measure.standin import standin_process, wait_alive
@@ -107,9 +108,7 @@ class ChainBenchConfig:
     realtime: bool = True  # SCHED_FIFO + mlockall for the loop where permitted
     seed: int = 0  # the mouse's path, the netem draws
     robot: Path | None = None
-    # a Quest's 72 Hz, 0.1 % fast (teleop_rt.demo.run.DemoConfig says why): exactly 72 Hz meets the 120 Hz tick
-    # at three points only, all run long
-    operator_rate_hz: float = 72.07
+    operator_rate_hz: float = OPERATOR_RATE_HZ  # the built-in operator's (teleop_rt.demo says why not 72)
     ping_hz: float = 5.0  # the client's clock-offset pings
     step_deg: float = 20.0  # head yaw steps (alternating +/-)
     step_period_s: float = 2.0
@@ -535,8 +534,8 @@ def register(measure_stages: Any) -> Any:
     p.add_argument(
         "--operator-rate",
         type=float_in(1.0, 1000.0, "Hz"),
-        default=72.07,
-        help="the built-in operator's sample rate (default 72.07: a Quest's 72 Hz, 0.1 %% fast, so its phase against the tick sweeps)",
+        default=OPERATOR_RATE_HZ,
+        help=f"the built-in operator's sample rate (default {OPERATOR_RATE_HZ}: a Quest's 72 Hz, 0.1 %% fast, so its phase against the tick sweeps)",
     )
     p.add_argument("--step-deg", type=float_in(1.0, 90.0, "degrees"), default=20.0, help="head yaw step of the operator (default 20)")
     p.add_argument("--step-period", type=float_in(0.5, 60.0, "seconds"), default=2.0, help="seconds between head steps (default 2)")

@@ -83,6 +83,7 @@ from numpy.typing import NDArray
 
 from kinematics.robot_interface import RobotBackend
 from kinematics.support.samples import percentile
+from teleop_rt.demo import OPERATOR_RATE_HZ
 from teleop_rt.measure.floor import measure_floor
 from teleop_rt.measure.loop_phases import RATE_HZ, LoopBenchResult, PhaseProbe, PhaseResult
 from teleop_rt.measure.loop_report import (
@@ -114,9 +115,7 @@ class LoopBenchConfig:
     realtime: bool = True  # SCHED_FIFO + mlockall where permitted (LoopConfig.realtime; warns where not)
     seed: int = 0  # the mouse's path
     robot: Path | None = None  # robot description TOML; None: the bundled robot
-    # the built-in operator's sample rate: a Quest's 72 Hz, 0.1 % fast (teleop_rt.demo.run.DemoConfig says why): a
-    # divisor of the loop's 120 Hz would phase-lock samples to one point of the tick, exactly 72 Hz to three.
-    operator_rate_hz: float = 72.07
+    operator_rate_hz: float = OPERATOR_RATE_HZ  # the built-in operator's (teleop_rt.demo says why not 72)
     connect_timeout_s: float = 10.0  # for the operator's first sample to arrive
     # (upstream, downstream) teleop_rt.measure.netem.LinkImpairment: the operator's WebSocket goes through
     # a loopback netem proxy (a degraded Wi-Fi); None: straight to the link
